@@ -1,0 +1,120 @@
+#!/usr/bin/env bash
+# One idempotent set-up for pairlab on Debian 12. `make demo` and `make test` both call it.
+#
+# It installs, and checks by sha256, everything the build and the tests need:
+#   - Debian packages: libosmesa6-dev (offscreen GL), pkg-config, python3-venv
+#   - MuJoCo 3.17.0's shared library and headers, taken from the PyPI wheel mujoco==3.17.0
+#   - Gymnasium 1.4.0's model files (pusher_v5.xml, humanoid.xml), taken from the PyPI wheel
+#   - a Python venv with gymnasium 1.4.0 + mujoco 3.17.0, the peer that the parity tests replay
+#     pairlab's trajectories through
+# into .deps/ (git-ignored). Nothing is downloaded by build.rs. Re-running it is cheap: each step
+# is skipped when its result is already in place and verified.
+set -euo pipefail
+
+root=$(cd "$(dirname "$0")/.." && pwd)
+deps="$root/.deps"
+mkdir -p "$deps/wheels"
+
+MUJOCO_WHEEL=mujoco-3.17.0-cp311-cp311-manylinux_2_27_x86_64.manylinux_2_28_x86_64.whl
+MUJOCO_SHA256=d66928d86a2d1b601bbaa4dc11db50214d17d5301bb8afd84721313b67ff0874
+GYM_WHEEL=gymnasium-1.4.0-py3-none-any.whl
+GYM_SHA256=1cb947c59e7c72d8eabb2c2274c00cd20948e69f8452a9ef4092223be24fdf0e
+NUMPY_VERSION=2.4.6
+
+say() { printf 'setup: %s\n' "$*"; }
+
+# --- Debian packages ------------------------------------------------------------------------
+need_apt=()
+dpkg -s libosmesa6-dev >/dev/null 2>&1 || need_apt+=(libosmesa6-dev)
+dpkg -s pkg-config >/dev/null 2>&1 || need_apt+=(pkg-config)
+python3 -c 'import venv, ensurepip' >/dev/null 2>&1 || need_apt+=(python3-venv)
+if [ ${#need_apt[@]} -gt 0 ]; then
+  say "installing Debian packages: ${need_apt[*]}"
+  if [ "$(id -u)" -ne 0 ]; then SUDO=sudo; else SUDO=; fi
+  $SUDO apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -q "${need_apt[@]}" >/dev/null
+fi
+
+# --- pinned wheels, verified ----------------------------------------------------------------
+fetch_wheel() { # name==version wheel-file sha256 [pip download flags...]
+  local spec=$1 file=$2 sha=$3; shift 3
+  local path="$deps/wheels/$file"
+  if [ -f "$path" ] && echo "$sha  $path" | sha256sum -c --status; then return 0; fi
+  rm -f "$path"
+  say "downloading $spec"
+  python3 -m pip download -q --no-deps --only-binary=:all: "$@" -d "$deps/wheels" "$spec"
+  if ! echo "$sha  $path" | sha256sum -c --status; then
+    echo "setup: sha256 mismatch for $file (expected $sha); refusing to use it" >&2
+    rm -f "$path"
+    exit 1
+  fi
+}
+fetch_wheel mujoco==3.17.0 "$MUJOCO_WHEEL" "$MUJOCO_SHA256" \
+  --python-version 3.11 --implementation cp --abi cp311 --platform manylinux_2_28_x86_64
+fetch_wheel gymnasium==1.4.0 "$GYM_WHEEL" "$GYM_SHA256"
+
+# --- MuJoCo library and headers ---------------------------------------------------------------
+mj="$deps/mujoco"
+stamp="$mj/.from-$MUJOCO_SHA256"
+if [ ! -f "$stamp" ]; then
+  say "unpacking MuJoCo 3.17.0 into .deps/mujoco"
+  rm -rf "$mj" "$deps/tmp-mj"
+  mkdir -p "$deps/tmp-mj"
+  python3 -m zipfile -e "$deps/wheels/$MUJOCO_WHEEL" "$deps/tmp-mj"
+  mkdir -p "$mj/lib"
+  cp "$deps/tmp-mj/mujoco/libmujoco.so.3.17.0" "$mj/lib/"
+  ln -sf libmujoco.so.3.17.0 "$mj/lib/libmujoco.so"
+  cp -r "$deps/tmp-mj/mujoco/include" "$mj/include"
+  rm -rf "$deps/tmp-mj"
+  touch "$stamp"
+fi
+
+# --- Gymnasium model files ----------------------------------------------------------------------
+assets="$deps/gymnasium-assets"
+stamp="$assets/.from-$GYM_SHA256"
+if [ ! -f "$stamp" ]; then
+  say "unpacking Gymnasium 1.4.0 model files into .deps/gymnasium-assets"
+  rm -rf "$assets"
+  mkdir -p "$assets"
+  python3 - "$deps/wheels/$GYM_WHEEL" "$assets" <<'PY'
+import re, sys, zipfile
+wheel, out = sys.argv[1], sys.argv[2]
+prefix = "gymnasium/envs/mujoco/assets/"
+with zipfile.ZipFile(wheel) as z:
+    names = set(z.namelist())
+    todo = ["pusher_v5.xml", "humanoid.xml"]
+    done = set()
+    while todo:
+        f = todo.pop()
+        if f in done:
+            continue
+        data = z.read(prefix + f)
+        open(f"{out}/{f.replace('/', '_')}" if "/" in f else f"{out}/{f}", "wb").write(data)
+        done.add(f)
+        # meshes, textures and includes referenced by the model
+        for ref in re.findall(rb'(?:file)="([^"]+)"', data):
+            ref = ref.decode()
+            if prefix + ref not in names:
+                sys.exit(f"setup: {f} references {ref}, which the wheel does not contain")
+            todo.append(ref)
+print("setup: model files:", ", ".join(sorted(done)))
+PY
+  touch "$stamp"
+fi
+
+# --- Python peer venv (Gymnasium itself, for parity tests and benchmarks) --------------------
+venv="$deps/venv"
+stamp="$venv/.pairlab-$MUJOCO_SHA256-$GYM_SHA256-$NUMPY_VERSION"
+if [ ! -f "$stamp" ]; then
+  say "creating the Gymnasium peer venv in .deps/venv"
+  rm -rf "$venv"
+  python3 -m venv "$venv"
+  "$venv/bin/pip" install -q --disable-pip-version-check \
+    "$deps/wheels/$GYM_WHEEL" "numpy==$NUMPY_VERSION" \
+    "$( [ "$(python3 -c 'import sys; print(sys.version_info[:2] == (3, 11))')" = True ] \
+        && echo "$deps/wheels/$MUJOCO_WHEEL" || echo mujoco==3.17.0 )"
+  "$venv/bin/python" -c 'import gymnasium, mujoco; assert gymnasium.__version__ == "1.4.0" and mujoco.__version__ == "3.17.0", (gymnasium.__version__, mujoco.__version__)'
+  touch "$stamp"
+fi
+
+say "ready (.deps: MuJoCo 3.17.0, Gymnasium 1.4.0 assets, peer venv)"

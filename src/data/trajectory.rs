@@ -1,0 +1,227 @@
+//! The trajectory record (see docs/formats.md) and its JSON-lines files.
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::{BufRead, BufReader, BufWriter, Write};
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::sim::{EnvId, HumanoidObs};
+
+/// One episode, with everything needed to replay it (seed, initial state, actions), to learn
+/// from it (observations, rewards) and to render it (per-step physics state).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Trajectory {
+    pub env_id: EnvId,
+    /// Humanoid's observation layout; absent for the other envs.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub obs_layout: Option<HumanoidObs>,
+    /// The seed given to `reset`: with Gymnasium's own RNG, `env.reset(seed=seed)` there gives
+    /// `qpos0`, `qvel0` here.
+    pub seed: u64,
+    /// What chose the actions (`random`, `zero`, or a checkpoint path).
+    pub policy: String,
+    /// Seed of the policy's own sampling, where it samples.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub policy_seed: Option<u64>,
+    /// Physics state right after reset.
+    pub qpos0: Vec<f64>,
+    pub qvel0: Vec<f64>,
+    /// T+1 rows: the reset observation, then one per step (as Minari stores them).
+    pub observations: Vec<Vec<f64>>,
+    /// T rows, exactly as given to `step`.
+    pub actions: Actions,
+    /// T rewards.
+    pub rewards: Vec<f64>,
+    /// T values per reward term, under Gymnasium's info names.
+    pub reward_terms: BTreeMap<String, Vec<f64>>,
+    /// The last step terminated the episode (the env's own end condition).
+    pub terminated: bool,
+    /// The last step hit the time limit.
+    pub truncated: bool,
+    /// T+1 rows of physics state: after reset, then after each step (for rendering).
+    pub qpos: Vec<Vec<f64>>,
+    pub qvel: Vec<Vec<f64>>,
+}
+
+/// Actions of a trajectory: float32 vectors (Box spaces) or integers (Discrete).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum Actions {
+    Discrete(Vec<u32>),
+    Box(Vec<Vec<f32>>),
+}
+
+impl Actions {
+    pub fn len(&self) -> usize {
+        match self {
+            Actions::Box(a) => a.len(),
+            Actions::Discrete(a) => a.len(),
+        }
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+impl Trajectory {
+    /// Number of steps.
+    pub fn len(&self) -> usize {
+        self.rewards.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.rewards.is_empty()
+    }
+
+    pub fn episode_return(&self) -> f64 {
+        self.rewards.iter().sum()
+    }
+
+    /// Checks that the arrays fit together (T+1 observations and states, T actions and rewards).
+    pub fn validate(&self) -> Result<(), TrajectoryError> {
+        let t = self.rewards.len();
+        let rows = |what: &'static str, got: usize, want: usize| {
+            if got == want {
+                Ok(())
+            } else {
+                Err(TrajectoryError::Shape { what, got, want })
+            }
+        };
+        rows("observations", self.observations.len(), t + 1)?;
+        rows("actions", self.actions.len(), t)?;
+        rows("qpos", self.qpos.len(), t + 1)?;
+        rows("qvel", self.qvel.len(), t + 1)?;
+        for (name, values) in &self.reward_terms {
+            if values.len() != t {
+                return Err(TrajectoryError::Term {
+                    name: name.clone(),
+                    got: values.len(),
+                    want: t,
+                });
+            }
+        }
+        Ok(())
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum TrajectoryError {
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{path}, line {line}: not a trajectory: {source}")]
+    Parse {
+        path: PathBuf,
+        line: usize,
+        source: serde_json::Error,
+    },
+    #[error("{path}, line {line}: {source}")]
+    Invalid {
+        path: PathBuf,
+        line: usize,
+        source: Box<TrajectoryError>,
+    },
+    #[error("{what} has {got} rows, expected {want}")]
+    Shape {
+        what: &'static str,
+        got: usize,
+        want: usize,
+    },
+    #[error("reward term {name} has {got} values, expected {want}")]
+    Term {
+        name: String,
+        got: usize,
+        want: usize,
+    },
+}
+
+/// Reads a JSON-lines file of trajectories, checking each.
+pub fn read_jsonl(path: &Path) -> Result<Vec<Trajectory>, TrajectoryError> {
+    let io = |source| TrajectoryError::Io {
+        path: path.to_path_buf(),
+        source,
+    };
+    let reader = BufReader::new(File::open(path).map_err(io)?);
+    let mut out = Vec::new();
+    for (i, line) in reader.lines().enumerate() {
+        let line = line.map_err(io)?;
+        if line.trim().is_empty() {
+            continue;
+        }
+        let t: Trajectory =
+            serde_json::from_str(&line).map_err(|source| TrajectoryError::Parse {
+                path: path.to_path_buf(),
+                line: i + 1,
+                source,
+            })?;
+        t.validate().map_err(|e| TrajectoryError::Invalid {
+            path: path.to_path_buf(),
+            line: i + 1,
+            source: Box::new(e),
+        })?;
+        out.push(t);
+    }
+    Ok(out)
+}
+
+/// Writes trajectories as JSON lines to a temporary file beside `path`, then renames it into
+/// place: a killed process or a full disk leaves the old file (or none), never half a file.
+pub struct JsonlWriter {
+    tmp: PathBuf,
+    path: PathBuf,
+    out: Option<BufWriter<File>>,
+}
+
+impl JsonlWriter {
+    pub fn create(path: &Path) -> Result<Self, TrajectoryError> {
+        let name = path.file_name().map(|n| n.to_string_lossy().into_owned());
+        let tmp = path.with_file_name(format!(
+            ".{}.{}.partial",
+            name.unwrap_or_else(|| "trajectories".into()),
+            std::process::id()
+        ));
+        let file = File::create(&tmp).map_err(|source| TrajectoryError::Io {
+            path: tmp.clone(),
+            source,
+        })?;
+        Ok(JsonlWriter {
+            tmp,
+            path: path.to_path_buf(),
+            out: Some(BufWriter::new(file)),
+        })
+    }
+
+    pub fn write(&mut self, t: &Trajectory) -> Result<(), TrajectoryError> {
+        let io = |source| TrajectoryError::Io {
+            path: self.tmp.clone(),
+            source,
+        };
+        let out = self.out.as_mut().expect("writer is open until finish");
+        serde_json::to_writer(&mut *out, t).map_err(|e| io(e.into()))?;
+        out.write_all(b"\n").map_err(io)
+    }
+
+    /// Flushes, syncs and moves the file into place.
+    pub fn finish(mut self) -> Result<(), TrajectoryError> {
+        let io = |p: &Path, source| TrajectoryError::Io {
+            path: p.to_path_buf(),
+            source,
+        };
+        let out = self.out.take().expect("writer is open until finish");
+        let file = out.into_inner().map_err(|e| io(&self.tmp, e.into_error()))?;
+        file.sync_all().map_err(|e| io(&self.tmp, e))?;
+        std::fs::rename(&self.tmp, &self.path).map_err(|e| io(&self.path, e))
+    }
+}
+
+impl Drop for JsonlWriter {
+    fn drop(&mut self) {
+        // After `finish` the temporary file is gone; otherwise do not leave it behind.
+        let _ = std::fs::remove_file(&self.tmp);
+    }
+}

@@ -1,0 +1,280 @@
+//! Rolling out episodes: an env, a policy and a seed in, trajectories out.
+//!
+//! Episode `i` of a run with seed `S` resets with seed `S + i`, and a sampling policy draws from
+//! its own generator seeded from that episode seed, so every episode depends on its index alone:
+//! the output is the same whatever the number of threads.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::str::FromStr;
+
+use rayon::prelude::*;
+
+use crate::data::trajectory::{Actions, JsonlWriter, Trajectory, TrajectoryError};
+use crate::sim::rng::NpRandom;
+use crate::sim::{Action, ActionSpace, Env, EnvId, EnvSpec, SimError};
+
+/// Which policy chooses the actions.
+#[derive(Clone, Debug, PartialEq)]
+pub enum PolicyChoice {
+    /// Uniform over the action space (for Discrete(n): uniform over 0..n).
+    Random,
+    /// All-zero actions (action 0 for a discrete space).
+    Zero,
+    /// A trained policy checkpoint.
+    Checkpoint(PathBuf),
+}
+
+impl FromStr for PolicyChoice {
+    type Err = std::convert::Infallible;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Ok(match s {
+            "random" => PolicyChoice::Random,
+            "zero" => PolicyChoice::Zero,
+            path => PolicyChoice::Checkpoint(PathBuf::from(path)),
+        })
+    }
+}
+
+impl PolicyChoice {
+    fn name(&self) -> String {
+        match self {
+            PolicyChoice::Random => "random".into(),
+            PolicyChoice::Zero => "zero".into(),
+            PolicyChoice::Checkpoint(p) => p.display().to_string(),
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum RolloutError {
+    #[error(transparent)]
+    Sim(#[from] SimError),
+    #[error(transparent)]
+    Trajectory(#[from] TrajectoryError),
+    #[error(
+        "policy {0:?}: checkpoint policies are not available yet (the learning core is still to \
+         come); use --policy random or --policy zero"
+    )]
+    CheckpointUnsupported(PathBuf),
+    #[error("--episodes must be at least 1")]
+    NoEpisodes,
+    #[error("cannot start {0} worker threads: {1}")]
+    Threads(usize, String),
+}
+
+/// A policy ready to act in one episode.
+enum Actor {
+    Random(NpRandom),
+    Zero,
+}
+
+impl Actor {
+    fn act(&mut self, space: &ActionSpace) -> OwnedAction {
+        match (self, space) {
+            (Actor::Random(rng), ActionSpace::Box { low, high }) => OwnedAction::Box(
+                low.iter()
+                    .zip(high)
+                    .map(|(&l, &h)| rng.uniform(l as f64, h as f64) as f32)
+                    .collect(),
+            ),
+            (Actor::Random(rng), ActionSpace::Discrete(n)) => {
+                OwnedAction::Discrete(((rng.next_f64() * *n as f64) as u32).min(n - 1))
+            }
+            (Actor::Zero, ActionSpace::Box { low, .. }) => OwnedAction::Box(vec![0.0; low.len()]),
+            (Actor::Zero, ActionSpace::Discrete(_)) => OwnedAction::Discrete(0),
+        }
+    }
+}
+
+enum OwnedAction {
+    Box(Vec<f32>),
+    Discrete(u32),
+}
+
+/// SplitMix64: the policy's seed from the episode's, so the two streams differ.
+pub fn policy_seed(episode_seed: u64) -> u64 {
+    let mut z = episode_seed.wrapping_add(0x9e37_79b9_7f4a_7c15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^ (z >> 31)
+}
+
+/// Runs one episode from `reset(seed)` until it terminates or is truncated.
+fn run_episode(
+    env: &mut dyn Env,
+    spec: &EnvSpec,
+    policy: &PolicyChoice,
+    seed: u64,
+) -> Result<Trajectory, RolloutError> {
+    let (mut actor, pseed) = match policy {
+        PolicyChoice::Random => {
+            let s = policy_seed(seed);
+            (Actor::Random(NpRandom::from_seed(s)), Some(s))
+        }
+        PolicyChoice::Zero => (Actor::Zero, None),
+        PolicyChoice::Checkpoint(p) => return Err(RolloutError::CheckpointUnsupported(p.clone())),
+    };
+    let space = env.action_space();
+    let obs0 = env.reset(seed);
+    let s0 = env.state();
+    let mut observations = vec![obs0];
+    let mut qpos = vec![s0.qpos.clone()];
+    let mut qvel = vec![s0.qvel.clone()];
+    let mut rewards = Vec::new();
+    let mut terms: Vec<Vec<f64>> = vec![Vec::new(); env.reward_terms().len()];
+    let mut box_actions = Vec::new();
+    let mut discrete_actions = Vec::new();
+    loop {
+        let step = match actor.act(&space) {
+            OwnedAction::Box(a) => {
+                let step = env.step(Action::Box(&a))?;
+                box_actions.push(a);
+                step
+            }
+            OwnedAction::Discrete(a) => {
+                let step = env.step(Action::Discrete(a))?;
+                discrete_actions.push(a);
+                step
+            }
+        };
+        let s = env.state();
+        qpos.push(s.qpos);
+        qvel.push(s.qvel);
+        observations.push(step.obs);
+        rewards.push(step.reward);
+        for (column, v) in terms.iter_mut().zip(step.terms) {
+            column.push(v);
+        }
+        if step.terminated || step.truncated {
+            let actions = match space {
+                ActionSpace::Box { .. } => Actions::Box(box_actions),
+                ActionSpace::Discrete(_) => Actions::Discrete(discrete_actions),
+            };
+            return Ok(Trajectory {
+                env_id: env.id(),
+                obs_layout: (spec.id == EnvId::HumanoidV5).then_some(spec.humanoid_obs),
+                seed,
+                policy: policy.name(),
+                policy_seed: pseed,
+                qpos0: s0.qpos,
+                qvel0: s0.qvel,
+                observations,
+                actions,
+                rewards,
+                reward_terms: env
+                    .reward_terms()
+                    .iter()
+                    .map(|n| n.to_string())
+                    .zip(terms)
+                    .collect::<BTreeMap<_, _>>(),
+                terminated: step.terminated,
+                truncated: step.truncated,
+                qpos,
+                qvel,
+            });
+        }
+    }
+}
+
+#[derive(Clone, Debug)]
+pub struct RolloutConfig {
+    pub spec: EnvSpec,
+    pub policy: PolicyChoice,
+    pub episodes: usize,
+    pub seed: u64,
+    /// Worker threads; `None` uses every core.
+    pub threads: Option<usize>,
+}
+
+/// What a rollout run produced.
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct RolloutSummary {
+    pub episodes: usize,
+    pub steps: usize,
+    pub mean_return: f64,
+    pub std_return: f64,
+    pub min_return: f64,
+    pub max_return: f64,
+    pub mean_length: f64,
+    pub terminated: usize,
+    pub truncated: usize,
+}
+
+impl RolloutSummary {
+    fn add(&mut self, t: &Trajectory, returns: &mut Vec<f64>) {
+        self.episodes += 1;
+        self.steps += t.len();
+        self.terminated += t.terminated as usize;
+        self.truncated += t.truncated as usize;
+        returns.push(t.episode_return());
+    }
+
+    fn finish(mut self, returns: &[f64]) -> Self {
+        let n = returns.len().max(1) as f64;
+        self.mean_return = returns.iter().sum::<f64>() / n;
+        self.std_return =
+            (returns.iter().map(|r| (r - self.mean_return).powi(2)).sum::<f64>() / n).sqrt();
+        self.min_return = returns.iter().copied().fold(f64::INFINITY, f64::min);
+        self.max_return = returns.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        self.mean_length = self.steps as f64 / n;
+        self
+    }
+}
+
+/// Runs `config.episodes` episodes in parallel and hands them to `sink` in episode order.
+/// Episodes are produced in chunks, so memory stays bounded however many are asked for.
+pub fn rollout(
+    config: &RolloutConfig,
+    mut sink: impl FnMut(&Trajectory) -> Result<(), RolloutError>,
+) -> Result<RolloutSummary, RolloutError> {
+    if config.episodes == 0 {
+        return Err(RolloutError::NoEpisodes);
+    }
+    if let PolicyChoice::Checkpoint(p) = &config.policy {
+        return Err(RolloutError::CheckpointUnsupported(p.clone()));
+    }
+    config.spec.build()?; // fail early (unknown model, ...) before starting workers
+    let threads = config
+        .threads
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .map_err(|e| RolloutError::Threads(threads, e.to_string()))?;
+    let chunk = (threads * 8).max(1);
+    let mut summary = RolloutSummary::default();
+    let mut returns = Vec::with_capacity(config.episodes);
+    let mut start = 0;
+    while start < config.episodes {
+        let end = (start + chunk).min(config.episodes);
+        let batch: Vec<Result<Trajectory, RolloutError>> = pool.install(|| {
+            (start..end)
+                .into_par_iter()
+                .map_init(
+                    || config.spec.build(),
+                    |env, i| {
+                        let env = env.as_mut().map_err(|e| RolloutError::Sim(e.clone()))?;
+                        let seed = config.seed.wrapping_add(i as u64);
+                        run_episode(env.as_mut(), &config.spec, &config.policy, seed)
+                    },
+                )
+                .collect()
+        });
+        for t in batch {
+            let t = t?;
+            summary.add(&t, &mut returns);
+            sink(&t)?;
+        }
+        start = end;
+    }
+    Ok(summary.finish(&returns))
+}
+
+/// `pairlab rollout`: runs episodes and writes them to `out` as JSON lines, atomically.
+pub fn rollout_to_file(config: &RolloutConfig, out: &Path) -> Result<RolloutSummary, RolloutError> {
+    let mut writer = JsonlWriter::create(out)?;
+    let summary = rollout(config, |t| Ok(writer.write(t)?))?;
+    writer.finish()?;
+    Ok(summary)
+}
