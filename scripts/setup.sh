@@ -20,6 +20,8 @@ MUJOCO_SHA256=d66928d86a2d1b601bbaa4dc11db50214d17d5301bb8afd84721313b67ff0874
 GYM_WHEEL=gymnasium-1.4.0-py3-none-any.whl
 GYM_SHA256=1cb947c59e7c72d8eabb2c2274c00cd20948e69f8452a9ef4092223be24fdf0e
 NUMPY_VERSION=2.4.6
+IMAGEIO_VERSION=2.38.2
+PACKAGING_VERSION=25.0
 
 say() { printf 'setup: %s\n' "$*"; }
 
@@ -104,13 +106,13 @@ fi
 
 # --- Python peer venv (Gymnasium itself, for parity tests and benchmarks) --------------------
 venv="$deps/venv"
-stamp="$venv/.pairlab-$MUJOCO_SHA256-$GYM_SHA256-$NUMPY_VERSION"
+stamp="$venv/.pairlab-$MUJOCO_SHA256-$GYM_SHA256-$NUMPY_VERSION-$IMAGEIO_VERSION"
 if [ ! -f "$stamp" ]; then
   say "creating the Gymnasium peer venv in .deps/venv"
   rm -rf "$venv"
   python3 -m venv "$venv"
   "$venv/bin/pip" install -q --disable-pip-version-check \
-    "$deps/wheels/$GYM_WHEEL" "numpy==$NUMPY_VERSION" \
+    "$deps/wheels/$GYM_WHEEL" "numpy==$NUMPY_VERSION" "imageio==$IMAGEIO_VERSION" "packaging==$PACKAGING_VERSION" \
     "$( [ "$(python3 -c 'import sys; print(sys.version_info[:2] == (3, 11))')" = True ] \
         && echo "$deps/wheels/$MUJOCO_WHEEL" || echo mujoco==3.17.0 )"
   "$venv/bin/python" -c 'import gymnasium, mujoco; assert gymnasium.__version__ == "1.4.0" and mujoco.__version__ == "3.17.0", (gymnasium.__version__, mujoco.__version__)'

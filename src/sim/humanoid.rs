@@ -2,6 +2,7 @@
 //! 376-entry observation layout of Humanoid-v4 that the seed paper quotes.
 
 use super::mujoco::MjSim;
+use super::numpy;
 use super::rng::NpRandom;
 use super::{
     Action, ActionSpace, Env, EnvId, EpisodeClock, PhysicsState, SimError, Step, check_box_action,
@@ -47,7 +48,7 @@ impl HumanoidObs {
 }
 
 pub struct Humanoid {
-    sim: MjSim,
+    pub(super) sim: MjSim,
     rng: NpRandom,
     clock: EpisodeClock,
     layout: HumanoidObs,
@@ -148,9 +149,11 @@ impl Env for Humanoid {
         let healthy_reward = if healthy { HEALTHY_REWARD } else { 0.0 };
         let rewards = forward_reward + healthy_reward;
         let d = &self.sim.data;
-        let ctrl_cost = CTRL_COST_WEIGHT * d.ctrl().iter().map(|c| c * c).sum::<f64>();
-        let contact_sq: f64 = d.cfrc_ext().iter().flatten().map(|f| f * f).sum();
-        let contact_cost = (CONTACT_COST_WEIGHT * contact_sq).min(CONTACT_COST_MAX);
+        let ctrl_sq: Vec<f64> = d.ctrl().iter().map(|c| c * c).collect();
+        let ctrl_cost = CTRL_COST_WEIGHT * numpy::sum(&ctrl_sq);
+        let contact_sq: Vec<f64> = d.cfrc_ext().iter().flatten().map(|f| f * f).collect();
+        let contact_cost = CONTACT_COST_WEIGHT * numpy::sum(&contact_sq);
+        let contact_cost = contact_cost.min(CONTACT_COST_MAX);
         let costs = ctrl_cost + contact_cost;
         let reward = rewards - costs;
         Ok(Step {

@@ -9,6 +9,7 @@
 mod cartpole;
 mod humanoid;
 mod mujoco;
+mod numpy;
 mod pusher;
 pub mod rng;
 
@@ -271,4 +272,289 @@ pub(crate) fn check_state_field(
         });
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn all_envs() -> Vec<Box<dyn Env>> {
+        EnvId::ALL
+            .iter()
+            .map(|id| EnvSpec::new(*id).build().unwrap())
+            .collect()
+    }
+
+    #[test]
+    fn env_ids_parse_and_unknown_ids_are_named() {
+        for id in EnvId::ALL {
+            assert_eq!(id.as_str().parse::<EnvId>().unwrap(), id);
+        }
+        let e = "Hopper-v5".parse::<EnvId>().unwrap_err();
+        assert_eq!(e, SimError::UnknownEnv("Hopper-v5".into()));
+        assert!(e.to_string().contains("\"Hopper-v5\"") && e.to_string().contains("Pusher-v5"));
+    }
+
+    #[test]
+    fn spaces_and_limits_are_gymnasiums() {
+        let p = Pusher::new().unwrap();
+        assert_eq!(p.obs_dim(), 23);
+        assert_eq!(
+            p.action_space(),
+            ActionSpace::Box {
+                low: vec![-2.0; 7],
+                high: vec![2.0; 7]
+            }
+        );
+        assert!((p.dt() - 0.05).abs() < 1e-15);
+        assert_eq!(p.max_episode_steps(), 100);
+        let h = Humanoid::new(HumanoidObs::V5).unwrap();
+        assert_eq!(h.obs_dim(), 348);
+        assert_eq!(Humanoid::new(HumanoidObs::V4).unwrap().obs_dim(), 376);
+        assert_eq!(h.action_space().dim(), 17);
+        assert!((h.dt() - 0.015).abs() < 1e-15);
+        assert_eq!(h.max_episode_steps(), 1000);
+        let c = CartPole::new();
+        assert_eq!(c.action_space(), ActionSpace::Discrete(2));
+        assert_eq!(c.max_episode_steps(), 500);
+        for mut env in all_envs() {
+            assert_eq!(env.reset(3).len(), env.obs_dim(), "{}", env.id());
+        }
+    }
+
+    #[test]
+    fn bad_actions_are_refused_with_the_reason() {
+        let mut p = Pusher::new().unwrap();
+        let a = [0.0f32; 7];
+        assert_eq!(
+            p.step(Action::Box(&a)).unwrap_err(),
+            SimError::NotReset {
+                env: EnvId::PusherV5
+            }
+        );
+        p.reset(0);
+        let e = p.step(Action::Box(&[0.0; 6])).unwrap_err();
+        assert_eq!(
+            e,
+            SimError::ActionLength {
+                env: EnvId::PusherV5,
+                got: 6,
+                want: 7
+            }
+        );
+        assert!(e.to_string().contains("6 components") && e.to_string().contains("7"));
+        for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+            let mut a = [0.1f32; 7];
+            a[3] = bad;
+            let e = p.step(Action::Box(&a)).unwrap_err();
+            assert!(
+                matches!(e, SimError::ActionNotFinite { index: 3, .. }),
+                "{e}"
+            );
+        }
+        assert!(matches!(
+            p.step(Action::Discrete(1)).unwrap_err(),
+            SimError::ActionKind { .. }
+        ));
+        // The refused steps changed nothing: the next good step is the first one.
+        let before = p.state();
+        let mut q = Pusher::new().unwrap();
+        q.reset(0);
+        assert_eq!(before, q.state());
+
+        let mut c = CartPole::new();
+        c.reset(0);
+        assert!(c.step(Action::Discrete(2)).unwrap_err().to_string().contains("0 or 1"));
+        assert!(matches!(
+            c.step(Action::Box(&[1.0])).unwrap_err(),
+            SimError::ActionKind { .. }
+        ));
+    }
+
+    #[test]
+    fn out_of_range_actions_are_not_clamped_in_the_cost() {
+        // MuJoCo clamps the control to ctrlrange; Gymnasium's control cost uses the raw action.
+        let mut p = Pusher::new().unwrap();
+        p.reset(0);
+        let s = p.step(Action::Box(&[10.0; 7])).unwrap();
+        let ctrl = s.terms[1];
+        assert!((ctrl - (-0.1 * 700.0)).abs() < 1e-4, "{ctrl}");
+        let mut h = Humanoid::new(HumanoidObs::V5).unwrap();
+        h.reset(0);
+        let s = h.step(Action::Box(&[1.0; 17])).unwrap();
+        assert!((s.terms[2] - (-0.1 * 17.0)).abs() < 1e-12, "{}", s.terms[2]);
+    }
+
+    #[test]
+    fn bad_states_are_refused_and_good_ones_round_trip() {
+        for mut env in all_envs() {
+            env.reset(1);
+            let s = env.state();
+            let mut short = s.clone();
+            short.qpos.pop();
+            let e = env.set_state(&short).unwrap_err();
+            assert!(matches!(e, SimError::StateLength { field: "qpos", .. }), "{e}");
+            let mut long = s.clone();
+            long.qvel.push(0.0);
+            assert!(matches!(
+                env.set_state(&long).unwrap_err(),
+                SimError::StateLength { field: "qvel", .. }
+            ));
+            let mut nan = s.clone();
+            nan.qvel[0] = f64::NAN;
+            assert!(matches!(
+                env.set_state(&nan).unwrap_err(),
+                SimError::StateNotFinite { field: "qvel", index: 0, .. }
+            ));
+            env.set_state(&s).unwrap();
+            assert_eq!(env.state(), s, "{}", env.id());
+        }
+    }
+
+    #[test]
+    fn set_state_resumes_an_episode_exactly() {
+        // Pusher has no contacts, so qpos and qvel are its whole state: restoring a mid-episode
+        // state and replaying the remaining actions gives the same steps bit for bit.
+        let mut a = Pusher::new().unwrap();
+        a.reset(4);
+        let actions: Vec<Vec<f32>> = (0..20)
+            .map(|t| (0..7).map(|j| ((t * 7 + j) as f32 * 0.37).sin()).collect())
+            .collect();
+        for act in &actions[..10] {
+            a.step(Action::Box(act)).unwrap();
+        }
+        let mid = a.state();
+        let rest_a: Vec<Step> = actions[10..]
+            .iter()
+            .map(|act| a.step(Action::Box(act)).unwrap())
+            .collect();
+        let mut b = Pusher::new().unwrap();
+        b.reset(99);
+        b.set_state(&mid).unwrap();
+        for (act, sa) in actions[10..].iter().zip(&rest_a) {
+            let sb = b.step(Action::Box(act)).unwrap();
+            assert_eq!(sa.obs, sb.obs);
+            assert_eq!(sa.reward, sb.reward);
+        }
+    }
+
+    #[test]
+    fn episodes_truncate_at_the_time_limit_and_humanoid_terminates_when_it_falls() {
+        let mut p = Pusher::new().unwrap();
+        p.reset(0);
+        let zero = [0.0f32; 7];
+        for t in 1..=100 {
+            let s = p.step(Action::Box(&zero)).unwrap();
+            assert!(!s.terminated);
+            assert_eq!(s.truncated, t == 100, "step {t}");
+        }
+        let mut h = Humanoid::new(HumanoidObs::V5).unwrap();
+        h.reset(0);
+        let zero = [0.0f32; 17];
+        let mut fell = None;
+        for t in 0..1000 {
+            let s = h.step(Action::Box(&zero)).unwrap();
+            if s.terminated {
+                assert_eq!(s.terms[0], 0.0, "no survival reward once unhealthy");
+                fell = Some(t);
+                break;
+            }
+            assert_eq!(s.terms[0], 5.0);
+        }
+        assert!(fell.is_some(), "a humanoid with zero torques falls");
+        assert!(h.state().qpos[2] <= 1.0);
+    }
+
+    fn uniform_check(samples: &[f64], low: f64, high: f64, what: &str) {
+        let n = samples.len() as f64;
+        assert!(samples.iter().all(|x| (low..high).contains(x)), "{what}: out of range");
+        let mean = samples.iter().sum::<f64>() / n;
+        let sd = (high - low) / 12f64.sqrt() / n.sqrt();
+        assert!(((mean - (low + high) / 2.0) / sd).abs() < 5.0, "{what}: mean {mean}");
+        // Ten equal bins, each within 5 sigma of n/10.
+        let mut bins = [0usize; 10];
+        for x in samples {
+            bins[(((x - low) / (high - low)) * 10.0).min(9.0) as usize] += 1;
+        }
+        let expect = n / 10.0;
+        for (i, b) in bins.iter().enumerate() {
+            assert!(
+                (*b as f64 - expect).abs() < 5.0 * (expect * 0.9).sqrt(),
+                "{what}: bin {i} has {b}, expected {expect}"
+            );
+        }
+    }
+
+    #[test]
+    fn pusher_reset_distribution() {
+        let mut p = Pusher::new().unwrap();
+        let init = p.sim.init_qpos();
+        let (mut arm_v, mut accepted) = (Vec::new(), Vec::new());
+        for seed in 0..4000 {
+            p.reset(seed);
+            let s = p.state();
+            assert!(s.qpos[..7].iter().zip(&init).all(|(q, i)| q == i), "arm at rest");
+            assert_eq!(&s.qpos[9..], &[0.0, 0.0], "goal fixed");
+            assert_eq!(&s.qvel[7..], &[0.0; 4], "object and goal at rest");
+            arm_v.extend_from_slice(&s.qvel[..7]);
+            let (c0, c1) = (s.qpos[7], s.qpos[8]);
+            assert!((-0.3..0.0).contains(&c0) && (-0.2..0.2).contains(&c1));
+            assert!((c0 * c0 + c1 * c1).sqrt() > 0.17, "rejection radius");
+            accepted.push((c0, c1));
+        }
+        uniform_check(&arm_v, -0.005, 0.005, "arm qvel");
+        // Uniform on the rectangle minus the half disc of radius 0.17: the share of samples with
+        // c0 > -0.17 is that strip's area outside the disc over the whole accepted area.
+        let half_disc = std::f64::consts::PI * 0.17 * 0.17 / 2.0;
+        let area = 0.3 * 0.4 - half_disc;
+        let strip = 0.17 * 0.4 - half_disc;
+        let share = accepted.iter().filter(|(c0, _)| *c0 > -0.17).count() as f64 / 4000.0;
+        let expect = strip / area;
+        let sd = (expect * (1.0 - expect) / 4000.0).sqrt();
+        assert!((share - expect).abs() < 5.0 * sd, "share {share}, expected {expect}");
+        // Object world position = body offset + slide joints.
+        let obs = p.reset(11);
+        let s = p.state();
+        assert!((obs[17] - (0.45 + s.qpos[8])).abs() < 1e-12);
+        assert!((obs[18] - (-0.05 + s.qpos[7])).abs() < 1e-12);
+    }
+
+    #[test]
+    fn humanoid_and_cartpole_reset_distributions() {
+        let mut h = Humanoid::new(HumanoidObs::V5).unwrap();
+        let init = h.sim.init_qpos();
+        let (mut qn, mut vn) = (Vec::new(), Vec::new());
+        for seed in 0..400 {
+            h.reset(seed);
+            let s = h.state();
+            qn.extend(s.qpos.iter().zip(&init).map(|(q, i)| q - i));
+            vn.extend_from_slice(&s.qvel);
+        }
+        // Every qpos entry gets noise, the quaternion included (not renormalised).
+        uniform_check(&qn, -0.01 - 1e-12, 0.01 + 1e-12, "humanoid qpos noise");
+        uniform_check(&vn, -0.01, 0.01, "humanoid qvel");
+        let mut c = CartPole::new();
+        let mut cs = Vec::new();
+        for seed in 0..2000 {
+            c.reset(seed);
+            let s = c.state();
+            cs.extend(s.qpos.iter().chain(&s.qvel));
+        }
+        uniform_check(&cs, -0.05, 0.05, "cartpole state");
+    }
+
+    #[test]
+    fn envs_are_send() {
+        fn is_send<T: Send>(_: &T) {}
+        for env in all_envs() {
+            is_send(&env);
+        }
+        let handles: Vec<_> = all_envs()
+            .into_iter()
+            .map(|mut env| std::thread::spawn(move || env.reset(5)))
+            .collect();
+        for h in handles {
+            assert!(!h.join().unwrap().is_empty());
+        }
+    }
 }

@@ -130,8 +130,3 @@ impl MjSim {
         self.model.qpos0().to_vec()
     }
 }
-
-/// `np.linalg.norm` of a 3-vector.
-pub(crate) fn norm3(v: [f64; 3]) -> f64 {
-    (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt()
-}

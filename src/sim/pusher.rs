@@ -1,6 +1,7 @@
 //! Pusher-v5, as `gymnasium/envs/mujoco/pusher_v5.py` (1.4.0) with default kwargs.
 
-use super::mujoco::{MjSim, norm3};
+use super::mujoco::MjSim;
+use super::numpy;
 use super::rng::NpRandom;
 use super::{
     Action, ActionSpace, Env, EnvId, EpisodeClock, PhysicsState, SimError, Step, check_box_action,
@@ -16,7 +17,7 @@ pub const OBS_DIM: usize = 23;
 pub const REWARD_TERMS: &[&str] = &["reward_dist", "reward_ctrl", "reward_near"];
 
 pub struct Pusher {
-    sim: MjSim,
+    pub(super) sim: MjSim,
     rng: NpRandom,
     clock: EpisodeClock,
     tips_arm: usize,
@@ -50,8 +51,8 @@ impl Pusher {
         );
         let vec_1 = [obj[0] - tip[0], obj[1] - tip[1], obj[2] - tip[2]];
         let vec_2 = [obj[0] - goal[0], obj[1] - goal[1], obj[2] - goal[2]];
-        let reward_near = -norm3(vec_1) * REWARD_NEAR_WEIGHT;
-        let reward_dist = -norm3(vec_2) * REWARD_DIST_WEIGHT;
+        let reward_near = -numpy::norm(&vec_1) * REWARD_NEAR_WEIGHT;
+        let reward_dist = -numpy::norm(&vec_2) * REWARD_DIST_WEIGHT;
         // np.square(a).sum() on float32: a sequential float32 sum for 7 entries.
         let sq_sum: f32 = action.iter().fold(0.0f32, |acc, &a| acc + a * a);
         let reward_ctrl = (-sq_sum * REWARD_CONTROL_WEIGHT) as f64;
@@ -91,7 +92,7 @@ impl Env for Pusher {
         let cylinder = loop {
             let c0 = self.rng.uniform(-0.3, 0.0);
             let c1 = self.rng.uniform(-0.2, 0.2);
-            if (c0 * c0 + c1 * c1).sqrt() > 0.17 {
+            if numpy::norm(&[c0, c1]) > 0.17 {
                 break [c0, c1];
             }
         };
