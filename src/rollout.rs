@@ -213,8 +213,12 @@ impl RolloutSummary {
     fn finish(mut self, returns: &[f64]) -> Self {
         let n = returns.len().max(1) as f64;
         self.mean_return = returns.iter().sum::<f64>() / n;
-        self.std_return =
-            (returns.iter().map(|r| (r - self.mean_return).powi(2)).sum::<f64>() / n).sqrt();
+        self.std_return = (returns
+            .iter()
+            .map(|r| (r - self.mean_return).powi(2))
+            .sum::<f64>()
+            / n)
+            .sqrt();
         self.min_return = returns.iter().copied().fold(f64::INFINITY, f64::min);
         self.max_return = returns.iter().copied().fold(f64::NEG_INFINITY, f64::max);
         self.mean_length = self.steps as f64 / n;

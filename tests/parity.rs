@@ -31,7 +31,9 @@ struct Fixture {
 }
 
 fn fixtures(name: &str) -> Vec<Fixture> {
-    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/gym").join(name);
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures/gym")
+        .join(name);
     let file = std::fs::File::open(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     BufReader::new(flate2::read::GzDecoder::new(file))
         .lines()
@@ -42,7 +44,10 @@ fn fixtures(name: &str) -> Vec<Fixture> {
 /// Largest absolute difference; a length mismatch fails outright.
 fn diff(what: &str, a: &[f64], b: &[f64]) -> f64 {
     assert_eq!(a.len(), b.len(), "{what}: lengths differ");
-    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max)
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f64::max)
 }
 
 #[derive(Default, Debug)]
@@ -92,7 +97,11 @@ fn check(fx: &Fixture) -> MaxDiff {
                 let a: Vec<f32> = serde_json::from_value(fx.actions[t].clone()).unwrap();
                 if let Some(e) = v4.as_mut() {
                     let s = e.step(Action::Box(&a)).unwrap();
-                    m.obs376 = m.obs376.max(diff(&ctx, &s.obs, &fx.observations_376.as_ref().unwrap()[t + 1]));
+                    m.obs376 = m.obs376.max(diff(
+                        &ctx,
+                        &s.obs,
+                        &fx.observations_376.as_ref().unwrap()[t + 1],
+                    ));
                 }
                 env.step(Action::Box(&a)).unwrap()
             }
@@ -100,19 +109,25 @@ fn check(fx: &Fixture) -> MaxDiff {
         m.obs = m.obs.max(diff(&ctx, &step.obs, &fx.observations[t + 1]));
         m.reward = m.reward.max((step.reward - fx.rewards[t]).abs());
         for (k, name) in names.iter().enumerate() {
-            m.terms = m.terms.max((step.terms[k] - fx.reward_terms[*name][t]).abs());
+            m.terms = m
+                .terms
+                .max((step.terms[k] - fx.reward_terms[*name][t]).abs());
         }
         let s = env.state();
-        m.state = m
-            .state
-            .max(diff(&ctx, &s.qpos, &fx.qpos[t + 1]))
-            .max(diff(&ctx, &s.qvel, &fx.qvel[t + 1]));
+        m.state = m.state.max(diff(&ctx, &s.qpos, &fx.qpos[t + 1])).max(diff(
+            &ctx,
+            &s.qvel,
+            &fx.qvel[t + 1],
+        ));
         assert_eq!(step.terminated, fx.step_terminated[t], "{ctx}: terminated");
         assert_eq!(step.truncated, fx.step_truncated[t], "{ctx}: truncated");
         m.steps += 1;
     }
     let all = [m.reset, m.obs, m.reward, m.terms, m.state, m.obs376];
-    assert!(all.iter().all(|d| *d <= TOL), "{ctx}: differences above {TOL}: {m:?}");
+    assert!(
+        all.iter().all(|d| *d <= TOL),
+        "{ctx}: differences above {TOL}: {m:?}"
+    );
     eprintln!("{ctx}: {m:?}");
     m
 }
@@ -139,7 +154,10 @@ fn humanoid_matches_gymnasium_through_falls_and_floor_contact() {
         lying |= f.qpos.iter().any(|q| q[2] < 0.3);
     }
     assert!(lying, "one fixture lies on the floor");
-    assert!(fx.iter().any(|f| f.observations_376.is_some()), "the v4 layout is checked");
+    assert!(
+        fx.iter().any(|f| f.observations_376.is_some()),
+        "the v4 layout is checked"
+    );
 }
 
 #[test]
@@ -148,7 +166,10 @@ fn cartpole_matches_gymnasium() {
     for f in &fx {
         check(f);
     }
-    assert!(fx.iter().any(|f| f.rewards.len() == 500), "one episode reaches the time limit");
+    assert!(
+        fx.iter().any(|f| f.rewards.len() == 500),
+        "one episode reaches the time limit"
+    );
 }
 
 #[test]
@@ -165,7 +186,9 @@ fn numpy_generator_matches_numpy() {
     for d in draws {
         let seed: u64 = d.seed.parse().unwrap();
         let mut r = NpRandom::from_seed(seed);
-        let raw: Vec<String> = (0..d.raw_u64.len()).map(|_| r.next_u64().to_string()).collect();
+        let raw: Vec<String> = (0..d.raw_u64.len())
+            .map(|_| r.next_u64().to_string())
+            .collect();
         assert_eq!(raw, d.raw_u64, "seed {seed}: raw words");
         let mut r = NpRandom::from_seed(seed);
         for (i, want) in d.uniform_m03_02.iter().enumerate() {

@@ -36,7 +36,9 @@ fn env_rate(id: EnvId, seconds: f64, seed: u64) -> f64 {
             .collect(),
         ActionSpace::Discrete(_) => Vec::new(),
     };
-    let discrete: Vec<u32> = (0..n_actions).map(|_| (rng.next_f64() * 2.0) as u32).collect();
+    let discrete: Vec<u32> = (0..n_actions)
+        .map(|_| (rng.next_f64() * 2.0) as u32)
+        .collect();
     env.reset(seed);
     let mut episode = seed;
     let (mut steps, t0) = (0usize, Instant::now());
@@ -84,7 +86,8 @@ fn raw_mj_step_rate(id: EnvId, seconds: f64, seed: u64, reset_every: usize) -> f
                 data.reset();
             }
             if calls % 5 == 0 {
-                data.ctrl_mut().copy_from_slice(&ctrls[(calls / 5) % ctrls.len()]);
+                data.ctrl_mut()
+                    .copy_from_slice(&ctrls[(calls / 5) % ctrls.len()]);
             }
             data.step();
             calls += 1;
@@ -98,11 +101,18 @@ fn raw_mj_step_rate(id: EnvId, seconds: f64, seed: u64, reset_every: usize) -> f
 /// Runs `f` on `n` threads at once; returns the summed rate.
 fn parallel(n: usize, f: impl Fn(u64) -> f64 + Sync) -> f64 {
     std::thread::scope(|s| {
-        let handles: Vec<_> = (0..n).map(|i| s.spawn({
-            let f = &f;
-            move || f(i as u64)
-        })).collect();
-        handles.into_iter().map(|h| h.join().expect("bench thread")).sum()
+        let handles: Vec<_> = (0..n)
+            .map(|i| {
+                s.spawn({
+                    let f = &f;
+                    move || f(i as u64)
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().expect("bench thread"))
+            .sum()
     })
 }
 
@@ -115,7 +125,12 @@ fn python_rates(seconds: f64) -> Option<serde_json::Value> {
     let root = env!("CARGO_MANIFEST_DIR");
     let py = format!("{root}/.deps/venv/bin/python");
     let out = Command::new(&py)
-        .args([&format!("{root}/scripts/gym_peer.py"), "bench", "--seconds", &seconds.to_string()])
+        .args([
+            &format!("{root}/scripts/gym_peer.py"),
+            "bench",
+            "--seconds",
+            &seconds.to_string(),
+        ])
         .output();
     match out {
         Ok(o) if o.status.success() => serde_json::from_slice(&o.stdout).ok(),
@@ -142,14 +157,43 @@ fn main() {
     let rounds = 3;
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
-    println!("bench_sim: {seconds} s per measurement, median of {rounds} alternating rounds, {cores} cores, loadavg {}", load.split_whitespace().take(3).collect::<Vec<_>>().join(" "));
+    println!(
+        "bench_sim: {seconds} s per measurement, median of {rounds} alternating rounds, {cores} cores, loadavg {}",
+        load.split_whitespace()
+            .take(3)
+            .collect::<Vec<_>>()
+            .join(" ")
+    );
 
-    let py = if with_python { python_rates(seconds) } else { None };
+    let py = if with_python {
+        python_rates(seconds)
+    } else {
+        None
+    };
     println!(
         "\n{:12} {:>12} {:>14} {:>7} {:>14} {:>14} {:>7} {:>9} {:>12} {:>8}",
-        "env", "env step/s", "mj_step/s /5", "ratio", "env step/s", "mj_step/s/5", "ratio", "scaling", "gym step/s", "vs gym"
+        "env",
+        "env step/s",
+        "mj_step/s /5",
+        "ratio",
+        "env step/s",
+        "mj_step/s/5",
+        "ratio",
+        "scaling",
+        "gym step/s",
+        "vs gym"
     );
-    println!("{:12} {:>12} {:>14} {:>7} {:>14} {:>14} {:>7} {:>9}", "", "1 thread", "1 thread", "", format!("{cores} threads"), format!("{cores} threads"), "", "");
+    println!(
+        "{:12} {:>12} {:>14} {:>7} {:>14} {:>14} {:>7} {:>9}",
+        "",
+        "1 thread",
+        "1 thread",
+        "",
+        format!("{cores} threads"),
+        format!("{cores} threads"),
+        "",
+        ""
+    );
     for id in EnvId::ALL {
         let mujoco = id != EnvId::CartPoleV1;
         let reset_every = if id == EnvId::HumanoidV5 { 110 } else { 500 };
@@ -159,7 +203,9 @@ fn main() {
             if mujoco {
                 raw1.push(raw_mj_step_rate(id, seconds, r as u64, reset_every) / 5.0);
             }
-            envn.push(parallel(cores, |i| env_rate(id, seconds, 100 * r as u64 + i)));
+            envn.push(parallel(cores, |i| {
+                env_rate(id, seconds, 100 * r as u64 + i)
+            }));
             if mujoco {
                 rawn.push(parallel(cores, |i| raw_mj_step_rate(id, seconds, i, reset_every)) / 5.0);
             }
@@ -175,14 +221,34 @@ fn main() {
             let (r1, rn) = (median(raw1), median(rawn));
             println!(
                 "{:12} {:>12.0} {:>14.0} {:>7.3} {:>14.0} {:>14.0} {:>7.3} {:>8.2}x {:>12} {:>8}",
-                id.as_str(), e1, r1, e1 / r1, en, rn, en / rn, en / e1, gym_s, vs_gym
+                id.as_str(),
+                e1,
+                r1,
+                e1 / r1,
+                en,
+                rn,
+                en / rn,
+                en / e1,
+                gym_s,
+                vs_gym
             );
         } else {
             println!(
                 "{:12} {:>12.0} {:>14} {:>7} {:>14.0} {:>14} {:>7} {:>8.2}x {:>12} {:>8}",
-                id.as_str(), e1, "-", "-", en, "-", "-", en / e1, gym_s, vs_gym
+                id.as_str(),
+                e1,
+                "-",
+                "-",
+                en,
+                "-",
+                "-",
+                en / e1,
+                gym_s,
+                vs_gym
             );
         }
     }
-    println!("\nratio = env steps/s / (raw mj_step/s / frame_skip 5); target >= 0.95. scaling = all-core env rate / 1-thread rate. vs gym target >= 1.5x.");
+    println!(
+        "\nratio = env steps/s / (raw mj_step/s / frame_skip 5); target >= 0.95. scaling = all-core env rate / 1-thread rate. vs gym target >= 1.5x."
+    );
 }

@@ -109,18 +109,18 @@ impl Trajectory {
 
 #[derive(Debug, thiserror::Error)]
 pub enum TrajectoryError {
-    #[error("{path}: {source}")]
+    #[error("cannot read or write {path}")]
     Io {
         path: PathBuf,
         source: std::io::Error,
     },
-    #[error("{path}, line {line}: not a trajectory: {source}")]
+    #[error("{path}, line {line}: not a trajectory")]
     Parse {
         path: PathBuf,
         line: usize,
         source: serde_json::Error,
     },
-    #[error("{path}, line {line}: {source}")]
+    #[error("{path}, line {line}: bad trajectory")]
     Invalid {
         path: PathBuf,
         line: usize,
@@ -185,8 +185,9 @@ impl JsonlWriter {
             name.unwrap_or_else(|| "trajectories".into()),
             std::process::id()
         ));
+        // Named after the file the user asked for: the temporary one is an implementation detail.
         let file = File::create(&tmp).map_err(|source| TrajectoryError::Io {
-            path: tmp.clone(),
+            path: path.to_path_buf(),
             source,
         })?;
         Ok(JsonlWriter {
@@ -213,7 +214,9 @@ impl JsonlWriter {
             source,
         };
         let out = self.out.take().expect("writer is open until finish");
-        let file = out.into_inner().map_err(|e| io(&self.tmp, e.into_error()))?;
+        let file = out
+            .into_inner()
+            .map_err(|e| io(&self.tmp, e.into_error()))?;
         file.sync_all().map_err(|e| io(&self.tmp, e))?;
         std::fs::rename(&self.tmp, &self.path).map_err(|e| io(&self.path, e))
     }

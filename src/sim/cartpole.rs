@@ -110,8 +110,12 @@ impl Env for CartPole {
             theta_dot + TAU * thetaacc,
         ];
         let [x, _, theta, _] = self.state;
-        let terminated =
-            x < -X_THRESHOLD || x > X_THRESHOLD || theta < -THETA_THRESHOLD || theta > THETA_THRESHOLD;
+        // Written as Gymnasium writes it (a NaN state does not count as terminated there).
+        #[allow(clippy::manual_range_contains)]
+        let terminated = x < -X_THRESHOLD
+            || x > X_THRESHOLD
+            || theta < -THETA_THRESHOLD
+            || theta > THETA_THRESHOLD;
         let reward = if !terminated || !self.terminated_before {
             1.0
         } else {

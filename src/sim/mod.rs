@@ -134,13 +134,13 @@ pub enum SimError {
     #[error("unknown env id {0:?}; known ids: Pusher-v5, Humanoid-v5, CartPole-v1")]
     UnknownEnv(String),
     #[error("{env}: action has {got} components, the action space has {want}")]
-    ActionLength {
-        env: EnvId,
-        got: usize,
-        want: usize,
-    },
+    ActionLength { env: EnvId, got: usize, want: usize },
     #[error("{env}: action component {index} is {value}, which is not a finite number")]
-    ActionNotFinite { env: EnvId, index: usize, value: f32 },
+    ActionNotFinite {
+        env: EnvId,
+        index: usize,
+        value: f32,
+    },
     #[error("{env}: this env takes {want}, got {got}")]
     ActionKind {
         env: EnvId,
@@ -364,7 +364,12 @@ mod tests {
 
         let mut c = CartPole::new();
         c.reset(0);
-        assert!(c.step(Action::Discrete(2)).unwrap_err().to_string().contains("0 or 1"));
+        assert!(
+            c.step(Action::Discrete(2))
+                .unwrap_err()
+                .to_string()
+                .contains("0 or 1")
+        );
         assert!(matches!(
             c.step(Action::Box(&[1.0])).unwrap_err(),
             SimError::ActionKind { .. }
@@ -393,7 +398,10 @@ mod tests {
             let mut short = s.clone();
             short.qpos.pop();
             let e = env.set_state(&short).unwrap_err();
-            assert!(matches!(e, SimError::StateLength { field: "qpos", .. }), "{e}");
+            assert!(
+                matches!(e, SimError::StateLength { field: "qpos", .. }),
+                "{e}"
+            );
             let mut long = s.clone();
             long.qvel.push(0.0);
             assert!(matches!(
@@ -404,7 +412,11 @@ mod tests {
             nan.qvel[0] = f64::NAN;
             assert!(matches!(
                 env.set_state(&nan).unwrap_err(),
-                SimError::StateNotFinite { field: "qvel", index: 0, .. }
+                SimError::StateNotFinite {
+                    field: "qvel",
+                    index: 0,
+                    ..
+                }
             ));
             env.set_state(&s).unwrap();
             assert_eq!(env.state(), s, "{}", env.id());
@@ -467,10 +479,16 @@ mod tests {
 
     fn uniform_check(samples: &[f64], low: f64, high: f64, what: &str) {
         let n = samples.len() as f64;
-        assert!(samples.iter().all(|x| (low..high).contains(x)), "{what}: out of range");
+        assert!(
+            samples.iter().all(|x| (low..high).contains(x)),
+            "{what}: out of range"
+        );
         let mean = samples.iter().sum::<f64>() / n;
         let sd = (high - low) / 12f64.sqrt() / n.sqrt();
-        assert!(((mean - (low + high) / 2.0) / sd).abs() < 5.0, "{what}: mean {mean}");
+        assert!(
+            ((mean - (low + high) / 2.0) / sd).abs() < 5.0,
+            "{what}: mean {mean}"
+        );
         // Ten equal bins, each within 5 sigma of n/10.
         let mut bins = [0usize; 10];
         for x in samples {
@@ -493,7 +511,10 @@ mod tests {
         for seed in 0..4000 {
             p.reset(seed);
             let s = p.state();
-            assert!(s.qpos[..7].iter().zip(&init).all(|(q, i)| q == i), "arm at rest");
+            assert!(
+                s.qpos[..7].iter().zip(&init).all(|(q, i)| q == i),
+                "arm at rest"
+            );
             assert_eq!(&s.qpos[9..], &[0.0, 0.0], "goal fixed");
             assert_eq!(&s.qvel[7..], &[0.0; 4], "object and goal at rest");
             arm_v.extend_from_slice(&s.qvel[..7]);
@@ -511,7 +532,10 @@ mod tests {
         let share = accepted.iter().filter(|(c0, _)| *c0 > -0.17).count() as f64 / 4000.0;
         let expect = strip / area;
         let sd = (expect * (1.0 - expect) / 4000.0).sqrt();
-        assert!((share - expect).abs() < 5.0 * sd, "share {share}, expected {expect}");
+        assert!(
+            (share - expect).abs() < 5.0 * sd,
+            "share {share}, expected {expect}"
+        );
         // Object world position = body offset + slide joints.
         let obs = p.reset(11);
         let s = p.state();

@@ -1,0 +1,42 @@
+# pairlab: the two commands a fresh Debian 12 machine needs are `make demo` and `make test`.
+# Both run scripts/setup.sh first (idempotent: it only fetches what is missing).
+
+CARGO ?= cargo
+OUT ?= out
+
+.PHONY: setup build demo test lint bench fixtures clean-deps
+
+setup:
+	@bash scripts/setup.sh
+
+build: setup
+	$(CARGO) build --release
+
+## The main job. For now (issue 2): roll out each env and print a summary.
+demo: build
+	@mkdir -p $(OUT)
+	./target/release/pairlab envs
+	./target/release/pairlab rollout --env Pusher-v5 --policy zero --episodes 16 --seed 0 --out $(OUT)/pusher-zero.jsonl
+	./target/release/pairlab rollout --env Pusher-v5 --policy random --episodes 16 --seed 0 --out $(OUT)/pusher-random.jsonl
+	./target/release/pairlab rollout --env Humanoid-v5 --policy random --episodes 16 --seed 0 --out $(OUT)/humanoid-random.jsonl
+	./target/release/pairlab rollout --env CartPole-v1 --policy random --episodes 16 --seed 0 --out $(OUT)/cartpole-random.jsonl
+	@echo "trajectories in $(OUT)/ (format: docs/formats.md)"
+
+## Everything CI checks: formatting, lints, unit and integration tests (incl. Gymnasium replay).
+test: setup lint
+	$(CARGO) test --all-targets
+
+lint: setup
+	$(CARGO) fmt --check
+	$(CARGO) clippy --all-targets -- -D warnings
+
+## Speed: env steps/s against raw mj_step and against Python Gymnasium (docs/perf.md).
+bench: setup
+	$(CARGO) run --release --bin bench_sim -- --seconds 2
+
+## Re-record the Gymnasium reference trajectories in tests/fixtures/gym (docs/formats.md).
+fixtures: setup
+	.deps/venv/bin/python scripts/gym_peer.py record --out tests/fixtures/gym
+
+clean-deps:
+	rm -rf .deps
