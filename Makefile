@@ -32,7 +32,7 @@ lint: setup
 
 ## Speed: env steps/s against raw mj_step and against Python Gymnasium (docs/perf.md).
 bench: setup
-	$(CARGO) run --release --bin bench_sim -- --seconds 2
+	$(CARGO) run --release --bin bench_sim -- --seconds 1 --rounds 5
 
 ## Re-record the Gymnasium reference trajectories in tests/fixtures/gym (docs/formats.md).
 fixtures: setup

@@ -7,112 +7,158 @@
 //! - pairlab against Python Gymnasium 1.4.0's `env.step` loop on the same machine
 //!   (`scripts/gym_peer.py bench`, target >= 1.5x single-threaded).
 //!
-//! Run: `make bench` (or `cargo run --release --bin bench_sim -- [--seconds S] [--no-python]`).
-
-use std::process::Command;
-use std::sync::Arc;
-use std::time::{Duration, Instant};
+//! The env and its raw limit are measured in alternating short slices (so a neighbour's load hits
+//! both alike); the all-core figures run that on every core at once and add the rates up.
+//!
+//! Run: `make bench` (or `cargo run --release --bin bench_sim -- [--seconds S] [--rounds R] [--no-python]`).
 
 use mujoco_rs::prelude::*;
 use pairlab::sim::rng::NpRandom;
-use pairlab::sim::{Action, ActionSpace, EnvId, EnvSpec};
+use pairlab::sim::{Action, ActionSpace, Env, EnvId, EnvSpec};
+use std::process::Command;
+use std::sync::Arc;
+use std::time::Instant;
 
-/// Env steps per second with uniform random actions, resetting on episode end (as Gymnasium's
-/// benchmark loop does).
-fn env_rate(id: EnvId, seconds: f64, seed: u64) -> f64 {
-    let mut env = EnvSpec::new(id).build().expect("env builds");
-    let space = env.action_space();
-    let mut rng = NpRandom::from_seed(seed);
-    // Actions drawn up front, outside the timed loop, as in the Python peer.
-    let n_actions = 4096;
-    let boxed: Vec<Vec<f32>> = match &space {
-        ActionSpace::Box { low, high } => (0..n_actions)
-            .map(|_| {
-                low.iter()
-                    .zip(high)
-                    .map(|(&l, &h)| rng.uniform(l as f64, h as f64) as f32)
-                    .collect()
-            })
-            .collect(),
-        ActionSpace::Discrete(_) => Vec::new(),
-    };
-    let discrete: Vec<u32> = (0..n_actions)
-        .map(|_| (rng.next_f64() * 2.0) as u32)
-        .collect();
-    env.reset(seed);
-    let mut episode = seed;
-    let (mut steps, t0) = (0usize, Instant::now());
-    let budget = Duration::from_secs_f64(seconds);
-    loop {
-        for i in 0..256 {
-            let k = (steps + i) % n_actions;
-            let action = match &space {
-                ActionSpace::Box { .. } => Action::Box(&boxed[k]),
-                ActionSpace::Discrete(_) => Action::Discrete(discrete[k]),
+/// An env stepping with uniform random actions, resetting on episode end (as Gymnasium's
+/// benchmark loop does). Actions are drawn up front, outside the timed loop, as in the peer.
+struct EnvRunner {
+    env: Box<dyn Env>,
+    space: ActionSpace,
+    boxed: Vec<Vec<f32>>,
+    discrete: Vec<u32>,
+    episode: u64,
+    k: usize,
+}
+
+impl EnvRunner {
+    fn new(id: EnvId, seed: u64) -> Self {
+        let mut env = EnvSpec::new(id).build().expect("env builds");
+        let space = env.action_space();
+        let mut rng = NpRandom::from_seed(seed);
+        let boxed = match &space {
+            ActionSpace::Box { low, high } => (0..4096)
+                .map(|_| {
+                    low.iter()
+                        .zip(high)
+                        .map(|(&l, &h)| rng.uniform(l as f64, h as f64) as f32)
+                        .collect()
+                })
+                .collect(),
+            ActionSpace::Discrete(_) => Vec::new(),
+        };
+        let discrete = (0..4096).map(|_| (rng.next_f64() * 2.0) as u32).collect();
+        env.reset(seed);
+        EnvRunner {
+            env,
+            space,
+            boxed,
+            discrete,
+            episode: seed,
+            k: 0,
+        }
+    }
+
+    /// `n` env steps.
+    fn run(&mut self, n: usize) {
+        for _ in 0..n {
+            self.k = (self.k + 1) % 4096;
+            let action = match &self.space {
+                ActionSpace::Box { .. } => Action::Box(&self.boxed[self.k]),
+                ActionSpace::Discrete(_) => Action::Discrete(self.discrete[self.k]),
             };
-            let s = env.step(action).expect("valid action");
+            let s = self.env.step(action).expect("valid action");
             if s.terminated || s.truncated {
-                episode += 1;
-                env.reset(episode);
+                self.episode += 1;
+                self.env.reset(self.episode);
             }
-        }
-        steps += 256;
-        if t0.elapsed() >= budget {
-            return steps as f64 / t0.elapsed().as_secs_f64();
         }
     }
 }
 
-/// Raw `mj_step` calls per second on the same model: random controls changed every frame-skip
-/// calls, `mj_resetData` every `reset_every` calls. No observation, no reward: the limit.
-fn raw_mj_step_rate(id: EnvId, seconds: f64, seed: u64, reset_every: usize) -> f64 {
-    let xml = match id {
-        EnvId::PusherV5 => include_str!(concat!(env!("PAIRLAB_ASSETS"), "/pusher_v5.xml")),
-        EnvId::HumanoidV5 => include_str!(concat!(env!("PAIRLAB_ASSETS"), "/humanoid.xml")),
-        EnvId::CartPoleV1 => unreachable!("CartPole has no MuJoCo model"),
-    };
-    let model = Arc::new(MjModel::from_xml_string(xml).expect("model loads"));
-    let mut data = MjData::new(model.clone());
-    let range = model.actuator_ctrlrange().to_vec();
-    let mut rng = NpRandom::from_seed(seed);
-    let ctrls: Vec<Vec<f64>> = (0..4096)
-        .map(|_| range.iter().map(|r| rng.uniform(r[0], r[1])).collect())
-        .collect();
-    let (mut calls, t0) = (0usize, Instant::now());
-    let budget = Duration::from_secs_f64(seconds);
-    loop {
-        for _ in 0..256 {
-            if calls % reset_every == 0 {
-                data.reset();
-            }
-            if calls % 5 == 0 {
-                data.ctrl_mut()
-                    .copy_from_slice(&ctrls[(calls / 5) % ctrls.len()]);
-            }
-            data.step();
-            calls += 1;
+/// Raw `mj_step` on the same model: random controls changed every frame-skip calls,
+/// `mj_resetData` every `reset_every` calls. No observation, no reward: the limit.
+struct RawRunner {
+    data: MjData<Arc<MjModel>>,
+    ctrls: Vec<Vec<f64>>,
+    reset_every: usize,
+    calls: usize,
+}
+
+impl RawRunner {
+    fn new(id: EnvId, seed: u64) -> Self {
+        let xml = match id {
+            EnvId::PusherV5 => include_str!(concat!(env!("PAIRLAB_ASSETS"), "/pusher_v5.xml")),
+            EnvId::HumanoidV5 => include_str!(concat!(env!("PAIRLAB_ASSETS"), "/humanoid.xml")),
+            EnvId::CartPoleV1 => unreachable!("CartPole has no MuJoCo model"),
+        };
+        let model = Arc::new(MjModel::from_xml_string(xml).expect("model loads"));
+        let range = model.actuator_ctrlrange().to_vec();
+        let mut rng = NpRandom::from_seed(seed);
+        let ctrls = (0..4096)
+            .map(|_| range.iter().map(|r| rng.uniform(r[0], r[1])).collect())
+            .collect();
+        // Random actions end a Humanoid episode every ~22 steps (110 mj_step calls).
+        let reset_every = if id == EnvId::HumanoidV5 { 110 } else { 500 };
+        RawRunner {
+            data: MjData::new(model),
+            ctrls,
+            reset_every,
+            calls: 0,
         }
-        if t0.elapsed() >= budget {
-            return calls as f64 / t0.elapsed().as_secs_f64();
+    }
+
+    /// `n` env steps' worth of raw calls (`n * FRAME_SKIP`).
+    fn run(&mut self, n: usize) {
+        for _ in 0..n * FRAME_SKIP {
+            if self.calls.is_multiple_of(self.reset_every) {
+                self.data.reset();
+            }
+            if self.calls.is_multiple_of(FRAME_SKIP) {
+                let c = &self.ctrls[(self.calls / FRAME_SKIP) % self.ctrls.len()];
+                self.data.ctrl_mut().copy_from_slice(c);
+            }
+            self.data.step();
+            self.calls += 1;
         }
     }
 }
 
-/// Runs `f` on `n` threads at once; returns the summed rate.
-fn parallel(n: usize, f: impl Fn(u64) -> f64 + Sync) -> f64 {
+const FRAME_SKIP: usize = 5;
+
+/// Env and raw rates measured in alternating short slices, so that both see the same
+/// neighbours: (env steps per second, raw limit in env steps per second), each counted over the
+/// wall time of its own slices.
+fn env_vs_raw(id: EnvId, seconds: f64, seed: u64) -> (f64, f64) {
+    let mut env = EnvRunner::new(id, seed);
+    let mut raw = RawRunner::new(id, seed);
+    let slice = if id == EnvId::HumanoidV5 { 100 } else { 500 };
+    let (mut env_steps, mut env_cpu, mut raw_steps, mut raw_cpu) = (0, 0.0, 0, 0.0);
+    while env_cpu + raw_cpu < 2.0 * seconds {
+        let t = Instant::now();
+        env.run(slice);
+        env_cpu += t.elapsed().as_secs_f64();
+        env_steps += slice;
+        let t = Instant::now();
+        raw.run(slice);
+        raw_cpu += t.elapsed().as_secs_f64();
+        raw_steps += slice;
+    }
+    (env_steps as f64 / env_cpu, raw_steps as f64 / raw_cpu)
+}
+
+/// Runs `f(i)` on `n` threads at once and sums the pairs they return.
+fn parallel(n: usize, f: impl Fn(u64) -> (f64, f64) + Sync) -> (f64, f64) {
     std::thread::scope(|s| {
         let handles: Vec<_> = (0..n)
             .map(|i| {
-                s.spawn({
-                    let f = &f;
-                    move || f(i as u64)
-                })
+                let f = &f;
+                s.spawn(move || f(i as u64))
             })
             .collect();
         handles
             .into_iter()
             .map(|h| h.join().expect("bench thread"))
-            .sum()
+            .fold((0.0, 0.0), |(a, b), (x, y)| (a + x, b + y))
     })
 }
 
@@ -152,9 +198,14 @@ fn main() {
         .position(|a| a == "--seconds")
         .and_then(|i| args.get(i + 1))
         .and_then(|s| s.parse().ok())
-        .unwrap_or(2.0);
+        .unwrap_or(1.0);
     let with_python = !args.iter().any(|a| a == "--no-python");
-    let rounds = 3;
+    let rounds: usize = args
+        .iter()
+        .position(|a| a == "--rounds")
+        .and_then(|i| args.get(i + 1))
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(5);
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
     println!(
@@ -165,90 +216,134 @@ fn main() {
             .join(" ")
     );
 
-    let py = if with_python {
-        python_rates(seconds)
-    } else {
-        None
+    // Every round measures everything once, the Python peer included, so each ratio compares
+    // numbers taken close together; the table shows medians over rounds of rates and of ratios.
+    #[derive(Default)]
+    struct Series {
+        env1: Vec<f64>,
+        raw1: Vec<f64>,
+        envn: Vec<f64>,
+        rawn: Vec<f64>,
+        gym: Vec<f64>,
+        ratio1: Vec<f64>,
+        ration: Vec<f64>,
+        scaling: Vec<f64>,
+        vs_gym: Vec<f64>,
+        limit_vs_gym: Vec<f64>,
+    }
+    let mut series: Vec<Series> = EnvId::ALL.iter().map(|_| Series::default()).collect();
+    for r in 0..rounds {
+        let py = if with_python {
+            python_rates(seconds)
+        } else {
+            None
+        };
+        for (k, id) in EnvId::ALL.into_iter().enumerate() {
+            let s = &mut series[k];
+            let mujoco = id != EnvId::CartPoleV1;
+            let seed = r as u64;
+            let (e1, r1, en, rn) = if mujoco {
+                let (e1, r1) = env_vs_raw(id, seconds, seed);
+                let (en, rn) = parallel(cores, |i| env_vs_raw(id, seconds, 100 * seed + i));
+                (e1, r1, en, rn)
+            } else {
+                let one = |seed| {
+                    let mut env = EnvRunner::new(id, seed);
+                    let t = Instant::now();
+                    let mut n = 0;
+                    while t.elapsed().as_secs_f64() < seconds {
+                        env.run(10_000);
+                        n += 10_000;
+                    }
+                    (n as f64 / t.elapsed().as_secs_f64(), 0.0)
+                };
+                (
+                    one(seed).0,
+                    0.0,
+                    parallel(cores, |i| one(100 * seed + i)).0,
+                    0.0,
+                )
+            };
+            s.env1.push(e1);
+            s.envn.push(en);
+            s.scaling.push(en / e1);
+            if mujoco {
+                s.raw1.push(r1);
+                s.rawn.push(rn);
+                s.ratio1.push(e1 / r1);
+                s.ration.push(en / rn);
+            }
+            if let Some(g) = py
+                .as_ref()
+                .and_then(|p| p.get(id.as_str()))
+                .and_then(|v| v.as_f64())
+            {
+                s.gym.push(g);
+                s.vs_gym.push(e1 / g);
+                if mujoco {
+                    s.limit_vs_gym.push(r1 / g);
+                }
+            }
+        }
+        eprintln!("round {} of {rounds} done", r + 1);
+    }
+    let med = |v: &Vec<f64>, prec: usize| {
+        if v.is_empty() {
+            "-".to_string()
+        } else {
+            format!("{:.*}", prec, median(v.clone()))
+        }
     };
     println!(
-        "\n{:12} {:>12} {:>14} {:>7} {:>14} {:>14} {:>7} {:>9} {:>12} {:>8}",
+        "\n{:12} {:>11} {:>11} {:>7} {:>11} {:>11} {:>7} {:>8} {:>10} {:>7} {:>9}",
         "env",
-        "env step/s",
-        "mj_step/s /5",
+        "env/s 1t",
+        "mj/5 1t",
         "ratio",
-        "env step/s",
-        "mj_step/s/5",
+        format!("env/s {cores}t"),
+        format!("mj/5 {cores}t"),
         "ratio",
         "scaling",
-        "gym step/s",
-        "vs gym"
+        "gym/s 1t",
+        "vs gym",
+        "limit/gym"
     );
-    println!(
-        "{:12} {:>12} {:>14} {:>7} {:>14} {:>14} {:>7} {:>9}",
-        "",
-        "1 thread",
-        "1 thread",
-        "",
-        format!("{cores} threads"),
-        format!("{cores} threads"),
-        "",
-        ""
-    );
-    for id in EnvId::ALL {
-        let mujoco = id != EnvId::CartPoleV1;
-        let reset_every = if id == EnvId::HumanoidV5 { 110 } else { 500 };
-        let (mut env1, mut raw1, mut envn, mut rawn) = (vec![], vec![], vec![], vec![]);
-        for r in 0..rounds {
-            env1.push(env_rate(id, seconds, r as u64));
-            if mujoco {
-                raw1.push(raw_mj_step_rate(id, seconds, r as u64, reset_every) / 5.0);
-            }
-            envn.push(parallel(cores, |i| {
-                env_rate(id, seconds, 100 * r as u64 + i)
-            }));
-            if mujoco {
-                rawn.push(parallel(cores, |i| raw_mj_step_rate(id, seconds, i, reset_every)) / 5.0);
-            }
-        }
-        let (e1, en) = (median(env1), median(envn));
-        let gym = py
-            .as_ref()
-            .and_then(|p| p.get(id.as_str()))
-            .and_then(|v| v.as_f64());
-        let vs_gym = gym.map_or("-".to_string(), |g| format!("{:.2}x", e1 / g));
-        let gym_s = gym.map_or("-".to_string(), |g| format!("{g:.0}"));
-        if mujoco {
-            let (r1, rn) = (median(raw1), median(rawn));
-            println!(
-                "{:12} {:>12.0} {:>14.0} {:>7.3} {:>14.0} {:>14.0} {:>7.3} {:>8.2}x {:>12} {:>8}",
-                id.as_str(),
-                e1,
-                r1,
-                e1 / r1,
-                en,
-                rn,
-                en / rn,
-                en / e1,
-                gym_s,
-                vs_gym
-            );
-        } else {
-            println!(
-                "{:12} {:>12.0} {:>14} {:>7} {:>14.0} {:>14} {:>7} {:>8.2}x {:>12} {:>8}",
-                id.as_str(),
-                e1,
-                "-",
-                "-",
-                en,
-                "-",
-                "-",
-                en / e1,
-                gym_s,
-                vs_gym
-            );
-        }
+    for (id, s) in EnvId::ALL.into_iter().zip(&series) {
+        println!(
+            "{:12} {:>11} {:>11} {:>7} {:>11} {:>11} {:>7} {:>8} {:>10} {:>7} {:>9}",
+            id.as_str(),
+            med(&s.env1, 0),
+            med(&s.raw1, 0),
+            med(&s.ratio1, 3),
+            med(&s.envn, 0),
+            med(&s.rawn, 0),
+            med(&s.ration, 3),
+            med(&s.scaling, 2),
+            med(&s.gym, 0),
+            med(&s.vs_gym, 2),
+            med(&s.limit_vs_gym, 2),
+        );
+    }
+    println!();
+    for (id, s) in EnvId::ALL.into_iter().zip(&series) {
+        let all = |v: &Vec<f64>| {
+            v.iter()
+                .map(|x| format!("{x:.3}"))
+                .collect::<Vec<_>>()
+                .join(" ")
+        };
+        println!(
+            "{:12} per round: ratio 1t [{}]  ratio {cores}t [{}]  vs gym [{}]",
+            id.as_str(),
+            all(&s.ratio1),
+            all(&s.ration),
+            all(&s.vs_gym)
+        );
     }
     println!(
-        "\nratio = env steps/s / (raw mj_step/s / frame_skip 5); target >= 0.95. scaling = all-core env rate / 1-thread rate. vs gym target >= 1.5x."
+        "\nenv/s: env steps per second; mj/5: raw mj_step calls per second / frame skip 5 (the limit).\n\
+         ratio = env/s / (mj/5), target >= 0.95; scaling = all-core env/s / 1-thread env/s;\n\
+         vs gym = pairlab 1 thread / Gymnasium 1 thread (same round), target >= 1.5;\n\
+         limit/gym = raw mj_step limit / Gymnasium: the most any env with these physics can gain."
     );
 }
