@@ -248,3 +248,16 @@ fn a_killed_rollout_leaves_no_file_behind_at_its_path() {
     child.wait().unwrap();
     assert!(!out.exists(), "a half-written file at the output path");
 }
+
+#[test]
+fn the_binary_finds_libmujoco_without_ld_library_path() {
+    // cargo puts native library folders on LD_LIBRARY_PATH for tests; a user's shell does not.
+    let o = Command::new(env!("CARGO_BIN_EXE_pairlab"))
+        .arg("envs")
+        .env_remove("LD_LIBRARY_PATH")
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(stdout.contains("Humanoid-v5 obs 348"), "{stdout}");
+}

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::sim::{EnvId, HumanoidObs};
+use crate::sim::{EnvId, EnvSpec, HumanoidObs};
 
 /// One episode, with everything needed to replay it (seed, initial state, actions), to learn
 /// from it (observations, rewards) and to render it (per-step physics state).
@@ -80,7 +80,16 @@ impl Trajectory {
         self.rewards.iter().sum()
     }
 
-    /// Checks that the arrays fit together (T+1 observations and states, T actions and rewards).
+    /// The env spec this trajectory was recorded with.
+    pub fn spec(&self) -> EnvSpec {
+        EnvSpec {
+            id: self.env_id,
+            humanoid_obs: self.obs_layout.unwrap_or_default(),
+        }
+    }
+
+    /// Checks that the arrays fit together (T+1 observations and states, T actions and rewards)
+    /// and fit the env (row widths, action kind).
     pub fn validate(&self) -> Result<(), TrajectoryError> {
         let t = self.rewards.len();
         let rows = |what: &'static str, got: usize, want: usize| {
@@ -94,6 +103,43 @@ impl Trajectory {
         rows("actions", self.actions.len(), t)?;
         rows("qpos", self.qpos.len(), t + 1)?;
         rows("qvel", self.qvel.len(), t + 1)?;
+        let dims = self.spec().dims();
+        let widths =
+            |what: &'static str, rows: &mut dyn Iterator<Item = usize>, want: usize| match rows
+                .enumerate()
+                .find(|(_, w)| *w != want)
+            {
+                None => Ok(()),
+                Some((row, got)) => Err(TrajectoryError::Width {
+                    what,
+                    row,
+                    got,
+                    want,
+                    env: self.env_id,
+                }),
+            };
+        widths(
+            "observations",
+            &mut self.observations.iter().map(Vec::len),
+            dims.obs,
+        )?;
+        widths(
+            "qpos",
+            &mut std::iter::once(&self.qpos0).chain(&self.qpos).map(Vec::len),
+            dims.nq,
+        )?;
+        widths(
+            "qvel",
+            &mut std::iter::once(&self.qvel0).chain(&self.qvel).map(Vec::len),
+            dims.nv,
+        )?;
+        match (&self.actions, dims.action) {
+            (Actions::Box(a), Some(n)) => widths("actions", &mut a.iter().map(Vec::len), n)?,
+            (Actions::Discrete(_), None) => {}
+            (Actions::Discrete(_), Some(_)) | (Actions::Box(_), None) => {
+                return Err(TrajectoryError::ActionKind { env: self.env_id });
+            }
+        }
         for (name, values) in &self.reward_terms {
             if values.len() != t {
                 return Err(TrajectoryError::Term {
@@ -132,6 +178,18 @@ pub enum TrajectoryError {
         got: usize,
         want: usize,
     },
+    #[error("{what} row {row} has {got} entries, {env} has {want}")]
+    Width {
+        what: &'static str,
+        row: usize,
+        got: usize,
+        want: usize,
+        env: EnvId,
+    },
+    #[error(
+        "the actions are not of {env}'s kind (float vectors for Box spaces, integers for Discrete)"
+    )]
+    ActionKind { env: EnvId },
     #[error("reward term {name} has {got} values, expected {want}")]
     Term {
         name: String,
@@ -226,5 +284,115 @@ impl Drop for JsonlWriter {
     fn drop(&mut self) {
         // After `finish` the temporary file is gone; otherwise do not leave it behind.
         let _ = std::fs::remove_file(&self.tmp);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tiny() -> Trajectory {
+        Trajectory {
+            env_id: EnvId::CartPoleV1,
+            obs_layout: None,
+            seed: 3,
+            policy: "zero".into(),
+            policy_seed: None,
+            qpos0: vec![0.0, 0.0],
+            qvel0: vec![0.0, 0.0],
+            observations: vec![vec![0.0; 4], vec![0.1; 4]],
+            actions: Actions::Discrete(vec![1]),
+            rewards: vec![1.0],
+            reward_terms: BTreeMap::new(),
+            terminated: false,
+            truncated: false,
+            qpos: vec![vec![0.0; 2]; 2],
+            qvel: vec![vec![0.0; 2]; 2],
+        }
+    }
+
+    #[test]
+    fn write_then_read_round_trips_exactly() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("t.jsonl");
+        let mut t = tiny();
+        t.observations[1] = vec![0.1 + 0.2, -1e-300, 1.0 / 3.0, f64::MAX];
+        let mut w = JsonlWriter::create(&path).unwrap();
+        w.write(&t).unwrap();
+        w.write(&tiny()).unwrap();
+        assert!(!path.exists(), "nothing at the target before finish");
+        w.finish().unwrap();
+        assert_eq!(read_jsonl(&path).unwrap(), vec![t, tiny()]);
+        assert_eq!(
+            std::fs::read_dir(dir.path()).unwrap().count(),
+            1,
+            "no temporary left"
+        );
+    }
+
+    #[test]
+    fn an_unfinished_writer_leaves_nothing() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("t.jsonl");
+        let mut w = JsonlWriter::create(&path).unwrap();
+        w.write(&tiny()).unwrap();
+        drop(w);
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
+    }
+
+    #[test]
+    fn malformed_files_name_the_line_and_the_problem() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("bad.jsonl");
+        let good = serde_json::to_string(&tiny()).unwrap();
+        std::fs::write(&path, format!("{good}\n{{\"env_id\": \"CartPole-v1\"}}\n")).unwrap();
+        let e = read_jsonl(&path).unwrap_err();
+        assert!(matches!(e, TrajectoryError::Parse { line: 2, .. }), "{e}");
+        assert!(e.to_string().contains("line 2"));
+
+        let mut t = tiny();
+        t.rewards.push(1.0);
+        std::fs::write(&path, serde_json::to_string(&t).unwrap()).unwrap();
+        let e = read_jsonl(&path).unwrap_err();
+        let TrajectoryError::Invalid {
+            line: 1, source, ..
+        } = &e
+        else {
+            panic!("{e}")
+        };
+        assert_eq!(source.to_string(), "observations has 2 rows, expected 3");
+
+        let mut t = tiny();
+        t.observations[1].push(0.0);
+        std::fs::write(&path, serde_json::to_string(&t).unwrap()).unwrap();
+        let e = read_jsonl(&path).unwrap_err();
+        let TrajectoryError::Invalid { source, .. } = &e else {
+            panic!("{e}")
+        };
+        assert_eq!(
+            source.to_string(),
+            "observations row 1 has 5 entries, CartPole-v1 has 4"
+        );
+
+        let mut t = tiny();
+        t.actions = Actions::Box(vec![vec![1.0]]);
+        std::fs::write(&path, serde_json::to_string(&t).unwrap()).unwrap();
+        let e = read_jsonl(&path).unwrap_err();
+        assert!(
+            matches!(&e, TrajectoryError::Invalid { source, .. } if matches!(**source, TrajectoryError::ActionKind { .. })),
+            "{e}"
+        );
+
+        let mut t = tiny();
+        t.env_id = EnvId::PusherV5;
+        let text = serde_json::to_string(&t)
+            .unwrap()
+            .replace("Pusher-v5", "Pusher-v9");
+        std::fs::write(&path, text).unwrap();
+        let e = read_jsonl(&path).unwrap_err();
+        let TrajectoryError::Parse { source, .. } = &e else {
+            panic!("{e}")
+        };
+        assert!(source.to_string().contains("Pusher-v9"), "{source}");
     }
 }

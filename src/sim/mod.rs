@@ -76,6 +76,30 @@ impl EnvSpec {
         }
     }
 
+    /// Array sizes of this env, known without building it (checked against the models by a test).
+    pub fn dims(&self) -> Dims {
+        match self.id {
+            EnvId::PusherV5 => Dims {
+                obs: pusher::OBS_DIM,
+                action: Some(7),
+                nq: 11,
+                nv: 11,
+            },
+            EnvId::HumanoidV5 => Dims {
+                obs: self.humanoid_obs.dim(),
+                action: Some(17),
+                nq: 24,
+                nv: 23,
+            },
+            EnvId::CartPoleV1 => Dims {
+                obs: 4,
+                action: None,
+                nq: 2,
+                nv: 2,
+            },
+        }
+    }
+
     pub fn build(&self) -> Result<Box<dyn Env>, SimError> {
         Ok(match self.id {
             EnvId::PusherV5 => Box::new(Pusher::new()?),
@@ -83,6 +107,16 @@ impl EnvSpec {
             EnvId::CartPoleV1 => Box::new(CartPole::new()),
         })
     }
+}
+
+/// Sizes of an env's arrays.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Dims {
+    pub obs: usize,
+    /// Components of a Box action; `None` for a discrete action.
+    pub action: Option<usize>,
+    pub nq: usize,
+    pub nv: usize,
 }
 
 /// `gymnasium.spaces.Box` (float32) or `Discrete(n)`.
@@ -319,6 +353,27 @@ mod tests {
         assert_eq!(c.max_episode_steps(), 500);
         for mut env in all_envs() {
             assert_eq!(env.reset(3).len(), env.obs_dim(), "{}", env.id());
+        }
+    }
+
+    #[test]
+    fn dims_match_the_built_envs() {
+        for id in EnvId::ALL {
+            for layout in [HumanoidObs::V5, HumanoidObs::V4] {
+                let spec = EnvSpec {
+                    id,
+                    humanoid_obs: layout,
+                };
+                let mut env = spec.build().unwrap();
+                let d = spec.dims();
+                assert_eq!(env.reset(0).len(), d.obs, "{id}");
+                let s = env.state();
+                assert_eq!((s.qpos.len(), s.qvel.len()), (d.nq, d.nv), "{id}");
+                match env.action_space() {
+                    ActionSpace::Box { low, .. } => assert_eq!(Some(low.len()), d.action),
+                    ActionSpace::Discrete(_) => assert_eq!(d.action, None),
+                }
+            }
         }
     }
 
