@@ -43,6 +43,17 @@ enum Command {
     Envs,
 }
 
+/// `println!` that stops quietly when stdout is closed (`pairlab ... | head -1`) instead of
+/// panicking on the broken pipe.
+macro_rules! say {
+    ($($arg:tt)*) => {{
+        use std::io::Write;
+        if writeln!(std::io::stdout(), $($arg)*).is_err() {
+            std::process::exit(0);
+        }
+    }};
+}
+
 fn parse_layout(s: &str) -> Result<HumanoidObs, String> {
     match s {
         "v5-348" | "348" => Ok(HumanoidObs::V5),
@@ -90,13 +101,13 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let s = rollout_to_file(&config, &out)
                 .with_context(|| format!("rollout of {id} into {}", out.display()))?;
             let secs = t0.elapsed().as_secs_f64();
-            println!(
+            say!(
                 "{id}: {} episodes, {} steps in {secs:.2} s ({:.0} steps/s)",
                 s.episodes,
                 s.steps,
                 s.steps as f64 / secs
             );
-            println!(
+            say!(
                 "return mean {:.3} ± {:.3} (min {:.3}, max {:.3}); mean length {:.1}; terminated {}, truncated {}",
                 s.mean_return,
                 s.std_return,
@@ -106,7 +117,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 s.terminated,
                 s.truncated
             );
-            println!("wrote {}", out.display());
+            say!("wrote {}", out.display());
         }
         Command::Envs => {
             for id in EnvId::ALL {
@@ -120,7 +131,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     ),
                     ActionSpace::Discrete(n) => format!("Discrete({n})"),
                 };
-                println!(
+                say!(
                     "{id:12} obs {:3}  action {space:28} dt {:.3}  max steps {:4}  reward terms [{}]",
                     env.obs_dim(),
                     env.dt(),

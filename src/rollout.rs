@@ -247,12 +247,9 @@ pub fn rollout(
         .build()
         .map_err(|e| RolloutError::Threads(threads, e.to_string()))?;
     let chunk = (threads * 8).max(1);
-    let mut summary = RolloutSummary::default();
-    let mut returns = Vec::with_capacity(config.episodes);
-    let mut start = 0;
-    while start < config.episodes {
-        let end = (start + chunk).min(config.episodes);
-        let batch: Vec<Result<Trajectory, RolloutError>> = pool.install(|| {
+    let n = config.episodes;
+    let run_chunk = |start: usize, end: usize| -> Vec<Result<Trajectory, RolloutError>> {
+        pool.install(|| {
             (start..end)
                 .into_par_iter()
                 .map_init(
@@ -264,14 +261,32 @@ pub fn rollout(
                     },
                 )
                 .collect()
-        });
-        for t in batch {
-            let t = t?;
-            summary.add(&t, &mut returns);
-            sink(&t)?;
+        })
+    };
+    let run_chunk = &run_chunk;
+    let mut summary = RolloutSummary::default();
+    let mut returns = Vec::with_capacity(n);
+    // Pipelined: the workers simulate the next chunk while this thread hands the last one to
+    // the sink (serialising and writing it), so the file's I/O overlaps the physics.
+    std::thread::scope(|scope| -> Result<(), RolloutError> {
+        let mut next = Some(scope.spawn(move || run_chunk(0, chunk.min(n))));
+        let mut start = 0;
+        while let Some(handle) = next.take() {
+            let batch = handle.join().expect("a rollout worker panicked");
+            let end = (start + chunk).min(n);
+            if end < n {
+                let after = (end + chunk).min(n);
+                next = Some(scope.spawn(move || run_chunk(end, after)));
+            }
+            for t in batch {
+                let t = t?;
+                summary.add(&t, &mut returns);
+                sink(&t)?;
+            }
+            start = end;
         }
-        start = end;
-    }
+        Ok(())
+    })?;
     Ok(summary.finish(&returns))
 }
 

@@ -233,7 +233,12 @@ pub struct JsonlWriter {
     tmp: PathBuf,
     path: PathBuf,
     out: Option<BufWriter<File>>,
+    unsynced: usize,
 }
+
+/// Bytes written between two `sync_data` calls: the disk catches up while the caller computes,
+/// instead of all at once in `finish`.
+const SYNC_EVERY: usize = 16 << 20;
 
 impl JsonlWriter {
     pub fn create(path: &Path) -> Result<Self, TrajectoryError> {
@@ -251,7 +256,8 @@ impl JsonlWriter {
         Ok(JsonlWriter {
             tmp,
             path: path.to_path_buf(),
-            out: Some(BufWriter::new(file)),
+            out: Some(BufWriter::with_capacity(1 << 20, file)),
+            unsynced: 0,
         })
     }
 
@@ -261,8 +267,16 @@ impl JsonlWriter {
             source,
         };
         let out = self.out.as_mut().expect("writer is open until finish");
-        serde_json::to_writer(&mut *out, t).map_err(|e| io(e.into()))?;
-        out.write_all(b"\n").map_err(io)
+        let line = serde_json::to_vec(t).map_err(|e| io(e.into()))?;
+        out.write_all(&line).map_err(io)?;
+        out.write_all(b"\n").map_err(io)?;
+        self.unsynced += line.len() + 1;
+        if self.unsynced >= SYNC_EVERY {
+            out.flush().map_err(io)?;
+            out.get_ref().sync_data().map_err(io)?;
+            self.unsynced = 0;
+        }
+        Ok(())
     }
 
     /// Flushes, syncs and moves the file into place.
