@@ -5,6 +5,7 @@ Run with the venv that scripts/setup.sh makes:  .deps/venv/bin/python scripts/gy
   record --out tests/fixtures/gym   Records reference trajectories with Gymnasium itself, in
                                     pairlab's trajectory format (docs/formats.md) plus per-step
                                     extras, and NumPy RNG draws. `make fixtures` runs this.
+  frames [--out DIR]                Gymnasium's rgb_array frames of known states (render parity).
   bench [--seconds S]               Gymnasium's env.step/s (JSON), for src/bin/bench_sim.rs.
   replay FILE.jsonl [--json OUT]    Replays pairlab trajectories through Gymnasium (reset with the
                                     recorded seed, the recorded float32 actions) and prints the
@@ -16,6 +17,8 @@ import json
 import math
 import os
 import sys
+
+os.environ.setdefault("MUJOCO_GL", "osmesa")
 
 import gymnasium as gym
 import mujoco
@@ -136,6 +139,36 @@ def record(out):
     print("numpy_rng.json", len(draws))
 
 
+def frames(out):
+    """Gymnasium's own rgb_array frames (MUJOCO_GL=osmesa, default 480x480 camera) with the states
+    they show, for the pixel-parity test of pairlab's `gymnasium` camera and preset."""
+    import imageio
+
+    os.makedirs(out, exist_ok=True)
+    plan = {"Pusher-v5": (0, [0, 15, 60]), "Humanoid-v5": (0, [0, 8, 20])}
+    index = []
+    for env_id, (seed, keep) in plan.items():
+        env = gym.make(env_id, render_mode="rgb_array")
+        env.reset(seed=seed)
+        acts = uniform_actions(env_id, max(keep), 400 + seed)
+        states = []
+        for t in range(max(keep) + 1):
+            if t > 0:
+                env.step(acts[t - 1])
+            # Render every step, as a video would: the camera is placed at the first render.
+            frame = env.render()
+            if t in keep:
+                q, v = state(env)
+                name = f"{env_id.split('-')[0].lower()}_{t:03d}.png"
+                imageio.imwrite(os.path.join(out, name), frame)
+                states.append({"step": t, "qpos": q, "qvel": v, "png": name})
+        env.close()
+        index.append({"env_id": env_id, "seed": seed, "frames": states})
+        print(env_id, [f["png"] for f in states])
+    with open(os.path.join(out, "frames.json"), "w") as f:
+        json.dump(index, f)
+
+
 def maxdiff(a, b):
     a = np.asarray(a, dtype=np.float64)
     b = np.asarray(b, dtype=np.float64)
@@ -206,11 +239,15 @@ def main():
     p = sub.add_parser("replay")
     p.add_argument("file")
     p.add_argument("--json", default=None)
+    fr = sub.add_parser("frames")
+    fr.add_argument("--out", default="tests/fixtures/gym/frames")
     b = sub.add_parser("bench")
     b.add_argument("--seconds", type=float, default=2.0)
     args = ap.parse_args()
     if args.cmd == "record":
         record(args.out)
+    elif args.cmd == "frames":
+        frames(args.out)
     elif args.cmd == "bench":
         bench(args.seconds)
     else:

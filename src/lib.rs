@@ -4,5 +4,6 @@
 //! `sim` (environments) -> `rollout` (episodes) -> `data` (trajectory files).
 
 pub mod data;
+pub mod render;
 pub mod rollout;
 pub mod sim;

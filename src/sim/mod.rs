@@ -9,6 +9,7 @@
 mod cartpole;
 mod humanoid;
 mod mujoco;
+pub(crate) use mujoco::model;
 mod numpy;
 mod pusher;
 pub mod rng;

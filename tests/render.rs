@@ -1,0 +1,173 @@
+//! Rendering against Gymnasium: frames of known states rendered by Gymnasium 1.4.0 itself
+//! (MUJOCO_GL=osmesa, `scripts/gym_peer.py frames`) and by pairlab's `gymnasium` camera and
+//! preset must agree to a mean absolute difference under 1 (0-255 scale).
+
+use std::path::PathBuf;
+
+use pairlab::render::{Camera, Preset, RenderOptions, Renderer};
+use pairlab::sim::{EnvId, PhysicsState};
+use serde::Deserialize;
+
+#[derive(Deserialize)]
+struct FrameFx {
+    step: usize,
+    qpos: Vec<f64>,
+    qvel: Vec<f64>,
+    png: String,
+}
+
+#[derive(Deserialize)]
+struct EnvFx {
+    env_id: EnvId,
+    frames: Vec<FrameFx>,
+}
+
+fn dir() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/gym/frames")
+}
+
+fn read_png(name: &str) -> (u32, u32, Vec<u8>) {
+    let file = std::fs::File::open(dir().join(name)).unwrap();
+    let mut reader = png::Decoder::new(std::io::BufReader::new(file))
+        .read_info()
+        .unwrap();
+    let mut buf = vec![0; reader.output_buffer_size().unwrap()];
+    let info = reader.next_frame(&mut buf).unwrap();
+    assert_eq!(info.color_type, png::ColorType::Rgb);
+    buf.truncate(info.buffer_size());
+    (info.width, info.height, buf)
+}
+
+fn mean_abs_diff(a: &[u8], b: &[u8]) -> f64 {
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| x.abs_diff(*y) as f64)
+        .sum::<f64>()
+        / a.len() as f64
+}
+
+#[test]
+fn gymnasium_camera_and_preset_match_gymnasium_frames() {
+    let index: Vec<EnvFx> =
+        serde_json::from_str(&std::fs::read_to_string(dir().join("frames.json")).unwrap()).unwrap();
+    assert_eq!(index.len(), 2);
+    for env in index {
+        let mut r = Renderer::new(env.env_id, RenderOptions::gymnasium()).unwrap();
+        let mut rgb = Vec::new();
+        assert_eq!(
+            env.frames[0].step, 0,
+            "the camera is placed at the first frame"
+        );
+        for f in &env.frames {
+            let (w, h, want) = read_png(&f.png);
+            assert_eq!((w, h), (480, 480));
+            let state = PhysicsState {
+                qpos: f.qpos.clone(),
+                qvel: f.qvel.clone(),
+            };
+            r.render(&state, &mut rgb).unwrap();
+            let d = mean_abs_diff(&rgb, &want);
+            let exact =
+                rgb.iter().zip(&want).filter(|(a, b)| a == b).count() as f64 / rgb.len() as f64;
+            eprintln!(
+                "{} step {}: mean |diff| {d:.4}, identical bytes {:.2}%",
+                env.env_id,
+                f.step,
+                100.0 * exact
+            );
+            assert!(d < 1.0, "{} step {}: mean abs diff {d}", env.env_id, f.step);
+        }
+    }
+}
+
+#[test]
+fn the_fast_preset_shows_the_same_scene() {
+    let index: Vec<EnvFx> =
+        serde_json::from_str(&std::fs::read_to_string(dir().join("frames.json")).unwrap()).unwrap();
+    for env in index {
+        let opts = RenderOptions {
+            preset: Preset::Fast,
+            ..RenderOptions::gymnasium()
+        };
+        let mut fast = Renderer::new(env.env_id, opts).unwrap();
+        let mut rgb = Vec::new();
+        for f in &env.frames {
+            let state = PhysicsState {
+                qpos: f.qpos.clone(),
+                qvel: f.qvel.clone(),
+            };
+            fast.render(&state, &mut rgb).unwrap();
+            let (_, _, want) = read_png(&f.png);
+            let d = mean_abs_diff(&rgb, &want);
+            eprintln!(
+                "{} step {} fast vs gymnasium: mean |diff| {d:.2}",
+                env.env_id, f.step
+            );
+            // Same camera, same geometry and colours; only shadows, reflections and
+            // anti-aliasing differ.
+            assert!(d < 12.0, "{} step {}: {d}", env.env_id, f.step);
+        }
+    }
+}
+
+#[test]
+fn the_track_camera_keeps_a_walking_humanoid_in_frame() {
+    // Move the humanoid 6 m along x: the gymnasium camera loses it, the track camera does not.
+    let index: Vec<EnvFx> =
+        serde_json::from_str(&std::fs::read_to_string(dir().join("frames.json")).unwrap()).unwrap();
+    let h = index
+        .iter()
+        .find(|e| e.env_id == EnvId::HumanoidV5)
+        .unwrap();
+    let start = PhysicsState {
+        qpos: h.frames[0].qpos.clone(),
+        qvel: h.frames[0].qvel.clone(),
+    };
+    let mut away = start.clone();
+    away.qpos[0] += 6.0;
+    let centre_change = |camera: Camera| {
+        let opts = RenderOptions {
+            camera,
+            ..RenderOptions::gymnasium()
+        };
+        let mut r = Renderer::new(EnvId::HumanoidV5, opts).unwrap();
+        let (mut a, mut b) = (Vec::new(), Vec::new());
+        r.render(&start, &mut a).unwrap();
+        r.render(&away, &mut b).unwrap();
+        // The middle third of the picture, where the body is at the start.
+        let w = 480 * 3;
+        let centre = |img: &[u8]| -> Vec<u8> {
+            img.chunks(w)
+                .skip(160)
+                .take(160)
+                .flat_map(|row| row[160 * 3..320 * 3].to_vec())
+                .collect()
+        };
+        mean_abs_diff(&centre(&a), &centre(&b))
+    };
+    let (track, fixed) = (
+        centre_change(Camera::Track),
+        centre_change(Camera::Gymnasium),
+    );
+    eprintln!("centre change after walking 6 m: track {track:.2}, gymnasium {fixed:.2}");
+    assert!(track < fixed / 2.0, "track {track} vs gymnasium {fixed}");
+}
+
+#[test]
+fn bad_render_requests_are_refused() {
+    assert!(Renderer::new(EnvId::CartPoleV1, RenderOptions::gymnasium()).is_err());
+    let odd = RenderOptions {
+        width: 481,
+        ..RenderOptions::gymnasium()
+    };
+    let e = Renderer::new(EnvId::PusherV5, odd).err().unwrap();
+    assert!(e.to_string().contains("481x480"), "{e}");
+    let mut r = Renderer::new(EnvId::PusherV5, RenderOptions::gymnasium()).unwrap();
+    let bad = PhysicsState {
+        qpos: vec![0.0; 3],
+        qvel: vec![0.0; 11],
+    };
+    let e = r.render(&bad, &mut Vec::new()).unwrap_err();
+    assert!(e.to_string().contains("3 qpos"), "{e}");
+}
