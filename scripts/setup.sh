@@ -2,7 +2,9 @@
 # One idempotent set-up for pairlab on Debian 12. `make demo` and `make test` both call it.
 #
 # It installs, and checks by sha256, everything the build and the tests need:
-#   - Debian packages: libosmesa6-dev (offscreen GL), pkg-config, python3-venv
+#   - Debian packages: libosmesa6-dev (offscreen GL), pkg-config, python3-venv, ffmpeg (video
+#     encoding, ffprobe for the tests), chromium (the browser tests), nodejs/npm if missing
+#   - playwright-core from npm (drives Debian's Chromium; no browser download), tests/browser
 #   - MuJoCo 3.17.0's shared library and headers, taken from the PyPI wheel mujoco==3.17.0
 #   - Gymnasium 1.4.0's model files (pusher_v5.xml, humanoid.xml), taken from the PyPI wheel
 #   - a Python venv with gymnasium 1.4.0 + mujoco 3.17.0, the peer that the parity tests replay
@@ -30,6 +32,9 @@ need_apt=()
 dpkg -s libosmesa6-dev >/dev/null 2>&1 || need_apt+=(libosmesa6-dev)
 dpkg -s pkg-config >/dev/null 2>&1 || need_apt+=(pkg-config)
 python3 -c 'import venv, ensurepip' >/dev/null 2>&1 || need_apt+=(python3-venv)
+dpkg -s ffmpeg >/dev/null 2>&1 || need_apt+=(ffmpeg)
+dpkg -s chromium >/dev/null 2>&1 || need_apt+=(chromium)
+command -v npm >/dev/null 2>&1 || need_apt+=(nodejs npm)
 if [ ${#need_apt[@]} -gt 0 ]; then
   say "installing Debian packages: ${need_apt[*]}"
   if [ "$(id -u)" -ne 0 ]; then SUDO=sudo; else SUDO=; fi
@@ -119,4 +124,10 @@ if [ ! -f "$stamp" ]; then
   touch "$stamp"
 fi
 
-say "ready (.deps: MuJoCo 3.17.0, Gymnasium 1.4.0 assets, peer venv)"
+# --- browser test driver ------------------------------------------------------------------------
+if [ ! -d "$root/tests/browser/node_modules/playwright-core" ]; then
+  say "installing playwright-core (tests/browser)"
+  (cd "$root/tests/browser" && npm ci --no-audit --no-fund --loglevel=error >/dev/null)
+fi
+
+say "ready (.deps: MuJoCo 3.17.0, Gymnasium 1.4.0 assets, peer venv; ffmpeg, chromium, playwright-core)"

@@ -4,6 +4,9 @@ use std::time::Instant;
 use anyhow::Context;
 use clap::{Parser, Subcommand};
 
+use pairlab::data::trajectory::read_jsonl;
+use pairlab::render::job::{RenderChoice, render_all};
+use pairlab::render::{Camera, Preset};
 use pairlab::rollout::{PolicyChoice, RolloutConfig, rollout_to_file};
 use pairlab::sim::{ActionSpace, EnvId, EnvSpec, HumanoidObs};
 
@@ -38,6 +41,26 @@ enum Command {
         /// Humanoid's observation layout: v5-348 (default) or v4-376.
         #[arg(long, value_parser = parse_layout)]
         obs_layout: Option<HumanoidObs>,
+    },
+    /// Render trajectories into videos (H.264 MP4 at the env's real-time rate) and posters.
+    Render {
+        /// A trajectory file written by `pairlab rollout`.
+        trajectories: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        /// gymnasium (Gymnasium's fixed view) or track (follows the torso; Humanoid's default).
+        #[arg(long)]
+        camera: Option<Camera>,
+        /// gymnasium (Gymnasium's exact look) or fast (no shadows, reflections or MSAA; default).
+        #[arg(long)]
+        preset: Option<Preset>,
+        #[arg(long)]
+        width: Option<u32>,
+        #[arg(long)]
+        height: Option<u32>,
+        /// Render threads (default: all cores), each with its own OSMesa context.
+        #[arg(long)]
+        threads: Option<usize>,
     },
     /// List the environments with their spaces and limits.
     Envs,
@@ -118,6 +141,57 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 s.truncated
             );
             say!("wrote {}", out.display());
+        }
+        Command::Render {
+            trajectories,
+            out,
+            camera,
+            preset,
+            width,
+            height,
+            threads,
+        } => {
+            let trajs = read_jsonl(&trajectories)?;
+            if trajs.is_empty() {
+                anyhow::bail!("{} holds no trajectories", trajectories.display());
+            }
+            let threads = threads
+                .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+            let choice = RenderChoice {
+                camera,
+                preset,
+                width,
+                height,
+            };
+            let bar = indicatif::ProgressBar::new(trajs.len() as u64).with_style(
+                indicatif::ProgressStyle::with_template(
+                    "{spinner} rendering {pos}/{len} videos [{elapsed_precise}] {wide_bar} {eta}",
+                )
+                .expect("valid template"),
+            );
+            let t0 = Instant::now();
+            let prefix = trajectories
+                .file_stem()
+                .map_or_else(|| "traj".into(), |s| s.to_string_lossy().into_owned())
+                + "-";
+            let videos = render_all(&trajs, &out, &prefix, choice, threads, &|n| {
+                bar.set_position(n as u64)
+            })
+            .with_context(|| format!("rendering {}", trajectories.display()))?;
+            bar.finish_and_clear();
+            let secs = t0.elapsed().as_secs_f64();
+            let frames: usize = videos.iter().map(|v| v.frames).sum();
+            let index = out.join(format!("{prefix}index.json"));
+            let tmp = index.with_extension("json.partial");
+            std::fs::write(&tmp, serde_json::to_vec_pretty(&videos)?)
+                .and_then(|_| std::fs::rename(&tmp, &index))
+                .with_context(|| format!("writing {}", index.display()))?;
+            say!(
+                "{} videos, {frames} frames in {secs:.2} s ({:.1} frames/s, {threads} threads)",
+                videos.len(),
+                frames as f64 / secs
+            );
+            say!("wrote {} and {}", out.display(), index.display());
         }
         Command::Envs => {
             for id in EnvId::ALL {

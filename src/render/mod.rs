@@ -4,6 +4,7 @@
 //! never re-simulates. The `gymnasium` camera and preset reproduce Gymnasium's `rgb_array` render
 //! pixel for pixel (checked by tests/render.rs against frames Gymnasium rendered).
 
+pub mod job;
 mod osmesa;
 mod scene;
 pub mod video;
@@ -99,7 +100,7 @@ impl RenderOptions {
 
     pub(crate) fn check(&self) -> Result<(), RenderError> {
         // H.264 in yuv420p needs even sizes; 4096 is well past any browser player's use here.
-        let ok = |v: u32| (16..=4096).contains(&v) && v % 2 == 0;
+        let ok = |v: u32| (16..=4096).contains(&v) && v.is_multiple_of(2);
         if ok(self.width) && ok(self.height) {
             Ok(())
         } else {
