@@ -4,7 +4,7 @@
 CARGO ?= cargo
 OUT ?= out
 
-.PHONY: setup build demo test lint bench fixtures clean-deps
+.PHONY: setup build demo test lint bench bench-render fixtures clean-deps
 
 setup:
 	@bash scripts/setup.sh
@@ -12,7 +12,7 @@ setup:
 build: setup
 	$(CARGO) build --release
 
-## The main job. For now (issue 2): roll out each env and print a summary.
+## The main job, so far: roll out each env, print summaries, render a pair of each into videos.
 demo: build
 	@mkdir -p $(OUT)
 	./target/release/pairlab envs
@@ -20,7 +20,11 @@ demo: build
 	./target/release/pairlab rollout --env Pusher-v5 --policy random --episodes 16 --seed 0 --out $(OUT)/pusher-random.jsonl
 	./target/release/pairlab rollout --env Humanoid-v5 --policy random --episodes 16 --seed 0 --out $(OUT)/humanoid-random.jsonl
 	./target/release/pairlab rollout --env CartPole-v1 --policy random --episodes 16 --seed 0 --out $(OUT)/cartpole-random.jsonl
-	@echo "trajectories in $(OUT)/ (format: docs/formats.md)"
+	./target/release/pairlab rollout --env Pusher-v5 --policy random --episodes 2 --seed 100 --out $(OUT)/pair-pusher.jsonl
+	./target/release/pairlab render $(OUT)/pair-pusher.jsonl --out $(OUT)/videos
+	./target/release/pairlab rollout --env Humanoid-v5 --policy random --episodes 2 --seed 100 --out $(OUT)/pair-humanoid.jsonl
+	./target/release/pairlab render $(OUT)/pair-humanoid.jsonl --out $(OUT)/videos
+	@echo "trajectories in $(OUT)/ (format: docs/formats.md), videos and posters in $(OUT)/videos/"
 
 ## Everything CI checks: formatting, lints, unit and integration tests (incl. Gymnasium replay).
 test: setup lint
@@ -34,9 +38,14 @@ lint: setup
 bench: setup
 	$(CARGO) run --release --bin bench_sim -- --seconds 1 --rounds 5
 
+## Rendering and encoding speed against Gymnasium's own render loop (docs/perf.md; ~5 min).
+bench-render: setup
+	$(CARGO) run --release --bin bench_render
+
 ## Re-record the Gymnasium reference trajectories in tests/fixtures/gym (docs/formats.md).
 fixtures: setup
 	.deps/venv/bin/python scripts/gym_peer.py record --out tests/fixtures/gym
+	.deps/venv/bin/python scripts/gym_peer.py frames --out tests/fixtures/gym/frames
 
 clean-deps:
 	rm -rf .deps

@@ -6,6 +6,7 @@ Run with the venv that scripts/setup.sh makes:  .deps/venv/bin/python scripts/gy
                                     pairlab's trajectory format (docs/formats.md) plus per-step
                                     extras, and NumPy RNG draws. `make fixtures` runs this.
   frames [--out DIR]                Gymnasium's rgb_array frames of known states (render parity).
+  render-bench [--frames N]         Gymnasium's render fps (JSON), for src/bin/bench_render.rs.
   bench [--seconds S]               Gymnasium's env.step/s (JSON), for src/bin/bench_sim.rs.
   replay FILE.jsonl [--json OUT]    Replays pairlab trajectories through Gymnasium (reset with the
                                     recorded seed, the recorded float32 actions) and prints the
@@ -169,6 +170,28 @@ def frames(out):
         json.dump(index, f)
 
 
+def render_bench(n_frames):
+    """Gymnasium's rgb_array render alone, frames/s (as ../shared/anchors/gym_bench.py measures)."""
+    import time
+    out = {}
+    for env_id in ["Pusher-v5", "Humanoid-v5"]:
+        env = gym.make(env_id, render_mode="rgb_array")
+        env.reset(seed=0)
+        env.render()  # context creation outside the timing
+        acts = uniform_actions(env_id, n_frames, 0, 0.3)
+        spent = 0.0
+        for a in acts:
+            _, _, term, trunc, _ = env.step(a)
+            if term or trunc:
+                env.reset()
+            t0 = time.perf_counter()
+            env.render()
+            spent += time.perf_counter() - t0
+        env.close()
+        out[env_id] = n_frames / spent
+    print(json.dumps(out))
+
+
 def maxdiff(a, b):
     a = np.asarray(a, dtype=np.float64)
     b = np.asarray(b, dtype=np.float64)
@@ -241,6 +264,8 @@ def main():
     p.add_argument("--json", default=None)
     fr = sub.add_parser("frames")
     fr.add_argument("--out", default="tests/fixtures/gym/frames")
+    rb = sub.add_parser("render-bench")
+    rb.add_argument("--frames", type=int, default=60)
     b = sub.add_parser("bench")
     b.add_argument("--seconds", type=float, default=2.0)
     args = ap.parse_args()
@@ -248,6 +273,8 @@ def main():
         record(args.out)
     elif args.cmd == "frames":
         frames(args.out)
+    elif args.cmd == "render-bench":
+        render_bench(args.frames)
     elif args.cmd == "bench":
         bench(args.seconds)
     else:
