@@ -2,7 +2,8 @@
 # One idempotent set-up for pairlab on Debian 12. `make demo` and `make test` both call it.
 #
 # It installs, and checks by sha256, everything the build and the tests need:
-#   - Debian packages: libosmesa6-dev (offscreen GL), pkg-config, python3-venv, ffmpeg (video
+#   - Debian packages: libosmesa6-dev (offscreen GL), libegl-mesa0 (the EGL backend on Mesa's
+#     software device), pkg-config, python3-venv, ffmpeg (video
 #     encoding, ffprobe for the tests), chromium (the browser tests), nodejs/npm if missing
 #   - playwright-core from npm (drives Debian's Chromium; no browser download), tests/browser
 #   - MuJoCo 3.17.0's shared library and headers, taken from the PyPI wheel mujoco==3.17.0
@@ -33,6 +34,7 @@ dpkg -s libosmesa6-dev >/dev/null 2>&1 || need_apt+=(libosmesa6-dev)
 dpkg -s pkg-config >/dev/null 2>&1 || need_apt+=(pkg-config)
 python3 -c 'import venv, ensurepip' >/dev/null 2>&1 || need_apt+=(python3-venv)
 dpkg -s ffmpeg >/dev/null 2>&1 || need_apt+=(ffmpeg)
+dpkg -s libegl-mesa0 >/dev/null 2>&1 || need_apt+=(libegl1 libegl-mesa0)
 dpkg -s chromium >/dev/null 2>&1 || need_apt+=(chromium)
 command -v npm >/dev/null 2>&1 || need_apt+=(nodejs npm)
 if [ ${#need_apt[@]} -gt 0 ]; then

@@ -223,3 +223,44 @@ fn render_refuses_what_it_cannot_render() {
         }
     }
 }
+
+#[test]
+fn the_egl_backend_renders_the_same_video_as_osmesa() {
+    // On this machine EGL runs on Mesa's software device; on a GPU machine it is the fast path.
+    // The backend is chosen per process, so each render is its own `pairlab` process.
+    let dir = tempfile::tempdir().unwrap();
+    let file = rollout(dir.path(), "Pusher-v5", 1, 9);
+    let mut bytes = Vec::new();
+    for backend in ["osmesa", "egl"] {
+        let out = dir.path().join(backend);
+        let o = Command::new(env!("CARGO_BIN_EXE_pairlab"))
+            .args([
+                "render",
+                file.to_str().unwrap(),
+                "--out",
+                out.to_str().unwrap(),
+            ])
+            .env("PAIRLAB_GL", backend)
+            .output()
+            .unwrap();
+        ok(o);
+        bytes.push((
+            std::fs::read(out.join("pusher-v5-0000.png")).unwrap(),
+            std::fs::read(out.join("pusher-v5-0000.mp4")).unwrap(),
+        ));
+    }
+    assert!(bytes[0].0 == bytes[1].0, "EGL and OSMesa posters differ");
+    // x264 is deterministic: identical frames in, identical file out.
+    assert!(bytes[0].1 == bytes[1].1, "EGL and OSMesa videos differ");
+    let o = Command::new(env!("CARGO_BIN_EXE_pairlab"))
+        .args([
+            "render",
+            file.to_str().unwrap(),
+            "--out",
+            dir.path().join("x").to_str().unwrap(),
+        ])
+        .env("PAIRLAB_GL", "glide")
+        .output()
+        .unwrap();
+    assert!(String::from_utf8_lossy(&o.stderr).contains("PAIRLAB_GL=\"glide\" is not a backend"));
+}

@@ -4,14 +4,15 @@
 //! never re-simulates. The `gymnasium` camera and preset reproduce Gymnasium's `rgb_array` render
 //! pixel for pixel (checked by tests/render.rs against frames Gymnasium rendered).
 
+mod gl;
 pub mod job;
-mod osmesa;
 mod scene;
 pub mod video;
 
 use std::fmt;
 use std::str::FromStr;
 
+pub use gl::GlBackend;
 pub use scene::Renderer;
 
 use crate::sim::{EnvId, SimError};
@@ -111,7 +112,7 @@ impl RenderOptions {
 
 #[derive(Debug, thiserror::Error)]
 pub enum RenderError {
-    #[error("OpenGL (OSMesa): {0}")]
+    #[error("OpenGL: {0}")]
     Gl(String),
     #[error(transparent)]
     Sim(SimError),

@@ -5,7 +5,7 @@ use std::sync::Arc;
 use mujoco_rs::mujoco_c::{mjtCatBit, mjtRndFlag};
 use mujoco_rs::prelude::*;
 
-use super::osmesa::GlContext;
+use super::gl::{GlBackend, GlContext};
 use super::{Camera, Preset, RenderError, RenderOptions};
 use crate::sim::{EnvId, PhysicsState, model};
 
@@ -53,7 +53,7 @@ impl Renderer {
         }
         let m = Arc::new(m);
         let data = MjData::try_new(m.clone()).map_err(|e| RenderError::Gl(e.to_string()))?;
-        let gl = GlContext::new(options.width, options.height)?;
+        let gl = GlContext::new(GlBackend::from_env()?, options.width, options.height)?;
         // SAFETY: `gl` is current on this thread and outlives `ctx` (field order).
         let mut ctx = unsafe { MjrContext::new(&m) };
         ctx.offscreen();
