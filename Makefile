@@ -12,7 +12,7 @@ setup:
 build: setup
 	$(CARGO) build --release
 
-## The main job, so far: roll out each env, print summaries, render a pair of each into videos.
+## The main job, so far: roll out each env, print summaries, render two episodes of each into videos.
 demo: build
 	@mkdir -p $(OUT)
 	./target/release/pairlab envs
