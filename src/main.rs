@@ -77,6 +77,16 @@ macro_rules! say {
     }};
 }
 
+/// A progress bar on stderr (drawn only when stderr is a terminal).
+fn progress_bar(len: usize, what: &str) -> indicatif::ProgressBar {
+    indicatif::ProgressBar::new(len as u64).with_style(
+        indicatif::ProgressStyle::with_template(&format!(
+            "{{pos}}/{{len}} {what} [{{elapsed_precise}}] {{wide_bar}} eta {{eta}}"
+        ))
+        .expect("valid template"),
+    )
+}
+
 fn parse_layout(s: &str) -> Result<HumanoidObs, String> {
     match s {
         "v5-348" | "348" => Ok(HumanoidObs::V5),
@@ -121,8 +131,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 threads,
             };
             let t0 = Instant::now();
-            let s = rollout_to_file(&config, &out)
+            let bar = progress_bar(episodes, "episodes");
+            let s = rollout_to_file(&config, &out, |n| bar.set_position(n as u64))
                 .with_context(|| format!("rollout of {id} into {}", out.display()))?;
+            bar.finish_and_clear();
             let secs = t0.elapsed().as_secs_f64();
             say!(
                 "{id}: {} episodes, {} steps in {secs:.2} s ({:.0} steps/s)",
@@ -163,12 +175,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 width,
                 height,
             };
-            let bar = indicatif::ProgressBar::new(trajs.len() as u64).with_style(
-                indicatif::ProgressStyle::with_template(
-                    "{spinner} rendering {pos}/{len} videos [{elapsed_precise}] {wide_bar} {eta}",
-                )
-                .expect("valid template"),
-            );
+            let bar = progress_bar(trajs.len(), "videos");
             let t0 = Instant::now();
             let prefix = trajectories
                 .file_stem()

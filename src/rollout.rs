@@ -291,9 +291,20 @@ pub fn rollout(
 }
 
 /// `pairlab rollout`: runs episodes and writes them to `out` as JSON lines, atomically.
-pub fn rollout_to_file(config: &RolloutConfig, out: &Path) -> Result<RolloutSummary, RolloutError> {
+/// `progress` is called with the number of episodes written so far.
+pub fn rollout_to_file(
+    config: &RolloutConfig,
+    out: &Path,
+    progress: impl Fn(usize),
+) -> Result<RolloutSummary, RolloutError> {
     let mut writer = JsonlWriter::create(out)?;
-    let summary = rollout(config, |t| Ok(writer.write(t)?))?;
+    let mut written = 0;
+    let summary = rollout(config, |t| {
+        writer.write(t)?;
+        written += 1;
+        progress(written);
+        Ok(())
+    })?;
     writer.finish()?;
     Ok(summary)
 }
