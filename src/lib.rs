@@ -4,6 +4,8 @@
 //! `sim` (environments) -> `rollout` (episodes) -> `data` (trajectory files).
 
 pub mod data;
+pub mod learn;
+pub mod policy;
 pub mod render;
 pub mod rollout;
 pub mod sim;

@@ -5,6 +5,8 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 
 use pairlab::data::trajectory::read_jsonl;
+use pairlab::learn::bc::{BcConfig, train_bc};
+use pairlab::learn::eval::evaluate;
 use pairlab::render::job::{RenderChoice, render_all};
 use pairlab::render::{Camera, Preset};
 use pairlab::rollout::{PolicyChoice, RolloutConfig, rollout_to_file};
@@ -41,6 +43,12 @@ enum Command {
         /// Humanoid's observation layout: v5-348 (default) or v4-376.
         #[arg(long, value_parser = parse_layout)]
         obs_layout: Option<HumanoidObs>,
+        /// A checkpoint policy's action-noise scale (the paper: 1.25 Pusher, 0.33 Humanoid).
+        #[arg(long, default_value_t = 1.0)]
+        temperature: f32,
+        /// A checkpoint policy acts with its mean.
+        #[arg(long)]
+        deterministic: bool,
     },
     /// Render trajectories into videos (H.264 MP4 at the env's real-time rate) and posters.
     Render {
@@ -62,8 +70,62 @@ enum Command {
         #[arg(long)]
         threads: Option<usize>,
     },
+    /// Train a policy.
+    Train {
+        #[command(subcommand)]
+        what: Train,
+    },
+    /// Evaluate a policy checkpoint: return mean, std and 95% CI over episodes.
+    Eval {
+        #[arg(long)]
+        checkpoint: PathBuf,
+        #[arg(long, default_value_t = 20)]
+        episodes: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Act with the mean (default); --sampled draws actions at --temperature.
+        #[arg(long)]
+        sampled: bool,
+        #[arg(long, default_value_t = 1.0)]
+        temperature: f32,
+        #[arg(long)]
+        threads: Option<usize>,
+        /// One JSON object on stdout instead of text.
+        #[arg(long)]
+        json: bool,
+    },
     /// List the environments with their spaces and limits.
     Envs,
+}
+
+#[derive(Subcommand)]
+enum Train {
+    /// Behaviour cloning of a Gaussian MLP on demonstrations (pairlab trajectory files).
+    Bc {
+        /// Trajectory file(s) (JSON lines, as `pairlab rollout` writes them).
+        #[arg(long, required = true, num_args = 1..)]
+        data: Vec<PathBuf>,
+        /// Checkpoint directory to write.
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 20)]
+        epochs: usize,
+        /// Windows per batch.
+        #[arg(long, default_value_t = 64)]
+        batch: usize,
+        /// Steps per window.
+        #[arg(long, default_value_t = 32)]
+        window: usize,
+        #[arg(long, default_value_t = 3e-3)]
+        lr: f64,
+        #[arg(long, default_value_t = 0.1)]
+        val_frac: f64,
+        /// Hidden layer widths, comma-separated.
+        #[arg(long, default_value = "256,256", value_delimiter = ',')]
+        hidden: Vec<usize>,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
 }
 
 /// `println!` that stops quietly when stdout is closed (`pairlab ... | head -1`) instead of
@@ -116,6 +178,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             out,
             threads,
             obs_layout,
+            temperature,
+            deterministic,
         } => {
             let id: EnvId = env.parse()?;
             if obs_layout.is_some() && id != EnvId::HumanoidV5 {
@@ -129,6 +193,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 episodes,
                 seed,
                 threads,
+                temperature,
+                deterministic,
             };
             let t0 = Instant::now();
             let bar = progress_bar(episodes, "episodes");
@@ -199,6 +265,90 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 frames as f64 / secs
             );
             say!("wrote {} and {}", out.display(), index.display());
+        }
+        Command::Train {
+            what:
+                Train::Bc {
+                    data,
+                    out,
+                    epochs,
+                    batch,
+                    window,
+                    lr,
+                    val_frac,
+                    hidden,
+                    seed,
+                },
+        } => {
+            let mut demos = Vec::new();
+            for f in &data {
+                demos.extend(read_jsonl(f)?);
+            }
+            let config = BcConfig {
+                batch,
+                window,
+                lr,
+                epochs,
+                val_frac,
+                hidden,
+                seed,
+                ..BcConfig::default()
+            };
+            let bar = progress_bar(epochs, "epochs");
+            let t0 = Instant::now();
+            let (net, history) = train_bc(&demos, &config, |e| {
+                bar.set_position(e.epoch as u64);
+                bar.println(format!(
+                    "epoch {:3}  train nll {:9.4}  val nll {}",
+                    e.epoch,
+                    e.train_nll,
+                    e.val_nll.map_or("-".into(), |v| format!("{v:9.4}"))
+                ));
+            })?;
+            bar.finish_and_clear();
+            net.save(&out)
+                .with_context(|| format!("writing the checkpoint {}", out.display()))?;
+            let summary = serde_json::json!({
+                "checkpoint": out.display().to_string(),
+                "env_id": net.config.env_id,
+                "episodes": demos.len(),
+                "epochs": history.len(),
+                "seconds": t0.elapsed().as_secs_f64(),
+                "final_train_nll": history.last().map(|h| h.train_nll),
+                "final_val_nll": history.last().and_then(|h| h.val_nll),
+            });
+            say!("{summary}");
+        }
+        Command::Eval {
+            checkpoint,
+            episodes,
+            seed,
+            sampled,
+            temperature,
+            threads,
+            json,
+        } => {
+            let s = evaluate(&checkpoint, episodes, seed, !sampled, temperature, threads)
+                .with_context(|| format!("evaluating {}", checkpoint.display()))?;
+            if json {
+                say!("{}", serde_json::to_string(&s)?);
+            } else {
+                say!(
+                    "{}: {} episodes ({}), return {:.3} ± {:.3} (95% CI ± {:.3}); mean length {:.1}; at time limit {:.0}%",
+                    s.env_id,
+                    s.episodes,
+                    if sampled {
+                        format!("sampled at T={temperature}")
+                    } else {
+                        "deterministic".into()
+                    },
+                    s.mean_return,
+                    s.std_return,
+                    s.ci95,
+                    s.mean_length,
+                    100.0 * s.time_limit_share
+                );
+            }
         }
         Command::Envs => {
             for id in EnvId::ALL {

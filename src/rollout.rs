@@ -11,6 +11,7 @@ use std::str::FromStr;
 use rayon::prelude::*;
 
 use crate::data::trajectory::{Actions, JsonlWriter, Trajectory, TrajectoryError};
+use crate::policy::{GaussianMlp, PolicyError};
 use crate::sim::rng::NpRandom;
 use crate::sim::{Action, ActionSpace, Env, EnvId, EnvSpec, SimError};
 
@@ -52,11 +53,16 @@ pub enum RolloutError {
     Sim(#[from] SimError),
     #[error(transparent)]
     Trajectory(#[from] TrajectoryError),
-    #[error(
-        "policy {0:?}: checkpoint policies are not available yet (the learning core is still to \
-         come); use --policy random or --policy zero"
-    )]
-    CheckpointUnsupported(PathBuf),
+    #[error(transparent)]
+    Policy(#[from] PolicyError),
+    #[error("policy {path:?} was trained for {policy} (with its observation layout), not {env}")]
+    PolicyEnv {
+        path: PathBuf,
+        policy: EnvId,
+        env: EnvId,
+    },
+    #[error("--temperature must be a finite number >= 0, got {0}")]
+    Temperature(f32),
     #[error("--episodes must be at least 1")]
     NoEpisodes,
     #[error("cannot start {0} worker threads: {1}")]
@@ -64,14 +70,34 @@ pub enum RolloutError {
 }
 
 /// A policy ready to act in one episode.
-enum Actor {
+enum Actor<'a> {
     Random(NpRandom),
     Zero,
+    Net {
+        net: &'a GaussianMlp,
+        rng: NpRandom,
+        temperature: f32,
+        deterministic: bool,
+    },
 }
 
-impl Actor {
-    fn act(&mut self, space: &ActionSpace) -> OwnedAction {
-        match (self, space) {
+impl Actor<'_> {
+    fn act(&mut self, space: &ActionSpace, obs: &[f64]) -> Result<OwnedAction, RolloutError> {
+        if let Actor::Net {
+            net,
+            rng,
+            temperature,
+            deterministic,
+        } = self
+        {
+            return Ok(OwnedAction::Box(net.act(
+                obs,
+                *temperature,
+                *deterministic,
+                rng,
+            )?));
+        }
+        Ok(match (self, space) {
             (Actor::Random(rng), ActionSpace::Box { low, high }) => OwnedAction::Box(
                 low.iter()
                     .zip(high)
@@ -83,7 +109,8 @@ impl Actor {
             }
             (Actor::Zero, ActionSpace::Box { low, .. }) => OwnedAction::Box(vec![0.0; low.len()]),
             (Actor::Zero, ActionSpace::Discrete(_)) => OwnedAction::Discrete(0),
-        }
+            (Actor::Net { .. }, _) => unreachable!("handled above"),
+        })
     }
 }
 
@@ -103,17 +130,35 @@ pub fn policy_seed(episode_seed: u64) -> u64 {
 /// Runs one episode from `reset(seed)` until it terminates or is truncated.
 fn run_episode(
     env: &mut dyn Env,
-    spec: &EnvSpec,
-    policy: &PolicyChoice,
+    config: &RolloutConfig,
+    net: Option<&GaussianMlp>,
     seed: u64,
 ) -> Result<Trajectory, RolloutError> {
-    let (mut actor, pseed) = match policy {
-        PolicyChoice::Random => {
-            let s = policy_seed(seed);
-            (Actor::Random(NpRandom::from_seed(s)), Some(s))
+    let (spec, policy) = (&config.spec, &config.policy);
+    let s = policy_seed(seed);
+    let (mut actor, pseed, temperature) = match (policy, net) {
+        (PolicyChoice::Random, _) => (Actor::Random(NpRandom::from_seed(s)), Some(s), None),
+        (PolicyChoice::Zero, _) => (Actor::Zero, None, None),
+        (PolicyChoice::Checkpoint(_), Some(net)) => (
+            Actor::Net {
+                net,
+                rng: NpRandom::from_seed(s),
+                temperature: config.temperature,
+                deterministic: config.deterministic,
+            },
+            (!config.deterministic).then_some(s),
+            Some(if config.deterministic {
+                0.0
+            } else {
+                config.temperature
+            }),
+        ),
+        (PolicyChoice::Checkpoint(p), None) => {
+            unreachable!(
+                "checkpoint {} is loaded before the workers start",
+                p.display()
+            )
         }
-        PolicyChoice::Zero => (Actor::Zero, None),
-        PolicyChoice::Checkpoint(p) => return Err(RolloutError::CheckpointUnsupported(p.clone())),
     };
     let space = env.action_space();
     let obs0 = env.reset(seed);
@@ -126,7 +171,8 @@ fn run_episode(
     let mut box_actions = Vec::new();
     let mut discrete_actions = Vec::new();
     loop {
-        let step = match actor.act(&space) {
+        let obs = observations.last().expect("at least the reset observation");
+        let step = match actor.act(&space, obs)? {
             OwnedAction::Box(a) => {
                 let step = env.step(Action::Box(&a))?;
                 box_actions.push(a);
@@ -157,6 +203,7 @@ fn run_episode(
                 seed,
                 policy: policy.name(),
                 policy_seed: pseed,
+                temperature,
                 qpos0: s0.qpos,
                 qvel0: s0.qvel,
                 observations,
@@ -185,6 +232,10 @@ pub struct RolloutConfig {
     pub seed: u64,
     /// Worker threads; `None` uses every core.
     pub threads: Option<usize>,
+    /// Scales a checkpoint policy's action std (the paper: 1.25 Pusher, 0.33 Humanoid).
+    pub temperature: f32,
+    /// A checkpoint policy acts with its mean.
+    pub deterministic: bool,
 }
 
 /// What a rollout run produced.
@@ -235,9 +286,24 @@ pub fn rollout(
     if config.episodes == 0 {
         return Err(RolloutError::NoEpisodes);
     }
-    if let PolicyChoice::Checkpoint(p) = &config.policy {
-        return Err(RolloutError::CheckpointUnsupported(p.clone()));
+    let net = match &config.policy {
+        PolicyChoice::Checkpoint(p) => {
+            let net = GaussianMlp::load(p)?;
+            if net.spec() != config.spec {
+                return Err(RolloutError::PolicyEnv {
+                    path: p.clone(),
+                    policy: net.config.env_id,
+                    env: config.spec.id,
+                });
+            }
+            Some(net)
+        }
+        _ => None,
+    };
+    if !(config.temperature.is_finite() && config.temperature >= 0.0) {
+        return Err(RolloutError::Temperature(config.temperature));
     }
+    let net = net.as_ref();
     config.spec.build()?; // fail early (unknown model, ...) before starting workers
     let threads = config
         .threads
@@ -257,7 +323,7 @@ pub fn rollout(
                     |env, i| {
                         let env = env.as_mut().map_err(|e| RolloutError::Sim(e.clone()))?;
                         let seed = config.seed.wrapping_add(i as u64);
-                        run_episode(env.as_mut(), &config.spec, &config.policy, seed)
+                        run_episode(env.as_mut(), config, net, seed)
                     },
                 )
                 .collect()

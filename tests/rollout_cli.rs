@@ -147,7 +147,7 @@ fn bad_requests_fail_with_a_clear_message_and_write_nothing() {
                 "--out",
                 out_s,
             ],
-            "checkpoint policies are not available yet",
+            "nets/bc.safetensors/config.json",
         ),
         (
             &[

@@ -53,6 +53,7 @@ fn trajectory(id: EnvId, steps: usize, seed: u64) -> Trajectory {
         seed,
         policy: "bench".into(),
         policy_seed: None,
+        temperature: None,
         qpos0: s0.qpos,
         qvel0: s0.qvel,
         observations: vec![obs0; steps + 1],

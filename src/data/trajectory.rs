@@ -25,6 +25,9 @@ pub struct Trajectory {
     /// Seed of the policy's own sampling, where it samples.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub policy_seed: Option<u64>,
+    /// A checkpoint policy's sampling temperature (0 when it acted with its mean).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub temperature: Option<f32>,
     /// Physics state right after reset.
     pub qpos0: Vec<f64>,
     pub qvel0: Vec<f64>,
@@ -312,6 +315,7 @@ mod tests {
             seed: 3,
             policy: "zero".into(),
             policy_seed: None,
+            temperature: None,
             qpos0: vec![0.0, 0.0],
             qvel0: vec![0.0, 0.0],
             observations: vec![vec![0.0; 4], vec![0.1; 4]],

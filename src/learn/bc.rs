@@ -1,0 +1,259 @@
+//! Behaviour cloning of a Gaussian MLP: negative log-likelihood of the demonstrated actions,
+//! over windows of consecutive steps, with Adam and a held-out validation split of episodes.
+//!
+//! Every hyperparameter is a field of [`BcConfig`] with the paper's Pusher default.
+
+use candle_core::{Device, Tensor};
+use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+
+use crate::data::trajectory::{Actions, Trajectory};
+use crate::policy::{GaussianMlp, ObsNorm, PolicyError};
+use crate::sim::rng::NpRandom;
+
+/// Smallest observation std used for normalisation (observations are in m, rad, m/s, rad/s).
+const STD_FLOOR: f64 = 1e-2;
+
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+pub struct BcConfig {
+    /// Windows per batch (the paper: 64).
+    pub batch: usize,
+    /// Steps per window (the paper: 32).
+    pub window: usize,
+    /// Adam learning rate (the paper: 3e-3 Pusher, 1e-3 Humanoid).
+    pub lr: f64,
+    /// Passes over the training windows (the paper: 20 Pusher, 5 Humanoid).
+    pub epochs: usize,
+    /// Share of episodes held out for validation.
+    pub val_frac: f64,
+    /// Hidden layer widths.
+    pub hidden: Vec<usize>,
+    /// Initial log standard deviation of the policy.
+    pub log_std_init: f32,
+    /// Seeds the initial weights, the split and the batch order.
+    pub seed: u64,
+}
+
+impl Default for BcConfig {
+    fn default() -> Self {
+        BcConfig {
+            batch: 64,
+            window: 32,
+            lr: 3e-3,
+            epochs: 20,
+            val_frac: 0.1,
+            hidden: vec![256, 256],
+            log_std_init: 0.0,
+            seed: 0,
+        }
+    }
+}
+
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct EpochStats {
+    pub epoch: usize,
+    /// Mean negative log-likelihood per step.
+    pub train_nll: f64,
+    pub val_nll: Option<f64>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum BcError {
+    #[error(transparent)]
+    Policy(#[from] PolicyError),
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
+    #[error("no demonstrations: the data holds no steps")]
+    Empty,
+    #[error("the demonstrations mix envs ({0} and {1}); train on one env at a time")]
+    MixedEnvs(String, String),
+    #[error("{0} has a discrete action space; behaviour cloning here needs Box actions")]
+    Discrete(String),
+    #[error("bad setting: {0}")]
+    Setting(String),
+}
+
+/// Observations and actions of a set of episodes, as f32 rows.
+struct Steps {
+    obs: Vec<f32>,
+    act: Vec<f32>,
+    /// (first row, length) per episode.
+    episodes: Vec<(usize, usize)>,
+}
+
+fn steps(trajs: &[&Trajectory]) -> Steps {
+    let mut s = Steps {
+        obs: Vec::new(),
+        act: Vec::new(),
+        episodes: Vec::new(),
+    };
+    let mut row = 0;
+    for t in trajs {
+        let Actions::Box(actions) = &t.actions else {
+            unreachable!("checked by train_bc")
+        };
+        s.episodes.push((row, actions.len()));
+        for (o, a) in t.observations.iter().zip(actions) {
+            s.obs.extend(o.iter().map(|&x| x as f32));
+            s.act.extend_from_slice(a);
+            row += 1;
+        }
+    }
+    s
+}
+
+/// Windows `(first row, length)`: each episode cut into consecutive pieces of `window` steps
+/// (the last one shorter).
+fn windows(s: &Steps, window: usize) -> Vec<(usize, usize)> {
+    let mut w = Vec::new();
+    for &(start, len) in &s.episodes {
+        let mut k = 0;
+        while k < len {
+            w.push((start + k, window.min(len - k)));
+            k += window;
+        }
+    }
+    w
+}
+
+fn batch_tensors(
+    s: &Steps,
+    wins: &[(usize, usize)],
+    obs_dim: usize,
+    act_dim: usize,
+    dev: &Device,
+) -> Result<(Tensor, Tensor), candle_core::Error> {
+    let rows: usize = wins.iter().map(|w| w.1).sum();
+    let mut o = Vec::with_capacity(rows * obs_dim);
+    let mut a = Vec::with_capacity(rows * act_dim);
+    for &(start, len) in wins {
+        o.extend_from_slice(&s.obs[start * obs_dim..(start + len) * obs_dim]);
+        a.extend_from_slice(&s.act[start * act_dim..(start + len) * act_dim]);
+    }
+    Ok((
+        Tensor::from_vec(o, (rows, obs_dim), dev)?,
+        Tensor::from_vec(a, (rows, act_dim), dev)?,
+    ))
+}
+
+/// Fisher-Yates with pairlab's generator.
+fn shuffle<T>(v: &mut [T], rng: &mut NpRandom) {
+    for i in (1..v.len()).rev() {
+        let j = ((rng.next_f64() * (i + 1) as f64) as usize).min(i);
+        v.swap(i, j);
+    }
+}
+
+/// Trains a Gaussian MLP on `demos`; `on_epoch` sees each epoch's statistics as it ends.
+pub fn train_bc(
+    demos: &[Trajectory],
+    config: &BcConfig,
+    mut on_epoch: impl FnMut(&EpochStats),
+) -> Result<(GaussianMlp, Vec<EpochStats>), BcError> {
+    if config.batch == 0 || config.window == 0 || config.epochs == 0 {
+        return Err(BcError::Setting(
+            "batch, window and epochs must be at least 1".into(),
+        ));
+    }
+    if !(config.lr.is_finite() && config.lr > 0.0) {
+        return Err(BcError::Setting(format!(
+            "lr must be > 0, got {}",
+            config.lr
+        )));
+    }
+    if !(0.0..1.0).contains(&config.val_frac) {
+        return Err(BcError::Setting(format!(
+            "val_frac must be in [0, 1), got {}",
+            config.val_frac
+        )));
+    }
+    let first = demos.iter().find(|t| !t.is_empty()).ok_or(BcError::Empty)?;
+    let spec = first.spec();
+    if let Some(t) = demos.iter().find(|t| t.spec() != spec) {
+        return Err(BcError::MixedEnvs(
+            spec.id.to_string(),
+            t.env_id.to_string(),
+        ));
+    }
+    if matches!(first.actions, Actions::Discrete(_)) {
+        return Err(BcError::Discrete(spec.id.to_string()));
+    }
+    let mut rng = NpRandom::from_seed(config.seed);
+    let mut order: Vec<&Trajectory> = demos.iter().filter(|t| !t.is_empty()).collect();
+    shuffle(&mut order, &mut rng);
+    let n_val = ((order.len() as f64) * config.val_frac).floor() as usize;
+    let n_val = n_val.min(order.len().saturating_sub(1));
+    let (val, train) = order.split_at(n_val);
+    let (train, val) = (steps(train), steps(val));
+
+    let mut net = GaussianMlp::new(spec, &config.hidden, config.log_std_init, config.seed)?;
+    let (obs_dim, act_dim) = (net.config.obs_dim, net.config.act_dim);
+    // Observation normalisation from the training split; stds are floored at STD_FLOOR so that
+    // a dimension the demonstrations hardly moved is not magnified (then clipped) later.
+    let rows = train.obs.len() / obs_dim;
+    let mut mean = vec![0f64; obs_dim];
+    let mut var = vec![0f64; obs_dim];
+    for r in train.obs.chunks(obs_dim) {
+        for (m, x) in mean.iter_mut().zip(r) {
+            *m += *x as f64 / rows as f64;
+        }
+    }
+    for r in train.obs.chunks(obs_dim) {
+        for ((v, x), m) in var.iter_mut().zip(r).zip(&mean) {
+            *v += (*x as f64 - m).powi(2) / rows as f64;
+        }
+    }
+    net.set_obs_norm(ObsNorm {
+        mean: mean.iter().map(|&m| m as f32).collect(),
+        std: var
+            .iter()
+            .map(|&v| v.sqrt().max(STD_FLOOR) as f32)
+            .collect(),
+        clip: 10.0,
+    })?;
+    let mut opt = AdamW::new(
+        net.vars(),
+        ParamsAdamW {
+            lr: config.lr,
+            weight_decay: 0.0,
+            ..Default::default()
+        },
+    )?;
+    let dev = net.device().clone();
+    let mut train_windows = windows(&train, config.window);
+    let val_windows = windows(&val, config.window);
+    let mut history = Vec::new();
+    for epoch in 1..=config.epochs {
+        shuffle(&mut train_windows, &mut rng);
+        let (mut sum, mut n) = (0.0, 0usize);
+        for chunk in train_windows.chunks(config.batch) {
+            let (o, a) = batch_tensors(&train, chunk, obs_dim, act_dim, &dev)?;
+            let nll = net.log_prob(&o, &a)?.mean_all()?.neg()?;
+            opt.backward_step(&nll)?;
+            let rows: usize = chunk.iter().map(|w| w.1).sum();
+            sum += nll.to_scalar::<f32>()? as f64 * rows as f64;
+            n += rows;
+        }
+        let val_nll = if val_windows.is_empty() {
+            None
+        } else {
+            let (o, a) = batch_tensors(&val, &val_windows, obs_dim, act_dim, &dev)?;
+            Some(-(net.log_prob(&o, &a)?.mean_all()?.to_scalar::<f32>()? as f64))
+        };
+        let stats = EpochStats {
+            epoch,
+            train_nll: sum / n as f64,
+            val_nll,
+        };
+        on_epoch(&stats);
+        history.push(stats);
+    }
+    net.config.provenance = serde_json::json!({
+        "trained_by": "pairlab train bc",
+        "bc": config,
+        "episodes": demos.len(),
+        "train_episodes": train.episodes.len(),
+        "val_episodes": val.episodes.len(),
+        "final": history.last(),
+    });
+    Ok((net, history))
+}

@@ -1,0 +1,4 @@
+//! Learning: behaviour cloning so far (DPO, PPO and the rest of evaluation come next).
+
+pub mod bc;
+pub mod eval;

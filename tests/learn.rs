@@ -1,0 +1,228 @@
+//! Policies and behaviour cloning end to end: a teacher network's deterministic rollouts,
+//! cloned by `train_bc`, give back the teacher's actions; the CLI's checkpoint paths.
+
+use std::path::Path;
+use std::process::Command;
+
+use pairlab::data::trajectory::read_jsonl;
+use pairlab::learn::bc::{BcConfig, train_bc};
+use pairlab::policy::GaussianMlp;
+use pairlab::sim::rng::NpRandom;
+use pairlab::sim::{EnvId, EnvSpec};
+
+fn pairlab(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_pairlab"))
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+fn ok(o: std::process::Output) -> String {
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+fn rollout(policy: &Path, out: &Path, episodes: usize, seed: u64, extra: &[&str]) {
+    let mut args = vec![
+        "rollout",
+        "--env",
+        "Pusher-v5",
+        "--policy",
+        policy.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    let (e, s) = (episodes.to_string(), seed.to_string());
+    args.extend(["--episodes", &e, "--seed", &s]);
+    args.extend(extra);
+    ok(pairlab(&args));
+}
+
+#[test]
+fn behaviour_cloning_recovers_a_teacher_policy() {
+    let dir = tempfile::tempdir().unwrap();
+    let teacher_dir = dir.path().join("teacher");
+    let teacher = GaussianMlp::new(EnvSpec::new(EnvId::PusherV5), &[16], -1.0, 11).unwrap();
+    teacher.save(&teacher_dir).unwrap();
+    let demos = dir.path().join("demos.jsonl");
+    rollout(&teacher_dir, &demos, 24, 0, &["--deterministic"]);
+    let held_out = dir.path().join("held_out.jsonl");
+    rollout(&teacher_dir, &held_out, 4, 1000, &["--deterministic"]);
+
+    let demos = read_jsonl(&demos).unwrap();
+    assert!(
+        demos
+            .iter()
+            .all(|t| t.temperature == Some(0.0) && t.policy_seed.is_none())
+    );
+    let config = BcConfig {
+        epochs: 80,
+        hidden: vec![64, 64],
+        lr: 3e-3,
+        ..BcConfig::default()
+    };
+    let mut nlls = Vec::new();
+    let (student, history) = train_bc(&demos, &config, |e| nlls.push(e.train_nll)).unwrap();
+    assert_eq!(history.len(), 80);
+    assert!(
+        nlls.windows(2).all(|w| w[1] < w[0]),
+        "NLL did not fall every epoch: {nlls:?}"
+    );
+    assert!(
+        history.last().unwrap().val_nll.unwrap() < nlls[0],
+        "validation NLL did not fall"
+    );
+
+    // On states the student never saw, it acts like the teacher.
+    let mut rng = NpRandom::from_seed(0);
+    let (mut err, mut scale, mut n) = (0.0, 0.0, 0);
+    for t in read_jsonl(&held_out).unwrap() {
+        for o in &t.observations {
+            let a = teacher.act(o, 1.0, true, &mut rng).unwrap();
+            let b = student.act(o, 1.0, true, &mut rng).unwrap();
+            for (x, y) in a.iter().zip(&b) {
+                err += (x - y).abs() as f64;
+                scale += x.abs() as f64;
+                n += 1;
+            }
+        }
+    }
+    let (err, scale) = (err / n as f64, scale / n as f64);
+    eprintln!("student vs teacher: mean |diff| {err:.4}, mean |teacher action| {scale:.4}");
+    assert!(
+        err < 0.15 * scale,
+        "mean |diff| {err} vs action scale {scale}"
+    );
+}
+
+#[test]
+fn train_eval_and_rollout_from_the_command_line() {
+    let dir = tempfile::tempdir().unwrap();
+    let zero = dir.path().join("zero.jsonl");
+    ok(pairlab(&[
+        "rollout",
+        "--env",
+        "Pusher-v5",
+        "--policy",
+        "zero",
+        "--episodes",
+        "12",
+        "--out",
+        zero.to_str().unwrap(),
+    ]));
+    let ckpt = dir.path().join("bc");
+    let out = ok(pairlab(&[
+        "train",
+        "bc",
+        "--data",
+        zero.to_str().unwrap(),
+        "--out",
+        ckpt.to_str().unwrap(),
+        "--epochs",
+        "3",
+        "--hidden",
+        "32,32",
+    ]));
+    let summary: serde_json::Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
+    assert_eq!(summary["epochs"], 3);
+    assert!(ckpt.join("model.safetensors").exists() && ckpt.join("config.json").exists());
+
+    // Evaluation: JSON with the documented fields, identical for 1 and 2 threads.
+    let eval = |threads: &str| -> serde_json::Value {
+        let out = ok(pairlab(&[
+            "eval",
+            "--checkpoint",
+            ckpt.to_str().unwrap(),
+            "--episodes",
+            "6",
+            "--seed",
+            "3",
+            "--json",
+            "--threads",
+            threads,
+            "--sampled",
+            "--temperature",
+            "1.25",
+        ]));
+        serde_json::from_str(out.trim()).unwrap()
+    };
+    let (a, b) = (eval("1"), eval("2"));
+    for k in [
+        "mean_return",
+        "std_return",
+        "ci95",
+        "episodes",
+        "mean_length",
+        "time_limit_share",
+    ] {
+        assert!(a.get(k).is_some(), "no {k}");
+        assert_eq!(a[k], b[k], "{k} depends on the thread count");
+    }
+    assert_eq!(a["episodes"], 6);
+
+    // Sampled rollouts record their temperature and noise seed, and repeat exactly.
+    let r1 = dir.path().join("r1.jsonl");
+    let r2 = dir.path().join("r2.jsonl");
+    rollout(
+        &ckpt,
+        &r1,
+        3,
+        5,
+        &["--temperature", "1.25", "--threads", "1"],
+    );
+    rollout(
+        &ckpt,
+        &r2,
+        3,
+        5,
+        &["--temperature", "1.25", "--threads", "2"],
+    );
+    assert_eq!(std::fs::read(&r1).unwrap(), std::fs::read(&r2).unwrap());
+    let t = &read_jsonl(&r1).unwrap()[0];
+    assert_eq!(t.temperature, Some(1.25));
+    assert!(t.policy_seed.is_some());
+
+    // Wrong env, missing checkpoint, bad temperature: clear errors.
+    let o = pairlab(&[
+        "rollout",
+        "--env",
+        "Humanoid-v5",
+        "--policy",
+        ckpt.to_str().unwrap(),
+        "--out",
+        r1.to_str().unwrap(),
+    ]);
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("was trained for Pusher-v5"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let o = pairlab(&["eval", "--checkpoint", "/nonexistent-ckpt", "--json"]);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("/nonexistent-ckpt/config.json"));
+    let o = pairlab(&[
+        "rollout",
+        "--env",
+        "Pusher-v5",
+        "--policy",
+        ckpt.to_str().unwrap(),
+        "--temperature=-1",
+        "--out",
+        r1.to_str().unwrap(),
+    ]);
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("--temperature must be"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let o = pairlab(&[
+        "train",
+        "bc",
+        "--data",
+        zero.to_str().unwrap(),
+        "--out",
+        ckpt.to_str().unwrap(),
+        "--lr",
+        "0",
+    ]);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("lr must be > 0"));
+}
