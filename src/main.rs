@@ -6,7 +6,9 @@ use clap::{Parser, Subcommand};
 
 use pairlab::data::trajectory::read_jsonl;
 use pairlab::learn::bc::{BcConfig, train_bc};
+use pairlab::learn::dpo::{DpoConfig, Variant, train_dpo};
 use pairlab::learn::eval::evaluate;
+use pairlab::learn::prefs::{label_synthetic, load_pairs};
 use pairlab::render::job::{RenderChoice, render_all};
 use pairlab::render::{Camera, Preset};
 use pairlab::rollout::{PolicyChoice, RolloutConfig, rollout_to_file};
@@ -49,6 +51,9 @@ enum Command {
         /// A checkpoint policy acts with its mean.
         #[arg(long)]
         deterministic: bool,
+        /// Consecutive episodes sharing a start state (2 = preference pairs).
+        #[arg(long, default_value_t = 1)]
+        group: usize,
     },
     /// Render trajectories into videos (H.264 MP4 at the env's real-time rate) and posters.
     Render {
@@ -69,6 +74,11 @@ enum Command {
         /// Render threads (default: all cores), each with its own OSMesa context.
         #[arg(long)]
         threads: Option<usize>,
+    },
+    /// Label preference pairs.
+    Label {
+        #[command(subcommand)]
+        how: Label,
     },
     /// Train a policy.
     Train {
@@ -99,7 +109,55 @@ enum Command {
 }
 
 #[derive(Subcommand)]
+enum Label {
+    /// Synthetic labels: of each pair (lines 2k, 2k+1 of a `rollout --group 2` file), the
+    /// higher return is chosen; equal returns are ties.
+    Synthetic {
+        #[arg(long)]
+        trajectories: PathBuf,
+        /// Preference file to write (JSON lines, docs/formats.md).
+        #[arg(long)]
+        out: PathBuf,
+    },
+}
+
+#[derive(Subcommand)]
 enum Train {
+    /// DPO fine-tuning of a policy checkpoint on preference pairs.
+    Dpo {
+        /// Preference file (JSON lines, docs/formats.md).
+        #[arg(long)]
+        prefs: PathBuf,
+        /// The base policy checkpoint (e.g. from `train bc`); also the frozen reference.
+        #[arg(long)]
+        base: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        /// ref, ref-free (the paper's) or regularized (ref-free + lambda * KL to the base).
+        #[arg(long, default_value = "ref-free")]
+        variant: Variant,
+        #[arg(long, default_value_t = 0.3)]
+        beta: f64,
+        #[arg(long, default_value_t = 5e-6)]
+        lr: f64,
+        #[arg(long, default_value_t = 10)]
+        epochs: usize,
+        /// Pairs per optimizer step.
+        #[arg(long, default_value_t = 1)]
+        batch: usize,
+        /// KL weight of the regularized variant.
+        #[arg(long, default_value_t = 0.1)]
+        lambda: f64,
+        #[arg(long, default_value_t = 0.1)]
+        val_frac: f64,
+        /// Evaluation episodes after each epoch (0: pick the best epoch by validation loss).
+        #[arg(long, default_value_t = 10)]
+        eval_episodes: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long)]
+        threads: Option<usize>,
+    },
     /// Behaviour cloning of a Gaussian MLP on demonstrations (pairlab trajectory files).
     Bc {
         /// Trajectory file(s) (JSON lines, as `pairlab rollout` writes them).
@@ -137,6 +195,15 @@ macro_rules! say {
             std::process::exit(0);
         }
     }};
+}
+
+/// A line of progress: above the bar on a terminal, plain stderr otherwise.
+fn log_line(bar: &indicatif::ProgressBar, line: String) {
+    if bar.is_hidden() {
+        eprintln!("{line}");
+    } else {
+        bar.println(line);
+    }
 }
 
 /// A progress bar on stderr (drawn only when stderr is a terminal).
@@ -180,6 +247,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             obs_layout,
             temperature,
             deterministic,
+            group,
         } => {
             let id: EnvId = env.parse()?;
             if obs_layout.is_some() && id != EnvId::HumanoidV5 {
@@ -195,6 +263,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 threads,
                 temperature,
                 deterministic,
+                group,
             };
             let t0 = Instant::now();
             let bar = progress_bar(episodes, "episodes");
@@ -298,12 +367,15 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let t0 = Instant::now();
             let (net, history) = train_bc(&demos, &config, |e| {
                 bar.set_position(e.epoch as u64);
-                bar.println(format!(
-                    "epoch {:3}  train nll {:9.4}  val nll {}",
-                    e.epoch,
-                    e.train_nll,
-                    e.val_nll.map_or("-".into(), |v| format!("{v:9.4}"))
-                ));
+                log_line(
+                    &bar,
+                    format!(
+                        "epoch {:3}  train nll {:9.4}  val nll {}",
+                        e.epoch,
+                        e.train_nll,
+                        e.val_nll.map_or("-".into(), |v| format!("{v:9.4}"))
+                    ),
+                );
             })?;
             bar.finish_and_clear();
             net.save(&out)
@@ -318,6 +390,84 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 "final_val_nll": history.last().and_then(|h| h.val_nll),
             });
             say!("{summary}");
+        }
+        Command::Label {
+            how: Label::Synthetic { trajectories, out },
+        } => {
+            let n = label_synthetic(&trajectories, &out)
+                .with_context(|| format!("labeling {}", trajectories.display()))?;
+            say!("{n} pairs labeled by return; wrote {}", out.display());
+        }
+        Command::Train {
+            what:
+                Train::Dpo {
+                    prefs,
+                    base,
+                    out,
+                    variant,
+                    beta,
+                    lr,
+                    epochs,
+                    batch,
+                    lambda,
+                    val_frac,
+                    eval_episodes,
+                    seed,
+                    threads,
+                },
+        } => {
+            let pairs = load_pairs(&prefs)?;
+            let config = DpoConfig {
+                variant,
+                beta,
+                lr,
+                epochs,
+                batch,
+                lambda,
+                val_frac,
+                eval_episodes,
+                seed,
+                ..DpoConfig::default()
+            };
+            let bar = progress_bar(epochs, "epochs");
+            let t0 = Instant::now();
+            let (net, history, best) = train_dpo(&base, &pairs, &config, threads, |e| {
+                bar.set_position(e.epoch as u64);
+                let f = |v: Option<f64>| v.map_or("-".into(), |v| format!("{v:.4}"));
+                log_line(
+                    &bar,
+                    format!(
+                        "epoch {:3}  train loss {:.4}  val loss {}  val acc {}  val margin {}  eval return {}",
+                        e.epoch,
+                        e.train_loss,
+                        f(e.val_loss),
+                        f(e.val_accuracy),
+                        f(e.val_margin),
+                        f(e.eval.as_ref().map(|x| x.mean_return))
+                    ),
+                );
+            })?;
+            bar.finish_and_clear();
+            net.save(&out)
+                .with_context(|| format!("writing the checkpoint {}", out.display()))?;
+            let metrics = out.join("metrics.json");
+            std::fs::write(&metrics, serde_json::to_vec_pretty(&history)?)
+                .with_context(|| format!("writing {}", metrics.display()))?;
+            let b = &history[best - 1];
+            say!(
+                "{}",
+                serde_json::json!({
+                    "checkpoint": out.display().to_string(),
+                    "variant": variant,
+                    "pairs": pairs.len(),
+                    "epochs": history.len(),
+                    "best_epoch": best,
+                    "best_eval_return": b.eval.as_ref().map(|e| e.mean_return),
+                    "best_val_loss": b.val_loss,
+                    "best_val_accuracy": b.val_accuracy,
+                    "seconds": t0.elapsed().as_secs_f64(),
+                })
+            );
         }
         Command::Eval {
             checkpoint,

@@ -1,8 +1,9 @@
 //! Rolling out episodes: an env, a policy and a seed in, trajectories out.
 //!
-//! Episode `i` of a run with seed `S` resets with seed `S + i`, and a sampling policy draws from
-//! its own generator seeded from that episode seed, so every episode depends on its index alone:
-//! the output is the same whatever the number of threads.
+//! Episode `i` of a run with seed `S` resets with seed `S + i` (or `S + i / group` when
+//! episodes come in groups that share a start state), and a sampling policy draws from its own
+//! generator seeded from `S + i`, so every episode depends on its index alone: the output is the
+//! same whatever the number of threads.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -63,6 +64,8 @@ pub enum RolloutError {
     },
     #[error("--temperature must be a finite number >= 0, got {0}")]
     Temperature(f32),
+    #[error("--group must be at least 1")]
+    Group,
     #[error("--episodes must be at least 1")]
     NoEpisodes,
     #[error("cannot start {0} worker threads: {1}")]
@@ -132,10 +135,12 @@ fn run_episode(
     env: &mut dyn Env,
     config: &RolloutConfig,
     net: Option<&GaussianMlp>,
-    seed: u64,
+    index: usize,
 ) -> Result<Trajectory, RolloutError> {
     let (spec, policy) = (&config.spec, &config.policy);
-    let s = policy_seed(seed);
+    // Episodes of one group share the start state; every episode has its own policy noise.
+    let seed = config.seed.wrapping_add((index / config.group) as u64);
+    let s = policy_seed(config.seed.wrapping_add(index as u64));
     let (mut actor, pseed, temperature) = match (policy, net) {
         (PolicyChoice::Random, _) => (Actor::Random(NpRandom::from_seed(s)), Some(s), None),
         (PolicyChoice::Zero, _) => (Actor::Zero, None, None),
@@ -236,6 +241,9 @@ pub struct RolloutConfig {
     pub temperature: f32,
     /// A checkpoint policy acts with its mean.
     pub deterministic: bool,
+    /// Consecutive episodes that share a start state (2 makes preference pairs): episode `i`
+    /// resets with `seed + i / group`; its policy noise is seeded by `seed + i` either way.
+    pub group: usize,
 }
 
 /// What a rollout run produced.
@@ -281,11 +289,8 @@ impl RolloutSummary {
 /// Episodes are produced in chunks, so memory stays bounded however many are asked for.
 pub fn rollout(
     config: &RolloutConfig,
-    mut sink: impl FnMut(&Trajectory) -> Result<(), RolloutError>,
+    sink: impl FnMut(&Trajectory) -> Result<(), RolloutError>,
 ) -> Result<RolloutSummary, RolloutError> {
-    if config.episodes == 0 {
-        return Err(RolloutError::NoEpisodes);
-    }
     let net = match &config.policy {
         PolicyChoice::Checkpoint(p) => {
             let net = GaussianMlp::load(p)?;
@@ -300,10 +305,28 @@ pub fn rollout(
         }
         _ => None,
     };
+    rollout_with(config, net.as_ref(), sink)
+}
+
+/// [`rollout`] with a network already in memory (for a `PolicyChoice::Checkpoint`; its path
+/// is then only the name recorded in the trajectories).
+pub fn rollout_with(
+    config: &RolloutConfig,
+    net: Option<&GaussianMlp>,
+    mut sink: impl FnMut(&Trajectory) -> Result<(), RolloutError>,
+) -> Result<RolloutSummary, RolloutError> {
+    if config.episodes == 0 {
+        return Err(RolloutError::NoEpisodes);
+    }
+    if matches!(config.policy, PolicyChoice::Checkpoint(_)) != net.is_some() {
+        panic!("rollout_with: a network goes with a checkpoint policy, and only with one");
+    }
+    if config.group == 0 {
+        return Err(RolloutError::Group);
+    }
     if !(config.temperature.is_finite() && config.temperature >= 0.0) {
         return Err(RolloutError::Temperature(config.temperature));
     }
-    let net = net.as_ref();
     config.spec.build()?; // fail early (unknown model, ...) before starting workers
     let threads = config
         .threads
@@ -322,8 +345,7 @@ pub fn rollout(
                     || config.spec.build(),
                     |env, i| {
                         let env = env.as_mut().map_err(|e| RolloutError::Sim(e.clone()))?;
-                        let seed = config.seed.wrapping_add(i as u64);
-                        run_episode(env.as_mut(), config, net, seed)
+                        run_episode(env.as_mut(), config, net, i)
                     },
                 )
                 .collect()

@@ -226,3 +226,175 @@ fn train_eval_and_rollout_from_the_command_line() {
     ]);
     assert!(String::from_utf8_lossy(&o.stderr).contains("lr must be > 0"));
 }
+
+fn traj_logp(net: &GaussianMlp, t: &pairlab::data::trajectory::Trajectory) -> f64 {
+    use candle_core::{Device, Tensor};
+    let pairlab::data::trajectory::Actions::Box(a) = &t.actions else {
+        panic!()
+    };
+    let o: Vec<f32> = t.observations[..a.len()]
+        .iter()
+        .flatten()
+        .map(|x| *x as f32)
+        .collect();
+    let a: Vec<f32> = a.iter().flatten().copied().collect();
+    let n = t.len();
+    let o = Tensor::from_vec(o, (n, 23), &Device::Cpu).unwrap();
+    let a = Tensor::from_vec(a, (n, 7), &Device::Cpu).unwrap();
+    net.log_prob(&o, &a)
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap() as f64
+}
+
+#[test]
+fn dpo_on_synthetic_labels_raises_the_chosen_rejected_margin() {
+    use pairlab::learn::dpo::{DpoConfig, Variant, train_dpo};
+    use pairlab::learn::prefs::load_pairs;
+    let dir = tempfile::tempdir().unwrap();
+    let p = |s: &str| dir.path().join(s);
+    ok(pairlab(&[
+        "rollout",
+        "--env",
+        "Pusher-v5",
+        "--episodes",
+        "20",
+        "--out",
+        p("rnd.jsonl").to_str().unwrap(),
+    ]));
+    ok(pairlab(&[
+        "train",
+        "bc",
+        "--data",
+        p("rnd.jsonl").to_str().unwrap(),
+        "--out",
+        p("bc").to_str().unwrap(),
+        "--epochs",
+        "3",
+        "--hidden",
+        "32,32",
+    ]));
+    rollout(
+        &p("bc"),
+        &p("pairs.jsonl"),
+        24,
+        50,
+        &["--group", "2", "--temperature", "1.0"],
+    );
+    let out = ok(pairlab(&[
+        "label",
+        "synthetic",
+        "--trajectories",
+        p("pairs.jsonl").to_str().unwrap(),
+        "--out",
+        p("prefs.jsonl").to_str().unwrap(),
+    ]));
+    assert!(out.contains("12 pairs"), "{out}");
+    let pairs = load_pairs(&p("prefs.jsonl")).unwrap();
+    assert_eq!(pairs.len(), 12);
+    for pair in &pairs {
+        assert!(
+            pair.chosen.episode_return() >= pair.rejected.episode_return(),
+            "higher return wins"
+        );
+        assert_eq!(pair.chosen.qpos0, pair.rejected.qpos0, "same start state");
+    }
+    let base = GaussianMlp::load(&p("bc")).unwrap();
+    let margin = |net: &GaussianMlp| -> f64 {
+        pairs
+            .iter()
+            .map(|x| traj_logp(net, &x.chosen) - traj_logp(net, &x.rejected))
+            .sum::<f64>()
+            / pairs.len() as f64
+    };
+    for variant in [Variant::RefFree, Variant::Ref, Variant::Regularized] {
+        let c = DpoConfig {
+            variant,
+            lr: 1e-3,
+            epochs: 3,
+            val_frac: 0.0,
+            eval_episodes: 0,
+            ..DpoConfig::default()
+        };
+        let (net, history, best) = train_dpo(&p("bc"), &pairs, &c, Some(2), |_| {}).unwrap();
+        assert_eq!((history.len(), best), (3, 3));
+        assert!(
+            history[2].train_loss < history[0].train_loss,
+            "{variant:?}: loss did not fall"
+        );
+        let (m0, m1) = (margin(&base), margin(&net));
+        eprintln!("{variant:?}: margin {m0:.2} -> {m1:.2}");
+        assert!(m1 > m0 + 1.0, "{variant:?}: margin {m0} -> {m1}");
+    }
+
+    // The command line: best checkpoint, metrics, and errors that name the problem.
+    let out = ok(pairlab(&[
+        "train",
+        "dpo",
+        "--prefs",
+        p("prefs.jsonl").to_str().unwrap(),
+        "--base",
+        p("bc").to_str().unwrap(),
+        "--out",
+        p("dpo").to_str().unwrap(),
+        "--variant",
+        "regularized",
+        "--epochs",
+        "2",
+        "--eval-episodes",
+        "3",
+        "--lr",
+        "1e-4",
+    ]));
+    let s: serde_json::Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
+    assert!(s["best_eval_return"].as_f64().is_some(), "{s}");
+    GaussianMlp::load(&p("dpo")).unwrap();
+    let metrics: Vec<serde_json::Value> =
+        serde_json::from_slice(&std::fs::read(p("dpo/metrics.json")).unwrap()).unwrap();
+    assert_eq!(metrics.len(), 2);
+    let o = pairlab(&[
+        "train",
+        "dpo",
+        "--prefs",
+        p("prefs.jsonl").to_str().unwrap(),
+        "--base",
+        p("bc").to_str().unwrap(),
+        "--out",
+        p("x").to_str().unwrap(),
+        "--variant",
+        "sft",
+    ]);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("unknown DPO variant \"sft\""));
+    // Pairs that do not share a start state are refused.
+    let o = pairlab(&[
+        "label",
+        "synthetic",
+        "--trajectories",
+        p("rnd.jsonl").to_str().unwrap(),
+        "--out",
+        p("bad.jsonl").to_str().unwrap(),
+    ]);
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("do not start from the same state"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    std::fs::write(p("broken.jsonl"), "{\"pair_id\": \"a\"}\n").unwrap();
+    let o = pairlab(&[
+        "train",
+        "dpo",
+        "--prefs",
+        p("broken.jsonl").to_str().unwrap(),
+        "--base",
+        p("bc").to_str().unwrap(),
+        "--out",
+        p("x").to_str().unwrap(),
+    ]);
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("line 1: not a preference record"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+}

@@ -265,6 +265,11 @@ impl JsonlWriter {
     }
 
     pub fn write(&mut self, t: &Trajectory) -> Result<(), TrajectoryError> {
+        self.write_value(t)
+    }
+
+    /// Writes any serialisable record as one line.
+    pub fn write_value<T: Serialize>(&mut self, t: &T) -> Result<(), TrajectoryError> {
         let io = |source| TrajectoryError::Io {
             path: self.tmp.clone(),
             source,

@@ -136,7 +136,7 @@ fn batch_tensors(
 }
 
 /// Fisher-Yates with pairlab's generator.
-fn shuffle<T>(v: &mut [T], rng: &mut NpRandom) {
+pub(crate) fn shuffle<T>(v: &mut [T], rng: &mut NpRandom) {
     for i in (1..v.len()).rev() {
         let j = ((rng.next_f64() * (i + 1) as f64) as usize).min(i);
         v.swap(i, j);

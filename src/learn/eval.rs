@@ -4,7 +4,7 @@
 use std::path::Path;
 
 use crate::policy::GaussianMlp;
-use crate::rollout::{PolicyChoice, RolloutConfig, RolloutError, rollout};
+use crate::rollout::{PolicyChoice, RolloutConfig, RolloutError, rollout_with};
 
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct EvalSummary {
@@ -51,6 +51,28 @@ pub fn evaluate(
     threads: Option<usize>,
 ) -> Result<EvalSummary, RolloutError> {
     let net = GaussianMlp::load(checkpoint)?;
+    evaluate_net(
+        &net,
+        checkpoint,
+        episodes,
+        seed,
+        deterministic,
+        temperature,
+        threads,
+    )
+}
+
+/// [`evaluate`] for a network in memory; `name` is what the summary calls it.
+pub fn evaluate_net(
+    net: &GaussianMlp,
+    name: &Path,
+    episodes: usize,
+    seed: u64,
+    deterministic: bool,
+    temperature: f32,
+    threads: Option<usize>,
+) -> Result<EvalSummary, RolloutError> {
+    let checkpoint = name;
     let config = RolloutConfig {
         spec: net.spec(),
         policy: PolicyChoice::Checkpoint(checkpoint.to_path_buf()),
@@ -59,11 +81,12 @@ pub fn evaluate(
         threads,
         temperature,
         deterministic,
+        group: 1,
     };
     let mut returns = Vec::with_capacity(episodes);
     let mut lengths = 0usize;
     let mut at_limit = 0usize;
-    rollout(&config, |t| {
+    rollout_with(&config, Some(net), |t| {
         returns.push(t.episode_return());
         lengths += t.len();
         at_limit += t.truncated as usize;

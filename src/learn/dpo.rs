@@ -1,0 +1,610 @@
+//! Direct Preference Optimization of a Gaussian policy on labeled trajectory pairs, in three
+//! variants. With `Δ` the margin a pair's loss sees and `log π(y)` the log-likelihood of a whole
+//! trajectory, `Σ_t log π(a_t | o_t)`:
+//!
+//! - `ref` (Rafailov et al.): `Δ = β [(log π(y_w) − log π_ref(y_w)) − (log π(y_l) − log π_ref(y_l))]`,
+//!   with the base policy frozen as π_ref;
+//! - `ref-free` (the paper's loss, Meng et al.): `Δ = β (log π(y_w) − log π(y_l))`;
+//! - `regularized` (the fix the paper proposes for its instability, named here
+//!   **KL-anchored reference-free DPO**): the `ref-free` loss plus
+//!   `λ · mean_s KL(π_base(·|s) ‖ π(·|s))` over the states of the batch's trajectories, computed
+//!   in closed form for the two diagonal Gaussians.
+//!
+//! The loss of a pair is `−log σ(Δ)` (a tie: `−½ log σ(Δ) − ½ log σ(−Δ)`), with a numerically
+//! stable log-sigmoid: trajectory log-likelihoods over 1000 steps reach thousands.
+
+use std::path::Path;
+
+use candle_core::{Device, Tensor};
+use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+
+use super::eval::{EvalSummary, evaluate_net};
+use super::prefs::LoadedPair;
+use crate::data::trajectory::{Actions, Trajectory};
+use crate::policy::{GaussianMlp, PolicyError};
+use crate::rollout::RolloutError;
+use crate::sim::rng::NpRandom;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub enum Variant {
+    #[serde(rename = "ref")]
+    Ref,
+    #[serde(rename = "ref-free")]
+    RefFree,
+    #[serde(rename = "regularized")]
+    Regularized,
+}
+
+impl std::str::FromStr for Variant {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "ref" => Ok(Variant::Ref),
+            "ref-free" => Ok(Variant::RefFree),
+            "regularized" => Ok(Variant::Regularized),
+            other => Err(format!(
+                "unknown DPO variant {other:?}; use ref, ref-free or regularized"
+            )),
+        }
+    }
+}
+
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+pub struct DpoConfig {
+    pub variant: Variant,
+    /// Inverse temperature of the preference model (the paper's fine grid: 0.15 to 0.5).
+    pub beta: f64,
+    /// Adam learning rate (the paper's fine grid: 3.5e-6 to 7e-6).
+    pub lr: f64,
+    /// The paper stopped at 10: validation got worse after that.
+    pub epochs: usize,
+    /// Pairs per optimizer step (the paper's step counts imply 1).
+    pub batch: usize,
+    /// Weight of the KL anchor (regularized only).
+    pub lambda: f64,
+    /// Share of pairs held out for validation loss and accuracy.
+    pub val_frac: f64,
+    /// Episodes of the per-epoch evaluation in the env (0: none; best epoch by validation loss).
+    pub eval_episodes: usize,
+    pub eval_seed: u64,
+    /// Seeds the split and the batch order.
+    pub seed: u64,
+}
+
+impl Default for DpoConfig {
+    fn default() -> Self {
+        DpoConfig {
+            variant: Variant::RefFree,
+            beta: 0.3,
+            lr: 5e-6,
+            epochs: 10,
+            batch: 1,
+            lambda: 0.1,
+            val_frac: 0.1,
+            eval_episodes: 10,
+            eval_seed: 1_000_000,
+            seed: 0,
+        }
+    }
+}
+
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct DpoEpoch {
+    pub epoch: usize,
+    pub train_loss: f64,
+    pub val_loss: Option<f64>,
+    /// Share of validation pairs (ties left out) whose margin favours the chosen trajectory.
+    pub val_accuracy: Option<f64>,
+    /// Mean of `Δ / β` on the validation pairs: the log-likelihood (ratio) margin.
+    pub val_margin: Option<f64>,
+    pub eval: Option<EvalSummary>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum DpoError {
+    #[error(transparent)]
+    Policy(#[from] PolicyError),
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
+    #[error(transparent)]
+    Eval(#[from] RolloutError),
+    #[error("pair {pair}: {problem}")]
+    Pair { pair: String, problem: String },
+    #[error("bad setting: {0}")]
+    Setting(String),
+}
+
+/// A trajectory's first T observations and its T actions, as f32 rows.
+struct Rows {
+    obs: Vec<f32>,
+    act: Vec<f32>,
+    len: usize,
+}
+
+fn rows(t: &Trajectory, pair: &str) -> Result<Rows, DpoError> {
+    let Actions::Box(actions) = &t.actions else {
+        return Err(DpoError::Pair {
+            pair: pair.into(),
+            problem: "discrete actions: DPO here needs a Box action space".into(),
+        });
+    };
+    let mut r = Rows {
+        obs: Vec::new(),
+        act: Vec::new(),
+        len: actions.len(),
+    };
+    for (o, a) in t.observations.iter().zip(actions) {
+        r.obs.extend(o.iter().map(|&x| x as f32));
+        r.act.extend_from_slice(a);
+    }
+    Ok(r)
+}
+
+/// A pair ready for training: rows of both trajectories, and the frozen base policy's
+/// log-likelihoods and means on them.
+struct PreparedPair {
+    id: String,
+    tie: bool,
+    chosen: Rows,
+    rejected: Rows,
+    ref_logp: [f32; 2],
+    /// Base policy means for chosen then rejected rows, [rows, act_dim] flattened.
+    ref_mean: Vec<f32>,
+}
+
+/// Numerically stable `log σ(x) = −(relu(−x) + ln(1 + e^{−|x|}))`.
+pub fn log_sigmoid(x: &Tensor) -> candle_core::Result<Tensor> {
+    let soft = (x.abs()?.neg()?.exp()? + 1.0)?.log()?;
+    (x.neg()?.relu()? + soft)?.neg()
+}
+
+/// A batch's tensors: all rows of all its trajectories (chosen, rejected, chosen, ...), and the
+/// [2B, rows] matrix that sums each trajectory's rows.
+struct Batch {
+    obs: Tensor,
+    act: Tensor,
+    segments: Tensor,
+    ref_logp_w: Tensor,
+    ref_logp_l: Tensor,
+    ref_mean: Tensor,
+    tie: Tensor,
+    ties: Vec<bool>,
+}
+
+fn batch(
+    pairs: &[&PreparedPair],
+    obs_dim: usize,
+    act_dim: usize,
+    dev: &Device,
+) -> Result<Batch, DpoError> {
+    let total: usize = pairs.iter().map(|p| p.chosen.len + p.rejected.len).sum();
+    let (mut obs, mut act, mut mean) = (Vec::new(), Vec::new(), Vec::new());
+    let mut seg = vec![0f32; 2 * pairs.len() * total];
+    let mut row = 0;
+    for (k, p) in pairs.iter().enumerate() {
+        for (j, r) in [&p.chosen, &p.rejected].into_iter().enumerate() {
+            obs.extend_from_slice(&r.obs);
+            act.extend_from_slice(&r.act);
+            for t in 0..r.len {
+                seg[(2 * k + j) * total + row + t] = 1.0;
+            }
+            row += r.len;
+        }
+        mean.extend_from_slice(&p.ref_mean);
+    }
+    let b = pairs.len();
+    Ok(Batch {
+        obs: Tensor::from_vec(obs, (total, obs_dim), dev)?,
+        act: Tensor::from_vec(act, (total, act_dim), dev)?,
+        segments: Tensor::from_vec(seg, (2 * b, total), dev)?,
+        ref_logp_w: Tensor::from_vec(pairs.iter().map(|p| p.ref_logp[0]).collect(), b, dev)?,
+        ref_logp_l: Tensor::from_vec(pairs.iter().map(|p| p.ref_logp[1]).collect(), b, dev)?,
+        ref_mean: Tensor::from_vec(mean, (total, act_dim), dev)?,
+        tie: Tensor::from_vec(
+            pairs
+                .iter()
+                .map(|p| if p.tie { 1f32 } else { 0.0 })
+                .collect(),
+            b,
+            dev,
+        )?,
+        ties: pairs.iter().map(|p| p.tie).collect(),
+    })
+}
+
+/// Per-pair margins Δ `[B]` and the batch loss (scalar).
+fn loss(
+    net: &GaussianMlp,
+    base_log_std: &Tensor,
+    b: &Batch,
+    c: &DpoConfig,
+) -> Result<(Tensor, Tensor), DpoError> {
+    let lp = net.log_prob(&b.obs, &b.act)?; // [rows]
+    let per_traj = b.segments.matmul(&lp.unsqueeze(1)?)?.squeeze(1)?; // [2B]
+    let n = b.ties.len();
+    let pair = per_traj.reshape((n, 2))?;
+    let (lw, ll) = (
+        pair.narrow(1, 0, 1)?.squeeze(1)?,
+        pair.narrow(1, 1, 1)?.squeeze(1)?,
+    );
+    let margin = match c.variant {
+        Variant::Ref => ((lw - &b.ref_logp_w)? - (ll - &b.ref_logp_l)?)?,
+        Variant::RefFree | Variant::Regularized => (lw - ll)?,
+    };
+    let delta = margin.affine(c.beta, 0.0)?;
+    // −[(1 − ½tie) log σ(Δ) + ½tie log σ(−Δ)]
+    let half_tie = b.tie.affine(0.5, 0.0)?;
+    let w_pos = half_tie.affine(-1.0, 1.0)?;
+    let per_pair =
+        ((log_sigmoid(&delta)? * &w_pos)? + (log_sigmoid(&delta.neg()?)? * &half_tie)?)?.neg()?;
+    let mut total = per_pair.mean_all()?;
+    if c.variant == Variant::Regularized && c.lambda > 0.0 {
+        // KL(N(μ_b, σ_b) ‖ N(μ, σ)) per state, summed over action dims, averaged over states.
+        let mean = net.mean(&b.obs)?;
+        let ls = net.log_std();
+        let var = ls.affine(2.0, 0.0)?.exp()?; // σ²
+        let base_var = base_log_std.affine(2.0, 0.0)?.exp()?;
+        let sq = (&b.ref_mean - &mean)?.sqr()?;
+        let ratio = sq
+            .broadcast_add(&base_var)?
+            .broadcast_div(&var.affine(2.0, 0.0)?)?;
+        let kl = ratio
+            .broadcast_add(&(ls - base_log_std)?)?
+            .affine(1.0, -0.5)?
+            .sum(1)?;
+        total = (total + kl.mean_all()?.affine(c.lambda, 0.0)?)?;
+    }
+    Ok((delta, total))
+}
+
+/// Trains from `base` (a behaviour-cloned policy) on `pairs`; returns the best epoch's network
+/// and the history. `on_epoch` sees each epoch as it ends.
+pub fn train_dpo(
+    base_path: &Path,
+    pairs: &[LoadedPair],
+    c: &DpoConfig,
+    threads: Option<usize>,
+    mut on_epoch: impl FnMut(&DpoEpoch),
+) -> Result<(GaussianMlp, Vec<DpoEpoch>, usize), DpoError> {
+    if c.epochs == 0 || c.batch == 0 {
+        return Err(DpoError::Setting(
+            "epochs and batch must be at least 1".into(),
+        ));
+    }
+    if !(c.beta > 0.0 && c.beta.is_finite() && c.lr > 0.0 && c.lr.is_finite()) {
+        return Err(DpoError::Setting(format!(
+            "beta and lr must be > 0 (beta {}, lr {})",
+            c.beta, c.lr
+        )));
+    }
+    if !(c.lambda >= 0.0 && c.lambda.is_finite()) {
+        return Err(DpoError::Setting(format!(
+            "lambda must be >= 0, got {}",
+            c.lambda
+        )));
+    }
+    if !(0.0..1.0).contains(&c.val_frac) {
+        return Err(DpoError::Setting(format!(
+            "val_frac must be in [0, 1), got {}",
+            c.val_frac
+        )));
+    }
+    let base = GaussianMlp::load(base_path)?;
+    let mut net = GaussianMlp::load(base_path)?;
+    let (obs_dim, act_dim) = (base.config.obs_dim, base.config.act_dim);
+    let dev = base.device().clone();
+    let mut prepared = Vec::with_capacity(pairs.len());
+    for p in pairs {
+        if p.chosen.spec() != base.spec() {
+            return Err(DpoError::Pair {
+                pair: p.pair_id.clone(),
+                problem: format!(
+                    "trajectories of {}, the base policy is for {}",
+                    p.chosen.env_id, base.config.env_id
+                ),
+            });
+        }
+        let (cw, cl) = (rows(&p.chosen, &p.pair_id)?, rows(&p.rejected, &p.pair_id)?);
+        let mut ref_logp = [0f32; 2];
+        let mut ref_mean = Vec::new();
+        for (j, r) in [&cw, &cl].into_iter().enumerate() {
+            let o = Tensor::from_vec(r.obs.clone(), (r.len, obs_dim), &dev)?;
+            let a = Tensor::from_vec(r.act.clone(), (r.len, act_dim), &dev)?;
+            ref_logp[j] = base.log_prob(&o, &a)?.sum_all()?.to_scalar()?;
+            ref_mean.extend(base.mean(&o)?.flatten_all()?.to_vec1::<f32>()?);
+        }
+        prepared.push(PreparedPair {
+            id: p.pair_id.clone(),
+            tie: p.tie,
+            chosen: cw,
+            rejected: cl,
+            ref_logp,
+            ref_mean,
+        });
+    }
+    let mut rng = NpRandom::from_seed(c.seed);
+    let mut order: Vec<usize> = (0..prepared.len()).collect();
+    super::bc::shuffle(&mut order, &mut rng);
+    let n_val =
+        ((order.len() as f64 * c.val_frac).floor() as usize).min(order.len().saturating_sub(1));
+    let (val_idx, train_idx) = order.split_at(n_val);
+    let (val_idx, mut train_idx) = (val_idx.to_vec(), train_idx.to_vec());
+    let base_log_std = base.log_std().detach();
+
+    let mut opt = AdamW::new(
+        net.vars(),
+        ParamsAdamW {
+            lr: c.lr,
+            weight_decay: 0.0,
+            ..Default::default()
+        },
+    )?;
+    let mut history: Vec<DpoEpoch> = Vec::new();
+    let mut best: Option<(f64, usize, Vec<Tensor>)> = None;
+    for epoch in 1..=c.epochs {
+        super::bc::shuffle(&mut train_idx, &mut rng);
+        let (mut sum, mut n) = (0.0, 0usize);
+        for chunk in train_idx.chunks(c.batch) {
+            let ps: Vec<&PreparedPair> = chunk.iter().map(|&i| &prepared[i]).collect();
+            let b = batch(&ps, obs_dim, act_dim, &dev)?;
+            let (_, l) = loss(&net, &base_log_std, &b, c)?;
+            opt.backward_step(&l)?;
+            sum += l.to_scalar::<f32>()? as f64 * ps.len() as f64;
+            n += ps.len();
+        }
+        let (mut val_loss, mut val_acc, mut val_margin) = (None, None, None);
+        if !val_idx.is_empty() {
+            let (mut ls, mut correct, mut decided, mut margin) = (0.0, 0usize, 0usize, 0.0);
+            for chunk in val_idx.chunks(64) {
+                let ps: Vec<&PreparedPair> = chunk.iter().map(|&i| &prepared[i]).collect();
+                let b = batch(&ps, obs_dim, act_dim, &dev)?;
+                let (delta, l) = loss(&net, &base_log_std, &b, c)?;
+                ls += l.to_scalar::<f32>()? as f64 * ps.len() as f64;
+                for (d, tie) in delta.to_vec1::<f32>()?.into_iter().zip(&b.ties) {
+                    margin += d as f64 / c.beta;
+                    if !tie {
+                        decided += 1;
+                        correct += (d > 0.0) as usize;
+                    }
+                }
+            }
+            let nv = val_idx.len() as f64;
+            val_loss = Some(ls / nv);
+            val_margin = Some(margin / nv);
+            val_acc = (decided > 0).then(|| correct as f64 / decided as f64);
+        }
+        let eval = if c.eval_episodes > 0 {
+            Some(evaluate_net(
+                &net,
+                Path::new("dpo"),
+                c.eval_episodes,
+                c.eval_seed,
+                true,
+                1.0,
+                threads,
+            )?)
+        } else {
+            None
+        };
+        // Best epoch: highest evaluation return, else lowest validation loss, else the last.
+        let score = match (&eval, val_loss) {
+            (Some(e), _) => e.mean_return,
+            (None, Some(v)) => -v,
+            (None, None) => epoch as f64,
+        };
+        if best.as_ref().is_none_or(|(s, _, _)| score > *s) {
+            let snapshot = net
+                .vars()
+                .iter()
+                .map(|v| v.as_tensor().copy())
+                .collect::<Result<Vec<_>, _>>()?;
+            best = Some((score, epoch, snapshot));
+        }
+        let stats = DpoEpoch {
+            epoch,
+            train_loss: sum / n.max(1) as f64,
+            val_loss,
+            val_accuracy: val_acc,
+            val_margin,
+            eval,
+        };
+        on_epoch(&stats);
+        history.push(stats);
+    }
+    let (_, best_epoch, weights) = best.expect("at least one epoch");
+    for (v, w) in net.vars().iter().zip(&weights) {
+        v.set(w)?;
+    }
+    net.config.provenance = serde_json::json!({
+        "trained_by": "pairlab train dpo",
+        "base": base_path.display().to_string(),
+        "dpo": c,
+        "pairs": pairs.len(),
+        "val_pairs": val_idx.len(),
+        "best_epoch": best_epoch,
+        "first_pair": prepared.first().map(|p| p.id.clone()),
+    });
+    Ok((net, history, best_epoch))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sim::{EnvId, EnvSpec};
+
+    #[test]
+    fn log_sigmoid_is_exact_and_stable() {
+        let x = Tensor::new(
+            &[-1000f32, -20.0, -1.0, 0.0, 1.0, 20.0, 1000.0],
+            &Device::Cpu,
+        )
+        .unwrap();
+        let y: Vec<f32> = log_sigmoid(&x).unwrap().to_vec1().unwrap();
+        let want = [
+            -1000.0f64,
+            -20.000000002,
+            -1.3132616875,
+            -std::f64::consts::LN_2,
+            -0.3132616875,
+            -2.061e-9,
+            0.0,
+        ];
+        for (a, b) in y.iter().zip(want) {
+            assert!(
+                (*a as f64 - b).abs() < 1e-5 * b.abs().max(1.0),
+                "{a} vs {b}"
+            );
+            assert!(a.is_finite());
+        }
+    }
+
+    /// A 2-step Pusher trajectory with given actions (observations made up, fixed).
+    fn traj(seed: u64, scale: f32) -> Trajectory {
+        let mut rng = NpRandom::from_seed(seed);
+        let obs: Vec<Vec<f64>> = (0..3).map(|_| rng.uniform_vec(-1.0, 1.0, 23)).collect();
+        let acts: Vec<Vec<f32>> = (0..2)
+            .map(|_| {
+                (0..7)
+                    .map(|_| rng.uniform(-1.0, 1.0) as f32 * scale)
+                    .collect()
+            })
+            .collect();
+        Trajectory {
+            env_id: EnvId::PusherV5,
+            obs_layout: None,
+            seed: 0,
+            policy: "test".into(),
+            policy_seed: None,
+            temperature: None,
+            qpos0: vec![0.0; 11],
+            qvel0: vec![0.0; 11],
+            observations: obs,
+            actions: Actions::Box(acts),
+            rewards: vec![0.0; 2],
+            reward_terms: Default::default(),
+            terminated: false,
+            truncated: false,
+            qpos: vec![vec![0.0; 11]; 3],
+            qvel: vec![vec![0.0; 11]; 3],
+        }
+    }
+
+    fn traj_logp(net: &GaussianMlp, t: &Trajectory) -> f64 {
+        let r = rows(t, "x").unwrap();
+        let o = Tensor::from_vec(r.obs, (r.len, 23), &Device::Cpu).unwrap();
+        let a = Tensor::from_vec(r.act, (r.len, 7), &Device::Cpu).unwrap();
+        net.log_prob(&o, &a)
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()
+            .iter()
+            .map(|x| *x as f64)
+            .sum()
+    }
+
+    #[test]
+    fn losses_match_hand_computed_values_for_every_variant() {
+        let dir = tempfile::tempdir().unwrap();
+        let base = GaussianMlp::new(EnvSpec::new(EnvId::PusherV5), &[8], -0.3, 2).unwrap();
+        base.save(dir.path()).unwrap();
+        // The trained policy differs from the base: perturb its weights.
+        let net = GaussianMlp::new(EnvSpec::new(EnvId::PusherV5), &[8], -0.1, 3).unwrap();
+        let pairs = [
+            (traj(1, 0.5), traj(2, 1.5), false),
+            (traj(3, 1.0), traj(4, 0.2), true),
+        ];
+        let prepared: Vec<PreparedPair> = pairs
+            .iter()
+            .enumerate()
+            .map(|(k, (w, l, tie))| {
+                let (cw, cl) = (rows(w, "p").unwrap(), rows(l, "p").unwrap());
+                let mut ref_mean = Vec::new();
+                for r in [&cw, &cl] {
+                    let o = Tensor::from_vec(r.obs.clone(), (r.len, 23), &Device::Cpu).unwrap();
+                    ref_mean.extend(
+                        base.mean(&o)
+                            .unwrap()
+                            .flatten_all()
+                            .unwrap()
+                            .to_vec1::<f32>()
+                            .unwrap(),
+                    );
+                }
+                PreparedPair {
+                    id: k.to_string(),
+                    tie: *tie,
+                    chosen: cw,
+                    rejected: cl,
+                    ref_logp: [traj_logp(&base, w) as f32, traj_logp(&base, l) as f32],
+                    ref_mean,
+                }
+            })
+            .collect();
+        let refs: Vec<&PreparedPair> = prepared.iter().collect();
+        let b = batch(&refs, 23, 7, &Device::Cpu).unwrap();
+        let ls = |x: f64| -((-x).max(0.0) + (-x.abs()).exp().ln_1p());
+        let beta = 0.2;
+        for variant in [Variant::Ref, Variant::RefFree, Variant::Regularized] {
+            let c = DpoConfig {
+                variant,
+                beta,
+                lambda: 0.7,
+                ..DpoConfig::default()
+            };
+            let (delta, l) = loss(&net, &base.log_std().detach(), &b, &c).unwrap();
+            let delta: Vec<f32> = delta.to_vec1().unwrap();
+            let mut want = 0.0;
+            for (k, (w, lo, tie)) in pairs.iter().enumerate() {
+                let m = match variant {
+                    Variant::Ref => {
+                        (traj_logp(&net, w) - traj_logp(&base, w))
+                            - (traj_logp(&net, lo) - traj_logp(&base, lo))
+                    }
+                    _ => traj_logp(&net, w) - traj_logp(&net, lo),
+                };
+                assert!(
+                    (delta[k] as f64 - beta * m).abs() < 1e-3,
+                    "{variant:?} pair {k}: {} vs {}",
+                    delta[k],
+                    beta * m
+                );
+                want += if *tie {
+                    -0.5 * ls(beta * m) - 0.5 * ls(-beta * m)
+                } else {
+                    -ls(beta * m)
+                };
+            }
+            want /= 2.0;
+            if variant == Variant::Regularized {
+                // Closed-form KL of diagonal Gaussians, averaged over the 8 states.
+                let (s_b, s) = ((-0.3f64).exp(), (-0.1f64).exp());
+                let mut kl = 0.0;
+                for (w, lo, _) in &pairs {
+                    for t in [w, lo] {
+                        let r = rows(t, "x").unwrap();
+                        let o = Tensor::from_vec(r.obs, (r.len, 23), &Device::Cpu).unwrap();
+                        let mb: Vec<Vec<f32>> = base.mean(&o).unwrap().to_vec2().unwrap();
+                        let mn: Vec<Vec<f32>> = net.mean(&o).unwrap().to_vec2().unwrap();
+                        for (x, y) in mb.iter().zip(&mn) {
+                            kl += x
+                                .iter()
+                                .zip(y)
+                                .map(|(a, b)| {
+                                    (s / s_b).ln()
+                                        + (s_b * s_b + ((a - b) as f64).powi(2)) / (2.0 * s * s)
+                                        - 0.5
+                                })
+                                .sum::<f64>();
+                        }
+                    }
+                }
+                want += 0.7 * kl / 8.0;
+            }
+            let got = l.to_scalar::<f32>().unwrap() as f64;
+            assert!(
+                (got - want).abs() < 1e-4 * want.abs().max(1.0),
+                "{variant:?}: {got} vs {want}"
+            );
+        }
+    }
+}
