@@ -8,11 +8,17 @@ use pairlab::data::trajectory::read_jsonl;
 use pairlab::learn::bc::{BcConfig, train_bc};
 use pairlab::learn::dpo::{DpoConfig, Variant, train_dpo};
 use pairlab::learn::eval::evaluate;
+use pairlab::learn::ppo::{PpoConfig, train_ppo};
 use pairlab::learn::prefs::{label_synthetic, load_pairs};
 use pairlab::render::job::{RenderChoice, render_all};
 use pairlab::render::{Camera, Preset};
 use pairlab::rollout::{PolicyChoice, RolloutConfig, rollout_to_file};
 use pairlab::sim::{ActionSpace, EnvId, EnvSpec, HumanoidObs};
+
+// glibc hands large freed blocks back to the OS, and candle's many short-lived tensors then
+// page-fault on every reuse; mimalloc keeps them (PPO on CartPole: sys time 15 s -> ~0).
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 /// pairlab: human preferences in, better robot policies out.
 #[derive(Parser)]
@@ -123,6 +129,34 @@ enum Label {
 
 #[derive(Subcommand)]
 enum Train {
+    /// PPO from scratch with Stable-Baselines3's defaults (the paper's baseline).
+    Ppo {
+        #[arg(long)]
+        env: String,
+        /// Environment steps in total.
+        #[arg(long, default_value_t = 100_000)]
+        steps: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Output directory: metrics.json, and for Box envs the actor as a policy checkpoint.
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 1)]
+        n_envs: usize,
+        #[arg(long, default_value_t = 2048)]
+        n_steps: usize,
+        #[arg(long, default_value_t = 64)]
+        batch: usize,
+        #[arg(long, default_value_t = 10)]
+        epochs: usize,
+        #[arg(long, default_value_t = 3e-4)]
+        lr: f64,
+        #[arg(long, default_value_t = 0.0)]
+        ent_coef: f64,
+        /// Deterministic evaluation episodes at the end.
+        #[arg(long, default_value_t = 20)]
+        eval_episodes: usize,
+    },
     /// DPO fine-tuning of a policy checkpoint on preference pairs.
     Dpo {
         /// Preference file (JSON lines, docs/formats.md).
@@ -225,6 +259,14 @@ fn parse_layout(s: &str) -> Result<HumanoidObs, String> {
 }
 
 fn main() -> std::process::ExitCode {
+    // candle splits its CPU ops over RAYON_NUM_THREADS threads (default: all cores); on this
+    // project's small networks the hand-offs cost more than they save (PPO on CartPole: 3.5k ->
+    // 10.9k steps/s with one thread). Rollouts and rendering use pools and threads of their own.
+    // A user's own RAYON_NUM_THREADS wins.
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        // SAFETY: the process is still single-threaded here.
+        unsafe { std::env::set_var("RAYON_NUM_THREADS", "1") };
+    }
     match run(Cli::parse()) {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
@@ -466,6 +508,79 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     "best_val_loss": b.val_loss,
                     "best_val_accuracy": b.val_accuracy,
                     "seconds": t0.elapsed().as_secs_f64(),
+                })
+            );
+        }
+        Command::Train {
+            what:
+                Train::Ppo {
+                    env,
+                    steps,
+                    seed,
+                    out,
+                    n_envs,
+                    n_steps,
+                    batch,
+                    epochs,
+                    lr,
+                    ent_coef,
+                    eval_episodes,
+                },
+        } => {
+            let spec = EnvSpec::new(env.parse()?);
+            let config = PpoConfig {
+                total_steps: steps,
+                n_envs,
+                n_steps,
+                batch,
+                epochs,
+                lr,
+                ent_coef,
+                seed,
+                ..PpoConfig::default()
+            };
+            let bar = progress_bar(steps, "steps");
+            let t0 = Instant::now();
+            let result = train_ppo(spec, &config, |u| {
+                bar.set_position(u.steps as u64);
+                log_line(
+                    &bar,
+                    format!(
+                        "update {:4}  steps {:8}  episode return {}  ({} episodes)  kl {:.4}  clip {:.3}  {:.0} steps/s",
+                        u.update,
+                        u.steps,
+                        u.mean_episode_return
+                            .map_or("-".into(), |r| format!("{r:9.2}")),
+                        u.episodes,
+                        u.approx_kl,
+                        u.clip_fraction,
+                        u.steps_per_second
+                    ),
+                );
+            })?;
+            bar.finish_and_clear();
+            let secs = t0.elapsed().as_secs_f64();
+            let returns = result.evaluate(eval_episodes, 1_000_000)?;
+            let mean = returns.iter().sum::<f64>() / returns.len().max(1) as f64;
+            std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+            if let Some(policy) = &result.policy {
+                policy.save(&out)?;
+            }
+            std::fs::write(
+                out.join("metrics.json"),
+                serde_json::to_vec_pretty(&result.history)?,
+            )
+            .with_context(|| format!("writing {}", out.display()))?;
+            say!(
+                "{}",
+                serde_json::json!({
+                    "env_id": spec.id,
+                    "steps": result.history.last().map(|u| u.steps),
+                    "seconds": secs,
+                    "steps_per_second": result.history.last().map(|u| u.steps_per_second),
+                    "eval_episodes": returns.len(),
+                    "eval_mean_return": mean,
+                    "checkpoint": result.policy.as_ref().map(|_| out.display().to_string()),
                 })
             );
         }

@@ -398,3 +398,54 @@ fn dpo_on_synthetic_labels_raises_the_chosen_rejected_margin() {
         String::from_utf8_lossy(&o.stderr)
     );
 }
+
+#[test]
+fn ppo_solves_cartpole_and_its_pusher_actor_is_a_policy_checkpoint() {
+    use pairlab::learn::ppo::{PpoConfig, train_ppo};
+    let c = PpoConfig {
+        total_steps: 100_000,
+        seed: 0,
+        ..PpoConfig::default()
+    };
+    let r = train_ppo(EnvSpec::new(EnvId::CartPoleV1), &c, |_| {}).unwrap();
+    assert!(
+        r.policy.is_none(),
+        "a categorical actor is not a Gaussian checkpoint"
+    );
+    let returns = r.evaluate(20, 1_000_000).unwrap();
+    let mean = returns.iter().sum::<f64>() / 20.0;
+    eprintln!("CartPole PPO, 100k steps: deterministic eval mean {mean}");
+    assert!(mean >= 475.0, "eval mean {mean}");
+    let curve: Vec<f64> = r
+        .history
+        .iter()
+        .filter_map(|u| u.mean_episode_return)
+        .collect();
+    assert!(
+        curve.last().unwrap() > &(curve[0] * 5.0),
+        "no learning curve: {curve:?}"
+    );
+
+    // Box actions: a short run on Pusher gives a tanh Gaussian-MLP checkpoint that the rest of
+    // pairlab (rollout, eval, DPO) loads.
+    let c = PpoConfig {
+        total_steps: 4096,
+        n_envs: 2,
+        n_steps: 1024,
+        epochs: 2,
+        ..PpoConfig::default()
+    };
+    let r = train_ppo(EnvSpec::new(EnvId::PusherV5), &c, |_| {}).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let policy = r.policy.as_ref().unwrap();
+    policy.save(dir.path()).unwrap();
+    let back = GaussianMlp::load(dir.path()).unwrap();
+    let obs = vec![0.1; 23];
+    let mut rng = NpRandom::from_seed(0);
+    assert_eq!(
+        policy.act(&obs, 1.0, true, &mut rng).unwrap(),
+        back.act(&obs, 1.0, true, &mut rng).unwrap()
+    );
+    let greedy = r.evaluate(2, 5).unwrap();
+    assert_eq!(greedy.len(), 2);
+}

@@ -3,4 +3,5 @@
 pub mod bc;
 pub mod dpo;
 pub mod eval;
+pub mod ppo;
 pub mod prefs;

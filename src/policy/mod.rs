@@ -52,6 +52,9 @@ pub struct PolicyConfig {
     pub obs_dim: usize,
     pub act_dim: usize,
     pub hidden: Vec<usize>,
+    /// Hidden-layer nonlinearity: `relu` (the paper's BC model) or `tanh` (PPO's actor).
+    #[serde(default)]
+    pub activation: Activation,
     /// Per-dimension observation normalisation `(obs - mean) / std`, if any.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub obs_norm: Option<ObsNorm>,
@@ -62,6 +65,14 @@ pub struct PolicyConfig {
 
 /// `clamp((obs - mean) / std, -clip, clip)`, as Stable-Baselines3's VecNormalize does: a
 /// dimension that barely varied in the data cannot blow the network's input up later.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Activation {
+    #[default]
+    Relu,
+    Tanh,
+}
+
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ObsNorm {
     pub mean: Vec<f32>,
@@ -119,6 +130,7 @@ impl GaussianMlp {
                 obs_dim: dims.obs,
                 act_dim,
                 hidden: hidden.to_vec(),
+                activation: Activation::Relu,
                 obs_norm: None,
                 provenance: serde_json::json!({ "init_seed": seed }),
             },
@@ -127,6 +139,41 @@ impl GaussianMlp {
             norm: None,
             device,
         })
+    }
+
+    /// A policy from given parameters: `layers` as (weight [out, in], bias [out]), shapes as
+    /// `config` says (checked).
+    pub fn from_parts(
+        config: PolicyConfig,
+        layers: Vec<(Var, Var)>,
+        log_std: Var,
+    ) -> Result<Self, PolicyError> {
+        let mut sizes = vec![config.obs_dim];
+        sizes.extend_from_slice(&config.hidden);
+        sizes.push(config.act_dim);
+        let ok = layers.len() + 1 == sizes.len()
+            && layers.iter().zip(sizes.windows(2)).all(|((w, b), s)| {
+                w.as_tensor().dims() == [s[1], s[0]] && b.as_tensor().dims() == [s[1]]
+            })
+            && log_std.as_tensor().dims() == [config.act_dim];
+        if !ok {
+            return Err(PolicyError::Checkpoint {
+                path: "(in memory)".into(),
+                problem: "layer shapes do not fit the config".into(),
+            });
+        }
+        let norm = config.obs_norm.clone();
+        let mut p = GaussianMlp {
+            config,
+            layers,
+            log_std,
+            norm: None,
+            device: Device::Cpu,
+        };
+        if let Some(n) = norm {
+            p.set_obs_norm(n)?;
+        }
+        Ok(p)
     }
 
     /// Sets the observation normalisation used by every forward pass.
@@ -180,7 +227,10 @@ impl GaussianMlp {
                 .matmul(&w.as_tensor().t()?)?
                 .broadcast_add(b.as_tensor())?;
             if i < last {
-                x = x.relu()?;
+                x = match self.config.activation {
+                    Activation::Relu => x.relu()?,
+                    Activation::Tanh => x.tanh()?,
+                };
             }
         }
         Ok(x)
