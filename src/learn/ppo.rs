@@ -486,7 +486,7 @@ pub fn train_ppo(
             for t in (0..c.n_steps).rev() {
                 let k = t * c.n_envs + i;
                 let next_v = if t + 1 == c.n_steps {
-                    next_values[i]
+                    bootstrap
                 } else {
                     b_val[k + c.n_envs]
                 } as f64;
