@@ -5,7 +5,7 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 
 use pairlab::data::trajectory::read_jsonl;
-use pairlab::learn::bc::{BcConfig, train_bc};
+use pairlab::learn::bc::{BcArch, BcConfig, train_bc};
 use pairlab::learn::dpo::{DpoConfig, Variant, train_dpo};
 use pairlab::learn::eval::evaluate;
 use pairlab::learn::ppo::{PpoConfig, train_ppo};
@@ -212,9 +212,15 @@ enum Train {
         lr: f64,
         #[arg(long, default_value_t = 0.1)]
         val_frac: f64,
-        /// Hidden layer widths, comma-separated.
+        /// Hidden layer widths of the MLP, comma-separated.
         #[arg(long, default_value = "256,256", value_delimiter = ',')]
         hidden: Vec<usize>,
+        /// mlp (Gaussian MLP, the paper's Pusher model) or gru (Gaussian GRU, its Humanoid model).
+        #[arg(long, default_value = "mlp")]
+        arch: BcArch,
+        /// GRU units.
+        #[arg(long, default_value_t = 256)]
+        gru_hidden: usize,
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
@@ -388,6 +394,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     lr,
                     val_frac,
                     hidden,
+                    arch,
+                    gru_hidden,
                     seed,
                 },
         } => {
@@ -402,6 +410,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 epochs,
                 val_frac,
                 hidden,
+                arch,
+                gru_hidden,
                 seed,
                 ..BcConfig::default()
             };
@@ -424,7 +434,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 .with_context(|| format!("writing the checkpoint {}", out.display()))?;
             let summary = serde_json::json!({
                 "checkpoint": out.display().to_string(),
-                "env_id": net.config.env_id,
+                "env_id": net.config().env_id,
                 "episodes": demos.len(),
                 "epochs": history.len(),
                 "seconds": t0.elapsed().as_secs_f64(),

@@ -12,7 +12,7 @@ use std::str::FromStr;
 use rayon::prelude::*;
 
 use crate::data::trajectory::{Actions, JsonlWriter, Trajectory, TrajectoryError};
-use crate::policy::{GaussianMlp, PolicyError};
+use crate::policy::{Policy, PolicyError};
 use crate::sim::rng::NpRandom;
 use crate::sim::{Action, ActionSpace, Env, EnvId, EnvSpec, SimError};
 
@@ -77,7 +77,8 @@ enum Actor<'a> {
     Random(NpRandom),
     Zero,
     Net {
-        net: &'a GaussianMlp,
+        net: &'a Policy,
+        state: Vec<f32>,
         rng: NpRandom,
         temperature: f32,
         deterministic: bool,
@@ -88,6 +89,7 @@ impl Actor<'_> {
     fn act(&mut self, space: &ActionSpace, obs: &[f64]) -> Result<OwnedAction, RolloutError> {
         if let Actor::Net {
             net,
+            state,
             rng,
             temperature,
             deterministic,
@@ -95,6 +97,7 @@ impl Actor<'_> {
         {
             return Ok(OwnedAction::Box(net.act(
                 obs,
+                state,
                 *temperature,
                 *deterministic,
                 rng,
@@ -134,7 +137,7 @@ pub fn policy_seed(episode_seed: u64) -> u64 {
 fn run_episode(
     env: &mut dyn Env,
     config: &RolloutConfig,
-    net: Option<&GaussianMlp>,
+    net: Option<&Policy>,
     index: usize,
 ) -> Result<Trajectory, RolloutError> {
     let (spec, policy) = (&config.spec, &config.policy);
@@ -147,6 +150,7 @@ fn run_episode(
         (PolicyChoice::Checkpoint(_), Some(net)) => (
             Actor::Net {
                 net,
+                state: net.initial_state(),
                 rng: NpRandom::from_seed(s),
                 temperature: config.temperature,
                 deterministic: config.deterministic,
@@ -293,11 +297,11 @@ pub fn rollout(
 ) -> Result<RolloutSummary, RolloutError> {
     let net = match &config.policy {
         PolicyChoice::Checkpoint(p) => {
-            let net = GaussianMlp::load(p)?;
+            let net = Policy::load(p)?;
             if net.spec() != config.spec {
                 return Err(RolloutError::PolicyEnv {
                     path: p.clone(),
-                    policy: net.config.env_id,
+                    policy: net.config().env_id,
                     env: config.spec.id,
                 });
             }
@@ -312,7 +316,7 @@ pub fn rollout(
 /// is then only the name recorded in the trajectories).
 pub fn rollout_with(
     config: &RolloutConfig,
-    net: Option<&GaussianMlp>,
+    net: Option<&Policy>,
     mut sink: impl FnMut(&Trajectory) -> Result<(), RolloutError>,
 ) -> Result<RolloutSummary, RolloutError> {
     if config.episodes == 0 {

@@ -79,7 +79,9 @@ fn behaviour_cloning_recovers_a_teacher_policy() {
     for t in read_jsonl(&held_out).unwrap() {
         for o in &t.observations {
             let a = teacher.act(o, 1.0, true, &mut rng).unwrap();
-            let b = student.act(o, 1.0, true, &mut rng).unwrap();
+            let b = student
+                .act(o, &mut Vec::new(), 1.0, true, &mut rng)
+                .unwrap();
             for (x, y) in a.iter().zip(&b) {
                 err += (x - y).abs() as f64;
                 scale += x.abs() as f64;
@@ -448,4 +450,65 @@ fn ppo_solves_cartpole_and_its_pusher_actor_is_a_policy_checkpoint() {
     );
     let greedy = r.evaluate(2, 5).unwrap();
     assert_eq!(greedy.len(), 2);
+}
+
+#[test]
+fn behaviour_cloning_of_a_gru_teacher_carries_the_hidden_state() {
+    use pairlab::learn::bc::BcArch;
+    use pairlab::policy::Policy;
+    use pairlab::policy::gru::GaussianGru;
+    let dir = tempfile::tempdir().unwrap();
+    let teacher_dir = dir.path().join("teacher");
+    let teacher = GaussianGru::new(EnvSpec::new(EnvId::PusherV5), 16, -1.0, 21).unwrap();
+    teacher.save(&teacher_dir).unwrap();
+    let demos = dir.path().join("demos.jsonl");
+    rollout(&teacher_dir, &demos, 16, 0, &["--deterministic"]);
+    let held_out = dir.path().join("held_out.jsonl");
+    rollout(&teacher_dir, &held_out, 2, 777, &["--deterministic"]);
+    // Windows as long as the episodes: the student sees the whole history, as the teacher did.
+    let config = BcConfig {
+        arch: BcArch::Gru,
+        gru_hidden: 32,
+        window: 100,
+        batch: 8,
+        epochs: 60,
+        lr: 1e-2,
+        ..BcConfig::default()
+    };
+    let (student, history) = train_bc(&read_jsonl(&demos).unwrap(), &config, |_| {}).unwrap();
+    assert!(matches!(student, Policy::Gru(_)));
+    assert!(history.last().unwrap().train_nll < history[0].train_nll - 1.0);
+    let teacher = Policy::Gru(teacher);
+    let mut rng = NpRandom::from_seed(0);
+    let (mut err, mut scale, mut n) = (0.0, 0.0, 0);
+    for t in read_jsonl(&held_out).unwrap() {
+        let (mut ht, mut hs) = (teacher.initial_state(), student.initial_state());
+        for o in &t.observations[..t.len()] {
+            let a = teacher.act(o, &mut ht, 1.0, true, &mut rng).unwrap();
+            let b = student.act(o, &mut hs, 1.0, true, &mut rng).unwrap();
+            for (x, y) in a.iter().zip(&b) {
+                err += (x - y).abs() as f64;
+                scale += x.abs() as f64;
+                n += 1;
+            }
+        }
+    }
+    let (err, scale) = (err / n as f64, scale / n as f64);
+    eprintln!("GRU student vs teacher: mean |diff| {err:.4}, mean |teacher action| {scale:.4}");
+    assert!(
+        err < 0.3 * scale,
+        "mean |diff| {err} vs action scale {scale}"
+    );
+    // The checkpoint round-trips through the CLI's loaders (rollout and eval take it).
+    let ckpt = dir.path().join("student");
+    student.save(&ckpt).unwrap();
+    let out = ok(pairlab(&[
+        "eval",
+        "--checkpoint",
+        ckpt.to_str().unwrap(),
+        "--episodes",
+        "2",
+        "--json",
+    ]));
+    assert!(out.contains("mean_return"));
 }

@@ -7,7 +7,8 @@ use candle_core::{Device, Tensor};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW};
 
 use crate::data::trajectory::{Actions, Trajectory};
-use crate::policy::{GaussianMlp, ObsNorm, PolicyError};
+use crate::policy::gru::GaussianGru;
+use crate::policy::{GaussianMlp, ObsNorm, Policy, PolicyError};
 use crate::sim::rng::NpRandom;
 
 /// Smallest observation std used for normalisation (observations are in m, rad, m/s, rad/s).
@@ -25,12 +26,41 @@ pub struct BcConfig {
     pub epochs: usize,
     /// Share of episodes held out for validation.
     pub val_frac: f64,
-    /// Hidden layer widths.
+    /// `mlp` (the paper's Pusher model) or `gru` (its Humanoid model).
+    #[serde(default)]
+    pub arch: BcArch,
+    /// Hidden layer widths (MLP).
     pub hidden: Vec<usize>,
+    /// GRU units (the paper: 256).
+    #[serde(default = "default_gru_hidden")]
+    pub gru_hidden: usize,
     /// Initial log standard deviation of the policy.
     pub log_std_init: f32,
     /// Seeds the initial weights, the split and the batch order.
     pub seed: u64,
+}
+
+fn default_gru_hidden() -> usize {
+    256
+}
+
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum BcArch {
+    #[default]
+    Mlp,
+    Gru,
+}
+
+impl std::str::FromStr for BcArch {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "mlp" => Ok(BcArch::Mlp),
+            "gru" => Ok(BcArch::Gru),
+            other => Err(format!("unknown architecture {other:?}; use mlp or gru")),
+        }
+    }
 }
 
 impl Default for BcConfig {
@@ -41,7 +71,9 @@ impl Default for BcConfig {
             lr: 3e-3,
             epochs: 20,
             val_frac: 0.1,
+            arch: BcArch::Mlp,
             hidden: vec![256, 256],
+            gru_hidden: 256,
             log_std_init: 0.0,
             seed: 0,
         }
@@ -135,6 +167,34 @@ fn batch_tensors(
     ))
 }
 
+/// Windows padded to `window` steps: `[B, window, obs]`, `[B, window, act]` and a `[B, window]`
+/// mask that is 1 on real steps.
+fn padded_tensors(
+    s: &Steps,
+    wins: &[(usize, usize)],
+    window: usize,
+    obs_dim: usize,
+    act_dim: usize,
+    dev: &Device,
+) -> Result<(Tensor, Tensor, Tensor), candle_core::Error> {
+    let b = wins.len();
+    let mut o = vec![0f32; b * window * obs_dim];
+    let mut a = vec![0f32; b * window * act_dim];
+    let mut m = vec![0f32; b * window];
+    for (k, &(start, len)) in wins.iter().enumerate() {
+        o[k * window * obs_dim..(k * window + len) * obs_dim]
+            .copy_from_slice(&s.obs[start * obs_dim..(start + len) * obs_dim]);
+        a[k * window * act_dim..(k * window + len) * act_dim]
+            .copy_from_slice(&s.act[start * act_dim..(start + len) * act_dim]);
+        m[k * window..k * window + len].fill(1.0);
+    }
+    Ok((
+        Tensor::from_vec(o, (b, window, obs_dim), dev)?,
+        Tensor::from_vec(a, (b, window, act_dim), dev)?,
+        Tensor::from_vec(m, (b, window), dev)?,
+    ))
+}
+
 /// Fisher-Yates with pairlab's generator.
 pub(crate) fn shuffle<T>(v: &mut [T], rng: &mut NpRandom) {
     for i in (1..v.len()).rev() {
@@ -148,7 +208,7 @@ pub fn train_bc(
     demos: &[Trajectory],
     config: &BcConfig,
     mut on_epoch: impl FnMut(&EpochStats),
-) -> Result<(GaussianMlp, Vec<EpochStats>), BcError> {
+) -> Result<(Policy, Vec<EpochStats>), BcError> {
     if config.batch == 0 || config.window == 0 || config.epochs == 0 {
         return Err(BcError::Setting(
             "batch, window and epochs must be at least 1".into(),
@@ -185,8 +245,21 @@ pub fn train_bc(
     let (val, train) = order.split_at(n_val);
     let (train, val) = (steps(train), steps(val));
 
-    let mut net = GaussianMlp::new(spec, &config.hidden, config.log_std_init, config.seed)?;
-    let (obs_dim, act_dim) = (net.config.obs_dim, net.config.act_dim);
+    let mut net = match config.arch {
+        BcArch::Mlp => Policy::Mlp(GaussianMlp::new(
+            spec,
+            &config.hidden,
+            config.log_std_init,
+            config.seed,
+        )?),
+        BcArch::Gru => Policy::Gru(GaussianGru::new(
+            spec,
+            config.gru_hidden,
+            config.log_std_init,
+            config.seed,
+        )?),
+    };
+    let (obs_dim, act_dim) = (net.config().obs_dim, net.config().act_dim);
     // Observation normalisation from the training split; stds are floored at STD_FLOOR so that
     // a dimension the demonstrations hardly moved is not magnified (then clipped) later.
     let rows = train.obs.len() / obs_dim;
@@ -202,23 +275,47 @@ pub fn train_bc(
             *v += (*x as f64 - m).powi(2) / rows as f64;
         }
     }
-    net.set_obs_norm(ObsNorm {
+    let norm = ObsNorm {
         mean: mean.iter().map(|&m| m as f32).collect(),
         std: var
             .iter()
             .map(|&v| v.sqrt().max(STD_FLOOR) as f32)
             .collect(),
         clip: 10.0,
-    })?;
+    };
+    let vars = match &mut net {
+        Policy::Mlp(p) => {
+            p.set_obs_norm(norm)?;
+            p.vars()
+        }
+        Policy::Gru(p) => {
+            p.set_obs_norm(norm)?;
+            p.vars()
+        }
+    };
+    let dev = Device::Cpu;
+    // Mean NLL per step over a set of windows (the GRU sees o_1..t within each window).
+    let nll = |s: &Steps, wins: &[(usize, usize)]| -> Result<Tensor, BcError> {
+        Ok(match &net {
+            Policy::Mlp(p) => {
+                let (o, a) = batch_tensors(s, wins, obs_dim, act_dim, &dev)?;
+                p.log_prob(&o, &a)?.mean_all()?.neg()?
+            }
+            Policy::Gru(p) => {
+                let (o, a, m) = padded_tensors(s, wins, config.window, obs_dim, act_dim, &dev)?;
+                let lp = p.log_prob(&o, &a)?;
+                ((lp * &m)?.sum_all()? / m.sum_all()?.to_scalar::<f32>()? as f64)?.neg()?
+            }
+        })
+    };
     let mut opt = AdamW::new(
-        net.vars(),
+        vars,
         ParamsAdamW {
             lr: config.lr,
             weight_decay: 0.0,
             ..Default::default()
         },
     )?;
-    let dev = net.device().clone();
     let mut train_windows = windows(&train, config.window);
     let val_windows = windows(&val, config.window);
     let mut history = Vec::new();
@@ -226,18 +323,16 @@ pub fn train_bc(
         shuffle(&mut train_windows, &mut rng);
         let (mut sum, mut n) = (0.0, 0usize);
         for chunk in train_windows.chunks(config.batch) {
-            let (o, a) = batch_tensors(&train, chunk, obs_dim, act_dim, &dev)?;
-            let nll = net.log_prob(&o, &a)?.mean_all()?.neg()?;
-            opt.backward_step(&nll)?;
+            let loss = nll(&train, chunk)?;
+            opt.backward_step(&loss)?;
             let rows: usize = chunk.iter().map(|w| w.1).sum();
-            sum += nll.to_scalar::<f32>()? as f64 * rows as f64;
+            sum += loss.to_scalar::<f32>()? as f64 * rows as f64;
             n += rows;
         }
         let val_nll = if val_windows.is_empty() {
             None
         } else {
-            let (o, a) = batch_tensors(&val, &val_windows, obs_dim, act_dim, &dev)?;
-            Some(-(net.log_prob(&o, &a)?.mean_all()?.to_scalar::<f32>()? as f64))
+            Some(nll(&val, &val_windows)?.to_scalar::<f32>()? as f64)
         };
         let stats = EpochStats {
             epoch,
@@ -247,7 +342,7 @@ pub fn train_bc(
         on_epoch(&stats);
         history.push(stats);
     }
-    net.config.provenance = serde_json::json!({
+    let provenance = serde_json::json!({
         "trained_by": "pairlab train bc",
         "bc": config,
         "episodes": demos.len(),
@@ -255,5 +350,9 @@ pub fn train_bc(
         "val_episodes": val.episodes.len(),
         "final": history.last(),
     });
+    match &mut net {
+        Policy::Mlp(p) => p.config.provenance = provenance,
+        Policy::Gru(p) => p.config.provenance = provenance,
+    }
     Ok((net, history))
 }

@@ -21,7 +21,7 @@ use candle_nn::{AdamW, Optimizer, ParamsAdamW};
 use super::eval::{EvalSummary, evaluate_net};
 use super::prefs::LoadedPair;
 use crate::data::trajectory::{Actions, Trajectory};
-use crate::policy::{GaussianMlp, PolicyError};
+use crate::policy::{GaussianMlp, Policy, PolicyError};
 use crate::rollout::RolloutError;
 use crate::sim::rng::NpRandom;
 
@@ -290,7 +290,11 @@ pub fn train_dpo(
         )));
     }
     let base = GaussianMlp::load(base_path)?;
-    let mut net = GaussianMlp::load(base_path)?;
+    // The trained network, wrapped as a `Policy` so the per-epoch evaluation can act with it.
+    let policy = Policy::Mlp(GaussianMlp::load(base_path)?);
+    let Policy::Mlp(net) = &policy else {
+        unreachable!("built as an MLP just above")
+    };
     let (obs_dim, act_dim) = (base.config.obs_dim, base.config.act_dim);
     let dev = base.device().clone();
     let mut prepared = Vec::with_capacity(pairs.len());
@@ -347,7 +351,7 @@ pub fn train_dpo(
         for chunk in train_idx.chunks(c.batch) {
             let ps: Vec<&PreparedPair> = chunk.iter().map(|&i| &prepared[i]).collect();
             let b = batch(&ps, obs_dim, act_dim, &dev)?;
-            let (_, l) = loss(&net, &base_log_std, &b, c)?;
+            let (_, l) = loss(net, &base_log_std, &b, c)?;
             opt.backward_step(&l)?;
             sum += l.to_scalar::<f32>()? as f64 * ps.len() as f64;
             n += ps.len();
@@ -358,7 +362,7 @@ pub fn train_dpo(
             for chunk in val_idx.chunks(64) {
                 let ps: Vec<&PreparedPair> = chunk.iter().map(|&i| &prepared[i]).collect();
                 let b = batch(&ps, obs_dim, act_dim, &dev)?;
-                let (delta, l) = loss(&net, &base_log_std, &b, c)?;
+                let (delta, l) = loss(net, &base_log_std, &b, c)?;
                 ls += l.to_scalar::<f32>()? as f64 * ps.len() as f64;
                 for (d, tie) in delta.to_vec1::<f32>()?.into_iter().zip(&b.ties) {
                     margin += d as f64 / c.beta;
@@ -375,7 +379,7 @@ pub fn train_dpo(
         }
         let eval = if c.eval_episodes > 0 {
             Some(evaluate_net(
-                &net,
+                &policy,
                 Path::new("dpo"),
                 c.eval_episodes,
                 c.eval_seed,
@@ -412,6 +416,9 @@ pub fn train_dpo(
         history.push(stats);
     }
     let (_, best_epoch, weights) = best.expect("at least one epoch");
+    let Policy::Mlp(mut net) = policy else {
+        unreachable!("built as an MLP above")
+    };
     for (v, w) in net.vars().iter().zip(&weights) {
         v.set(w)?;
     }

@@ -3,7 +3,7 @@
 
 use std::path::Path;
 
-use crate::policy::GaussianMlp;
+use crate::policy::Policy;
 use crate::rollout::{PolicyChoice, RolloutConfig, RolloutError, rollout_with};
 
 #[derive(Clone, Debug, serde::Serialize)]
@@ -50,7 +50,7 @@ pub fn evaluate(
     temperature: f32,
     threads: Option<usize>,
 ) -> Result<EvalSummary, RolloutError> {
-    let net = GaussianMlp::load(checkpoint)?;
+    let net = Policy::load(checkpoint)?;
     evaluate_net(
         &net,
         checkpoint,
@@ -64,7 +64,7 @@ pub fn evaluate(
 
 /// [`evaluate`] for a network in memory; `name` is what the summary calls it.
 pub fn evaluate_net(
-    net: &GaussianMlp,
+    net: &Policy,
     name: &Path,
     episodes: usize,
     seed: u64,

@@ -7,6 +7,8 @@
 //! Checkpoints are a directory with `model.safetensors` (tensor names in docs/formats.md) and
 //! `config.json`.
 
+pub mod gru;
+
 use std::collections::HashMap;
 use std::path::Path;
 
@@ -282,26 +284,13 @@ impl GaussianMlp {
 
     /// Writes `dir/model.safetensors` and `dir/config.json`.
     pub fn save(&self, dir: &Path) -> Result<(), PolicyError> {
-        let io = |path: &Path, source| PolicyError::Io {
-            path: path.to_path_buf(),
-            source,
-        };
-        std::fs::create_dir_all(dir).map_err(|e| io(dir, e))?;
         let mut tensors: HashMap<String, Tensor> = HashMap::new();
         for (i, (w, b)) in self.layers.iter().enumerate() {
             tensors.insert(format!("mlp.{i}.weight"), w.as_tensor().clone());
             tensors.insert(format!("mlp.{i}.bias"), b.as_tensor().clone());
         }
         tensors.insert("log_std".into(), self.log_std.as_tensor().clone());
-        let weights = dir.join("model.safetensors");
-        let tmp = dir.join(".model.safetensors.partial");
-        candle_core::safetensors::save(&tensors, &tmp)?;
-        std::fs::rename(&tmp, &weights).map_err(|e| io(&weights, e))?;
-        let config = dir.join("config.json");
-        let tmp = dir.join(".config.json.partial");
-        let text = serde_json::to_vec_pretty(&self.config).expect("config serialises");
-        std::fs::write(&tmp, text).map_err(|e| io(&tmp, e))?;
-        std::fs::rename(&tmp, &config).map_err(|e| io(&config, e))
+        write_checkpoint(dir, &tensors, &self.config)
     }
 
     /// Reads a checkpoint directory written by [`GaussianMlp::save`], checking every shape.
@@ -310,50 +299,19 @@ impl GaussianMlp {
             path: dir.to_path_buf(),
             problem,
         };
-        let config_path = dir.join("config.json");
-        let text = std::fs::read(&config_path).map_err(|source| PolicyError::Io {
-            path: config_path.clone(),
-            source,
-        })?;
-        let config: PolicyConfig =
-            serde_json::from_slice(&text).map_err(|source| PolicyError::Config {
-                path: config_path.clone(),
-                source,
-            })?;
+        let config = read_config(dir)?;
         if config.arch != "gaussian_mlp" {
-            return Err(bad(format!("unknown architecture {:?}", config.arch)));
-        }
-        let spec = EnvSpec {
-            id: config.env_id,
-            humanoid_obs: config.obs_layout,
-        };
-        let dims = spec.dims();
-        if dims.obs != config.obs_dim || dims.action != Some(config.act_dim) {
             return Err(bad(format!(
-                "config sizes obs {} / action {} do not fit {}",
-                config.obs_dim, config.act_dim, config.env_id
+                "architecture {:?}, expected gaussian_mlp",
+                config.arch
             )));
         }
         let device = Device::Cpu;
-        let weights = dir.join("model.safetensors");
-        let mut t = candle_core::safetensors::load(&weights, &device)
-            .map_err(|e| bad(format!("model.safetensors: {e}")))?;
+        let mut tensors = read_tensors(dir)?;
+        let mut take = |name: String, shape: &[usize]| take_var(dir, &mut tensors, name, shape);
         let mut sizes = vec![config.obs_dim];
         sizes.extend_from_slice(&config.hidden);
         sizes.push(config.act_dim);
-        let mut take = |name: String, shape: &[usize]| -> Result<Var, PolicyError> {
-            let tensor = t
-                .remove(&name)
-                .ok_or_else(|| bad(format!("no tensor {name}")))?;
-            if tensor.dims() != shape || tensor.dtype() != DType::F32 {
-                return Err(bad(format!(
-                    "{name} is {:?} {:?}, expected {shape:?} f32",
-                    tensor.dims(),
-                    tensor.dtype()
-                )));
-            }
-            Ok(Var::from_tensor(&tensor)?)
-        };
         let mut layers = Vec::new();
         for (i, w) in sizes.windows(2).enumerate() {
             layers.push((
@@ -378,6 +336,147 @@ impl GaussianMlp {
         }
         Ok(p)
     }
+}
+
+/// Any policy checkpoint: what rollouts and evaluation act with.
+pub enum Policy {
+    Mlp(GaussianMlp),
+    Gru(gru::GaussianGru),
+}
+
+impl Policy {
+    /// Loads a checkpoint directory of either architecture.
+    pub fn load(dir: &Path) -> Result<Self, PolicyError> {
+        match read_config(dir)?.arch.as_str() {
+            "gaussian_gru" => Ok(Policy::Gru(gru::GaussianGru::load(dir)?)),
+            _ => Ok(Policy::Mlp(GaussianMlp::load(dir)?)),
+        }
+    }
+
+    pub fn config(&self) -> &PolicyConfig {
+        match self {
+            Policy::Mlp(p) => &p.config,
+            Policy::Gru(p) => &p.config,
+        }
+    }
+
+    pub fn spec(&self) -> EnvSpec {
+        match self {
+            Policy::Mlp(p) => p.spec(),
+            Policy::Gru(p) => p.spec(),
+        }
+    }
+
+    /// The recurrent state at the start of an episode (empty for an MLP).
+    pub fn initial_state(&self) -> Vec<f32> {
+        match self {
+            Policy::Mlp(_) => Vec::new(),
+            Policy::Gru(p) => vec![0.0; p.hidden()],
+        }
+    }
+
+    /// One action; `state` is the episode's recurrent state, advanced in place.
+    pub fn act(
+        &self,
+        obs: &[f64],
+        state: &mut Vec<f32>,
+        temperature: f32,
+        deterministic: bool,
+        rng: &mut NpRandom,
+    ) -> Result<Vec<f32>, PolicyError> {
+        match self {
+            Policy::Mlp(p) => p.act(obs, temperature, deterministic, rng),
+            Policy::Gru(p) => p.act(obs, state, temperature, deterministic, rng),
+        }
+    }
+
+    pub fn save(&self, dir: &Path) -> Result<(), PolicyError> {
+        match self {
+            Policy::Mlp(p) => p.save(dir),
+            Policy::Gru(p) => p.save(dir),
+        }
+    }
+}
+
+/// Writes `dir/model.safetensors` and `dir/config.json`, each atomically.
+pub(crate) fn write_checkpoint(
+    dir: &Path,
+    tensors: &HashMap<String, Tensor>,
+    config: &PolicyConfig,
+) -> Result<(), PolicyError> {
+    let io = |path: &Path, source| PolicyError::Io {
+        path: path.to_path_buf(),
+        source,
+    };
+    std::fs::create_dir_all(dir).map_err(|e| io(dir, e))?;
+    let weights = dir.join("model.safetensors");
+    let tmp = dir.join(".model.safetensors.partial");
+    candle_core::safetensors::save(tensors, &tmp)?;
+    std::fs::rename(&tmp, &weights).map_err(|e| io(&weights, e))?;
+    let path = dir.join("config.json");
+    let tmp = dir.join(".config.json.partial");
+    let text = serde_json::to_vec_pretty(config).expect("config serialises");
+    std::fs::write(&tmp, text).map_err(|e| io(&tmp, e))?;
+    std::fs::rename(&tmp, &path).map_err(|e| io(&path, e))
+}
+
+/// Reads and checks `dir/config.json` (sizes against the env).
+pub(crate) fn read_config(dir: &Path) -> Result<PolicyConfig, PolicyError> {
+    let path = dir.join("config.json");
+    let text = std::fs::read(&path).map_err(|source| PolicyError::Io {
+        path: path.clone(),
+        source,
+    })?;
+    let config: PolicyConfig =
+        serde_json::from_slice(&text).map_err(|source| PolicyError::Config { path, source })?;
+    let spec = EnvSpec {
+        id: config.env_id,
+        humanoid_obs: config.obs_layout,
+    };
+    let dims = spec.dims();
+    if dims.obs != config.obs_dim || dims.action != Some(config.act_dim) {
+        return Err(PolicyError::Checkpoint {
+            path: dir.to_path_buf(),
+            problem: format!(
+                "config sizes obs {} / action {} do not fit {}",
+                config.obs_dim, config.act_dim, config.env_id
+            ),
+        });
+    }
+    Ok(config)
+}
+
+pub(crate) fn read_tensors(dir: &Path) -> Result<HashMap<String, Tensor>, PolicyError> {
+    candle_core::safetensors::load(dir.join("model.safetensors"), &Device::Cpu).map_err(|e| {
+        PolicyError::Checkpoint {
+            path: dir.to_path_buf(),
+            problem: format!("model.safetensors: {e}"),
+        }
+    })
+}
+
+/// Takes tensor `name` of exactly `shape` (f32) out of a loaded checkpoint.
+pub(crate) fn take_var(
+    dir: &Path,
+    tensors: &mut HashMap<String, Tensor>,
+    name: String,
+    shape: &[usize],
+) -> Result<Var, PolicyError> {
+    let bad = |problem: String| PolicyError::Checkpoint {
+        path: dir.to_path_buf(),
+        problem,
+    };
+    let tensor = tensors
+        .remove(&name)
+        .ok_or_else(|| bad(format!("no tensor {name}")))?;
+    if tensor.dims() != shape || tensor.dtype() != DType::F32 {
+        return Err(bad(format!(
+            "{name} is {:?} {:?}, expected {shape:?} f32",
+            tensor.dims(),
+            tensor.dtype()
+        )));
+    }
+    Ok(Var::from_tensor(&tensor)?)
 }
 
 /// A standard normal draw (Box-Muller on two uniform doubles from `rng`).

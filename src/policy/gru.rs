@@ -1,0 +1,357 @@
+//! The Gaussian GRU policy of the paper's Humanoid model: one GRU layer (PyTorch's equations
+//! and tensor layout) -> linear mean head, one global learnable log-std. The hidden state is
+//! carried through an episode in rollouts and through a window in training.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use candle_core::{Device, Tensor, Var};
+
+use super::{
+    Activation, ObsNorm, PolicyConfig, PolicyError, read_config, read_tensors, standard_normal,
+    take_var, write_checkpoint,
+};
+use crate::sim::EnvSpec;
+use crate::sim::rng::NpRandom;
+
+pub struct GaussianGru {
+    pub config: PolicyConfig,
+    /// `[W_ir; W_iz; W_in]`, `[3H, obs]`.
+    w_ih: Var,
+    /// `[W_hr; W_hz; W_hn]`, `[3H, H]`.
+    w_hh: Var,
+    b_ih: Var,
+    b_hh: Var,
+    head_w: Var,
+    head_b: Var,
+    log_std: Var,
+    norm: Option<(Tensor, Tensor, f32)>,
+    device: Device,
+}
+
+impl GaussianGru {
+    /// A fresh GRU policy with `hidden` units, weights from `seed` (PyTorch's law:
+    /// U(-1/sqrt(H), 1/sqrt(H)) for the GRU, U(-1/sqrt(fan_in), ..) for the head).
+    pub fn new(
+        spec: EnvSpec,
+        hidden: usize,
+        log_std_init: f32,
+        seed: u64,
+    ) -> Result<Self, PolicyError> {
+        let dims = spec.dims();
+        let act_dim = dims.action.ok_or(PolicyError::Discrete { env: spec.id })?;
+        let device = Device::Cpu;
+        let mut rng = NpRandom::from_seed(seed);
+        let mut var = |shape: (usize, usize), bound: f64| -> Result<Var, PolicyError> {
+            let n = shape.0 * shape.1;
+            let v: Vec<f32> = (0..n).map(|_| rng.uniform(-bound, bound) as f32).collect();
+            let t = Tensor::from_vec(v, shape, &device)?;
+            Ok(Var::from_tensor(&if shape.1 == 1 {
+                t.squeeze(1)?
+            } else {
+                t
+            })?)
+        };
+        let k = 1.0 / (hidden as f64).sqrt();
+        let (h3, obs) = (3 * hidden, dims.obs);
+        Ok(GaussianGru {
+            w_ih: var((h3, obs), k)?,
+            w_hh: var((h3, hidden), k)?,
+            b_ih: var((h3, 1), k)?,
+            b_hh: var((h3, 1), k)?,
+            head_w: var((act_dim, hidden), k)?,
+            head_b: var((act_dim, 1), k)?,
+            log_std: Var::from_tensor(&Tensor::full(log_std_init, act_dim, &device)?)?,
+            norm: None,
+            config: PolicyConfig {
+                arch: "gaussian_gru".into(),
+                env_id: spec.id,
+                obs_layout: spec.humanoid_obs,
+                obs_dim: obs,
+                act_dim,
+                hidden: vec![hidden],
+                activation: Activation::Tanh,
+                obs_norm: None,
+                provenance: serde_json::json!({ "init_seed": seed }),
+            },
+            device,
+        })
+    }
+
+    pub fn hidden(&self) -> usize {
+        self.config.hidden[0]
+    }
+
+    pub fn spec(&self) -> EnvSpec {
+        EnvSpec {
+            id: self.config.env_id,
+            humanoid_obs: self.config.obs_layout,
+        }
+    }
+
+    pub fn set_obs_norm(&mut self, norm: ObsNorm) -> Result<(), PolicyError> {
+        let n = self.config.obs_dim;
+        let mean = Tensor::from_vec(norm.mean.clone(), (1, n), &self.device)?;
+        let std = Tensor::from_vec(norm.std.clone(), (1, n), &self.device)?;
+        self.norm = Some((mean, std, norm.clip));
+        self.config.obs_norm = Some(norm);
+        Ok(())
+    }
+
+    pub fn vars(&self) -> Vec<Var> {
+        [
+            &self.w_ih,
+            &self.w_hh,
+            &self.b_ih,
+            &self.b_hh,
+            &self.head_w,
+            &self.head_b,
+            &self.log_std,
+        ]
+        .into_iter()
+        .cloned()
+        .collect()
+    }
+
+    fn normalise(&self, obs: &Tensor) -> Result<Tensor, PolicyError> {
+        Ok(match &self.norm {
+            Some((m, s, clip)) => obs
+                .broadcast_sub(m)?
+                .broadcast_div(s)?
+                .clamp(-*clip, *clip)?,
+            None => obs.clone(),
+        })
+    }
+
+    /// One GRU step from an input projection `gi = x W_ih^T + b_ih` (`[B, 3H]`).
+    fn cell(&self, gi: &Tensor, h: &Tensor) -> Result<Tensor, PolicyError> {
+        let hd = self.hidden();
+        let gh = h
+            .matmul(&self.w_hh.as_tensor().t()?)?
+            .broadcast_add(self.b_hh.as_tensor())?;
+        let part = |t: &Tensor, k: usize| t.narrow(1, k * hd, hd);
+        let r = candle_nn::ops::sigmoid(&(part(gi, 0)? + part(&gh, 0)?)?)?;
+        let z = candle_nn::ops::sigmoid(&(part(gi, 1)? + part(&gh, 1)?)?)?;
+        let n = (part(gi, 2)? + (r * part(&gh, 2)?)?)?.tanh()?;
+        // h' = (1 - z) n + z h = n + z (h - n)
+        Ok((&n + (z * (h - &n)?)?)?)
+    }
+
+    /// Means for windows `obs` `[B, T, obs_dim]`, each starting from a zero hidden state:
+    /// `[B, T, act_dim]`.
+    pub fn means(&self, obs: &Tensor) -> Result<Tensor, PolicyError> {
+        let (b, t, d) = obs.dims3()?;
+        let x = self.normalise(&obs.reshape((b * t, d))?)?;
+        // The input projection of every step at once.
+        let gi = x
+            .matmul(&self.w_ih.as_tensor().t()?)?
+            .broadcast_add(self.b_ih.as_tensor())?;
+        let gi = gi.reshape((b, t, 3 * self.hidden()))?;
+        let mut h = Tensor::zeros((b, self.hidden()), candle_core::DType::F32, &self.device)?;
+        let mut hs = Vec::with_capacity(t);
+        for k in 0..t {
+            h = self.cell(&gi.narrow(1, k, 1)?.squeeze(1)?, &h)?;
+            hs.push(h.clone());
+        }
+        let hs = Tensor::stack(&hs, 1)?; // [B, T, H]
+        let m = hs
+            .reshape((b * t, self.hidden()))?
+            .matmul(&self.head_w.as_tensor().t()?)?
+            .broadcast_add(self.head_b.as_tensor())?;
+        Ok(m.reshape((b, t, self.config.act_dim))?)
+    }
+
+    /// Gaussian log-densities `[B, T]` of `actions` `[B, T, act_dim]` given windows `obs`.
+    pub fn log_prob(&self, obs: &Tensor, actions: &Tensor) -> Result<Tensor, PolicyError> {
+        let mean = self.means(obs)?;
+        let ls = self.log_std.as_tensor();
+        let inv_var = ls.affine(-2.0, 0.0)?.exp()?;
+        let z2 = (actions - &mean)?.sqr()?.broadcast_mul(&inv_var)?;
+        let d = self.config.act_dim as f64;
+        let c = ls
+            .sum_all()?
+            .affine(1.0, 0.5 * d * (2.0 * std::f64::consts::PI).ln())?;
+        Ok(z2.sum(2)?.affine(-0.5, 0.0)?.broadcast_sub(&c)?)
+    }
+
+    /// One action for one observation, advancing the episode's hidden state `h` (a zero vector
+    /// of [`GaussianGru::hidden`] entries at reset).
+    pub fn act(
+        &self,
+        obs: &[f64],
+        h: &mut Vec<f32>,
+        temperature: f32,
+        deterministic: bool,
+        rng: &mut NpRandom,
+    ) -> Result<Vec<f32>, PolicyError> {
+        if obs.len() != self.config.obs_dim {
+            return Err(PolicyError::ObsSize {
+                got: obs.len(),
+                want: self.config.obs_dim,
+            });
+        }
+        let o: Vec<f32> = obs.iter().map(|&x| x as f32).collect();
+        let x = self.normalise(&Tensor::from_vec(
+            o,
+            (1, self.config.obs_dim),
+            &self.device,
+        )?)?;
+        let gi = x
+            .matmul(&self.w_ih.as_tensor().t()?)?
+            .broadcast_add(self.b_ih.as_tensor())?;
+        let hp = Tensor::from_vec(h.clone(), (1, self.hidden()), &self.device)?;
+        let hn = self.cell(&gi, &hp)?;
+        let mean: Vec<f32> = hn
+            .matmul(&self.head_w.as_tensor().t()?)?
+            .broadcast_add(self.head_b.as_tensor())?
+            .flatten_all()?
+            .to_vec1()?;
+        *h = hn.flatten_all()?.to_vec1()?;
+        if deterministic {
+            return Ok(mean);
+        }
+        let ls: Vec<f32> = self.log_std.as_tensor().to_vec1()?;
+        Ok(mean
+            .iter()
+            .zip(ls)
+            .map(|(m, l)| m + temperature * l.exp() * standard_normal(rng) as f32)
+            .collect())
+    }
+
+    /// Tensor names as PyTorch's `nn.GRU` (`gru.weight_ih_l0`, ...) and `nn.Linear` (`head.*`).
+    pub fn save(&self, dir: &Path) -> Result<(), PolicyError> {
+        let t = |v: &Var| v.as_tensor().clone();
+        let tensors: HashMap<String, Tensor> = [
+            ("gru.weight_ih_l0", t(&self.w_ih)),
+            ("gru.weight_hh_l0", t(&self.w_hh)),
+            ("gru.bias_ih_l0", t(&self.b_ih)),
+            ("gru.bias_hh_l0", t(&self.b_hh)),
+            ("head.weight", t(&self.head_w)),
+            ("head.bias", t(&self.head_b)),
+            ("log_std", t(&self.log_std)),
+        ]
+        .into_iter()
+        .map(|(k, v)| (k.to_string(), v))
+        .collect();
+        write_checkpoint(dir, &tensors, &self.config)
+    }
+
+    pub fn load(dir: &Path) -> Result<Self, PolicyError> {
+        let config = read_config(dir)?;
+        if config.arch != "gaussian_gru" || config.hidden.len() != 1 {
+            return Err(PolicyError::Checkpoint {
+                path: dir.to_path_buf(),
+                problem: format!(
+                    "architecture {:?} with hidden {:?}, expected gaussian_gru with one layer",
+                    config.arch, config.hidden
+                ),
+            });
+        }
+        let mut t = read_tensors(dir)?;
+        let (h, o, a) = (config.hidden[0], config.obs_dim, config.act_dim);
+        let mut take = |name: &str, shape: &[usize]| take_var(dir, &mut t, name.to_string(), shape);
+        let mut p = GaussianGru {
+            w_ih: take("gru.weight_ih_l0", &[3 * h, o])?,
+            w_hh: take("gru.weight_hh_l0", &[3 * h, h])?,
+            b_ih: take("gru.bias_ih_l0", &[3 * h])?,
+            b_hh: take("gru.bias_hh_l0", &[3 * h])?,
+            head_w: take("head.weight", &[a, h])?,
+            head_b: take("head.bias", &[a])?,
+            log_std: take("log_std", &[a])?,
+            norm: None,
+            config: config.clone(),
+            device: Device::Cpu,
+        };
+        if let Some(n) = config.obs_norm {
+            p.set_obs_norm(n)?;
+        }
+        Ok(p)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sim::EnvId;
+
+    #[test]
+    fn the_cell_follows_pytorchs_equations_and_windows_match_step_by_step_acting() {
+        let p = GaussianGru::new(EnvSpec::new(EnvId::PusherV5), 5, -0.5, 3).unwrap();
+        let mut rng = NpRandom::from_seed(1);
+        let obs: Vec<Vec<f64>> = (0..4).map(|_| rng.uniform_vec(-1.0, 1.0, 23)).collect();
+        // Acting step by step with a carried hidden state gives the window's means.
+        let mut h = vec![0f32; 5];
+        let stepped: Vec<Vec<f32>> = obs
+            .iter()
+            .map(|o| p.act(o, &mut h, 1.0, true, &mut rng).unwrap())
+            .collect();
+        let flat: Vec<f32> = obs.iter().flatten().map(|&x| x as f32).collect();
+        let win: Vec<Vec<Vec<f32>>> = p
+            .means(&Tensor::from_vec(flat, (1, 4, 23), &Device::Cpu).unwrap())
+            .unwrap()
+            .to_vec3()
+            .unwrap();
+        for (a, b) in stepped.iter().zip(&win[0]) {
+            for (x, y) in a.iter().zip(b) {
+                assert!((x - y).abs() < 1e-5, "{x} vs {y}");
+            }
+        }
+        // One step by hand: h0 = 0, so h1 = (1 - z) n with n = tanh(W_in x + b_in + r b_hn).
+        let w_ih: Vec<Vec<f32>> = p.w_ih.as_tensor().to_vec2().unwrap();
+        let b_ih: Vec<f32> = p.b_ih.as_tensor().to_vec1().unwrap();
+        let b_hh: Vec<f32> = p.b_hh.as_tensor().to_vec1().unwrap();
+        let sig = |v: f64| 1.0 / (1.0 + (-v).exp());
+        let dot = |row: &[f32]| {
+            row.iter()
+                .zip(&obs[0])
+                .map(|(w, x)| *w as f64 * x)
+                .sum::<f64>()
+        };
+        let h1: Vec<f64> = (0..5)
+            .map(|j| {
+                let r = sig(dot(&w_ih[j]) + b_ih[j] as f64 + b_hh[j] as f64);
+                let z = sig(dot(&w_ih[5 + j]) + b_ih[5 + j] as f64 + b_hh[5 + j] as f64);
+                let n = (dot(&w_ih[10 + j]) + b_ih[10 + j] as f64 + r * b_hh[10 + j] as f64).tanh();
+                (1.0 - z) * n
+            })
+            .collect();
+        let hw: Vec<Vec<f32>> = p.head_w.as_tensor().to_vec2().unwrap();
+        let hb: Vec<f32> = p.head_b.as_tensor().to_vec1().unwrap();
+        for k in 0..7 {
+            let m: f64 = hw[k]
+                .iter()
+                .zip(&h1)
+                .map(|(w, h)| *w as f64 * h)
+                .sum::<f64>()
+                + hb[k] as f64;
+            assert!(
+                (m - stepped[0][k] as f64).abs() < 1e-5,
+                "{m} vs {}",
+                stepped[0][k]
+            );
+        }
+    }
+
+    #[test]
+    fn checkpoints_round_trip_bit_for_bit() {
+        let p = GaussianGru::new(EnvSpec::new(EnvId::PusherV5), 8, 0.0, 4).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        p.save(dir.path()).unwrap();
+        let q = GaussianGru::load(dir.path()).unwrap();
+        let obs = vec![0.3; 23];
+        let (mut h1, mut h2) = (vec![0f32; 8], vec![0f32; 8]);
+        for s in 0..3 {
+            let a = p
+                .act(&obs, &mut h1, 1.0, false, &mut NpRandom::from_seed(s))
+                .unwrap();
+            let b = q
+                .act(&obs, &mut h2, 1.0, false, &mut NpRandom::from_seed(s))
+                .unwrap();
+            assert_eq!(a, b);
+        }
+        assert!(
+            super::super::GaussianMlp::load(dir.path()).is_err(),
+            "an MLP loader refuses a GRU"
+        );
+    }
+}
