@@ -2,6 +2,7 @@
 //! PyTorch on the same machine (../shared/anchors/bench_torch.py, same shapes and steps):
 //!
 //! - bc_mlp: Gaussian MLP 23 -> 256 ReLU -> 256 ReLU -> 7, NLL over 64 x 32 = 2048 rows, Adam;
+//! - bc_gru: Gaussian GRU 348 -> GRU 256 -> 17, NLL over 64 windows x 32 steps (full BPTT);
 //! - dpo_reffree: 32 pairs x 100 steps, one forward of 6400 rows, -log σ(β (lp_w - lp_l));
 //! - dpo_ref: the same plus the frozen reference's forward on every step.
 //!
@@ -80,6 +81,31 @@ fn main() {
             .neg()
             .unwrap();
         opt.backward_step(&loss).unwrap();
+    });
+
+    // bc_gru: 348 -> GRU 256 -> 17, 64 windows x 32 steps, full BPTT.
+    let hspec = EnvSpec::new(EnvId::HumanoidV5);
+    let gru = pairlab::policy::gru::GaussianGru::new(hspec, 256, 0.0, 0).unwrap();
+    let gobs = Tensor::from_vec(randn(64 * 32 * 348, &mut rng, 1e9), (64, 32, 348), &dev).unwrap();
+    let gact = Tensor::from_vec(randn(64 * 32 * 17, &mut rng, 1.0), (64, 32, 17), &dev).unwrap();
+    let mut gopt = AdamW::new(
+        gru.vars(),
+        ParamsAdamW {
+            lr: 1e-3,
+            weight_decay: 0.0,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    time_steps("bc_gru", 3, 20, || {
+        let loss = gru
+            .log_prob(&gobs, &gact)
+            .unwrap()
+            .mean_all()
+            .unwrap()
+            .neg()
+            .unwrap();
+        gopt.backward_step(&loss).unwrap();
     });
 
     // dpo_reffree and dpo_ref
