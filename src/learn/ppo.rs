@@ -10,7 +10,7 @@
 use candle_core::{Device, Tensor, Var};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW};
 
-use crate::policy::{Activation, GaussianMlp, PolicyConfig, PolicyError};
+use crate::policy::{Activation, GaussianMlp, PolicyConfig, PolicyError, gaussian_log_prob};
 use crate::sim::rng::NpRandom;
 use crate::sim::{Action, ActionSpace, Env, EnvSpec, SimError};
 
@@ -199,14 +199,7 @@ impl ActorCritic {
             Head::Gaussian { log_std, .. } => {
                 let ls = log_std.as_tensor();
                 let d = ls.dims1()? as f64;
-                let inv_var = ls.affine(-2.0, 0.0)?.exp()?;
-                let z2 = (actions - &out)?
-                    .sqr()?
-                    .broadcast_mul(&inv_var.unsqueeze(0)?)?;
-                let c = ls
-                    .sum_all()?
-                    .affine(1.0, 0.5 * d * (2.0 * std::f64::consts::PI).ln())?;
-                let logp = z2.sum(1)?.affine(-0.5, 0.0)?.broadcast_sub(&c)?;
+                let logp = gaussian_log_prob(&out, ls, actions)?;
                 // Entropy of a diagonal Gaussian: sum(log σ) + d/2 (1 + ln 2π), per row.
                 let ent = ls
                     .sum_all()?

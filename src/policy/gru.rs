@@ -8,8 +8,8 @@ use std::path::Path;
 use candle_core::{Device, Tensor, Var};
 
 use super::{
-    Activation, ObsNorm, PolicyConfig, PolicyError, read_config, read_tensors, standard_normal,
-    take_var, write_checkpoint,
+    Activation, ObsNorm, PolicyConfig, PolicyError, gaussian_log_prob, read_config, read_tensors,
+    standard_normal, take_var, write_checkpoint,
 };
 use crate::sim::EnvSpec;
 use crate::sim::rng::NpRandom;
@@ -163,15 +163,11 @@ impl GaussianGru {
 
     /// Gaussian log-densities `[B, T]` of `actions` `[B, T, act_dim]` given windows `obs`.
     pub fn log_prob(&self, obs: &Tensor, actions: &Tensor) -> Result<Tensor, PolicyError> {
-        let mean = self.means(obs)?;
-        let ls = self.log_std.as_tensor();
-        let inv_var = ls.affine(-2.0, 0.0)?.exp()?;
-        let z2 = (actions - &mean)?.sqr()?.broadcast_mul(&inv_var)?;
-        let d = self.config.act_dim as f64;
-        let c = ls
-            .sum_all()?
-            .affine(1.0, 0.5 * d * (2.0 * std::f64::consts::PI).ln())?;
-        Ok(z2.sum(2)?.affine(-0.5, 0.0)?.broadcast_sub(&c)?)
+        Ok(gaussian_log_prob(
+            &self.means(obs)?,
+            self.log_std.as_tensor(),
+            actions,
+        )?)
     }
 
     /// One action for one observation, advancing the episode's hidden state `h` (a zero vector

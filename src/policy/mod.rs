@@ -240,17 +240,11 @@ impl GaussianMlp {
 
     /// Gaussian log-density of `actions` `[N, act_dim]` under the policy at `obs`, per row `[N]`.
     pub fn log_prob(&self, obs: &Tensor, actions: &Tensor) -> Result<Tensor, PolicyError> {
-        let mean = self.mean(obs)?;
-        let log_std = self.log_std.as_tensor();
-        let inv_var = log_std.affine(-2.0, 0.0)?.exp()?; // 1 / sigma^2
-        let z2 = (actions - &mean)?
-            .sqr()?
-            .broadcast_mul(&inv_var.unsqueeze(0)?)?;
-        let d = self.config.act_dim as f64;
-        let const_term = log_std
-            .sum_all()?
-            .affine(1.0, 0.5 * d * (2.0 * std::f64::consts::PI).ln())?;
-        Ok(z2.sum(1)?.affine(-0.5, 0.0)?.broadcast_sub(&const_term)?)
+        Ok(gaussian_log_prob(
+            &self.mean(obs)?,
+            self.log_std.as_tensor(),
+            actions,
+        )?)
     }
 
     /// One action for one observation: the mean (`deterministic`), or mean + temperature *
@@ -396,6 +390,22 @@ impl Policy {
             Policy::Gru(p) => p.save(dir),
         }
     }
+}
+
+/// `Σ_j log N(a_j; μ_j, exp(log_std_j))` over the last dimension: `[..., d]` -> `[...]`, with
+/// one state-independent `log_std` `[d]`.
+pub fn gaussian_log_prob(
+    mean: &Tensor,
+    log_std: &Tensor,
+    actions: &Tensor,
+) -> candle_core::Result<Tensor> {
+    let inv_var = log_std.affine(-2.0, 0.0)?.exp()?; // 1 / sigma^2
+    let z2 = (actions - mean)?.sqr()?.broadcast_mul(&inv_var)?;
+    let d = log_std.dims1()? as f64;
+    let c = log_std
+        .sum_all()?
+        .affine(1.0, 0.5 * d * (2.0 * std::f64::consts::PI).ln())?;
+    z2.sum(z2.rank() - 1)?.affine(-0.5, 0.0)?.broadcast_sub(&c)
 }
 
 /// Writes `dir/model.safetensors` and `dir/config.json`, each atomically.
