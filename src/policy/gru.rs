@@ -8,8 +8,8 @@ use std::path::Path;
 use candle_core::{Device, Tensor, Var};
 
 use super::{
-    Activation, ObsNorm, PolicyConfig, PolicyError, gaussian_log_prob, read_config, read_tensors,
-    standard_normal, take_var, write_checkpoint,
+    Activation, Normaliser, ObsNorm, PolicyConfig, PolicyError, gaussian_log_prob, read_config,
+    read_tensors, standard_normal, take_var, write_checkpoint,
 };
 use crate::sim::EnvSpec;
 use crate::sim::rng::NpRandom;
@@ -25,7 +25,7 @@ pub struct GaussianGru {
     head_w: Var,
     head_b: Var,
     log_std: Var,
-    norm: Option<(Tensor, Tensor, f32)>,
+    norm: Option<Normaliser>,
     device: Device,
 }
 
@@ -90,10 +90,7 @@ impl GaussianGru {
     }
 
     pub fn set_obs_norm(&mut self, norm: ObsNorm) -> Result<(), PolicyError> {
-        let n = self.config.obs_dim;
-        let mean = Tensor::from_vec(norm.mean.clone(), (1, n), &self.device)?;
-        let std = Tensor::from_vec(norm.std.clone(), (1, n), &self.device)?;
-        self.norm = Some((mean, std, norm.clip));
+        self.norm = Some(Normaliser::new(&norm, self.config.obs_dim, &self.device)?);
         self.config.obs_norm = Some(norm);
         Ok(())
     }
@@ -115,10 +112,7 @@ impl GaussianGru {
 
     fn normalise(&self, obs: &Tensor) -> Result<Tensor, PolicyError> {
         Ok(match &self.norm {
-            Some((m, s, clip)) => obs
-                .broadcast_sub(m)?
-                .broadcast_div(s)?
-                .clamp(-*clip, *clip)?,
+            Some(n) => n.apply(obs)?,
             None => obs.clone(),
         })
     }

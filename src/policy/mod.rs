@@ -93,7 +93,7 @@ pub struct GaussianMlp {
     /// (weight [out, in], bias [out]) per layer, the last one being the mean head.
     layers: Vec<(Var, Var)>,
     log_std: Var,
-    norm: Option<(Tensor, Tensor, f32)>,
+    norm: Option<Normaliser>,
     device: Device,
 }
 
@@ -180,10 +180,7 @@ impl GaussianMlp {
 
     /// Sets the observation normalisation used by every forward pass.
     pub fn set_obs_norm(&mut self, norm: ObsNorm) -> Result<(), PolicyError> {
-        let n = self.config.obs_dim;
-        let mean = Tensor::from_vec(norm.mean.clone(), (1, n), &self.device)?;
-        let std = Tensor::from_vec(norm.std.clone(), (1, n), &self.device)?;
-        self.norm = Some((mean, std, norm.clip));
+        self.norm = Some(Normaliser::new(&norm, self.config.obs_dim, &self.device)?);
         self.config.obs_norm = Some(norm);
         Ok(())
     }
@@ -217,10 +214,7 @@ impl GaussianMlp {
     /// Action means for a batch of observations `[N, obs_dim]` (f32).
     pub fn mean(&self, obs: &Tensor) -> Result<Tensor, PolicyError> {
         let mut x = match &self.norm {
-            Some((m, s, clip)) => obs
-                .broadcast_sub(m)?
-                .broadcast_div(s)?
-                .clamp(-*clip, *clip)?,
+            Some(n) => n.apply(obs)?,
             None => obs.clone(),
         };
         let last = self.layers.len() - 1;
@@ -389,6 +383,35 @@ impl Policy {
             Policy::Mlp(p) => p.save(dir),
             Policy::Gru(p) => p.save(dir),
         }
+    }
+}
+
+/// An [`ObsNorm`] as tensors, applied to `[N, obs_dim]` batches.
+pub(crate) struct Normaliser {
+    mean: Tensor,
+    std: Tensor,
+    clip: f32,
+}
+
+impl Normaliser {
+    pub(crate) fn new(norm: &ObsNorm, obs_dim: usize, dev: &Device) -> Result<Self, PolicyError> {
+        if norm.mean.len() != obs_dim || norm.std.len() != obs_dim {
+            return Err(PolicyError::ObsSize {
+                got: norm.mean.len().max(norm.std.len()),
+                want: obs_dim,
+            });
+        }
+        Ok(Normaliser {
+            mean: Tensor::from_vec(norm.mean.clone(), (1, obs_dim), dev)?,
+            std: Tensor::from_vec(norm.std.clone(), (1, obs_dim), dev)?,
+            clip: norm.clip,
+        })
+    }
+
+    pub(crate) fn apply(&self, obs: &Tensor) -> candle_core::Result<Tensor> {
+        obs.broadcast_sub(&self.mean)?
+            .broadcast_div(&self.std)?
+            .clamp(-self.clip, self.clip)
     }
 }
 
