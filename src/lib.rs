@@ -1,11 +1,16 @@
 //! pairlab: human preferences in, better robot policies out.
 //!
 //! See docs/architecture.md for the map. Data flows one way:
-//! `sim` (environments) -> `rollout` (episodes) -> `data` (trajectory files).
+//! `sim` (environments) -> `rollout` (episodes) -> `data` (trajectory files) -> `ingest` ->
+//! `store` (SQLite) -> `web` (labeling pages, API) -> `quality` / `data::export` -> `learn`.
 
 pub mod data;
+pub mod ingest;
 pub mod learn;
 pub mod policy;
+pub mod quality;
 pub mod render;
 pub mod rollout;
 pub mod sim;
+pub mod store;
+pub mod web;

@@ -15,6 +15,8 @@ use pairlab::render::{Camera, Preset};
 use pairlab::rollout::{PolicyChoice, RolloutConfig, rollout_to_file};
 use pairlab::sim::{ActionSpace, EnvId, EnvSpec, HumanoidObs};
 
+mod server_cli;
+
 // glibc hands large freed blocks back to the OS, and candle's many short-lived tensors then
 // page-fault on every reuse; mimalloc keeps them (PPO on CartPole: sys time 15 s -> ~0).
 #[global_allocator]
@@ -112,6 +114,23 @@ enum Command {
     },
     /// List the environments with their spaces and limits.
     Envs,
+    /// Run the labeling server (pages, videos, REST API).
+    Serve(server_cli::ServeArgs),
+    /// Add pairs to a project.
+    Pairs {
+        #[command(subcommand)]
+        how: server_cli::PairsCmd,
+    },
+    /// Manage labelers.
+    Labeler {
+        #[command(subcommand)]
+        how: server_cli::LabelerCmd,
+    },
+    /// Manage API tokens.
+    Token {
+        #[command(subcommand)]
+        how: server_cli::TokenCmd,
+    },
 }
 
 #[derive(Subcommand)]
@@ -285,6 +304,10 @@ fn main() -> std::process::ExitCode {
 
 fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
+        Command::Serve(a) => server_cli::serve(a)?,
+        Command::Pairs { how } => server_cli::pairs(how)?,
+        Command::Labeler { how } => server_cli::labeler(how)?,
+        Command::Token { how } => server_cli::token(how)?,
         Command::Rollout {
             env,
             policy,

@@ -44,6 +44,23 @@ pub struct Preference {
     /// Which trajectory the labeler saw on the left (`chosen` or `rejected`), if shown.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub shown_left: Option<String>,
+    /// Where the record came from in a server's database (its export sets these).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub provenance: Option<Provenance>,
+}
+
+/// A server-exported label's origin: which label row, when, and how it was given.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Provenance {
+    /// The label's id (human) or the pair's id (synthetic) in the server's database.
+    pub label_id: i64,
+    /// Unix milliseconds.
+    pub labeled_at: i64,
+    /// Human labels: the key pressed and milliseconds from both videos ready to the press.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub key: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub decision_ms: Option<i64>,
 }
 
 /// A pair with its trajectories loaded.
@@ -213,6 +230,7 @@ pub fn label_synthetic(trajectories: &Path, out: &Path) -> Result<usize, PrefsEr
                 index: rejected,
             },
             shown_left: None,
+            provenance: None,
         };
         w.write_value(&p)?;
     }

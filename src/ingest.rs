@@ -1,0 +1,201 @@
+//! Adding pairs to a project: a rollout file made with `--group 2` (lines 2k and 2k+1 start
+//! from the same state) becomes content-addressed trajectories (and, unless asked not to,
+//! rendered videos) in the data dir, then one database transaction records the batch, its
+//! pairs, their synthetic labels, gold pairs and repeats. The files are written first, so a
+//! crash leaves at most unreferenced objects, never a row pointing at nothing.
+
+use std::path::{Path, PathBuf};
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use crate::data::objects::Objects;
+use crate::data::trajectory::read_jsonl;
+use crate::render::job::{RenderChoice, render_all};
+use crate::store::catalog::{NewBatch, NewPair, NewTrajectory};
+
+#[derive(Clone, Debug)]
+pub struct AddPairs {
+    pub trajectories: PathBuf,
+    /// Labels wanted per pair (redundancy k).
+    pub labels_per_pair: u32,
+    /// Render videos now (pairs without videos are not handed to labelers).
+    pub render: bool,
+    pub render_choice: RenderChoice,
+    pub threads: usize,
+    /// Share of pairs with the largest return gaps marked gold.
+    pub gold_fraction: f64,
+    /// Share of pairs also added as a repeat (storage order swapped).
+    pub repeat_fraction: f64,
+    /// Seed of the repeat selection.
+    pub seed: u64,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum IngestError {
+    #[error(transparent)]
+    Trajectory(#[from] crate::data::trajectory::TrajectoryError),
+    #[error(transparent)]
+    Object(#[from] crate::data::objects::ObjectError),
+    #[error(transparent)]
+    Render(#[from] crate::render::RenderError),
+    #[error("{path}: {problem}")]
+    Input { path: PathBuf, problem: String },
+}
+
+/// Stores the files of `cfg.trajectories` and describes the batch to record.
+pub fn prepare(
+    objects: &Objects,
+    cfg: &AddPairs,
+    progress: &(dyn Fn(usize) + Sync),
+) -> Result<NewBatch, IngestError> {
+    let path = &cfg.trajectories;
+    let input = |problem: String| IngestError::Input {
+        path: path.clone(),
+        problem,
+    };
+    if cfg.labels_per_pair == 0 || cfg.labels_per_pair > 100 {
+        return Err(input(format!(
+            "labels per pair must be 1 to 100, got {}",
+            cfg.labels_per_pair
+        )));
+    }
+    for (name, f) in [("gold", cfg.gold_fraction), ("repeat", cfg.repeat_fraction)] {
+        if !(0.0..=1.0).contains(&f) {
+            return Err(input(format!(
+                "the {name} fraction must be in [0, 1], got {f}"
+            )));
+        }
+    }
+    let trajs = read_jsonl(path)?;
+    if trajs.len() < 2 || trajs.len() % 2 != 0 {
+        return Err(input(format!(
+            "holds {} trajectories; pairs need an even number of at least 2 (lines 2k, 2k+1)",
+            trajs.len()
+        )));
+    }
+    let first = &trajs[0];
+    for (k, pair) in trajs.chunks(2).enumerate() {
+        let (a, b) = (&pair[0], &pair[1]);
+        if a.spec() != first.spec() || b.spec() != first.spec() {
+            return Err(input(format!(
+                "pair {k} (lines {}, {}) is not of {}; a batch holds one env",
+                2 * k + 1,
+                2 * k + 2,
+                first.env_id
+            )));
+        }
+        if a.qpos0 != b.qpos0 || a.qvel0 != b.qvel0 {
+            return Err(input(format!(
+                "lines {} and {} do not start from the same state; roll out with --group 2",
+                2 * k + 1,
+                2 * k + 2
+            )));
+        }
+        if a.policy != b.policy {
+            return Err(input(format!(
+                "lines {} and {} come from different policies ({} and {})",
+                2 * k + 1,
+                2 * k + 2,
+                a.policy,
+                b.policy
+            )));
+        }
+    }
+    let videos = if cfg.render {
+        let dir = tempfile::tempdir_in(objects.root().join("tmp"))
+            .map_err(|e| input(format!("a temporary render folder in the data dir: {e}")))?;
+        let rendered = render_all(
+            &trajs,
+            dir.path(),
+            "t",
+            cfg.render_choice,
+            cfg.threads,
+            progress,
+        )?;
+        let mut v = Vec::with_capacity(rendered.len());
+        for r in rendered {
+            v.push(Some((
+                objects.put_file(&r.video, "mp4")?,
+                objects.put_file(&r.poster, "png")?,
+            )));
+        }
+        v
+    } else {
+        vec![None; trajs.len()]
+    };
+    let mut out = Vec::with_capacity(trajs.len());
+    for (t, video) in trajs.iter().zip(videos) {
+        let bytes = serde_json::to_vec(t).map_err(|e| input(e.to_string()))?;
+        out.push(NewTrajectory {
+            object: objects.put(&bytes, "json")?,
+            seed: t.seed,
+            policy_seed: t.policy_seed,
+            temperature: t.temperature,
+            steps: t.len(),
+            episode_return: t.episode_return(),
+            terminated: t.terminated,
+            truncated: t.truncated,
+            video,
+        });
+    }
+    let n_pairs = trajs.len() / 2;
+    let gaps: Vec<f64> = trajs
+        .chunks(2)
+        .map(|p| (p[0].episode_return() - p[1].episode_return()).abs())
+        .collect();
+    let gold = gold_pairs(&gaps, cfg.gold_fraction);
+    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
+    let pairs = (0..n_pairs)
+        .map(|k| NewPair {
+            a: 2 * k,
+            b: 2 * k + 1,
+            seed: trajs[2 * k].seed,
+            gold: gold[k],
+            repeat: rng.random::<f64>() < cfg.repeat_fraction,
+        })
+        .collect();
+    Ok(NewBatch {
+        env_id: first.env_id.to_string(),
+        policy: first.policy.clone(),
+        policy_config: policy_config(&first.policy),
+        temperature: first.temperature,
+        source: path.display().to_string(),
+        wanted: cfg.labels_per_pair,
+        trajectories: out,
+        pairs,
+    })
+}
+
+/// The `ceil(fraction * n)` pairs with the largest (non-zero) return gaps.
+fn gold_pairs(gaps: &[f64], fraction: f64) -> Vec<bool> {
+    let k = (fraction * gaps.len() as f64).ceil() as usize;
+    let mut order: Vec<usize> = (0..gaps.len()).collect();
+    order.sort_by(|&a, &b| gaps[b].total_cmp(&gaps[a]));
+    let mut gold = vec![false; gaps.len()];
+    for &i in order.iter().take(k) {
+        gold[i] = gaps[i] > 0.0;
+    }
+    gold
+}
+
+/// A checkpoint policy's config.json, copied into the database with the batch.
+fn policy_config(policy: &str) -> Option<String> {
+    let p = Path::new(policy).join("config.json");
+    std::fs::read_to_string(p).ok()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::gold_pairs;
+
+    #[test]
+    fn gold_takes_the_largest_gaps() {
+        assert_eq!(
+            gold_pairs(&[1.0, 5.0, 0.0, 3.0], 0.5),
+            vec![false, true, false, true]
+        );
+        assert_eq!(gold_pairs(&[0.0, 0.0], 1.0), vec![false, false]);
+        assert_eq!(gold_pairs(&[1.0, 2.0], 0.0), vec![false, false]);
+    }
+}

@@ -1,0 +1,323 @@
+//! The server's subcommands: `serve`, `pairs add`, `labeler add`, `token add`. Each parses its
+//! flags (or env vars, or a TOML file) into typed config and calls into `web` / `ingest` /
+//! `store`.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::Context;
+use clap::{Args, Subcommand};
+use serde::Deserialize;
+
+use pairlab::data::objects::Objects;
+use pairlab::ingest::{AddPairs, prepare};
+use pairlab::render::job::RenderChoice;
+use pairlab::render::{Camera, Preset};
+use pairlab::store::auth::{self, Role};
+use pairlab::store::writer::WriterConfig;
+use pairlab::store::{Store, catalog};
+use pairlab::web::{self, ServerConfig};
+
+/// Where a project lives; shared by every server subcommand.
+#[derive(Args, Clone, Debug)]
+pub struct Project {
+    /// Data dir (content-addressed trajectories and videos) [default: ./pairlab-data]
+    #[arg(long, env = "PAIRLAB_DATA")]
+    pub data: Option<PathBuf>,
+    /// Database URL or path [default: <data>/pairlab.sqlite]
+    #[arg(long, env = "PAIRLAB_DATABASE")]
+    pub database: Option<String>,
+    /// A TOML file with any of: bind, data, database, lease_secs, undo_secs, session_hours,
+    /// max_body_kib, seed. Flags and env vars win over it.
+    #[arg(long, env = "PAIRLAB_CONFIG")]
+    pub config: Option<PathBuf>,
+}
+
+#[derive(Deserialize, Default, Debug)]
+#[serde(deny_unknown_fields)]
+struct FileConfig {
+    bind: Option<SocketAddr>,
+    data: Option<PathBuf>,
+    database: Option<String>,
+    lease_secs: Option<u64>,
+    undo_secs: Option<u64>,
+    session_hours: Option<u64>,
+    max_body_kib: Option<usize>,
+    seed: Option<u64>,
+}
+
+impl Project {
+    fn file(&self) -> anyhow::Result<FileConfig> {
+        let Some(p) = &self.config else {
+            return Ok(FileConfig::default());
+        };
+        let text =
+            std::fs::read_to_string(p).with_context(|| format!("config file {}", p.display()))?;
+        toml::from_str(&text).with_context(|| format!("config file {}", p.display()))
+    }
+
+    fn resolve(&self, file: &FileConfig) -> (PathBuf, String) {
+        let data = self
+            .data
+            .clone()
+            .or_else(|| file.data.clone())
+            .unwrap_or_else(|| PathBuf::from("pairlab-data"));
+        let database = self
+            .database
+            .clone()
+            .or_else(|| file.database.clone())
+            .unwrap_or_else(|| data.join("pairlab.sqlite").display().to_string());
+        (data, database)
+    }
+}
+
+#[derive(Args, Debug)]
+pub struct ServeArgs {
+    #[command(flatten)]
+    pub project: Project,
+    /// Address to listen on (port 0: any free port; the chosen one is printed) [default: 127.0.0.1:8080]
+    #[arg(long, env = "PAIRLAB_BIND")]
+    pub bind: Option<SocketAddr>,
+    /// Seconds a leased pair stays with a labeler before returning to the queue [default: 300]
+    #[arg(long, env = "PAIRLAB_LEASE_SECS")]
+    pub lease_secs: Option<u64>,
+    /// Seconds after an answer during which it can be undone [default: 30]
+    #[arg(long, env = "PAIRLAB_UNDO_SECS")]
+    pub undo_secs: Option<u64>,
+    /// Seed of the left/right draw (a ChaCha20 CSPRNG) [default: from the OS]
+    #[arg(long, env = "PAIRLAB_SEED")]
+    pub seed: Option<u64>,
+    /// An admin API token to accept (at least 16 characters).
+    #[arg(long, env = "PAIRLAB_ADMIN_TOKEN", hide_env_values = true)]
+    pub admin_token: Option<String>,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum PairsCmd {
+    /// Add the pairs of a `rollout --group 2` file to the project: store the trajectories,
+    /// render their videos, record pairs, synthetic labels, gold pairs and repeats.
+    Add {
+        #[command(flatten)]
+        project: Project,
+        /// The trajectory file (lines 2k, 2k+1 are a pair from one start state).
+        #[arg(long)]
+        trajectories: PathBuf,
+        /// Human labels wanted per pair (redundancy).
+        #[arg(long, default_value_t = 1)]
+        labels_per_pair: u32,
+        /// Share of pairs, by the largest return gap, marked gold (labeler checks).
+        #[arg(long, default_value_t = 0.1)]
+        gold_fraction: f64,
+        /// Share of pairs also added as a repeat, for self-consistency.
+        #[arg(long, default_value_t = 0.05)]
+        repeat_fraction: f64,
+        /// Do not render (such pairs are not shown to labelers; synthetic labels still work).
+        #[arg(long)]
+        no_render: bool,
+        #[arg(long)]
+        camera: Option<Camera>,
+        #[arg(long)]
+        preset: Option<Preset>,
+        #[arg(long)]
+        threads: Option<usize>,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+}
+
+#[derive(Subcommand, Debug)]
+pub enum LabelerCmd {
+    /// Create a labeler and print their invite link.
+    Add {
+        #[command(flatten)]
+        project: Project,
+        name: String,
+        /// The server's public URL, to print a whole link.
+        #[arg(long, default_value = "http://127.0.0.1:8080")]
+        base_url: String,
+    },
+}
+
+#[derive(Subcommand, Debug)]
+pub enum TokenCmd {
+    /// Create an API token (admin or reader) and print it (only now).
+    Add {
+        #[command(flatten)]
+        project: Project,
+        #[arg(long)]
+        name: String,
+        /// admin or reader
+        #[arg(long, value_parser = parse_role)]
+        role: Role,
+    },
+}
+
+fn parse_role(s: &str) -> Result<Role, String> {
+    Role::parse(s).ok_or_else(|| format!("unknown role {s:?}: use admin or reader"))
+}
+
+fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
+    Ok(tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?)
+}
+
+fn writer_config(file: &FileConfig, a: Option<&ServeArgs>) -> WriterConfig {
+    let d = WriterConfig::default();
+    WriterConfig {
+        lease: a
+            .and_then(|a| a.lease_secs)
+            .or(file.lease_secs)
+            .map(Duration::from_secs)
+            .unwrap_or(d.lease),
+        undo_window: a
+            .and_then(|a| a.undo_secs)
+            .or(file.undo_secs)
+            .map(Duration::from_secs)
+            .unwrap_or(d.undo_window),
+        seed: a.and_then(|a| a.seed).or(file.seed),
+        ..d
+    }
+}
+
+pub fn serve(a: ServeArgs) -> anyhow::Result<()> {
+    let file = a.project.file()?;
+    let (data, database) = a.project.resolve(&file);
+    let config = ServerConfig {
+        bind: a
+            .bind
+            .or(file.bind)
+            .unwrap_or_else(|| SocketAddr::from(([127, 0, 0, 1], 8080))),
+        data,
+        database,
+        writer: writer_config(&file, Some(&a)),
+        session_ttl: Duration::from_secs(3600 * file.session_hours.unwrap_or(24 * 7)),
+        max_body: 1024 * file.max_body_kib.unwrap_or(1024),
+        admin_token: a.admin_token.clone(),
+    };
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| "pairlab=info".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    runtime()?.block_on(async {
+        let p = web::prepare(config.clone()).await?;
+        let addr = p.listener.local_addr()?;
+        // One line a script can read: the address actually bound.
+        println!("listening on http://{addr}");
+        if let Some(t) = &p.new_admin_token {
+            println!("admin token (shown once; keep it): {t}");
+        }
+        println!(
+            "data {} · database {}",
+            config.data.display(),
+            config.database
+        );
+        use std::io::Write;
+        let _ = std::io::stdout().flush();
+        web::serve(p).await
+    })
+}
+
+pub fn pairs(cmd: PairsCmd) -> anyhow::Result<()> {
+    let PairsCmd::Add {
+        project,
+        trajectories,
+        labels_per_pair,
+        gold_fraction,
+        repeat_fraction,
+        no_render,
+        camera,
+        preset,
+        threads,
+        seed,
+    } = cmd;
+    let file = project.file()?;
+    let (data, database) = project.resolve(&file);
+    let objects = Objects::open(&data).with_context(|| format!("data dir {}", data.display()))?;
+    let cfg = AddPairs {
+        trajectories: trajectories.clone(),
+        labels_per_pair,
+        render: !no_render,
+        render_choice: RenderChoice {
+            camera,
+            preset,
+            width: None,
+            height: None,
+        },
+        threads: threads.unwrap_or_else(|| {
+            std::thread::available_parallelism()
+                .map(|n| n.get())
+                .unwrap_or(1)
+        }),
+        gold_fraction,
+        repeat_fraction,
+        seed,
+    };
+    let t0 = std::time::Instant::now();
+    let batch = prepare(&objects, &cfg, &|n| {
+        if n % 10 == 0 {
+            eprintln!("rendered {n}");
+        }
+    })
+    .with_context(|| format!("adding pairs from {}", trajectories.display()))?;
+    let rt = runtime()?;
+    let added = rt.block_on(async {
+        let store = Store::open(&database, WriterConfig::default()).await?;
+        anyhow::Ok(catalog::add_batch(&store.write, &batch).await?)
+    })?;
+    println!(
+        "batch {}: {} pairs ({} repeats, {} gold) from {} trajectories{} in {:.1} s",
+        added.batch,
+        added.pairs.len(),
+        added.repeats.len(),
+        batch.pairs.iter().filter(|p| p.gold).count(),
+        added.trajectories.len(),
+        if cfg.render {
+            ", rendered"
+        } else {
+            ", not rendered"
+        },
+        t0.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+pub fn labeler(cmd: LabelerCmd) -> anyhow::Result<()> {
+    let LabelerCmd::Add {
+        project,
+        name,
+        base_url,
+    } = cmd;
+    let (_, database) = project.resolve(&project.file()?);
+    let made = runtime()?.block_on(async {
+        let store = Store::open(&database, WriterConfig::default()).await?;
+        anyhow::Ok(auth::create_labeler(&store.write, &name).await?)
+    })?;
+    println!(
+        "labeler {} ({}): {}/join/{}",
+        made.labeler.id,
+        made.labeler.name,
+        base_url.trim_end_matches('/'),
+        made.invite
+    );
+    Ok(())
+}
+
+pub fn token(cmd: TokenCmd) -> anyhow::Result<()> {
+    let TokenCmd::Add {
+        project,
+        name,
+        role,
+    } = cmd;
+    let (_, database) = project.resolve(&project.file()?);
+    let token = runtime()?.block_on(async {
+        let store = Store::open(&database, WriterConfig::default()).await?;
+        anyhow::Ok(auth::create_token(&store.write, &name, role).await?)
+    })?;
+    println!("{token}");
+    Ok(())
+}

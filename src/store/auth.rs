@@ -1,0 +1,227 @@
+//! API tokens, labelers (invite links) and labeler sessions. Secrets are stored as SHA-256
+//! hashes only; a looked-up hash is compared again in constant time.
+
+use serde::Serialize;
+use sqlx::{Row, SqlitePool};
+use subtle::ConstantTimeEq;
+
+use super::{StoreError, new_secret, now_ms, token_hash};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Role {
+    /// Everything: the admin page, creating labelers and tokens, jobs.
+    Admin,
+    /// Read-only API access (export, stats).
+    Reader,
+}
+
+impl Role {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Role::Admin => "admin",
+            Role::Reader => "reader",
+        }
+    }
+    pub fn parse(s: &str) -> Option<Role> {
+        match s {
+            "admin" => Some(Role::Admin),
+            "reader" => Some(Role::Reader),
+            _ => None,
+        }
+    }
+}
+
+/// Records `token` (chosen by the caller, e.g. from PAIRLAB_ADMIN_TOKEN) unless it is known.
+pub async fn ensure_token(
+    pool: &SqlitePool,
+    name: &str,
+    role: Role,
+    token: &str,
+) -> Result<(), StoreError> {
+    sqlx::query(
+        "INSERT INTO api_tokens (name, role, token_hash, created_at) VALUES (?1, ?2, ?3, ?4) \
+         ON CONFLICT (token_hash) DO NOTHING",
+    )
+    .bind(name)
+    .bind(role.as_str())
+    .bind(token_hash(token))
+    .bind(now_ms())
+    .execute(pool)
+    .await?;
+    Ok(())
+}
+
+/// Makes a new token; returns it (the only time it exists outside the caller's hands).
+pub async fn create_token(pool: &SqlitePool, name: &str, role: Role) -> Result<String, StoreError> {
+    let token = new_secret();
+    ensure_token(pool, name, role, &token).await?;
+    Ok(token)
+}
+
+pub async fn count_tokens(pool: &SqlitePool, role: Role) -> Result<i64, StoreError> {
+    Ok(
+        sqlx::query_scalar(
+            "SELECT COUNT(*) FROM api_tokens WHERE role = ?1 AND revoked_at IS NULL",
+        )
+        .bind(role.as_str())
+        .fetch_one(pool)
+        .await?,
+    )
+}
+
+/// The role of a bearer token, if it is a live one.
+pub async fn token_role(pool: &SqlitePool, token: &str) -> Result<Option<Role>, StoreError> {
+    let hash = token_hash(token);
+    let row = sqlx::query(
+        "SELECT role, token_hash FROM api_tokens WHERE token_hash = ?1 AND revoked_at IS NULL",
+    )
+    .bind(&hash)
+    .fetch_optional(pool)
+    .await?;
+    Ok(row.and_then(|r| {
+        let stored: Vec<u8> = r.get(1);
+        if bool::from(stored.ct_eq(&hash)) {
+            Role::parse(&r.get::<String, _>(0))
+        } else {
+            None
+        }
+    }))
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct Labeler {
+    pub id: i64,
+    pub name: String,
+    pub created_at: i64,
+    pub disabled: bool,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct NewLabeler {
+    pub labeler: Labeler,
+    /// The secret of the invite link `/join/<invite>`; shown once.
+    pub invite: String,
+}
+
+pub async fn create_labeler(pool: &SqlitePool, name: &str) -> Result<NewLabeler, StoreError> {
+    let name = name.trim();
+    if name.is_empty() || name.len() > 100 {
+        return Err(StoreError::Invalid(
+            "a labeler's name must be 1 to 100 characters".into(),
+        ));
+    }
+    let invite = new_secret();
+    let now = now_ms();
+    let id: Result<i64, sqlx::Error> = sqlx::query_scalar(
+        "INSERT INTO labelers (name, invite_hash, created_at) VALUES (?1, ?2, ?3) RETURNING id",
+    )
+    .bind(name)
+    .bind(token_hash(&invite))
+    .bind(now)
+    .fetch_one(pool)
+    .await;
+    let id = match id {
+        Err(sqlx::Error::Database(e)) if e.is_unique_violation() => {
+            return Err(StoreError::Invalid(format!(
+                "a labeler named {name:?} already exists"
+            )));
+        }
+        r => r?,
+    };
+    Ok(NewLabeler {
+        labeler: Labeler {
+            id,
+            name: name.to_string(),
+            created_at: now,
+            disabled: false,
+        },
+        invite,
+    })
+}
+
+pub async fn labelers(pool: &SqlitePool) -> Result<Vec<Labeler>, StoreError> {
+    Ok(sqlx::query(
+        "SELECT id, name, created_at, disabled_at IS NOT NULL FROM labelers ORDER BY id",
+    )
+    .fetch_all(pool)
+    .await?
+    .iter()
+    .map(|r| Labeler {
+        id: r.get(0),
+        name: r.get(1),
+        created_at: r.get(2),
+        disabled: r.get(3),
+    })
+    .collect())
+}
+
+/// A labeler's session: the cookie's secret and the CSRF token its pages send back.
+#[derive(Clone, Debug)]
+pub struct Session {
+    pub labeler: i64,
+    pub name: String,
+    pub csrf: String,
+}
+
+/// Opens a session for the invite's labeler; returns the cookie secret and the session.
+pub async fn open_session(
+    pool: &SqlitePool,
+    invite: &str,
+    ttl_ms: i64,
+) -> Result<Option<(String, Session)>, StoreError> {
+    let hash = token_hash(invite);
+    let row = sqlx::query(
+        "SELECT id, name, invite_hash FROM labelers WHERE invite_hash = ?1 AND disabled_at IS NULL",
+    )
+    .bind(&hash)
+    .fetch_optional(pool)
+    .await?;
+    let Some(r) = row else { return Ok(None) };
+    let stored: Vec<u8> = r.get(2);
+    if !bool::from(stored.ct_eq(&hash)) {
+        return Ok(None);
+    }
+    let (secret, csrf, now) = (new_secret(), new_secret(), now_ms());
+    sqlx::query(
+        "INSERT INTO sessions (token_hash, labeler_id, csrf, created_at, expires_at) \
+         VALUES (?1, ?2, ?3, ?4, ?5)",
+    )
+    .bind(token_hash(&secret))
+    .bind(r.get::<i64, _>(0))
+    .bind(&csrf)
+    .bind(now)
+    .bind(now + ttl_ms)
+    .execute(pool)
+    .await?;
+    Ok(Some((
+        secret,
+        Session {
+            labeler: r.get(0),
+            name: r.get(1),
+            csrf,
+        },
+    )))
+}
+
+/// The live session of a cookie secret.
+pub async fn session(pool: &SqlitePool, secret: &str) -> Result<Option<Session>, StoreError> {
+    let hash = token_hash(secret);
+    let row = sqlx::query(
+        "SELECT s.labeler_id, l.name, s.csrf, s.token_hash FROM sessions s \
+         JOIN labelers l ON l.id = s.labeler_id \
+         WHERE s.token_hash = ?1 AND s.expires_at > ?2 AND l.disabled_at IS NULL",
+    )
+    .bind(&hash)
+    .bind(now_ms())
+    .fetch_optional(pool)
+    .await?;
+    Ok(row.and_then(|r| {
+        let stored: Vec<u8> = r.get(3);
+        bool::from(stored.ct_eq(&hash)).then(|| Session {
+            labeler: r.get(0),
+            name: r.get(1),
+            csrf: r.get(2),
+        })
+    }))
+}

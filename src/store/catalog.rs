@@ -1,0 +1,358 @@
+//! Policies, rollout batches, trajectories, pairs and synthetic labels: what there is to label.
+
+use serde::Serialize;
+use sqlx::{Row, SqlitePool};
+
+use super::labels::LeftIs;
+use super::{StoreError, now_ms};
+
+/// One trajectory to record (its arrays are already in the object store).
+#[derive(Clone, Debug)]
+pub struct NewTrajectory {
+    pub object: String,
+    pub seed: u64,
+    pub policy_seed: Option<u64>,
+    pub temperature: Option<f32>,
+    pub steps: usize,
+    pub episode_return: f64,
+    pub terminated: bool,
+    pub truncated: bool,
+    pub video: Option<(String, String)>,
+}
+
+/// Two trajectories (indices into [`NewBatch::trajectories`]) from one start state.
+#[derive(Clone, Debug)]
+pub struct NewPair {
+    pub a: usize,
+    pub b: usize,
+    pub seed: u64,
+    pub gold: bool,
+    /// Also add a copy with `a` and `b` swapped, for self-consistency checks.
+    pub repeat: bool,
+}
+
+#[derive(Clone, Debug)]
+pub struct NewBatch {
+    pub env_id: String,
+    pub policy: String,
+    pub policy_config: Option<String>,
+    pub temperature: Option<f32>,
+    pub source: String,
+    /// Labels wanted per pair (redundancy).
+    pub wanted: u32,
+    pub trajectories: Vec<NewTrajectory>,
+    pub pairs: Vec<NewPair>,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct AddedBatch {
+    pub batch: i64,
+    pub trajectories: Vec<i64>,
+    pub pairs: Vec<i64>,
+    pub repeats: Vec<i64>,
+}
+
+/// Records a batch, its trajectories, pairs (plus repeats) and their synthetic labels (the
+/// higher return wins) in one transaction: all of it or none.
+pub async fn add_batch(pool: &SqlitePool, b: &NewBatch) -> Result<AddedBatch, StoreError> {
+    let now = now_ms();
+    let mut tx = pool.begin_with("BEGIN IMMEDIATE").await?;
+    let policy_id: i64 = sqlx::query_scalar(
+        "INSERT INTO policies (name, env_id, config_json, created_at) VALUES (?1, ?2, ?3, ?4) \
+         RETURNING id",
+    )
+    .bind(&b.policy)
+    .bind(&b.env_id)
+    .bind(&b.policy_config)
+    .bind(now)
+    .fetch_one(&mut *tx)
+    .await?;
+    let batch: i64 = sqlx::query_scalar(
+        "INSERT INTO batches (env_id, policy_id, policy, temperature, source, created_at) \
+         VALUES (?1, ?2, ?3, ?4, ?5, ?6) RETURNING id",
+    )
+    .bind(&b.env_id)
+    .bind(policy_id)
+    .bind(&b.policy)
+    .bind(b.temperature)
+    .bind(&b.source)
+    .bind(now)
+    .fetch_one(&mut *tx)
+    .await?;
+    let mut traj_ids = Vec::with_capacity(b.trajectories.len());
+    for t in &b.trajectories {
+        let (video, poster) = t.video.clone().unzip();
+        let id: i64 = sqlx::query_scalar(
+            "INSERT INTO trajectories (batch_id, env_id, object, seed, policy_seed, temperature, \
+             steps, episode_return, terminated, truncated, video, poster, created_at) \
+             VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13) RETURNING id",
+        )
+        .bind(batch)
+        .bind(&b.env_id)
+        .bind(&t.object)
+        .bind(t.seed as i64)
+        .bind(t.policy_seed.map(|s| s as i64))
+        .bind(t.temperature)
+        .bind(t.steps as i64)
+        .bind(t.episode_return)
+        .bind(t.terminated)
+        .bind(t.truncated)
+        .bind(video)
+        .bind(poster)
+        .bind(now)
+        .fetch_one(&mut *tx)
+        .await?;
+        traj_ids.push(id);
+    }
+    let mut pairs = Vec::new();
+    let mut repeats = Vec::new();
+    for p in &b.pairs {
+        let (ta, tb) = (&b.trajectories[p.a], &b.trajectories[p.b]);
+        let ready = ta.video.is_some() && tb.video.is_some();
+        let insert = |a: usize, b2: usize, repeat_of: Option<i64>| {
+            sqlx::query_scalar::<_, i64>(
+                "INSERT INTO pairs (batch_id, traj_a, traj_b, seed, temperature, wanted, gold, \
+                 repeat_of, ready, created_at) VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10) \
+                 RETURNING id",
+            )
+            .bind(batch)
+            .bind(traj_ids[a])
+            .bind(traj_ids[b2])
+            .bind(p.seed as i64)
+            .bind(b.temperature)
+            .bind(b.wanted as i64)
+            .bind(p.gold)
+            .bind(repeat_of)
+            .bind(ready)
+            .bind(now)
+        };
+        let id = insert(p.a, p.b, None).fetch_one(&mut *tx).await?;
+        let (ra, rb) = (ta.episode_return, tb.episode_return);
+        let chosen = if ra > rb {
+            Some(traj_ids[p.a])
+        } else if rb > ra {
+            Some(traj_ids[p.b])
+        } else {
+            None
+        };
+        sqlx::query(
+            "INSERT INTO synthetic_labels (pair_id, chosen_traj, return_a, return_b, created_at) \
+             VALUES (?1, ?2, ?3, ?4, ?5)",
+        )
+        .bind(id)
+        .bind(chosen)
+        .bind(ra)
+        .bind(rb)
+        .bind(now)
+        .execute(&mut *tx)
+        .await?;
+        pairs.push(id);
+        if p.repeat {
+            let rid = insert(p.b, p.a, Some(id)).fetch_one(&mut *tx).await?;
+            sqlx::query(
+                "INSERT INTO synthetic_labels (pair_id, chosen_traj, return_a, return_b, \
+                 created_at) VALUES (?1, ?2, ?3, ?4, ?5)",
+            )
+            .bind(rid)
+            .bind(chosen)
+            .bind(rb)
+            .bind(ra)
+            .bind(now)
+            .execute(&mut *tx)
+            .await?;
+            repeats.push(rid);
+        }
+    }
+    tx.commit().await?;
+    Ok(AddedBatch {
+        batch,
+        trajectories: traj_ids,
+        pairs,
+        repeats,
+    })
+}
+
+/// A trajectory's metadata.
+#[derive(Clone, Debug, Serialize)]
+pub struct TrajectoryRow {
+    pub id: i64,
+    pub batch_id: i64,
+    pub env_id: String,
+    pub object: String,
+    pub seed: i64,
+    pub policy_seed: Option<i64>,
+    pub temperature: Option<f64>,
+    pub steps: i64,
+    pub episode_return: f64,
+    pub terminated: bool,
+    pub truncated: bool,
+    /// The video's object id, once rendered.
+    pub video: Option<String>,
+    pub created_at: i64,
+}
+
+const TRAJ_COLS: &str = "id, batch_id, env_id, object, seed, policy_seed, temperature, steps, \
+    episode_return, terminated, truncated, video, created_at";
+
+fn traj_row(r: &sqlx::sqlite::SqliteRow) -> TrajectoryRow {
+    TrajectoryRow {
+        id: r.get(0),
+        batch_id: r.get(1),
+        env_id: r.get(2),
+        object: r.get(3),
+        seed: r.get(4),
+        policy_seed: r.get(5),
+        temperature: r.get(6),
+        steps: r.get(7),
+        episode_return: r.get(8),
+        terminated: r.get(9),
+        truncated: r.get(10),
+        video: r.get(11),
+        created_at: r.get(12),
+    }
+}
+
+pub async fn trajectory(pool: &SqlitePool, id: i64) -> Result<Option<TrajectoryRow>, StoreError> {
+    let q = format!("SELECT {TRAJ_COLS} FROM trajectories WHERE id = ?1");
+    Ok(sqlx::query(&q)
+        .bind(id)
+        .fetch_optional(pool)
+        .await?
+        .map(|r| traj_row(&r)))
+}
+
+/// Trajectories with id > `after`, in id order (keyset pagination).
+pub async fn trajectories(
+    pool: &SqlitePool,
+    after: i64,
+    limit: i64,
+) -> Result<Vec<TrajectoryRow>, StoreError> {
+    let q = format!("SELECT {TRAJ_COLS} FROM trajectories WHERE id > ?1 ORDER BY id LIMIT ?2");
+    Ok(sqlx::query(&q)
+        .bind(after)
+        .bind(limit)
+        .fetch_all(pool)
+        .await?
+        .iter()
+        .map(traj_row)
+        .collect())
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct PairRow {
+    pub id: i64,
+    pub batch_id: i64,
+    pub traj_a: i64,
+    pub traj_b: i64,
+    pub seed: i64,
+    pub temperature: Option<f64>,
+    pub wanted: i64,
+    pub taken: i64,
+    pub gold: bool,
+    pub repeat_of: Option<i64>,
+    pub ready: bool,
+    pub labels: i64,
+    pub return_a: Option<f64>,
+    pub return_b: Option<f64>,
+    pub synthetic_chosen: Option<i64>,
+    pub created_at: i64,
+}
+
+const PAIR_SELECT: &str = "SELECT p.id, p.batch_id, p.traj_a, p.traj_b, p.seed, p.temperature, \
+    p.wanted, p.taken, p.gold, p.repeat_of, p.ready, \
+    (SELECT COUNT(*) FROM labels l WHERE l.pair_id = p.id AND l.undone_at IS NULL), \
+    s.return_a, s.return_b, s.chosen_traj, p.created_at \
+    FROM pairs p LEFT JOIN synthetic_labels s ON s.pair_id = p.id";
+
+fn pair_row(r: &sqlx::sqlite::SqliteRow) -> PairRow {
+    PairRow {
+        id: r.get(0),
+        batch_id: r.get(1),
+        traj_a: r.get(2),
+        traj_b: r.get(3),
+        seed: r.get(4),
+        temperature: r.get(5),
+        wanted: r.get(6),
+        taken: r.get(7),
+        gold: r.get(8),
+        repeat_of: r.get(9),
+        ready: r.get(10),
+        labels: r.get(11),
+        return_a: r.get(12),
+        return_b: r.get(13),
+        synthetic_chosen: r.get(14),
+        created_at: r.get(15),
+    }
+}
+
+pub async fn pair(pool: &SqlitePool, id: i64) -> Result<Option<PairRow>, StoreError> {
+    let q = format!("{PAIR_SELECT} WHERE p.id = ?1");
+    Ok(sqlx::query(&q)
+        .bind(id)
+        .fetch_optional(pool)
+        .await?
+        .map(|r| pair_row(&r)))
+}
+
+pub async fn pairs(pool: &SqlitePool, after: i64, limit: i64) -> Result<Vec<PairRow>, StoreError> {
+    let q = format!("{PAIR_SELECT} WHERE p.id > ?1 ORDER BY p.id LIMIT ?2");
+    Ok(sqlx::query(&q)
+        .bind(after)
+        .bind(limit)
+        .fetch_all(pool)
+        .await?
+        .iter()
+        .map(pair_row)
+        .collect())
+}
+
+/// The media of one side of an assignment, if `labeler` holds it: (video, poster) objects.
+pub async fn assignment_media(
+    pool: &SqlitePool,
+    public_id: &str,
+    labeler: i64,
+    left: bool,
+) -> Result<Option<(String, String)>, StoreError> {
+    let row = sqlx::query(
+        "SELECT a.left_is, ta.video, ta.poster, tb.video, tb.poster FROM assignments a \
+         JOIN pairs p ON p.id = a.pair_id JOIN trajectories ta ON ta.id = p.traj_a \
+         JOIN trajectories tb ON tb.id = p.traj_b \
+         WHERE a.public_id = ?1 AND a.labeler_id = ?2",
+    )
+    .bind(public_id)
+    .bind(labeler)
+    .fetch_optional(pool)
+    .await?;
+    let Some(r) = row else { return Ok(None) };
+    let left_is = LeftIs::parse(&r.get::<String, _>(0));
+    let a_side = matches!(
+        (left_is, left),
+        (Some(LeftIs::A), true) | (Some(LeftIs::B), false)
+    );
+    let (v, p): (Option<String>, Option<String>) = if a_side {
+        (r.get(1), r.get(2))
+    } else {
+        (r.get(3), r.get(4))
+    };
+    Ok(v.zip(p))
+}
+
+/// Counts for one labeler's progress bar: answered (live labels) and still available to them.
+pub async fn progress(pool: &SqlitePool, labeler: i64) -> Result<(i64, i64), StoreError> {
+    let done: i64 = sqlx::query_scalar(
+        "SELECT COUNT(*) FROM labels WHERE labeler_id = ?1 AND undone_at IS NULL",
+    )
+    .bind(labeler)
+    .fetch_one(pool)
+    .await?;
+    let remaining: i64 = sqlx::query_scalar(
+        "SELECT COUNT(*) FROM pairs p WHERE p.ready = 1 AND NOT EXISTS (SELECT 1 FROM labels l \
+         WHERE l.pair_id = p.id AND l.labeler_id = ?1 AND l.undone_at IS NULL) AND \
+         (p.taken < p.wanted OR EXISTS (SELECT 1 FROM assignments a WHERE a.pair_id = p.id AND \
+         a.labeler_id = ?1 AND a.state = 'open'))",
+    )
+    .bind(labeler)
+    .fetch_one(pool)
+    .await?;
+    Ok((done, remaining))
+}

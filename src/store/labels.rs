@@ -1,0 +1,345 @@
+//! Assignments and labels: leasing pairs to labelers, recording answers, undo.
+//!
+//! These functions run inside the writer's transaction ([`super::writer`]); each one checks
+//! everything before it changes anything, so a refused request writes nothing even though it
+//! shares a transaction with others.
+
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+use sqlx::{Row, SqliteConnection};
+
+use super::StoreError;
+
+/// What a labeler pressed, by side of the screen.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Choice {
+    Left,
+    Right,
+    /// About equal: a tie (a soft label of 0.5).
+    Equal,
+    /// Can't tell: stored, left out of training sets.
+    CantTell,
+}
+
+impl Choice {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Choice::Left => "left",
+            Choice::Right => "right",
+            Choice::Equal => "equal",
+            Choice::CantTell => "cant_tell",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<Choice> {
+        Some(match s {
+            "left" => Choice::Left,
+            "right" => Choice::Right,
+            "equal" => Choice::Equal,
+            "cant_tell" => Choice::CantTell,
+            _ => return None,
+        })
+    }
+}
+
+/// Which stored trajectory of a pair (`a` or `b`) was on the left.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LeftIs {
+    A,
+    B,
+}
+
+impl LeftIs {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            LeftIs::A => "a",
+            LeftIs::B => "b",
+        }
+    }
+    pub fn parse(s: &str) -> Option<LeftIs> {
+        match s {
+            "a" => Some(LeftIs::A),
+            "b" => Some(LeftIs::B),
+            _ => None,
+        }
+    }
+}
+
+/// A labeler's answer to one assignment, as parsed from the request.
+#[derive(Clone, Debug)]
+pub struct Submission {
+    pub assignment: String,
+    pub choice: Choice,
+    /// The key that was pressed (as the browser names it).
+    pub key: String,
+    /// Milliseconds from both videos being ready to the key press.
+    pub decision_ms: i64,
+}
+
+/// An assignment as the labeling page sees it: nothing in it tells the pair, the trajectories
+/// or their order.
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct AssignmentView {
+    pub id: String,
+    pub lease_until: i64,
+}
+
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct Receipt {
+    pub assignment: String,
+    pub choice: Choice,
+    /// The same answer had already been recorded (a retried request): nothing new was written.
+    pub replayed: bool,
+}
+
+/// Why a labeling request was refused; nothing was written.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum LabelError {
+    #[error("no assignment {0}")]
+    NoSuchAssignment(String),
+    #[error("assignment {0} belongs to another labeler")]
+    Foreign(String),
+    #[error("the lease on assignment {0} has expired; fetch a new pair")]
+    Expired(String),
+    #[error("assignment {assignment} was already answered '{previous}'; undo it first to change")]
+    AlreadyAnswered {
+        assignment: String,
+        previous: String,
+    },
+    #[error("nothing to undo: no answer in the last {window_s} s")]
+    NothingToUndo { window_s: u64 },
+    #[error("internal error: {0}")]
+    Internal(String),
+}
+
+impl From<sqlx::Error> for LabelError {
+    fn from(e: sqlx::Error) -> Self {
+        LabelError::Internal(e.to_string())
+    }
+}
+
+impl From<StoreError> for LabelError {
+    fn from(e: StoreError) -> Self {
+        LabelError::Internal(e.to_string())
+    }
+}
+
+/// Marks leases that ran out as expired and gives their slots back to the pairs.
+pub async fn expire_leases(conn: &mut SqliteConnection, now: i64) -> Result<u64, sqlx::Error> {
+    let rows = sqlx::query(
+        "UPDATE assignments SET state = 'expired' WHERE state = 'open' AND lease_until < ?1 \
+         RETURNING pair_id",
+    )
+    .bind(now)
+    .fetch_all(&mut *conn)
+    .await?;
+    for r in &rows {
+        let pair: i64 = r.get(0);
+        sqlx::query("UPDATE pairs SET taken = taken - 1 WHERE id = ?1 AND taken > 0")
+            .bind(pair)
+            .execute(&mut *conn)
+            .await?;
+    }
+    Ok(rows.len() as u64)
+}
+
+/// Tops the labeler's open assignments up to `want` (a current pair and the next ones, so the
+/// page can preload) and returns them, oldest first. A labeler never gets a pair they already
+/// hold or answered.
+pub async fn lease(
+    conn: &mut SqliteConnection,
+    rng: &mut impl Rng,
+    labeler: i64,
+    want: usize,
+    now: i64,
+    lease_ms: i64,
+) -> Result<Vec<AssignmentView>, LabelError> {
+    let held: i64 = sqlx::query_scalar(
+        "SELECT COUNT(*) FROM assignments WHERE labeler_id = ?1 AND state = 'open' \
+         AND lease_until >= ?2",
+    )
+    .bind(labeler)
+    .bind(now)
+    .fetch_one(&mut *conn)
+    .await?;
+    for _ in held.max(0) as usize..want {
+        let pair: Option<i64> = sqlx::query_scalar(
+            "SELECT p.id FROM pairs p WHERE p.ready = 1 AND p.taken < p.wanted \
+             AND NOT EXISTS (SELECT 1 FROM assignments a WHERE a.pair_id = p.id \
+                             AND a.labeler_id = ?1 AND a.state <> 'expired') \
+             ORDER BY p.id LIMIT 1",
+        )
+        .bind(labeler)
+        .fetch_optional(&mut *conn)
+        .await?;
+        let Some(pair) = pair else { break };
+        let mut id = [0u8; 16];
+        rng.fill(&mut id);
+        let left = if rng.random::<bool>() {
+            LeftIs::A
+        } else {
+            LeftIs::B
+        };
+        sqlx::query(
+            "INSERT INTO assignments (public_id, pair_id, labeler_id, left_is, state, leased_at, \
+             lease_until, created_at) VALUES (?1, ?2, ?3, ?4, 'open', ?5, ?6, ?5)",
+        )
+        .bind(hex::encode(id))
+        .bind(pair)
+        .bind(labeler)
+        .bind(left.as_str())
+        .bind(now)
+        .bind(now + lease_ms)
+        .execute(&mut *conn)
+        .await?;
+        sqlx::query("UPDATE pairs SET taken = taken + 1 WHERE id = ?1")
+            .bind(pair)
+            .execute(&mut *conn)
+            .await?;
+    }
+    let rows = sqlx::query(
+        "SELECT public_id, lease_until FROM assignments WHERE labeler_id = ?1 AND state = 'open' \
+         AND lease_until >= ?2 ORDER BY leased_at, id",
+    )
+    .bind(labeler)
+    .bind(now)
+    .fetch_all(&mut *conn)
+    .await?;
+    Ok(rows
+        .iter()
+        .map(|r| AssignmentView {
+            id: r.get(0),
+            lease_until: r.get(1),
+        })
+        .collect())
+}
+
+/// Records an answer. Retrying the same answer is a no-op that reports `replayed`.
+pub async fn submit(
+    conn: &mut SqliteConnection,
+    labeler: i64,
+    sub: &Submission,
+    now: i64,
+) -> Result<Receipt, LabelError> {
+    let row = sqlx::query(
+        "SELECT a.id, a.pair_id, a.labeler_id, a.left_is, a.state, a.lease_until, p.traj_a, \
+         p.traj_b FROM assignments a JOIN pairs p ON p.id = a.pair_id WHERE a.public_id = ?1",
+    )
+    .bind(&sub.assignment)
+    .fetch_optional(&mut *conn)
+    .await?
+    .ok_or_else(|| LabelError::NoSuchAssignment(sub.assignment.clone()))?;
+    let (id, pair, owner): (i64, i64, i64) = (row.get(0), row.get(1), row.get(2));
+    let left_is: String = row.get(3);
+    let state: String = row.get(4);
+    let lease_until: i64 = row.get(5);
+    let (traj_a, traj_b): (i64, i64) = (row.get(6), row.get(7));
+    if owner != labeler {
+        return Err(LabelError::Foreign(sub.assignment.clone()));
+    }
+    if state == "answered" {
+        let previous: String = sqlx::query_scalar(
+            "SELECT choice FROM labels WHERE assignment_id = ?1 AND undone_at IS NULL",
+        )
+        .bind(id)
+        .fetch_one(&mut *conn)
+        .await?;
+        return if previous == sub.choice.as_str() {
+            Ok(Receipt {
+                assignment: sub.assignment.clone(),
+                choice: sub.choice,
+                replayed: true,
+            })
+        } else {
+            Err(LabelError::AlreadyAnswered {
+                assignment: sub.assignment.clone(),
+                previous,
+            })
+        };
+    }
+    if state == "expired" || lease_until < now {
+        return Err(LabelError::Expired(sub.assignment.clone()));
+    }
+    let left = LeftIs::parse(&left_is)
+        .ok_or_else(|| LabelError::Internal(format!("assignment {id}: left_is {left_is}")))?;
+    let (left_traj, right_traj) = match left {
+        LeftIs::A => (traj_a, traj_b),
+        LeftIs::B => (traj_b, traj_a),
+    };
+    let chosen = match sub.choice {
+        Choice::Left => Some(left_traj),
+        Choice::Right => Some(right_traj),
+        Choice::Equal | Choice::CantTell => None,
+    };
+    sqlx::query(
+        "INSERT INTO labels (assignment_id, pair_id, labeler_id, choice, left_is, chosen_traj, \
+         key, decision_ms, created_at) VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9)",
+    )
+    .bind(id)
+    .bind(pair)
+    .bind(labeler)
+    .bind(sub.choice.as_str())
+    .bind(left.as_str())
+    .bind(chosen)
+    .bind(&sub.key)
+    .bind(sub.decision_ms)
+    .bind(now)
+    .execute(&mut *conn)
+    .await?;
+    sqlx::query("UPDATE assignments SET state = 'answered' WHERE id = ?1")
+        .bind(id)
+        .execute(&mut *conn)
+        .await?;
+    Ok(Receipt {
+        assignment: sub.assignment.clone(),
+        choice: sub.choice,
+        replayed: false,
+    })
+}
+
+/// Takes back the labeler's last answer if it is younger than `window_ms`: the label is kept
+/// but marked undone, and its assignment is open again (with a fresh lease) for the same
+/// labeler. Returns that assignment.
+pub async fn undo(
+    conn: &mut SqliteConnection,
+    labeler: i64,
+    now: i64,
+    window_ms: i64,
+    lease_ms: i64,
+) -> Result<AssignmentView, LabelError> {
+    let row = sqlx::query(
+        "SELECT l.id, l.assignment_id, l.created_at, a.public_id FROM labels l \
+         JOIN assignments a ON a.id = l.assignment_id \
+         WHERE l.labeler_id = ?1 AND l.undone_at IS NULL ORDER BY l.id DESC LIMIT 1",
+    )
+    .bind(labeler)
+    .fetch_optional(&mut *conn)
+    .await?;
+    let nothing = LabelError::NothingToUndo {
+        window_s: (window_ms / 1000) as u64,
+    };
+    let Some(row) = row else { return Err(nothing) };
+    let (label, assignment, created): (i64, i64, i64) = (row.get(0), row.get(1), row.get(2));
+    if created < now - window_ms {
+        return Err(nothing);
+    }
+    sqlx::query("UPDATE labels SET undone_at = ?1 WHERE id = ?2")
+        .bind(now)
+        .bind(label)
+        .execute(&mut *conn)
+        .await?;
+    // Back to the front of the labeler's queue.
+    sqlx::query(
+        "UPDATE assignments SET state = 'open', leased_at = 0, lease_until = ?1 WHERE id = ?2",
+    )
+    .bind(now + lease_ms)
+    .bind(assignment)
+    .execute(&mut *conn)
+    .await?;
+    Ok(AssignmentView {
+        id: row.get(3),
+        lease_until: now + lease_ms,
+    })
+}

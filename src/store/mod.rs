@@ -1,0 +1,131 @@
+//! Every SQL query of pairlab (sqlx on SQLite, WAL). Nothing outside this module writes SQL.
+//!
+//! Reads go through a small pool. Every write goes through one writer task
+//! ([`writer::Writer`]) that groups whatever requests are waiting into one transaction and
+//! answers them after the commit: SQLite has a single writer anyway, and one synced commit for
+//! many labels is what keeps throughput up while every acknowledged label is on disk
+//! (`synchronous = FULL`: the WAL is fsynced at each commit).
+
+pub mod auth;
+pub mod catalog;
+pub mod labels;
+pub mod stats;
+pub mod writer;
+
+use std::str::FromStr;
+use std::time::Duration;
+
+use sha2::{Digest, Sha256};
+use sqlx::sqlite::{
+    SqliteConnectOptions, SqliteConnection, SqliteJournalMode, SqlitePool, SqlitePoolOptions,
+    SqliteSynchronous,
+};
+use sqlx::{ConnectOptions, Connection};
+
+pub use writer::Writer;
+
+static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations");
+
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    #[error("database {url}: {source}")]
+    Open { url: String, source: sqlx::Error },
+    #[error("database migrations: {0}")]
+    Migrate(#[from] sqlx::migrate::MigrateError),
+    #[error("database: {0}")]
+    Sql(#[from] sqlx::Error),
+    #[error("the database writer has stopped")]
+    WriterGone,
+    #[error("{0}")]
+    Invalid(String),
+}
+
+/// The database: a read pool plus the single writer.
+#[derive(Clone)]
+pub struct Store {
+    pub read: SqlitePool,
+    /// For the rare writes outside labeling (catalog, labelers, tokens, sessions); one
+    /// connection, taking SQLite's write lock only for its own short transactions.
+    pub write: SqlitePool,
+    pub writer: Writer,
+}
+
+fn options(url: &str) -> Result<SqliteConnectOptions, StoreError> {
+    let open = |source| StoreError::Open {
+        url: url.to_string(),
+        source,
+    };
+    Ok(SqliteConnectOptions::from_str(url)
+        .map_err(open)?
+        .create_if_missing(true)
+        .journal_mode(SqliteJournalMode::Wal)
+        // FULL: a commit returns only after the WAL is on disk, so an acknowledged label
+        // survives a power cut, not just a killed process.
+        .synchronous(SqliteSynchronous::Full)
+        .foreign_keys(true)
+        .busy_timeout(Duration::from_secs(10))
+        .disable_statement_logging())
+}
+
+impl Store {
+    /// Opens (creating if missing) the database at `url` (`sqlite:path` or a path), runs the
+    /// migrations and starts the writer.
+    pub async fn open(url: &str, config: writer::WriterConfig) -> Result<Store, StoreError> {
+        let url = if url.starts_with("sqlite:") {
+            url.to_string()
+        } else {
+            format!("sqlite:{url}")
+        };
+        let opts = options(&url)?;
+        let mut conn = SqliteConnection::connect_with(&opts)
+            .await
+            .map_err(|source| StoreError::Open {
+                url: url.clone(),
+                source,
+            })?;
+        MIGRATOR.run(&mut conn).await?;
+        let read = SqlitePoolOptions::new()
+            .max_connections(4)
+            .connect_with(opts.clone().read_only(true))
+            .await
+            .map_err(|source| StoreError::Open {
+                url: url.clone(),
+                source,
+            })?;
+        let write = SqlitePoolOptions::new()
+            .max_connections(1)
+            .connect_with(opts)
+            .await
+            .map_err(|source| StoreError::Open {
+                url: url.clone(),
+                source,
+            })?;
+        let writer = Writer::start(conn, config);
+        Ok(Store {
+            read,
+            write,
+            writer,
+        })
+    }
+}
+
+/// Now, in Unix milliseconds.
+pub fn now_ms() -> i64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_millis() as i64)
+        .unwrap_or(0)
+}
+
+/// SHA-256 of a secret token: what the database keeps instead of the token.
+pub fn token_hash(token: &str) -> Vec<u8> {
+    Sha256::digest(token.as_bytes()).to_vec()
+}
+
+/// A fresh secret (32 random bytes from the OS, hex).
+pub fn new_secret() -> String {
+    let mut b = [0u8; 32];
+    // ThreadRng: ChaCha12 seeded from the OS, reseeded periodically.
+    rand::RngCore::fill_bytes(&mut rand::rng(), &mut b);
+    hex::encode(b)
+}

@@ -1,0 +1,455 @@
+//! The REST API under /api/v1 (JSON, bearer tokens; docs/api.md and /api/v1/openapi.json).
+
+use std::collections::HashMap;
+
+use axum::body::{Body, Bytes};
+use axum::extract::rejection::QueryRejection;
+use axum::extract::{FromRequestParts, Path, Query, State};
+use axum::http::header;
+use axum::response::{IntoResponse, Response};
+use axum::routing::get;
+use axum::{Json, Router};
+use serde::{Deserialize, Serialize};
+use serde_json::{Value, json};
+
+use super::AppState;
+use super::auth::{ApiAdmin, ApiReader};
+use super::error::{ApiError, JsonBody};
+use crate::data::export::{ExportFormat, ExportItem, Outcome, record};
+use crate::data::objects::Objects;
+use crate::data::trajectory::Trajectory;
+use crate::learn::prefs::{LabelSource, Provenance};
+use crate::quality::{pair_agreement, quality};
+use crate::store::auth::{self, Role};
+use crate::store::labels::{Choice, LeftIs};
+use crate::store::stats::{self, HumanLabel, LabelFilter};
+use crate::store::{catalog, now_ms};
+
+pub fn router() -> Router<AppState> {
+    Router::new()
+        .route("/api/v1/openapi.json", get(openapi))
+        .route("/api/v1/trajectories", get(list_trajectories))
+        .route("/api/v1/trajectories/{id}", get(get_trajectory))
+        .route("/api/v1/pairs", get(list_pairs))
+        .route("/api/v1/pairs/{id}", get(get_pair))
+        .route("/api/v1/labels", get(list_labels))
+        .route("/api/v1/labelers", get(list_labelers).post(create_labeler))
+        .route("/api/v1/tokens", axum::routing::post(create_token))
+        .route("/api/v1/stats", get(get_stats))
+        .route("/api/v1/export", get(export))
+}
+
+/// `Query<T>` whose rejections name the bad parameter.
+#[derive(FromRequestParts)]
+#[from_request(via(Query), rejection(ApiError))]
+pub struct Params<T>(pub T);
+
+impl From<QueryRejection> for ApiError {
+    fn from(r: QueryRejection) -> Self {
+        ApiError::new(r.status(), "bad_query", r.body_text())
+    }
+}
+
+async fn openapi() -> impl IntoResponse {
+    (
+        [(header::CONTENT_TYPE, "application/json")],
+        include_str!("openapi.json"),
+    )
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Page {
+    #[serde(default)]
+    after: i64,
+    #[serde(default = "default_limit")]
+    limit: i64,
+}
+
+fn default_limit() -> i64 {
+    100
+}
+
+impl Page {
+    fn checked(&self) -> Result<i64, ApiError> {
+        if !(1..=1000).contains(&self.limit) {
+            return Err(ApiError::bad_request(format!(
+                "limit must be 1 to 1000, got {}",
+                self.limit
+            )));
+        }
+        Ok(self.limit)
+    }
+}
+
+/// A page of items and the `after` to pass for the next (absent at the end).
+#[derive(Serialize)]
+struct Listing<T> {
+    items: Vec<T>,
+    next_after: Option<i64>,
+}
+
+fn listing<T>(items: Vec<T>, limit: i64, id: impl Fn(&T) -> i64) -> Listing<T> {
+    let next_after = (items.len() as i64 == limit)
+        .then(|| items.last().map(&id))
+        .flatten();
+    Listing { items, next_after }
+}
+
+async fn list_trajectories(
+    State(state): State<AppState>,
+    _: ApiReader,
+    Params(page): Params<Page>,
+) -> Result<Json<Listing<catalog::TrajectoryRow>>, ApiError> {
+    let limit = page.checked()?;
+    let items = catalog::trajectories(&state.store.read, page.after, limit).await?;
+    Ok(Json(listing(items, limit, |t| t.id)))
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct TrajectoryQuery {
+    #[serde(default)]
+    arrays: bool,
+}
+
+async fn load_trajectory(objects: Objects, object: String) -> Result<Trajectory, ApiError> {
+    tokio::task::spawn_blocking(move || -> Result<Trajectory, ApiError> {
+        let bytes = objects.read(&object, "json")?;
+        serde_json::from_slice(&bytes)
+            .map_err(|e| ApiError::internal(format!("object {object}: {e}")))
+    })
+    .await
+    .map_err(ApiError::internal)?
+}
+
+async fn get_trajectory(
+    State(state): State<AppState>,
+    _: ApiReader,
+    Path(id): Path<i64>,
+    Params(q): Params<TrajectoryQuery>,
+) -> Result<Json<Value>, ApiError> {
+    let row = catalog::trajectory(&state.store.read, id)
+        .await?
+        .ok_or_else(|| ApiError::not_found(format!("no trajectory {id}")))?;
+    let mut v = serde_json::to_value(&row).map_err(ApiError::internal)?;
+    if q.arrays {
+        let t = load_trajectory(state.objects.clone(), row.object.clone()).await?;
+        v["trajectory"] = serde_json::to_value(t).map_err(ApiError::internal)?;
+    }
+    Ok(Json(v))
+}
+
+async fn list_pairs(
+    State(state): State<AppState>,
+    _: ApiReader,
+    Params(page): Params<Page>,
+) -> Result<Json<Listing<catalog::PairRow>>, ApiError> {
+    let limit = page.checked()?;
+    let items = catalog::pairs(&state.store.read, page.after, limit).await?;
+    Ok(Json(listing(items, limit, |p| p.id)))
+}
+
+async fn get_pair(
+    State(state): State<AppState>,
+    _: ApiReader,
+    Path(id): Path<i64>,
+) -> Result<Json<catalog::PairRow>, ApiError> {
+    catalog::pair(&state.store.read, id)
+        .await?
+        .map(Json)
+        .ok_or_else(|| ApiError::not_found(format!("no pair {id}")))
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct FilterQuery {
+    labeler: Option<String>,
+    since: Option<i64>,
+    until: Option<i64>,
+}
+
+impl FilterQuery {
+    fn filter(&self) -> LabelFilter {
+        LabelFilter {
+            labeler: self.labeler.clone(),
+            since: self.since,
+            until: self.until,
+        }
+    }
+}
+
+#[derive(Serialize)]
+struct LabelOut {
+    id: i64,
+    pair_id: i64,
+    labeler: String,
+    choice: Choice,
+    /// Which stored trajectory (`a` or `b` of the pair) was on the left.
+    left_is: LeftIs,
+    chosen_traj: Option<i64>,
+    key: String,
+    decision_ms: i64,
+    created_at: i64,
+}
+
+async fn list_labels(
+    State(state): State<AppState>,
+    _: ApiReader,
+    Params(q): Params<FilterQuery>,
+) -> Result<Json<Vec<LabelOut>>, ApiError> {
+    let labels = stats::human_labels(&state.store.read, &q.filter()).await?;
+    Ok(Json(
+        labels
+            .into_iter()
+            .map(|l| LabelOut {
+                id: l.id,
+                pair_id: l.pair_id,
+                labeler: l.labeler,
+                choice: l.choice,
+                left_is: l.left_is,
+                chosen_traj: l.chosen_traj,
+                key: l.key,
+                decision_ms: l.decision_ms,
+                created_at: l.created_at,
+            })
+            .collect(),
+    ))
+}
+
+async fn list_labelers(
+    State(state): State<AppState>,
+    _: ApiReader,
+) -> Result<Json<Vec<auth::Labeler>>, ApiError> {
+    Ok(Json(auth::labelers(&state.store.read).await?))
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct NewLabelerBody {
+    name: String,
+}
+
+async fn create_labeler(
+    State(state): State<AppState>,
+    _: ApiAdmin,
+    JsonBody(body): JsonBody<NewLabelerBody>,
+) -> Result<(axum::http::StatusCode, Json<Value>), ApiError> {
+    let made = auth::create_labeler(&state.store.write, &body.name).await?;
+    Ok((
+        axum::http::StatusCode::CREATED,
+        Json(json!({
+            "labeler": made.labeler,
+            "invite_path": format!("/join/{}", made.invite),
+        })),
+    ))
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct NewTokenBody {
+    name: String,
+    role: Role,
+}
+
+async fn create_token(
+    State(state): State<AppState>,
+    _: ApiAdmin,
+    JsonBody(body): JsonBody<NewTokenBody>,
+) -> Result<(axum::http::StatusCode, Json<Value>), ApiError> {
+    if body.name.trim().is_empty() || body.name.len() > 100 {
+        return Err(ApiError::bad_request(
+            "a token's name must be 1 to 100 characters",
+        ));
+    }
+    let token = auth::create_token(&state.store.write, body.name.trim(), body.role).await?;
+    Ok((
+        axum::http::StatusCode::CREATED,
+        Json(json!({"name": body.name.trim(), "role": body.role, "token": token})),
+    ))
+}
+
+async fn get_stats(
+    State(state): State<AppState>,
+    _: ApiReader,
+    Params(q): Params<FilterQuery>,
+) -> Result<Json<Value>, ApiError> {
+    let counts = stats::counts(&state.store.read).await?;
+    let labels = stats::human_labels(&state.store.read, &q.filter()).await?;
+    let q = tokio::task::spawn_blocking(move || quality(&labels))
+        .await
+        .map_err(ApiError::internal)?;
+    Ok(Json(
+        json!({"counts": counts, "quality": q, "at": now_ms()}),
+    ))
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ExportQuery {
+    #[serde(default = "default_format")]
+    format: String,
+    #[serde(default = "default_source")]
+    source: String,
+    labeler: Option<String>,
+    since: Option<i64>,
+    until: Option<i64>,
+    /// Human labels only on pairs whose labels agree at least this much (0..1, majority share).
+    min_agreement: Option<f64>,
+}
+
+fn default_format() -> String {
+    "pairlab".into()
+}
+fn default_source() -> String {
+    "human".into()
+}
+
+fn human_item(l: &HumanLabel) -> Option<ExportItem> {
+    let outcome = match l.choice {
+        Choice::CantTell => return None,
+        Choice::Equal => Outcome::Tie,
+        Choice::Left | Choice::Right if l.chosen_traj == Some(l.traj_a) => Outcome::First,
+        Choice::Left | Choice::Right => Outcome::Second,
+    };
+    Some(ExportItem {
+        pair_id: l.pair_id,
+        source: LabelSource::Human,
+        labeler: Some(l.labeler.clone()),
+        first: l.object_a.clone(),
+        second: l.object_b.clone(),
+        outcome,
+        first_on_left: Some(l.left_is == LeftIs::A),
+        provenance: Provenance {
+            label_id: l.id,
+            labeled_at: l.created_at,
+            key: Some(l.key.clone()),
+            decision_ms: Some(l.decision_ms),
+        },
+    })
+}
+
+/// Streams the dataset as JSON lines: the records are built one at a time on a blocking
+/// thread (trajectories are read from the data dir) and sent as they are made.
+async fn export(
+    State(state): State<AppState>,
+    _: ApiReader,
+    Params(q): Params<ExportQuery>,
+) -> Result<Response, ApiError> {
+    let format = ExportFormat::parse(&q.format).ok_or_else(|| {
+        ApiError::bad_request(format!(
+            "format must be pairlab, trl or soft, got {:?}",
+            q.format
+        ))
+    })?;
+    let (human, synthetic) = match q.source.as_str() {
+        "human" => (true, false),
+        "synthetic" => (false, true),
+        "both" => (true, true),
+        s => {
+            return Err(ApiError::bad_request(format!(
+                "source must be human, synthetic or both, got {s:?}"
+            )));
+        }
+    };
+    if let Some(a) = q.min_agreement
+        && !(0.0..=1.0).contains(&a)
+    {
+        return Err(ApiError::bad_request(format!(
+            "min_agreement must be between 0 and 1, got {a}"
+        )));
+    }
+    let filter = LabelFilter {
+        labeler: q.labeler.clone(),
+        since: q.since,
+        until: q.until,
+    };
+    let mut items = Vec::new();
+    if human {
+        let labels = stats::human_labels(&state.store.read, &filter).await?;
+        let agreement: HashMap<i64, f64> = pair_agreement(&labels);
+        items.extend(
+            labels
+                .iter()
+                .filter(|l| match q.min_agreement {
+                    Some(min) => agreement.get(&l.pair_id).is_some_and(|&a| a >= min),
+                    None => true,
+                })
+                .filter_map(human_item),
+        );
+    }
+    if synthetic {
+        for s in stats::synthetic_labels(&state.store.read, &filter).await? {
+            items.push(ExportItem {
+                pair_id: s.pair_id,
+                source: LabelSource::Synthetic,
+                labeler: None,
+                first: s.object_a,
+                second: s.object_b,
+                outcome: match s.chosen_traj {
+                    Some(c) if c == s.traj_a => Outcome::First,
+                    Some(_) => Outcome::Second,
+                    None => Outcome::Tie,
+                },
+                first_on_left: None,
+                provenance: Provenance {
+                    label_id: s.pair_id,
+                    labeled_at: s.created_at,
+                    key: None,
+                    decision_ms: None,
+                },
+            });
+        }
+    }
+    let (tx, rx) = tokio::sync::mpsc::channel::<Result<Bytes, std::io::Error>>(8);
+    let objects = state.objects.clone();
+    tokio::task::spawn_blocking(move || {
+        let mut cache: HashMap<String, Trajectory> = HashMap::new();
+        let mut load = |id: &str| -> Result<Trajectory, std::io::Error> {
+            if let Some(t) = cache.get(id) {
+                return Ok(t.clone());
+            }
+            let bytes = objects.read(id, "json").map_err(std::io::Error::other)?;
+            let t: Trajectory = serde_json::from_slice(&bytes)
+                .map_err(|e| std::io::Error::other(format!("object {id}: {e}")))?;
+            if cache.len() > 256 {
+                cache.clear();
+            }
+            cache.insert(id.to_string(), t.clone());
+            Ok(t)
+        };
+        for item in &items {
+            let line = load(&item.first).and_then(|a| {
+                let b = load(&item.second)?;
+                record(format, item, &a, &b).map_err(std::io::Error::other)
+            });
+            let msg = match line {
+                Ok(None) => continue,
+                Ok(Some(mut l)) => {
+                    l.push('\n');
+                    Ok(Bytes::from(l))
+                }
+                // The stream breaks off: the client sees an incomplete body, never a
+                // silently shorter dataset.
+                Err(e) => Err(e),
+            };
+            let stop = msg.is_err();
+            if tx.blocking_send(msg).is_err() || stop {
+                break;
+            }
+        }
+    });
+    let stream =
+        futures_util::stream::unfold(rx, |mut rx| async move { rx.recv().await.map(|x| (x, rx)) });
+    Ok((
+        [
+            (header::CONTENT_TYPE, "application/x-ndjson"),
+            (
+                header::CONTENT_DISPOSITION,
+                "attachment; filename=\"preferences.jsonl\"",
+            ),
+        ],
+        Body::from_stream(stream),
+    )
+        .into_response())
+}

@@ -1,0 +1,223 @@
+// pairlab labeling page: two clips under one shared control, frame-locked; keys 1/2 answer.
+// The page knows assignments only by opaque ids; it never sees which trajectory is which.
+"use strict";
+(() => {
+  const csrf = document.querySelector('meta[name="csrf-token"]').content;
+  const $ = (id) => document.getElementById(id);
+  const status = $("status");
+  let queue = [];          // assignments held, current first
+  let current = null;      // {a, left, right, readyAt, shownAt}
+  let preloaded = null;    // {id, left, right} video elements loading in the background
+  let busy = false;
+  let loop = true;
+  let rate = 1;
+  const rates = [0.25, 0.5, 1, 2, 4];
+
+  function say(msg, error) {
+    status.textContent = msg || "";
+    status.className = error ? "error" : "";
+  }
+
+  async function post(path, body) {
+    const r = await fetch(path, {
+      method: "POST",
+      headers: { "Content-Type": "application/json", "X-CSRF-Token": csrf },
+      body: JSON.stringify(body || {}),
+      credentials: "same-origin",
+    });
+    const json = await r.json().catch(() => ({}));
+    if (!r.ok) {
+      const e = new Error((json.error && json.error.message) || r.statusText);
+      e.code = json.error && json.error.code;
+      e.status = r.status;
+      throw e;
+    }
+    return json;
+  }
+
+  function makeVideo(src, poster) {
+    const v = document.createElement("video");
+    v.muted = true;
+    v.playsInline = true;
+    v.preload = "auto";
+    v.poster = poster;
+    v.src = src;
+    return v;
+  }
+
+  function elementsFor(a) {
+    if (preloaded && preloaded.id === a.id) {
+      const p = preloaded;
+      preloaded = null;
+      return p;
+    }
+    return { id: a.id, left: makeVideo(a.left.video, a.left.poster), right: makeVideo(a.right.video, a.right.poster) };
+  }
+
+  function preloadNext() {
+    const next = queue[1];
+    const box = $("preload");
+    if (!next) return;
+    if (preloaded && preloaded.id === next.id) return;
+    box.replaceChildren();
+    preloaded = { id: next.id, left: makeVideo(next.left.video, next.left.poster), right: makeVideo(next.right.video, next.right.poster) };
+    box.append(preloaded.left, preloaded.right);
+  }
+
+  function showProgress(p) {
+    if (!p) return;
+    $("progress").textContent = `${p.done} done · ${p.remaining} to go`;
+    $("progress-bar").max = Math.max(1, p.done + p.remaining);
+    $("progress-bar").value = p.done;
+  }
+
+  // The longer clip leads; the other follows it (and holds its last frame when shorter).
+  function lead() {
+    const { left, right } = current;
+    return (right.duration || 0) > (left.duration || 0) ? [right, left] : [left, right];
+  }
+
+  function both(f) {
+    if (current) { f(current.left); f(current.right); }
+  }
+
+  function show(a) {
+    const els = elementsFor(a);
+    els.left.id = "left";
+    els.right.id = "right";
+    $("left").replaceWith(els.left);
+    $("right").replaceWith(els.right);
+    current = { a, left: els.left, right: els.right, readyAt: null, shownAt: performance.now() };
+    both((v) => { v.playbackRate = rate; v.loop = false; });
+    const ready = () => {
+      if (current && current.left.readyState >= 3 && current.right.readyState >= 3 && current.readyAt === null) {
+        current.readyAt = performance.now();
+        play();
+      }
+    };
+    both((v) => { v.addEventListener("canplay", ready); v.addEventListener("loadeddata", ready); });
+    ready();
+    preloadNext();
+    say("");
+  }
+
+  function play() { both((v) => { v.play().catch(() => {}); }); $("play").textContent = "Pause"; }
+  function pause() { both((v) => v.pause()); $("play").textContent = "Play"; }
+  function playing() { return current && !lead()[0].paused; }
+  function seek(t) {
+    both((v) => { v.currentTime = Math.min(t, v.duration || t); });
+  }
+
+  function tick() {
+    if (current) {
+      const [m, s] = lead();
+      if (m.duration) {
+        if (!m.paused) {
+          const want = Math.min(m.currentTime, s.duration || m.currentTime);
+          // Frame-lock: more than half a frame (at 20 fps) apart, the follower jumps.
+          if (Math.abs(s.currentTime - want) > 0.025) s.currentTime = want;
+          if (s.paused && !s.ended && s.currentTime < (s.duration || 0)) s.play().catch(() => {});
+        }
+        if (m.ended) {
+          if (loop) { seek(0); play(); } else { pause(); }
+        }
+        $("scrub").value = Math.round((m.currentTime / m.duration) * 1000);
+        $("time").textContent = `${m.currentTime.toFixed(1)} s`;
+      }
+    }
+    requestAnimationFrame(tick);
+  }
+
+  async function refill() {
+    const r = await post("/label/queue");
+    const shownId = current && current.a.id;
+    queue = r.assignments;
+    // Keep what is on screen first if the server still holds it for us.
+    const i = queue.findIndex((a) => a.id === shownId);
+    if (i > 0) queue.unshift(...queue.splice(i, 1));
+    showProgress(r.progress);
+    if (!queue.length) {
+      current = null;
+      pause();
+      say("All done: no pairs left to label. Thank you!");
+      return;
+    }
+    if (!current || current.a.id !== queue[0].id) show(queue[0]);
+    else preloadNext();
+  }
+
+  async function answer(choice, key) {
+    if (busy || !current) return;
+    busy = true;
+    const started = current.readyAt ?? current.shownAt;
+    const body = { assignment: current.a.id, choice, key, decision_ms: Math.max(0, Math.round(performance.now() - started)) };
+    try {
+      const r = await post("/label/answer", body);
+      showProgress(r.progress);
+      queue.shift();
+      window.pairlab.answered.push({ assignment: body.assignment, choice, key });
+      if (queue.length) show(queue[0]); else { current = null; }
+      await refill();
+    } catch (e) {
+      if (e.code === "lease_expired") { say("That pair's time ran out; here is another."); current = null; await refill().catch(() => {}); }
+      else say(`Not recorded: ${e.message}`, true);
+    } finally {
+      busy = false;
+    }
+  }
+
+  async function undo() {
+    if (busy) return;
+    busy = true;
+    try {
+      const r = await post("/label/undo");
+      showProgress(r.progress);
+      queue = [r.assignment, ...queue.filter((a) => a.id !== r.assignment.id)];
+      window.pairlab.answered.pop();
+      show(queue[0]);
+      say("Undone: answer this pair again.");
+    } catch (e) {
+      say(e.message, true);
+    } finally {
+      busy = false;
+    }
+  }
+
+  const keys = { "1": ["left", "1"], "2": ["right", "2"], "3": ["equal", "3"], "=": ["equal", "="], "0": ["cant_tell", "0"], "x": ["cant_tell", "x"] };
+  document.addEventListener("keydown", (ev) => {
+    if (ev.ctrlKey || ev.metaKey || ev.altKey || ev.repeat) return;
+    const k = ev.key;
+    if (keys[k]) { ev.preventDefault(); answer(keys[k][0], keys[k][1]); }
+    else if (k === "u" || k === "Backspace") { ev.preventDefault(); undo(); }
+    else if (k === " ") { ev.preventDefault(); playing() ? pause() : play(); }
+    else if (k === "r") { seek(0); play(); }
+    else if (k === "l") { loop = !loop; $("loop").checked = loop; }
+    else if (k === "[" || k === "]") {
+      const i = Math.max(0, Math.min(rates.length - 1, rates.indexOf(rate) + (k === "]" ? 1 : -1)));
+      setRate(rates[i]);
+    }
+  });
+
+  function setRate(r) { rate = r; $("speed").value = String(r); both((v) => { v.playbackRate = r; }); }
+  $("play").onclick = () => (playing() ? pause() : play());
+  $("restart").onclick = () => { seek(0); play(); };
+  $("loop").onchange = (e) => { loop = e.target.checked; };
+  $("speed").onchange = (e) => setRate(Number(e.target.value));
+  $("scrub").oninput = (e) => { if (!current) return; pause(); seek((Number(e.target.value) / 1000) * (lead()[0].duration || 0)); };
+  document.querySelectorAll(".answers button[data-choice]").forEach((b) => {
+    b.onclick = () => answer(b.dataset.choice, "click");
+  });
+  $("undo").onclick = () => undo();
+
+  // For tests and for the curious: what is on screen (opaque ids only).
+  window.pairlab = {
+    answered: [],
+    current: () => current && current.a.id,
+    ready: () => !!(current && current.readyAt !== null),
+    busy: () => busy,
+    videos: () => current && { left: current.left.src, right: current.right.src },
+    drift: () => current ? Math.abs(current.left.currentTime - current.right.currentTime) : null,
+  };
+  refill().catch((e) => say(`Could not load pairs: ${e.message}`, true));
+  requestAnimationFrame(tick);
+})();

@@ -1,0 +1,273 @@
+//! Shared by the server tests: a small rendered Pusher project made once with the real binary,
+//! copied per test; the real `pairlab serve` on an ephemeral port; labeler and API clients.
+#![allow(dead_code)]
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::OnceLock;
+
+use serde_json::Value;
+
+pub const ADMIN: &str = "test-admin-token-0123456789";
+
+pub fn pairlab(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_pairlab"))
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+pub fn ok(o: std::process::Output) -> String {
+    assert!(
+        o.status.success(),
+        "{}\n{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+/// Pairs in the template project.
+pub const PAIRS: usize = 4;
+
+/// A data dir with PAIRS rendered random-policy Pusher pairs (made once per test binary).
+fn template() -> &'static Path {
+    static T: OnceLock<PathBuf> = OnceLock::new();
+    T.get_or_init(|| {
+        let dir =
+            std::env::temp_dir().join(format!("pairlab-server-template-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let rollouts = dir.join("pairs.jsonl");
+        ok(pairlab(&[
+            "rollout",
+            "--env",
+            "Pusher-v5",
+            "--episodes",
+            &(2 * PAIRS).to_string(),
+            "--group",
+            "2",
+            "--seed",
+            "11",
+            "--out",
+            rollouts.to_str().unwrap(),
+        ]));
+        let data = dir.join("data");
+        ok(pairlab(&[
+            "pairs",
+            "add",
+            "--data",
+            data.to_str().unwrap(),
+            "--trajectories",
+            rollouts.to_str().unwrap(),
+            "--labels-per-pair",
+            "2",
+            "--gold-fraction",
+            "0.25",
+            "--repeat-fraction",
+            "0",
+        ]));
+        data
+    })
+}
+
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let e = e.unwrap();
+        let dest = to.join(e.file_name());
+        if e.file_type().unwrap().is_dir() {
+            copy_dir(&e.path(), &dest);
+        } else {
+            std::fs::copy(e.path(), dest).unwrap();
+        }
+    }
+}
+
+/// A fresh copy of the template project.
+pub fn project(dir: &Path) -> PathBuf {
+    let data = dir.join("data");
+    copy_dir(template(), &data);
+    data
+}
+
+/// The real server, killed when dropped.
+pub struct Server {
+    pub child: Child,
+    pub base: String,
+    pub data: PathBuf,
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+pub fn start(data: &Path, extra: &[&str]) -> Server {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_pairlab"))
+        .args(["serve", "--bind", "127.0.0.1:0", "--data"])
+        .arg(data)
+        .args(["--admin-token", ADMIN])
+        .args(extra)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .unwrap();
+    let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
+    let base = loop {
+        let line = lines
+            .next()
+            .expect("the server exited before listening")
+            .unwrap();
+        if let Some(url) = line.strip_prefix("listening on ") {
+            break url.trim().to_string();
+        }
+    };
+    // Keep draining stdout so the server never blocks on a full pipe.
+    std::thread::spawn(move || for _ in lines {});
+    Server {
+        child,
+        base,
+        data: data.to_path_buf(),
+    }
+}
+
+pub fn client() -> reqwest::Client {
+    reqwest::Client::builder()
+        .redirect(reqwest::redirect::Policy::none())
+        .build()
+        .unwrap()
+}
+
+pub async fn json(r: reqwest::Response) -> (u16, Value) {
+    let status = r.status().as_u16();
+    let text = r.text().await.unwrap();
+    let v = serde_json::from_str(&text).unwrap_or(Value::String(text));
+    (status, v)
+}
+
+pub async fn api_get(base: &str, path: &str) -> (u16, Value) {
+    json(
+        client()
+            .get(format!("{base}{path}"))
+            .bearer_auth(ADMIN)
+            .send()
+            .await
+            .unwrap(),
+    )
+    .await
+}
+
+pub async fn api_post(base: &str, path: &str, body: Value) -> (u16, Value) {
+    json(
+        client()
+            .post(format!("{base}{path}"))
+            .bearer_auth(ADMIN)
+            .json(&body)
+            .send()
+            .await
+            .unwrap(),
+    )
+    .await
+}
+
+/// Creates a labeler through the API; returns the invite path.
+pub async fn new_labeler(base: &str, name: &str) -> String {
+    let (s, v) = api_post(
+        base,
+        "/api/v1/labelers",
+        serde_json::json!({ "name": name }),
+    )
+    .await;
+    assert_eq!(s, 201, "{v}");
+    v["invite_path"].as_str().unwrap().to_string()
+}
+
+/// A labeler's browser, minus the browser: session cookie and CSRF token.
+pub struct Labeler {
+    pub client: reqwest::Client,
+    pub base: String,
+    pub cookie: String,
+    pub csrf: String,
+}
+
+impl Labeler {
+    pub async fn join(base: &str, invite_path: &str) -> Labeler {
+        let c = client();
+        let r = c.get(format!("{base}{invite_path}")).send().await.unwrap();
+        assert_eq!(r.status().as_u16(), 303, "join redirects to /label");
+        let set = r.headers()["set-cookie"].to_str().unwrap().to_string();
+        assert!(
+            set.contains("HttpOnly") && set.contains("SameSite=Strict"),
+            "{set}"
+        );
+        let cookie = set.split(';').next().unwrap().to_string();
+        let page = c
+            .get(format!("{base}/label"))
+            .header("cookie", &cookie)
+            .send()
+            .await
+            .unwrap()
+            .text()
+            .await
+            .unwrap();
+        let csrf = page
+            .split("name=\"csrf-token\" content=\"")
+            .nth(1)
+            .and_then(|s| s.split('"').next())
+            .expect("csrf meta")
+            .to_string();
+        Labeler {
+            client: c,
+            base: base.to_string(),
+            cookie,
+            csrf,
+        }
+    }
+
+    pub async fn post(&self, path: &str, body: Value) -> (u16, Value) {
+        json(
+            self.client
+                .post(format!("{}{path}", self.base))
+                .header("cookie", &self.cookie)
+                .header("x-csrf-token", &self.csrf)
+                .json(&body)
+                .send()
+                .await
+                .unwrap(),
+        )
+        .await
+    }
+
+    pub async fn queue(&self) -> Vec<Value> {
+        let (s, v) = self.post("/label/queue", serde_json::json!({})).await;
+        assert_eq!(s, 200, "{v}");
+        v["assignments"].as_array().unwrap().clone()
+    }
+
+    pub async fn answer(&self, id: &str, choice: &str) -> (u16, Value) {
+        self.post(
+            "/label/answer",
+            serde_json::json!({"assignment": id, "choice": choice, "key": "1", "decision_ms": 1234}),
+        )
+        .await
+    }
+}
+
+/// The export as parsed JSON lines.
+pub async fn export(base: &str, query: &str) -> Vec<Value> {
+    let r = client()
+        .get(format!("{base}/api/v1/export?{query}"))
+        .bearer_auth(ADMIN)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 200);
+    let text = r.text().await.unwrap();
+    text.lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
