@@ -29,6 +29,7 @@ pub fn router() -> Router<AppState> {
         .route("/media/{assignment}/{file}", get(media))
         .route("/static/label.js", get(label_js))
         .route("/static/style.css", get(style_css))
+        .route("/favicon.ico", get(|| async { StatusCode::NO_CONTENT }))
 }
 
 #[derive(Template)]

@@ -1,0 +1,61 @@
+//! The labeling page in a real headless Chromium (Debian's, driven by playwright-core): a
+//! labeler opens their invite link, both videos play under the shared controls, keys '1' and
+//! '2' record the trajectories on the sides shown, undo works, and the export holds exactly
+//! what was pressed.
+
+mod common;
+
+use common::*;
+use serde_json::Value;
+
+#[tokio::test(flavor = "multi_thread")]
+async fn a_labeler_labels_with_the_keyboard_in_chromium() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = start(&project(dir.path()), &[]);
+    let base = server.base.clone();
+    let invite = new_labeler(&base, "ann").await;
+    let out = tokio::task::spawn_blocking(move || {
+        std::process::Command::new("node")
+            .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/browser/label.mjs"))
+            .args([&base, &invite])
+            .output()
+            .expect("node (make setup installs it)")
+    })
+    .await
+    .unwrap();
+    assert!(
+        out.status.success(),
+        "browser run failed:\n{}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let report: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(report["errors"], serde_json::json!([]), "{report}");
+    assert_eq!(report["progress"], format!("3 done · {} to go", PAIRS - 3));
+    let shown = report["shown"].as_array().unwrap();
+    assert_eq!(shown.len(), 3);
+
+    // What was recorded: one live label per pair shown (the undone one kept aside).
+    let base = &server.base;
+    let (_, labels) = api_get(base, "/api/v1/labels").await;
+    let labels = labels.as_array().unwrap();
+    assert_eq!(labels.len(), 3);
+    let (_, stats) = api_get(base, "/api/v1/stats").await;
+    assert_eq!(stats["counts"]["labels_undone"], 1);
+    let exported = export(base, "format=pairlab").await;
+    assert_eq!(exported.len(), 3);
+    for ((s, label), rec) in shown.iter().zip(labels).zip(&exported) {
+        let key = s["key"].as_str().unwrap();
+        assert_eq!(label["key"], key);
+        assert_eq!(label["choice"], if key == "1" { "left" } else { "right" });
+        // The chosen trajectory's video is the one the browser showed on the pressed side.
+        let (_, chosen) =
+            api_get(base, &format!("/api/v1/trajectories/{}", label["chosen_traj"])).await;
+        let pressed_side = if key == "1" { &s["left"] } else { &s["right"] };
+        let other_side = if key == "1" { &s["right"] } else { &s["left"] };
+        assert_eq!(&chosen["video"], pressed_side, "{s} {chosen}");
+        assert_ne!(&chosen["video"], other_side);
+        assert_eq!(rec["shown_left"], if key == "1" { "chosen" } else { "rejected" });
+        assert!(label["decision_ms"].as_i64().unwrap() > 0);
+    }
+}
