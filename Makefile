@@ -4,7 +4,7 @@
 CARGO ?= cargo
 OUT ?= out
 
-.PHONY: setup build demo test lint bench bench-render fixtures clean-deps
+.PHONY: setup build demo test lint bench bench-render bench-serve fixtures clean-deps
 
 setup:
 	@bash scripts/setup.sh
@@ -41,6 +41,11 @@ bench: setup
 ## Rendering and encoding speed against Gymnasium's own render loop (docs/perf.md; ~5 min).
 bench-render: setup
 	$(CARGO) run --release --bin bench_render
+
+## Labeling-server load: 100 concurrent labelers on loopback against the real server (docs/perf.md).
+bench-serve: setup
+	$(CARGO) build --release --bin pairlab --bin bench_serve
+	./target/release/bench_serve
 
 ## Re-record the Gymnasium reference trajectories in tests/fixtures/gym (docs/formats.md).
 fixtures: setup

@@ -107,6 +107,20 @@ CREATE TABLE assignments (
 );
 CREATE INDEX assignments_labeler ON assignments(labeler_id, pair_id);
 CREATE INDEX assignments_open ON assignments(lease_until) WHERE state = 'open';
+-- What a labeler holds right now, without reading their history.
+CREATE INDEX assignments_held ON assignments(labeler_id, leased_at) WHERE state = 'open';
+
+-- A pair's `taken` counts its open and answered assignments; the triggers keep it so inside
+-- the statement that changes an assignment (one round trip less per lease and per expiry).
+CREATE TRIGGER assignment_taken AFTER INSERT ON assignments
+BEGIN
+    UPDATE pairs SET taken = taken + 1 WHERE id = NEW.pair_id;
+END;
+CREATE TRIGGER assignment_expired AFTER UPDATE OF state ON assignments
+    WHEN OLD.state = 'open' AND NEW.state = 'expired'
+BEGIN
+    UPDATE pairs SET taken = taken - 1 WHERE id = NEW.pair_id AND taken > 0;
+END;
 
 CREATE TABLE labels (
     id           INTEGER PRIMARY KEY,
@@ -126,7 +140,15 @@ CREATE TABLE labels (
 );
 CREATE UNIQUE INDEX labels_live ON labels(assignment_id) WHERE undone_at IS NULL;
 CREATE INDEX labels_labeler ON labels(labeler_id, created_at);
+-- Counting a labeler's live labels from the index alone.
+CREATE INDEX labels_live_by_labeler ON labels(labeler_id) WHERE undone_at IS NULL;
 CREATE INDEX labels_pair ON labels(pair_id);
+
+-- A live label answers its assignment; undoing it reopens it (the undo sets the new lease).
+CREATE TRIGGER label_answers AFTER INSERT ON labels
+BEGIN
+    UPDATE assignments SET state = 'answered' WHERE id = NEW.assignment_id;
+END;
 
 -- The higher environment return wins (equal returns: a tie).
 CREATE TABLE synthetic_labels (

@@ -153,11 +153,12 @@
     const body = { assignment: current.a.id, choice, key, decision_ms: Math.max(0, Math.round(performance.now() - started)) };
     try {
       const r = await post("/label/answer", body);
-      showProgress(r.progress);
-      queue.shift();
       window.pairlab.answered.push({ assignment: body.assignment, choice, key });
-      if (queue.length) show(queue[0]); else { current = null; }
-      await refill();
+      // The answer comes back with the topped-up queue: the next pair is already loading.
+      queue = r.assignments.filter((a) => a.id !== body.assignment);
+      showProgress(r.progress);
+      if (queue.length) show(queue[0]);
+      else { current = null; pause(); say("All done: no pairs left to label. Thank you!"); }
     } catch (e) {
       if (e.code === "lease_expired") { say("That pair's time ran out; here is another."); current = null; await refill().catch(() => {}); }
       else say(`Not recorded: ${e.message}`, true);

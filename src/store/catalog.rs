@@ -337,22 +337,35 @@ pub async fn assignment_media(
     Ok(v.zip(p))
 }
 
-/// Counts for one labeler's progress bar: answered (live labels) and still available to them.
-pub async fn progress(pool: &SqlitePool, labeler: i64) -> Result<(i64, i64), StoreError> {
-    let done: i64 = sqlx::query_scalar(
-        "SELECT COUNT(*) FROM labels WHERE labeler_id = ?1 AND undone_at IS NULL",
+/// Ready pairs that still want labels (all labelers together).
+pub async fn open_pairs(pool: &SqlitePool) -> Result<i64, StoreError> {
+    Ok(
+        sqlx::query_scalar("SELECT COUNT(*) FROM pairs WHERE ready = 1 AND taken < wanted")
+            .fetch_one(pool)
+            .await?,
+    )
+}
+
+/// A labeler's answered pairs (live labels) and the pairs they hold now: cheap (index-only).
+pub async fn done_and_held(pool: &SqlitePool, labeler: i64) -> Result<(i64, i64), StoreError> {
+    let r = sqlx::query(
+        "SELECT (SELECT COUNT(*) FROM labels WHERE labeler_id = ?1 AND undone_at IS NULL), \
+         (SELECT COUNT(*) FROM assignments WHERE labeler_id = ?1 AND state = 'open')",
     )
     .bind(labeler)
     .fetch_one(pool)
     .await?;
-    let remaining: i64 = sqlx::query_scalar(
-        "SELECT COUNT(*) FROM pairs p WHERE p.ready = 1 AND NOT EXISTS (SELECT 1 FROM labels l \
-         WHERE l.pair_id = p.id AND l.labeler_id = ?1 AND l.undone_at IS NULL) AND \
-         (p.taken < p.wanted OR EXISTS (SELECT 1 FROM assignments a WHERE a.pair_id = p.id AND \
-         a.labeler_id = ?1 AND a.state = 'open'))",
+    Ok((r.get(0), r.get(1)))
+}
+
+/// Open pairs (still wanting labels) that the labeler holds or answered: those are not "to go"
+/// for them. Reads the labeler's whole history, so callers cache it for a moment.
+pub async fn touched_open(pool: &SqlitePool, labeler: i64) -> Result<i64, StoreError> {
+    Ok(sqlx::query_scalar(
+        "SELECT COUNT(*) FROM assignments a JOIN pairs p ON p.id = a.pair_id \
+         WHERE a.labeler_id = ?1 AND a.state <> 'expired' AND p.ready = 1 AND p.taken < p.wanted",
     )
     .bind(labeler)
     .fetch_one(pool)
-    .await?;
-    Ok((done, remaining))
+    .await?)
 }

@@ -126,23 +126,15 @@ impl From<StoreError> for LabelError {
     }
 }
 
-/// Marks leases that ran out as expired and gives their slots back to the pairs.
+/// Marks leases that ran out as expired (a trigger gives their slots back to the pairs).
 pub async fn expire_leases(conn: &mut SqliteConnection, now: i64) -> Result<u64, sqlx::Error> {
-    let rows = sqlx::query(
-        "UPDATE assignments SET state = 'expired' WHERE state = 'open' AND lease_until < ?1 \
-         RETURNING pair_id",
+    Ok(sqlx::query(
+        "UPDATE assignments SET state = 'expired' WHERE state = 'open' AND lease_until < ?1",
     )
     .bind(now)
-    .fetch_all(&mut *conn)
-    .await?;
-    for r in &rows {
-        let pair: i64 = r.get(0);
-        sqlx::query("UPDATE pairs SET taken = taken - 1 WHERE id = ?1 AND taken > 0")
-            .bind(pair)
-            .execute(&mut *conn)
-            .await?;
-    }
-    Ok(rows.len() as u64)
+    .execute(&mut *conn)
+    .await?
+    .rows_affected())
 }
 
 /// Tops the labeler's open assignments up to `want` (a current pair and the next ones, so the
@@ -156,25 +148,21 @@ pub async fn lease(
     now: i64,
     lease_ms: i64,
 ) -> Result<Vec<AssignmentView>, LabelError> {
-    let held: i64 = sqlx::query_scalar(
-        "SELECT COUNT(*) FROM assignments WHERE labeler_id = ?1 AND state = 'open' \
-         AND lease_until >= ?2",
+    let mut held: Vec<AssignmentView> = sqlx::query(
+        "SELECT public_id, lease_until FROM assignments WHERE labeler_id = ?1 AND state = 'open' \
+         AND lease_until >= ?2 ORDER BY leased_at, id",
     )
     .bind(labeler)
     .bind(now)
-    .fetch_one(&mut *conn)
-    .await?;
-    for _ in held.max(0) as usize..want {
-        let pair: Option<i64> = sqlx::query_scalar(
-            "SELECT p.id FROM pairs p WHERE p.ready = 1 AND p.taken < p.wanted \
-             AND NOT EXISTS (SELECT 1 FROM assignments a WHERE a.pair_id = p.id \
-                             AND a.labeler_id = ?1 AND a.state <> 'expired') \
-             ORDER BY p.id LIMIT 1",
-        )
-        .bind(labeler)
-        .fetch_optional(&mut *conn)
-        .await?;
-        let Some(pair) = pair else { break };
+    .fetch_all(&mut *conn)
+    .await?
+    .iter()
+    .map(|r| AssignmentView {
+        id: r.get(0),
+        lease_until: r.get(1),
+    })
+    .collect();
+    while held.len() < want {
         let mut id = [0u8; 16];
         rng.fill(&mut id);
         let left = if rng.random::<bool>() {
@@ -182,38 +170,34 @@ pub async fn lease(
         } else {
             LeftIs::B
         };
-        sqlx::query(
+        let id = hex::encode(id);
+        // Claim the first open pair this labeler has not touched, in one statement.
+        let claimed = sqlx::query(
             "INSERT INTO assignments (public_id, pair_id, labeler_id, left_is, state, leased_at, \
-             lease_until, created_at) VALUES (?1, ?2, ?3, ?4, 'open', ?5, ?6, ?5)",
+             lease_until, created_at) \
+             SELECT ?1, p.id, ?2, ?3, 'open', ?4, ?5, ?4 FROM pairs p \
+             WHERE p.ready = 1 AND p.taken < p.wanted \
+             AND NOT EXISTS (SELECT 1 FROM assignments a WHERE a.pair_id = p.id \
+                             AND a.labeler_id = ?2 AND a.state <> 'expired') \
+             ORDER BY p.id LIMIT 1",
         )
-        .bind(hex::encode(id))
-        .bind(pair)
+        .bind(&id)
         .bind(labeler)
         .bind(left.as_str())
         .bind(now)
         .bind(now + lease_ms)
         .execute(&mut *conn)
-        .await?;
-        sqlx::query("UPDATE pairs SET taken = taken + 1 WHERE id = ?1")
-            .bind(pair)
-            .execute(&mut *conn)
-            .await?;
+        .await?
+        .rows_affected();
+        if claimed == 0 {
+            break;
+        }
+        held.push(AssignmentView {
+            id,
+            lease_until: now + lease_ms,
+        });
     }
-    let rows = sqlx::query(
-        "SELECT public_id, lease_until FROM assignments WHERE labeler_id = ?1 AND state = 'open' \
-         AND lease_until >= ?2 ORDER BY leased_at, id",
-    )
-    .bind(labeler)
-    .bind(now)
-    .fetch_all(&mut *conn)
-    .await?;
-    Ok(rows
-        .iter()
-        .map(|r| AssignmentView {
-            id: r.get(0),
-            lease_until: r.get(1),
-        })
-        .collect())
+    Ok(held)
 }
 
 /// Records an answer. Retrying the same answer is a no-op that reports `replayed`.
@@ -288,10 +272,6 @@ pub async fn submit(
     .bind(now)
     .execute(&mut *conn)
     .await?;
-    sqlx::query("UPDATE assignments SET state = 'answered' WHERE id = ?1")
-        .bind(id)
-        .execute(&mut *conn)
-        .await?;
     Ok(Receipt {
         assignment: sub.assignment.clone(),
         choice: sub.choice,

@@ -77,15 +77,18 @@ impl Store {
             format!("sqlite:{url}")
         };
         let opts = options(&url)?;
-        let mut conn = SqliteConnection::connect_with(&opts)
-            .await
-            .map_err(|source| StoreError::Open {
-                url: url.clone(),
-                source,
-            })?;
+        // The labeling writer never checkpoints in its commit path (a checkpoint there is a
+        // latency spike for every request of the batch); a background task does it instead.
+        let mut conn =
+            SqliteConnection::connect_with(&opts.clone().pragma("wal_autocheckpoint", "0"))
+                .await
+                .map_err(|source| StoreError::Open {
+                    url: url.clone(),
+                    source,
+                })?;
         MIGRATOR.run(&mut conn).await?;
         let read = SqlitePoolOptions::new()
-            .max_connections(4)
+            .max_connections(2)
             .connect_with(opts.clone().read_only(true))
             .await
             .map_err(|source| StoreError::Open {
@@ -101,11 +104,28 @@ impl Store {
                 source,
             })?;
         let writer = Writer::start(conn, config);
+        tokio::spawn(checkpoints(write.clone()));
         Ok(Store {
             read,
             write,
             writer,
         })
+    }
+}
+
+/// Copies the WAL back into the database file every five seconds, off the writer's path. PASSIVE:
+/// it never waits for (or blocks) the writer; the WAL stays bounded because each pass catches
+/// up with whatever was committed before it.
+async fn checkpoints(pool: SqlitePool) {
+    let mut tick = tokio::time::interval(Duration::from_secs(5));
+    loop {
+        tick.tick().await;
+        if let Err(e) = sqlx::query("PRAGMA wal_checkpoint(PASSIVE)")
+            .execute(&pool)
+            .await
+        {
+            tracing::warn!("WAL checkpoint: {e}");
+        }
     }
 }
 

@@ -47,7 +47,8 @@ enum Cmd {
     Submit {
         labeler: i64,
         sub: Submission,
-        reply: Reply<Receipt>,
+        refill: usize,
+        reply: Reply<(Receipt, Vec<AssignmentView>)>,
     },
     Undo {
         labeler: i64,
@@ -60,7 +61,10 @@ enum Done {
         Reply<Vec<AssignmentView>>,
         Result<Vec<AssignmentView>, LabelError>,
     ),
-    Submit(Reply<Receipt>, Result<Receipt, LabelError>),
+    Submit(
+        Reply<(Receipt, Vec<AssignmentView>)>,
+        Result<(Receipt, Vec<AssignmentView>), LabelError>,
+    ),
     Undo(Reply<AssignmentView>, Result<AssignmentView, LabelError>),
 }
 
@@ -100,7 +104,24 @@ impl Writer {
         let (tx, rx) = mpsc::channel(4096);
         let seed = config.seed.unwrap_or_else(rand::random);
         tracing::info!(seed, "side-draw CSPRNG seeded");
-        tokio::spawn(run(conn, rx, config, ChaCha20Rng::seed_from_u64(seed)));
+        // Its own thread and runtime: each of a batch's queries is a round trip to SQLite's
+        // worker thread, and on the shared runtime every wake-up would queue behind the HTTP
+        // tasks (measured: p99 of an answer 106 ms shared, see docs/perf.md).
+        let rng = ChaCha20Rng::seed_from_u64(seed);
+        let spawned = std::thread::Builder::new()
+            .name("pairlab-writer".into())
+            .spawn(move || {
+                match tokio::runtime::Builder::new_current_thread()
+                    .enable_all()
+                    .build()
+                {
+                    Ok(rt) => rt.block_on(run(conn, rx, config, rng)),
+                    Err(e) => tracing::error!("the database writer cannot start: {e}"),
+                }
+            });
+        if let Err(e) = spawned {
+            tracing::error!("the database writer cannot start: {e}");
+        }
         Writer { tx }
     }
 
@@ -127,10 +148,19 @@ impl Writer {
         .await
     }
 
-    pub async fn submit(&self, labeler: i64, sub: Submission) -> Result<Receipt, LabelError> {
+    /// Records an answer and, in the same transaction, tops the labeler's queue back up to
+    /// `refill` (so the page needs one round trip per answer); returns the receipt and what
+    /// the labeler now holds.
+    pub async fn submit(
+        &self,
+        labeler: i64,
+        sub: Submission,
+        refill: usize,
+    ) -> Result<(Receipt, Vec<AssignmentView>), LabelError> {
         self.call(|reply| Cmd::Submit {
             labeler,
             sub,
+            refill,
             reply,
         })
         .await
@@ -153,6 +183,8 @@ async fn run(
     let mut batch = Vec::with_capacity(config.max_batch);
     while rx.recv_many(&mut batch, config.max_batch).await > 0 {
         let now = now_ms();
+        let started = std::time::Instant::now();
+        let requests = batch.len();
         let mut done = Vec::with_capacity(batch.len());
         let begun = sqlx::query("BEGIN IMMEDIATE").execute(&mut conn).await;
         if let Err(e) = begun {
@@ -186,8 +218,19 @@ async fn run(
                 Cmd::Submit {
                     labeler,
                     sub,
+                    refill,
                     reply,
-                } => Done::Submit(reply, labels::submit(&mut conn, labeler, &sub, now).await),
+                } => {
+                    let r = match labels::submit(&mut conn, labeler, &sub, now).await {
+                        Ok(receipt) => {
+                            labels::lease(&mut conn, &mut rng, labeler, refill, now, lease_ms)
+                                .await
+                                .map(|held| (receipt, held))
+                        }
+                        Err(e) => Err(e),
+                    };
+                    Done::Submit(reply, r)
+                }
                 Cmd::Undo { labeler, reply } => Done::Undo(
                     reply,
                     labels::undo(&mut conn, labeler, now, undo_ms, lease_ms).await,
@@ -214,6 +257,11 @@ async fn run(
             let _ = sqlx::query("ROLLBACK").execute(&mut conn).await;
             failed = Some(LabelError::Internal(format!("commit: {e}")));
         }
+        tracing::debug!(
+            requests = requests,
+            ms = started.elapsed().as_secs_f64() * 1e3,
+            "write batch committed"
+        );
         match failed {
             None => done.into_iter().for_each(Done::send),
             Some(e) => {

@@ -36,7 +36,8 @@ impl FromRequestParts<AppState> for LabelerSession {
         let secret = cookie(parts, SESSION_COOKIE).ok_or_else(|| {
             ApiError::unauthorized("no labeler session: open your invite link (/join/...) first")
         })?;
-        auth::session(&state.store.read, secret)
+        state
+            .session(secret)
             .await?
             .map(LabelerSession)
             .ok_or_else(|| {

@@ -154,9 +154,17 @@ struct QueueAnswer {
     progress: Progress,
 }
 
+/// Done is exact; to go is the open pairs the labeler has not touched plus what they hold,
+/// from counts at most a second or two old (exact counting on every answer would read the
+/// labeler's whole history each time).
 async fn progress(state: &AppState, labeler: i64) -> Result<Progress, ApiError> {
-    let (done, remaining) = catalog::progress(&state.store.read, labeler).await?;
-    Ok(Progress { done, remaining })
+    let open = state.open_pairs().await?;
+    let touched = state.touched_open(labeler).await?;
+    let (done, held) = catalog::done_and_held(&state.store.read, labeler).await?;
+    Ok(Progress {
+        done,
+        remaining: (open - touched).max(0) + held,
+    })
 }
 
 /// How many assignments a page holds: the current pair and the next, preloaded.
@@ -188,6 +196,8 @@ struct AnswerReply {
     assignment: String,
     choice: Choice,
     replayed: bool,
+    /// What the labeler holds now, topped up: the page goes straight on to the next.
+    assignments: Vec<Shown>,
     progress: Progress,
 }
 
@@ -212,7 +222,7 @@ async fn answer(
             body.decision_ms
         )));
     }
-    let receipt = state
+    let (receipt, held) = state
         .store
         .writer
         .submit(
@@ -223,12 +233,14 @@ async fn answer(
                 key: body.key,
                 decision_ms: body.decision_ms,
             },
+            QUEUE,
         )
         .await?;
     Ok(Json(AnswerReply {
         assignment: receipt.assignment,
         choice: receipt.choice,
         replayed: receipt.replayed,
+        assignments: held.into_iter().map(Shown::from).collect(),
         progress: progress(&state, s.labeler).await?,
     }))
 }

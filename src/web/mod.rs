@@ -6,6 +6,7 @@ pub mod auth;
 pub mod error;
 pub mod label;
 
+use std::collections::HashMap;
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -16,7 +17,7 @@ use axum::extract::DefaultBodyLimit;
 use tower_http::limit::RequestBodyLimitLayer;
 
 use crate::data::objects::Objects;
-use crate::store::auth::Role;
+use crate::store::auth::{Role, Session};
 use crate::store::writer::WriterConfig;
 use crate::store::{Store, auth as store_auth};
 
@@ -48,6 +49,72 @@ pub struct AppState {
     pub store: Store,
     pub objects: Objects,
     pub config: Arc<ServerConfig>,
+    /// (when, value) of the last count of open pairs: every progress bar needs it, and
+    /// counting on every answer would cost a scan per label.
+    open_pairs: Arc<std::sync::Mutex<(i64, i64)>>,
+    /// Per labeler: (when, open pairs they touched), refreshed every two seconds.
+    touched: Arc<std::sync::Mutex<HashMap<i64, (i64, i64)>>>,
+    /// Sessions looked up in the last few seconds, by cookie secret: (when, session).
+    sessions: Arc<std::sync::Mutex<HashMap<String, (i64, Session)>>>,
+}
+
+/// How long a looked-up session is trusted without asking the database again.
+const SESSION_CACHE_MS: i64 = 5_000;
+
+impl AppState {
+    /// The number of open pairs, at most a second old.
+    pub async fn open_pairs(&self) -> Result<i64, crate::store::StoreError> {
+        let now = crate::store::now_ms();
+        {
+            let c = self.open_pairs.lock().expect("open-pairs cache");
+            if now - c.0 < 1000 {
+                return Ok(c.1);
+            }
+        }
+        let n = crate::store::catalog::open_pairs(&self.store.read).await?;
+        *self.open_pairs.lock().expect("open-pairs cache") = (now, n);
+        Ok(n)
+    }
+
+    /// The open pairs `labeler` holds or answered, at most two seconds old.
+    pub async fn touched_open(&self, labeler: i64) -> Result<i64, crate::store::StoreError> {
+        let now = crate::store::now_ms();
+        if let Some(&(at, n)) = self.touched.lock().expect("touched cache").get(&labeler)
+            && now - at < 2000
+        {
+            return Ok(n);
+        }
+        let n = crate::store::catalog::touched_open(&self.store.read, labeler).await?;
+        self.touched
+            .lock()
+            .expect("touched cache")
+            .insert(labeler, (now, n));
+        Ok(n)
+    }
+
+    /// The live session of a cookie secret (cached for a few seconds).
+    pub async fn session(&self, secret: &str) -> Result<Option<Session>, crate::store::StoreError> {
+        let now = crate::store::now_ms();
+        if let Some((at, s)) = self.sessions.lock().expect("session cache").get(secret)
+            && now - *at < SESSION_CACHE_MS
+        {
+            return Ok(Some(s.clone()));
+        }
+        let s = store_auth::session(&self.store.read, secret).await?;
+        let mut cache = self.sessions.lock().expect("session cache");
+        if cache.len() > 10_000 {
+            cache.retain(|_, (at, _)| now - *at < SESSION_CACHE_MS);
+        }
+        match &s {
+            Some(s) => {
+                cache.insert(secret.to_string(), (now, s.clone()));
+            }
+            None => {
+                cache.remove(secret);
+            }
+        }
+        Ok(s)
+    }
 }
 
 /// The application: every route, with the body-size limit.
@@ -93,6 +160,9 @@ pub async fn prepare(config: ServerConfig) -> anyhow::Result<Prepared> {
             store,
             objects,
             config: Arc::new(config),
+            open_pairs: Arc::new(std::sync::Mutex::new((i64::MIN / 2, 0))),
+            touched: Arc::default(),
+            sessions: Arc::default(),
         },
         listener,
         new_admin_token,
@@ -101,8 +171,14 @@ pub async fn prepare(config: ServerConfig) -> anyhow::Result<Prepared> {
 
 /// Serves until Ctrl-C or SIGTERM, then finishes the requests in flight.
 pub async fn serve(p: Prepared) -> anyhow::Result<()> {
+    use axum::serve::ListenerExt;
     let app = app(p.state);
-    axum::serve(p.listener, app)
+    // No Nagle: a response written in two pieces would otherwise wait for the client's
+    // delayed ACK (40 ms on Linux) on keep-alive connections.
+    let listener = p.listener.tap_io(|tcp| {
+        let _ = tcp.set_nodelay(true);
+    });
+    axum::serve(listener, app)
         .with_graceful_shutdown(shutdown())
         .await?;
     Ok(())
