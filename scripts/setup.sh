@@ -4,7 +4,8 @@
 # It installs, and checks by sha256, everything the build and the tests need:
 #   - Debian packages: libosmesa6-dev (offscreen GL), libegl-mesa0 (the EGL backend on Mesa's
 #     software device), pkg-config, python3-venv, ffmpeg (video
-#     encoding, ffprobe for the tests), chromium (the browser tests), nodejs/npm if missing
+#     encoding, ffprobe for the tests), chromium (the browser tests), nodejs/npm if missing,
+#     libhdf5-dev (HDF5 1.10 for the Minari import, linked by the hdf5-metno crate)
 #   - playwright-core from npm (drives Debian's Chromium; no browser download), tests/browser
 #   - MuJoCo 3.17.0's shared library and headers, taken from the PyPI wheel mujoco==3.17.0
 #   - Gymnasium 1.4.0's model files (pusher_v5.xml, humanoid.xml), taken from the PyPI wheel
@@ -36,6 +37,7 @@ python3 -c 'import venv, ensurepip' >/dev/null 2>&1 || need_apt+=(python3-venv)
 dpkg -s ffmpeg >/dev/null 2>&1 || need_apt+=(ffmpeg)
 dpkg -s libegl-mesa0 >/dev/null 2>&1 || need_apt+=(libegl1 libegl-mesa0)
 dpkg -s chromium >/dev/null 2>&1 || need_apt+=(chromium)
+dpkg -s libhdf5-dev >/dev/null 2>&1 || need_apt+=(libhdf5-dev)
 command -v npm >/dev/null 2>&1 || need_apt+=(nodejs npm)
 if [ ${#need_apt[@]} -gt 0 ]; then
   say "installing Debian packages: ${need_apt[*]}"

@@ -4,6 +4,7 @@ use std::time::Instant;
 use anyhow::Context;
 use clap::{Parser, Subcommand};
 
+use pairlab::data::minari::import_to_jsonl;
 use pairlab::data::trajectory::read_jsonl;
 use pairlab::learn::bc::{BcArch, BcConfig, train_bc};
 use pairlab::learn::dpo::{DpoConfig, Variant, train_dpo};
@@ -112,6 +113,22 @@ enum Command {
     },
     /// List the environments with their spaces and limits.
     Envs,
+    /// Import a dataset into a pairlab trajectory file.
+    Import {
+        #[command(subcommand)]
+        from: Import,
+    },
+}
+
+#[derive(Subcommand)]
+enum Import {
+    /// A Minari dataset directory (HDF5 backend: DIR/data/main_data.hdf5 and metadata.json).
+    Minari {
+        dataset: PathBuf,
+        /// Trajectory file to write (JSON lines, docs/formats.md).
+        #[arg(long)]
+        out: PathBuf,
+    },
 }
 
 #[derive(Subcommand)]
@@ -624,6 +641,24 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     100.0 * s.time_limit_share
                 );
             }
+        }
+        Command::Import {
+            from: Import::Minari { dataset, out },
+        } => {
+            let t0 = Instant::now();
+            let import = import_to_jsonl(&dataset, &out)
+                .with_context(|| format!("importing the Minari dataset {}", dataset.display()))?;
+            let steps: usize = import.trajectories.iter().map(|t| t.len()).sum();
+            say!(
+                "{}: {} episodes of {}, {steps} steps ({} states replayed, {} from infos) in {:.2} s",
+                import.dataset_id,
+                import.trajectories.len(),
+                import.env.id,
+                import.replayed,
+                import.trajectories.len() - import.replayed,
+                t0.elapsed().as_secs_f64()
+            );
+            say!("wrote {}", out.display());
         }
         Command::Envs => {
             for id in EnvId::ALL {

@@ -1,3 +1,5 @@
-//! Data formats: trajectories (JSON lines). Minari import and dataset export come later.
+//! Data formats: trajectories (JSON lines) and the Minari (HDF5) import. Dataset export comes
+//! later.
 
+pub mod minari;
 pub mod trajectory;
