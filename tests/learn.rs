@@ -321,6 +321,9 @@ fn dpo_on_synthetic_labels_raises_the_chosen_rejected_margin() {
             ..DpoConfig::default()
         };
         let (net, history, best) = train_dpo(&p("bc"), &pairs, &c, Some(2), |_| {}).unwrap();
+        let pairlab::policy::Policy::Mlp(net) = net else {
+            panic!("an MLP base gives an MLP")
+        };
         assert_eq!((history.len(), best), (3, 3));
         assert!(
             history[2].train_loss < history[0].train_loss,
@@ -511,4 +514,108 @@ fn behaviour_cloning_of_a_gru_teacher_carries_the_hidden_state() {
         "--json",
     ]));
     assert!(out.contains("mean_return"));
+}
+
+/// A whole trajectory's log-likelihood under a GRU acting step by step (its hidden state carried
+/// from reset through the episode), computed by hand from the means it acts with.
+fn gru_traj_logp(
+    net: &pairlab::policy::gru::GaussianGru,
+    t: &pairlab::data::trajectory::Trajectory,
+) -> f64 {
+    let pairlab::data::trajectory::Actions::Box(acts) = &t.actions else {
+        panic!()
+    };
+    let ls: Vec<f32> = net.log_std().to_vec1().unwrap();
+    let mut h = vec![0f32; net.hidden()];
+    let mut rng = NpRandom::from_seed(0);
+    let mut sum = 0.0;
+    for (o, a) in t.observations.iter().zip(acts) {
+        let m = net.act(o, &mut h, 1.0, true, &mut rng).unwrap();
+        for ((m, a), l) in m.iter().zip(a).zip(&ls) {
+            let (m, a, l) = (*m as f64, *a as f64, *l as f64);
+            sum += -0.5 * ((a - m) / l.exp()).powi(2) - l - 0.5 * (2.0 * std::f64::consts::PI).ln();
+        }
+    }
+    sum
+}
+
+#[test]
+fn dpo_of_a_gru_base_raises_the_margin_over_whole_trajectories() {
+    use pairlab::learn::dpo::{DpoConfig, Variant, train_dpo};
+    use pairlab::learn::prefs::load_pairs;
+    use pairlab::policy::Policy;
+    use pairlab::policy::gru::GaussianGru;
+    let dir = tempfile::tempdir().unwrap();
+    let p = |s: &str| dir.path().join(s);
+    let base = GaussianGru::new(EnvSpec::new(EnvId::PusherV5), 16, -0.5, 5).unwrap();
+    base.save(&p("gru")).unwrap();
+    rollout(
+        &p("gru"),
+        &p("pairs.jsonl"),
+        16,
+        50,
+        &["--group", "2", "--temperature", "1.0"],
+    );
+    ok(pairlab(&[
+        "label",
+        "synthetic",
+        "--trajectories",
+        p("pairs.jsonl").to_str().unwrap(),
+        "--out",
+        p("prefs.jsonl").to_str().unwrap(),
+    ]));
+    let pairs = load_pairs(&p("prefs.jsonl")).unwrap();
+    assert_eq!(pairs.len(), 8);
+    let margin = |net: &GaussianGru| -> f64 {
+        pairs
+            .iter()
+            .map(|x| gru_traj_logp(net, &x.chosen) - gru_traj_logp(net, &x.rejected))
+            .sum::<f64>()
+            / pairs.len() as f64
+    };
+    for variant in [Variant::RefFree, Variant::Ref, Variant::Regularized] {
+        let c = DpoConfig {
+            variant,
+            lr: 3e-3,
+            epochs: 3,
+            batch: 2,
+            val_frac: 0.0,
+            eval_episodes: 0,
+            ..DpoConfig::default()
+        };
+        let (net, history, best) = train_dpo(&p("gru"), &pairs, &c, Some(1), |_| {}).unwrap();
+        let Policy::Gru(net) = net else {
+            panic!("a GRU base gives a GRU")
+        };
+        assert_eq!((history.len(), best), (3, 3));
+        assert!(
+            history[2].train_loss < history[0].train_loss,
+            "{variant:?}: loss did not fall: {:?}",
+            history.iter().map(|h| h.train_loss).collect::<Vec<_>>()
+        );
+        let (m0, m1) = (margin(&base), margin(&net));
+        eprintln!("GRU {variant:?}: margin {m0:.2} -> {m1:.2}");
+        assert!(m1 > m0 + 1.0, "{variant:?}: margin {m0} -> {m1}");
+    }
+    // The command line takes a GRU base, and the result is a GRU checkpoint that evaluates.
+    let out = ok(pairlab(&[
+        "train",
+        "dpo",
+        "--prefs",
+        p("prefs.jsonl").to_str().unwrap(),
+        "--base",
+        p("gru").to_str().unwrap(),
+        "--out",
+        p("dpo").to_str().unwrap(),
+        "--epochs",
+        "1",
+        "--eval-episodes",
+        "2",
+        "--lr",
+        "1e-4",
+    ]));
+    let s: serde_json::Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
+    assert!(s["best_eval_return"].as_f64().is_some(), "{s}");
+    let tuned = GaussianGru::load(&p("dpo")).unwrap();
+    assert_eq!(tuned.config.provenance["trained_by"], "pairlab train dpo");
 }

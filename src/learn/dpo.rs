@@ -10,6 +10,11 @@
 //!   `λ · mean_s KL(π_base(·|s) ‖ π(·|s))` over the states of the batch's trajectories, computed
 //!   in closed form for the two diagonal Gaussians.
 //!
+//! The base policy is a Gaussian MLP or a Gaussian GRU. For the GRU, `log π(a_t | o_1..t)`
+//! comes from one forward pass over each whole trajectory, the hidden state carried from zero at
+//! reset through every step (not BC's windows); a batch's trajectories are padded to the longest
+//! and masked.
+//!
 //! The loss of a pair is `−log σ(Δ)` (a tie: `−½ log σ(Δ) − ½ log σ(−Δ)`), with a numerically
 //! stable log-sigmoid: trajectory log-likelihoods over 1000 steps reach thousands.
 
@@ -21,7 +26,7 @@ use candle_nn::{AdamW, Optimizer, ParamsAdamW};
 use super::eval::{EvalSummary, evaluate_net};
 use super::prefs::LoadedPair;
 use crate::data::trajectory::{Actions, Trajectory};
-use crate::policy::{GaussianMlp, Policy, PolicyError};
+use crate::policy::{Policy, PolicyError, gaussian_log_prob};
 use crate::rollout::RolloutError;
 use crate::sim::rng::NpRandom;
 
@@ -158,12 +163,13 @@ pub fn log_sigmoid(x: &Tensor) -> candle_core::Result<Tensor> {
     (x.neg()?.relu()? + soft)?.neg()
 }
 
-/// A batch's tensors: all rows of all its trajectories (chosen, rejected, chosen, ...), and the
-/// [2B, rows] matrix that sums each trajectory's rows.
+/// A batch's tensors: the trajectories in the order chosen, rejected, chosen, ..., laid out for
+/// the base policy's architecture.
 struct Batch {
+    /// MLP: all rows `[rows, obs_dim]`; GRU: `[2B, T_max, obs_dim]`, zero-padded.
     obs: Tensor,
     act: Tensor,
-    segments: Tensor,
+    layout: Layout,
     ref_logp_w: Tensor,
     ref_logp_l: Tensor,
     ref_mean: Tensor,
@@ -171,12 +177,23 @@ struct Batch {
     ties: Vec<bool>,
 }
 
+enum Layout {
+    /// The `[2B, rows]` matrix that sums each trajectory's rows.
+    Rows { segments: Tensor },
+    /// `[2B, T_max]`: 1 on a trajectory's steps, 0 on its padding; `states` real steps in all.
+    Padded { mask: Tensor, states: usize },
+}
+
 fn batch(
     pairs: &[&PreparedPair],
     obs_dim: usize,
     act_dim: usize,
+    recurrent: bool,
     dev: &Device,
 ) -> Result<Batch, DpoError> {
+    if recurrent {
+        return padded_batch(pairs, obs_dim, act_dim, dev);
+    }
     let total: usize = pairs.iter().map(|p| p.chosen.len + p.rejected.len).sum();
     let (mut obs, mut act, mut mean) = (Vec::new(), Vec::new(), Vec::new());
     let mut seg = vec![0f32; 2 * pairs.len() * total];
@@ -196,10 +213,73 @@ fn batch(
     Ok(Batch {
         obs: Tensor::from_vec(obs, (total, obs_dim), dev)?,
         act: Tensor::from_vec(act, (total, act_dim), dev)?,
-        segments: Tensor::from_vec(seg, (2 * b, total), dev)?,
+        layout: Layout::Rows {
+            segments: Tensor::from_vec(seg, (2 * b, total), dev)?,
+        },
+        ref_mean: Tensor::from_vec(mean, (total, act_dim), dev)?,
+        ..pair_tensors(pairs, dev)?
+    })
+}
+
+/// A batch for a recurrent policy: each trajectory one sequence, zero-padded to the longest (the
+/// padding comes after the real steps, so it changes none of their outputs) and masked.
+fn padded_batch(
+    pairs: &[&PreparedPair],
+    obs_dim: usize,
+    act_dim: usize,
+    dev: &Device,
+) -> Result<Batch, DpoError> {
+    let n = 2 * pairs.len();
+    let t_max = pairs
+        .iter()
+        .map(|p| p.chosen.len.max(p.rejected.len))
+        .max()
+        .unwrap_or(0);
+    let mut obs = vec![0f32; n * t_max * obs_dim];
+    let mut act = vec![0f32; n * t_max * act_dim];
+    let mut mean = vec![0f32; n * t_max * act_dim];
+    let mut mask = vec![0f32; n * t_max];
+    let mut states = 0;
+    for (k, p) in pairs.iter().enumerate() {
+        let (mean_w, mean_l) = p.ref_mean.split_at(p.chosen.len * act_dim);
+        for (j, (r, m)) in [(&p.chosen, mean_w), (&p.rejected, mean_l)]
+            .into_iter()
+            .enumerate()
+        {
+            let seq = 2 * k + j;
+            let at = |width: usize| seq * t_max * width..(seq * t_max + r.len) * width;
+            obs[at(obs_dim)].copy_from_slice(&r.obs);
+            act[at(act_dim)].copy_from_slice(&r.act);
+            mean[at(act_dim)].copy_from_slice(m);
+            mask[at(1)].fill(1.0);
+            states += r.len;
+        }
+    }
+    Ok(Batch {
+        obs: Tensor::from_vec(obs, (n, t_max, obs_dim), dev)?,
+        act: Tensor::from_vec(act, (n, t_max, act_dim), dev)?,
+        layout: Layout::Padded {
+            mask: Tensor::from_vec(mask, (n, t_max), dev)?,
+            states,
+        },
+        ref_mean: Tensor::from_vec(mean, (n, t_max, act_dim), dev)?,
+        ..pair_tensors(pairs, dev)?
+    })
+}
+
+/// The per-pair parts of a batch (reference log-likelihoods, ties); the rest left empty.
+fn pair_tensors(pairs: &[&PreparedPair], dev: &Device) -> Result<Batch, DpoError> {
+    let b = pairs.len();
+    let empty = Tensor::zeros(0, candle_core::DType::F32, dev)?;
+    Ok(Batch {
+        obs: empty.clone(),
+        act: empty.clone(),
+        layout: Layout::Rows {
+            segments: empty.clone(),
+        },
+        ref_mean: empty,
         ref_logp_w: Tensor::from_vec(pairs.iter().map(|p| p.ref_logp[0]).collect(), b, dev)?,
         ref_logp_l: Tensor::from_vec(pairs.iter().map(|p| p.ref_logp[1]).collect(), b, dev)?,
-        ref_mean: Tensor::from_vec(mean, (total, act_dim), dev)?,
         tie: Tensor::from_vec(
             pairs
                 .iter()
@@ -214,13 +294,17 @@ fn batch(
 
 /// Per-pair margins Δ `[B]` and the batch loss (scalar).
 fn loss(
-    net: &GaussianMlp,
+    net: &Policy,
     base_log_std: &Tensor,
     b: &Batch,
     c: &DpoConfig,
 ) -> Result<(Tensor, Tensor), DpoError> {
-    let lp = net.log_prob(&b.obs, &b.act)?; // [rows]
-    let per_traj = b.segments.matmul(&lp.unsqueeze(1)?)?.squeeze(1)?; // [2B]
+    let mean = means(net, &b.obs)?; // [rows, act] or [2B, T_max, act]
+    let lp = gaussian_log_prob(&mean, net.log_std(), &b.act)?; // [rows] or [2B, T_max]
+    let per_traj = match &b.layout {
+        Layout::Rows { segments } => segments.matmul(&lp.unsqueeze(1)?)?.squeeze(1)?,
+        Layout::Padded { mask, .. } => (lp * mask)?.sum(1)?,
+    }; // [2B]
     let n = b.ties.len();
     let pair = per_traj.reshape((n, 2))?;
     let (lw, ll) = (
@@ -240,7 +324,6 @@ fn loss(
     let mut total = per_pair.mean_all()?;
     if c.variant == Variant::Regularized && c.lambda > 0.0 {
         // KL(N(μ_b, σ_b) ‖ N(μ, σ)) per state, summed over action dims, averaged over states.
-        let mean = net.mean(&b.obs)?;
         let ls = net.log_std();
         let var = ls.affine(2.0, 0.0)?.exp()?; // σ²
         let base_var = base_log_std.affine(2.0, 0.0)?.exp()?;
@@ -250,14 +333,54 @@ fn loss(
             .broadcast_div(&var.affine(2.0, 0.0)?)?;
         let kl = ratio
             .broadcast_add(&(ls - base_log_std)?)?
-            .affine(1.0, -0.5)?
-            .sum(1)?;
-        total = (total + kl.mean_all()?.affine(c.lambda, 0.0)?)?;
+            .affine(1.0, -0.5)?;
+        let kl = kl.sum(kl.rank() - 1)?;
+        let kl = match &b.layout {
+            Layout::Rows { .. } => kl.mean_all()?,
+            Layout::Padded { mask, states } => {
+                (kl * mask)?.sum_all()?.affine(1.0 / *states as f64, 0.0)?
+            }
+        };
+        total = (total + kl.affine(c.lambda, 0.0)?)?;
     }
     Ok((delta, total))
 }
 
-/// Trains from `base` (a behaviour-cloned policy) on `pairs`; returns the best epoch's network
+/// Action means of `net` for a batch's observations: rows for an MLP, whole zero-started
+/// sequences for a GRU.
+fn means(net: &Policy, obs: &Tensor) -> Result<Tensor, DpoError> {
+    Ok(match net {
+        Policy::Mlp(m) => m.mean(obs)?,
+        Policy::Gru(g) => g.episode_means(obs)?,
+    })
+}
+
+/// A trajectory's log-likelihood and per-step means under the frozen base policy.
+fn reference(
+    base: &Policy,
+    r: &Rows,
+    obs_dim: usize,
+    act_dim: usize,
+    dev: &Device,
+) -> Result<(f32, Vec<f32>), DpoError> {
+    let (o, a) = match base {
+        Policy::Mlp(_) => (
+            Tensor::from_vec(r.obs.clone(), (r.len, obs_dim), dev)?,
+            Tensor::from_vec(r.act.clone(), (r.len, act_dim), dev)?,
+        ),
+        Policy::Gru(_) => (
+            Tensor::from_vec(r.obs.clone(), (1, r.len, obs_dim), dev)?,
+            Tensor::from_vec(r.act.clone(), (1, r.len, act_dim), dev)?,
+        ),
+    };
+    let mean = means(base, &o)?;
+    let logp = gaussian_log_prob(&mean, base.log_std(), &a)?
+        .sum_all()?
+        .to_scalar()?;
+    Ok((logp, mean.flatten_all()?.to_vec1::<f32>()?))
+}
+
+/// Trains from `base` (a behaviour-cloned policy: Gaussian MLP or GRU) on `pairs`; returns the best epoch's network
 /// and the history. `on_epoch` sees each epoch as it ends.
 pub fn train_dpo(
     base_path: &Path,
@@ -265,7 +388,7 @@ pub fn train_dpo(
     c: &DpoConfig,
     threads: Option<usize>,
     mut on_epoch: impl FnMut(&DpoEpoch),
-) -> Result<(GaussianMlp, Vec<DpoEpoch>, usize), DpoError> {
+) -> Result<(Policy, Vec<DpoEpoch>, usize), DpoError> {
     if c.epochs == 0 || c.batch == 0 {
         return Err(DpoError::Setting(
             "epochs and batch must be at least 1".into(),
@@ -289,14 +412,12 @@ pub fn train_dpo(
             c.val_frac
         )));
     }
-    let base = GaussianMlp::load(base_path)?;
-    // The trained network, wrapped as a `Policy` so the per-epoch evaluation can act with it.
-    let policy = Policy::Mlp(GaussianMlp::load(base_path)?);
-    let Policy::Mlp(net) = &policy else {
-        unreachable!("built as an MLP just above")
-    };
-    let (obs_dim, act_dim) = (base.config.obs_dim, base.config.act_dim);
-    let dev = base.device().clone();
+    let base = Policy::load(base_path)?;
+    // The trained network, a second copy of the base.
+    let mut net = Policy::load(base_path)?;
+    let recurrent = matches!(base, Policy::Gru(_));
+    let (obs_dim, act_dim) = (base.config().obs_dim, base.config().act_dim);
+    let dev = Device::Cpu;
     let mut prepared = Vec::with_capacity(pairs.len());
     for p in pairs {
         if p.chosen.spec() != base.spec() {
@@ -304,7 +425,8 @@ pub fn train_dpo(
                 pair: p.pair_id.clone(),
                 problem: format!(
                     "trajectories of {}, the base policy is for {}",
-                    p.chosen.env_id, base.config.env_id
+                    p.chosen.env_id,
+                    base.config().env_id
                 ),
             });
         }
@@ -312,10 +434,9 @@ pub fn train_dpo(
         let mut ref_logp = [0f32; 2];
         let mut ref_mean = Vec::new();
         for (j, r) in [&cw, &cl].into_iter().enumerate() {
-            let o = Tensor::from_vec(r.obs.clone(), (r.len, obs_dim), &dev)?;
-            let a = Tensor::from_vec(r.act.clone(), (r.len, act_dim), &dev)?;
-            ref_logp[j] = base.log_prob(&o, &a)?.sum_all()?.to_scalar()?;
-            ref_mean.extend(base.mean(&o)?.flatten_all()?.to_vec1::<f32>()?);
+            let (logp, mean) = reference(&base, r, obs_dim, act_dim, &dev)?;
+            ref_logp[j] = logp;
+            ref_mean.extend(mean);
         }
         prepared.push(PreparedPair {
             id: p.pair_id.clone(),
@@ -350,8 +471,8 @@ pub fn train_dpo(
         let (mut sum, mut n) = (0.0, 0usize);
         for chunk in train_idx.chunks(c.batch) {
             let ps: Vec<&PreparedPair> = chunk.iter().map(|&i| &prepared[i]).collect();
-            let b = batch(&ps, obs_dim, act_dim, &dev)?;
-            let (_, l) = loss(net, &base_log_std, &b, c)?;
+            let b = batch(&ps, obs_dim, act_dim, recurrent, &dev)?;
+            let (_, l) = loss(&net, &base_log_std, &b, c)?;
             opt.backward_step(&l)?;
             sum += l.to_scalar::<f32>()? as f64 * ps.len() as f64;
             n += ps.len();
@@ -361,8 +482,8 @@ pub fn train_dpo(
             let (mut ls, mut correct, mut decided, mut margin) = (0.0, 0usize, 0usize, 0.0);
             for chunk in val_idx.chunks(64) {
                 let ps: Vec<&PreparedPair> = chunk.iter().map(|&i| &prepared[i]).collect();
-                let b = batch(&ps, obs_dim, act_dim, &dev)?;
-                let (delta, l) = loss(net, &base_log_std, &b, c)?;
+                let b = batch(&ps, obs_dim, act_dim, recurrent, &dev)?;
+                let (delta, l) = loss(&net, &base_log_std, &b, c)?;
                 ls += l.to_scalar::<f32>()? as f64 * ps.len() as f64;
                 for (d, tie) in delta.to_vec1::<f32>()?.into_iter().zip(&b.ties) {
                     margin += d as f64 / c.beta;
@@ -379,7 +500,7 @@ pub fn train_dpo(
         }
         let eval = if c.eval_episodes > 0 {
             Some(evaluate_net(
-                &policy,
+                &net,
                 Path::new("dpo"),
                 c.eval_episodes,
                 c.eval_seed,
@@ -416,13 +537,10 @@ pub fn train_dpo(
         history.push(stats);
     }
     let (_, best_epoch, weights) = best.expect("at least one epoch");
-    let Policy::Mlp(mut net) = policy else {
-        unreachable!("built as an MLP above")
-    };
     for (v, w) in net.vars().iter().zip(&weights) {
         v.set(w)?;
     }
-    net.config.provenance = serde_json::json!({
+    net.config_mut().provenance = serde_json::json!({
         "trained_by": "pairlab train dpo",
         "base": base_path.display().to_string(),
         "dpo": c,
@@ -437,6 +555,8 @@ pub fn train_dpo(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::policy::GaussianMlp;
+    use crate::policy::gru::GaussianGru;
     use crate::sim::{EnvId, EnvSpec};
 
     #[test]
@@ -467,9 +587,15 @@ mod tests {
 
     /// A 2-step Pusher trajectory with given actions (observations made up, fixed).
     fn traj(seed: u64, scale: f32) -> Trajectory {
+        traj_of(seed, scale, 2)
+    }
+
+    fn traj_of(seed: u64, scale: f32, steps: usize) -> Trajectory {
         let mut rng = NpRandom::from_seed(seed);
-        let obs: Vec<Vec<f64>> = (0..3).map(|_| rng.uniform_vec(-1.0, 1.0, 23)).collect();
-        let acts: Vec<Vec<f32>> = (0..2)
+        let obs: Vec<Vec<f64>> = (0..=steps)
+            .map(|_| rng.uniform_vec(-1.0, 1.0, 23))
+            .collect();
+        let acts: Vec<Vec<f32>> = (0..steps)
             .map(|_| {
                 (0..7)
                     .map(|_| rng.uniform(-1.0, 1.0) as f32 * scale)
@@ -487,12 +613,12 @@ mod tests {
             qvel0: vec![0.0; 11],
             observations: obs,
             actions: Actions::Box(acts),
-            rewards: vec![0.0; 2],
+            rewards: vec![0.0; steps],
             reward_terms: Default::default(),
             terminated: false,
             truncated: false,
-            qpos: vec![vec![0.0; 11]; 3],
-            qvel: vec![vec![0.0; 11]; 3],
+            qpos: vec![vec![0.0; 11]; steps + 1],
+            qvel: vec![vec![0.0; 11]; steps + 1],
         }
     }
 
@@ -515,7 +641,11 @@ mod tests {
         let base = GaussianMlp::new(EnvSpec::new(EnvId::PusherV5), &[8], -0.3, 2).unwrap();
         base.save(dir.path()).unwrap();
         // The trained policy differs from the base: perturb its weights.
-        let net = GaussianMlp::new(EnvSpec::new(EnvId::PusherV5), &[8], -0.1, 3).unwrap();
+        let policy =
+            Policy::Mlp(GaussianMlp::new(EnvSpec::new(EnvId::PusherV5), &[8], -0.1, 3).unwrap());
+        let Policy::Mlp(net) = &policy else {
+            unreachable!()
+        };
         let pairs = [
             (traj(1, 0.5), traj(2, 1.5), false),
             (traj(3, 1.0), traj(4, 0.2), true),
@@ -548,7 +678,7 @@ mod tests {
             })
             .collect();
         let refs: Vec<&PreparedPair> = prepared.iter().collect();
-        let b = batch(&refs, 23, 7, &Device::Cpu).unwrap();
+        let b = batch(&refs, 23, 7, false, &Device::Cpu).unwrap();
         let ls = |x: f64| -((-x).max(0.0) + (-x.abs()).exp().ln_1p());
         let beta = 0.2;
         for variant in [Variant::Ref, Variant::RefFree, Variant::Regularized] {
@@ -558,16 +688,16 @@ mod tests {
                 lambda: 0.7,
                 ..DpoConfig::default()
             };
-            let (delta, l) = loss(&net, &base.log_std().detach(), &b, &c).unwrap();
+            let (delta, l) = loss(&policy, &base.log_std().detach(), &b, &c).unwrap();
             let delta: Vec<f32> = delta.to_vec1().unwrap();
             let mut want = 0.0;
             for (k, (w, lo, tie)) in pairs.iter().enumerate() {
                 let m = match variant {
                     Variant::Ref => {
-                        (traj_logp(&net, w) - traj_logp(&base, w))
-                            - (traj_logp(&net, lo) - traj_logp(&base, lo))
+                        (traj_logp(net, w) - traj_logp(&base, w))
+                            - (traj_logp(net, lo) - traj_logp(&base, lo))
                     }
-                    _ => traj_logp(&net, w) - traj_logp(&net, lo),
+                    _ => traj_logp(net, w) - traj_logp(net, lo),
                 };
                 assert!(
                     (delta[k] as f64 - beta * m).abs() < 1e-3,
@@ -606,6 +736,146 @@ mod tests {
                     }
                 }
                 want += 0.7 * kl / 8.0;
+            }
+            let got = l.to_scalar::<f32>().unwrap() as f64;
+            assert!(
+                (got - want).abs() < 1e-4 * want.abs().max(1.0),
+                "{variant:?}: {got} vs {want}"
+            );
+        }
+    }
+
+    /// Means of a GRU acting step by step through a whole trajectory (its own hidden state
+    /// carried from reset), the reference every batched forward must equal.
+    fn stepped_means(net: &GaussianGru, t: &Trajectory) -> Vec<Vec<f32>> {
+        let mut h = vec![0f32; net.hidden()];
+        let mut rng = NpRandom::from_seed(0);
+        t.observations[..t.len()]
+            .iter()
+            .map(|o| net.act(o, &mut h, 1.0, true, &mut rng).unwrap())
+            .collect()
+    }
+
+    fn stepped_logp(net: &GaussianGru, t: &Trajectory) -> f64 {
+        let ls: Vec<f32> = net.log_std().to_vec1().unwrap();
+        let Actions::Box(acts) = &t.actions else {
+            panic!()
+        };
+        stepped_means(net, t)
+            .iter()
+            .zip(acts)
+            .map(|(m, a)| {
+                m.iter()
+                    .zip(a)
+                    .zip(&ls)
+                    .map(|((m, a), l)| {
+                        let (m, a, l) = (*m as f64, *a as f64, *l as f64);
+                        -0.5 * ((a - m) / l.exp()).powi(2)
+                            - l
+                            - 0.5 * (2.0 * std::f64::consts::PI).ln()
+                    })
+                    .sum::<f64>()
+            })
+            .sum()
+    }
+
+    #[test]
+    fn gru_losses_over_whole_trajectories_of_different_lengths_match_stepping() {
+        let dir = tempfile::tempdir().unwrap();
+        let spec = EnvSpec::new(EnvId::PusherV5);
+        GaussianGru::new(spec, 6, -0.3, 2)
+            .unwrap()
+            .save(dir.path())
+            .unwrap();
+        let base = Policy::load(dir.path()).unwrap();
+        let Policy::Gru(base_gru) = &base else {
+            panic!("a GRU checkpoint loads as a GRU")
+        };
+        let policy = Policy::Gru(GaussianGru::new(spec, 6, -0.1, 3).unwrap());
+        let Policy::Gru(net) = &policy else {
+            unreachable!()
+        };
+        // Lengths 5/3 and 2/6: padding on either side, and to the batch's longest (6).
+        let pairs = [
+            (traj_of(1, 0.5, 5), traj_of(2, 1.5, 3), false),
+            (traj_of(3, 1.0, 2), traj_of(4, 0.2, 6), true),
+        ];
+        let prepared: Vec<PreparedPair> = pairs
+            .iter()
+            .enumerate()
+            .map(|(k, (w, l, tie))| {
+                let (cw, cl) = (rows(w, "p").unwrap(), rows(l, "p").unwrap());
+                let (lw, mw) = reference(&base, &cw, 23, 7, &Device::Cpu).unwrap();
+                let (ll, ml) = reference(&base, &cl, 23, 7, &Device::Cpu).unwrap();
+                assert!((lw as f64 - stepped_logp(base_gru, w)).abs() < 1e-3);
+                assert!((ll as f64 - stepped_logp(base_gru, l)).abs() < 1e-3);
+                PreparedPair {
+                    id: k.to_string(),
+                    tie: *tie,
+                    chosen: cw,
+                    rejected: cl,
+                    ref_logp: [lw, ll],
+                    ref_mean: [mw, ml].concat(),
+                }
+            })
+            .collect();
+        let refs: Vec<&PreparedPair> = prepared.iter().collect();
+        let b = batch(&refs, 23, 7, true, &Device::Cpu).unwrap();
+        assert_eq!(b.obs.dims(), [4, 6, 23]);
+        let ls = |x: f64| -((-x).max(0.0) + (-x.abs()).exp().ln_1p());
+        let beta = 0.2;
+        for variant in [Variant::Ref, Variant::RefFree, Variant::Regularized] {
+            let c = DpoConfig {
+                variant,
+                beta,
+                lambda: 0.7,
+                ..DpoConfig::default()
+            };
+            let (delta, l) = loss(&policy, &base.log_std().detach(), &b, &c).unwrap();
+            let delta: Vec<f32> = delta.to_vec1().unwrap();
+            let mut want = 0.0;
+            for (k, (w, lo, tie)) in pairs.iter().enumerate() {
+                let m = match variant {
+                    Variant::Ref => {
+                        (stepped_logp(net, w) - stepped_logp(base_gru, w))
+                            - (stepped_logp(net, lo) - stepped_logp(base_gru, lo))
+                    }
+                    _ => stepped_logp(net, w) - stepped_logp(net, lo),
+                };
+                assert!(
+                    (delta[k] as f64 - beta * m).abs() < 1e-3,
+                    "{variant:?} pair {k}: {} vs {}",
+                    delta[k],
+                    beta * m
+                );
+                want += if *tie {
+                    -0.5 * ls(beta * m) - 0.5 * ls(-beta * m)
+                } else {
+                    -ls(beta * m)
+                };
+            }
+            want /= 2.0;
+            if variant == Variant::Regularized {
+                // Averaged over the 16 real states; the padding counts for nothing.
+                let (s_b, s) = ((-0.3f64).exp(), (-0.1f64).exp());
+                let mut kl = 0.0;
+                for (w, lo, _) in &pairs {
+                    for t in [w, lo] {
+                        let (mb, mn) = (stepped_means(base_gru, t), stepped_means(net, t));
+                        for (x, y) in mb.iter().zip(&mn) {
+                            kl += x
+                                .iter()
+                                .zip(y)
+                                .map(|(a, b)| {
+                                    (s / s_b).ln()
+                                        + (s_b * s_b + ((a - b) as f64).powi(2)) / (2.0 * s * s)
+                                        - 0.5
+                                })
+                                .sum::<f64>();
+                        }
+                    }
+                }
+                want += 0.7 * kl / 16.0;
             }
             let got = l.to_scalar::<f32>().unwrap() as f64;
             assert!(

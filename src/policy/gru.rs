@@ -131,6 +131,10 @@ impl GaussianGru {
         Ok((&n + (z * (h - &n)?)?)?)
     }
 
+    pub fn log_std(&self) -> &Tensor {
+        self.log_std.as_tensor()
+    }
+
     /// Means for windows `obs` `[B, T, obs_dim]`, each starting from a zero hidden state:
     /// `[B, T, act_dim]`.
     pub fn means(&self, obs: &Tensor) -> Result<Tensor, PolicyError> {
@@ -141,10 +145,51 @@ impl GaussianGru {
             .matmul(&self.w_ih.as_tensor().t()?)?
             .broadcast_add(self.b_ih.as_tensor())?;
         let gi = gi.reshape((b, t, 3 * self.hidden()))?;
+        let steps = (0..t)
+            .map(|k| Ok(gi.narrow(1, k, 1)?.squeeze(1)?))
+            .collect::<Result<Vec<_>, PolicyError>>()?;
+        self.run(&steps, b)
+    }
+
+    /// Means for whole episodes `obs` `[B, T, obs_dim]` (the hidden state carried from a zero
+    /// state at reset through all T steps): `[B, T, act_dim]`, equal to [`Self::means`].
+    ///
+    /// The input projection is made block by block (32 steps each) from the constant input, not
+    /// once for all T steps: the backward pass of each step's slice pads it back to the size of
+    /// the tensor it was cut from, which for a 1000-step episode cut from one `[B, T, 3H]`
+    /// projection costs T times the whole projection (Humanoid, H = 256, one pair: forward and
+    /// backward 3.7 s with one projection, see docs/perf.md).
+    pub fn episode_means(&self, obs: &Tensor) -> Result<Tensor, PolicyError> {
+        const BLOCK: usize = 32;
+        let (b, t, d) = obs.dims3()?;
+        let x = self
+            .normalise(&obs.reshape((b * t, d))?)?
+            .reshape((b, t, d))?;
+        let w = self.w_ih.as_tensor().t()?;
+        let mut steps = Vec::with_capacity(t);
+        for start in (0..t).step_by(BLOCK) {
+            let len = BLOCK.min(t - start);
+            let gi = x
+                .narrow(1, start, len)?
+                .reshape((b * len, d))?
+                .matmul(&w)?
+                .broadcast_add(self.b_ih.as_tensor())?
+                .reshape((b, len, 3 * self.hidden()))?;
+            for k in 0..len {
+                steps.push(gi.narrow(1, k, 1)?.squeeze(1)?);
+            }
+        }
+        self.run(&steps, b)
+    }
+
+    /// The recurrence over per-step input projections `[B, 3H]` from a zero hidden state, then
+    /// the mean head: `[B, T, act_dim]`.
+    fn run(&self, steps: &[Tensor], b: usize) -> Result<Tensor, PolicyError> {
+        let t = steps.len();
         let mut h = Tensor::zeros((b, self.hidden()), candle_core::DType::F32, &self.device)?;
         let mut hs = Vec::with_capacity(t);
-        for k in 0..t {
-            h = self.cell(&gi.narrow(1, k, 1)?.squeeze(1)?, &h)?;
+        for gi in steps {
+            h = self.cell(gi, &h)?;
             hs.push(h.clone());
         }
         let hs = Tensor::stack(&hs, 1)?; // [B, T, H]
@@ -284,6 +329,26 @@ mod tests {
         for (a, b) in stepped.iter().zip(&win[0]) {
             for (x, y) in a.iter().zip(b) {
                 assert!((x - y).abs() < 1e-5, "{x} vs {y}");
+            }
+        }
+        // The whole-episode forward (input projections in blocks of 32 steps) gives the means
+        // of acting step by step, over several blocks and for every sequence of a batch.
+        let long: Vec<Vec<f64>> = (0..2 * 70)
+            .map(|_| rng.uniform_vec(-1.0, 1.0, 23))
+            .collect();
+        let flat: Vec<f32> = long.iter().flatten().map(|&x| x as f32).collect();
+        let episode: Vec<Vec<Vec<f32>>> = p
+            .episode_means(&Tensor::from_vec(flat, (2, 70, 23), &Device::Cpu).unwrap())
+            .unwrap()
+            .to_vec3()
+            .unwrap();
+        for (seq, rows) in long.chunks(70).zip(&episode) {
+            let mut h = vec![0f32; 5];
+            for (o, b) in seq.iter().zip(rows) {
+                let a = p.act(o, &mut h, 1.0, true, &mut rng).unwrap();
+                for (x, y) in a.iter().zip(b) {
+                    assert!((x - y).abs() < 1e-5, "{x} vs {y}");
+                }
             }
         }
         // One step by hand: h0 = 0, so h1 = (1 - z) n with n = tanh(W_in x + b_in + r b_hn).

@@ -378,6 +378,29 @@ impl Policy {
         }
     }
 
+    pub fn config_mut(&mut self) -> &mut PolicyConfig {
+        match self {
+            Policy::Mlp(p) => &mut p.config,
+            Policy::Gru(p) => &mut p.config,
+        }
+    }
+
+    /// Every trainable parameter.
+    pub fn vars(&self) -> Vec<Var> {
+        match self {
+            Policy::Mlp(p) => p.vars(),
+            Policy::Gru(p) => p.vars(),
+        }
+    }
+
+    /// The state-independent log standard deviation `[act_dim]`.
+    pub fn log_std(&self) -> &Tensor {
+        match self {
+            Policy::Mlp(p) => p.log_std(),
+            Policy::Gru(p) => p.log_std(),
+        }
+    }
+
     pub fn save(&self, dir: &Path) -> Result<(), PolicyError> {
         match self {
             Policy::Mlp(p) => p.save(dir),
