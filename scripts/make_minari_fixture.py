@@ -22,8 +22,11 @@ It writes, under the output folder:
       2 episodes of 30 steps (seeds 7, 8), record_infos=True with a StepDataCallback that records
       MuJoCo's full qpos/qvel and the reward terms (the same keys at reset and at every step, as
       Minari requires; the reset row of a reward term is NaN).
-  expected.json
-      what this script itself passed to and got from the env (before Minari stored anything), per
+  humanoid-test-v0/data/{main_data.hdf5,metadata.json}
+      2 Humanoid-v5 episodes (seeds 0, 1), record_infos=False, uniform-random actions from
+      default_rng(100 + seed) until the humanoid falls (terminated on the last step).
+  expected.json.gz
+      (gzip, no timestamp) what this script itself passed to and got from the env (before Minari stored anything), per
       dataset and episode: seed, observations, actions, rewards, terminations, truncations. Floats
       are written by Python's repr (shortest round trip), so reading them back is exact.
 
@@ -31,6 +34,7 @@ The recording is deterministic: the same packages give the same arrays (HDF5 fil
 bytes that carry no data).
 """
 
+import gzip
 import json
 import os
 import shutil
@@ -59,9 +63,9 @@ class StatesCallback(StepDataCallback):
         return super().__call__(env, obs, infos, action, rew, terminated, truncated)
 
 
-def record(out, dataset_id, folder, episodes, **collector_kwargs):
-    """episodes: [(seed, steps or None for "until the TimeLimit")]."""
-    env = DataCollector(gym.make("Pusher-v5"), data_format="hdf5", **collector_kwargs)
+def record(out, dataset_id, folder, episodes, env_id="Pusher-v5", **collector_kwargs):
+    """episodes: [(seed, steps or None for "until the episode ends")]."""
+    env = DataCollector(gym.make(env_id), data_format="hdf5", **collector_kwargs)
     expected = []
     for seed, steps in episodes:
         rng = np.random.default_rng(100 + seed)
@@ -108,10 +112,12 @@ def main():
             "pusher-states-v0": record(out, "pusher/states-v0", "pusher-states-v0",
                                        [(7, 30), (8, 30)], record_infos=True,
                                        step_data_callback=StatesCallback),
+            "humanoid-test-v0": record(out, "humanoid/test-v0", "humanoid-test-v0",
+                                       [(0, None), (1, None)], env_id="Humanoid-v5"),
         }
-    with open(os.path.join(out, "expected.json"), "w") as f:
-        json.dump(expected, f, separators=(",", ":"))
-        f.write("\n")
+    text = json.dumps(expected, separators=(",", ":")) + "\n"
+    with open(os.path.join(out, "expected.json.gz"), "wb") as f:
+        f.write(gzip.compress(text.encode(), mtime=0))
     for name in expected:
         size = sum(os.path.getsize(os.path.join(r, n))
                    for r, _, ns in os.walk(os.path.join(out, name)) for n in ns)

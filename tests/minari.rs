@@ -26,7 +26,9 @@ struct Expected {
 }
 
 fn expected(dataset: &str) -> Vec<Expected> {
-    let text = std::fs::read_to_string(fixtures().join("expected.json")).unwrap();
+    let gz = std::fs::File::open(fixtures().join("expected.json.gz")).unwrap();
+    let mut text = String::new();
+    std::io::Read::read_to_string(&mut flate2::read::GzDecoder::new(gz), &mut text).unwrap();
     let mut all: std::collections::HashMap<String, Vec<Expected>> =
         serde_json::from_str(&text).unwrap();
     all.remove(dataset).unwrap()
@@ -46,7 +48,12 @@ type Rows = Vec<Vec<f64>>;
 fn assert_matches(got: &[Trajectory], want: &[Expected], dataset_id: &str) {
     assert_eq!(got.len(), want.len());
     for (i, (t, e)) in got.iter().zip(want).enumerate() {
-        assert_eq!(t.env_id, EnvId::PusherV5);
+        let env = if dataset_id.starts_with("humanoid") {
+            EnvId::HumanoidV5
+        } else {
+            EnvId::PusherV5
+        };
+        assert_eq!(t.env_id, env);
         assert_eq!(t.seed, e.seed, "episode {i}");
         assert_eq!(bits(&t.observations), bits(&e.observations), "episode {i}");
         let Actions::Box(a) = &t.actions else {
@@ -66,10 +73,16 @@ fn assert_matches(got: &[Trajectory], want: &[Expected], dataset_id: &str) {
         assert_eq!(t.terminated, *e.terminations.last().unwrap());
         assert_eq!(t.truncated, *e.truncations.last().unwrap());
         assert_eq!(t.policy, format!("minari:{dataset_id}"));
-        // Pusher's observation starts with qpos[:7] and qvel[:7]: the states belong to the data.
+        // The observations start with (part of) qpos and qvel: the states belong to the data.
+        // Pusher: qpos[:7], qvel[:7]; Humanoid: qpos[2:] (no x, y), then qvel.
         for (k, o) in t.observations.iter().enumerate() {
-            assert_eq!(o[..7], t.qpos[k][..7], "episode {i}, row {k}");
-            assert_eq!(o[7..14], t.qvel[k][..7], "episode {i}, row {k}");
+            if env == EnvId::PusherV5 {
+                assert_eq!(o[..7], t.qpos[k][..7], "episode {i}, row {k}");
+                assert_eq!(o[7..14], t.qvel[k][..7], "episode {i}, row {k}");
+            } else {
+                assert_eq!(o[..22], t.qpos[k][2..], "episode {i}, row {k}");
+                assert_eq!(o[22..45], t.qvel[k][..], "episode {i}, row {k}");
+            }
         }
         assert_eq!(t.qpos0, t.qpos[0]);
         t.validate().unwrap();
@@ -124,6 +137,29 @@ fn a_minari_dataset_imports_exactly() {
         let names: Vec<&str> = t.reward_terms.keys().map(String::as_str).collect();
         assert_eq!(names, ["reward_ctrl", "reward_dist", "reward_near"]);
     }
+
+    // Humanoid-v5: random actions until it falls, so each episode ends terminated.
+    let import = read_dataset(&fixtures().join("humanoid-test-v0")).unwrap();
+    assert_eq!(import.replayed, 2);
+    assert_matches(
+        &import.trajectories,
+        &expected("humanoid-test-v0"),
+        "humanoid/test-v0",
+    );
+    assert_eq!(
+        import
+            .trajectories
+            .iter()
+            .map(Trajectory::len)
+            .collect::<Vec<_>>(),
+        [30, 17]
+    );
+    assert!(
+        import
+            .trajectories
+            .iter()
+            .all(|t| t.terminated && !t.truncated)
+    );
 
     // With infos/qpos, infos/qvel the states are read, not replayed: they must still equal a
     // replay in pairlab's env, bit for bit, and so must the reward terms from the infos.
@@ -410,6 +446,23 @@ fn damaged_datasets_are_refused_naming_file_episode_and_problem() {
         d.write_raw(&v).unwrap();
     });
     assert_refused(&ds, &[h5, "episode_1", "ends at step 3 of 40"]);
+
+    // A Humanoid episode whose stored end flag disagrees with the env's own termination.
+    let (_d, ds) = damaged("humanoid-test-v0", |ds| {
+        let f = h5_rw(ds);
+        let d = f.dataset("episode_0/terminations").unwrap();
+        let mut v = d.read_raw::<bool>().unwrap();
+        v[29] = false;
+        d.write_raw(&v).unwrap();
+    });
+    assert_refused(
+        &ds,
+        &[
+            "humanoid-test-v0/data/main_data.hdf5",
+            "episode_0",
+            "terminations[29] is false, but Humanoid-v5 says terminated = true",
+        ],
+    );
 
     // A truncated file, and no file at all.
     let (_d, ds) = damaged(name, |ds| {

@@ -564,7 +564,7 @@ impl EpisodeReader<'_> {
         let (qpos0, qvel0) = (qpos[0].clone(), qvel[0].clone());
         let traj = Trajectory {
             env_id: self.spec.id,
-            obs_layout: None,
+            obs_layout: (self.spec.id == EnvId::HumanoidV5).then_some(self.spec.humanoid_obs),
             seed: seed.unwrap_or(0),
             policy: self.policy.clone(),
             policy_seed: None,
