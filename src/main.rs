@@ -646,16 +646,21 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             from: Import::Minari { dataset, out },
         } => {
             let t0 = Instant::now();
-            let import = import_to_jsonl(&dataset, &out)
-                .with_context(|| format!("importing the Minari dataset {}", dataset.display()))?;
-            let steps: usize = import.trajectories.iter().map(|t| t.len()).sum();
+            let bar = progress_bar(0, "episodes");
+            let s = import_to_jsonl(&dataset, &out, |done, total| {
+                bar.set_length(total as u64);
+                bar.set_position(done as u64);
+            })
+            .with_context(|| format!("importing the Minari dataset {}", dataset.display()))?;
+            bar.finish_and_clear();
             say!(
-                "{}: {} episodes of {}, {steps} steps ({} states replayed, {} from infos) in {:.2} s",
-                import.dataset_id,
-                import.trajectories.len(),
-                import.env.id,
-                import.replayed,
-                import.trajectories.len() - import.replayed,
+                "{}: {} episodes of {}, {} steps ({} states replayed, {} from infos) in {:.2} s",
+                s.dataset_id,
+                s.episodes,
+                s.env.id,
+                s.steps,
+                s.replayed,
+                s.episodes - s.replayed,
                 t0.elapsed().as_secs_f64()
             );
             say!("wrote {}", out.display());

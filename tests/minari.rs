@@ -367,6 +367,18 @@ fn damaged_datasets_are_refused_naming_file_episode_and_problem() {
     });
     assert_refused(&ds, &[h5, "3 episode groups", "total_episodes 4"]);
 
+    // Found only after every episode was read (and, by the CLI, written to the temporary file).
+    let (_d, ds) = damaged(name, |ds| {
+        edit_metadata(ds, |m| m["total_steps"] = 999.into())
+    });
+    assert_refused(
+        &ds,
+        &[
+            h5,
+            "episodes hold 165 steps, metadata.json says total_steps 999",
+        ],
+    );
+
     // Actions of the wrong width.
     let (_d, ds) = damaged(name, |ds| {
         let f = h5_rw(ds);

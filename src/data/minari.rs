@@ -101,8 +101,65 @@ pub struct MinariImport {
     pub replayed: usize,
 }
 
+/// What an import to a file wrote.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct MinariSummary {
+    pub dataset_id: String,
+    pub env: EnvSpec,
+    pub episodes: usize,
+    pub steps: usize,
+    /// Episodes whose states were recovered by a replay (the rest had `infos/qpos`, `qvel`).
+    pub replayed: usize,
+}
+
 /// Reads and checks a whole Minari dataset directory (the folder holding `data/`).
 pub fn read_dataset(dir: &Path) -> Result<MinariImport, MinariError> {
+    let mut trajectories = Vec::new();
+    let s = visit(dir, &mut |t, _, _| {
+        trajectories.push(t);
+        Ok(())
+    })?;
+    Ok(MinariImport {
+        dataset_id: s.dataset_id,
+        env: s.env,
+        trajectories,
+        replayed: s.replayed,
+    })
+}
+
+/// Imports a dataset into a pairlab trajectory file, one episode at a time (a large dataset
+/// is never held in memory whole), written atomically: on any error the target is left as it
+/// was. `progress` sees (episodes done, episodes in all).
+pub fn import_to_jsonl(
+    dir: &Path,
+    out: &Path,
+    mut progress: impl FnMut(usize, usize),
+) -> Result<MinariSummary, MinariError> {
+    let mut w: Option<JsonlWriter> = None;
+    let summary = visit(dir, &mut |t, done, total| {
+        // Created only once the metadata passed its checks.
+        let writer = match &mut w {
+            Some(w) => w,
+            None => w.insert(JsonlWriter::create(out)?),
+        };
+        writer.write(&t)?;
+        progress(done, total);
+        Ok(())
+    })?;
+    match w {
+        Some(w) => w.finish()?,
+        // No episode at all: still an (empty) file, written the same way.
+        None => JsonlWriter::create(out)?.finish()?,
+    }
+    Ok(summary)
+}
+
+/// Reads and checks the dataset, handing each episode's trajectory to `each` with the count of
+/// episodes done and in all; the totals are checked after the last.
+fn visit(
+    dir: &Path,
+    each: &mut dyn FnMut(Trajectory, usize, usize) -> Result<(), MinariError>,
+) -> Result<MinariSummary, MinariError> {
     let data = dir.join("data");
     let meta_path = data.join("metadata.json");
     let h5_path = data.join("main_data.hdf5");
@@ -225,11 +282,12 @@ pub fn read_dataset(dir: &Path) -> Result<MinariImport, MinariError> {
         policy: format!("minari:{}", meta.dataset_id),
         replayed: 0,
     };
-    let mut trajectories = Vec::with_capacity(ids.len());
+    let (episodes, mut steps) = (ids.len(), 0);
     for i in ids {
-        trajectories.push(reader.episode(i)?);
+        let t = reader.episode(i)?;
+        steps += t.len();
+        each(t, i + 1, episodes)?;
     }
-    let steps: usize = trajectories.iter().map(Trajectory::len).sum();
     if steps != meta.total_steps {
         return Err(MinariError::Dataset {
             path: h5_path.clone(),
@@ -239,24 +297,13 @@ pub fn read_dataset(dir: &Path) -> Result<MinariImport, MinariError> {
             ),
         });
     }
-    Ok(MinariImport {
+    Ok(MinariSummary {
         dataset_id: meta.dataset_id,
         env: spec,
+        episodes,
+        steps,
         replayed: reader.replayed,
-        trajectories,
     })
-}
-
-/// Imports a dataset into a pairlab trajectory file, written atomically: on any error the
-/// target is left as it was.
-pub fn import_to_jsonl(dir: &Path, out: &Path) -> Result<MinariImport, MinariError> {
-    let import = read_dataset(dir)?;
-    let mut w = JsonlWriter::create(out)?;
-    for t in &import.trajectories {
-        w.write(t)?;
-    }
-    w.finish()?;
-    Ok(import)
 }
 
 fn check_space(text: &str, what: &str, dtype: &str, dim: usize, id: EnvId) -> Result<(), String> {
