@@ -4,6 +4,7 @@ use std::time::Instant;
 use anyhow::Context;
 use clap::{Parser, Subcommand};
 
+use pairlab::data::minari::import_to_jsonl;
 use pairlab::data::trajectory::read_jsonl;
 use pairlab::learn::bc::{BcArch, BcConfig, train_bc};
 use pairlab::learn::dpo::{DpoConfig, Variant, train_dpo};
@@ -130,6 +131,22 @@ enum Command {
     Token {
         #[command(subcommand)]
         how: server_cli::TokenCmd,
+    },
+    /// Import a dataset into a pairlab trajectory file.
+    Import {
+        #[command(subcommand)]
+        from: Import,
+    },
+}
+
+#[derive(Subcommand)]
+enum Import {
+    /// A Minari dataset directory (HDF5 backend: DIR/data/main_data.hdf5 and metadata.json).
+    Minari {
+        dataset: PathBuf,
+        /// Trajectory file to write (JSON lines, docs/formats.md).
+        #[arg(long)]
+        out: PathBuf,
     },
 }
 
@@ -647,6 +664,29 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     100.0 * s.time_limit_share
                 );
             }
+        }
+        Command::Import {
+            from: Import::Minari { dataset, out },
+        } => {
+            let t0 = Instant::now();
+            let bar = progress_bar(0, "episodes");
+            let s = import_to_jsonl(&dataset, &out, |done, total| {
+                bar.set_length(total as u64);
+                bar.set_position(done as u64);
+            })
+            .with_context(|| format!("importing the Minari dataset {}", dataset.display()))?;
+            bar.finish_and_clear();
+            say!(
+                "{}: {} episodes of {}, {} steps ({} states replayed, {} from infos) in {:.2} s",
+                s.dataset_id,
+                s.episodes,
+                s.env.id,
+                s.steps,
+                s.replayed,
+                s.episodes - s.replayed,
+                t0.elapsed().as_secs_f64()
+            );
+            say!("wrote {}", out.display());
         }
         Command::Envs => {
             for id in EnvId::ALL {
