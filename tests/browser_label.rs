@@ -16,7 +16,10 @@ async fn a_labeler_labels_with_the_keyboard_in_chromium() {
     let invite = new_labeler(&base, "ann").await;
     let out = tokio::task::spawn_blocking(move || {
         std::process::Command::new("node")
-            .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/browser/label.mjs"))
+            .arg(concat!(
+                env!("CARGO_MANIFEST_DIR"),
+                "/tests/browser/label.mjs"
+            ))
             .args([&base, &invite])
             .output()
             .expect("node (make setup installs it)")
@@ -49,13 +52,19 @@ async fn a_labeler_labels_with_the_keyboard_in_chromium() {
         assert_eq!(label["key"], key);
         assert_eq!(label["choice"], if key == "1" { "left" } else { "right" });
         // The chosen trajectory's video is the one the browser showed on the pressed side.
-        let (_, chosen) =
-            api_get(base, &format!("/api/v1/trajectories/{}", label["chosen_traj"])).await;
+        let (_, chosen) = api_get(
+            base,
+            &format!("/api/v1/trajectories/{}", label["chosen_traj"]),
+        )
+        .await;
         let pressed_side = if key == "1" { &s["left"] } else { &s["right"] };
         let other_side = if key == "1" { &s["right"] } else { &s["left"] };
         assert_eq!(&chosen["video"], pressed_side, "{s} {chosen}");
         assert_ne!(&chosen["video"], other_side);
-        assert_eq!(rec["shown_left"], if key == "1" { "chosen" } else { "rejected" });
+        assert_eq!(
+            rec["shown_left"],
+            if key == "1" { "chosen" } else { "rejected" }
+        );
         assert!(label["decision_ms"].as_i64().unwrap() > 0);
     }
 }
