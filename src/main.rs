@@ -127,6 +127,8 @@ enum Command {
         #[command(subcommand)]
         how: server_cli::LabelerCmd,
     },
+    /// Run queued jobs from a project's database (beside or instead of the server's workers).
+    Worker(server_cli::WorkerArgs),
     /// Manage API tokens.
     Token {
         #[command(subcommand)]
@@ -325,6 +327,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Pairs { how } => server_cli::pairs(how)?,
         Command::Labeler { how } => server_cli::labeler(how)?,
         Command::Token { how } => server_cli::token(how)?,
+        Command::Worker(a) => server_cli::worker(a)?,
         Command::Rollout {
             env,
             policy,
@@ -468,6 +471,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                         e.val_nll.map_or("-".into(), |v| format!("{v:9.4}"))
                     ),
                 );
+                std::ops::ControlFlow::Continue(())
             })?;
             bar.finish_and_clear();
             net.save(&out)
@@ -538,6 +542,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                         f(e.eval.as_ref().map(|x| x.mean_return))
                     ),
                 );
+                std::ops::ControlFlow::Continue(())
             })?;
             bar.finish_and_clear();
             net.save(&out)
@@ -607,6 +612,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                         u.steps_per_second
                     ),
                 );
+                std::ops::ControlFlow::Continue(())
             })?;
             bar.finish_and_clear();
             let secs = t0.elapsed().as_secs_f64();

@@ -88,6 +88,9 @@ pub struct ServeArgs {
     /// Seed of the left/right draw (a ChaCha20 CSPRNG) [default: from the OS]
     #[arg(long, env = "PAIRLAB_SEED")]
     pub seed: Option<u64>,
+    /// Job workers inside the server (0: leave jobs to `pairlab worker` processes) [default: 1]
+    #[arg(long, env = "PAIRLAB_WORKERS")]
+    pub workers: Option<usize>,
     /// An admin API token to accept (at least 16 characters).
     #[arg(long, env = "PAIRLAB_ADMIN_TOKEN", hide_env_values = true)]
     pub admin_token: Option<String>,
@@ -195,6 +198,7 @@ pub fn serve(a: ServeArgs) -> anyhow::Result<()> {
         session_ttl: Duration::from_secs(3600 * file.session_hours.unwrap_or(24 * 7)),
         max_body: 1024 * file.max_body_kib.unwrap_or(1024),
         admin_token: a.admin_token.clone(),
+        workers: a.workers.unwrap_or(1),
     };
     tracing_subscriber::fmt()
         .with_env_filter(
@@ -219,6 +223,38 @@ pub fn serve(a: ServeArgs) -> anyhow::Result<()> {
         use std::io::Write;
         let _ = std::io::stdout().flush();
         web::serve(p).await
+    })
+}
+
+#[derive(Args, Debug)]
+pub struct WorkerArgs {
+    #[command(flatten)]
+    pub project: Project,
+    /// Jobs run at once.
+    #[arg(long, default_value_t = 1)]
+    pub workers: usize,
+}
+
+/// Runs jobs from the project's database until Ctrl-C / SIGTERM (a job running then is marked
+/// failed by the next sweep, as after a crash).
+pub fn worker(a: WorkerArgs) -> anyhow::Result<()> {
+    let file = a.project.file()?;
+    let (data, database) = a.project.resolve(&file);
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| "pairlab=info".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    runtime()?.block_on(async {
+        let objects =
+            Objects::open(&data).with_context(|| format!("data dir {}", data.display()))?;
+        let store = Store::open(&database, WriterConfig::default()).await?;
+        pairlab::jobs::worker::spawn(store, objects, a.workers);
+        println!("worker: {} job slots on {database}", a.workers);
+        tokio::signal::ctrl_c().await?;
+        anyhow::Ok(())
     })
 }
 

@@ -1,6 +1,7 @@
 //! Policies and behaviour cloning end to end: a teacher network's deterministic rollouts,
 //! cloned by `train_bc`, give back the teacher's actions; the CLI's checkpoint paths.
 
+use std::ops::ControlFlow;
 use std::path::Path;
 use std::process::Command;
 
@@ -62,7 +63,11 @@ fn behaviour_cloning_recovers_a_teacher_policy() {
         ..BcConfig::default()
     };
     let mut nlls = Vec::new();
-    let (student, history) = train_bc(&demos, &config, |e| nlls.push(e.train_nll)).unwrap();
+    let (student, history) = train_bc(&demos, &config, |e| {
+        nlls.push(e.train_nll);
+        ControlFlow::Continue(())
+    })
+    .unwrap();
     assert_eq!(history.len(), 80);
     assert!(
         nlls.windows(2).all(|w| w[1] < w[0]),
@@ -320,7 +325,8 @@ fn dpo_on_synthetic_labels_raises_the_chosen_rejected_margin() {
             eval_episodes: 0,
             ..DpoConfig::default()
         };
-        let (net, history, best) = train_dpo(&p("bc"), &pairs, &c, Some(2), |_| {}).unwrap();
+        let (net, history, best) =
+            train_dpo(&p("bc"), &pairs, &c, Some(2), |_| ControlFlow::Continue(())).unwrap();
         let pairlab::policy::Policy::Mlp(net) = net else {
             panic!("an MLP base gives an MLP")
         };
@@ -412,7 +418,10 @@ fn ppo_solves_cartpole_and_its_pusher_actor_is_a_policy_checkpoint() {
         seed: 0,
         ..PpoConfig::default()
     };
-    let r = train_ppo(EnvSpec::new(EnvId::CartPoleV1), &c, |_| {}).unwrap();
+    let r = train_ppo(EnvSpec::new(EnvId::CartPoleV1), &c, |_| {
+        ControlFlow::Continue(())
+    })
+    .unwrap();
     assert!(
         r.policy.is_none(),
         "a categorical actor is not a Gaussian checkpoint"
@@ -440,7 +449,10 @@ fn ppo_solves_cartpole_and_its_pusher_actor_is_a_policy_checkpoint() {
         epochs: 2,
         ..PpoConfig::default()
     };
-    let r = train_ppo(EnvSpec::new(EnvId::PusherV5), &c, |_| {}).unwrap();
+    let r = train_ppo(EnvSpec::new(EnvId::PusherV5), &c, |_| {
+        ControlFlow::Continue(())
+    })
+    .unwrap();
     let dir = tempfile::tempdir().unwrap();
     let policy = r.policy.as_ref().unwrap();
     policy.save(dir.path()).unwrap();
@@ -478,7 +490,10 @@ fn behaviour_cloning_of_a_gru_teacher_carries_the_hidden_state() {
         lr: 1e-2,
         ..BcConfig::default()
     };
-    let (student, history) = train_bc(&read_jsonl(&demos).unwrap(), &config, |_| {}).unwrap();
+    let (student, history) = train_bc(&read_jsonl(&demos).unwrap(), &config, |_| {
+        ControlFlow::Continue(())
+    })
+    .unwrap();
     assert!(matches!(student, Policy::Gru(_)));
     assert!(history.last().unwrap().train_nll < history[0].train_nll - 1.0);
     let teacher = Policy::Gru(teacher);
@@ -583,7 +598,15 @@ fn dpo_of_a_gru_base_raises_the_margin_over_whole_trajectories() {
             eval_episodes: 0,
             ..DpoConfig::default()
         };
-        let (net, history, best) = train_dpo(&p("gru"), &pairs, &c, Some(1), |_| {}).unwrap();
+        let (net, history, best) =
+            train_dpo(
+                &p("gru"),
+                &pairs,
+                &c,
+                Some(1),
+                |_| ControlFlow::Continue(()),
+            )
+            .unwrap();
         let Policy::Gru(net) = net else {
             panic!("a GRU base gives a GRU")
         };

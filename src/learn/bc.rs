@@ -5,6 +5,7 @@
 
 use candle_core::{Device, Tensor};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+use std::ops::ControlFlow;
 
 use crate::data::trajectory::{Actions, Trajectory};
 use crate::policy::gru::GaussianGru;
@@ -102,6 +103,9 @@ pub enum BcError {
     Discrete(String),
     #[error("bad setting: {0}")]
     Setting(String),
+    /// The callback asked to stop (a cancelled job).
+    #[error("cancelled")]
+    Cancelled,
 }
 
 /// Observations and actions of a set of episodes, as f32 rows.
@@ -207,7 +211,7 @@ pub(crate) fn shuffle<T>(v: &mut [T], rng: &mut NpRandom) {
 pub fn train_bc(
     demos: &[Trajectory],
     config: &BcConfig,
-    mut on_epoch: impl FnMut(&EpochStats),
+    mut on_epoch: impl FnMut(&EpochStats) -> ControlFlow<()>,
 ) -> Result<(Policy, Vec<EpochStats>), BcError> {
     if config.batch == 0 || config.window == 0 || config.epochs == 0 {
         return Err(BcError::Setting(
@@ -339,8 +343,11 @@ pub fn train_bc(
             train_nll: sum / n as f64,
             val_nll,
         };
-        on_epoch(&stats);
+        let go_on = on_epoch(&stats);
         history.push(stats);
+        if go_on.is_break() {
+            return Err(BcError::Cancelled);
+        }
     }
     let provenance = serde_json::json!({
         "trained_by": "pairlab train bc",

@@ -18,6 +18,7 @@
 //! The loss of a pair is `−log σ(Δ)` (a tie: `−½ log σ(Δ) − ½ log σ(−Δ)`), with a numerically
 //! stable log-sigmoid: trajectory log-likelihoods over 1000 steps reach thousands.
 
+use std::ops::ControlFlow;
 use std::path::Path;
 
 use candle_core::{Device, Tensor};
@@ -117,6 +118,9 @@ pub enum DpoError {
     Pair { pair: String, problem: String },
     #[error("bad setting: {0}")]
     Setting(String),
+    /// The callback asked to stop (a cancelled job).
+    #[error("cancelled")]
+    Cancelled,
 }
 
 /// A trajectory's first T observations and its T actions, as f32 rows.
@@ -387,7 +391,7 @@ pub fn train_dpo(
     pairs: &[LoadedPair],
     c: &DpoConfig,
     threads: Option<usize>,
-    mut on_epoch: impl FnMut(&DpoEpoch),
+    mut on_epoch: impl FnMut(&DpoEpoch) -> ControlFlow<()>,
 ) -> Result<(Policy, Vec<DpoEpoch>, usize), DpoError> {
     if c.epochs == 0 || c.batch == 0 {
         return Err(DpoError::Setting(
@@ -533,8 +537,11 @@ pub fn train_dpo(
             val_margin,
             eval,
         };
-        on_epoch(&stats);
+        let go_on = on_epoch(&stats);
         history.push(stats);
+        if go_on.is_break() {
+            return Err(DpoError::Cancelled);
+        }
     }
     let (_, best_epoch, weights) = best.expect("at least one epoch");
     for (v, w) in net.vars().iter().zip(&weights) {

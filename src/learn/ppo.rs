@@ -9,6 +9,7 @@
 
 use candle_core::{Device, Tensor, Var};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+use std::ops::ControlFlow;
 
 use crate::policy::{Activation, GaussianMlp, PolicyConfig, PolicyError, gaussian_log_prob};
 use crate::sim::rng::NpRandom;
@@ -71,6 +72,9 @@ pub enum PpoError {
     Policy(#[from] PolicyError),
     #[error("bad setting: {0}")]
     Setting(String),
+    /// The callback asked to stop (a cancelled job).
+    #[error("cancelled")]
+    Cancelled,
 }
 
 /// Progress after each update.
@@ -288,7 +292,7 @@ impl PpoResult {
 pub fn train_ppo(
     spec: EnvSpec,
     c: &PpoConfig,
-    mut on_update: impl FnMut(&PpoUpdate),
+    mut on_update: impl FnMut(&PpoUpdate) -> ControlFlow<()>,
 ) -> Result<PpoResult, PpoError> {
     if c.n_envs == 0 || c.n_steps == 0 || c.batch == 0 || c.epochs == 0 || c.total_steps == 0 {
         return Err(PpoError::Setting(
@@ -588,8 +592,11 @@ pub fn train_ppo(
             clip_fraction: cf / mb as f64,
             steps_per_second: steps as f64 / t0.elapsed().as_secs_f64(),
         };
-        on_update(&u);
+        let go_on = on_update(&u);
         history.push(u);
+        if go_on.is_break() {
+            return Err(PpoError::Cancelled);
+        }
     }
     let policy = match &net.head {
         Head::Gaussian { log_std, .. } => {

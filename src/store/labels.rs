@@ -163,8 +163,10 @@ pub async fn lease(
     })
     .collect();
     while held.len() < want {
+        // The id comes from the OS-seeded thread generator, apart from the side draw, so
+        // knowing ids says nothing about sides.
         let mut id = [0u8; 16];
-        rng.fill(&mut id);
+        rand::RngCore::fill_bytes(&mut rand::rng(), &mut id);
         let left = if rng.random::<bool>() {
             LeftIs::A
         } else {

@@ -8,6 +8,7 @@
 
 pub mod auth;
 pub mod catalog;
+pub mod jobs;
 pub mod labels;
 pub mod stats;
 pub mod writer;

@@ -102,12 +102,21 @@ pub struct Writer {
 impl Writer {
     pub fn start(conn: SqliteConnection, config: WriterConfig) -> Writer {
         let (tx, rx) = mpsc::channel(4096);
-        let seed = config.seed.unwrap_or_else(rand::random);
-        tracing::info!(seed, "side-draw CSPRNG seeded");
+        // A fixed seed (tests) makes the side draws reproducible; otherwise the generator is
+        // seeded with 256 bits from the OS and the seed is never seen.
+        let rng = match config.seed {
+            Some(seed) => {
+                tracing::warn!(
+                    seed,
+                    "side draws use a fixed seed: reproducible, predictable"
+                );
+                ChaCha20Rng::seed_from_u64(seed)
+            }
+            None => ChaCha20Rng::from_os_rng(),
+        };
         // Its own thread and runtime: each of a batch's queries is a round trip to SQLite's
         // worker thread, and on the shared runtime every wake-up would queue behind the HTTP
         // tasks (measured: p99 of an answer 106 ms shared, see docs/perf.md).
-        let rng = ChaCha20Rng::seed_from_u64(seed);
         let spawned = std::thread::Builder::new()
             .name("pairlab-writer".into())
             .spawn(move || {

@@ -1,7 +1,5 @@
 //! The REST API under /api/v1 (JSON, bearer tokens; docs/api.md and /api/v1/openapi.json).
 
-use std::collections::HashMap;
-
 use axum::body::{Body, Bytes};
 use axum::extract::rejection::QueryRejection;
 use axum::extract::{FromRequestParts, Path, Query, State};
@@ -15,14 +13,14 @@ use serde_json::{Value, json};
 use super::AppState;
 use super::auth::{ApiAdmin, ApiReader};
 use super::error::{ApiError, JsonBody};
-use crate::data::export::{ExportFormat, ExportItem, Outcome, record};
+use crate::data::export::ExportFormat;
 use crate::data::objects::Objects;
 use crate::data::trajectory::Trajectory;
-use crate::learn::prefs::{LabelSource, Provenance};
-use crate::quality::{pair_agreement, quality};
+use crate::dataset::{self, Selection, Sources};
+use crate::quality::quality;
 use crate::store::auth::{self, Role};
 use crate::store::labels::{Choice, LeftIs};
-use crate::store::stats::{self, HumanLabel, LabelFilter};
+use crate::store::stats::{self, LabelFilter};
 use crate::store::{catalog, now_ms};
 
 pub fn router() -> Router<AppState> {
@@ -305,30 +303,6 @@ fn default_source() -> String {
     "human".into()
 }
 
-fn human_item(l: &HumanLabel) -> Option<ExportItem> {
-    let outcome = match l.choice {
-        Choice::CantTell => return None,
-        Choice::Equal => Outcome::Tie,
-        Choice::Left | Choice::Right if l.chosen_traj == Some(l.traj_a) => Outcome::First,
-        Choice::Left | Choice::Right => Outcome::Second,
-    };
-    Some(ExportItem {
-        pair_id: l.pair_id,
-        source: LabelSource::Human,
-        labeler: Some(l.labeler.clone()),
-        first: l.object_a.clone(),
-        second: l.object_b.clone(),
-        outcome,
-        first_on_left: Some(l.left_is == LeftIs::A),
-        provenance: Provenance {
-            label_id: l.id,
-            labeled_at: l.created_at,
-            key: Some(l.key.clone()),
-            decision_ms: Some(l.decision_ms),
-        },
-    })
-}
-
 /// Streams the dataset as JSON lines: the records are built one at a time on a blocking
 /// thread (trajectories are read from the data dir) and sent as they are made.
 async fn export(
@@ -342,16 +316,12 @@ async fn export(
             q.format
         ))
     })?;
-    let (human, synthetic) = match q.source.as_str() {
-        "human" => (true, false),
-        "synthetic" => (false, true),
-        "both" => (true, true),
-        s => {
-            return Err(ApiError::bad_request(format!(
-                "source must be human, synthetic or both, got {s:?}"
-            )));
-        }
-    };
+    let sources = Sources::parse(&q.source).ok_or_else(|| {
+        ApiError::bad_request(format!(
+            "source must be human, synthetic or both, got {:?}",
+            q.source
+        ))
+    })?;
     if let Some(a) = q.min_agreement
         && !(0.0..=1.0).contains(&a)
     {
@@ -359,84 +329,27 @@ async fn export(
             "min_agreement must be between 0 and 1, got {a}"
         )));
     }
-    let filter = LabelFilter {
-        labeler: q.labeler.clone(),
-        since: q.since,
-        until: q.until,
+    let sel = Selection {
+        sources,
+        filter: LabelFilter {
+            labeler: q.labeler.clone(),
+            since: q.since,
+            until: q.until,
+        },
+        min_agreement: q.min_agreement,
     };
-    let mut items = Vec::new();
-    if human {
-        let labels = stats::human_labels(&state.store.read, &filter).await?;
-        let agreement: HashMap<i64, f64> = pair_agreement(&labels);
-        items.extend(
-            labels
-                .iter()
-                .filter(|l| match q.min_agreement {
-                    Some(min) => agreement.get(&l.pair_id).is_some_and(|&a| a >= min),
-                    None => true,
-                })
-                .filter_map(human_item),
-        );
-    }
-    if synthetic {
-        for s in stats::synthetic_labels(&state.store.read, &filter).await? {
-            items.push(ExportItem {
-                pair_id: s.pair_id,
-                source: LabelSource::Synthetic,
-                labeler: None,
-                first: s.object_a,
-                second: s.object_b,
-                outcome: match s.chosen_traj {
-                    Some(c) if c == s.traj_a => Outcome::First,
-                    Some(_) => Outcome::Second,
-                    None => Outcome::Tie,
-                },
-                first_on_left: None,
-                provenance: Provenance {
-                    label_id: s.pair_id,
-                    labeled_at: s.created_at,
-                    key: None,
-                    decision_ms: None,
-                },
-            });
-        }
-    }
+    let items = dataset::items(&state.store.read, &sel).await?;
     let (tx, rx) = tokio::sync::mpsc::channel::<Result<Bytes, std::io::Error>>(8);
     let objects = state.objects.clone();
     tokio::task::spawn_blocking(move || {
-        let mut cache: HashMap<String, Trajectory> = HashMap::new();
-        let mut load = |id: &str| -> Result<Trajectory, std::io::Error> {
-            if let Some(t) = cache.get(id) {
-                return Ok(t.clone());
-            }
-            let bytes = objects.read(id, "json").map_err(std::io::Error::other)?;
-            let t: Trajectory = serde_json::from_slice(&bytes)
-                .map_err(|e| std::io::Error::other(format!("object {id}: {e}")))?;
-            if cache.len() > 256 {
-                cache.clear();
-            }
-            cache.insert(id.to_string(), t.clone());
-            Ok(t)
-        };
-        for item in &items {
-            let line = load(&item.first).and_then(|a| {
-                let b = load(&item.second)?;
-                record(format, item, &a, &b).map_err(std::io::Error::other)
-            });
-            let msg = match line {
-                Ok(None) => continue,
-                Ok(Some(mut l)) => {
-                    l.push('\n');
-                    Ok(Bytes::from(l))
-                }
-                // The stream breaks off: the client sees an incomplete body, never a
-                // silently shorter dataset.
-                Err(e) => Err(e),
-            };
-            let stop = msg.is_err();
-            if tx.blocking_send(msg).is_err() || stop {
-                break;
-            }
+        let sent = dataset::write_lines(&objects, format, &items, |line| {
+            tx.blocking_send(Ok(Bytes::from(line)))
+                .map_err(|_| std::io::Error::other("the client went away"))
+        });
+        // The stream breaks off on an error: the client sees an incomplete body, never a
+        // silently shorter dataset.
+        if let Err(e) = sent {
+            let _ = tx.blocking_send(Err(e));
         }
     });
     let stream =

@@ -1,6 +1,7 @@
 //! The HTTP server: one small router per area (labeling pages, API), merged here; shared
 //! state; start-up from a config (flags, env vars or a TOML file, see `pairlab serve --help`).
 
+pub mod admin;
 pub mod api;
 pub mod auth;
 pub mod error;
@@ -36,6 +37,8 @@ pub struct ServerConfig {
     /// An admin token to accept (e.g. from PAIRLAB_ADMIN_TOKEN); without one and with no admin
     /// token in the database, one is made and printed at start-up.
     pub admin_token: Option<String>,
+    /// Job workers inside the server (0: only `pairlab worker` processes run jobs).
+    pub workers: usize,
 }
 
 impl ServerConfig {
@@ -123,6 +126,7 @@ pub fn app(state: AppState) -> Router {
     Router::new()
         .merge(label::router())
         .merge(api::router())
+        .merge(admin::router())
         .layer(DefaultBodyLimit::max(limit))
         .layer(RequestBodyLimitLayer::new(limit))
         .with_state(state)
@@ -171,6 +175,11 @@ pub async fn prepare(config: ServerConfig) -> anyhow::Result<Prepared> {
 
 /// Serves until Ctrl-C or SIGTERM, then finishes the requests in flight.
 pub async fn serve(p: Prepared) -> anyhow::Result<()> {
+    crate::jobs::worker::spawn(
+        p.state.store.clone(),
+        p.state.objects.clone(),
+        p.state.config.workers,
+    );
     use axum::serve::ListenerExt;
     let app = app(p.state);
     // No Nagle: a response written in two pieces would otherwise wait for the client's

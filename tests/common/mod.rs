@@ -85,6 +85,11 @@ fn copy_dir(from: &Path, to: &Path) {
     }
 }
 
+/// The rollout file the template project was made from (PAIRS pairs, lines 2k and 2k+1).
+pub fn template_rollouts() -> PathBuf {
+    template().parent().unwrap().join("pairs.jsonl")
+}
+
 /// A fresh copy of the template project.
 pub fn project(dir: &Path) -> PathBuf {
     let data = dir.join("data");
@@ -159,6 +164,20 @@ pub async fn api_get(base: &str, path: &str) -> (u16, Value) {
             .unwrap(),
     )
     .await
+}
+
+/// Polls a job until it leaves queued/running (or `secs` pass); returns its last state.
+pub async fn wait_job(base: &str, id: i64, secs: u64) -> Value {
+    let t0 = std::time::Instant::now();
+    loop {
+        let (s, v) = api_get(base, &format!("/api/v1/jobs/{id}")).await;
+        assert_eq!(s, 200, "{v}");
+        let state = v["job"]["state"].as_str().unwrap().to_string();
+        if (state != "queued" && state != "running") || t0.elapsed().as_secs() > secs {
+            return v;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(300)).await;
+    }
 }
 
 pub async fn api_post(base: &str, path: &str, body: Value) -> (u16, Value) {

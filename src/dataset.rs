@@ -1,0 +1,165 @@
+//! The preference dataset as stored: which labels (human, synthetic or both; a labeler; a time
+//! range; an agreement floor) become export records. Used by the API's export and by DPO jobs,
+//! so both see exactly the same data.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use crate::data::export::{ExportFormat, ExportItem, Outcome, record};
+use crate::data::objects::Objects;
+use crate::data::trajectory::Trajectory;
+use crate::learn::prefs::{LabelSource, Provenance};
+use crate::quality::pair_agreement;
+use crate::store::StoreError;
+use crate::store::labels::{Choice, LeftIs};
+use crate::store::stats::{self, HumanLabel, LabelFilter};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Sources {
+    Human,
+    Synthetic,
+    Both,
+}
+
+impl Sources {
+    pub fn parse(s: &str) -> Option<Sources> {
+        match s {
+            "human" => Some(Sources::Human),
+            "synthetic" => Some(Sources::Synthetic),
+            "both" => Some(Sources::Both),
+            _ => None,
+        }
+    }
+}
+
+#[derive(Clone, Debug)]
+pub struct Selection {
+    pub sources: Sources,
+    pub filter: LabelFilter,
+    /// Human labels only on pairs whose labels agree at least this much (majority share).
+    pub min_agreement: Option<f64>,
+}
+
+fn human_item(l: &HumanLabel) -> Option<ExportItem> {
+    let outcome = match l.choice {
+        Choice::CantTell => return None,
+        Choice::Equal => Outcome::Tie,
+        Choice::Left | Choice::Right if l.chosen_traj == Some(l.traj_a) => Outcome::First,
+        Choice::Left | Choice::Right => Outcome::Second,
+    };
+    Some(ExportItem {
+        pair_id: l.pair_id,
+        source: LabelSource::Human,
+        labeler: Some(l.labeler.clone()),
+        first: l.object_a.clone(),
+        second: l.object_b.clone(),
+        outcome,
+        first_on_left: Some(l.left_is == LeftIs::A),
+        provenance: Provenance {
+            label_id: l.id,
+            labeled_at: l.created_at,
+            key: Some(l.key.clone()),
+            decision_ms: Some(l.decision_ms),
+        },
+    })
+}
+
+/// The records `sel` picks, in label order (human first, then synthetic).
+pub async fn items(
+    pool: &sqlx::SqlitePool,
+    sel: &Selection,
+) -> Result<Vec<ExportItem>, StoreError> {
+    let mut items = Vec::new();
+    if matches!(sel.sources, Sources::Human | Sources::Both) {
+        let labels = stats::human_labels(pool, &sel.filter).await?;
+        let agreement: HashMap<i64, f64> = pair_agreement(&labels);
+        items.extend(
+            labels
+                .iter()
+                .filter(|l| match sel.min_agreement {
+                    Some(min) => agreement.get(&l.pair_id).is_some_and(|&a| a >= min),
+                    None => true,
+                })
+                .filter_map(human_item),
+        );
+    }
+    if matches!(sel.sources, Sources::Synthetic | Sources::Both) {
+        for s in stats::synthetic_labels(pool, &sel.filter).await? {
+            items.push(ExportItem {
+                pair_id: s.pair_id,
+                source: LabelSource::Synthetic,
+                labeler: None,
+                first: s.object_a,
+                second: s.object_b,
+                outcome: match s.chosen_traj {
+                    Some(c) if c == s.traj_a => Outcome::First,
+                    Some(_) => Outcome::Second,
+                    None => Outcome::Tie,
+                },
+                first_on_left: None,
+                provenance: Provenance {
+                    label_id: s.pair_id,
+                    labeled_at: s.created_at,
+                    key: None,
+                    decision_ms: None,
+                },
+            });
+        }
+    }
+    Ok(items)
+}
+
+/// Builds each record's line (reading trajectories from the data dir, with a small cache) and
+/// hands it to `sink`; stops at the first error. Returns the lines written.
+pub fn write_lines(
+    objects: &Objects,
+    format: ExportFormat,
+    items: &[ExportItem],
+    mut sink: impl FnMut(String) -> std::io::Result<()>,
+) -> std::io::Result<usize> {
+    let mut cache: HashMap<String, Trajectory> = HashMap::new();
+    let mut load = |id: &str| -> std::io::Result<Trajectory> {
+        if let Some(t) = cache.get(id) {
+            return Ok(t.clone());
+        }
+        let bytes = objects.read(id, "json").map_err(std::io::Error::other)?;
+        let t: Trajectory = serde_json::from_slice(&bytes)
+            .map_err(|e| std::io::Error::other(format!("object {id}: {e}")))?;
+        if cache.len() > 256 {
+            cache.clear();
+        }
+        cache.insert(id.to_string(), t.clone());
+        Ok(t)
+    };
+    let mut n = 0;
+    for item in items {
+        let a = load(&item.first)?;
+        let b = load(&item.second)?;
+        if let Some(mut line) = record(format, item, &a, &b).map_err(std::io::Error::other)? {
+            line.push('\n');
+            sink(line)?;
+            n += 1;
+        }
+    }
+    Ok(n)
+}
+
+/// Writes the records to `path` (pairlab format), atomically: a temporary file, synced, then
+/// renamed.
+pub fn write_file(objects: &Objects, items: &[ExportItem], path: &Path) -> std::io::Result<usize> {
+    use std::io::Write;
+    let dir = path.parent().unwrap_or(Path::new("."));
+    let mut tmp = tempfile::NamedTempFile::new_in(dir)?;
+    let n = {
+        let mut w = std::io::BufWriter::new(tmp.as_file_mut());
+        let n = write_lines(objects, ExportFormat::Pairlab, items, |l| {
+            w.write_all(l.as_bytes())
+        })?;
+        w.flush()?;
+        n
+    };
+    tmp.as_file().sync_data()?;
+    tmp.persist(path).map_err(|e| e.error)?;
+    Ok(n)
+}

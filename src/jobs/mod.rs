@@ -1,0 +1,812 @@
+//! Durable jobs: what the admin page launches. A job is a row in the database
+//! ([`crate::store::jobs`]); a worker ([`worker`]) claims it atomically, runs it on a blocking
+//! thread (never on the async runtime), reports progress, metrics and log lines, heartbeats,
+//! and leaves a final state: succeeded, failed (with the error) or cancelled. Files a job makes
+//! go to `<data>/jobs/<id>/` and are recorded as artifacts once complete.
+
+pub mod worker;
+
+use std::ops::ControlFlow;
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+
+use serde::{Deserialize, Serialize};
+use serde_json::{Value, json};
+
+use crate::data::objects::Objects;
+use crate::dataset::{Selection, Sources};
+use crate::ingest::{AddPairs, prepare};
+use crate::learn::bc::{BcArch, BcConfig, train_bc};
+use crate::learn::dpo::{DpoConfig, Variant, train_dpo};
+use crate::learn::eval::{EvalSummary, evaluate};
+use crate::learn::ppo::{PpoConfig, train_ppo};
+use crate::learn::prefs::load_pairs;
+use crate::render::job::RenderChoice;
+use crate::rollout::{PolicyChoice, RolloutConfig, rollout_to_file};
+use crate::sim::{EnvId, EnvSpec};
+use crate::store::stats::LabelFilter;
+use crate::store::{Store, catalog, jobs as db};
+
+/// A job and its parameters, as the API takes them: `{"kind": ..., "params": {...}}`. Every
+/// parameter has the paper's default.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(tag = "kind", content = "params", rename_all = "snake_case")]
+pub enum JobSpec {
+    GeneratePairs(GeneratePairs),
+    TrainDpo(TrainDpo),
+    TrainBc(TrainBc),
+    TrainPpo(TrainPpo),
+    Evaluate(Evaluate),
+    ImportMinari(ImportMinari),
+}
+
+impl JobSpec {
+    pub fn kind(&self) -> &'static str {
+        match self {
+            JobSpec::GeneratePairs(_) => "generate_pairs",
+            JobSpec::TrainDpo(_) => "train_dpo",
+            JobSpec::TrainBc(_) => "train_bc",
+            JobSpec::TrainPpo(_) => "train_ppo",
+            JobSpec::Evaluate(_) => "evaluate",
+            JobSpec::ImportMinari(_) => "import_minari",
+        }
+    }
+
+    /// Checks what can be checked before queueing (values in range, files that must exist).
+    pub fn check(&self) -> Result<(), String> {
+        let exists = |what: &str, p: &str| {
+            if Path::new(p).exists() {
+                Ok(())
+            } else {
+                Err(format!("{what} {p:?} does not exist on the server"))
+            }
+        };
+        match self {
+            JobSpec::GeneratePairs(g) => {
+                g.env.parse::<EnvId>().map_err(|e| e.to_string())?;
+                if g.pairs == 0 || g.pairs > 100_000 {
+                    return Err(format!("pairs must be 1 to 100000, got {}", g.pairs));
+                }
+                if !(g.temperature > 0.0 && g.temperature.is_finite()) {
+                    return Err(format!("temperature must be > 0, got {}", g.temperature));
+                }
+                if !matches!(g.policy.as_str(), "random" | "zero") {
+                    exists("policy checkpoint", &g.policy)?;
+                }
+                Ok(())
+            }
+            JobSpec::TrainDpo(d) => {
+                exists("base checkpoint", &d.base)?;
+                d.variant.parse::<Variant>().map_err(|e| e.to_string())?;
+                if d.epochs == 0 || d.batch == 0 {
+                    return Err("epochs and batch must be at least 1".into());
+                }
+                if let Some(a) = d.min_agreement
+                    && !(0.0..=1.0).contains(&a)
+                {
+                    return Err(format!("min_agreement must be in [0, 1], got {a}"));
+                }
+                Ok(())
+            }
+            JobSpec::TrainBc(b) => {
+                exists("demonstrations", &b.data)?;
+                b.arch.parse::<BcArch>().map_err(|e| e.to_string())?;
+                Ok(())
+            }
+            JobSpec::TrainPpo(p) => {
+                p.env.parse::<EnvId>().map_err(|e| e.to_string())?;
+                if p.steps == 0 || p.n_envs == 0 {
+                    return Err("steps and n_envs must be at least 1".into());
+                }
+                Ok(())
+            }
+            JobSpec::Evaluate(e) => {
+                exists("checkpoint", &e.checkpoint)?;
+                if e.episodes < 2 {
+                    return Err("episodes must be at least 2 (for a confidence interval)".into());
+                }
+                Ok(())
+            }
+            JobSpec::ImportMinari(m) => exists("dataset", &m.dataset),
+        }
+    }
+}
+
+fn d<T: serde::de::DeserializeOwned>(v: Value) -> T {
+    serde_json::from_value(v).expect("valid default")
+}
+
+/// Pairs from one start state each, from a policy at a temperature (the paper: 1.25 Pusher).
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GeneratePairs {
+    /// random, zero, or a checkpoint path on the server.
+    pub policy: String,
+    #[serde(default = "pusher")]
+    pub env: String,
+    #[serde(default = "twenty")]
+    pub pairs: usize,
+    #[serde(default = "t125")]
+    pub temperature: f32,
+    #[serde(default)]
+    pub seed: u64,
+    /// Render videos for human labeling (synthetic-only pairs need none).
+    #[serde(default = "yes")]
+    pub render: bool,
+    #[serde(default = "one")]
+    pub labels_per_pair: u32,
+    #[serde(default = "tenth")]
+    pub gold_fraction: f64,
+    #[serde(default = "twentieth")]
+    pub repeat_fraction: f64,
+}
+
+fn pusher() -> String {
+    "Pusher-v5".into()
+}
+fn twenty() -> usize {
+    20
+}
+fn t125() -> f32 {
+    1.25
+}
+fn yes() -> bool {
+    true
+}
+fn one() -> u32 {
+    1
+}
+fn tenth() -> f64 {
+    0.1
+}
+fn twentieth() -> f64 {
+    0.05
+}
+
+/// DPO on the stored preferences.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainDpo {
+    pub base: String,
+    #[serde(default = "ref_free")]
+    pub variant: String,
+    #[serde(default = "beta")]
+    pub beta: f64,
+    #[serde(default = "dpo_lr")]
+    pub lr: f64,
+    #[serde(default = "ten")]
+    pub epochs: usize,
+    #[serde(default = "one_usize")]
+    pub batch: usize,
+    #[serde(default = "tenth")]
+    pub lambda: f64,
+    /// Which labels: human, synthetic or both.
+    #[serde(default = "human")]
+    pub labels: Sources,
+    #[serde(default)]
+    pub min_agreement: Option<f64>,
+    #[serde(default)]
+    pub labeler: Option<String>,
+    /// Evaluation episodes after each epoch (the best epoch is kept).
+    #[serde(default = "ten")]
+    pub eval_episodes: usize,
+    /// Evaluation of the result and of the base afterwards, for the results table.
+    #[serde(default = "fifty")]
+    pub final_eval_episodes: usize,
+    #[serde(default)]
+    pub seed: u64,
+}
+
+fn ref_free() -> String {
+    "ref-free".into()
+}
+fn beta() -> f64 {
+    0.3
+}
+fn dpo_lr() -> f64 {
+    5e-6
+}
+fn ten() -> usize {
+    10
+}
+fn one_usize() -> usize {
+    1
+}
+fn fifty() -> usize {
+    50
+}
+fn human() -> Sources {
+    Sources::Human
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainBc {
+    /// A pairlab trajectory file on the server.
+    pub data: String,
+    #[serde(default = "twenty")]
+    pub epochs: usize,
+    #[serde(default = "sixty_four")]
+    pub batch: usize,
+    #[serde(default = "bc_lr")]
+    pub lr: f64,
+    #[serde(default = "mlp")]
+    pub arch: String,
+    #[serde(default)]
+    pub seed: u64,
+}
+
+fn sixty_four() -> usize {
+    64
+}
+fn bc_lr() -> f64 {
+    3e-3
+}
+fn mlp() -> String {
+    "mlp".into()
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainPpo {
+    #[serde(default = "pusher")]
+    pub env: String,
+    #[serde(default = "million")]
+    pub steps: usize,
+    #[serde(default = "four")]
+    pub n_envs: usize,
+    #[serde(default)]
+    pub seed: u64,
+    #[serde(default = "twenty")]
+    pub eval_episodes: usize,
+}
+
+fn million() -> usize {
+    1_000_000
+}
+fn four() -> usize {
+    4
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Evaluate {
+    pub checkpoint: String,
+    #[serde(default = "hundred")]
+    pub episodes: usize,
+    #[serde(default)]
+    pub seed: u64,
+    /// The policy it was fine-tuned from (its change is shown against it).
+    #[serde(default)]
+    pub base: Option<String>,
+    #[serde(default)]
+    pub name: Option<String>,
+}
+
+fn hundred() -> usize {
+    100
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ImportMinari {
+    pub dataset: String,
+}
+
+/// The defaults of every job kind (what the admin page's forms start from).
+pub fn defaults() -> Value {
+    json!({
+        "generate_pairs": serde_json::to_value(d::<GeneratePairs>(json!({"policy": "random"}))).unwrap_or_default(),
+        "train_dpo": serde_json::to_value(d::<TrainDpo>(json!({"base": ""}))).unwrap_or_default(),
+        "train_bc": serde_json::to_value(d::<TrainBc>(json!({"data": ""}))).unwrap_or_default(),
+        "train_ppo": serde_json::to_value(d::<TrainPpo>(json!({}))).unwrap_or_default(),
+        "evaluate": serde_json::to_value(d::<Evaluate>(json!({"checkpoint": ""}))).unwrap_or_default(),
+        "import_minari": {"dataset": ""},
+    })
+}
+
+/// How a job ended, short of succeeding.
+#[derive(Debug)]
+pub enum JobEnd {
+    Cancelled,
+    Failed(String),
+}
+
+impl<E: std::fmt::Display> From<E> for JobEnd {
+    fn from(e: E) -> Self {
+        JobEnd::Failed(e.to_string())
+    }
+}
+
+struct Inner {
+    progress: f64,
+    stage: String,
+    metrics: Value,
+    last_write: Option<Instant>,
+}
+
+/// What a running job reports through. Its methods may be called from any thread.
+pub struct Ctx {
+    pub id: i64,
+    pub store: Store,
+    pub objects: Objects,
+    /// `<data>/jobs/<id>`: the job's files.
+    pub dir: PathBuf,
+    rt: tokio::runtime::Handle,
+    cancel: std::sync::Arc<AtomicBool>,
+    started: Instant,
+    inner: Mutex<Inner>,
+}
+
+impl Ctx {
+    pub fn new(
+        id: i64,
+        store: Store,
+        objects: Objects,
+        rt: tokio::runtime::Handle,
+        cancel: std::sync::Arc<AtomicBool>,
+    ) -> Ctx {
+        let dir = objects.root().join("jobs").join(id.to_string());
+        Ctx {
+            id,
+            store,
+            objects,
+            dir,
+            rt,
+            cancel,
+            started: Instant::now(),
+            inner: Mutex::new(Inner {
+                progress: 0.0,
+                stage: "starting".into(),
+                metrics: json!({"series": {}, "summary": {}}),
+                last_write: None,
+            }),
+        }
+    }
+
+    pub fn cancelled(&self) -> bool {
+        self.cancel.load(Ordering::Relaxed)
+    }
+
+    pub fn log(&self, line: impl Into<String>) {
+        let line = line.into();
+        tracing::info!(job = self.id, "{line}");
+        if let Err(e) = self.rt.block_on(db::log(&self.store.write, self.id, &line)) {
+            tracing::warn!(job = self.id, "job log: {e}");
+        }
+    }
+
+    /// Adds a point to a curve (e.g. "train_loss" per epoch).
+    pub fn point(&self, series: &str, x: f64, y: f64) {
+        let mut i = self.inner.lock().expect("job ctx");
+        let s = &mut i.metrics["series"][series];
+        if !s.is_array() {
+            *s = json!([]);
+        }
+        if let Some(a) = s.as_array_mut() {
+            a.push(json!([x, y]));
+        }
+    }
+
+    pub fn summary(&self, key: &str, value: Value) {
+        self.inner.lock().expect("job ctx").metrics["summary"][key] = value;
+    }
+
+    pub fn metrics(&self) -> Value {
+        self.inner.lock().expect("job ctx").metrics.clone()
+    }
+
+    /// Progress in [0, 1] of the whole job, with the current stage; written at most twice a
+    /// second. Breaks when the job was cancelled.
+    pub fn progress(&self, fraction: f64, stage: &str) -> ControlFlow<()> {
+        let write = {
+            let mut i = self.inner.lock().expect("job ctx");
+            let changed = i.stage != stage;
+            i.progress = fraction.clamp(0.0, 1.0);
+            i.stage = stage.to_string();
+            let due = i.last_write.is_none_or(|t| t.elapsed().as_millis() >= 500);
+            if changed || due {
+                i.last_write = Some(Instant::now());
+                let elapsed = self.started.elapsed().as_secs_f64();
+                let eta = (i.progress > 0.01).then(|| elapsed * (1.0 - i.progress) / i.progress);
+                Some((i.progress, i.stage.clone(), eta, i.metrics.clone()))
+            } else {
+                None
+            }
+        };
+        if let Some((p, stage, eta, metrics)) = write {
+            match self.rt.block_on(db::heartbeat(
+                &self.store.write,
+                self.id,
+                p,
+                &stage,
+                eta,
+                &metrics,
+            )) {
+                Ok(true) => self.cancel.store(true, Ordering::Relaxed),
+                Ok(false) => {}
+                Err(e) => tracing::warn!(job = self.id, "job progress: {e}"),
+            }
+        }
+        if self.cancelled() {
+            ControlFlow::Break(())
+        } else {
+            ControlFlow::Continue(())
+        }
+    }
+
+    fn db<F: std::future::Future>(&self, f: F) -> F::Output {
+        self.rt.block_on(f)
+    }
+
+    fn artifact(
+        &self,
+        kind: &str,
+        path: &Path,
+        env: Option<&str>,
+        what: &str,
+    ) -> Result<i64, JobEnd> {
+        Ok(self.db(db::add_artifact(
+            &self.store.write,
+            Some(self.id),
+            kind,
+            &path.display().to_string(),
+            env,
+            what,
+        ))?)
+    }
+
+    fn evaluation(&self, name: &str, base: Option<&str>, e: &EvalSummary) -> Result<(), JobEnd> {
+        self.db(db::add_evaluation(
+            &self.store.write,
+            Some(self.id),
+            name,
+            base,
+            e,
+        ))?;
+        Ok(())
+    }
+}
+
+fn canonical(p: &str) -> String {
+    std::fs::canonicalize(p)
+        .map(|p| p.display().to_string())
+        .unwrap_or_else(|_| p.to_string())
+}
+
+fn stop<T, E>(r: Result<T, E>, cancelled: bool) -> Result<T, JobEnd>
+where
+    E: std::fmt::Display,
+{
+    r.map_err(|e| {
+        if cancelled {
+            JobEnd::Cancelled
+        } else {
+            JobEnd::Failed(e.to_string())
+        }
+    })
+}
+
+/// Moves a finished checkpoint from `tmp` to `final_dir` (a rename: the artifact path never
+/// holds half a checkpoint).
+fn publish(tmp: &Path, final_dir: &Path) -> Result<(), JobEnd> {
+    if final_dir.exists() {
+        std::fs::remove_dir_all(final_dir)?;
+    }
+    std::fs::rename(tmp, final_dir)?;
+    Ok(())
+}
+
+/// Runs `spec` to its end. Called on a blocking thread.
+pub fn run(ctx: &Ctx, spec: &JobSpec) -> Result<(), JobEnd> {
+    std::fs::create_dir_all(&ctx.dir)?;
+    match spec {
+        JobSpec::GeneratePairs(g) => generate_pairs(ctx, g),
+        JobSpec::TrainDpo(t) => dpo(ctx, t),
+        JobSpec::TrainBc(b) => bc(ctx, b),
+        JobSpec::TrainPpo(p) => ppo(ctx, p),
+        JobSpec::Evaluate(e) => eval(ctx, e),
+        JobSpec::ImportMinari(m) => minari(ctx, m),
+    }
+}
+
+fn generate_pairs(ctx: &Ctx, g: &GeneratePairs) -> Result<(), JobEnd> {
+    let env: EnvId = g.env.parse()?;
+    let policy: PolicyChoice = g.policy.parse()?;
+    let episodes = 2 * g.pairs;
+    let file = ctx.dir.join("pairs.jsonl");
+    let config = RolloutConfig {
+        spec: EnvSpec::new(env),
+        policy,
+        episodes,
+        seed: g.seed,
+        threads: None,
+        temperature: g.temperature,
+        deterministic: false,
+        group: 2,
+    };
+    ctx.log(format!(
+        "rolling out {} pairs of {env} from {}",
+        g.pairs, g.policy
+    ));
+    let s = rollout_to_file(&config, &file, |n| {
+        let _ = ctx.progress(0.3 * n as f64 / episodes as f64, "rollout");
+    })?;
+    ctx.log(format!(
+        "{} episodes, mean return {:.3}",
+        s.episodes, s.mean_return
+    ));
+    if ctx.progress(0.3, "render").is_break() {
+        return Err(JobEnd::Cancelled);
+    }
+    let add = AddPairs {
+        trajectories: file.clone(),
+        labels_per_pair: g.labels_per_pair,
+        render: g.render,
+        render_choice: RenderChoice::default(),
+        threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
+        gold_fraction: g.gold_fraction,
+        repeat_fraction: g.repeat_fraction,
+        seed: g.seed,
+    };
+    let batch = prepare(&ctx.objects, &add, &|n| {
+        let _ = ctx.progress(0.3 + 0.65 * n as f64 / episodes as f64, "render");
+    })?;
+    if ctx.cancelled() {
+        return Err(JobEnd::Cancelled);
+    }
+    let added = ctx.db(catalog::add_batch(&ctx.store.write, &batch))?;
+    ctx.artifact(
+        "trajectories",
+        &file,
+        Some(&g.env),
+        &format!("{} pairs from {}", g.pairs, g.policy),
+    )?;
+    ctx.summary("batch", json!(added.batch));
+    ctx.summary("pairs", json!(added.pairs.len()));
+    ctx.summary("repeats", json!(added.repeats.len()));
+    ctx.summary("mean_return", json!(s.mean_return));
+    ctx.log(format!(
+        "batch {}: {} pairs ({} repeats){}",
+        added.batch,
+        added.pairs.len(),
+        added.repeats.len(),
+        if g.render {
+            ", rendered"
+        } else {
+            ", not rendered (synthetic labels only)"
+        }
+    ));
+    Ok(())
+}
+
+fn dpo(ctx: &Ctx, t: &TrainDpo) -> Result<(), JobEnd> {
+    let variant: Variant = t.variant.parse()?;
+    let sel = Selection {
+        sources: t.labels,
+        filter: LabelFilter {
+            labeler: t.labeler.clone(),
+            since: None,
+            until: None,
+        },
+        min_agreement: t.min_agreement,
+    };
+    let items = ctx.db(crate::dataset::items(&ctx.store.read, &sel))?;
+    let prefs = ctx.dir.join("preferences.jsonl");
+    let n = crate::dataset::write_file(&ctx.objects, &items, &prefs)?;
+    if n < 2 {
+        return Err(JobEnd::Failed(format!(
+            "only {n} usable preference records for labels={:?}; DPO needs at least 2 (label more pairs, or use synthetic labels)",
+            t.labels
+        )));
+    }
+    ctx.artifact(
+        "preferences",
+        &prefs,
+        None,
+        &format!("{n} preference records"),
+    )?;
+    ctx.log(format!("{n} preference records ({:?} labels)", t.labels));
+    let pairs = load_pairs(&prefs)?;
+    let config = DpoConfig {
+        variant,
+        beta: t.beta,
+        lr: t.lr,
+        epochs: t.epochs,
+        batch: t.batch,
+        lambda: t.lambda,
+        eval_episodes: t.eval_episodes,
+        seed: t.seed,
+        ..DpoConfig::default()
+    };
+    let base = canonical(&t.base);
+    let r = train_dpo(Path::new(&base), &pairs, &config, None, |e| {
+        let x = e.epoch as f64;
+        ctx.point("train_loss", x, e.train_loss);
+        if let Some(v) = e.val_loss {
+            ctx.point("val_loss", x, v);
+        }
+        if let Some(v) = e.val_accuracy {
+            ctx.point("val_accuracy", x, v);
+        }
+        if let Some(ev) = &e.eval {
+            ctx.point("eval_return", x, ev.mean_return);
+        }
+        ctx.log(format!(
+            "epoch {}: train loss {:.4}, val loss {}, eval return {}",
+            e.epoch,
+            e.train_loss,
+            e.val_loss.map_or("-".into(), |v| format!("{v:.4}")),
+            e.eval
+                .as_ref()
+                .map_or("-".into(), |v| format!("{:.3}", v.mean_return))
+        ));
+        ctx.progress(
+            0.8 * x / t.epochs as f64,
+            &format!("epoch {}/{}", e.epoch, t.epochs),
+        )
+    });
+    let (policy, _history, best) = stop(r, ctx.cancelled())?;
+    let tmp = ctx.dir.join("checkpoint.tmp");
+    let out = ctx.dir.join("checkpoint");
+    policy.save(&tmp)?;
+    publish(&tmp, &out)?;
+    ctx.summary("best_epoch", json!(best));
+    ctx.artifact(
+        "checkpoint",
+        &out,
+        Some(&pairs[0].chosen.env_id.to_string()),
+        &format!(
+            "DPO {} (beta {}, lr {}) of {base}, best epoch {best}",
+            t.variant, t.beta, t.lr
+        ),
+    )?;
+    ctx.log(format!("checkpoint {} (best epoch {best})", out.display()));
+    if t.final_eval_episodes >= 2 {
+        if ctx.progress(0.85, "evaluate").is_break() {
+            return Err(JobEnd::Cancelled);
+        }
+        let outs = out.display().to_string();
+        let tuned = evaluate(&out, t.final_eval_episodes, 0, true, 1.0, None)?;
+        let _ = ctx.progress(0.93, "evaluate base");
+        let base_eval = evaluate(Path::new(&base), t.final_eval_episodes, 0, true, 1.0, None)?;
+        ctx.evaluation(&format!("base {base}"), None, &base_eval)?;
+        ctx.evaluation(
+            &format!("DPO {} job {}", t.variant, ctx.id),
+            Some(&base),
+            &EvalSummary {
+                checkpoint: outs,
+                ..tuned.clone()
+            },
+        )?;
+        ctx.summary("eval_return", json!(tuned.mean_return));
+        ctx.summary("base_eval_return", json!(base_eval.mean_return));
+        ctx.log(format!(
+            "evaluation over {} episodes: {:.3} ± {:.3} (base {:.3} ± {:.3})",
+            t.final_eval_episodes,
+            tuned.mean_return,
+            tuned.ci95,
+            base_eval.mean_return,
+            base_eval.ci95
+        ));
+    }
+    Ok(())
+}
+
+fn bc(ctx: &Ctx, b: &TrainBc) -> Result<(), JobEnd> {
+    let demos = crate::data::trajectory::read_jsonl(Path::new(&b.data))?;
+    let config = BcConfig {
+        epochs: b.epochs,
+        batch: b.batch,
+        lr: b.lr,
+        arch: b.arch.parse()?,
+        seed: b.seed,
+        ..BcConfig::default()
+    };
+    ctx.log(format!(
+        "behaviour cloning on {} demonstrations from {}",
+        demos.len(),
+        b.data
+    ));
+    let r = train_bc(&demos, &config, |e| {
+        ctx.point("train_nll", e.epoch as f64, e.train_nll);
+        if let Some(v) = e.val_nll {
+            ctx.point("val_nll", e.epoch as f64, v);
+        }
+        ctx.progress(
+            e.epoch as f64 / b.epochs as f64,
+            &format!("epoch {}/{}", e.epoch, b.epochs),
+        )
+    });
+    let (policy, _) = stop(r, ctx.cancelled())?;
+    let tmp = ctx.dir.join("checkpoint.tmp");
+    let out = ctx.dir.join("checkpoint");
+    policy.save(&tmp)?;
+    publish(&tmp, &out)?;
+    let env = demos.first().map(|t| t.env_id.to_string());
+    ctx.artifact(
+        "checkpoint",
+        &out,
+        env.as_deref(),
+        &format!("BC ({}) on {}", b.arch, b.data),
+    )?;
+    ctx.log(format!("checkpoint {}", out.display()));
+    Ok(())
+}
+
+fn ppo(ctx: &Ctx, p: &TrainPpo) -> Result<(), JobEnd> {
+    let env: EnvId = p.env.parse()?;
+    let config = PpoConfig {
+        total_steps: p.steps,
+        n_envs: p.n_envs,
+        seed: p.seed,
+        ..PpoConfig::default()
+    };
+    ctx.log(format!("PPO on {env} for {} steps", p.steps));
+    let r = train_ppo(EnvSpec::new(env), &config, |u| {
+        if let Some(r) = u.mean_episode_return {
+            ctx.point("episode_return", u.steps as f64, r);
+        }
+        ctx.progress(
+            u.steps as f64 / p.steps as f64,
+            &format!("{} steps", u.steps),
+        )
+    });
+    let result = stop(r, ctx.cancelled())?;
+    let returns = result.evaluate(p.eval_episodes, 0)?;
+    let mean = returns.iter().sum::<f64>() / returns.len().max(1) as f64;
+    ctx.summary("eval_return", json!(mean));
+    ctx.log(format!(
+        "deterministic evaluation over {} episodes: {mean:.3}",
+        p.eval_episodes
+    ));
+    if let Some(policy) = &result.policy {
+        let tmp = ctx.dir.join("checkpoint.tmp");
+        let out = ctx.dir.join("checkpoint");
+        policy.save(&tmp)?;
+        publish(&tmp, &out)?;
+        ctx.artifact(
+            "checkpoint",
+            &out,
+            Some(&p.env),
+            &format!("PPO actor, {} steps, seed {}", p.steps, p.seed),
+        )?;
+    }
+    Ok(())
+}
+
+fn eval(ctx: &Ctx, e: &Evaluate) -> Result<(), JobEnd> {
+    let _ = ctx.progress(0.0, "evaluate");
+    let checkpoint = canonical(&e.checkpoint);
+    let s = evaluate(Path::new(&checkpoint), e.episodes, e.seed, true, 1.0, None)?;
+    let base = e.base.as_deref().map(canonical);
+    ctx.evaluation(
+        e.name.as_deref().unwrap_or(&checkpoint),
+        base.as_deref(),
+        &s,
+    )?;
+    ctx.summary("mean_return", json!(s.mean_return));
+    ctx.summary("ci95", json!(s.ci95));
+    ctx.log(format!(
+        "{}: {:.3} ± {:.3} over {} episodes",
+        checkpoint, s.mean_return, s.ci95, e.episodes
+    ));
+    Ok(())
+}
+
+fn minari(ctx: &Ctx, m: &ImportMinari) -> Result<(), JobEnd> {
+    let out = ctx.dir.join("trajectories.jsonl");
+    let s = crate::data::minari::import_to_jsonl(Path::new(&m.dataset), &out, |done, total| {
+        let _ = ctx.progress(done as f64 / total.max(1) as f64, "import");
+    })?;
+    ctx.artifact(
+        "trajectories",
+        &out,
+        None,
+        &format!("Minari dataset {}", m.dataset),
+    )?;
+    ctx.log(format!("imported {:?}", s));
+    Ok(())
+}

@@ -1,0 +1,135 @@
+// pairlab admin page: a client of the API with the admin token (kept in this tab only).
+"use strict";
+(() => {
+  const $ = (id) => document.getElementById(id);
+  let token = sessionStorage.getItem("pairlab-admin-token");
+  let defaults = {};
+  let selected = null;
+  let logsAfter = 0;
+
+  async function api(path, opts = {}) {
+    const r = await fetch(path, { ...opts, headers: { Authorization: `Bearer ${token}`, "Content-Type": "application/json", ...(opts.headers || {}) } });
+    if (r.status === 401) { signOut(); throw new Error("the token was refused"); }
+    const ct = r.headers.get("content-type") || "";
+    const body = ct.includes("json") ? await r.json() : await r.blob();
+    if (!r.ok) throw new Error((body.error && body.error.message) || r.statusText);
+    return body;
+  }
+  const say = (m, err) => { $("status").textContent = m || ""; $("status").className = err ? "error" : ""; };
+  const esc = (s) => String(s ?? "").replace(/[&<>"]/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;" }[c]));
+  const num = (v, d = 3) => (v === null || v === undefined ? "–" : Number(v).toFixed(d));
+
+  function signOut() { sessionStorage.removeItem("pairlab-admin-token"); token = null; $("app").hidden = true; $("login").hidden = false; }
+
+  $("login").onsubmit = async (e) => {
+    e.preventDefault();
+    token = $("token").value.trim();
+    try { await start(); sessionStorage.setItem("pairlab-admin-token", token); }
+    catch (err) { say(err.message, true); }
+  };
+
+  function renderFields() {
+    const kind = $("kind").value;
+    const d = defaults[kind] || {};
+    $("fields").replaceChildren(...Object.entries(d).map(([k, v]) => {
+      const l = document.createElement("label");
+      l.textContent = k + " ";
+      const i = document.createElement("input");
+      i.name = k;
+      i.dataset.type = v === null ? "nullable" : typeof v;
+      if (typeof v === "boolean") { i.type = "checkbox"; i.checked = v; }
+      else { i.value = v === null ? "" : String(v); i.size = typeof v === "string" ? 40 : 10; }
+      l.append(i);
+      return l;
+    }));
+  }
+
+  $("launch").onsubmit = async (e) => {
+    e.preventDefault();
+    const params = {};
+    for (const i of $("fields").querySelectorAll("input")) {
+      const t = i.dataset.type;
+      if (t === "boolean") params[i.name] = i.checked;
+      else if (t === "number") params[i.name] = Number(i.value);
+      else if (t === "nullable") { if (i.value !== "") params[i.name] = isNaN(Number(i.value)) ? i.value : Number(i.value); }
+      else params[i.name] = i.value;
+    }
+    try {
+      const job = await api("/api/v1/jobs", { method: "POST", body: JSON.stringify({ kind: $("kind").value, params }) });
+      say(`job ${job.id} queued`);
+      select(job.id);
+      await refresh();
+    } catch (err) { say(err.message, true); }
+  };
+
+  function plot(name, points) {
+    const w = 320, h = 160, p = 28;
+    if (!points.length) return "";
+    const xs = points.map((q) => q[0]), ys = points.map((q) => q[1]);
+    const [x0, x1, y0, y1] = [Math.min(...xs), Math.max(...xs), Math.min(...ys), Math.max(...ys)];
+    const sx = (x) => p + ((x - x0) / (x1 - x0 || 1)) * (w - 2 * p);
+    const sy = (y) => h - p - ((y - y0) / (y1 - y0 || 1)) * (h - 2 * p);
+    const d = points.map((q, i) => `${i ? "L" : "M"}${sx(q[0]).toFixed(1)},${sy(q[1]).toFixed(1)}`).join("");
+    return `<svg width="${w}" height="${h}" role="img" aria-label="${esc(name)}"><text x="${p}" y="14" font-size="12">${esc(name)}</text>` +
+      `<text x="2" y="${p}" font-size="10">${num(y1, 2)}</text><text x="2" y="${h - p}" font-size="10">${num(y0, 2)}</text>` +
+      `<path d="${d}" fill="none" stroke="#1a6" stroke-width="2"/></svg>`;
+  }
+
+  function select(id) { selected = id; logsAfter = 0; $("logs").textContent = ""; $("detail").hidden = false; $("detail-id").textContent = id; }
+
+  async function refreshDetail() {
+    if (selected === null) return;
+    const r = await api(`/api/v1/jobs/${selected}?logs_after=${logsAfter}`);
+    for (const l of r.logs) { $("logs").textContent += `${new Date(l.at).toLocaleTimeString()}  ${l.line}\n`; logsAfter = l.id; }
+    const series = (r.job.metrics && r.job.metrics.series) || {};
+    $("plots").innerHTML = Object.entries(series).map(([k, v]) => plot(k, v)).join("");
+  }
+
+  async function refresh() {
+    const [jobs, results, artifacts] = await Promise.all([api("/api/v1/jobs"), api("/api/v1/results"), api("/api/v1/artifacts")]);
+    $("jobs").tBodies[0].innerHTML = jobs.map((j) => `<tr class="state-${j.state}" data-id="${j.id}"><td>${j.id}</td><td>${esc(j.kind)}</td><td class="state">${esc(j.state)}${j.error ? ": " + esc(j.error) : ""}</td>` +
+      `<td><progress max="1" value="${j.progress}"></progress> ${Math.round(j.progress * 100)}%</td><td>${esc(j.stage)}</td><td>${j.state === "running" && j.eta_s ? Math.round(j.eta_s) + " s" : ""}</td>` +
+      `<td><button data-view="${j.id}">view</button>${j.state === "queued" || j.state === "running" ? ` <button data-cancel="${j.id}">cancel</button>` : ""}</td></tr>`).join("");
+    $("results").tBodies[0].innerHTML = results.evaluations.map((e) => `<tr><td>${esc(e.name)}</td><td>${esc(e.env_id)}</td><td>${e.episodes}</td><td>${num(e.mean_return)}</td><td>± ${num(e.ci95)}</td>` +
+      `<td>${e.base_mean_return === null ? "" : num(e.base_mean_return) + " ± " + num(e.base_ci95)}</td><td>${e.change === null ? "" : (e.change >= 0 ? "+" : "") + num(e.change)}</td></tr>`).join("");
+    const a = results.human_vs_synthetic;
+    $("agreement").textContent = a.n ? `Human labels agreeing with synthetic (higher return): ${(100 * a.rate).toFixed(1)}% of ${a.n} (the paper: 95%)` : "No human labels on pairs with unequal returns yet.";
+    const c = results.counts;
+    $("counts").textContent = `${c.labels} labels (${c.labels_undone} undone) from ${c.labelers} labelers on ${c.pairs} pairs (${c.pairs_ready} with videos); ${c.open_assignments} pairs on screen now.`;
+    const share = (s) => (s.rate === null || s.rate === undefined ? "–" : `${(100 * s.rate).toFixed(0)}% of ${s.n}`);
+    $("labelers").tBodies[0].innerHTML = results.labelers.map((l) => `<tr><td>${esc(l.labeler)}</td><td>${l.labels}</td><td>${l.median_decision_ms === null ? "–" : (l.median_decision_ms / 1000).toFixed(1) + " s"}</td>` +
+      `<td>${l.left_rate === null ? "–" : (100 * l.left_rate).toFixed(0) + "%"}</td><td>${share(l.synthetic_agreement)}</td><td>${share(l.gold_accuracy)}</td><td>${share(l.self_consistency)}</td></tr>`).join("");
+    $("artifacts").tBodies[0].innerHTML = artifacts.map((x) => `<tr><td>${x.id}</td><td>${x.job_id ?? ""}</td><td>${esc(x.kind)}</td><td>${esc(x.description)}<br><small>${esc(x.path)}</small></td>` +
+      `<td>${x.kind === "checkpoint" ? ["config.json", "model.safetensors"].map((f) => `<a href="#" data-artifact="${x.id}" data-file="${f}">${f}</a>`).join(" ") : `<a href="#" data-artifact="${x.id}" data-file="${esc(x.path.split("/").pop())}">download</a>`}</td></tr>`).join("");
+    await refreshDetail();
+  }
+
+  document.addEventListener("click", async (e) => {
+    const t = e.target;
+    try {
+      if (t.dataset.view) { select(Number(t.dataset.view)); await refreshDetail(); }
+      if (t.dataset.cancel) { await api(`/api/v1/jobs/${t.dataset.cancel}/cancel`, { method: "POST" }); await refresh(); }
+      if (t.dataset.artifact) {
+        e.preventDefault();
+        const blob = await api(`/api/v1/artifacts/${t.dataset.artifact}/files/${t.dataset.file}`);
+        const a = document.createElement("a");
+        a.href = URL.createObjectURL(blob);
+        a.download = t.dataset.file;
+        a.click();
+      }
+    } catch (err) { say(err.message, true); }
+  });
+
+  async function start() {
+    defaults = await api("/api/v1/jobs/defaults");
+    $("kind").innerHTML = Object.keys(defaults).map((k) => `<option>${k}</option>`).join("");
+    $("kind").onchange = renderFields;
+    renderFields();
+    $("login").hidden = true;
+    $("app").hidden = false;
+    await refresh();
+    setInterval(() => refresh().catch((err) => say(err.message, true)), 1000);
+  }
+
+  if (token) start().catch(() => signOut()); else signOut();
+})();

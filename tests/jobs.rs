@@ -1,0 +1,283 @@
+//! The loop closed on the server: jobs launched through the API generate pairs, train DPO on
+//! the stored preferences, evaluate it against its base and show it in the results table;
+//! cancel works; a server killed mid-job leaves the job failed (never "running") and loses no
+//! label or artifact.
+
+mod common;
+
+use common::*;
+use serde_json::json;
+
+async fn launch(base: &str, kind: &str, params: serde_json::Value) -> i64 {
+    let (s, v) = api_post(
+        base,
+        "/api/v1/jobs",
+        json!({"kind": kind, "params": params}),
+    )
+    .await;
+    assert_eq!(s, 201, "{v}");
+    v["id"].as_i64().unwrap()
+}
+
+async fn wait_running(base: &str, id: i64) {
+    for _ in 0..200 {
+        let (_, v) = api_get(base, &format!("/api/v1/jobs/{id}")).await;
+        if v["job"]["state"] == "running" && v["job"]["progress"].as_f64().unwrap() > 0.0 {
+            return;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+    }
+    panic!("job {id} never got going");
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn dpo_from_stored_preferences_is_trained_evaluated_and_tabled() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = start(&project(dir.path()), &[]);
+    let b = &server.base;
+    // A small base policy, by the CLI.
+    let base = dir.path().join("base");
+    ok(pairlab(&[
+        "train",
+        "bc",
+        "--data",
+        template_rollouts().to_str().unwrap(),
+        "--out",
+        base.to_str().unwrap(),
+        "--epochs",
+        "1",
+        "--hidden",
+        "16,16",
+    ]));
+
+    // Refused before queueing: unknown kind, unknown parameter, a missing file, a reader.
+    let (s, v) = api_post(b, "/api/v1/jobs", json!({"kind": "dance", "params": {}})).await;
+    assert_eq!(s, 422);
+    assert!(
+        v["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("unknown variant `dance`"),
+        "{v}"
+    );
+    let (s, v) = api_post(
+        b,
+        "/api/v1/jobs",
+        json!({"kind": "train_dpo", "params": {"base": base, "betta": 1}}),
+    )
+    .await;
+    assert_eq!(s, 422);
+    assert!(
+        v["error"]["message"].as_str().unwrap().contains("betta"),
+        "{v}"
+    );
+    let (s, v) = api_post(
+        b,
+        "/api/v1/jobs",
+        json!({"kind": "train_dpo", "params": {"base": "/nope"}}),
+    )
+    .await;
+    assert_eq!(s, 422);
+    assert!(
+        v["error"]["message"].as_str().unwrap().contains("/nope"),
+        "{v}"
+    );
+    let (_, t) = api_post(b, "/api/v1/tokens", json!({"name": "r", "role": "reader"})).await;
+    let r = client()
+        .post(format!("{b}/api/v1/jobs"))
+        .bearer_auth(t["token"].as_str().unwrap())
+        .json(&json!({"kind": "evaluate", "params": {"checkpoint": base}}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 403);
+
+    // Human labels are asked for but there are none: the job fails and says why.
+    let id = launch(b, "train_dpo", json!({"base": base, "epochs": 1})).await;
+    let v = wait_job(b, id, 60).await;
+    assert_eq!(v["job"]["state"], "failed", "{v}");
+    assert!(
+        v["job"]["error"]
+            .as_str()
+            .unwrap()
+            .contains("only 0 usable preference records")
+    );
+
+    // More pairs from the base, rendered, through a job.
+    let id = launch(
+        b,
+        "generate_pairs",
+        json!({"policy": base, "pairs": 2, "temperature": 1.25, "seed": 5, "repeat_fraction": 0.0}),
+    )
+    .await;
+    let v = wait_job(b, id, 120).await;
+    assert_eq!(v["job"]["state"], "succeeded", "{v}");
+    let (_, pairs) = api_get(b, "/api/v1/pairs").await;
+    assert_eq!(pairs["items"].as_array().unwrap().len(), PAIRS + 2);
+    assert!(
+        pairs["items"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .all(|p| p["ready"] == true)
+    );
+
+    // DPO on the synthetic labels.
+    let id = launch(
+        b,
+        "train_dpo",
+        json!({"base": base, "labels": "synthetic", "epochs": 2, "eval_episodes": 2, "final_eval_episodes": 3, "lr": 1e-4}),
+    )
+    .await;
+    let v = wait_job(b, id, 180).await;
+    assert_eq!(v["job"]["state"], "succeeded", "{v}");
+    assert_eq!(v["job"]["progress"], 1.0);
+    assert_eq!(
+        v["job"]["metrics"]["series"]["train_loss"]
+            .as_array()
+            .unwrap()
+            .len(),
+        2
+    );
+    assert!(
+        v["logs"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|l| l["line"].as_str().unwrap().starts_with("epoch 2"))
+    );
+
+    let (_, res) = api_get(b, "/api/v1/results").await;
+    let evals = res["evaluations"].as_array().unwrap();
+    let tuned = evals
+        .iter()
+        .find(|e| e["job_id"] == id && e["base_checkpoint"].is_string())
+        .unwrap();
+    assert_eq!(tuned["episodes"], 3);
+    assert!(
+        tuned["change"].is_f64(),
+        "the change against the base is shown: {tuned}"
+    );
+    let base_row = evals
+        .iter()
+        .find(|e| e["job_id"] == id && e["base_checkpoint"].is_null())
+        .unwrap();
+    let change = tuned["mean_return"].as_f64().unwrap() - base_row["mean_return"].as_f64().unwrap();
+    assert!((tuned["change"].as_f64().unwrap() - change).abs() < 1e-9);
+
+    // The checkpoint is an artifact of the job; it downloads and evaluates.
+    let (_, arts) = api_get(b, "/api/v1/artifacts").await;
+    let ckpt = arts
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|a| a["job_id"] == id && a["kind"] == "checkpoint")
+        .unwrap()
+        .clone();
+    let r = client()
+        .get(format!(
+            "{b}/api/v1/artifacts/{}/files/config.json",
+            ckpt["id"]
+        ))
+        .bearer_auth(ADMIN)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 200);
+    let config: serde_json::Value = r.json().await.unwrap();
+    assert_eq!(config["env_id"], "Pusher-v5", "{config}");
+    let r = client()
+        .get(format!(
+            "{b}/api/v1/artifacts/{}/files/..%2F..%2Fpairlab.sqlite",
+            ckpt["id"]
+        ))
+        .bearer_auth(ADMIN)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 404);
+    ok(pairlab(&[
+        "eval",
+        "--checkpoint",
+        ckpt["path"].as_str().unwrap(),
+        "--episodes",
+        "2",
+    ]));
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn cancel_stops_a_job_and_a_killed_server_leaves_no_job_running() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = project(dir.path());
+    let mut server = start(&data, &[]);
+    let b = server.base.clone();
+    // One label and one artifact that must survive.
+    let ann = Labeler::join(&b, &new_labeler(&b, "ann").await).await;
+    let q = ann.queue().await;
+    assert_eq!(
+        ann.answer(q[0]["id"].as_str().unwrap(), "left").await.0,
+        200
+    );
+    let id = launch(
+        &b,
+        "train_bc",
+        json!({"data": template_rollouts(), "epochs": 1}),
+    )
+    .await;
+    assert_eq!(wait_job(&b, id, 120).await["job"]["state"], "succeeded");
+
+    // Cancel a running PPO job.
+    let ppo = launch(
+        &b,
+        "train_ppo",
+        json!({"env": "Pusher-v5", "steps": 5_000_000}),
+    )
+    .await;
+    wait_running(&b, ppo).await;
+    let (s, v) = api_post(&b, &format!("/api/v1/jobs/{ppo}/cancel"), json!({})).await;
+    assert_eq!(s, 200, "{v}");
+    let v = wait_job(&b, ppo, 60).await;
+    assert_eq!(v["job"]["state"], "cancelled", "{v}");
+    // A queued job cancels at once (the worker is busy with another long one).
+    let long = launch(
+        &b,
+        "train_ppo",
+        json!({"env": "Pusher-v5", "steps": 5_000_000}),
+    )
+    .await;
+    let queued = launch(&b, "evaluate", json!({"checkpoint": dir.path()})).await;
+    let (_, v) = api_post(&b, &format!("/api/v1/jobs/{queued}/cancel"), json!({})).await;
+    assert_eq!(v["state"], "cancelled");
+    wait_running(&b, long).await;
+
+    // kill -9 mid-job, then restart on the same data.
+    server.child.kill().unwrap();
+    server.child.wait().unwrap();
+    drop(server);
+    let server = start(&data, &[]);
+    let b = server.base.clone();
+    let v = wait_job(&b, long, 30).await;
+    assert_eq!(v["job"]["state"], "failed", "{v}");
+    assert!(
+        v["job"]["error"]
+            .as_str()
+            .unwrap()
+            .starts_with("interrupted"),
+        "{v}"
+    );
+    let (_, labels) = api_get(&b, "/api/v1/labels").await;
+    assert_eq!(labels.as_array().unwrap().len(), 1);
+    let (_, arts) = api_get(&b, "/api/v1/artifacts").await;
+    let a = arts
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|a| a["job_id"] == id)
+        .unwrap()
+        .clone();
+    assert!(
+        std::path::Path::new(a["path"].as_str().unwrap())
+            .join("model.safetensors")
+            .exists()
+    );
+}
