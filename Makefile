@@ -12,19 +12,10 @@ setup:
 build: setup
 	$(CARGO) build --release
 
-## The main job, so far: roll out each env, print summaries, render two episodes of each into videos.
+## The main job: a ready labeling project for Pusher-v5 (pairs from the shipped BC policy,
+## rendered), a labeler invite and an admin token printed, and the server running (Ctrl-C stops it).
 demo: build
-	@mkdir -p $(OUT)
-	./target/release/pairlab envs
-	./target/release/pairlab rollout --env Pusher-v5 --policy zero --episodes 16 --seed 0 --out $(OUT)/pusher-zero.jsonl
-	./target/release/pairlab rollout --env Pusher-v5 --policy random --episodes 16 --seed 0 --out $(OUT)/pusher-random.jsonl
-	./target/release/pairlab rollout --env Humanoid-v5 --policy random --episodes 16 --seed 0 --out $(OUT)/humanoid-random.jsonl
-	./target/release/pairlab rollout --env CartPole-v1 --policy random --episodes 16 --seed 0 --out $(OUT)/cartpole-random.jsonl
-	./target/release/pairlab rollout --env Pusher-v5 --policy random --episodes 2 --seed 100 --out $(OUT)/pair-pusher.jsonl
-	./target/release/pairlab render $(OUT)/pair-pusher.jsonl --out $(OUT)/videos
-	./target/release/pairlab rollout --env Humanoid-v5 --policy random --episodes 2 --seed 100 --out $(OUT)/pair-humanoid.jsonl
-	./target/release/pairlab render $(OUT)/pair-humanoid.jsonl --out $(OUT)/videos
-	@echo "trajectories in $(OUT)/ (format: docs/formats.md), videos and posters in $(OUT)/videos/"
+	@bash scripts/demo.sh
 
 ## Everything CI checks: formatting, lints, unit and integration tests (incl. Gymnasium replay).
 test: setup lint

@@ -21,6 +21,7 @@ async fn a_labeler_labels_with_the_keyboard_in_chromium() {
                 "/tests/browser/label.mjs"
             ))
             .args([&base, &invite])
+            .args(std::env::var("PAIRLAB_SCREENSHOTS").ok().map(|d| format!("{d}/label.png")))
             .output()
             .expect("node (make setup installs it)")
     })
@@ -67,4 +68,34 @@ async fn a_labeler_labels_with_the_keyboard_in_chromium() {
         );
         assert!(label["decision_ms"].as_i64().unwrap() > 0);
     }
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn the_admin_page_launches_a_job_and_its_progress_bar_moves() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = start(&project(dir.path()), &[]);
+    let base = server.base.clone();
+    let out = tokio::task::spawn_blocking(move || {
+        std::process::Command::new("node")
+            .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/browser/admin.mjs"))
+            .args([&base, ADMIN])
+            .args(std::env::var("PAIRLAB_SCREENSHOTS").ok().map(|d| format!("{d}/admin.png")))
+            .output()
+            .expect("node (make setup installs it)")
+    })
+    .await
+    .unwrap();
+    assert!(
+        out.status.success(),
+        "browser run failed:\n{}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let report: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(report["errors"], serde_json::json!([]), "{report}");
+    assert!(report["second"].as_f64().unwrap() > report["first"].as_f64().unwrap());
+    let (_, jobs) = api_get(&server.base, "/api/v1/jobs").await;
+    assert_eq!(jobs[0]["kind"], "train_ppo");
+    assert_eq!(jobs[0]["params"]["steps"], 3_000_000);
+    assert_eq!(jobs[0]["state"], "cancelled");
 }

@@ -465,14 +465,14 @@ async fn the_openapi_document_lists_every_api_route() {
     assert_eq!(r.status().as_u16(), 200);
     let doc: Value = r.json().await.unwrap();
     let paths = doc["paths"].as_object().unwrap();
-    let src = include_str!("../src/web/api.rs");
+    let src = concat!(include_str!("../src/web/api.rs"), include_str!("../src/web/admin.rs"));
     let routes: Vec<&str> = src
         .split(".route(\"")
         .skip(1)
         .map(|s| s.split('"').next().unwrap())
         .collect();
     assert!(routes.len() >= 9);
-    for r in routes {
+    for r in routes.into_iter().filter(|r| r.starts_with("/api/")) {
         assert!(paths.contains_key(r), "{r} is missing from openapi.json");
     }
 }

@@ -359,13 +359,16 @@ pub async fn done_and_held(pool: &SqlitePool, labeler: i64) -> Result<(i64, i64)
 }
 
 /// Open pairs (still wanting labels) that the labeler holds or answered: those are not "to go"
-/// for them. Reads the labeler's whole history, so callers cache it for a moment.
-pub async fn touched_open(pool: &SqlitePool, labeler: i64) -> Result<i64, StoreError> {
-    Ok(sqlx::query_scalar(
-        "SELECT COUNT(*) FROM assignments a JOIN pairs p ON p.id = a.pair_id \
-         WHERE a.labeler_id = ?1 AND a.state <> 'expired' AND p.ready = 1 AND p.taken < p.wanted",
+/// for them. Reads the labeler's whole history, so callers may cache it for a moment; returns
+/// (that count, how many assignments it read).
+pub async fn touched_open(pool: &SqlitePool, labeler: i64) -> Result<(i64, i64), StoreError> {
+    let r = sqlx::query(
+        "SELECT COALESCE(SUM(p.ready = 1 AND p.taken < p.wanted), 0), COUNT(*) \
+         FROM assignments a JOIN pairs p ON p.id = a.pair_id \
+         WHERE a.labeler_id = ?1 AND a.state <> 'expired'",
     )
     .bind(labeler)
     .fetch_one(pool)
-    .await?)
+    .await?;
+    Ok((r.get(0), r.get(1)))
 }

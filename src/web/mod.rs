@@ -79,7 +79,8 @@ impl AppState {
         Ok(n)
     }
 
-    /// The open pairs `labeler` holds or answered, at most two seconds old.
+    /// The open pairs `labeler` holds or answered: exact for a short history, otherwise at
+    /// most two seconds old (a long history costs a scan per answer).
     pub async fn touched_open(&self, labeler: i64) -> Result<i64, crate::store::StoreError> {
         let now = crate::store::now_ms();
         if let Some(&(at, n)) = self.touched.lock().expect("touched cache").get(&labeler)
@@ -87,11 +88,13 @@ impl AppState {
         {
             return Ok(n);
         }
-        let n = crate::store::catalog::touched_open(&self.store.read, labeler).await?;
-        self.touched
-            .lock()
-            .expect("touched cache")
-            .insert(labeler, (now, n));
+        let (n, scanned) = crate::store::catalog::touched_open(&self.store.read, labeler).await?;
+        if scanned >= 200 {
+            self.touched
+                .lock()
+                .expect("touched cache")
+                .insert(labeler, (now, n));
+        }
         Ok(n)
     }
 

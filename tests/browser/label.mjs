@@ -5,7 +5,7 @@
 // 1, 2, 1 + undo + 2, and prints JSON for the Rust test to compare with the API and export.
 import { chromium } from "playwright-core";
 
-const [base, invite] = process.argv.slice(2);
+const [base, invite, shot] = process.argv.slice(2);
 const browser = await chromium.launch({
   executablePath: process.env.CHROMIUM || "/usr/bin/chromium",
   args: [
@@ -16,7 +16,7 @@ const browser = await chromium.launch({
 });
 const fail = (msg) => { throw new Error(msg); };
 try {
-  const page = await browser.newPage();
+  const page = await browser.newPage({ viewport: { width: 1200, height: 720 } });
   const errors = [];
   page.on("pageerror", (e) => errors.push(String(e)));
   page.on("console", (m) => { if (m.type() === "error") errors.push(m.text()); });
@@ -71,6 +71,7 @@ try {
   }
   if (scrub.rates[0] !== 2 || scrub.rates[1] !== 2) fail(`speed: ${JSON.stringify(scrub)}`);
   await page.keyboard.press(" "); // play again (scrubbing paused)
+  if (shot) await page.screenshot({ path: shot });
 
   // Pair 1: '1' (left). Pair 2: '2' (right). Pair 3: '1', undo, then '2'.
   shown.push({ assignment: id, ...(await sides()), key: "1" });
