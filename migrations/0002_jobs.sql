@@ -13,7 +13,7 @@ CREATE TABLE jobs (
     metrics_json TEXT,
     error        TEXT,
     cancel_requested INTEGER NOT NULL DEFAULT 0,
-    -- host:pid:start of the process running it
+    -- host:pid:start:slot of the worker running it
     worker       TEXT,
     heartbeat_at INTEGER,
     created_at   INTEGER NOT NULL,

@@ -17,7 +17,7 @@ use crate::store::catalog::{NewBatch, NewPair, NewTrajectory};
 #[derive(Clone, Debug)]
 pub struct AddPairs {
     pub trajectories: PathBuf,
-    /// Labels wanted per pair (redundancy k).
+    /// Human labels wanted per pair (redundancy k; 0: synthetic labels only, never shown).
     pub labels_per_pair: u32,
     /// Render videos now (pairs without videos are not handed to labelers).
     pub render: bool,
@@ -54,9 +54,9 @@ pub fn prepare(
         path: path.clone(),
         problem,
     };
-    if cfg.labels_per_pair == 0 || cfg.labels_per_pair > 100 {
+    if cfg.labels_per_pair > 100 {
         return Err(input(format!(
-            "labels per pair must be 1 to 100, got {}",
+            "labels per pair must be 0 (synthetic labels only) to 100, got {}",
             cfg.labels_per_pair
         )));
     }

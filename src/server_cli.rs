@@ -253,7 +253,7 @@ pub fn worker(a: WorkerArgs) -> anyhow::Result<()> {
         let store = Store::open(&database, WriterConfig::default()).await?;
         pairlab::jobs::worker::spawn(store, objects, a.workers);
         println!("worker: {} job slots on {database}", a.workers);
-        tokio::signal::ctrl_c().await?;
+        web::shutdown().await;
         anyhow::Ok(())
     })
 }

@@ -8,20 +8,15 @@ mod common;
 use common::*;
 use serde_json::Value;
 
-#[tokio::test(flavor = "multi_thread")]
-async fn a_labeler_labels_with_the_keyboard_in_chromium() {
-    let dir = tempfile::tempdir().unwrap();
-    let server = start(&project(dir.path()), &[]);
-    let base = server.base.clone();
-    let invite = new_labeler(&base, "ann").await;
+/// Runs a tests/browser script with node; returns its stdout as JSON (the run must succeed).
+async fn node(script: &'static str, args: Vec<String>) -> Value {
     let out = tokio::task::spawn_blocking(move || {
         std::process::Command::new("node")
-            .arg(concat!(
-                env!("CARGO_MANIFEST_DIR"),
-                "/tests/browser/label.mjs"
+            .arg(format!(
+                "{}/tests/browser/{script}",
+                env!("CARGO_MANIFEST_DIR")
             ))
-            .args([&base, &invite])
-            .args(std::env::var("PAIRLAB_SCREENSHOTS").ok().map(|d| format!("{d}/label.png")))
+            .args(args)
             .output()
             .expect("node (make setup installs it)")
     })
@@ -33,7 +28,25 @@ async fn a_labeler_labels_with_the_keyboard_in_chromium() {
         String::from_utf8_lossy(&out.stdout),
         String::from_utf8_lossy(&out.stderr)
     );
-    let report: Value = serde_json::from_slice(&out.stdout).unwrap();
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+/// Where the browser scripts save screenshots, if asked (PAIRLAB_SCREENSHOTS=docs/img).
+fn screenshot(name: &str) -> Option<String> {
+    std::env::var("PAIRLAB_SCREENSHOTS")
+        .ok()
+        .map(|d| format!("{d}/{name}"))
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn a_labeler_labels_with_the_keyboard_in_chromium() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = start(&project(dir.path()), &[]);
+    let base = server.base.clone();
+    let invite = new_labeler(&base, "ann").await;
+    let mut args = vec![base, invite];
+    args.extend(screenshot("label.png"));
+    let report = node("label.mjs", args).await;
     assert_eq!(report["errors"], serde_json::json!([]), "{report}");
     assert_eq!(report["progress"], format!("3 done · {} to go", PAIRS - 3));
     let shown = report["shown"].as_array().unwrap();
@@ -75,23 +88,9 @@ async fn the_admin_page_launches_a_job_and_its_progress_bar_moves() {
     let dir = tempfile::tempdir().unwrap();
     let server = start(&project(dir.path()), &[]);
     let base = server.base.clone();
-    let out = tokio::task::spawn_blocking(move || {
-        std::process::Command::new("node")
-            .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/browser/admin.mjs"))
-            .args([&base, ADMIN])
-            .args(std::env::var("PAIRLAB_SCREENSHOTS").ok().map(|d| format!("{d}/admin.png")))
-            .output()
-            .expect("node (make setup installs it)")
-    })
-    .await
-    .unwrap();
-    assert!(
-        out.status.success(),
-        "browser run failed:\n{}\n{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let report: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let mut args = vec![base, ADMIN.to_string()];
+    args.extend(screenshot("admin.png"));
+    let report = node("admin.mjs", args).await;
     assert_eq!(report["errors"], serde_json::json!([]), "{report}");
     assert!(report["second"].as_f64().unwrap() > report["first"].as_f64().unwrap());
     let (_, jobs) = api_get(&server.base, "/api/v1/jobs").await;

@@ -281,3 +281,50 @@ async fn cancel_stops_a_job_and_a_killed_server_leaves_no_job_running() {
             .exists()
     );
 }
+
+#[tokio::test(flavor = "multi_thread")]
+async fn the_server_renders_ahead_of_the_labelers_and_never_renders_synthetic_only_pairs() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = start(&project(dir.path()), &[]);
+    let b = &server.base;
+    let id = launch(
+        b,
+        "generate_pairs",
+        json!({"policy": "random", "pairs": 2, "render": false, "repeat_fraction": 0.0, "seed": 9}),
+    )
+    .await;
+    assert_eq!(wait_job(b, id, 60).await["job"]["state"], "succeeded");
+    let id = launch(b, "generate_pairs", json!({"policy": "random", "pairs": 2, "render": false, "labels_per_pair": 0, "repeat_fraction": 0.0, "seed": 10})).await;
+    assert_eq!(wait_job(b, id, 60).await["job"]["state"], "succeeded");
+    // Fewer than 10 pairs are ready: the sweep queues a render job for the two human pairs.
+    let mut render = None;
+    for _ in 0..100 {
+        let (_, jobs) = api_get(b, "/api/v1/jobs").await;
+        if let Some(j) = jobs
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|j| j["kind"] == "render_pairs")
+        {
+            render = Some(j["id"].as_i64().unwrap());
+            break;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(200)).await;
+    }
+    let render = render.expect("a render_pairs job was queued");
+    assert_eq!(wait_job(b, render, 120).await["job"]["state"], "succeeded");
+    let (_, pairs) = api_get(b, "/api/v1/pairs").await;
+    let items = pairs["items"].as_array().unwrap();
+    assert_eq!(items.len(), PAIRS + 4);
+    let ready: Vec<bool> = items
+        .iter()
+        .map(|p| p["ready"].as_bool().unwrap())
+        .collect();
+    assert_eq!(
+        &ready[PAIRS..],
+        &[true, true, false, false],
+        "synthetic-only pairs stay unrendered"
+    );
+    // And they still have synthetic labels.
+    assert_eq!(export(b, "source=synthetic").await.len(), PAIRS + 4);
+}

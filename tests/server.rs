@@ -465,7 +465,10 @@ async fn the_openapi_document_lists_every_api_route() {
     assert_eq!(r.status().as_u16(), 200);
     let doc: Value = r.json().await.unwrap();
     let paths = doc["paths"].as_object().unwrap();
-    let src = concat!(include_str!("../src/web/api.rs"), include_str!("../src/web/admin.rs"));
+    let src = concat!(
+        include_str!("../src/web/api.rs"),
+        include_str!("../src/web/admin.rs")
+    );
     let routes: Vec<&str> = src
         .split(".route(\"")
         .skip(1)

@@ -263,6 +263,9 @@ async fn main() {
             &data,
             "--admin-token",
             admin,
+            // No job workers: nothing else polls the database during the measurement.
+            "--workers",
+            "0",
         ])
         .stdout(Stdio::piped())
         .stderr(Stdio::null())

@@ -40,6 +40,7 @@ pub enum JobSpec {
     TrainPpo(TrainPpo),
     Evaluate(Evaluate),
     ImportMinari(ImportMinari),
+    RenderPairs(RenderPairs),
 }
 
 impl JobSpec {
@@ -51,6 +52,7 @@ impl JobSpec {
             JobSpec::TrainPpo(_) => "train_ppo",
             JobSpec::Evaluate(_) => "evaluate",
             JobSpec::ImportMinari(_) => "import_minari",
+            JobSpec::RenderPairs(_) => "render_pairs",
         }
     }
 
@@ -110,6 +112,12 @@ impl JobSpec {
                 Ok(())
             }
             JobSpec::ImportMinari(m) => exists("dataset", &m.dataset),
+            JobSpec::RenderPairs(r) => {
+                if r.pairs == 0 || r.pairs > 10_000 {
+                    return Err(format!("pairs must be 1 to 10000, got {}", r.pairs));
+                }
+                Ok(())
+            }
         }
     }
 }
@@ -132,9 +140,11 @@ pub struct GeneratePairs {
     pub temperature: f32,
     #[serde(default)]
     pub seed: u64,
-    /// Render videos for human labeling (synthetic-only pairs need none).
+    /// Render the videos now; otherwise the server renders ahead of the labelers (a
+    /// `render_pairs` job whenever fewer than a few pairs are ready).
     #[serde(default = "yes")]
     pub render: bool,
+    /// Human labels wanted per pair; 0: synthetic labels only (never rendered or shown).
     #[serde(default = "one")]
     pub labels_per_pair: u32,
     #[serde(default = "tenth")]
@@ -289,6 +299,14 @@ fn hundred() -> usize {
     100
 }
 
+/// Renders the oldest pairs that want human labels and have no videos yet.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RenderPairs {
+    #[serde(default = "twenty")]
+    pub pairs: usize,
+}
+
 #[derive(Clone, Debug, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ImportMinari {
@@ -304,6 +322,7 @@ pub fn defaults() -> Value {
         "train_ppo": serde_json::to_value(d::<TrainPpo>(json!({}))).unwrap_or_default(),
         "evaluate": serde_json::to_value(d::<Evaluate>(json!({"checkpoint": ""}))).unwrap_or_default(),
         "import_minari": {"dataset": ""},
+        "render_pairs": serde_json::to_value(d::<RenderPairs>(json!({}))).unwrap_or_default(),
     })
 }
 
@@ -509,6 +528,7 @@ pub fn run(ctx: &Ctx, spec: &JobSpec) -> Result<(), JobEnd> {
         JobSpec::TrainPpo(p) => ppo(ctx, p),
         JobSpec::Evaluate(e) => eval(ctx, e),
         JobSpec::ImportMinari(m) => minari(ctx, m),
+        JobSpec::RenderPairs(r) => render_pairs(ctx, r),
     }
 }
 
@@ -598,8 +618,8 @@ fn dpo(ctx: &Ctx, t: &TrainDpo) -> Result<(), JobEnd> {
     let n = crate::dataset::write_file(&ctx.objects, &items, &prefs)?;
     if n < 2 {
         return Err(JobEnd::Failed(format!(
-            "only {n} usable preference records for labels={:?}; DPO needs at least 2 (label more pairs, or use synthetic labels)",
-            t.labels
+            "only {n} usable preference records for labels={}; DPO needs at least 2 (label more pairs, or use synthetic labels)",
+            serde_json::to_value(t.labels).unwrap_or_default()
         )));
     }
     ctx.artifact(
@@ -608,7 +628,10 @@ fn dpo(ctx: &Ctx, t: &TrainDpo) -> Result<(), JobEnd> {
         None,
         &format!("{n} preference records"),
     )?;
-    ctx.log(format!("{n} preference records ({:?} labels)", t.labels));
+    ctx.log(format!(
+        "{n} preference records (labels: {})",
+        serde_json::to_value(t.labels).unwrap_or_default()
+    ));
     let pairs = load_pairs(&prefs)?;
     let config = DpoConfig {
         variant,
@@ -808,5 +831,53 @@ fn minari(ctx: &Ctx, m: &ImportMinari) -> Result<(), JobEnd> {
         &format!("Minari dataset {}", m.dataset),
     )?;
     ctx.log(format!("imported {:?}", s));
+    Ok(())
+}
+
+fn render_pairs(ctx: &Ctx, r: &RenderPairs) -> Result<(), JobEnd> {
+    let todo = ctx.db(catalog::unrendered(&ctx.store.read, r.pairs as i64))?;
+    if todo.is_empty() {
+        ctx.log("no pair is waiting for videos");
+        return Ok(());
+    }
+    // Each trajectory once (repeats share them).
+    let mut ids: Vec<(i64, String)> = Vec::new();
+    for (_, a, oa, b, ob) in &todo {
+        for (t, o) in [(*a, oa), (*b, ob)] {
+            if !ids.iter().any(|(x, _)| *x == t) {
+                ids.push((t, o.clone()));
+            }
+        }
+    }
+    let mut trajs = Vec::with_capacity(ids.len());
+    for (_, o) in &ids {
+        trajs.push(serde_json::from_slice(&ctx.objects.read(o, "json")?)?);
+    }
+    let tmp = tempfile::tempdir_in(ctx.objects.root().join("tmp"))?;
+    let n = trajs.len();
+    let rendered = crate::render::job::render_all(
+        &trajs,
+        tmp.path(),
+        "t",
+        RenderChoice::default(),
+        std::thread::available_parallelism().map_or(1, |n| n.get()),
+        &|k| {
+            let _ = ctx.progress(0.95 * k as f64 / n as f64, "render");
+        },
+    )?;
+    let mut videos = Vec::with_capacity(rendered.len());
+    for (v, (t, _)) in rendered.iter().zip(&ids) {
+        videos.push((
+            *t,
+            ctx.objects.put_file(&v.video, "mp4")?,
+            ctx.objects.put_file(&v.poster, "png")?,
+        ));
+    }
+    let ready = ctx.db(catalog::set_videos(&ctx.store.write, &videos))?;
+    ctx.summary("pairs_ready", json!(ready));
+    ctx.log(format!(
+        "{} videos rendered; {ready} pairs ready for labelers",
+        videos.len()
+    ));
     Ok(())
 }

@@ -45,7 +45,12 @@ pub async fn sweep(store: &Store) {
     }
 }
 
-/// Runs `n` worker loops until the process ends.
+/// Ready pairs below which the server renders more (a `render_pairs` job of [`RENDER_BATCH`]).
+pub const RENDER_LOW_WATER: i64 = 10;
+pub const RENDER_BATCH: i64 = 20;
+
+/// Runs `n` worker loops until the process ends (and, with at least one, keeps rendering
+/// ahead of the labelers).
 pub fn spawn(store: Store, objects: Objects, n: usize) {
     let start = now_ms();
     let pid = std::process::id();
@@ -56,6 +61,13 @@ pub fn spawn(store: Store, objects: Objects, n: usize) {
             loop {
                 tick.tick().await;
                 sweep(&store).await;
+                if n > 0 {
+                    match db::render_ahead(&store.write, RENDER_LOW_WATER, RENDER_BATCH).await {
+                        Ok(Some(id)) => tracing::info!(job = id, "rendering ahead of the labelers"),
+                        Ok(None) => {}
+                        Err(e) => tracing::warn!("render-ahead: {e}"),
+                    }
+                }
             }
         });
     }

@@ -337,6 +337,53 @@ pub async fn assignment_media(
     Ok(v.zip(p))
 }
 
+/// Pairs that want human labels but have no videos yet, oldest first: (pair, trajectory a, its
+/// object, trajectory b, its object).
+pub async fn unrendered(
+    pool: &SqlitePool,
+    limit: i64,
+) -> Result<Vec<(i64, i64, String, i64, String)>, StoreError> {
+    Ok(sqlx::query(
+        "SELECT p.id, ta.id, ta.object, tb.id, tb.object FROM pairs p \
+         JOIN trajectories ta ON ta.id = p.traj_a JOIN trajectories tb ON tb.id = p.traj_b \
+         WHERE p.ready = 0 AND p.wanted > 0 ORDER BY p.id LIMIT ?1",
+    )
+    .bind(limit)
+    .fetch_all(pool)
+    .await?
+    .iter()
+    .map(|r| (r.get(0), r.get(1), r.get(2), r.get(3), r.get(4)))
+    .collect())
+}
+
+/// Records rendered videos (trajectory, video object, poster object) and makes every pair
+/// whose two trajectories now have videos ready, in one transaction. Returns the pairs made
+/// ready.
+pub async fn set_videos(
+    pool: &SqlitePool,
+    videos: &[(i64, String, String)],
+) -> Result<u64, StoreError> {
+    let mut tx = pool.begin_with("BEGIN IMMEDIATE").await?;
+    for (t, v, p) in videos {
+        sqlx::query("UPDATE trajectories SET video = ?2, poster = ?3 WHERE id = ?1")
+            .bind(t)
+            .bind(v)
+            .bind(p)
+            .execute(&mut *tx)
+            .await?;
+    }
+    let n = sqlx::query(
+        "UPDATE pairs SET ready = 1 WHERE ready = 0 AND \
+         (SELECT video FROM trajectories WHERE id = traj_a) IS NOT NULL AND \
+         (SELECT video FROM trajectories WHERE id = traj_b) IS NOT NULL",
+    )
+    .execute(&mut *tx)
+    .await?
+    .rows_affected();
+    tx.commit().await?;
+    Ok(n)
+}
+
 /// Ready pairs that still want labels (all labelers together).
 pub async fn open_pairs(pool: &SqlitePool) -> Result<i64, StoreError> {
     Ok(

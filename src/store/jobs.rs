@@ -424,3 +424,38 @@ pub async fn results(pool: &SqlitePool) -> Result<Vec<ResultRow>, StoreError> {
     })
     .collect())
 }
+
+/// Queues a `render_pairs` job when fewer than `low` pairs are ready for labelers, some wait
+/// for videos, and no render job is queued or running. Returns the job queued.
+pub async fn render_ahead(
+    pool: &SqlitePool,
+    low: i64,
+    batch: i64,
+) -> Result<Option<i64>, StoreError> {
+    let mut tx = pool.begin_with("BEGIN IMMEDIATE").await?;
+    let (ready, waiting, busy): (i64, i64, i64) = {
+        let r = sqlx::query(
+            "SELECT (SELECT COUNT(*) FROM pairs WHERE ready = 1 AND taken < wanted), \
+             (SELECT COUNT(*) FROM pairs WHERE ready = 0 AND wanted > 0), \
+             (SELECT COUNT(*) FROM jobs WHERE kind = 'render_pairs' AND state IN ('queued', 'running'))",
+        )
+        .fetch_one(&mut *tx)
+        .await?;
+        (r.get(0), r.get(1), r.get(2))
+    };
+    let mut queued = None;
+    if ready < low && waiting > 0 && busy == 0 {
+        queued = Some(
+            sqlx::query_scalar(
+                "INSERT INTO jobs (kind, params_json, state, created_at) \
+                 VALUES ('render_pairs', ?1, 'queued', ?2) RETURNING id",
+            )
+            .bind(serde_json::json!({"pairs": batch}).to_string())
+            .bind(now_ms())
+            .fetch_one(&mut *tx)
+            .await?,
+        );
+    }
+    tx.commit().await?;
+    Ok(queued)
+}
