@@ -146,7 +146,8 @@ enum Import {
     /// A Minari dataset directory (HDF5 backend: DIR/data/main_data.hdf5 and metadata.json).
     Minari {
         dataset: PathBuf,
-        /// Trajectory file to write (JSON lines, docs/formats.md).
+        /// Trajectory file to write (JSON lines, docs/formats.md), or a folder to write
+        /// `trajectories.jsonl` into.
         #[arg(long)]
         out: PathBuf,
     },
@@ -674,6 +675,18 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Import {
             from: Import::Minari { dataset, out },
         } => {
+            // The shape is `--out <dir>`: a folder (existing, or named with a trailing
+            // slash or without an extension) gets `trajectories.jsonl` inside it.
+            let out = if out.is_dir()
+                || out.as_os_str().to_string_lossy().ends_with('/')
+                || out.extension().is_none()
+            {
+                std::fs::create_dir_all(&out)
+                    .with_context(|| format!("creating {}", out.display()))?;
+                out.join("trajectories.jsonl")
+            } else {
+                out
+            };
             let t0 = Instant::now();
             let bar = progress_bar(0, "episodes");
             let s = import_to_jsonl(&dataset, &out, |done, total| {

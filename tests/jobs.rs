@@ -203,6 +203,36 @@ async fn dpo_from_stored_preferences_is_trained_evaluated_and_tabled() {
         "--episodes",
         "2",
     ]));
+
+    // The paper's coarse-to-fine search: 2 random trials, then the 8 grid neighbours of the best.
+    let id = launch(
+        b,
+        "dpo_search",
+        json!({"base": base, "labels": "synthetic", "trials": 2, "epochs": 1, "eval_episodes": 2, "final_eval_episodes": 2}),
+    )
+    .await;
+    let v = wait_job(b, id, 240).await;
+    assert_eq!(v["job"]["state"], "succeeded", "{v}");
+    assert_eq!(
+        v["job"]["metrics"]["series"]["trial_score"]
+            .as_array()
+            .unwrap()
+            .len(),
+        10
+    );
+    let best = &v["job"]["metrics"]["summary"]["best"];
+    assert!(
+        best["lr"].as_f64().unwrap() > 0.0 && best["beta"].as_f64().unwrap() > 0.0,
+        "{best}"
+    );
+    let (_, res) = api_get(b, "/api/v1/results").await;
+    assert!(
+        res["evaluations"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|e| e["job_id"] == id && e["change"].is_f64())
+    );
 }
 
 #[tokio::test(flavor = "multi_thread")]

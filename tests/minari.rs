@@ -219,6 +219,19 @@ fn the_cli_imports_and_train_bc_learns_from_the_file() {
     let file = read_jsonl(&out).unwrap();
     assert_eq!(file, read_dataset(&ds).unwrap().trajectories);
     assert_matches(&file, &expected("pusher-test-v0"), "pusher/test-v0");
+    // `--out <dir>` (the shape) writes trajectories.jsonl inside it.
+    let folder = dir.path().join("imported");
+    ok(pairlab(&[
+        "import",
+        "minari",
+        ds.to_str().unwrap(),
+        "--out",
+        folder.to_str().unwrap(),
+    ]));
+    assert_eq!(
+        read_jsonl(&folder.join("trajectories.jsonl")).unwrap(),
+        file
+    );
 
     let ckpt = dir.path().join("bc");
     let stdout = ok(pairlab(&[

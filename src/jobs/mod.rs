@@ -41,6 +41,7 @@ pub enum JobSpec {
     Evaluate(Evaluate),
     ImportMinari(ImportMinari),
     RenderPairs(RenderPairs),
+    DpoSearch(DpoSearch),
 }
 
 impl JobSpec {
@@ -53,6 +54,7 @@ impl JobSpec {
             JobSpec::Evaluate(_) => "evaluate",
             JobSpec::ImportMinari(_) => "import_minari",
             JobSpec::RenderPairs(_) => "render_pairs",
+            JobSpec::DpoSearch(_) => "dpo_search",
         }
     }
 
@@ -112,6 +114,24 @@ impl JobSpec {
                 Ok(())
             }
             JobSpec::ImportMinari(m) => exists("dataset", &m.dataset),
+            JobSpec::DpoSearch(s) => {
+                exists("base checkpoint", &s.base)?;
+                s.variant.parse::<Variant>().map_err(|e| e.to_string())?;
+                if s.trials == 0 || s.trials > 200 || s.epochs == 0 {
+                    return Err("trials must be 1 to 200 and epochs at least 1".into());
+                }
+                if !(s.lr_min > 0.0
+                    && s.lr_min < s.lr_max
+                    && s.beta_min > 0.0
+                    && s.beta_min < s.beta_max)
+                {
+                    return Err(
+                        "the search ranges need 0 < lr_min < lr_max and 0 < beta_min < beta_max"
+                            .into(),
+                    );
+                }
+                Ok(())
+            }
             JobSpec::RenderPairs(r) => {
                 if r.pairs == 0 || r.pairs > 10_000 {
                     return Err(format!("pairs must be 1 to 10000, got {}", r.pairs));
@@ -299,6 +319,69 @@ fn hundred() -> usize {
     100
 }
 
+/// The paper's coarse-to-fine search: `trials` random (lr, beta) draws (lr log-uniform, beta
+/// uniform in the ranges), then a grid around the best: lr times 1 ± `lr_step`, beta ± `beta_step`
+/// (the paper's fine grid stepped lr by 0.5e-6 around 5e-6 and beta by 0.05). Each trial is a
+/// DPO run scored by its best epoch's evaluation return; the best trial's policy is kept and
+/// evaluated against the base.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DpoSearch {
+    pub base: String,
+    #[serde(default = "ref_free")]
+    pub variant: String,
+    #[serde(default = "human")]
+    pub labels: Sources,
+    #[serde(default)]
+    pub min_agreement: Option<f64>,
+    #[serde(default = "eight")]
+    pub trials: usize,
+    #[serde(default = "yes")]
+    pub refine: bool,
+    #[serde(default = "lr_min")]
+    pub lr_min: f64,
+    #[serde(default = "lr_max")]
+    pub lr_max: f64,
+    #[serde(default = "beta_min")]
+    pub beta_min: f64,
+    #[serde(default = "beta_max")]
+    pub beta_max: f64,
+    #[serde(default = "tenth")]
+    pub lr_step: f64,
+    #[serde(default = "beta_step")]
+    pub beta_step: f64,
+    #[serde(default = "three")]
+    pub epochs: usize,
+    #[serde(default = "ten")]
+    pub eval_episodes: usize,
+    #[serde(default = "fifty")]
+    pub final_eval_episodes: usize,
+    #[serde(default)]
+    pub seed: u64,
+}
+
+fn eight() -> usize {
+    8
+}
+fn three() -> usize {
+    3
+}
+fn lr_min() -> f64 {
+    1e-6
+}
+fn lr_max() -> f64 {
+    3e-5
+}
+fn beta_min() -> f64 {
+    0.05
+}
+fn beta_max() -> f64 {
+    1.0
+}
+fn beta_step() -> f64 {
+    0.05
+}
+
 /// Renders the oldest pairs that want human labels and have no videos yet.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -322,6 +405,7 @@ pub fn defaults() -> Value {
         "train_ppo": serde_json::to_value(d::<TrainPpo>(json!({}))).unwrap_or_default(),
         "evaluate": serde_json::to_value(d::<Evaluate>(json!({"checkpoint": ""}))).unwrap_or_default(),
         "import_minari": {"dataset": ""},
+        "dpo_search": serde_json::to_value(d::<DpoSearch>(json!({"base": ""}))).unwrap_or_default(),
         "render_pairs": serde_json::to_value(d::<RenderPairs>(json!({}))).unwrap_or_default(),
     })
 }
@@ -529,6 +613,7 @@ pub fn run(ctx: &Ctx, spec: &JobSpec) -> Result<(), JobEnd> {
         JobSpec::Evaluate(e) => eval(ctx, e),
         JobSpec::ImportMinari(m) => minari(ctx, m),
         JobSpec::RenderPairs(r) => render_pairs(ctx, r),
+        JobSpec::DpoSearch(s) => dpo_search(ctx, s),
     }
 }
 
@@ -602,24 +687,29 @@ fn generate_pairs(ctx: &Ctx, g: &GeneratePairs) -> Result<(), JobEnd> {
     Ok(())
 }
 
-fn dpo(ctx: &Ctx, t: &TrainDpo) -> Result<(), JobEnd> {
-    let variant: Variant = t.variant.parse()?;
+/// Writes the selected labels to the job's `preferences.jsonl` (an artifact) and loads them.
+fn preferences(
+    ctx: &Ctx,
+    labels: Sources,
+    labeler: Option<String>,
+    min_agreement: Option<f64>,
+) -> Result<Vec<crate::learn::prefs::LoadedPair>, JobEnd> {
     let sel = Selection {
-        sources: t.labels,
+        sources: labels,
         filter: LabelFilter {
-            labeler: t.labeler.clone(),
+            labeler,
             since: None,
             until: None,
         },
-        min_agreement: t.min_agreement,
+        min_agreement,
     };
     let items = ctx.db(crate::dataset::items(&ctx.store.read, &sel))?;
     let prefs = ctx.dir.join("preferences.jsonl");
     let n = crate::dataset::write_file(&ctx.objects, &items, &prefs)?;
+    let which = serde_json::to_value(labels).unwrap_or_default();
     if n < 2 {
         return Err(JobEnd::Failed(format!(
-            "only {n} usable preference records for labels={}; DPO needs at least 2 (label more pairs, or use synthetic labels)",
-            serde_json::to_value(t.labels).unwrap_or_default()
+            "only {n} usable preference records for labels={which}; DPO needs at least 2 (label more pairs, or use synthetic labels)"
         )));
     }
     ctx.artifact(
@@ -628,11 +718,43 @@ fn dpo(ctx: &Ctx, t: &TrainDpo) -> Result<(), JobEnd> {
         None,
         &format!("{n} preference records"),
     )?;
+    ctx.log(format!("{n} preference records (labels: {which})"));
+    Ok(load_pairs(&prefs)?)
+}
+
+/// Evaluates a fine-tuned checkpoint and its base (deterministic, seeds 0..) for the results
+/// table.
+fn evaluate_against_base(
+    ctx: &Ctx,
+    out: &Path,
+    base: &str,
+    episodes: usize,
+    name: &str,
+) -> Result<(), JobEnd> {
+    let tuned = evaluate(out, episodes, 0, true, 1.0, None)?;
+    let _ = ctx.progress(0.93, "evaluate base");
+    let base_eval = evaluate(Path::new(base), episodes, 0, true, 1.0, None)?;
+    ctx.evaluation(&format!("base {base}"), None, &base_eval)?;
+    ctx.evaluation(
+        name,
+        Some(base),
+        &EvalSummary {
+            checkpoint: out.display().to_string(),
+            ..tuned.clone()
+        },
+    )?;
+    ctx.summary("eval_return", json!(tuned.mean_return));
+    ctx.summary("base_eval_return", json!(base_eval.mean_return));
     ctx.log(format!(
-        "{n} preference records (labels: {})",
-        serde_json::to_value(t.labels).unwrap_or_default()
+        "evaluation over {episodes} episodes: {:.3} ± {:.3} (base {:.3} ± {:.3})",
+        tuned.mean_return, tuned.ci95, base_eval.mean_return, base_eval.ci95
     ));
-    let pairs = load_pairs(&prefs)?;
+    Ok(())
+}
+
+fn dpo(ctx: &Ctx, t: &TrainDpo) -> Result<(), JobEnd> {
+    let variant: Variant = t.variant.parse()?;
+    let pairs = preferences(ctx, t.labels, t.labeler.clone(), t.min_agreement)?;
     let config = DpoConfig {
         variant,
         beta: t.beta,
@@ -691,29 +813,13 @@ fn dpo(ctx: &Ctx, t: &TrainDpo) -> Result<(), JobEnd> {
         if ctx.progress(0.85, "evaluate").is_break() {
             return Err(JobEnd::Cancelled);
         }
-        let outs = out.display().to_string();
-        let tuned = evaluate(&out, t.final_eval_episodes, 0, true, 1.0, None)?;
-        let _ = ctx.progress(0.93, "evaluate base");
-        let base_eval = evaluate(Path::new(&base), t.final_eval_episodes, 0, true, 1.0, None)?;
-        ctx.evaluation(&format!("base {base}"), None, &base_eval)?;
-        ctx.evaluation(
-            &format!("DPO {} job {}", t.variant, ctx.id),
-            Some(&base),
-            &EvalSummary {
-                checkpoint: outs,
-                ..tuned.clone()
-            },
-        )?;
-        ctx.summary("eval_return", json!(tuned.mean_return));
-        ctx.summary("base_eval_return", json!(base_eval.mean_return));
-        ctx.log(format!(
-            "evaluation over {} episodes: {:.3} ± {:.3} (base {:.3} ± {:.3})",
+        evaluate_against_base(
+            ctx,
+            &out,
+            &base,
             t.final_eval_episodes,
-            tuned.mean_return,
-            tuned.ci95,
-            base_eval.mean_return,
-            base_eval.ci95
-        ));
+            &format!("DPO {} job {}", t.variant, ctx.id),
+        )?;
     }
     Ok(())
 }
@@ -879,5 +985,114 @@ fn render_pairs(ctx: &Ctx, r: &RenderPairs) -> Result<(), JobEnd> {
         "{} videos rendered; {ready} pairs ready for labelers",
         videos.len()
     ));
+    Ok(())
+}
+
+fn dpo_search(ctx: &Ctx, s: &DpoSearch) -> Result<(), JobEnd> {
+    use rand::{Rng, SeedableRng};
+    let variant: Variant = s.variant.parse()?;
+    let pairs = preferences(ctx, s.labels, None, s.min_agreement)?;
+    let base = canonical(&s.base);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(s.seed);
+    let (l0, l1) = (s.lr_min.ln(), s.lr_max.ln());
+    let mut configs: Vec<(f64, f64)> = (0..s.trials)
+        .map(|_| {
+            let lr = (rng.random::<f64>() * (l1 - l0) + l0).exp();
+            let beta = rng.random::<f64>() * (s.beta_max - s.beta_min) + s.beta_min;
+            (lr, beta)
+        })
+        .collect();
+    let total = s.trials + if s.refine { 8 } else { 0 };
+    let mut best: Option<(f64, usize, f64, f64)> = None;
+    let mut best_policy = None;
+    let mut trial = 0usize;
+    while trial < configs.len() {
+        let (lr, beta) = configs[trial];
+        let config = DpoConfig {
+            variant,
+            beta,
+            lr,
+            epochs: s.epochs,
+            eval_episodes: s.eval_episodes,
+            seed: s.seed,
+            ..DpoConfig::default()
+        };
+        let frac = |e: usize| 0.85 * (trial as f64 + e as f64 / s.epochs as f64) / total as f64;
+        let r = train_dpo(Path::new(&base), &pairs, &config, None, |e| {
+            ctx.progress(
+                frac(e.epoch),
+                &format!("trial {}/{total}, epoch {}", trial + 1, e.epoch),
+            )
+        });
+        let (policy, history, best_epoch) = stop(r, ctx.cancelled())?;
+        let at = history.iter().find(|e| e.epoch == best_epoch);
+        let score = at
+            .and_then(|e| e.eval.as_ref().map(|v| v.mean_return))
+            .or_else(|| at.and_then(|e| e.val_loss.map(|v| -v)))
+            .unwrap_or(f64::NEG_INFINITY);
+        ctx.point("trial_score", trial as f64 + 1.0, score);
+        ctx.log(format!(
+            "trial {}: lr {lr:.3e}, beta {beta:.3}: score {score:.3} (epoch {best_epoch})",
+            trial + 1
+        ));
+        if best.is_none_or(|(b, ..)| score > b) {
+            best = Some((score, trial, lr, beta));
+            best_policy = Some(policy);
+        }
+        trial += 1;
+        // After the coarse stage: a grid around the best so far.
+        if trial == s.trials
+            && s.refine
+            && let Some((_, _, blr, bbeta)) = best
+        {
+            for dl in [-1.0, 0.0, 1.0] {
+                for db_ in [-1.0, 0.0, 1.0] {
+                    if dl == 0.0 && db_ == 0.0 {
+                        continue;
+                    }
+                    let beta = (bbeta + db_ * s.beta_step).max(1e-3);
+                    configs.push((blr * (1.0 + dl * s.lr_step), beta));
+                }
+            }
+        }
+    }
+    let (score, at, lr, beta) = best.ok_or_else(|| JobEnd::Failed("no trial ran".into()))?;
+    let policy = best_policy.ok_or_else(|| JobEnd::Failed("no trial ran".into()))?;
+    ctx.summary(
+        "best",
+        json!({"trial": at + 1, "lr": lr, "beta": beta, "score": score}),
+    );
+    ctx.log(format!(
+        "best: trial {} (lr {lr:.3e}, beta {beta:.3}), score {score:.3}",
+        at + 1
+    ));
+    let tmp = ctx.dir.join("checkpoint.tmp");
+    let out = ctx.dir.join("checkpoint");
+    policy.save(&tmp)?;
+    publish(&tmp, &out)?;
+    ctx.artifact(
+        "checkpoint",
+        &out,
+        Some(&pairs[0].chosen.env_id.to_string()),
+        &format!(
+            "DPO {} search best: lr {lr:.3e}, beta {beta:.3} of {base}",
+            s.variant
+        ),
+    )?;
+    if s.final_eval_episodes >= 2 {
+        if ctx.progress(0.85, "evaluate").is_break() {
+            return Err(JobEnd::Cancelled);
+        }
+        evaluate_against_base(
+            ctx,
+            &out,
+            &base,
+            s.final_eval_episodes,
+            &format!(
+                "DPO {} search job {} (lr {lr:.2e}, beta {beta:.2})",
+                s.variant, ctx.id
+            ),
+        )?;
+    }
     Ok(())
 }
