@@ -233,6 +233,41 @@ async fn dpo_from_stored_preferences_is_trained_evaluated_and_tabled() {
             .iter()
             .any(|e| e["job_id"] == id && e["change"].is_f64())
     );
+
+    // The active-learning sweep: sizes x strategies (random, largest gap, the base's uncertainty).
+    let id = launch(
+        b,
+        "active_learning",
+        json!({"base": base, "sizes": [2, 4, 1000], "epochs": 1, "eval_episodes": 2, "final_eval_episodes": 2}),
+    )
+    .await;
+    let v = wait_job(b, id, 240).await;
+    assert_eq!(v["job"]["state"], "succeeded", "{v}");
+    for s in ["random", "gap", "uncertainty"] {
+        let points = v["job"]["metrics"]["series"][s].as_array().unwrap();
+        assert_eq!(
+            points
+                .iter()
+                .map(|p| p[0].as_f64().unwrap())
+                .collect::<Vec<_>>(),
+            [2.0, 4.0],
+            "{s}"
+        );
+    }
+    assert!(v["logs"].as_array().unwrap().iter().any(|l| {
+        l["line"]
+            .as_str()
+            .unwrap()
+            .contains("sizes above it are skipped")
+    }));
+    let (_, res) = api_get(b, "/api/v1/results").await;
+    let rows = res["evaluations"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|e| e["job_id"] == id && e["change"].is_f64())
+        .count();
+    assert_eq!(rows, 6);
 }
 
 #[tokio::test(flavor = "multi_thread")]

@@ -42,6 +42,7 @@ pub enum JobSpec {
     ImportMinari(ImportMinari),
     RenderPairs(RenderPairs),
     DpoSearch(DpoSearch),
+    ActiveLearning(ActiveLearning),
 }
 
 impl JobSpec {
@@ -55,6 +56,7 @@ impl JobSpec {
             JobSpec::ImportMinari(_) => "import_minari",
             JobSpec::RenderPairs(_) => "render_pairs",
             JobSpec::DpoSearch(_) => "dpo_search",
+            JobSpec::ActiveLearning(_) => "active_learning",
         }
     }
 
@@ -114,6 +116,21 @@ impl JobSpec {
                 Ok(())
             }
             JobSpec::ImportMinari(m) => exists("dataset", &m.dataset),
+            JobSpec::ActiveLearning(a) => {
+                exists("base checkpoint", &a.base)?;
+                a.variant.parse::<Variant>().map_err(|e| e.to_string())?;
+                if a.sizes.is_empty() || a.sizes.contains(&0) {
+                    return Err("sizes must be a non-empty list of positive dataset sizes".into());
+                }
+                for s in &a.strategies {
+                    if !matches!(s.as_str(), "random" | "gap" | "uncertainty") {
+                        return Err(format!(
+                            "unknown strategy {s:?}: use random, gap or uncertainty"
+                        ));
+                    }
+                }
+                Ok(())
+            }
             JobSpec::DpoSearch(s) => {
                 exists("base checkpoint", &s.base)?;
                 s.variant.parse::<Variant>().map_err(|e| e.to_string())?;
@@ -382,6 +399,49 @@ fn beta_step() -> f64 {
     0.05
 }
 
+/// The paper's active-learning sweep: DPO on the first `size` pairs chosen by each strategy —
+/// `random`, `gap` (largest return gap first, the paper's), `uncertainty` (the base policy's
+/// own smallest |log pi(chosen) - log pi(rejected)| first, the design the paper names as
+/// better; MLP bases) — each result evaluated in the env.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ActiveLearning {
+    pub base: String,
+    #[serde(default = "sweep_sizes")]
+    pub sizes: Vec<usize>,
+    #[serde(default = "strategies")]
+    pub strategies: Vec<String>,
+    /// Synthetic by default: a sweep needs the largest size's labels.
+    #[serde(default = "synthetic")]
+    pub labels: Sources,
+    #[serde(default = "ref_free")]
+    pub variant: String,
+    #[serde(default = "beta")]
+    pub beta: f64,
+    #[serde(default = "dpo_lr")]
+    pub lr: f64,
+    #[serde(default = "ten")]
+    pub epochs: usize,
+    /// Per-epoch evaluation episodes (picks each run's best epoch).
+    #[serde(default = "ten")]
+    pub eval_episodes: usize,
+    /// The evaluation of each run's result.
+    #[serde(default = "twenty")]
+    pub final_eval_episodes: usize,
+    #[serde(default)]
+    pub seed: u64,
+}
+
+fn sweep_sizes() -> Vec<usize> {
+    vec![5, 10, 25, 50, 100]
+}
+fn strategies() -> Vec<String> {
+    vec!["random".into(), "gap".into(), "uncertainty".into()]
+}
+fn synthetic() -> Sources {
+    Sources::Synthetic
+}
+
 /// Renders the oldest pairs that want human labels and have no videos yet.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -405,6 +465,7 @@ pub fn defaults() -> Value {
         "train_ppo": serde_json::to_value(d::<TrainPpo>(json!({}))).unwrap_or_default(),
         "evaluate": serde_json::to_value(d::<Evaluate>(json!({"checkpoint": ""}))).unwrap_or_default(),
         "import_minari": {"dataset": ""},
+        "active_learning": serde_json::to_value(d::<ActiveLearning>(json!({"base": ""}))).unwrap_or_default(),
         "dpo_search": serde_json::to_value(d::<DpoSearch>(json!({"base": ""}))).unwrap_or_default(),
         "render_pairs": serde_json::to_value(d::<RenderPairs>(json!({}))).unwrap_or_default(),
     })
@@ -614,6 +675,7 @@ pub fn run(ctx: &Ctx, spec: &JobSpec) -> Result<(), JobEnd> {
         JobSpec::ImportMinari(m) => minari(ctx, m),
         JobSpec::RenderPairs(r) => render_pairs(ctx, r),
         JobSpec::DpoSearch(s) => dpo_search(ctx, s),
+        JobSpec::ActiveLearning(a) => active_learning(ctx, a),
     }
 }
 
@@ -1094,5 +1156,110 @@ fn dpo_search(ctx: &Ctx, s: &DpoSearch) -> Result<(), JobEnd> {
             ),
         )?;
     }
+    Ok(())
+}
+
+fn active_learning(ctx: &Ctx, a: &ActiveLearning) -> Result<(), JobEnd> {
+    use rand::SeedableRng;
+    use rand::seq::SliceRandom;
+    let variant: Variant = a.variant.parse()?;
+    let pairs = preferences(ctx, a.labels, None, None)?;
+    let base = canonical(&a.base);
+    let sizes: Vec<usize> = a
+        .sizes
+        .iter()
+        .copied()
+        .filter(|&s| s <= pairs.len())
+        .collect();
+    if sizes.len() < a.sizes.len() {
+        ctx.log(format!(
+            "only {} preference records: sizes above it are skipped",
+            pairs.len()
+        ));
+    }
+    if sizes.is_empty() {
+        return Err(JobEnd::Failed(format!(
+            "only {} preference records, fewer than the smallest size",
+            pairs.len()
+        )));
+    }
+    let base_policy = crate::policy::Policy::load(Path::new(&base))?;
+    // The base, evaluated the same way, so each run's change shows in the results table.
+    let base_eval = evaluate(
+        Path::new(&base),
+        a.final_eval_episodes.max(2),
+        0,
+        true,
+        1.0,
+        None,
+    )?;
+    ctx.evaluation(&format!("base {base}"), None, &base_eval)?;
+    ctx.summary("base_eval_return", json!(base_eval.mean_return));
+    let runs = a.strategies.len() * sizes.len();
+    let mut run = 0usize;
+    let mut table = Vec::new();
+    for strategy in &a.strategies {
+        let mut order: Vec<usize> = (0..pairs.len()).collect();
+        match strategy.as_str() {
+            "random" => order.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(a.seed)),
+            "gap" => {
+                let gap = |p: &crate::learn::prefs::LoadedPair| {
+                    (p.chosen.episode_return() - p.rejected.episode_return()).abs()
+                };
+                order.sort_by(|&i, &j| gap(&pairs[j]).total_cmp(&gap(&pairs[i])));
+            }
+            _ => {
+                let crate::policy::Policy::Mlp(net) = &base_policy else {
+                    return Err(JobEnd::Failed(
+                        "uncertainty selection needs a Gaussian MLP base".into(),
+                    ));
+                };
+                let mut margin = Vec::with_capacity(pairs.len());
+                for p in &pairs {
+                    let lc = crate::learn::dpo::mlp_trajectory_log_prob(net, &p.chosen)?;
+                    let lr = crate::learn::dpo::mlp_trajectory_log_prob(net, &p.rejected)?;
+                    margin.push((lc - lr).abs());
+                }
+                order.sort_by(|&i, &j| margin[i].total_cmp(&margin[j]));
+            }
+        }
+        for &size in &sizes {
+            let subset: Vec<_> = order[..size].iter().map(|&i| pairs[i].clone()).collect();
+            let config = DpoConfig {
+                variant,
+                beta: a.beta,
+                lr: a.lr,
+                epochs: a.epochs,
+                eval_episodes: a.eval_episodes,
+                seed: a.seed,
+                ..DpoConfig::default()
+            };
+            let r = train_dpo(Path::new(&base), &subset, &config, None, |e| {
+                ctx.progress(
+                    (run as f64 + e.epoch as f64 / a.epochs as f64) / runs as f64,
+                    &format!("{strategy} {size}: epoch {}", e.epoch),
+                )
+            });
+            let (policy, _, best_epoch) = stop(r, ctx.cancelled())?;
+            let dir = ctx.dir.join(format!("{strategy}-{size}"));
+            let tmp = ctx.dir.join(format!("{strategy}-{size}.tmp"));
+            policy.save(&tmp)?;
+            publish(&tmp, &dir)?;
+            let e = evaluate(&dir, a.final_eval_episodes.max(2), 0, true, 1.0, None)?;
+            ctx.point(strategy, size as f64, e.mean_return);
+            ctx.log(format!(
+                "{strategy}, {size} pairs: {:.3} ± {:.3} (best epoch {best_epoch})",
+                e.mean_return, e.ci95
+            ));
+            ctx.evaluation(
+                &format!("active learning job {}: {strategy}, {size} pairs", ctx.id),
+                Some(&base),
+                &e,
+            )?;
+            table.push(json!({"strategy": strategy, "size": size, "mean_return": e.mean_return, "ci95": e.ci95}));
+            run += 1;
+        }
+    }
+    ctx.summary("sweep", json!(table));
     Ok(())
 }

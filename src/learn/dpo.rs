@@ -162,6 +162,27 @@ struct PreparedPair {
 }
 
 /// Numerically stable `log σ(x) = −(relu(−x) + ln(1 + e^{−|x|}))`.
+/// `sum_t log pi(a_t | o_t)` of a whole trajectory under a Gaussian MLP, in one batched call
+/// (for selecting pairs by the policy's own uncertainty).
+pub fn mlp_trajectory_log_prob(
+    net: &crate::policy::GaussianMlp,
+    t: &Trajectory,
+) -> Result<f64, DpoError> {
+    let r = rows(t, "selection")?;
+    if r.len == 0 {
+        return Ok(0.0);
+    }
+    let od = r.obs.len() / r.len;
+    let ad = r.act.len() / r.len;
+    let o = Tensor::from_vec(r.obs, (r.len, od), &Device::Cpu)?;
+    let a = Tensor::from_vec(r.act, (r.len, ad), &Device::Cpu)?;
+    Ok(net
+        .log_prob(&o, &a)?
+        .to_dtype(candle_core::DType::F64)?
+        .sum_all()?
+        .to_scalar::<f64>()?)
+}
+
 pub fn log_sigmoid(x: &Tensor) -> candle_core::Result<Tensor> {
     let soft = (x.abs()?.neg()?.exp()? + 1.0)?.log()?;
     (x.neg()?.relu()? + soft)?.neg()
