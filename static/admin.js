@@ -120,6 +120,32 @@
     } catch (err) { say(err.message, true); }
   });
 
+  const safeName = (n) => n.replace(/[^A-Za-z0-9._-]/g, "_").replace(/^\.+/, "") || "upload";
+  $("upload-traj").onsubmit = async (e) => {
+    e.preventDefault();
+    const f = $("traj-file").files[0];
+    if (!f) return say("choose a file first", true);
+    try {
+      const r = await api(`/api/v1/uploads/trajectories?name=${encodeURIComponent(safeName(f.name))}`, { method: "POST", body: f, headers: { "Content-Type": "application/octet-stream" } });
+      say(`uploaded: artifact ${r.artifact}, ${r.trajectories} trajectories at ${r.path}`);
+      await refresh();
+    } catch (err) { say(err.message, true); }
+  };
+  $("upload-ckpt").onsubmit = async (e) => {
+    e.preventDefault();
+    const [c, w] = [$("ckpt-config").files[0], $("ckpt-weights").files[0]];
+    if (!c || !w) return say("choose config.json and model.safetensors", true);
+    try {
+      const bytes = new Uint8Array(await w.arrayBuffer());
+      let bin = "";
+      for (let i = 0; i < bytes.length; i += 0x8000) bin += String.fromCharCode(...bytes.subarray(i, i + 0x8000));
+      const body = JSON.stringify({ config: JSON.parse(await c.text()), weights: btoa(bin) });
+      const r = await api(`/api/v1/uploads/checkpoint?name=${encodeURIComponent(safeName($("ckpt-name").value))}`, { method: "POST", body });
+      say(`uploaded: artifact ${r.artifact} (${r.env_id}) at ${r.path}`);
+      await refresh();
+    } catch (err) { say(err.message, true); }
+  };
+
   async function start() {
     defaults = await api("/api/v1/jobs/defaults");
     $("kind").innerHTML = Object.keys(defaults).map((k) => `<option>${k}</option>`).join("");

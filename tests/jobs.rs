@@ -393,3 +393,113 @@ async fn the_server_renders_ahead_of_the_labelers_and_never_renders_synthetic_on
     // And they still have synthetic labels.
     assert_eq!(export(b, "source=synthetic").await.len(), PAIRS + 4);
 }
+
+#[tokio::test(flavor = "multi_thread")]
+async fn datasets_and_checkpoints_upload_checked_and_become_artifacts() {
+    use base64::Engine;
+    let dir = tempfile::tempdir().unwrap();
+    let server = start(&project(dir.path()), &[]);
+    let b = &server.base;
+    let base = dir.path().join("base");
+    ok(pairlab(&[
+        "train",
+        "bc",
+        "--data",
+        template_rollouts().to_str().unwrap(),
+        "--out",
+        base.to_str().unwrap(),
+        "--epochs",
+        "1",
+        "--hidden",
+        "16,16",
+    ]));
+    let config: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(base.join("config.json")).unwrap()).unwrap();
+    let weights = std::fs::read(base.join("model.safetensors")).unwrap();
+    let b64 = base64::engine::general_purpose::STANDARD.encode(&weights);
+    let (s, v) = api_post(
+        b,
+        "/api/v1/uploads/checkpoint?name=my-bc",
+        json!({"config": config, "weights": b64}),
+    )
+    .await;
+    assert_eq!(s, 201, "{v}");
+    let path = v["path"].as_str().unwrap().to_string();
+    assert_eq!(v["env_id"], "Pusher-v5");
+    // It is a checkpoint like any other: an evaluate job runs on it.
+    let id = launch(b, "evaluate", json!({"checkpoint": path, "episodes": 2})).await;
+    assert_eq!(wait_job(b, id, 60).await["job"]["state"], "succeeded");
+
+    // Refused, naming the problem, and nothing kept.
+    let bad = base64::engine::general_purpose::STANDARD.encode(&weights[..weights.len() / 2]);
+    let (s, v) = api_post(
+        b,
+        "/api/v1/uploads/checkpoint?name=half",
+        json!({"config": config, "weights": bad}),
+    )
+    .await;
+    assert_eq!(
+        (s, v["error"]["code"].as_str().unwrap()),
+        (422, "bad_upload"),
+        "{v}"
+    );
+    assert!(
+        v["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("not a loadable checkpoint"),
+        "{v}"
+    );
+    let (s, _) = api_post(
+        b,
+        "/api/v1/uploads/checkpoint?name=../../x",
+        json!({"config": config, "weights": b64}),
+    )
+    .await;
+    assert_eq!(s, 400);
+    let c = client();
+    let up = |name: &str, body: Vec<u8>| {
+        c.post(format!("{b}/api/v1/uploads/trajectories?name={name}"))
+            .bearer_auth(ADMIN)
+            .body(body)
+            .send()
+    };
+    let (s, v) = json(
+        up("demos.jsonl", std::fs::read(template_rollouts()).unwrap())
+            .await
+            .unwrap(),
+    )
+    .await;
+    assert_eq!(s, 201, "{v}");
+    assert_eq!(v["trajectories"], 2 * PAIRS);
+    let (s, v) = json(
+        up("broken.jsonl", b"{\"env_id\": \"Pusher-v5\"}\n".to_vec())
+            .await
+            .unwrap(),
+    )
+    .await;
+    assert_eq!(s, 422, "{v}");
+    assert!(
+        v["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("not a pairlab trajectory file"),
+        "{v}"
+    );
+    let (_, arts) = api_get(b, "/api/v1/artifacts").await;
+    let kinds: Vec<&str> = arts
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|a| a["kind"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        kinds,
+        ["trajectories", "checkpoint"],
+        "only the two good uploads"
+    );
+    let leftovers = std::fs::read_dir(server.data.join("uploads"))
+        .unwrap()
+        .count();
+    assert_eq!(leftovers, 2, "no temporary files left behind");
+}

@@ -6,6 +6,7 @@ pub mod api;
 pub mod auth;
 pub mod error;
 pub mod label;
+pub mod uploads;
 
 use std::collections::HashMap;
 use std::net::SocketAddr;
@@ -132,6 +133,8 @@ pub fn app(state: AppState) -> Router {
         .merge(admin::router())
         .layer(DefaultBodyLimit::max(limit))
         .layer(RequestBodyLimitLayer::new(limit))
+        // Added after the layers above: uploads have their own, larger limit.
+        .merge(uploads::router())
         .with_state(state)
 }
 
