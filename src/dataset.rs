@@ -73,7 +73,18 @@ pub async fn items(
     let mut items = Vec::new();
     if matches!(sel.sources, Sources::Human | Sources::Both) {
         let labels = stats::human_labels(pool, &sel.filter).await?;
-        let agreement: HashMap<i64, f64> = pair_agreement(&labels);
+        // A pair's agreement is over all its labels, whatever the other filters keep.
+        let agreement: HashMap<i64, f64> = match sel.min_agreement {
+            None => HashMap::new(),
+            Some(_)
+                if sel.filter.labeler.is_none()
+                    && sel.filter.since.is_none()
+                    && sel.filter.until.is_none() =>
+            {
+                pair_agreement(&labels)
+            }
+            Some(_) => pair_agreement(&stats::human_labels(pool, &LabelFilter::default()).await?),
+        };
         items.extend(
             labels
                 .iter()
@@ -84,7 +95,8 @@ pub async fn items(
                 .filter_map(human_item),
         );
     }
-    if matches!(sel.sources, Sources::Synthetic | Sources::Both) {
+    // Synthetic labels have no labeler: a labeler filter leaves them out.
+    if matches!(sel.sources, Sources::Synthetic | Sources::Both) && sel.filter.labeler.is_none() {
         for s in stats::synthetic_labels(pool, &sel.filter).await? {
             items.push(ExportItem {
                 pair_id: s.pair_id,

@@ -121,6 +121,12 @@ async fn a_labelers_answers_land_on_the_sides_shown_and_export_exactly() {
     assert_eq!(export(base, "source=synthetic").await.len(), PAIRS);
     assert_eq!(export(base, "source=both").await.len(), PAIRS + 2);
     assert_eq!(export(base, "labeler=nobody").await.len(), 0);
+    assert_eq!(
+        export(base, "labeler=ann&source=both").await.len(),
+        2,
+        "only ann's own labels"
+    );
+    assert_eq!(export(base, "labeler=ann&min_agreement=1").await.len(), 2);
 }
 
 #[tokio::test(flavor = "multi_thread")]
