@@ -30,13 +30,9 @@ async fn wait_running(base: &str, id: i64) {
     panic!("job {id} never got going");
 }
 
-#[tokio::test(flavor = "multi_thread")]
-async fn dpo_from_stored_preferences_is_trained_evaluated_and_tabled() {
-    let dir = tempfile::tempdir().unwrap();
-    let server = start(&project(dir.path()), &[]);
-    let b = &server.base;
-    // A small base policy, by the CLI.
-    let base = dir.path().join("base");
+/// A small BC base policy (16-16 MLP, one epoch on the template's trajectories), by the CLI.
+fn small_base(dir: &std::path::Path) -> std::path::PathBuf {
+    let base = dir.join("base");
     ok(pairlab(&[
         "train",
         "bc",
@@ -49,6 +45,15 @@ async fn dpo_from_stored_preferences_is_trained_evaluated_and_tabled() {
         "--hidden",
         "16,16",
     ]));
+    base
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn dpo_from_stored_preferences_is_trained_evaluated_and_tabled() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = start(&project(dir.path()), &[]);
+    let b = &server.base;
+    let base = small_base(dir.path());
 
     // Refused before queueing: unknown kind, unknown parameter, a missing file, a reader.
     let (s, v) = api_post(b, "/api/v1/jobs", json!({"kind": "dance", "params": {}})).await;
@@ -400,19 +405,7 @@ async fn datasets_and_checkpoints_upload_checked_and_become_artifacts() {
     let dir = tempfile::tempdir().unwrap();
     let server = start(&project(dir.path()), &[]);
     let b = &server.base;
-    let base = dir.path().join("base");
-    ok(pairlab(&[
-        "train",
-        "bc",
-        "--data",
-        template_rollouts().to_str().unwrap(),
-        "--out",
-        base.to_str().unwrap(),
-        "--epochs",
-        "1",
-        "--hidden",
-        "16,16",
-    ]));
+    let base = small_base(dir.path());
     let config: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(base.join("config.json")).unwrap()).unwrap();
     let weights = std::fs::read(base.join("model.safetensors")).unwrap();

@@ -653,14 +653,21 @@ where
     })
 }
 
-/// Moves a finished checkpoint from `tmp` to `final_dir` (a rename: the artifact path never
-/// holds half a checkpoint).
-fn publish(tmp: &Path, final_dir: &Path) -> Result<(), JobEnd> {
-    if final_dir.exists() {
-        std::fs::remove_dir_all(final_dir)?;
+/// Saves a checkpoint as `<job dir>/<name>` (`save` writes the files): into `<name>.tmp`,
+/// then renamed, so the path never holds half a checkpoint. Returns the path.
+fn save_checkpoint(
+    ctx: &Ctx,
+    name: &str,
+    save: impl FnOnce(&Path) -> Result<(), crate::policy::PolicyError>,
+) -> Result<PathBuf, JobEnd> {
+    let tmp = ctx.dir.join(format!("{name}.tmp"));
+    let out = ctx.dir.join(name);
+    save(&tmp)?;
+    if out.exists() {
+        std::fs::remove_dir_all(&out)?;
     }
-    std::fs::rename(tmp, final_dir)?;
-    Ok(())
+    std::fs::rename(&tmp, &out)?;
+    Ok(out)
 }
 
 /// Runs `spec` to its end. Called on a blocking thread.
@@ -856,10 +863,7 @@ fn dpo(ctx: &Ctx, t: &TrainDpo) -> Result<(), JobEnd> {
         )
     });
     let (policy, _history, best) = stop(r, ctx.cancelled())?;
-    let tmp = ctx.dir.join("checkpoint.tmp");
-    let out = ctx.dir.join("checkpoint");
-    policy.save(&tmp)?;
-    publish(&tmp, &out)?;
+    let out = save_checkpoint(ctx, "checkpoint", |d| policy.save(d))?;
     ctx.summary("best_epoch", json!(best));
     ctx.artifact(
         "checkpoint",
@@ -912,10 +916,7 @@ fn bc(ctx: &Ctx, b: &TrainBc) -> Result<(), JobEnd> {
         )
     });
     let (policy, _) = stop(r, ctx.cancelled())?;
-    let tmp = ctx.dir.join("checkpoint.tmp");
-    let out = ctx.dir.join("checkpoint");
-    policy.save(&tmp)?;
-    publish(&tmp, &out)?;
+    let out = save_checkpoint(ctx, "checkpoint", |d| policy.save(d))?;
     let env = demos.first().map(|t| t.env_id.to_string());
     ctx.artifact(
         "checkpoint",
@@ -954,10 +955,7 @@ fn ppo(ctx: &Ctx, p: &TrainPpo) -> Result<(), JobEnd> {
         p.eval_episodes
     ));
     if let Some(policy) = &result.policy {
-        let tmp = ctx.dir.join("checkpoint.tmp");
-        let out = ctx.dir.join("checkpoint");
-        policy.save(&tmp)?;
-        publish(&tmp, &out)?;
+        let out = save_checkpoint(ctx, "checkpoint", |d| policy.save(d))?;
         ctx.artifact(
             "checkpoint",
             &out,
@@ -1128,10 +1126,7 @@ fn dpo_search(ctx: &Ctx, s: &DpoSearch) -> Result<(), JobEnd> {
         "best: trial {} (lr {lr:.3e}, beta {beta:.3}), score {score:.3}",
         at + 1
     ));
-    let tmp = ctx.dir.join("checkpoint.tmp");
-    let out = ctx.dir.join("checkpoint");
-    policy.save(&tmp)?;
-    publish(&tmp, &out)?;
+    let out = save_checkpoint(ctx, "checkpoint", |d| policy.save(d))?;
     ctx.artifact(
         "checkpoint",
         &out,
@@ -1241,10 +1236,7 @@ fn active_learning(ctx: &Ctx, a: &ActiveLearning) -> Result<(), JobEnd> {
                 )
             });
             let (policy, _, best_epoch) = stop(r, ctx.cancelled())?;
-            let dir = ctx.dir.join(format!("{strategy}-{size}"));
-            let tmp = ctx.dir.join(format!("{strategy}-{size}.tmp"));
-            policy.save(&tmp)?;
-            publish(&tmp, &dir)?;
+            let dir = save_checkpoint(ctx, &format!("{strategy}-{size}"), |d| policy.save(d))?;
             let e = evaluate(&dir, a.final_eval_episodes.max(2), 0, true, 1.0, None)?;
             ctx.point(strategy, size as f64, e.mean_return);
             ctx.log(format!(
