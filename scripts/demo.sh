@@ -12,7 +12,10 @@ PAIRS=${PAIRS:-20}
 mkdir -p "$D"
 t0=$(date +%s)
 if [ ! -f "$D/data/pairlab.sqlite" ]; then
-  "$P" rollout --env Pusher-v5 --policy assets/pusher-bc --temperature 1.25 --group 2 \
+  # Whole-episode pairs (the paper's): a person sees the difference between two whole noisy
+  # episodes; the one-step branch pairs that `rollout --group 2` makes by default are for
+  # synthetic labels (docs/results.md).
+  "$P" rollout --env Pusher-v5 --policy assets/pusher-bc --temperature 1.25 --group 2 --whole-episode \
     --episodes $((2 * PAIRS)) --seed 1 --out "$D/pairs.jsonl"
   "$P" pairs add --data "$D/data" --trajectories "$D/pairs.jsonl"
   "$P" labeler add --data "$D/data" demo --base-url "http://$BIND" | tee "$D/invite.txt"

@@ -7,13 +7,13 @@ use clap::{Parser, Subcommand};
 use pairlab::data::minari::import_to_jsonl;
 use pairlab::data::trajectory::read_jsonl;
 use pairlab::learn::bc::{BcArch, BcConfig, train_bc};
-use pairlab::learn::dpo::{DpoConfig, Variant, train_dpo};
-use pairlab::learn::eval::evaluate;
+use pairlab::learn::dpo::{DpoConfig, DpoLoss, Variant, train_dpo};
+use pairlab::learn::eval::{evaluate, paired};
 use pairlab::learn::ppo::{PpoConfig, train_ppo};
-use pairlab::learn::prefs::{label_synthetic, load_pairs};
+use pairlab::learn::prefs::{Score, label_synthetic, load_pairs};
 use pairlab::render::job::{RenderChoice, render_all};
 use pairlab::render::{Camera, Preset};
-use pairlab::rollout::{PolicyChoice, RolloutConfig, rollout_to_file};
+use pairlab::rollout::{DEFAULT_BRANCH_WINDOW, PolicyChoice, RolloutConfig, rollout_to_file};
 use pairlab::sim::{ActionSpace, EnvId, EnvSpec, HumanoidObs};
 
 mod server_cli;
@@ -63,6 +63,14 @@ enum Command {
         /// Consecutive episodes sharing a start state (2 = preference pairs).
         #[arg(long, default_value_t = 1)]
         group: usize,
+        /// Branch pairs: sample only in a window of this many steps (its start drawn per group,
+        /// shared by the group), act with the mean elsewhere. Default with --group 2 or more and
+        /// a sampling checkpoint policy: 1 (the pairs DPO learns most from, docs/results.md).
+        #[arg(long)]
+        branch: Option<usize>,
+        /// Sample every step of every episode (the paper's pairs) instead of branch pairs.
+        #[arg(long, conflicts_with = "branch")]
+        whole_episode: bool,
     },
     /// Render trajectories into videos (H.264 MP4 at the env's real-time rate) and posters.
     Render {
@@ -112,6 +120,10 @@ enum Command {
         /// One JSON object on stdout instead of text.
         #[arg(long)]
         json: bool,
+        /// Also evaluate this checkpoint on the same seeds and report the paired difference
+        /// (checkpoint minus this one): mean, 95% CI, win rate.
+        #[arg(long)]
+        against: Option<PathBuf>,
     },
     /// List the environments with their spaces and limits.
     Envs,
@@ -163,6 +175,10 @@ enum Label {
         /// Preference file to write (JSON lines, docs/formats.md).
         #[arg(long)]
         out: PathBuf,
+        /// return (the paper's), or task: the return with the injected noise's own control
+        /// cost added back, so the noise's size does not decide the label.
+        #[arg(long, default_value = "return")]
+        score: Score,
     },
 }
 
@@ -206,26 +222,52 @@ enum Train {
         base: PathBuf,
         #[arg(long)]
         out: PathBuf,
-        /// ref, ref-free (the paper's) or regularized (ref-free + lambda * KL to the base).
-        #[arg(long, default_value = "ref-free")]
-        variant: Variant,
-        #[arg(long, default_value_t = 0.3)]
-        beta: f64,
-        #[arg(long, default_value_t = 5e-6)]
-        lr: f64,
-        #[arg(long, default_value_t = 10)]
-        epochs: usize,
-        /// Pairs per optimizer step.
-        #[arg(long, default_value_t = 1)]
-        batch: usize,
-        /// KL weight of the regularized variant.
-        #[arg(long, default_value_t = 0.1)]
-        lambda: f64,
-        #[arg(long, default_value_t = 0.1)]
+        /// The paper's settings as the starting point: ref-free, beta 0.3, lr 5e-6, batch 1,
+        /// summed log-likelihoods, no KL (the flags below still override them).
+        #[arg(long)]
+        paper: bool,
+        /// ref, ref-free (the paper's) or regularized (ref-free + lambda * KL to the base)
+        /// [default: regularized].
+        #[arg(long)]
+        variant: Option<Variant>,
+        /// Inverse temperature of the preference model [default: 1; --paper: 0.3].
+        #[arg(long)]
+        beta: Option<f64>,
+        /// Adam learning rate [default: 1e-5; --paper: 5e-6].
+        #[arg(long)]
+        lr: Option<f64>,
+        /// [default: 10]
+        #[arg(long)]
+        epochs: Option<usize>,
+        /// Pairs per optimizer step [default: 64; --paper: 1].
+        #[arg(long)]
+        batch: Option<usize>,
+        /// KL weight of the regularized variant, on the margin's scale: the loss adds
+        /// lambda * beta * KL over each trajectory, weighted as its log-likelihood [default: 1].
+        #[arg(long)]
+        lambda: Option<f64>,
+        /// sigmoid (DPO) or ipo (a bounded squared loss on the margin) [default: sigmoid].
+        #[arg(long)]
+        loss: Option<DpoLoss>,
+        /// Summed log-likelihoods, as the paper (default: per step, each trajectory's mean
+        /// over its counted steps).
+        #[arg(long)]
+        summed: bool,
+        /// Train the log-std too (default: frozen at the base's).
+        #[arg(long)]
+        train_log_std: bool,
+        /// In branch pairs count every step, not only the noise window's.
+        #[arg(long)]
+        all_steps: bool,
+        #[arg(long, default_value_t = DpoConfig::default().val_frac)]
         val_frac: f64,
-        /// Evaluation episodes after each epoch (0: pick the best epoch by validation loss).
-        #[arg(long, default_value_t = 10)]
+        /// Evaluation episodes after each epoch, on seeds --eval-seed..; the best epoch (0: the
+        /// base) is kept. 0: no evaluation, the last epoch is kept.
+        #[arg(long, default_value_t = DpoConfig::default().eval_episodes)]
         eval_episodes: usize,
+        /// First seed of the selection episodes (keep apart from final-evaluation seeds).
+        #[arg(long, default_value_t = DpoConfig::default().eval_seed)]
+        eval_seed: u64,
         #[arg(long, default_value_t = 0)]
         seed: u64,
         #[arg(long)]
@@ -340,8 +382,18 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             temperature,
             deterministic,
             group,
+            branch,
+            whole_episode,
         } => {
             let id: EnvId = env.parse()?;
+            let branch = match (branch, whole_episode) {
+                (Some(w), _) => Some(w),
+                (None, true) => None,
+                (None, false) => {
+                    (group >= 2 && !deterministic && matches!(policy, PolicyChoice::Checkpoint(_)))
+                        .then_some(DEFAULT_BRANCH_WINDOW)
+                }
+            };
             if obs_layout.is_some() && id != EnvId::HumanoidV5 {
                 anyhow::bail!("--obs-layout applies to Humanoid-v5 only, not {id}");
             }
@@ -356,6 +408,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 temperature,
                 deterministic,
                 group,
+                branch,
             };
             let t0 = Instant::now();
             let bar = progress_bar(episodes, "episodes");
@@ -379,6 +432,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 s.terminated,
                 s.truncated
             );
+            if let Some(w) = branch {
+                say!(
+                    "branch pairs: the policy's mean except {w} sampled step{} per episode at T={temperature} (--whole-episode: the paper's pairs)",
+                    if w == 1 { "" } else { "s" }
+                );
+            }
             say!("wrote {}", out.display());
         }
         Command::Render {
@@ -489,11 +548,20 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             say!("{summary}");
         }
         Command::Label {
-            how: Label::Synthetic { trajectories, out },
+            how:
+                Label::Synthetic {
+                    trajectories,
+                    out,
+                    score,
+                },
         } => {
-            let n = label_synthetic(&trajectories, &out)
+            let n = label_synthetic(&trajectories, &out, score)
                 .with_context(|| format!("labeling {}", trajectories.display()))?;
-            say!("{n} pairs labeled by return; wrote {}", out.display());
+            let by = match score {
+                Score::Return => "return",
+                Score::Task => "return without the noise's own control cost",
+            };
+            say!("{n} pairs labeled by {by}; wrote {}", out.display());
         }
         Command::Train {
             what:
@@ -501,31 +569,45 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     prefs,
                     base,
                     out,
+                    paper,
                     variant,
                     beta,
                     lr,
                     epochs,
                     batch,
                     lambda,
+                    loss,
+                    summed,
+                    train_log_std,
+                    all_steps,
                     val_frac,
                     eval_episodes,
+                    eval_seed,
                     seed,
                     threads,
                 },
         } => {
             let pairs = load_pairs(&prefs)?;
-            let config = DpoConfig {
-                variant,
-                beta,
-                lr,
-                epochs,
-                batch,
-                lambda,
-                val_frac,
-                eval_episodes,
-                seed,
-                ..DpoConfig::default()
+            let mut config = if paper {
+                DpoConfig::paper()
+            } else {
+                DpoConfig::default()
             };
+            config.variant = variant.unwrap_or(config.variant);
+            config.beta = beta.unwrap_or(config.beta);
+            config.lr = lr.unwrap_or(config.lr);
+            config.epochs = epochs.unwrap_or(config.epochs);
+            config.batch = batch.unwrap_or(config.batch);
+            config.lambda = lambda.unwrap_or(config.lambda);
+            config.loss = loss.unwrap_or(config.loss);
+            config.length_norm &= !summed;
+            config.train_log_std |= train_log_std;
+            config.window_only &= !all_steps;
+            config.val_frac = val_frac;
+            config.eval_episodes = eval_episodes;
+            config.eval_seed = eval_seed;
+            config.seed = seed;
+            let (variant, epochs) = (config.variant, config.epochs);
             let bar = progress_bar(epochs, "epochs");
             let t0 = Instant::now();
             let (net, history, best) = train_dpo(&base, &pairs, &config, threads, |e| {
@@ -551,16 +633,21 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let metrics = out.join("metrics.json");
             std::fs::write(&metrics, serde_json::to_vec_pretty(&history)?)
                 .with_context(|| format!("writing {}", metrics.display()))?;
-            let b = &history[best - 1];
+            let b = history
+                .iter()
+                .find(|h| h.epoch == best)
+                .expect("the kept epoch is in the history");
+            let base_eval = history[0].eval.as_ref().map(|e| e.mean_return);
             say!(
                 "{}",
                 serde_json::json!({
                     "checkpoint": out.display().to_string(),
                     "variant": variant,
                     "pairs": pairs.len(),
-                    "epochs": history.len(),
+                    "epochs": epochs,
                     "best_epoch": best,
                     "best_eval_return": b.eval.as_ref().map(|e| e.mean_return),
+                    "base_eval_return": base_eval,
                     "best_val_loss": b.val_loss,
                     "best_val_accuracy": b.val_accuracy,
                     "seconds": t0.elapsed().as_secs_f64(),
@@ -649,11 +736,31 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             temperature,
             threads,
             json,
+            against,
         } => {
             let s = evaluate(&checkpoint, episodes, seed, !sampled, temperature, threads)
                 .with_context(|| format!("evaluating {}", checkpoint.display()))?;
+            let compared = match &against {
+                Some(b) => {
+                    let base = evaluate(b, episodes, seed, !sampled, temperature, threads)
+                        .with_context(|| format!("evaluating {}", b.display()))?;
+                    let p = paired(&s, &base).map_err(anyhow::Error::msg)?;
+                    Some((base, p))
+                }
+                None => None,
+            };
             if json {
-                say!("{}", serde_json::to_string(&s)?);
+                let mut v = serde_json::to_value(&s)?;
+                if let Some((base, p)) = &compared {
+                    v["against"] = serde_json::json!({
+                        "checkpoint": base.checkpoint,
+                        "mean_return": base.mean_return,
+                        "ci95": base.ci95,
+                        "returns": base.returns,
+                    });
+                    v["paired"] = serde_json::to_value(p)?;
+                }
+                say!("{v}");
             } else {
                 say!(
                     "{}: {} episodes ({}), return {:.3} ± {:.3} (95% CI ± {:.3}); mean length {:.1}; at time limit {:.0}%",
@@ -670,6 +777,24 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     s.mean_length,
                     100.0 * s.time_limit_share
                 );
+                if let Some((base, p)) = &compared {
+                    say!(
+                        "against {}: return {:.3} (95% CI ± {:.3}); paired difference {:+.3} (95% CI ± {:.3}, {:+.2}%), wins {:.1}% of {} seeds: {}",
+                        base.checkpoint,
+                        base.mean_return,
+                        base.ci95,
+                        p.mean_diff,
+                        p.ci95,
+                        p.change_pct,
+                        100.0 * p.win_rate,
+                        p.episodes,
+                        if p.significant() {
+                            "the interval excludes zero"
+                        } else {
+                            "within noise (the interval includes zero)"
+                        }
+                    );
+                }
             }
         }
         Command::Import {

@@ -4,6 +4,12 @@
 //! episodes come in groups that share a start state), and a sampling policy draws from its own
 //! generator seeded from `S + i`, so every episode depends on its index alone: the output is the
 //! same whatever the number of threads.
+//!
+//! A checkpoint policy that samples draws `mean + temperature * std * N(0, 1)` at every step
+//! (the paper's pairs), or, in a branch pair (`branch: Some(W)`), acts with its mean except for
+//! `W` consecutive steps at a start drawn per group: both episodes of a pair then share the
+//! prefix, differ only through their noise in the window, and continue deterministically, so
+//! the return difference is caused by the window's actions alone.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -12,7 +18,7 @@ use std::str::FromStr;
 use rayon::prelude::*;
 
 use crate::data::trajectory::{Actions, JsonlWriter, Trajectory, TrajectoryError};
-use crate::policy::{Policy, PolicyError};
+use crate::policy::{Policy, PolicyError, perturb};
 use crate::sim::rng::NpRandom;
 use crate::sim::{Action, ActionSpace, Env, EnvId, EnvSpec, SimError};
 
@@ -68,6 +74,10 @@ pub enum RolloutError {
     Group,
     #[error("--episodes must be at least 1")]
     NoEpisodes,
+    #[error(
+        "--branch {window}: a branch window needs a sampling checkpoint policy (not --deterministic) and 1..={max_steps} steps"
+    )]
+    Branch { window: usize, max_steps: usize },
     #[error("cannot start {0} worker threads: {1}")]
     Threads(usize, String),
 }
@@ -81,27 +91,47 @@ enum Actor<'a> {
         state: Vec<f32>,
         rng: NpRandom,
         temperature: f32,
-        deterministic: bool,
+        /// The policy's log-std, for drawing the noise here (`perturb`, as `act` would).
+        log_std: Vec<f32>,
+        /// Steps `[start, end)` that sample; the mean elsewhere.
+        window: [usize; 2],
+        /// The env's control-cost weight, and the noise's own cost so far.
+        ctrl_weight: f64,
+        noise_cost: f64,
     },
 }
 
 impl Actor<'_> {
-    fn act(&mut self, space: &ActionSpace, obs: &[f64]) -> Result<OwnedAction, RolloutError> {
+    fn act(
+        &mut self,
+        space: &ActionSpace,
+        obs: &[f64],
+        step: usize,
+    ) -> Result<OwnedAction, RolloutError> {
         if let Actor::Net {
             net,
             state,
             rng,
             temperature,
-            deterministic,
+            log_std,
+            window,
+            ctrl_weight,
+            noise_cost,
         } = self
         {
-            return Ok(OwnedAction::Box(net.act(
-                obs,
-                state,
-                *temperature,
-                *deterministic,
-                rng,
-            )?));
+            // The mean (advancing a recurrent state once), then the noise drawn exactly as
+            // `Policy::act` draws it, so whole-episode sampling is unchanged.
+            let mean = net.act(obs, state, *temperature, true, rng)?;
+            if !(window[0] <= step && step < window[1]) {
+                return Ok(OwnedAction::Box(mean));
+            }
+            let a = perturb(&mean, log_std, *temperature, rng);
+            *noise_cost += *ctrl_weight
+                * a.iter()
+                    .zip(&mean)
+                    .map(|(x, m)| ((x - m) as f64).powi(2))
+                    .sum::<f64>();
+            return Ok(OwnedAction::Box(a));
         }
         Ok(match (self, space) {
             (Actor::Random(rng), ActionSpace::Box { low, high }) => OwnedAction::Box(
@@ -153,7 +183,14 @@ fn run_episode(
                 state: net.initial_state(),
                 rng: NpRandom::from_seed(s),
                 temperature: config.temperature,
-                deterministic: config.deterministic,
+                log_std: net.log_std().to_vec1().map_err(PolicyError::from)?,
+                window: match (config.deterministic, config.branch) {
+                    (true, _) => [0, 0],
+                    (false, None) => [0, usize::MAX],
+                    (false, Some(w)) => branch_window(seed, w, env.max_episode_steps()),
+                },
+                ctrl_weight: env.ctrl_cost_weight(),
+                noise_cost: 0.0,
             },
             (!config.deterministic).then_some(s),
             Some(if config.deterministic {
@@ -181,7 +218,7 @@ fn run_episode(
     let mut discrete_actions = Vec::new();
     loop {
         let obs = observations.last().expect("at least the reset observation");
-        let step = match actor.act(&space, obs)? {
+        let step = match actor.act(&space, obs, rewards.len())? {
             OwnedAction::Box(a) => {
                 let step = env.step(Action::Box(&a))?;
                 box_actions.push(a);
@@ -206,6 +243,18 @@ fn run_episode(
                 ActionSpace::Box { .. } => Actions::Box(box_actions),
                 ActionSpace::Discrete(_) => Actions::Discrete(discrete_actions),
             };
+            let steps = rewards.len();
+            let (noise_window, noise_cost) = match &actor {
+                Actor::Net {
+                    window, noise_cost, ..
+                } if !config.deterministic => (
+                    config
+                        .branch
+                        .map(|_| [window[0].min(steps), window[1].min(steps)]),
+                    Some(*noise_cost),
+                ),
+                _ => (None, None),
+            };
             return Ok(Trajectory {
                 env_id: env.id(),
                 obs_layout: (spec.id == EnvId::HumanoidV5).then_some(spec.humanoid_obs),
@@ -228,6 +277,8 @@ fn run_episode(
                 truncated: step.truncated,
                 qpos,
                 qvel,
+                noise_window,
+                noise_cost,
             });
         }
     }
@@ -248,6 +299,23 @@ pub struct RolloutConfig {
     /// Consecutive episodes that share a start state (2 makes preference pairs): episode `i`
     /// resets with `seed + i / group`; its policy noise is seeded by `seed + i` either way.
     pub group: usize,
+    /// Branch pairs: a sampling checkpoint policy samples only in a window of this many steps
+    /// (its start drawn per group, the same for the group's episodes) and acts with its mean
+    /// elsewhere. `None`: every step samples.
+    pub branch: Option<usize>,
+}
+
+/// The branch window `rollout --group 2` uses unless told otherwise: one sampled step, the
+/// rest the policy's mean, so a pair's return difference is the effect of one action.
+pub const DEFAULT_BRANCH_WINDOW: usize = 1;
+
+/// The noise window of a branch group: `w` steps from a start uniform in `0..=max_steps - w`,
+/// drawn from the group's reset seed (so both episodes of a pair share it).
+fn branch_window(reset_seed: u64, w: usize, max_steps: usize) -> [usize; 2] {
+    let mut rng = NpRandom::from_seed(policy_seed(reset_seed ^ 0x6272_616e_6368)); // "branch"
+    let last = max_steps.saturating_sub(w);
+    let start = ((rng.next_f64() * (last + 1) as f64) as usize).min(last);
+    [start, start + w]
 }
 
 /// What a rollout run produced.
@@ -330,6 +398,15 @@ pub fn rollout_with(
     }
     if !(config.temperature.is_finite() && config.temperature >= 0.0) {
         return Err(RolloutError::Temperature(config.temperature));
+    }
+    if let Some(w) = config.branch {
+        let max = config.spec.build()?.max_episode_steps();
+        if w == 0 || w > max || config.deterministic || net.is_none() {
+            return Err(RolloutError::Branch {
+                window: w,
+                max_steps: max,
+            });
+        }
     }
     config.spec.build()?; // fail early (unknown model, ...) before starting workers
     let threads = config

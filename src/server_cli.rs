@@ -122,6 +122,11 @@ pub enum PairsCmd {
         camera: Option<Camera>,
         #[arg(long)]
         preset: Option<Preset>,
+        /// Video size in pixels (default: the preset's, 480x480).
+        #[arg(long)]
+        width: Option<u32>,
+        #[arg(long)]
+        height: Option<u32>,
         #[arg(long)]
         threads: Option<usize>,
         #[arg(long, default_value_t = 0)]
@@ -268,6 +273,8 @@ pub fn pairs(cmd: PairsCmd) -> anyhow::Result<()> {
         no_render,
         camera,
         preset,
+        width,
+        height,
         threads,
         seed,
     } = cmd;
@@ -281,8 +288,8 @@ pub fn pairs(cmd: PairsCmd) -> anyhow::Result<()> {
         render_choice: RenderChoice {
             camera,
             preset,
-            width: None,
-            height: None,
+            width,
+            height,
         },
         threads: threads.unwrap_or_else(|| {
             std::thread::available_parallelism()

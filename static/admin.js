@@ -85,13 +85,21 @@
     $("plots").innerHTML = Object.entries(series).map(([k, v]) => plot(k, v)).join("");
   }
 
+  // A paired difference: mean ± CI, the win rate, and whether the CI excludes zero.
+  function paired(p) {
+    if (!p) return "";
+    const sign = p.mean_diff >= 0 ? "+" : "";
+    const verdict = Math.abs(p.mean_diff) > p.ci95 ? (p.mean_diff > 0 ? "better" : "worse") : "within noise";
+    return `${sign}${num(p.mean_diff)} ± ${num(p.ci95)} (${sign}${p.change_pct.toFixed(1)}%), wins ${(100 * p.win_rate).toFixed(0)}%: ${verdict}`;
+  }
+
   async function refresh() {
     const [jobs, results, artifacts] = await Promise.all([api("/api/v1/jobs"), api("/api/v1/results"), api("/api/v1/artifacts")]);
     $("jobs").tBodies[0].innerHTML = jobs.map((j) => `<tr class="state-${j.state}" data-id="${j.id}"><td>${j.id}</td><td>${esc(j.kind)}</td><td class="state">${esc(j.state)}${j.error ? ": " + esc(j.error) : ""}</td>` +
       `<td><progress max="1" value="${j.progress}"></progress> ${Math.round(j.progress * 100)}%</td><td>${esc(j.stage)}</td><td>${j.state === "running" && j.eta_s ? Math.round(j.eta_s) + " s" : ""}</td>` +
       `<td><button data-view="${j.id}">view</button>${j.state === "queued" || j.state === "running" ? ` <button data-cancel="${j.id}">cancel</button>` : ""}</td></tr>`).join("");
     $("results").tBodies[0].innerHTML = results.evaluations.map((e) => `<tr><td>${esc(e.name)}</td><td>${esc(e.env_id)}</td><td>${e.episodes}</td><td>${num(e.mean_return)}</td><td>± ${num(e.ci95)}</td>` +
-      `<td>${e.base_mean_return === null ? "" : num(e.base_mean_return) + " ± " + num(e.base_ci95)}</td><td>${e.change === null ? "" : (e.change >= 0 ? "+" : "") + num(e.change)}</td></tr>`).join("");
+      `<td>${e.base_mean_return === null ? "" : num(e.base_mean_return) + " ± " + num(e.base_ci95)}</td><td>${e.change === null ? "" : (e.change >= 0 ? "+" : "") + num(e.change)}</td><td class="paired">${paired(e.paired)}</td></tr>`).join("");
     const a = results.human_vs_synthetic;
     $("agreement").textContent = a.n ? `Human labels agreeing with synthetic (higher return): ${(100 * a.rate).toFixed(1)}% of ${a.n} (the paper: 95%)` : "No human labels on pairs with unequal returns yet.";
     const c = results.counts;

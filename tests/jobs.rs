@@ -142,7 +142,8 @@ async fn dpo_from_stored_preferences_is_trained_evaluated_and_tabled() {
             .as_array()
             .unwrap()
             .len(),
-        2
+        3,
+        "epoch 0 (the base, measured before any step), 1 and 2"
     );
     assert!(
         v["logs"]
@@ -169,6 +170,10 @@ async fn dpo_from_stored_preferences_is_trained_evaluated_and_tabled() {
         .unwrap();
     let change = tuned["mean_return"].as_f64().unwrap() - base_row["mean_return"].as_f64().unwrap();
     assert!((tuned["change"].as_f64().unwrap() - change).abs() < 1e-9);
+    // The same seeds for both: the paired difference is shown, and its mean is the change.
+    assert_eq!(tuned["paired"]["episodes"], 3, "{tuned}");
+    assert!((tuned["paired"]["mean_diff"].as_f64().unwrap() - change).abs() < 1e-9);
+    assert!(tuned["paired"]["ci95"].as_f64().unwrap() >= 0.0);
 
     // The checkpoint is an artifact of the job; it downloads and evaluates.
     let (_, arts) = api_get(b, "/api/v1/artifacts").await;

@@ -288,7 +288,7 @@ fn dpo_on_synthetic_labels_raises_the_chosen_rejected_margin() {
         &p("pairs.jsonl"),
         24,
         50,
-        &["--group", "2", "--temperature", "1.0"],
+        &["--group", "2", "--temperature", "1.0", "--whole-episode"],
     );
     let out = ok(pairlab(&[
         "label",
@@ -323,16 +323,20 @@ fn dpo_on_synthetic_labels_raises_the_chosen_rejected_margin() {
             epochs: 3,
             val_frac: 0.0,
             eval_episodes: 0,
-            ..DpoConfig::default()
+            lambda: 0.1,
+            ..DpoConfig::paper()
         };
         let (net, history, best) =
             train_dpo(&p("bc"), &pairs, &c, Some(2), |_| ControlFlow::Continue(())).unwrap();
         let pairlab::policy::Policy::Mlp(net) = net else {
             panic!("an MLP base gives an MLP")
         };
-        assert_eq!((history.len(), best), (3, 3));
+        // Epoch 0 (the base, before any step) comes first; with no evaluation the last
+        // epoch is kept.
+        assert_eq!((history.len(), best), (4, 3));
+        assert_eq!(history[0].epoch, 0);
         assert!(
-            history[2].train_loss < history[0].train_loss,
+            history[3].train_loss < history[0].train_loss,
             "{variant:?}: loss did not fall"
         );
         let (m0, m1) = (margin(&base), margin(&net));
@@ -364,7 +368,7 @@ fn dpo_on_synthetic_labels_raises_the_chosen_rejected_margin() {
     GaussianMlp::load(&p("dpo")).unwrap();
     let metrics: Vec<serde_json::Value> =
         serde_json::from_slice(&std::fs::read(p("dpo/metrics.json")).unwrap()).unwrap();
-    assert_eq!(metrics.len(), 2);
+    assert_eq!(metrics.len(), 3, "epochs 0, 1 and 2");
     let o = pairlab(&[
         "train",
         "dpo",
@@ -569,7 +573,7 @@ fn dpo_of_a_gru_base_raises_the_margin_over_whole_trajectories() {
         &p("pairs.jsonl"),
         16,
         50,
-        &["--group", "2", "--temperature", "1.0"],
+        &["--group", "2", "--temperature", "1.0", "--whole-episode"],
     );
     ok(pairlab(&[
         "label",
@@ -596,7 +600,8 @@ fn dpo_of_a_gru_base_raises_the_margin_over_whole_trajectories() {
             batch: 2,
             val_frac: 0.0,
             eval_episodes: 0,
-            ..DpoConfig::default()
+            lambda: 0.1,
+            ..DpoConfig::paper()
         };
         let (net, history, best) =
             train_dpo(
@@ -610,9 +615,9 @@ fn dpo_of_a_gru_base_raises_the_margin_over_whole_trajectories() {
         let Policy::Gru(net) = net else {
             panic!("a GRU base gives a GRU")
         };
-        assert_eq!((history.len(), best), (3, 3));
+        assert_eq!((history.len(), best), (4, 3), "epochs 0..=3, the last kept");
         assert!(
-            history[2].train_loss < history[0].train_loss,
+            history[3].train_loss < history[0].train_loss,
             "{variant:?}: loss did not fall: {:?}",
             history.iter().map(|h| h.train_loss).collect::<Vec<_>>()
         );
@@ -641,4 +646,182 @@ fn dpo_of_a_gru_base_raises_the_margin_over_whole_trajectories() {
     assert!(s["best_eval_return"].as_f64().is_some(), "{s}");
     let tuned = GaussianGru::load(&p("dpo")).unwrap();
     assert_eq!(tuned.config.provenance["trained_by"], "pairlab train dpo");
+}
+
+/// The shipped BC base, from the repository root.
+fn shipped_base() -> std::path::PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/pusher-bc")
+}
+
+#[test]
+fn branch_pairs_share_their_prefix_and_differ_only_from_the_noise_window() {
+    let dir = tempfile::tempdir().unwrap();
+    let (pairs, det) = (dir.path().join("b.jsonl"), dir.path().join("d.jsonl"));
+    let base = shipped_base();
+    rollout(
+        &base,
+        &pairs,
+        8,
+        70,
+        &["--group", "2", "--temperature", "1.25", "--branch", "10"],
+    );
+    rollout(&base, &det, 4, 70, &["--deterministic"]);
+    let (b, d) = (read_jsonl(&pairs).unwrap(), read_jsonl(&det).unwrap());
+    let acts = |t: &pairlab::data::trajectory::Trajectory| match &t.actions {
+        pairlab::data::trajectory::Actions::Box(a) => a.clone(),
+        _ => panic!("Pusher has Box actions"),
+    };
+    for (k, pair) in b.chunks(2).enumerate() {
+        let [s, e] = pair[0]
+            .noise_window
+            .expect("a branch pair records its window");
+        assert_eq!(pair[1].noise_window, Some([s, e]), "one window per pair");
+        assert_eq!(e - s, 10);
+        let (x, y, m) = (acts(&pair[0]), acts(&pair[1]), acts(&d[k]));
+        // Before the window both are the deterministic policy's own episode, bit for bit.
+        assert_eq!(x[..s], m[..s]);
+        assert_eq!(y[..s], m[..s]);
+        // In the window they sample, and differently.
+        assert_ne!(x[s], y[s]);
+        assert_ne!(x[s], m[s]);
+        // The noise's own control cost is recorded: 0.1 * |a - mean|^2 summed over the window
+        // (at the window's first step the state is the deterministic one's, so its mean is m[s]).
+        let first: f64 = x[s]
+            .iter()
+            .zip(&m[s])
+            .map(|(a, b)| 0.1 * ((a - b) as f64).powi(2))
+            .sum();
+        let cost = pair[0].noise_cost.unwrap();
+        assert!(cost >= first && cost > 0.0, "{cost} vs {first}");
+    }
+    // Bad windows are refused with the reason.
+    let o = pairlab(&[
+        "rollout",
+        "--env",
+        "Pusher-v5",
+        "--policy",
+        base.to_str().unwrap(),
+        "--branch",
+        "101",
+        "--out",
+        dir.path().join("x.jsonl").to_str().unwrap(),
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("--branch 101"), "{err}");
+}
+
+#[test]
+fn eval_against_a_base_reports_the_paired_difference_on_the_same_seeds() {
+    let base = shipped_base();
+    let b = base.to_str().unwrap();
+    let out = ok(pairlab(&[
+        "eval",
+        "--checkpoint",
+        b,
+        "--against",
+        b,
+        "--episodes",
+        "30",
+        "--seed",
+        "500",
+        "--json",
+    ]));
+    let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+    let returns = v["returns"].as_array().unwrap();
+    assert_eq!(returns.len(), 30);
+    let mean: f64 = returns.iter().map(|r| r.as_f64().unwrap()).sum::<f64>() / 30.0;
+    assert!((mean - v["mean_return"].as_f64().unwrap()).abs() < 1e-9);
+    // A policy against itself: no difference, no spread, half the seeds "won".
+    assert_eq!(v["paired"]["mean_diff"].as_f64(), Some(0.0));
+    assert_eq!(v["paired"]["ci95"].as_f64(), Some(0.0));
+    assert_eq!(v["paired"]["win_rate"].as_f64(), Some(0.5));
+    assert_eq!(v["against"]["returns"], v["returns"]);
+    // Episode i is seed 500 + i: one episode from seed 503 is returns[3].
+    let one = ok(pairlab(&[
+        "eval",
+        "--checkpoint",
+        b,
+        "--episodes",
+        "1",
+        "--seed",
+        "503",
+        "--json",
+    ]));
+    let one: serde_json::Value = serde_json::from_str(one.trim()).unwrap();
+    assert_eq!(one["returns"][0], returns[3]);
+}
+
+#[test]
+fn dpo_whose_every_epoch_is_worse_keeps_the_base() {
+    // Labels turned around (the lower return "wins"), a large learning rate: every epoch makes
+    // the policy worse on the selection seeds, so the kept epoch is 0 and the checkpoint acts
+    // exactly as the base.
+    let dir = tempfile::tempdir().unwrap();
+    let p = |s: &str| dir.path().join(s);
+    let base = shipped_base();
+    rollout(
+        &base,
+        &p("pairs.jsonl"),
+        60,
+        30_000,
+        &["--group", "2", "--temperature", "1.25", "--whole-episode"],
+    );
+    ok(pairlab(&[
+        "label",
+        "synthetic",
+        "--trajectories",
+        p("pairs.jsonl").to_str().unwrap(),
+        "--out",
+        p("prefs.jsonl").to_str().unwrap(),
+    ]));
+    let flipped: String = std::fs::read_to_string(p("prefs.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let mut v: serde_json::Value = serde_json::from_str(l).unwrap();
+            let c = v["chosen"].take();
+            v["chosen"] = v["rejected"].take();
+            v["rejected"] = c;
+            v.to_string() + "\n"
+        })
+        .collect();
+    std::fs::write(p("flipped.jsonl"), flipped).unwrap();
+    let out = ok(pairlab(&[
+        "train",
+        "dpo",
+        "--prefs",
+        p("flipped.jsonl").to_str().unwrap(),
+        "--base",
+        base.to_str().unwrap(),
+        "--out",
+        p("dpo").to_str().unwrap(),
+        "--paper",
+        "--lr",
+        "3e-3",
+        "--epochs",
+        "3",
+        "--eval-episodes",
+        "20",
+    ]));
+    let s: serde_json::Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
+    assert_eq!(s["best_epoch"], 0, "{s}");
+    assert_eq!(s["best_eval_return"], s["base_eval_return"], "{s}");
+    let metrics: Vec<serde_json::Value> =
+        serde_json::from_slice(&std::fs::read(p("dpo/metrics.json")).unwrap()).unwrap();
+    let at = |e: usize| metrics[e]["eval"]["mean_return"].as_f64().unwrap();
+    for e in 1..=3 {
+        assert!(at(e) < at(0), "epoch {e}: {} vs base {}", at(e), at(0));
+    }
+    let eval = |c: &Path| -> serde_json::Value {
+        let o = ok(pairlab(&[
+            "eval",
+            "--checkpoint",
+            c.to_str().unwrap(),
+            "--episodes",
+            "10",
+            "--json",
+        ]));
+        serde_json::from_str::<serde_json::Value>(o.trim()).unwrap()["returns"].clone()
+    };
+    assert_eq!(eval(&p("dpo")), eval(&base));
 }

@@ -64,6 +64,8 @@ fn trajectory(id: EnvId, steps: usize, seed: u64) -> Trajectory {
         truncated: true,
         qpos,
         qvel,
+        noise_window: None,
+        noise_cost: None,
     }
 }
 

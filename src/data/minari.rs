@@ -626,6 +626,8 @@ impl EpisodeReader<'_> {
             truncated: truncations[t - 1],
             qpos,
             qvel,
+            noise_window: None,
+            noise_cost: None,
         };
         traj.validate()
             .map_err(|e| self.err(ep, format!("not a valid trajectory: {e}")))?;

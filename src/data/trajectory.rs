@@ -46,6 +46,15 @@ pub struct Trajectory {
     /// T+1 rows of physics state: after reset, then after each step (for rendering).
     pub qpos: Vec<Vec<f64>>,
     pub qvel: Vec<Vec<f64>>,
+    /// Steps `[start, end)` whose actions were sampled, in a branch pair (`rollout --branch`):
+    /// the policy acted with its mean everywhere else. Absent: every step as the rollout says.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub noise_window: Option<[usize; 2]>,
+    /// What the injected noise cost by itself under the env's control cost,
+    /// `sum_t w |a_t - mean_t|^2` over the sampled steps (a checkpoint policy that sampled).
+    /// `label synthetic --score task` adds it back to the return.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub noise_cost: Option<f64>,
 }
 
 /// Actions of a trajectory: float32 vectors (Box spaces) or integers (Discrete).
@@ -152,6 +161,20 @@ impl Trajectory {
                 });
             }
         }
+        if let Some([start, end]) = self.noise_window
+            && !(start <= end && end <= t)
+        {
+            return Err(TrajectoryError::NoiseWindow {
+                start,
+                end,
+                steps: t,
+            });
+        }
+        if let Some(c) = self.noise_cost
+            && !(c.is_finite() && c >= 0.0)
+        {
+            return Err(TrajectoryError::NoiseCost(c));
+        }
         Ok(())
     }
 }
@@ -199,6 +222,14 @@ pub enum TrajectoryError {
         got: usize,
         want: usize,
     },
+    #[error("noise_window [{start}, {end}) does not lie within the {steps} steps")]
+    NoiseWindow {
+        start: usize,
+        end: usize,
+        steps: usize,
+    },
+    #[error("noise_cost must be a finite number >= 0, got {0}")]
+    NoiseCost(f64),
 }
 
 /// Reads a JSON-lines file of trajectories, checking each.
@@ -329,6 +360,8 @@ mod tests {
             reward_terms: BTreeMap::new(),
             terminated: false,
             truncated: false,
+            noise_window: None,
+            noise_cost: None,
             qpos: vec![vec![0.0; 2]; 2],
             qvel: vec![vec![0.0; 2]; 2],
         }

@@ -19,8 +19,8 @@ use crate::data::objects::Objects;
 use crate::dataset::{Selection, Sources};
 use crate::ingest::{AddPairs, prepare};
 use crate::learn::bc::{BcArch, BcConfig, train_bc};
-use crate::learn::dpo::{DpoConfig, Variant, train_dpo};
-use crate::learn::eval::{EvalSummary, evaluate};
+use crate::learn::dpo::{DpoConfig, DpoLoss, Variant, train_dpo};
+use crate::learn::eval::{EvalSummary, evaluate, paired};
 use crate::learn::ppo::{PpoConfig, train_ppo};
 use crate::learn::prefs::load_pairs;
 use crate::render::job::RenderChoice;
@@ -188,6 +188,10 @@ pub struct GeneratePairs {
     pub gold_fraction: f64,
     #[serde(default = "twentieth")]
     pub repeat_fraction: f64,
+    /// Branch pairs: the noise only in a window of this many steps, the mean elsewhere
+    /// (`rollout --branch`). Absent: the paper's whole-episode sampling.
+    #[serde(default)]
+    pub branch: Option<usize>,
 }
 
 fn pusher() -> String {
@@ -217,18 +221,30 @@ fn twentieth() -> f64 {
 #[serde(deny_unknown_fields)]
 pub struct TrainDpo {
     pub base: String,
-    #[serde(default = "ref_free")]
+    #[serde(default = "dpo_variant")]
     pub variant: String,
     #[serde(default = "beta")]
     pub beta: f64,
     #[serde(default = "dpo_lr")]
     pub lr: f64,
-    #[serde(default = "ten")]
+    #[serde(default = "dpo_epochs")]
     pub epochs: usize,
-    #[serde(default = "one_usize")]
+    #[serde(default = "dpo_batch")]
     pub batch: usize,
-    #[serde(default = "tenth")]
+    #[serde(default = "dpo_lambda")]
     pub lambda: f64,
+    /// sigmoid (DPO) or ipo.
+    #[serde(default = "dpo_loss")]
+    pub loss: DpoLoss,
+    /// Per-step (length-normalised) log-likelihoods.
+    #[serde(default = "dpo_length_norm")]
+    pub length_norm: bool,
+    /// Train the log-std too (default: frozen).
+    #[serde(default)]
+    pub train_log_std: bool,
+    /// Branch pairs: only the noise window's steps count.
+    #[serde(default = "yes")]
+    pub window_only: bool,
     /// Which labels: human, synthetic or both.
     #[serde(default = "human")]
     pub labels: Sources,
@@ -236,33 +252,58 @@ pub struct TrainDpo {
     pub min_agreement: Option<f64>,
     #[serde(default)]
     pub labeler: Option<String>,
-    /// Evaluation episodes after each epoch (the best epoch is kept).
-    #[serde(default = "ten")]
+    /// Evaluation episodes after each epoch on the selection seeds (1,000,000..): the best
+    /// epoch, 0 (the base) included, is kept.
+    #[serde(default = "dpo_eval_episodes")]
     pub eval_episodes: usize,
-    /// Evaluation of the result and of the base afterwards, for the results table.
-    #[serde(default = "fifty")]
+    /// Evaluation of the result and of the base afterwards on the same fresh seeds, for the
+    /// results table with the paired difference.
+    #[serde(default = "final_episodes")]
     pub final_eval_episodes: usize,
+    /// First seed of the final evaluation (apart from the selection seeds and from
+    /// generate_pairs' default start states).
+    #[serde(default = "final_seed")]
+    pub final_eval_seed: u64,
     #[serde(default)]
     pub seed: u64,
 }
 
-fn ref_free() -> String {
-    "ref-free".into()
+fn dpo_variant() -> String {
+    DpoConfig::default().variant.to_string()
 }
+fn dpo_batch() -> usize {
+    DpoConfig::default().batch
+}
+// DPO's defaults live in `DpoConfig::default`; the job takes them from there.
 fn beta() -> f64 {
-    0.3
+    DpoConfig::default().beta
 }
 fn dpo_lr() -> f64 {
-    5e-6
+    DpoConfig::default().lr
+}
+fn dpo_lambda() -> f64 {
+    DpoConfig::default().lambda
+}
+fn dpo_loss() -> DpoLoss {
+    DpoConfig::default().loss
+}
+fn dpo_length_norm() -> bool {
+    DpoConfig::default().length_norm
+}
+fn dpo_eval_episodes() -> usize {
+    DpoConfig::default().eval_episodes
+}
+fn dpo_epochs() -> usize {
+    DpoConfig::default().epochs
+}
+fn final_episodes() -> usize {
+    500
+}
+fn final_seed() -> u64 {
+    2_000_000
 }
 fn ten() -> usize {
     10
-}
-fn one_usize() -> usize {
-    1
-}
-fn fifty() -> usize {
-    50
 }
 fn human() -> Sources {
     Sources::Human
@@ -345,7 +386,7 @@ fn hundred() -> usize {
 #[serde(deny_unknown_fields)]
 pub struct DpoSearch {
     pub base: String,
-    #[serde(default = "ref_free")]
+    #[serde(default = "dpo_variant")]
     pub variant: String,
     #[serde(default = "human")]
     pub labels: Sources,
@@ -367,21 +408,39 @@ pub struct DpoSearch {
     pub lr_step: f64,
     #[serde(default = "beta_step")]
     pub beta_step: f64,
-    #[serde(default = "three")]
+    /// The KL weight's range (regularized only; log-uniform), stepped ×/÷ 2 in the grid.
+    #[serde(default = "lambda_min")]
+    pub lambda_min: f64,
+    #[serde(default = "lambda_max")]
+    pub lambda_max: f64,
+    /// Epochs per trial (the paper's 10); every epoch, 0 included, is a candidate, so the
+    /// search also chooses how long to train.
+    #[serde(default = "dpo_epochs")]
     pub epochs: usize,
-    #[serde(default = "ten")]
+    #[serde(default = "dpo_loss")]
+    pub loss: DpoLoss,
+    #[serde(default = "dpo_length_norm")]
+    pub length_norm: bool,
+    #[serde(default = "dpo_eval_episodes")]
     pub eval_episodes: usize,
-    #[serde(default = "fifty")]
+    /// The winner and the base on fresh seeds (`final_eval_seed..`), paired.
+    #[serde(default = "final_episodes")]
     pub final_eval_episodes: usize,
+    #[serde(default = "final_seed")]
+    pub final_eval_seed: u64,
     #[serde(default)]
     pub seed: u64,
 }
 
+fn lambda_min() -> f64 {
+    0.01
+}
+fn lambda_max() -> f64 {
+    10.0
+}
+
 fn eight() -> usize {
     8
-}
-fn three() -> usize {
-    3
 }
 fn lr_min() -> f64 {
     1e-6
@@ -414,7 +473,7 @@ pub struct ActiveLearning {
     /// Synthetic by default: a sweep needs the largest size's labels.
     #[serde(default = "synthetic")]
     pub labels: Sources,
-    #[serde(default = "ref_free")]
+    #[serde(default = "dpo_variant")]
     pub variant: String,
     #[serde(default = "beta")]
     pub beta: f64,
@@ -700,6 +759,7 @@ fn generate_pairs(ctx: &Ctx, g: &GeneratePairs) -> Result<(), JobEnd> {
         temperature: g.temperature,
         deterministic: false,
         group: 2,
+        branch: g.branch,
     };
     ctx.log(format!(
         "rolling out {} pairs of {env} from {}",
@@ -791,18 +851,19 @@ fn preferences(
     Ok(load_pairs(&prefs)?)
 }
 
-/// Evaluates a fine-tuned checkpoint and its base (deterministic, seeds 0..) for the results
-/// table.
+/// Evaluates a fine-tuned checkpoint and its base (deterministic, the same seeds `seed..`) for
+/// the results table, with the paired difference.
 fn evaluate_against_base(
     ctx: &Ctx,
     out: &Path,
     base: &str,
     episodes: usize,
+    seed: u64,
     name: &str,
 ) -> Result<(), JobEnd> {
-    let tuned = evaluate(out, episodes, 0, true, 1.0, None)?;
+    let tuned = evaluate(out, episodes, seed, true, 1.0, None)?;
     let _ = ctx.progress(0.93, "evaluate base");
-    let base_eval = evaluate(Path::new(base), episodes, 0, true, 1.0, None)?;
+    let base_eval = evaluate(Path::new(base), episodes, seed, true, 1.0, None)?;
     ctx.evaluation(&format!("base {base}"), None, &base_eval)?;
     ctx.evaluation(
         name,
@@ -815,9 +876,24 @@ fn evaluate_against_base(
     ctx.summary("eval_return", json!(tuned.mean_return));
     ctx.summary("base_eval_return", json!(base_eval.mean_return));
     ctx.log(format!(
-        "evaluation over {episodes} episodes: {:.3} ± {:.3} (base {:.3} ± {:.3})",
+        "evaluation over {episodes} episodes (seeds {seed}..): {:.3} ± {:.3} (base {:.3} ± {:.3})",
         tuned.mean_return, tuned.ci95, base_eval.mean_return, base_eval.ci95
     ));
+    if let Ok(p) = paired(&tuned, &base_eval) {
+        ctx.log(format!(
+            "paired difference: {:+.3} ± {:.3} ({:+.2}%), wins {:.1}%: {}",
+            p.mean_diff,
+            p.ci95,
+            p.change_pct,
+            100.0 * p.win_rate,
+            if p.significant() {
+                "the interval excludes zero"
+            } else {
+                "within noise"
+            }
+        ));
+        ctx.summary("paired", json!(p));
+    }
     Ok(())
 }
 
@@ -831,6 +907,10 @@ fn dpo(ctx: &Ctx, t: &TrainDpo) -> Result<(), JobEnd> {
         epochs: t.epochs,
         batch: t.batch,
         lambda: t.lambda,
+        loss: t.loss,
+        length_norm: t.length_norm,
+        train_log_std: t.train_log_std,
+        window_only: t.window_only,
         eval_episodes: t.eval_episodes,
         seed: t.seed,
         ..DpoConfig::default()
@@ -884,6 +964,7 @@ fn dpo(ctx: &Ctx, t: &TrainDpo) -> Result<(), JobEnd> {
             &out,
             &base,
             t.final_eval_episodes,
+            t.final_eval_seed,
             &format!("DPO {} job {}", t.variant, ctx.id),
         )?;
     }
@@ -1055,23 +1136,33 @@ fn dpo_search(ctx: &Ctx, s: &DpoSearch) -> Result<(), JobEnd> {
     let base = canonical(&s.base);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(s.seed);
     let (l0, l1) = (s.lr_min.ln(), s.lr_max.ln());
-    let mut configs: Vec<(f64, f64)> = (0..s.trials)
+    let (k0, k1) = (s.lambda_min.max(1e-12).ln(), s.lambda_max.max(1e-12).ln());
+    let regularized = variant == Variant::Regularized;
+    let mut configs: Vec<(f64, f64, f64)> = (0..s.trials)
         .map(|_| {
             let lr = (rng.random::<f64>() * (l1 - l0) + l0).exp();
             let beta = rng.random::<f64>() * (s.beta_max - s.beta_min) + s.beta_min;
-            (lr, beta)
+            let lambda = if regularized {
+                (rng.random::<f64>() * (k1 - k0) + k0).exp()
+            } else {
+                0.0
+            };
+            (lr, beta, lambda)
         })
         .collect();
     let total = s.trials + if s.refine { 8 } else { 0 };
-    let mut best: Option<(f64, usize, f64, f64)> = None;
+    let mut best: Option<(f64, usize, f64, f64, f64)> = None;
     let mut best_policy = None;
     let mut trial = 0usize;
     while trial < configs.len() {
-        let (lr, beta) = configs[trial];
+        let (lr, beta, lambda) = configs[trial];
         let config = DpoConfig {
             variant,
             beta,
             lr,
+            lambda,
+            loss: s.loss,
+            length_norm: s.length_norm,
             epochs: s.epochs,
             eval_episodes: s.eval_episodes,
             seed: s.seed,
@@ -1085,25 +1176,26 @@ fn dpo_search(ctx: &Ctx, s: &DpoSearch) -> Result<(), JobEnd> {
             )
         });
         let (policy, history, best_epoch) = stop(r, ctx.cancelled())?;
-        let at = history.iter().find(|e| e.epoch == best_epoch);
-        let score = at
+        // Scored by the kept epoch's return on the selection seeds (never by DPO loss).
+        let score = history
+            .iter()
+            .find(|e| e.epoch == best_epoch)
             .and_then(|e| e.eval.as_ref().map(|v| v.mean_return))
-            .or_else(|| at.and_then(|e| e.val_loss.map(|v| -v)))
             .unwrap_or(f64::NEG_INFINITY);
         ctx.point("trial_score", trial as f64 + 1.0, score);
         ctx.log(format!(
-            "trial {}: lr {lr:.3e}, beta {beta:.3}: score {score:.3} (epoch {best_epoch})",
+            "trial {}: lr {lr:.3e}, beta {beta:.3}, lambda {lambda:.3}: score {score:.3} (epoch {best_epoch})",
             trial + 1
         ));
         if best.is_none_or(|(b, ..)| score > b) {
-            best = Some((score, trial, lr, beta));
+            best = Some((score, trial, lr, beta, lambda));
             best_policy = Some(policy);
         }
         trial += 1;
         // After the coarse stage: a grid around the best so far.
         if trial == s.trials
             && s.refine
-            && let Some((_, _, blr, bbeta)) = best
+            && let Some((_, _, blr, bbeta, blambda)) = best
         {
             for dl in [-1.0, 0.0, 1.0] {
                 for db_ in [-1.0, 0.0, 1.0] {
@@ -1111,16 +1203,19 @@ fn dpo_search(ctx: &Ctx, s: &DpoSearch) -> Result<(), JobEnd> {
                         continue;
                     }
                     let beta = (bbeta + db_ * s.beta_step).max(1e-3);
-                    configs.push((blr * (1.0 + dl * s.lr_step), beta));
+                    // With a KL anchor, the β step also scales λ, so λβ moves too.
+                    let lambda = blambda * 2f64.powf(db_);
+                    configs.push((blr * (1.0 + dl * s.lr_step), beta, lambda));
                 }
             }
         }
     }
-    let (score, at, lr, beta) = best.ok_or_else(|| JobEnd::Failed("no trial ran".into()))?;
+    let (score, at, lr, beta, lambda) =
+        best.ok_or_else(|| JobEnd::Failed("no trial ran".into()))?;
     let policy = best_policy.ok_or_else(|| JobEnd::Failed("no trial ran".into()))?;
     ctx.summary(
         "best",
-        json!({"trial": at + 1, "lr": lr, "beta": beta, "score": score}),
+        json!({"trial": at + 1, "lr": lr, "beta": beta, "lambda": lambda, "score": score}),
     );
     ctx.log(format!(
         "best: trial {} (lr {lr:.3e}, beta {beta:.3}), score {score:.3}",
@@ -1145,6 +1240,7 @@ fn dpo_search(ctx: &Ctx, s: &DpoSearch) -> Result<(), JobEnd> {
             &out,
             &base,
             s.final_eval_episodes,
+            s.final_eval_seed,
             &format!(
                 "DPO {} search job {} (lr {lr:.2e}, beta {beta:.2})",
                 s.variant, ctx.id

@@ -16,7 +16,24 @@
 //! and masked.
 //!
 //! The loss of a pair is `−log σ(Δ)` (a tie: `−½ log σ(Δ) − ½ log σ(−Δ)`), with a numerically
-//! stable log-sigmoid: trajectory log-likelihoods over 1000 steps reach thousands.
+//! stable log-sigmoid: trajectory log-likelihoods over 1000 steps reach thousands; or IPO's
+//! bounded `(Δ/β − 1/(2β))²` (a tie: `(Δ/β)²`), which cannot be lowered without end by pushing the
+//! margin.
+//!
+//! What keeps DPO from making a policy worse unnoticed:
+//! - `length_norm`: a trajectory's log-likelihood is the mean over its counted steps, not the
+//!   sum, so the margin does not grow with the length and β means the same in every env (the
+//!   summed margin over 100 steps × 7 dims saturates σ at β = 0.3);
+//! - the log-std is frozen by default: with pairs of different lengths the summed margin holds
+//!   `−(T_w − T_l) Σ log σ`, which shrinking σ lowers by itself;
+//! - in a branch pair (`noise_window` set), only the window's steps count: outside it both
+//!   trajectories are the base's own mean actions, whose likelihood says nothing of the label;
+//! - the KL anchor is on the margin's scale: `λ · β · KL_traj`, `KL_traj` weighted over the
+//!   trajectory's states so that its total weight is the log-likelihood's (the window's length
+//!   summed, 1 length-normalised), averaged over the batch's trajectories;
+//! - epoch 0 (the base itself) is always a candidate, and the kept epoch is the one with the
+//!   best evaluation return on the selection seeds; with no evaluation, the last epoch is kept
+//!   (never one chosen by DPO loss, which can fall while the return collapses).
 
 use std::ops::ControlFlow;
 use std::path::Path;
@@ -41,6 +58,16 @@ pub enum Variant {
     Regularized,
 }
 
+impl std::fmt::Display for Variant {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Variant::Ref => "ref",
+            Variant::RefFree => "ref-free",
+            Variant::Regularized => "regularized",
+        })
+    }
+}
+
 impl std::str::FromStr for Variant {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
@@ -55,7 +82,39 @@ impl std::str::FromStr for Variant {
     }
 }
 
+/// The per-pair loss.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum DpoLoss {
+    /// `−log σ(Δ)`, the DPO loss.
+    #[default]
+    Sigmoid,
+    /// IPO (Azar et al.): `(Δ/β − 1/(2β))²`, a bounded target for the margin.
+    Ipo,
+}
+
+impl std::fmt::Display for DpoLoss {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            DpoLoss::Sigmoid => "sigmoid",
+            DpoLoss::Ipo => "ipo",
+        })
+    }
+}
+
+impl std::str::FromStr for DpoLoss {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "sigmoid" => Ok(DpoLoss::Sigmoid),
+            "ipo" => Ok(DpoLoss::Ipo),
+            other => Err(format!("unknown DPO loss {other:?}; use sigmoid or ipo")),
+        }
+    }
+}
+
 #[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
 pub struct DpoConfig {
     pub variant: Variant,
     /// Inverse temperature of the preference model (the paper's fine grid: 0.15 to 0.5).
@@ -66,30 +125,67 @@ pub struct DpoConfig {
     pub epochs: usize,
     /// Pairs per optimizer step (the paper's step counts imply 1).
     pub batch: usize,
-    /// Weight of the KL anchor (regularized only).
+    /// Weight of the KL anchor (regularized only), on the margin's scale: the loss adds
+    /// `λ β KL_traj` (module docs), so λ = 1 makes a nat of KL cost what a nat of margin earns
+    /// at the DPO loss's steepest.
     pub lambda: f64,
+    /// The per-pair loss: sigmoid (DPO) or ipo.
+    pub loss: DpoLoss,
+    /// Log-likelihoods as means over the counted steps instead of sums.
+    pub length_norm: bool,
+    /// Train the log-std too (default: frozen at the base's).
+    pub train_log_std: bool,
+    /// In a branch pair only the noise window's steps count (default); off: every step.
+    pub window_only: bool,
     /// Share of pairs held out for validation loss and accuracy.
     pub val_frac: f64,
-    /// Episodes of the per-epoch evaluation in the env (0: none; best epoch by validation loss).
+    /// Episodes of the per-epoch evaluation in the env, on seeds `eval_seed..`, which choose
+    /// the kept epoch (0 included: the base). 0: no evaluation, the last epoch is kept.
     pub eval_episodes: usize,
+    /// First selection seed; keep it apart from the seeds of any final evaluation.
     pub eval_seed: u64,
     /// Seeds the split and the batch order.
     pub seed: u64,
 }
 
+/// The defaults are the settings measured to improve the shipped Pusher base on held-out seeds
+/// (docs/results.md): KL-anchored DPO on per-step log-likelihoods, batches of 64 and a small
+/// step, every epoch (0 included) a candidate chosen on 200 selection episodes. The paper's own
+/// settings (ref-free, β 0.3, lr 5e-6, batch 1, summed log-likelihoods) are in
+/// `DpoConfig::paper()`.
 impl Default for DpoConfig {
     fn default() -> Self {
+        DpoConfig {
+            variant: Variant::Regularized,
+            beta: 1.0,
+            lr: 1e-5,
+            epochs: 10,
+            batch: 64,
+            lambda: 1.0,
+            loss: DpoLoss::Sigmoid,
+            length_norm: true,
+            train_log_std: false,
+            window_only: true,
+            val_frac: 0.1,
+            eval_episodes: 200,
+            eval_seed: 1_000_000,
+            seed: 0,
+        }
+    }
+}
+
+impl DpoConfig {
+    /// The paper's Pusher settings: reference-free, β 0.3, lr 5e-6, 10 epochs, batch 1, summed
+    /// log-likelihoods (with this crate's safeguards: frozen log-std, epoch 0 a candidate).
+    pub fn paper() -> Self {
         DpoConfig {
             variant: Variant::RefFree,
             beta: 0.3,
             lr: 5e-6,
-            epochs: 10,
             batch: 1,
-            lambda: 0.1,
-            val_frac: 0.1,
-            eval_episodes: 10,
-            eval_seed: 1_000_000,
-            seed: 0,
+            lambda: 0.0,
+            length_norm: false,
+            ..DpoConfig::default()
         }
     }
 }
@@ -123,24 +219,49 @@ pub enum DpoError {
     Cancelled,
 }
 
-/// A trajectory's first T observations and its T actions, as f32 rows.
+/// A trajectory's first T observations and its T actions, as f32 rows, with the weight of each
+/// step's log-likelihood (`lp_w`: 1 on a counted step, `1/n` length-normalised, 0 outside a
+/// branch pair's noise window) and the weight of each state's KL (`kl_w`: the same total
+/// weight spread evenly over all T states).
 struct Rows {
     obs: Vec<f32>,
     act: Vec<f32>,
     len: usize,
+    lp_w: Vec<f32>,
+    kl_w: f32,
 }
 
-fn rows(t: &Trajectory, pair: &str) -> Result<Rows, DpoError> {
+fn rows(t: &Trajectory, pair: &str, c: &DpoConfig) -> Result<Rows, DpoError> {
     let Actions::Box(actions) = &t.actions else {
         return Err(DpoError::Pair {
             pair: pair.into(),
             problem: "discrete actions: DPO here needs a Box action space".into(),
         });
     };
+    let len = actions.len();
+    let [start, end] = match (c.window_only, t.noise_window) {
+        (true, Some(w)) => w,
+        _ => [0, len],
+    };
+    let counted = end.saturating_sub(start);
+    let w = if c.length_norm {
+        1.0 / counted.max(1) as f32
+    } else {
+        1.0
+    };
+    let mut lp_w = vec![0f32; len];
+    lp_w[start.min(len)..end.min(len)].fill(w);
+    let total = if counted == 0 {
+        0.0
+    } else {
+        w * counted as f32
+    };
     let mut r = Rows {
-        obs: Vec::new(),
-        act: Vec::new(),
-        len: actions.len(),
+        obs: Vec::with_capacity(len * t.observations.first().map_or(0, Vec::len)),
+        act: Vec::with_capacity(len * actions.first().map_or(0, Vec::len)),
+        len,
+        lp_w,
+        kl_w: if len == 0 { 0.0 } else { total / len as f32 },
     };
     for (o, a) in t.observations.iter().zip(actions) {
         r.obs.extend(o.iter().map(|&x| x as f32));
@@ -161,14 +282,18 @@ struct PreparedPair {
     ref_mean: Vec<f32>,
 }
 
-/// Numerically stable `log σ(x) = −(relu(−x) + ln(1 + e^{−|x|}))`.
 /// `sum_t log pi(a_t | o_t)` of a whole trajectory under a Gaussian MLP, in one batched call
 /// (for selecting pairs by the policy's own uncertainty).
 pub fn mlp_trajectory_log_prob(
     net: &crate::policy::GaussianMlp,
     t: &Trajectory,
 ) -> Result<f64, DpoError> {
-    let r = rows(t, "selection")?;
+    let whole = DpoConfig {
+        window_only: false,
+        length_norm: false,
+        ..DpoConfig::default()
+    };
+    let r = rows(t, "selection", &whole)?;
     if r.len == 0 {
         return Ok(0.0);
     }
@@ -183,6 +308,7 @@ pub fn mlp_trajectory_log_prob(
         .to_scalar::<f64>()?)
 }
 
+/// Numerically stable `log σ(x) = −(relu(−x) + ln(1 + e^{−|x|}))`.
 pub fn log_sigmoid(x: &Tensor) -> candle_core::Result<Tensor> {
     let soft = (x.abs()?.neg()?.exp()? + 1.0)?.log()?;
     (x.neg()?.relu()? + soft)?.neg()
@@ -202,11 +328,29 @@ struct Batch {
     ties: Vec<bool>,
 }
 
+/// How per-step values become per-trajectory ones: `lp` weighs the log-likelihoods, `kl` the
+/// KL terms (both zero on padding).
 enum Layout {
-    /// The `[2B, rows]` matrix that sums each trajectory's rows.
-    Rows { segments: Tensor },
-    /// `[2B, T_max]`: 1 on a trajectory's steps, 0 on its padding; `states` real steps in all.
-    Padded { mask: Tensor, states: usize },
+    /// `[2B, rows]` matrices that sum each trajectory's rows with its weights.
+    Rows { lp: Tensor, kl: Tensor },
+    /// `[2B, T_max]` weights of each trajectory's steps.
+    Padded { lp: Tensor, kl: Tensor },
+}
+
+impl Layout {
+    /// Per-trajectory weighted sums `[2B]` of per-step values (`[rows]` or `[2B, T_max]`).
+    fn sum(&self, per_step: &Tensor, kl: bool) -> candle_core::Result<Tensor> {
+        match self {
+            Layout::Rows { lp, kl: k } => {
+                let m = if kl { k } else { lp };
+                m.matmul(&per_step.unsqueeze(1)?)?.squeeze(1)
+            }
+            Layout::Padded { lp, kl: k } => {
+                let m = if kl { k } else { lp };
+                (per_step * m)?.sum(1)
+            }
+        }
+    }
 }
 
 fn batch(
@@ -221,15 +365,16 @@ fn batch(
     }
     let total: usize = pairs.iter().map(|p| p.chosen.len + p.rejected.len).sum();
     let (mut obs, mut act, mut mean) = (Vec::new(), Vec::new(), Vec::new());
-    let mut seg = vec![0f32; 2 * pairs.len() * total];
+    let mut lp = vec![0f32; 2 * pairs.len() * total];
+    let mut kl = vec![0f32; 2 * pairs.len() * total];
     let mut row = 0;
     for (k, p) in pairs.iter().enumerate() {
         for (j, r) in [&p.chosen, &p.rejected].into_iter().enumerate() {
             obs.extend_from_slice(&r.obs);
             act.extend_from_slice(&r.act);
-            for t in 0..r.len {
-                seg[(2 * k + j) * total + row + t] = 1.0;
-            }
+            let at = (2 * k + j) * total + row;
+            lp[at..at + r.len].copy_from_slice(&r.lp_w);
+            kl[at..at + r.len].fill(r.kl_w);
             row += r.len;
         }
         mean.extend_from_slice(&p.ref_mean);
@@ -239,7 +384,8 @@ fn batch(
         obs: Tensor::from_vec(obs, (total, obs_dim), dev)?,
         act: Tensor::from_vec(act, (total, act_dim), dev)?,
         layout: Layout::Rows {
-            segments: Tensor::from_vec(seg, (2 * b, total), dev)?,
+            lp: Tensor::from_vec(lp, (2 * b, total), dev)?,
+            kl: Tensor::from_vec(kl, (2 * b, total), dev)?,
         },
         ref_mean: Tensor::from_vec(mean, (total, act_dim), dev)?,
         ..pair_tensors(pairs, dev)?
@@ -263,8 +409,8 @@ fn padded_batch(
     let mut obs = vec![0f32; n * t_max * obs_dim];
     let mut act = vec![0f32; n * t_max * act_dim];
     let mut mean = vec![0f32; n * t_max * act_dim];
-    let mut mask = vec![0f32; n * t_max];
-    let mut states = 0;
+    let mut lp = vec![0f32; n * t_max];
+    let mut kl = vec![0f32; n * t_max];
     for (k, p) in pairs.iter().enumerate() {
         let (mean_w, mean_l) = p.ref_mean.split_at(p.chosen.len * act_dim);
         for (j, (r, m)) in [(&p.chosen, mean_w), (&p.rejected, mean_l)]
@@ -276,16 +422,16 @@ fn padded_batch(
             obs[at(obs_dim)].copy_from_slice(&r.obs);
             act[at(act_dim)].copy_from_slice(&r.act);
             mean[at(act_dim)].copy_from_slice(m);
-            mask[at(1)].fill(1.0);
-            states += r.len;
+            lp[at(1)].copy_from_slice(&r.lp_w);
+            kl[at(1)].fill(r.kl_w);
         }
     }
     Ok(Batch {
         obs: Tensor::from_vec(obs, (n, t_max, obs_dim), dev)?,
         act: Tensor::from_vec(act, (n, t_max, act_dim), dev)?,
         layout: Layout::Padded {
-            mask: Tensor::from_vec(mask, (n, t_max), dev)?,
-            states,
+            lp: Tensor::from_vec(lp, (n, t_max), dev)?,
+            kl: Tensor::from_vec(kl, (n, t_max), dev)?,
         },
         ref_mean: Tensor::from_vec(mean, (n, t_max, act_dim), dev)?,
         ..pair_tensors(pairs, dev)?
@@ -300,7 +446,8 @@ fn pair_tensors(pairs: &[&PreparedPair], dev: &Device) -> Result<Batch, DpoError
         obs: empty.clone(),
         act: empty.clone(),
         layout: Layout::Rows {
-            segments: empty.clone(),
+            lp: empty.clone(),
+            kl: empty.clone(),
         },
         ref_mean: empty,
         ref_logp_w: Tensor::from_vec(pairs.iter().map(|p| p.ref_logp[0]).collect(), b, dev)?,
@@ -317,7 +464,7 @@ fn pair_tensors(pairs: &[&PreparedPair], dev: &Device) -> Result<Batch, DpoError
     })
 }
 
-/// Per-pair margins Δ `[B]` and the batch loss (scalar).
+/// Per-pair margins Δ `[B]` (β times the log-likelihood (ratio) margin) and the batch loss.
 fn loss(
     net: &Policy,
     base_log_std: &Tensor,
@@ -326,10 +473,7 @@ fn loss(
 ) -> Result<(Tensor, Tensor), DpoError> {
     let mean = means(net, &b.obs)?; // [rows, act] or [2B, T_max, act]
     let lp = gaussian_log_prob(&mean, net.log_std(), &b.act)?; // [rows] or [2B, T_max]
-    let per_traj = match &b.layout {
-        Layout::Rows { segments } => segments.matmul(&lp.unsqueeze(1)?)?.squeeze(1)?,
-        Layout::Padded { mask, .. } => (lp * mask)?.sum(1)?,
-    }; // [2B]
+    let per_traj = b.layout.sum(&lp, false)?; // [2B]
     let n = b.ties.len();
     let pair = per_traj.reshape((n, 2))?;
     let (lw, ll) = (
@@ -341,14 +485,24 @@ fn loss(
         Variant::RefFree | Variant::Regularized => (lw - ll)?,
     };
     let delta = margin.affine(c.beta, 0.0)?;
-    // −[(1 − ½tie) log σ(Δ) + ½tie log σ(−Δ)]
-    let half_tie = b.tie.affine(0.5, 0.0)?;
-    let w_pos = half_tie.affine(-1.0, 1.0)?;
-    let per_pair =
-        ((log_sigmoid(&delta)? * &w_pos)? + (log_sigmoid(&delta.neg()?)? * &half_tie)?)?.neg()?;
+    let per_pair = match c.loss {
+        DpoLoss::Sigmoid => {
+            // −[(1 − ½tie) log σ(Δ) + ½tie log σ(−Δ)]
+            let half_tie = b.tie.affine(0.5, 0.0)?;
+            let w_pos = half_tie.affine(-1.0, 1.0)?;
+            ((log_sigmoid(&delta)? * &w_pos)? + (log_sigmoid(&delta.neg()?)? * &half_tie)?)?
+                .neg()?
+        }
+        DpoLoss::Ipo => {
+            // (margin − (1 − tie) / (2β))²
+            let target = b.tie.affine(-1.0, 1.0)?.affine(0.5 / c.beta, 0.0)?;
+            (&margin - target)?.sqr()?
+        }
+    };
     let mut total = per_pair.mean_all()?;
     if c.variant == Variant::Regularized && c.lambda > 0.0 {
-        // KL(N(μ_b, σ_b) ‖ N(μ, σ)) per state, summed over action dims, averaged over states.
+        // KL(N(μ_b, σ_b) ‖ N(μ, σ)) per state, summed over action dims, weighted per trajectory
+        // like its log-likelihood, averaged over the batch's trajectories.
         let ls = net.log_std();
         let var = ls.affine(2.0, 0.0)?.exp()?; // σ²
         let base_var = base_log_std.affine(2.0, 0.0)?.exp()?;
@@ -360,13 +514,8 @@ fn loss(
             .broadcast_add(&(ls - base_log_std)?)?
             .affine(1.0, -0.5)?;
         let kl = kl.sum(kl.rank() - 1)?;
-        let kl = match &b.layout {
-            Layout::Rows { .. } => kl.mean_all()?,
-            Layout::Padded { mask, states } => {
-                (kl * mask)?.sum_all()?.affine(1.0 / *states as f64, 0.0)?
-            }
-        };
-        total = (total + kl.affine(c.lambda, 0.0)?)?;
+        let kl = b.layout.sum(&kl, true)?.mean_all()?;
+        total = (total + kl.affine(c.lambda * c.beta, 0.0)?)?;
     }
     Ok((delta, total))
 }
@@ -380,7 +529,7 @@ fn means(net: &Policy, obs: &Tensor) -> Result<Tensor, DpoError> {
     })
 }
 
-/// A trajectory's log-likelihood and per-step means under the frozen base policy.
+/// A trajectory's (weighted) log-likelihood and per-step means under the frozen base policy.
 fn reference(
     base: &Policy,
     r: &Rows,
@@ -399,14 +548,48 @@ fn reference(
         ),
     };
     let mean = means(base, &o)?;
-    let logp = gaussian_log_prob(&mean, base.log_std(), &a)?
-        .sum_all()?
-        .to_scalar()?;
+    let lp: Vec<f32> = gaussian_log_prob(&mean, base.log_std(), &a)?
+        .flatten_all()?
+        .to_vec1()?;
+    let logp = lp.iter().zip(&r.lp_w).map(|(l, w)| l * w).sum();
     Ok((logp, mean.flatten_all()?.to_vec1::<f32>()?))
 }
 
-/// Trains from `base` (a behaviour-cloned policy: Gaussian MLP or GRU) on `pairs`; returns the best epoch's network
-/// and the history. `on_epoch` sees each epoch as it ends.
+/// Loss, accuracy (ties left out) and mean margin `Δ/β` of the pairs `idx`, without training.
+fn measure(
+    net: &Policy,
+    base_log_std: &Tensor,
+    prepared: &[PreparedPair],
+    idx: &[usize],
+    c: &DpoConfig,
+    dims: (usize, usize, bool),
+) -> Result<(f64, Option<f64>, f64), DpoError> {
+    let (obs_dim, act_dim, recurrent) = dims;
+    let (mut ls, mut correct, mut decided, mut margin) = (0.0, 0usize, 0usize, 0.0);
+    for chunk in idx.chunks(64) {
+        let ps: Vec<&PreparedPair> = chunk.iter().map(|&i| &prepared[i]).collect();
+        let b = batch(&ps, obs_dim, act_dim, recurrent, &Device::Cpu)?;
+        let (delta, l) = loss(net, base_log_std, &b, c)?;
+        ls += l.to_scalar::<f32>()? as f64 * ps.len() as f64;
+        for (d, tie) in delta.to_vec1::<f32>()?.into_iter().zip(&b.ties) {
+            margin += d as f64 / c.beta;
+            if !tie {
+                decided += 1;
+                correct += (d > 0.0) as usize;
+            }
+        }
+    }
+    let n = idx.len().max(1) as f64;
+    Ok((
+        ls / n,
+        (decided > 0).then(|| correct as f64 / decided as f64),
+        margin / n,
+    ))
+}
+
+/// Trains from `base` (a behaviour-cloned policy: Gaussian MLP or GRU) on `pairs`; returns the
+/// kept epoch's network (0: the base itself), the history (epoch 0 first: the base, measured
+/// before any step) and the kept epoch. `on_epoch` sees each epoch as it ends.
 pub fn train_dpo(
     base_path: &Path,
     pairs: &[LoadedPair],
@@ -442,6 +625,7 @@ pub fn train_dpo(
     let mut net = Policy::load(base_path)?;
     let recurrent = matches!(base, Policy::Gru(_));
     let (obs_dim, act_dim) = (base.config().obs_dim, base.config().act_dim);
+    let dims = (obs_dim, act_dim, recurrent);
     let dev = Device::Cpu;
     let mut prepared = Vec::with_capacity(pairs.len());
     for p in pairs {
@@ -455,7 +639,10 @@ pub fn train_dpo(
                 ),
             });
         }
-        let (cw, cl) = (rows(&p.chosen, &p.pair_id)?, rows(&p.rejected, &p.pair_id)?);
+        let (cw, cl) = (
+            rows(&p.chosen, &p.pair_id, c)?,
+            rows(&p.rejected, &p.pair_id, c)?,
+        );
         let mut ref_logp = [0f32; 2];
         let mut ref_mean = Vec::new();
         for (j, r) in [&cw, &cl].into_iter().enumerate() {
@@ -481,8 +668,15 @@ pub fn train_dpo(
     let (val_idx, mut train_idx) = (val_idx.to_vec(), train_idx.to_vec());
     let base_log_std = base.log_std().detach();
 
+    // The log-std stays the base's unless asked: the optimizer never sees it.
+    let log_std_id = net.log_std().id();
+    let trained: Vec<candle_core::Var> = net
+        .vars()
+        .into_iter()
+        .filter(|v| c.train_log_std || v.as_tensor().id() != log_std_id)
+        .collect();
     let mut opt = AdamW::new(
-        net.vars(),
+        trained,
         ParamsAdamW {
             lr: c.lr,
             weight_decay: 0.0,
@@ -491,37 +685,26 @@ pub fn train_dpo(
     )?;
     let mut history: Vec<DpoEpoch> = Vec::new();
     let mut best: Option<(f64, usize, Vec<Tensor>)> = None;
-    for epoch in 1..=c.epochs {
-        super::bc::shuffle(&mut train_idx, &mut rng);
-        let (mut sum, mut n) = (0.0, 0usize);
-        for chunk in train_idx.chunks(c.batch) {
-            let ps: Vec<&PreparedPair> = chunk.iter().map(|&i| &prepared[i]).collect();
-            let b = batch(&ps, obs_dim, act_dim, recurrent, &dev)?;
-            let (_, l) = loss(&net, &base_log_std, &b, c)?;
-            opt.backward_step(&l)?;
-            sum += l.to_scalar::<f32>()? as f64 * ps.len() as f64;
-            n += ps.len();
-        }
-        let (mut val_loss, mut val_acc, mut val_margin) = (None, None, None);
-        if !val_idx.is_empty() {
-            let (mut ls, mut correct, mut decided, mut margin) = (0.0, 0usize, 0usize, 0.0);
-            for chunk in val_idx.chunks(64) {
+    for epoch in 0..=c.epochs {
+        let train_loss = if epoch == 0 {
+            measure(&net, &base_log_std, &prepared, &train_idx, c, dims)?.0
+        } else {
+            super::bc::shuffle(&mut train_idx, &mut rng);
+            let (mut sum, mut n) = (0.0, 0usize);
+            for chunk in train_idx.chunks(c.batch) {
                 let ps: Vec<&PreparedPair> = chunk.iter().map(|&i| &prepared[i]).collect();
                 let b = batch(&ps, obs_dim, act_dim, recurrent, &dev)?;
-                let (delta, l) = loss(&net, &base_log_std, &b, c)?;
-                ls += l.to_scalar::<f32>()? as f64 * ps.len() as f64;
-                for (d, tie) in delta.to_vec1::<f32>()?.into_iter().zip(&b.ties) {
-                    margin += d as f64 / c.beta;
-                    if !tie {
-                        decided += 1;
-                        correct += (d > 0.0) as usize;
-                    }
-                }
+                let (_, l) = loss(&net, &base_log_std, &b, c)?;
+                opt.backward_step(&l)?;
+                sum += l.to_scalar::<f32>()? as f64 * ps.len() as f64;
+                n += ps.len();
             }
-            let nv = val_idx.len() as f64;
-            val_loss = Some(ls / nv);
-            val_margin = Some(margin / nv);
-            val_acc = (decided > 0).then(|| correct as f64 / decided as f64);
+            sum / n.max(1) as f64
+        };
+        let (mut val_loss, mut val_acc, mut val_margin) = (None, None, None);
+        if !val_idx.is_empty() {
+            let (l, a, m) = measure(&net, &base_log_std, &prepared, &val_idx, c, dims)?;
+            (val_loss, val_acc, val_margin) = (Some(l), a, Some(m));
         }
         let eval = if c.eval_episodes > 0 {
             Some(evaluate_net(
@@ -536,11 +719,11 @@ pub fn train_dpo(
         } else {
             None
         };
-        // Best epoch: highest evaluation return, else lowest validation loss, else the last.
-        let score = match (&eval, val_loss) {
-            (Some(e), _) => e.mean_return,
-            (None, Some(v)) => -v,
-            (None, None) => epoch as f64,
+        // The kept epoch: the highest evaluation return on the selection seeds (epoch 0, the
+        // base, included), or with no evaluation the last epoch.
+        let score = match &eval {
+            Some(e) => e.mean_return,
+            None => epoch as f64,
         };
         if best.as_ref().is_none_or(|(s, _, _)| score > *s) {
             let snapshot = net
@@ -552,7 +735,7 @@ pub fn train_dpo(
         }
         let stats = DpoEpoch {
             epoch,
-            train_loss: sum / n.max(1) as f64,
+            train_loss,
             val_loss,
             val_accuracy: val_acc,
             val_margin,
@@ -564,7 +747,7 @@ pub fn train_dpo(
             return Err(DpoError::Cancelled);
         }
     }
-    let (_, best_epoch, weights) = best.expect("at least one epoch");
+    let (_, best_epoch, weights) = best.expect("at least epoch 0");
     for (v, w) in net.vars().iter().zip(&weights) {
         v.set(w)?;
     }
@@ -645,13 +828,15 @@ mod tests {
             reward_terms: Default::default(),
             terminated: false,
             truncated: false,
+            noise_window: None,
+            noise_cost: None,
             qpos: vec![vec![0.0; 11]; steps + 1],
             qvel: vec![vec![0.0; 11]; steps + 1],
         }
     }
 
     fn traj_logp(net: &GaussianMlp, t: &Trajectory) -> f64 {
-        let r = rows(t, "x").unwrap();
+        let r = rows(t, "x", &DpoConfig::default()).unwrap();
         let o = Tensor::from_vec(r.obs, (r.len, 23), &Device::Cpu).unwrap();
         let a = Tensor::from_vec(r.act, (r.len, 7), &Device::Cpu).unwrap();
         net.log_prob(&o, &a)
@@ -682,7 +867,10 @@ mod tests {
             .iter()
             .enumerate()
             .map(|(k, (w, l, tie))| {
-                let (cw, cl) = (rows(w, "p").unwrap(), rows(l, "p").unwrap());
+                let (cw, cl) = (
+                    rows(w, "p", &DpoConfig::default()).unwrap(),
+                    rows(l, "p", &DpoConfig::default()).unwrap(),
+                );
                 let mut ref_mean = Vec::new();
                 for r in [&cw, &cl] {
                     let o = Tensor::from_vec(r.obs.clone(), (r.len, 23), &Device::Cpu).unwrap();
@@ -741,12 +929,13 @@ mod tests {
             }
             want /= 2.0;
             if variant == Variant::Regularized {
-                // Closed-form KL of diagonal Gaussians, averaged over the 8 states.
+                // Closed-form KL of diagonal Gaussians, summed over each trajectory's 2 states,
+                // averaged over the 4 trajectories, on the margin's scale (times beta).
                 let (s_b, s) = ((-0.3f64).exp(), (-0.1f64).exp());
                 let mut kl = 0.0;
                 for (w, lo, _) in &pairs {
                     for t in [w, lo] {
-                        let r = rows(t, "x").unwrap();
+                        let r = rows(t, "x", &DpoConfig::default()).unwrap();
                         let o = Tensor::from_vec(r.obs, (r.len, 23), &Device::Cpu).unwrap();
                         let mb: Vec<Vec<f32>> = base.mean(&o).unwrap().to_vec2().unwrap();
                         let mn: Vec<Vec<f32>> = net.mean(&o).unwrap().to_vec2().unwrap();
@@ -763,7 +952,7 @@ mod tests {
                         }
                     }
                 }
-                want += 0.7 * kl / 8.0;
+                want += 0.7 * beta * kl / 4.0;
             }
             let got = l.to_scalar::<f32>().unwrap() as f64;
             assert!(
@@ -832,7 +1021,10 @@ mod tests {
             .iter()
             .enumerate()
             .map(|(k, (w, l, tie))| {
-                let (cw, cl) = (rows(w, "p").unwrap(), rows(l, "p").unwrap());
+                let (cw, cl) = (
+                    rows(w, "p", &DpoConfig::default()).unwrap(),
+                    rows(l, "p", &DpoConfig::default()).unwrap(),
+                );
                 let (lw, mw) = reference(&base, &cw, 23, 7, &Device::Cpu).unwrap();
                 let (ll, ml) = reference(&base, &cl, 23, 7, &Device::Cpu).unwrap();
                 assert!((lw as f64 - stepped_logp(base_gru, w)).abs() < 1e-3);
@@ -884,7 +1076,8 @@ mod tests {
             }
             want /= 2.0;
             if variant == Variant::Regularized {
-                // Averaged over the 16 real states; the padding counts for nothing.
+                // Summed over each trajectory's real states (the padding counts for nothing),
+                // averaged over the 4 trajectories, times beta.
                 let (s_b, s) = ((-0.3f64).exp(), (-0.1f64).exp());
                 let mut kl = 0.0;
                 for (w, lo, _) in &pairs {
@@ -903,7 +1096,7 @@ mod tests {
                         }
                     }
                 }
-                want += 0.7 * kl / 16.0;
+                want += 0.7 * beta * kl / 4.0;
             }
             let got = l.to_scalar::<f32>().unwrap() as f64;
             assert!(
@@ -911,5 +1104,85 @@ mod tests {
                 "{variant:?}: {got} vs {want}"
             );
         }
+    }
+
+    /// Mean over the pairs' states of KL(base ‖ net) for two MLPs with the same log-std.
+    fn mean_kl(base: &GaussianMlp, net: &GaussianMlp, pairs: &[LoadedPair]) -> f64 {
+        let var: Vec<f32> = base
+            .log_std()
+            .to_vec1::<f32>()
+            .unwrap()
+            .iter()
+            .map(|l| (2.0 * l).exp())
+            .collect();
+        let (mut kl, mut n) = (0.0, 0usize);
+        for p in pairs {
+            for t in [&p.chosen, &p.rejected] {
+                let r = rows(t, "x", &DpoConfig::default()).unwrap();
+                let o = Tensor::from_vec(r.obs, (r.len, 23), &Device::Cpu).unwrap();
+                let mb: Vec<Vec<f32>> = base.mean(&o).unwrap().to_vec2().unwrap();
+                let mn: Vec<Vec<f32>> = net.mean(&o).unwrap().to_vec2().unwrap();
+                for (x, y) in mb.iter().zip(&mn) {
+                    kl += x
+                        .iter()
+                        .zip(y)
+                        .zip(&var)
+                        .map(|((a, b), v)| ((a - b) as f64).powi(2) / (2.0 * *v as f64))
+                        .sum::<f64>();
+                    n += 1;
+                }
+            }
+        }
+        kl / n as f64
+    }
+
+    #[test]
+    fn the_kl_weight_acts_on_the_margins_scale_and_log_std_stays_frozen() {
+        let dir = tempfile::tempdir().unwrap();
+        let base = GaussianMlp::new(EnvSpec::new(EnvId::PusherV5), &[16], -0.5, 7).unwrap();
+        base.save(dir.path()).unwrap();
+        let pairs: Vec<LoadedPair> = (0..8)
+            .map(|k| LoadedPair {
+                pair_id: k.to_string(),
+                tie: false,
+                chosen: traj_of(100 + k, 1.0, 20),
+                rejected: traj_of(200 + k, 1.0, 20),
+            })
+            .collect();
+        let run = |lambda: f64, train_log_std: bool| {
+            let c = DpoConfig {
+                variant: Variant::Regularized,
+                beta: 0.1,
+                lr: 3e-3,
+                epochs: 4,
+                lambda,
+                train_log_std,
+                val_frac: 0.0,
+                eval_episodes: 0,
+                ..DpoConfig::default()
+            };
+            let (net, _, best) = train_dpo(dir.path(), &pairs, &c, Some(1), |_| {
+                ControlFlow::Continue(())
+            })
+            .unwrap();
+            assert_eq!(best, 4, "no evaluation: the last epoch");
+            let Policy::Mlp(net) = net else { panic!() };
+            net
+        };
+        let free = run(0.0, false);
+        let (tiny, one) = (run(0.01, false), run(1.0, false));
+        let (k_free, k_tiny, k_one) = (
+            mean_kl(&base, &free, &pairs),
+            mean_kl(&base, &tiny, &pairs),
+            mean_kl(&base, &one, &pairs),
+        );
+        eprintln!("KL per state: lambda 0 {k_free:.5}, 0.01 {k_tiny:.5}, 1 {k_one:.5}");
+        // λ = 0.01 barely holds the policy; λ = 1 (a nat of KL for a nat of margin) does.
+        assert!(k_tiny > 0.7 * k_free, "{k_tiny} vs {k_free}");
+        assert!(k_one < 0.4 * k_free, "{k_one} vs {k_free}");
+        // The log-std is the base's unless asked for.
+        let ls = |n: &GaussianMlp| n.log_std().to_vec1::<f32>().unwrap();
+        assert_eq!(ls(&free), ls(&base));
+        assert_ne!(ls(&run(0.0, true)), ls(&base));
     }
 }

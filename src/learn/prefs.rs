@@ -174,10 +174,45 @@ pub fn load_pairs(path: &Path) -> Result<Vec<LoadedPair>, PrefsError> {
     Ok(out)
 }
 
+/// What a synthetic label compares.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Score {
+    /// The environment return (the paper's synthetic labels).
+    #[default]
+    Return,
+    /// The return with the injected noise's own control cost added back
+    /// (`return + noise_cost`): the noise's size, the same in expectation for both trajectories
+    /// of a pair, then no longer decides the label; what the actions did does.
+    Task,
+}
+
+impl std::str::FromStr for Score {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "return" => Ok(Score::Return),
+            "task" => Ok(Score::Task),
+            other => Err(format!("unknown score {other:?}; use return or task")),
+        }
+    }
+}
+
+impl Score {
+    /// A trajectory's score (`Task` on a trajectory without `noise_cost`: its return).
+    pub fn of(self, t: &Trajectory) -> f64 {
+        match self {
+            Score::Return => t.episode_return(),
+            Score::Task => t.episode_return() + t.noise_cost.unwrap_or(0.0),
+        }
+    }
+}
+
 /// `pairlab label synthetic`: pairs lines (0, 1), (2, 3), ... of a trajectory file (as written
-/// by `pairlab rollout --group 2`) and prefers the higher return; equal returns are ties.
+/// by `pairlab rollout --group 2`) and prefers the higher score (the return, or the return
+/// without the noise's own control cost); equal scores are ties.
 /// Returns the number of pairs written.
-pub fn label_synthetic(trajectories: &Path, out: &Path) -> Result<usize, PrefsError> {
+pub fn label_synthetic(trajectories: &Path, out: &Path, score: Score) -> Result<usize, PrefsError> {
     let trajs = read_jsonl(trajectories)?;
     let file_err = |problem: String| PrefsError::File {
         path: trajectories.to_path_buf(),
@@ -204,7 +239,7 @@ pub fn label_synthetic(trajectories: &Path, out: &Path) -> Result<usize, PrefsEr
                 2 * k + 2
             )));
         }
-        let (ra, rb) = (a.episode_return(), b.episode_return());
+        let (ra, rb) = (score.of(a), score.of(b));
         let (chosen, rejected) = if rb > ra {
             (2 * k + 1, 2 * k)
         } else {

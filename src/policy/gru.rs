@@ -9,7 +9,7 @@ use candle_core::{Device, Tensor, Var};
 
 use super::{
     Activation, Normaliser, ObsNorm, PolicyConfig, PolicyError, gaussian_log_prob, read_config,
-    read_tensors, standard_normal, take_var, write_checkpoint,
+    read_tensors, take_var, write_checkpoint,
 };
 use crate::sim::EnvSpec;
 use crate::sim::rng::NpRandom;
@@ -246,11 +246,7 @@ impl GaussianGru {
             return Ok(mean);
         }
         let ls: Vec<f32> = self.log_std.as_tensor().to_vec1()?;
-        Ok(mean
-            .iter()
-            .zip(ls)
-            .map(|(m, l)| m + temperature * l.exp() * standard_normal(rng) as f32)
-            .collect())
+        Ok(super::perturb(&mean, &ls, temperature, rng))
     }
 
     /// Tensor names as PyTorch's `nn.GRU` (`gru.weight_ih_l0`, ...) and `nn.Linear` (`head.*`).

@@ -263,11 +263,7 @@ impl GaussianMlp {
             return Ok(mean);
         }
         let log_std: Vec<f32> = self.log_std.as_tensor().to_vec1()?;
-        Ok(mean
-            .iter()
-            .zip(log_std)
-            .map(|(m, ls)| m + temperature * ls.exp() * standard_normal(rng) as f32)
-            .collect())
+        Ok(perturb(&mean, &log_std, temperature, rng))
     }
 
     /// Writes `dir/model.safetensors` and `dir/config.json`.
@@ -536,6 +532,15 @@ pub(crate) fn take_var(
 }
 
 /// A standard normal draw (Box-Muller on two uniform doubles from `rng`).
+/// A sampled action from the mean: `mean + temperature * exp(log_std) * N(0, 1)`, one normal
+/// draw from `rng` per dimension in order (what every Gaussian policy's `act` does).
+pub fn perturb(mean: &[f32], log_std: &[f32], temperature: f32, rng: &mut NpRandom) -> Vec<f32> {
+    mean.iter()
+        .zip(log_std)
+        .map(|(m, ls)| m + temperature * ls.exp() * standard_normal(rng) as f32)
+        .collect()
+}
+
 pub fn standard_normal(rng: &mut NpRandom) -> f64 {
     let u1 = 1.0 - rng.next_f64(); // (0, 1]: ln is finite
     let u2 = rng.next_f64();

@@ -106,6 +106,9 @@ impl Env for Humanoid {
     fn reward_terms(&self) -> &'static [&'static str] {
         REWARD_TERMS
     }
+    fn ctrl_cost_weight(&self) -> f64 {
+        CTRL_COST_WEIGHT
+    }
 
     /// `reset_model`: U(-0.01, 0.01) on every qpos entry (the quaternion is not renormalised),
     /// then on every qvel entry.

@@ -215,6 +215,11 @@ pub trait Env: Send {
     fn max_episode_steps(&self) -> usize;
     /// Names of the per-step reward terms, as Gymnasium's `info` keys.
     fn reward_terms(&self) -> &'static [&'static str];
+    /// Weight `w` of the reward's control cost `-w |a|^2` (0 where there is none): what the
+    /// injected action noise costs by itself, `w |a - mean|^2`, is measured with it.
+    fn ctrl_cost_weight(&self) -> f64 {
+        0.0
+    }
     /// Reseeds the env's RNG from `seed` and starts an episode; returns the first observation.
     fn reset(&mut self, seed: u64) -> Vec<f64>;
     fn step(&mut self, action: Action<'_>) -> Result<Step, SimError>;

@@ -81,6 +81,9 @@ impl Env for Pusher {
     fn reward_terms(&self) -> &'static [&'static str] {
         REWARD_TERMS
     }
+    fn ctrl_cost_weight(&self) -> f64 {
+        REWARD_CONTROL_WEIGHT as f64
+    }
 
     /// `reset_model`: arm at rest, goal at its origin, the object drawn uniformly from
     /// x in [-0.3, 0), y in [-0.2, 0.2) until it is more than 0.17 from the goal; arm velocity

@@ -5,7 +5,7 @@ use serde_json::Value;
 use sqlx::{Row, SqlitePool};
 
 use super::{StoreError, now_ms};
-use crate::learn::eval::EvalSummary;
+use crate::learn::eval::{EvalSummary, Paired, paired_returns};
 
 #[derive(Clone, Debug, Serialize)]
 pub struct JobRow {
@@ -343,8 +343,8 @@ pub async fn add_evaluation(
 ) -> Result<i64, StoreError> {
     Ok(sqlx::query_scalar(
         "INSERT INTO evaluations (job_id, checkpoint, name, base_checkpoint, env_id, episodes, \
-         seed, deterministic, mean_return, std_return, ci95, mean_length, created_at) \
-         VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13) RETURNING id",
+         seed, deterministic, mean_return, std_return, ci95, mean_length, created_at, returns) \
+         VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14) RETURNING id",
     )
     .bind(job)
     .bind(&e.checkpoint)
@@ -359,6 +359,11 @@ pub async fn add_evaluation(
     .bind(e.ci95)
     .bind(e.mean_length)
     .bind(now_ms())
+    .bind(
+        (!e.returns.is_empty())
+            .then(|| serde_json::to_string(&e.returns).ok())
+            .flatten(),
+    )
     .fetch_one(pool)
     .await?)
 }
@@ -383,6 +388,9 @@ pub struct ResultRow {
     pub base_mean_return: Option<f64>,
     pub base_ci95: Option<f64>,
     pub change: Option<f64>,
+    /// This evaluation minus its base's, seed by seed (where both kept their returns): the
+    /// comparison that can see an effect smaller than either CI.
+    pub paired: Option<Paired>,
     pub created_at: i64,
 }
 
@@ -390,7 +398,7 @@ pub async fn results(pool: &SqlitePool) -> Result<Vec<ResultRow>, StoreError> {
     Ok(sqlx::query(
         "SELECT e.id, e.job_id, e.name, e.checkpoint, e.env_id, e.episodes, e.seed, \
          e.deterministic, e.mean_return, e.std_return, e.ci95, e.mean_length, \
-         e.base_checkpoint, b.mean_return, b.ci95, e.created_at \
+         e.base_checkpoint, b.mean_return, b.ci95, e.created_at, e.returns, b.returns \
          FROM evaluations e LEFT JOIN evaluations b ON b.id = (SELECT id FROM evaluations x \
            WHERE x.checkpoint = e.base_checkpoint AND x.episodes = e.episodes \
            AND x.seed = e.seed AND x.deterministic = e.deterministic ORDER BY x.id DESC LIMIT 1) \
@@ -402,6 +410,14 @@ pub async fn results(pool: &SqlitePool) -> Result<Vec<ResultRow>, StoreError> {
     .map(|r| {
         let mean: f64 = r.get(8);
         let base: Option<f64> = r.get(13);
+        let returns = |i: usize| {
+            r.get::<Option<String>, _>(i)
+                .and_then(|s| serde_json::from_str::<Vec<f64>>(&s).ok())
+        };
+        let paired = match (returns(16), returns(17), base) {
+            (Some(a), Some(b), Some(bm)) => paired_returns(&a, &b, bm).ok(),
+            _ => None,
+        };
         ResultRow {
             id: r.get(0),
             job_id: r.get(1),
@@ -419,6 +435,7 @@ pub async fn results(pool: &SqlitePool) -> Result<Vec<ResultRow>, StoreError> {
             base_mean_return: base,
             base_ci95: r.get(14),
             change: base.map(|b| mean - b),
+            paired,
             created_at: r.get(15),
         }
     })
