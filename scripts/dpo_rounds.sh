@@ -5,7 +5,7 @@
 # then holds each round near the policy it starts from), and checks the result against the
 # original base on held-out seeds (paired, the same seeds for both).
 #
-# usage: bash scripts/dpo_rounds.sh BASE OUT [ROUNDS=4] [PAIRS=4500] [EPOCHS=3]
+# usage: bash scripts/dpo_rounds.sh BASE OUT [ROUNDS=4] [PAIRS=4500] [EPOCHS=5]
 #   PAIRLAB=path/to/pairlab   the binary (default ./target/release/pairlab)
 #   FINAL=1000                final paired evaluation episodes (seeds 2,000,000..)
 # Output: OUT/rN/{pairs.jsonl,prefs.jsonl,dpo/,eval.json}, and one line per round on stdout:
@@ -16,7 +16,7 @@ base=${1:?usage: dpo_rounds.sh BASE OUT [ROUNDS] [PAIRS] [EPOCHS]}
 out=${2:?usage: dpo_rounds.sh BASE OUT [ROUNDS] [PAIRS] [EPOCHS]}
 rounds=${3:-4}
 pairs=${4:-4500}
-epochs=${5:-3}
+epochs=${5:-5}
 P=${PAIRLAB:-./target/release/pairlab}
 final=${FINAL:-1000}
 mkdir -p "$out"

@@ -1,13 +1,14 @@
 #!/usr/bin/env bash
 # DPO on simulated human labels for Pusher-v5, through the real labeling server:
-#   PAIRS pairs from assets/pusher-bc (T = 1.25, seed 20000) -> a fresh project (rendered) ->
+#   PAIRS pairs from assets/pusher-bc (`rollout --group 2`'s defaults: one-step branch pairs at
+#   T = 1.25, seed 20000; PAIR_ARGS=--whole-episode for the paper's) -> a fresh project (rendered) ->
 #   `pairlab serve` on a free loopback port -> LABELERS simulated labelers
 #   (scripts/simulate_labelers.py: invite, /label, /label/queue, /label/answer) -> the export
 #   (OUT/human-sim-prefs.jsonl) -> a train_dpo job on the human labels (job API) -> its result.
 # usage: bash scripts/pusher_simulated_human.sh OUT [PAIRS]     (PAIRS default 200)
 # env: PAIRLAB (binary), LABELERS (3), SIM_SEED (0), AGREEMENT (0.95), LAPSE (0.05),
 #      LEFT_BIAS (0.6), SERVE_SEED (0: the server's side draws), DPO_EPOCHS (10),
-#      EVAL_EPISODES (10), FINAL_EVAL_EPISODES (50), JOB_TIMEOUT (s, 7200)
+#      EVAL_EPISODES (200), FINAL_EVAL_EPISODES (1000), JOB_TIMEOUT (s, 7200)
 # Docs: docs/results.md, "Simulated human labelers (how the row is made)".
 set -euo pipefail
 [ $# -ge 1 ] || { echo "usage: $0 OUT [PAIRS]" >&2; exit 2; }
@@ -30,7 +31,7 @@ say() { echo "[$(( $(date +%s) - t0 )) s] $*"; }
 
 say "rollout: $PAIRS pairs from $BASE_POLICY"
 "$P" rollout --env Pusher-v5 --policy "$BASE_POLICY" --group 2 --episodes $((2 * PAIRS)) \
-  --temperature 1.25 --seed 20000 --out "$OUT/pairs.jsonl"
+  --temperature 1.25 --seed 20000 ${PAIR_ARGS:-} --out "$OUT/pairs.jsonl"
 
 # A small render if this pairlab's `pairs add` can do it (rendering is most of the set-up time).
 size=()
@@ -86,13 +87,15 @@ api "$BASE/api/v1/export?format=pairlab&source=human" -o "$OUT/human-sim-prefs.j
 api "$BASE/api/v1/stats" -o "$OUT/stats.json"
 say "exported $(wc -l < "$OUT/human-sim-prefs.jsonl") human (simulated) preference records to $OUT/human-sim-prefs.jsonl"
 
+# The DPO job's own defaults (the settings of docs/results.md), its final check paired with the
+# base on the table's held-out seeds.
 params=$(python3 -c '
 import json, sys
 print(json.dumps({"kind": "train_dpo", "params": {
-    "base": sys.argv[1], "labels": "human", "variant": "ref-free", "beta": 0.3, "lr": 5e-6,
-    "epochs": int(sys.argv[2]), "eval_episodes": int(sys.argv[3]),
-    "final_eval_episodes": int(sys.argv[4]), "seed": 0}}))
-' "$BASE_POLICY" "${DPO_EPOCHS:-10}" "${EVAL_EPISODES:-10}" "${FINAL_EVAL_EPISODES:-50}")
+    "base": sys.argv[1], "labels": "human", "epochs": int(sys.argv[2]),
+    "eval_episodes": int(sys.argv[3]), "final_eval_episodes": int(sys.argv[4]),
+    "final_eval_seed": 2000000, "seed": 0}}))
+' "$BASE_POLICY" "${DPO_EPOCHS:-10}" "${EVAL_EPISODES:-200}" "${FINAL_EVAL_EPISODES:-1000}")
 JOB=$(api -H 'Content-Type: application/json' -d "$params" "$BASE/api/v1/jobs" |
   python3 -c 'import json, sys; print(json.load(sys.stdin)["id"])')
 say "train_dpo job $JOB launched"
@@ -127,7 +130,8 @@ print(json.dumps({"job": jid, "state": job["state"], "error": job["error"],
 for r in res["evaluations"]:
     if r["job_id"] == jid:
         print(json.dumps({k: r[k] for k in ("name", "episodes", "mean_return", "ci95",
-                                             "base_mean_return", "base_ci95", "change")}))
+                                             "base_mean_return", "base_ci95", "change",
+                                             "paired")}))
 print(json.dumps({"human_vs_synthetic": res["human_vs_synthetic"]}))
 if job["state"] != "succeeded":
     sys.exit(1)

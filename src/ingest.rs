@@ -12,6 +12,7 @@ use rand_chacha::ChaCha8Rng;
 use crate::data::objects::Objects;
 use crate::data::trajectory::read_jsonl;
 use crate::render::job::{RenderChoice, render_all};
+use crate::learn::prefs::Score;
 use crate::store::catalog::{NewBatch, NewPair, NewTrajectory};
 
 #[derive(Clone, Debug)]
@@ -29,6 +30,9 @@ pub struct AddPairs {
     pub repeat_fraction: f64,
     /// Seed of the repeat selection.
     pub seed: u64,
+    /// What the stored synthetic labels compare (the return, or the return without the
+    /// injected noise's own control cost).
+    pub score: Score,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -134,6 +138,7 @@ pub fn prepare(
             temperature: t.temperature,
             steps: t.len(),
             episode_return: t.episode_return(),
+            label_score: cfg.score.of(t),
             terminated: t.terminated,
             truncated: t.truncated,
             video,

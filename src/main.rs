@@ -243,7 +243,7 @@ enum Train {
         #[arg(long)]
         batch: Option<usize>,
         /// KL weight of the regularized variant, on the margin's scale: the loss adds
-        /// lambda * beta * KL over each trajectory, weighted as its log-likelihood [default: 1].
+        /// lambda * beta * KL over each trajectory, weighted as its log-likelihood [default: 10].
         #[arg(long)]
         lambda: Option<f64>,
         /// sigmoid (DPO) or ipo (a bounded squared loss on the margin) [default: sigmoid].

@@ -12,6 +12,7 @@ use serde::Deserialize;
 
 use pairlab::data::objects::Objects;
 use pairlab::ingest::{AddPairs, prepare};
+use pairlab::learn::prefs::Score;
 use pairlab::render::job::RenderChoice;
 use pairlab::render::{Camera, Preset};
 use pairlab::store::auth::{self, Role};
@@ -122,6 +123,10 @@ pub enum PairsCmd {
         camera: Option<Camera>,
         #[arg(long)]
         preset: Option<Preset>,
+        /// What the stored synthetic labels compare: return (the paper's) or task (the return
+        /// without the injected noise's own control cost).
+        #[arg(long, default_value = "return")]
+        score: Score,
         /// Video size in pixels (default: the preset's, 480x480).
         #[arg(long)]
         width: Option<u32>,
@@ -273,6 +278,7 @@ pub fn pairs(cmd: PairsCmd) -> anyhow::Result<()> {
         no_render,
         camera,
         preset,
+        score,
         width,
         height,
         threads,
@@ -299,6 +305,7 @@ pub fn pairs(cmd: PairsCmd) -> anyhow::Result<()> {
         gold_fraction,
         repeat_fraction,
         seed,
+        score,
     };
     let t0 = std::time::Instant::now();
     let batch = prepare(&objects, &cfg, &|n| {

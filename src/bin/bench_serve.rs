@@ -208,6 +208,7 @@ async fn make_project(dir: &Path, a: &Args) -> (Vec<(String, String)>, String) {
             gold_fraction: 0.0,
             repeat_fraction: 0.0,
             seed: 0,
+            score: Default::default(),
         },
         &|_| {},
     )

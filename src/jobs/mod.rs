@@ -22,7 +22,7 @@ use crate::learn::bc::{BcArch, BcConfig, train_bc};
 use crate::learn::dpo::{DpoConfig, DpoLoss, Variant, train_dpo};
 use crate::learn::eval::{EvalSummary, evaluate, paired};
 use crate::learn::ppo::{PpoConfig, train_ppo};
-use crate::learn::prefs::load_pairs;
+use crate::learn::prefs::{Score, load_pairs};
 use crate::render::job::RenderChoice;
 use crate::rollout::{PolicyChoice, RolloutConfig, rollout_to_file};
 use crate::sim::{EnvId, EnvSpec};
@@ -192,6 +192,10 @@ pub struct GeneratePairs {
     /// (`rollout --branch`). Absent: the paper's whole-episode sampling.
     #[serde(default)]
     pub branch: Option<usize>,
+    /// What the synthetic labels compare: `return` (the paper's) or `task` (the return without
+    /// the noise's own control cost, `label synthetic --score task`).
+    #[serde(default)]
+    pub score: Score,
 }
 
 fn pusher() -> String {
@@ -458,16 +462,20 @@ fn beta_step() -> f64 {
     0.05
 }
 
-/// The paper's active-learning sweep: DPO on the first `size` pairs chosen by each strategy —
-/// `random`, `gap` (largest return gap first, the paper's), `uncertainty` (the base policy's
-/// own smallest |log pi(chosen) - log pi(rejected)| first, the design the paper names as
-/// better; MLP bases) — each result evaluated in the env.
+/// The paper's active-learning sweep (its Algorithm 1): the dataset starts with `seed_pairs`
+/// (5) random pairs, the same for every strategy, and grows to each size with the pairs each
+/// strategy picks next — `random`, `gap` (largest return gap first, the paper's), `uncertainty`
+/// (the base policy's own smallest |log pi(chosen) - log pi(rejected)| first, the design the
+/// paper names as better; MLP bases) — DPO trained on each, each result evaluated in the env.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ActiveLearning {
     pub base: String,
     #[serde(default = "sweep_sizes")]
     pub sizes: Vec<usize>,
+    /// Random pairs every strategy starts from (the paper's 5).
+    #[serde(default = "five")]
+    pub seed_pairs: usize,
     #[serde(default = "strategies")]
     pub strategies: Vec<String>,
     /// Synthetic by default: a sweep needs the largest size's labels.
@@ -491,6 +499,9 @@ pub struct ActiveLearning {
     pub seed: u64,
 }
 
+fn five() -> usize {
+    5
+}
 fn sweep_sizes() -> Vec<usize> {
     vec![5, 10, 25, 50, 100]
 }
@@ -784,6 +795,7 @@ fn generate_pairs(ctx: &Ctx, g: &GeneratePairs) -> Result<(), JobEnd> {
         gold_fraction: g.gold_fraction,
         repeat_fraction: g.repeat_fraction,
         seed: g.seed,
+        score: g.score,
     };
     let batch = prepare(&ctx.objects, &add, &|n| {
         let _ = ctx.progress(0.3 + 0.65 * n as f64 / episodes as f64, "render");
@@ -1290,9 +1302,14 @@ fn active_learning(ctx: &Ctx, a: &ActiveLearning) -> Result<(), JobEnd> {
     let mut run = 0usize;
     let mut table = Vec::new();
     for strategy in &a.strategies {
-        let mut order: Vec<usize> = (0..pairs.len()).collect();
+        // Algorithm 1: every strategy starts from the same `seed_pairs` random pairs and
+        // orders only the rest.
+        let mut shuffled: Vec<usize> = (0..pairs.len()).collect();
+        shuffled.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(a.seed));
+        let start = a.seed_pairs.min(shuffled.len());
+        let mut order: Vec<usize> = shuffled[start..].to_vec();
         match strategy.as_str() {
-            "random" => order.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(a.seed)),
+            "random" => {}
             "gap" => {
                 let gap = |p: &crate::learn::prefs::LoadedPair| {
                     (p.chosen.episode_return() - p.rejected.episode_return()).abs()
@@ -1314,6 +1331,7 @@ fn active_learning(ctx: &Ctx, a: &ActiveLearning) -> Result<(), JobEnd> {
                 order.sort_by(|&i, &j| margin[i].total_cmp(&margin[j]));
             }
         }
+        let order: Vec<usize> = shuffled[..start].iter().chain(&order).copied().collect();
         for &size in &sizes {
             let subset: Vec<_> = order[..size].iter().map(|&i| pairs[i].clone()).collect();
             let config = DpoConfig {

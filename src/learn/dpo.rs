@@ -161,7 +161,7 @@ impl Default for DpoConfig {
             lr: 1e-5,
             epochs: 10,
             batch: 64,
-            lambda: 1.0,
+            lambda: 10.0,
             loss: DpoLoss::Sigmoid,
             length_norm: true,
             train_log_std: false,

@@ -15,6 +15,8 @@ pub struct NewTrajectory {
     pub temperature: Option<f32>,
     pub steps: usize,
     pub episode_return: f64,
+    /// What the synthetic label compares (the return unless the batch says otherwise).
+    pub label_score: f64,
     pub terminated: bool,
     pub truncated: bool,
     pub video: Option<(String, String)>,
@@ -128,9 +130,9 @@ pub async fn add_batch(pool: &SqlitePool, b: &NewBatch) -> Result<AddedBatch, St
         };
         let id = insert(p.a, p.b, None).fetch_one(&mut *tx).await?;
         let (ra, rb) = (ta.episode_return, tb.episode_return);
-        let chosen = if ra > rb {
+        let chosen = if ta.label_score > tb.label_score {
             Some(traj_ids[p.a])
-        } else if rb > ra {
+        } else if tb.label_score > ta.label_score {
             Some(traj_ids[p.b])
         } else {
             None
