@@ -21,14 +21,19 @@ ROOT=$(cd "$HERE/.." && pwd)
 BASE_POLICY="$ROOT/assets/pusher-bc"
 
 [ -x "$P" ] || { echo "error: $P not found (make build first, or set PAIRLAB)" >&2; exit 1; }
-if [ -e "$OUT/data" ]; then
-  echo "error: $OUT/data exists; give a fresh OUT (the simulated labelers need a new project)" >&2
+# REUSE=1 keeps a project whose pairs were already added (pairs add is one transaction, so a
+# project with its batch is whole) and goes on with the server and the labelers.
+if [ -e "$OUT/data" ] && [ -z "${REUSE:-}" ]; then
+  echo "error: $OUT/data exists; give a fresh OUT (the simulated labelers need a new project), or REUSE=1 to label its pairs" >&2
   exit 1
 fi
 mkdir -p "$OUT"
 t0=$(date +%s)
 say() { echo "[$(( $(date +%s) - t0 )) s] $*"; }
 
+if [ -n "${REUSE:-}" ] && [ -e "$OUT/data" ]; then
+  say "reusing the project in $OUT/data"
+else
 say "rollout: $PAIRS pairs from $BASE_POLICY"
 "$P" rollout --env Pusher-v5 --policy "$BASE_POLICY" --group 2 --episodes $((2 * PAIRS)) \
   --temperature 1.25 --seed 20000 ${PAIR_ARGS:-} --out "$OUT/pairs.jsonl"
@@ -40,6 +45,7 @@ if "$P" pairs add --help | grep -q -- '--width'; then
 fi
 say "pairs add ${size[*]:-(default size)} --threads 1"
 "$P" pairs add --data "$OUT/data" --trajectories "$OUT/pairs.jsonl" --threads 1 "${size[@]}"
+fi
 
 # An admin token for this run only; curl reads it from a private config file, not argv.
 umask 077
@@ -50,6 +56,9 @@ umask 022
 api() { curl -K "$OUT/curl.cfg" --fail-with-body "$@"; }
 
 say "serve on 127.0.0.1 (a free port)"
+# The files exist before the server starts, so reading them cannot race its start.
+: > "$OUT/serve.out"
+: > "$OUT/serve.log"
 PAIRLAB_ADMIN_TOKEN=$TOKEN "$P" serve --data "$OUT/data" --bind 127.0.0.1:0 \
   --seed "${SERVE_SEED:-0}" > "$OUT/serve.out" 2> "$OUT/serve.log" &
 SERVER=$!

@@ -11,8 +11,8 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::data::objects::Objects;
 use crate::data::trajectory::read_jsonl;
-use crate::render::job::{RenderChoice, render_all};
 use crate::learn::prefs::Score;
+use crate::render::job::{RenderChoice, render_all};
 use crate::store::catalog::{NewBatch, NewPair, NewTrajectory};
 
 #[derive(Clone, Debug)]

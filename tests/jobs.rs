@@ -87,6 +87,28 @@ async fn dpo_from_stored_preferences_is_trained_evaluated_and_tabled() {
         v["error"]["message"].as_str().unwrap().contains("/nope"),
         "{v}"
     );
+    // Settings that could only fail later are refused now, with the reason.
+    for (kind, params, says) in [
+        (
+            "generate_pairs",
+            json!({"policy": base, "branch": 0}),
+            "branch 0",
+        ),
+        (
+            "generate_pairs",
+            json!({"policy": "random", "branch": 1}),
+            "checkpoint policy",
+        ),
+        ("train_dpo", json!({"base": base, "lambda": -1.0}), "lambda"),
+        ("train_dpo", json!({"base": base, "loss": "hinge"}), "hinge"),
+    ] {
+        let (s, v) = api_post(b, "/api/v1/jobs", json!({"kind": kind, "params": params})).await;
+        assert_eq!(s, 422, "{kind} {params}: {v}");
+        assert!(
+            v["error"]["message"].as_str().unwrap().contains(says),
+            "{kind}: {v}"
+        );
+    }
     let (_, t) = api_post(b, "/api/v1/tokens", json!({"name": "r", "role": "reader"})).await;
     let r = client()
         .post(format!("{b}/api/v1/jobs"))

@@ -71,9 +71,20 @@ impl JobSpec {
         };
         match self {
             JobSpec::GeneratePairs(g) => {
-                g.env.parse::<EnvId>().map_err(|e| e.to_string())?;
+                let env = g.env.parse::<EnvId>().map_err(|e| e.to_string())?;
                 if g.pairs == 0 || g.pairs > 100_000 {
                     return Err(format!("pairs must be 1 to 100000, got {}", g.pairs));
+                }
+                if let Some(w) = g.branch {
+                    let max = EnvSpec::new(env)
+                        .build()
+                        .map_err(|e| e.to_string())?
+                        .max_episode_steps();
+                    if w == 0 || w > max || matches!(g.policy.as_str(), "random" | "zero") {
+                        return Err(format!(
+                            "branch {w}: a branch window needs a checkpoint policy and 1 to {max} steps ({env})"
+                        ));
+                    }
                 }
                 if !(g.temperature > 0.0 && g.temperature.is_finite()) {
                     return Err(format!("temperature must be > 0, got {}", g.temperature));
@@ -88,6 +99,15 @@ impl JobSpec {
                 d.variant.parse::<Variant>().map_err(|e| e.to_string())?;
                 if d.epochs == 0 || d.batch == 0 {
                     return Err("epochs and batch must be at least 1".into());
+                }
+                if !(d.beta > 0.0 && d.beta.is_finite() && d.lr > 0.0 && d.lr.is_finite()) {
+                    return Err(format!(
+                        "beta and lr must be > 0 (beta {}, lr {})",
+                        d.beta, d.lr
+                    ));
+                }
+                if !(d.lambda >= 0.0 && d.lambda.is_finite()) {
+                    return Err(format!("lambda must be >= 0, got {}", d.lambda));
                 }
                 if let Some(a) = d.min_agreement
                     && !(0.0..=1.0).contains(&a)
@@ -140,10 +160,13 @@ impl JobSpec {
                 if !(s.lr_min > 0.0
                     && s.lr_min < s.lr_max
                     && s.beta_min > 0.0
-                    && s.beta_min < s.beta_max)
+                    && s.beta_min < s.beta_max
+                    && s.lambda_min > 0.0
+                    && s.lambda_min <= s.lambda_max
+                    && s.lambda_max.is_finite())
                 {
                     return Err(
-                        "the search ranges need 0 < lr_min < lr_max and 0 < beta_min < beta_max"
+                        "the search ranges need 0 < lr_min < lr_max, 0 < beta_min < beta_max and 0 < lambda_min <= lambda_max"
                             .into(),
                     );
                 }
