@@ -11,6 +11,7 @@ use pairlab::learn::dpo::{DpoConfig, DpoLoss, Variant, train_dpo};
 use pairlab::learn::eval::{evaluate, paired};
 use pairlab::learn::ppo::{PpoConfig, train_ppo};
 use pairlab::learn::prefs::{Score, label_synthetic, load_pairs};
+use pairlab::learn::sac::{SacConfig, train_sac};
 use pairlab::render::job::{RenderChoice, render_all};
 use pairlab::render::{Camera, Preset};
 use pairlab::rollout::{DEFAULT_BRANCH_WINDOW, PolicyChoice, RolloutConfig, rollout_to_file};
@@ -210,6 +211,52 @@ enum Train {
         ent_coef: f64,
         /// Deterministic evaluation episodes at the end.
         #[arg(long, default_value_t = 20)]
+        eval_episodes: usize,
+    },
+    /// Soft Actor-Critic from scratch with SB3's MuJoCo defaults, resumable bit for bit.
+    Sac {
+        #[arg(long)]
+        env: String,
+        /// Environment steps in total (a resumed run goes on until this count).
+        #[arg(long, default_value_t = SacConfig::default().total_steps)]
+        steps: usize,
+        #[arg(long, default_value_t = SacConfig::default().seed)]
+        seed: u64,
+        /// Output directory: the deterministic actor as a policy checkpoint, metrics.json, and
+        /// the resume state in resume/.
+        #[arg(long)]
+        out: PathBuf,
+        /// Continue the run whose resume state is in --out.
+        #[arg(long)]
+        resume: bool,
+        /// Write the resume state and the current policy every this many steps (0: at the end).
+        #[arg(long, default_value_t = SacConfig::default().checkpoint_every)]
+        checkpoint_every: usize,
+        /// A progress line every this many steps.
+        #[arg(long, default_value_t = SacConfig::default().log_every)]
+        log_every: usize,
+        /// Replay buffer capacity (transitions).
+        #[arg(long, default_value_t = SacConfig::default().buffer_size)]
+        buffer_size: usize,
+        /// Uniformly random steps before learning starts.
+        #[arg(long, default_value_t = SacConfig::default().learning_starts)]
+        learning_starts: usize,
+        #[arg(long, default_value_t = SacConfig::default().batch)]
+        batch: usize,
+        #[arg(long, default_value_t = SacConfig::default().lr)]
+        lr: f64,
+        #[arg(long, default_value_t = SacConfig::default().gamma)]
+        gamma: f64,
+        #[arg(long, default_value_t = SacConfig::default().tau)]
+        tau: f64,
+        /// Gradient steps per env step.
+        #[arg(long, default_value_t = SacConfig::default().utd)]
+        utd: usize,
+        /// Hidden widths of actor and critics, comma-separated.
+        #[arg(long, value_delimiter = ',', default_values_t = SacConfig::default().hidden)]
+        hidden: Vec<usize>,
+        /// Deterministic evaluation episodes at the end (seeds 1000000..).
+        #[arg(long, default_value_t = 10)]
         eval_episodes: usize,
     },
     /// DPO fine-tuning of a policy checkpoint on preference pairs.
@@ -725,6 +772,93 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     "eval_episodes": returns.len(),
                     "eval_mean_return": mean,
                     "checkpoint": result.policy.as_ref().map(|_| out.display().to_string()),
+                })
+            );
+        }
+        Command::Train {
+            what:
+                Train::Sac {
+                    env,
+                    steps,
+                    seed,
+                    out,
+                    resume,
+                    checkpoint_every,
+                    log_every,
+                    buffer_size,
+                    learning_starts,
+                    batch,
+                    lr,
+                    gamma,
+                    tau,
+                    utd,
+                    hidden,
+                    eval_episodes,
+                },
+        } => {
+            let spec = EnvSpec::new(env.parse()?);
+            let config = SacConfig {
+                total_steps: steps,
+                buffer_size,
+                learning_starts,
+                batch,
+                lr,
+                gamma,
+                tau,
+                utd,
+                hidden,
+                seed,
+                checkpoint_every,
+                log_every,
+                ..SacConfig::default()
+            };
+            let bar = progress_bar(steps, "steps");
+            let result = train_sac(spec, &config, &out, resume, |l| {
+                bar.set_position(l.steps as u64);
+                let f = |v: Option<f64>, p: usize| v.map_or("-".into(), |v| format!("{v:.p$}"));
+                log_line(
+                    &bar,
+                    format!(
+                        "steps {:8}  episode return {:>9}  length {:>6}  ({} episodes)  alpha {}  q loss {}  q {}  entropy {}  {:.0} steps/s",
+                        l.steps,
+                        f(l.mean_episode_return, 2),
+                        f(l.mean_episode_length, 1),
+                        l.interval_episodes,
+                        f(l.alpha, 4),
+                        f(l.q_loss, 3),
+                        f(l.mean_q, 2),
+                        f(l.entropy, 2),
+                        l.steps_per_second
+                    ),
+                );
+                std::ops::ControlFlow::Continue(())
+            })
+            .with_context(|| format!("training SAC into {}", out.display()))?;
+            bar.finish_and_clear();
+            let eval = if eval_episodes > 0 {
+                Some(
+                    evaluate(&out, eval_episodes, 1_000_000, true, 1.0, None)
+                        .with_context(|| format!("evaluating {}", out.display()))?,
+                )
+            } else {
+                None
+            };
+            let last = result.history.last();
+            say!(
+                "{}",
+                serde_json::json!({
+                    "env_id": spec.id,
+                    "steps": result.steps,
+                    "resumed_from": result.resumed_from,
+                    "seconds": result.seconds,
+                    "steps_per_second": last.map(|l| l.steps_per_second),
+                    "last_mean_episode_return": last.and_then(|l| l.mean_episode_return),
+                    "eval_episodes": eval.as_ref().map_or(0, |e| e.episodes),
+                    "eval_mean_return": eval.as_ref().map(|e| e.mean_return),
+                    "eval_ci95": eval.as_ref().map(|e| e.ci95),
+                    "eval_mean_length": eval.as_ref().map(|e| e.mean_length),
+                    "checkpoint": out.display().to_string(),
+                    "resume_state": out.join("resume").display().to_string(),
                 })
             );
         }

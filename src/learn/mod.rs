@@ -1,7 +1,8 @@
-//! Learning: behaviour cloning so far (DPO, PPO and the rest of evaluation come next).
+//! Learning: behaviour cloning, DPO, PPO, SAC, evaluation.
 
 pub mod bc;
 pub mod dpo;
 pub mod eval;
 pub mod ppo;
 pub mod prefs;
+pub mod sac;

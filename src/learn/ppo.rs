@@ -611,6 +611,7 @@ pub fn train_ppo(
                 hidden: c.hidden.clone(),
                 activation: Activation::Tanh,
                 obs_norm: None,
+                tanh_mean: None,
                 provenance: serde_json::json!({ "trained_by": "pairlab train ppo", "ppo": c, "steps": steps }),
             };
             Some(GaussianMlp::from_parts(

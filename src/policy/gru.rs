@@ -72,6 +72,7 @@ impl GaussianGru {
                 hidden: vec![hidden],
                 activation: Activation::Tanh,
                 obs_norm: None,
+                tanh_mean: None,
                 provenance: serde_json::json!({ "init_seed": seed }),
             },
             device,
@@ -269,11 +270,11 @@ impl GaussianGru {
 
     pub fn load(dir: &Path) -> Result<Self, PolicyError> {
         let config = read_config(dir)?;
-        if config.arch != "gaussian_gru" || config.hidden.len() != 1 {
+        if config.arch != "gaussian_gru" || config.hidden.len() != 1 || config.tanh_mean.is_some() {
             return Err(PolicyError::Checkpoint {
                 path: dir.to_path_buf(),
                 problem: format!(
-                    "architecture {:?} with hidden {:?}, expected gaussian_gru with one layer",
+                    "architecture {:?} with hidden {:?}, expected gaussian_gru with one layer (and no tanh_mean)",
                     config.arch, config.hidden
                 ),
             });

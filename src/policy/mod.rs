@@ -60,6 +60,10 @@ pub struct PolicyConfig {
     /// Per-dimension observation normalisation `(obs - mean) / std`, if any.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub obs_norm: Option<ObsNorm>,
+    /// The mean squashed into the action bounds, `mid + half * tanh(x)` of the last layer's
+    /// output `x` (SAC's deterministic actor); absent: the last layer's output is the mean.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tanh_mean: Option<TanhBounds>,
     /// Where the weights came from (free-form: command, data, seed, epochs...).
     #[serde(default)]
     pub provenance: serde_json::Value,
@@ -73,6 +77,24 @@ pub enum Activation {
     #[default]
     Relu,
     Tanh,
+}
+
+/// Box bounds for [`PolicyConfig::tanh_mean`]: `mid = (high + low) / 2`, `half = (high - low) / 2`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TanhBounds {
+    pub low: Vec<f32>,
+    pub high: Vec<f32>,
+}
+
+impl TanhBounds {
+    /// `(mid, half)` per dimension, in f32 as every user of the bounds computes them.
+    pub fn mid_half(&self) -> (Vec<f32>, Vec<f32>) {
+        self.low
+            .iter()
+            .zip(&self.high)
+            .map(|(l, h)| ((h + l) * 0.5, (h - l) * 0.5))
+            .unzip()
+    }
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -94,6 +116,8 @@ pub struct GaussianMlp {
     layers: Vec<(Var, Var)>,
     log_std: Var,
     norm: Option<Normaliser>,
+    /// `(mid [1, act], half [1, act])` when `config.tanh_mean` is set.
+    squash: Option<(Tensor, Tensor)>,
     device: Device,
 }
 
@@ -134,11 +158,13 @@ impl GaussianMlp {
                 hidden: hidden.to_vec(),
                 activation: Activation::Relu,
                 obs_norm: None,
+                tanh_mean: None,
                 provenance: serde_json::json!({ "init_seed": seed }),
             },
             layers,
             log_std,
             norm: None,
+            squash: None,
             device,
         })
     }
@@ -165,11 +191,17 @@ impl GaussianMlp {
             });
         }
         let norm = config.obs_norm.clone();
+        let squash =
+            squash_tensors(&config, &Device::Cpu).map_err(|problem| PolicyError::Checkpoint {
+                path: "(in memory)".into(),
+                problem,
+            })?;
         let mut p = GaussianMlp {
             config,
             layers,
             log_std,
             norm: None,
+            squash,
             device: Device::Cpu,
         };
         if let Some(n) = norm {
@@ -228,6 +260,9 @@ impl GaussianMlp {
                     Activation::Tanh => x.tanh()?,
                 };
             }
+        }
+        if let Some((mid, half)) = &self.squash {
+            x = x.tanh()?.broadcast_mul(half)?.broadcast_add(mid)?;
         }
         Ok(x)
     }
@@ -305,11 +340,13 @@ impl GaussianMlp {
         }
         let log_std = take("log_std".into(), &[config.act_dim])?;
         let norm = config.obs_norm.clone();
+        let squash = squash_tensors(&config, &device).map_err(bad)?;
         let mut p = GaussianMlp {
             config,
             layers,
             log_std,
             norm: None,
+            squash,
             device,
         };
         if let Some(n) = norm {
@@ -403,6 +440,19 @@ impl Policy {
             Policy::Gru(p) => p.save(dir),
         }
     }
+}
+
+/// `config.tanh_mean` as `(mid, half)` tensors `[1, act_dim]`, sizes checked.
+fn squash_tensors(config: &PolicyConfig, dev: &Device) -> Result<Option<(Tensor, Tensor)>, String> {
+    let Some(b) = &config.tanh_mean else {
+        return Ok(None);
+    };
+    if b.low.len() != config.act_dim || b.high.len() != config.act_dim {
+        return Err("tanh_mean bounds do not fit act_dim".into());
+    }
+    let (mid, half) = b.mid_half();
+    let t = |v: Vec<f32>| Tensor::from_vec(v, (1, config.act_dim), dev).map_err(|e| e.to_string());
+    Ok(Some((t(mid)?, t(half)?)))
 }
 
 /// An [`ObsNorm`] as tensors, applied to `[N, obs_dim]` batches.

@@ -95,6 +95,25 @@ impl NpRandom {
         rng
     }
 
+    /// The generator's whole state (state and increment, as four little-endian u64 words), so a
+    /// resumed run draws exactly what an uninterrupted one would.
+    pub fn to_words(&self) -> [u64; 4] {
+        [
+            self.state as u64,
+            (self.state >> 64) as u64,
+            self.inc as u64,
+            (self.inc >> 64) as u64,
+        ]
+    }
+
+    /// The generator [`NpRandom::to_words`] described.
+    pub fn from_words(w: [u64; 4]) -> Self {
+        NpRandom {
+            state: (w[0] as u128) | ((w[1] as u128) << 64),
+            inc: (w[2] as u128) | ((w[3] as u128) << 64),
+        }
+    }
+
     fn step(&mut self) {
         self.state = self.state.wrapping_mul(PCG_MULT).wrapping_add(self.inc);
     }
@@ -138,6 +157,17 @@ mod tests {
         let xc: Vec<u64> = (0..4).map(|_| c.next_u64()).collect();
         assert_eq!(xa, xb);
         assert_ne!(xa, xc);
+    }
+
+    #[test]
+    fn state_words_round_trip() {
+        let mut a = NpRandom::from_seed(3);
+        a.next_u64();
+        let mut b = NpRandom::from_words(a.to_words());
+        assert_eq!(
+            (0..5).map(|_| a.next_u64()).collect::<Vec<_>>(),
+            (0..5).map(|_| b.next_u64()).collect::<Vec<_>>()
+        );
     }
 
     #[test]

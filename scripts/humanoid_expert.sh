@@ -1,0 +1,27 @@
+#!/usr/bin/env bash
+# Makes (or goes on making) pairlab's own Humanoid-v5 expert with SAC (SB3's MuJoCo defaults),
+# in as many sittings as it takes: the run writes a resume state every CHECKPOINT_EVERY steps,
+# and this script passes --resume whenever OUT_DIR already has one, so a stopped or killed run
+# continues bit-identically to one that never stopped. Logs are appended to OUT_DIR.log.
+# usage: bash scripts/humanoid_expert.sh OUT_DIR          (runs in the foreground)
+#   STEPS=3000000            total env steps
+#   CHECKPOINT_EVERY=25000   resume-state cadence (each save writes the filled replay buffer,
+#                            up to 2.9 GB for Humanoid at 1M transitions)
+#   SEED=0
+#   NICE=15                  niceness (the machine is shared)
+#   PAIRLAB=path/to/pairlab  the binary (default ./target/release/pairlab)
+# In the background: nohup bash scripts/humanoid_expert.sh /work/humanoid-sac >/dev/null 2>&1 &
+# Afterwards: pairlab eval --checkpoint OUT_DIR --episodes 100 --json
+set -euo pipefail
+cd "$(dirname "$0")/.."
+out=${1:?usage: bash scripts/humanoid_expert.sh OUT_DIR}
+P=${PAIRLAB:-./target/release/pairlab}
+[ -x "$P" ] || cargo build --release --bin pairlab
+resume=()
+if [ -f "$out/resume/state.json" ] || [ -f "$out/resume.old/state.json" ]; then
+  resume=(--resume)
+  echo "resuming $out" >&2
+fi
+exec nice -n "${NICE:-15}" "$P" train sac --env Humanoid-v5 --out "$out" \
+  --steps "${STEPS:-3000000}" --checkpoint-every "${CHECKPOINT_EVERY:-25000}" \
+  --seed "${SEED:-0}" --eval-episodes 100 "${resume[@]}" >>"$out.log" 2>&1

@@ -1,0 +1,154 @@
+//! `pairlab train sac` end to end on Pusher-v5 with small networks: a run stopped (at its end, or
+//! by `kill -9` after a periodic resume state) and resumed ends with the same bits as a run that
+//! never stopped; what cannot be resumed is refused; the exported actor loads in `eval`.
+
+use std::path::Path;
+use std::process::{Command, Output};
+use std::time::{Duration, Instant};
+
+const SMALL: &[&str] = &[
+    "train",
+    "sac",
+    "--env",
+    "Pusher-v5",
+    "--learning-starts",
+    "500",
+    // Smaller than the run: the ring buffer wraps before the end.
+    "--buffer-size",
+    "2000",
+    "--hidden",
+    "64,64",
+    "--batch",
+    "64",
+    "--checkpoint-every",
+    "1000",
+    "--log-every",
+    "500",
+    "--eval-episodes",
+    "0",
+];
+
+fn sac(out: &Path, steps: usize, extra: &[&str]) -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_pairlab"));
+    c.args(SMALL)
+        .args([
+            "--out",
+            out.to_str().unwrap(),
+            "--steps",
+            &steps.to_string(),
+        ])
+        .args(extra);
+    c
+}
+
+fn ok(o: Output) -> String {
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+fn refused(o: Output, words: &str) {
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "should have failed");
+    assert!(err.contains(words), "expected {words:?} in: {err}");
+}
+
+fn bytes(p: &Path) -> Vec<u8> {
+    std::fs::read(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()))
+}
+
+/// The metrics without their timings.
+fn untimed(dir: &Path) -> Vec<serde_json::Value> {
+    let v: Vec<serde_json::Value> =
+        serde_json::from_slice(&bytes(&dir.join("metrics.json"))).unwrap();
+    v.into_iter()
+        .map(|mut r| {
+            r["steps_per_second"] = 0.into();
+            r
+        })
+        .collect()
+}
+
+fn same_run(a: &Path, b: &Path) {
+    for f in [
+        "model.safetensors",
+        "config.json",
+        "resume/nets.safetensors",
+        "resume/buffer.bin",
+    ] {
+        assert!(bytes(&a.join(f)) == bytes(&b.join(f)), "{f} differs");
+    }
+    assert_eq!(untimed(a), untimed(b));
+}
+
+#[test]
+fn a_resumed_run_is_bit_identical_to_an_uninterrupted_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let (whole, parts, killed) = (
+        dir.path().join("whole"),
+        dir.path().join("parts"),
+        dir.path().join("killed"),
+    );
+    let total = 3000;
+    let summary: serde_json::Value =
+        serde_json::from_str(&ok(sac(&whole, total, &[]).output().unwrap())).unwrap();
+    assert_eq!(summary["steps"], total);
+
+    // Stopped at its end mid-episode (episodes are 100 steps), then resumed with more steps.
+    ok(sac(&parts, 1750, &[]).output().unwrap());
+    let s: serde_json::Value =
+        serde_json::from_slice(&bytes(&parts.join("resume/state.json"))).unwrap();
+    assert_eq!(s["steps"], 1750);
+    let out = ok(sac(&parts, total, &["--resume"]).output().unwrap());
+    let summary: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(summary["resumed_from"], 1750);
+    same_run(&whole, &parts);
+
+    // Killed with SIGKILL once a periodic resume state exists, then resumed.
+    let mut child = sac(&killed, total, &[])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let t0 = Instant::now();
+    while !killed.join("resume/state.json").exists() {
+        assert!(t0.elapsed() < Duration::from_secs(60), "no resume state");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let s: serde_json::Value =
+        serde_json::from_slice(&bytes(&killed.join("resume/state.json"))).unwrap();
+    let at = s["steps"].as_u64().unwrap();
+    assert!(at.is_multiple_of(1000), "a periodic state, at {at}");
+    ok(sac(&killed, total, &["--resume"]).output().unwrap());
+    same_run(&whole, &killed);
+
+    // What cannot be resumed is refused, and nothing is overwritten by a fresh start.
+    let empty = dir.path().join("empty");
+    refused(
+        sac(&empty, total, &["--resume"]).output().unwrap(),
+        "no resume state",
+    );
+    refused(sac(&whole, total, &[]).output().unwrap(), "--resume");
+    refused(
+        sac(&whole, 4000, &["--resume", "--gamma", "0.98"])
+            .output()
+            .unwrap(),
+        "gamma: was 0.99, now 0.98",
+    );
+    refused(
+        sac(&whole, 2000, &["--resume"]).output().unwrap(),
+        "past --steps 2000",
+    );
+    same_run(&whole, &parts);
+
+    // The exported actor is an ordinary policy checkpoint.
+    let o = Command::new(env!("CARGO_BIN_EXE_pairlab"))
+        .args(["eval", "--checkpoint", whole.to_str().unwrap()])
+        .args(["--episodes", "2", "--json"])
+        .output()
+        .unwrap();
+    let e: serde_json::Value = serde_json::from_str(&ok(o)).unwrap();
+    assert_eq!(e["episodes"], 2);
+    assert!(e["mean_return"].as_f64().unwrap().is_finite());
+}
