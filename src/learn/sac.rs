@@ -347,12 +347,19 @@ impl Adam {
         let step_size = (self.lr / bc1) as f32;
         let bc2_sqrt = bc2.sqrt() as f32;
         for (k, (p, g)) in params.iter_mut().zip(grads).enumerate() {
+            // Zipped slices (no bounds checks), so the loop vectorises; the same f32 operations
+            // in the same order for every element either way.
             let (m, v) = (&mut self.m[k], &mut self.v[k]);
-            for j in 0..p.len() {
-                m[j] = Self::B1 * m[j] + (1.0 - Self::B1) * g[j];
-                v[j] = Self::B2 * v[j] + (1.0 - Self::B2) * g[j] * g[j];
-                let denom = v[j].sqrt() / bc2_sqrt + Self::EPS;
-                p[j] -= step_size * m[j] / denom;
+            for (((p, g), m), v) in p
+                .iter_mut()
+                .zip(g.iter())
+                .zip(m.iter_mut())
+                .zip(v.iter_mut())
+            {
+                *m = Self::B1 * *m + (1.0 - Self::B1) * g;
+                *v = Self::B2 * *v + (1.0 - Self::B2) * g * g;
+                let denom = v.sqrt() / bc2_sqrt + Self::EPS;
+                *p -= step_size * *m / denom;
             }
         }
     }
