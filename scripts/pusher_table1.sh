@@ -9,7 +9,7 @@
 #   PAIRLAB=path/to/pairlab   the binary (default ./target/release/pairlab)
 #   PAIRS=4500                synthetic pairs per DPO run (the paper's)
 #   HUMAN_PAIRS=1000          simulated-human pairs (the paper's human count)
-#   ROUNDS=4                  on-policy rounds
+#   ROUNDS=3                  on-policy rounds
 #   SKIP_HUMAN=1              leave the simulated-human rows out
 # Writes OUT/rows.jsonl (one evaluation per row) and OUT/table.md; wall times in OUT/times.txt.
 set -euo pipefail
@@ -18,7 +18,7 @@ out=${1:?usage: bash scripts/pusher_table1.sh OUT}
 P=${PAIRLAB:-./target/release/pairlab}
 pairs=${PAIRS:-4500}
 human_pairs=${HUMAN_PAIRS:-1000}
-rounds=${ROUNDS:-4}
+rounds=${ROUNDS:-3}
 final=1000
 mkdir -p "$out"
 export PAIRLAB=$P
@@ -31,7 +31,8 @@ timed() { # timed LABEL command...: runs it, appends "LABEL: N s" to times.txt
   shift
   t0=$(date +%s)
   "$@"
-  echo "$label: $(( $(date +%s) - t0 )) s" | tee -a "$out/times.txt"
+  # To times.txt and stderr only: a caller's stdout may be a JSON file.
+  echo "$label: $(( $(date +%s) - t0 )) s" | tee -a "$out/times.txt" >&2
 }
 
 row() { # row BASE_NAME ROW_NAME CHECKPOINT BASE_CHECKPOINT [NOTE]
