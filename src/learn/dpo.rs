@@ -770,6 +770,14 @@ mod tests {
     use crate::policy::gru::GaussianGru;
     use crate::sim::{EnvId, EnvSpec};
 
+    /// The defaults with summed log-likelihoods: the hand computations below sum.
+    fn summed() -> DpoConfig {
+        DpoConfig {
+            length_norm: false,
+            ..DpoConfig::default()
+        }
+    }
+
     #[test]
     fn log_sigmoid_is_exact_and_stable() {
         let x = Tensor::new(
@@ -836,7 +844,7 @@ mod tests {
     }
 
     fn traj_logp(net: &GaussianMlp, t: &Trajectory) -> f64 {
-        let r = rows(t, "x", &DpoConfig::default()).unwrap();
+        let r = rows(t, "x", &summed()).unwrap();
         let o = Tensor::from_vec(r.obs, (r.len, 23), &Device::Cpu).unwrap();
         let a = Tensor::from_vec(r.act, (r.len, 7), &Device::Cpu).unwrap();
         net.log_prob(&o, &a)
@@ -868,8 +876,8 @@ mod tests {
             .enumerate()
             .map(|(k, (w, l, tie))| {
                 let (cw, cl) = (
-                    rows(w, "p", &DpoConfig::default()).unwrap(),
-                    rows(l, "p", &DpoConfig::default()).unwrap(),
+                    rows(w, "p", &summed()).unwrap(),
+                    rows(l, "p", &summed()).unwrap(),
                 );
                 let mut ref_mean = Vec::new();
                 for r in [&cw, &cl] {
@@ -902,7 +910,7 @@ mod tests {
                 variant,
                 beta,
                 lambda: 0.7,
-                ..DpoConfig::default()
+                ..summed()
             };
             let (delta, l) = loss(&policy, &base.log_std().detach(), &b, &c).unwrap();
             let delta: Vec<f32> = delta.to_vec1().unwrap();
@@ -935,7 +943,7 @@ mod tests {
                 let mut kl = 0.0;
                 for (w, lo, _) in &pairs {
                     for t in [w, lo] {
-                        let r = rows(t, "x", &DpoConfig::default()).unwrap();
+                        let r = rows(t, "x", &summed()).unwrap();
                         let o = Tensor::from_vec(r.obs, (r.len, 23), &Device::Cpu).unwrap();
                         let mb: Vec<Vec<f32>> = base.mean(&o).unwrap().to_vec2().unwrap();
                         let mn: Vec<Vec<f32>> = net.mean(&o).unwrap().to_vec2().unwrap();
@@ -1022,8 +1030,8 @@ mod tests {
             .enumerate()
             .map(|(k, (w, l, tie))| {
                 let (cw, cl) = (
-                    rows(w, "p", &DpoConfig::default()).unwrap(),
-                    rows(l, "p", &DpoConfig::default()).unwrap(),
+                    rows(w, "p", &summed()).unwrap(),
+                    rows(l, "p", &summed()).unwrap(),
                 );
                 let (lw, mw) = reference(&base, &cw, 23, 7, &Device::Cpu).unwrap();
                 let (ll, ml) = reference(&base, &cl, 23, 7, &Device::Cpu).unwrap();
@@ -1049,7 +1057,7 @@ mod tests {
                 variant,
                 beta,
                 lambda: 0.7,
-                ..DpoConfig::default()
+                ..summed()
             };
             let (delta, l) = loss(&policy, &base.log_std().detach(), &b, &c).unwrap();
             let delta: Vec<f32> = delta.to_vec1().unwrap();
@@ -1118,7 +1126,7 @@ mod tests {
         let (mut kl, mut n) = (0.0, 0usize);
         for p in pairs {
             for t in [&p.chosen, &p.rejected] {
-                let r = rows(t, "x", &DpoConfig::default()).unwrap();
+                let r = rows(t, "x", &summed()).unwrap();
                 let o = Tensor::from_vec(r.obs, (r.len, 23), &Device::Cpu).unwrap();
                 let mb: Vec<Vec<f32>> = base.mean(&o).unwrap().to_vec2().unwrap();
                 let mn: Vec<Vec<f32>> = net.mean(&o).unwrap().to_vec2().unwrap();
@@ -1157,9 +1165,10 @@ mod tests {
                 epochs: 4,
                 lambda,
                 train_log_std,
+                batch: 1,
                 val_frac: 0.0,
                 eval_episodes: 0,
-                ..DpoConfig::default()
+                ..summed()
             };
             let (net, _, best) = train_dpo(dir.path(), &pairs, &c, Some(1), |_| {
                 ControlFlow::Continue(())
@@ -1184,5 +1193,24 @@ mod tests {
         let ls = |n: &GaussianMlp| n.log_std().to_vec1::<f32>().unwrap();
         assert_eq!(ls(&free), ls(&base));
         assert_ne!(ls(&run(0.0, true)), ls(&base));
+    }
+
+    #[test]
+    fn a_branch_window_and_length_norm_set_the_step_weights() {
+        let mut t = traj_of(9, 1.0, 4);
+        t.noise_window = Some([1, 3]);
+        let r = rows(&t, "w", &DpoConfig::default()).unwrap();
+        // Per step: each counted step 1/2, and the KL's total weight 1 spread over 4 states.
+        assert_eq!(r.lp_w, vec![0.0, 0.5, 0.5, 0.0]);
+        assert_eq!(r.kl_w, 0.25);
+        let r = rows(&t, "w", &summed()).unwrap();
+        assert_eq!(r.lp_w, vec![0.0, 1.0, 1.0, 0.0]);
+        assert_eq!(r.kl_w, 0.5);
+        let all = DpoConfig {
+            window_only: false,
+            ..summed()
+        };
+        let r = rows(&t, "w", &all).unwrap();
+        assert_eq!((r.lp_w, r.kl_w), (vec![1.0; 4], 1.0));
     }
 }
