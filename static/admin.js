@@ -36,7 +36,7 @@
       l.textContent = k + " ";
       const i = document.createElement("input");
       i.name = k;
-      i.dataset.type = v === null ? "nullable" : typeof v;
+      i.dataset.type = v === null ? "nullable" : Array.isArray(v) ? "array" : typeof v;
       if (typeof v === "boolean") { i.type = "checkbox"; i.checked = v; }
       else { i.value = v === null ? "" : String(v); i.size = typeof v === "string" ? 40 : 10; }
       l.append(i);
@@ -51,6 +51,7 @@
       const t = i.dataset.type;
       if (t === "boolean") params[i.name] = i.checked;
       else if (t === "number") params[i.name] = Number(i.value);
+      else if (t === "array") params[i.name] = i.value.split(",").map((x) => x.trim()).filter((x) => x).map((x) => (isNaN(Number(x)) ? x : Number(x)));
       else if (t === "nullable") { if (i.value !== "") params[i.name] = isNaN(Number(i.value)) ? i.value : Number(i.value); }
       else params[i.name] = i.value;
     }
@@ -62,18 +63,42 @@
     } catch (err) { say(err.message, true); }
   };
 
-  function plot(name, points) {
-    const w = 320, h = 160, p = 28;
-    if (!points.length) return "";
-    const xs = points.map((q) => q[0]), ys = points.map((q) => q[1]);
-    const [x0, x1, y0, y1] = [Math.min(...xs), Math.max(...xs), Math.min(...ys), Math.max(...ys)];
-    const sx = (x) => p + ((x - x0) / (x1 - x0 || 1)) * (w - 2 * p);
-    const sy = (y) => h - p - ((y - y0) / (y1 - y0 || 1)) * (h - 2 * p);
-    const d = points.map((q, i) => `${i ? "L" : "M"}${sx(q[0]).toFixed(1)},${sy(q[1]).toFixed(1)}`).join("");
-    return `<svg width="${w}" height="${h}" role="img" aria-label="${esc(name)}"><text x="${p}" y="14" font-size="12">${esc(name)}</text>` +
-      `<text x="2" y="${p}" font-size="10">${num(y1, 2)}</text><text x="2" y="${h - p}" font-size="10">${num(y0, 2)}</text>` +
-      `<path d="${d}" fill="none" stroke="#1a6" stroke-width="2"/></svg>`;
+  // A curve: one line per series, optional 95% CI bars ([x, y, ci] points), axes with their
+  // labels and extreme values, a zero line when zero is in range, hover values on the points.
+  const COLORS = ["#1a6", "#c50", "#36c", "#a3a", "#888"];
+  function chart(title, series, xLabel = "", yLabel = "") {
+    const names = Object.keys(series).filter((k) => series[k].length);
+    if (!names.length) return "";
+    const w = 380, h = 200, l = 52, r = 10, t = 22, b = 34;
+    const all = names.flatMap((k) => series[k]);
+    const lo = (q) => q[1] - (q[2] || 0), hi = (q) => q[1] + (q[2] || 0);
+    const xs = all.map((q) => q[0]);
+    let [x0, x1] = [Math.min(...xs), Math.max(...xs)];
+    let [y0, y1] = [Math.min(...all.map(lo)), Math.max(...all.map(hi))];
+    if (y0 === y1) { y0 -= 1; y1 += 1; }
+    const sx = (x) => l + ((x - x0) / (x1 - x0 || 1)) * (w - l - r);
+    const sy = (y) => h - b - ((y - y0) / (y1 - y0)) * (h - t - b);
+    let svg = `<svg width="${w}" height="${h}" role="img" aria-label="${esc(title)}"><text x="${l}" y="14" font-size="12">${esc(title)}</text>`;
+    svg += `<line x1="${l}" y1="${h - b}" x2="${w - r}" y2="${h - b}" stroke="currentColor" stroke-width="0.5"/><line x1="${l}" y1="${t}" x2="${l}" y2="${h - b}" stroke="currentColor" stroke-width="0.5"/>`;
+    svg += `<text x="${l - 4}" y="${sy(y1) + 4}" font-size="10" text-anchor="end">${num(y1, 2)}</text><text x="${l - 4}" y="${sy(y0)}" font-size="10" text-anchor="end">${num(y0, 2)}</text>`;
+    svg += `<text x="${l}" y="${h - b + 12}" font-size="10">${num(x0, 0)}</text><text x="${w - r}" y="${h - b + 12}" font-size="10" text-anchor="end">${num(x1, 0)}</text>`;
+    svg += `<text x="${(l + w - r) / 2}" y="${h - 4}" font-size="10" text-anchor="middle">${esc(xLabel)}</text>`;
+    svg += `<text x="10" y="${(t + h - b) / 2}" font-size="10" text-anchor="middle" transform="rotate(-90 10 ${(t + h - b) / 2})">${esc(yLabel)}</text>`;
+    if (y0 < 0 && y1 > 0) svg += `<line class="zero" x1="${l}" y1="${sy(0)}" x2="${w - r}" y2="${sy(0)}" stroke="currentColor" stroke-dasharray="3 3" stroke-width="0.5"/>`;
+    names.forEach((k, n) => {
+      const c = COLORS[n % COLORS.length], pts = series[k];
+      const d = pts.map((q, i) => `${i ? "L" : "M"}${sx(q[0]).toFixed(1)},${sy(q[1]).toFixed(1)}`).join("");
+      svg += `<path d="${d}" fill="none" stroke="${c}" stroke-width="2"/>`;
+      for (const q of pts) {
+        const X = sx(q[0]).toFixed(1);
+        if (q.length > 2) svg += `<line class="ci" x1="${X}" y1="${sy(lo(q)).toFixed(1)}" x2="${X}" y2="${sy(hi(q)).toFixed(1)}" stroke="${c}"/>`;
+        svg += `<circle cx="${X}" cy="${sy(q[1]).toFixed(1)}" r="3" fill="${c}"><title>${esc(k)}: ${num(q[0], 0)}, ${num(q[1])}${q.length > 2 ? " ± " + num(q[2]) : ""}</title></circle>`;
+      }
+      if (names.length > 1) svg += `<text x="${w - r}" y="${t + 12 * n + 10}" font-size="10" fill="${c}" text-anchor="end">${esc(k)}</text>`;
+    });
+    return svg + "</svg>";
   }
+  const plot = (name, points) => chart(name, { [name]: points }, "epoch / step");
 
   function select(id) { selected = id; logsAfter = 0; $("logs").textContent = ""; $("detail").hidden = false; $("detail-id").textContent = id; }
 
@@ -82,7 +107,9 @@
     const r = await api(`/api/v1/jobs/${selected}?logs_after=${logsAfter}`);
     for (const l of r.logs) { $("logs").textContent += `${new Date(l.at).toLocaleTimeString()}  ${l.line}\n`; logsAfter = l.id; }
     const series = (r.job.metrics && r.job.metrics.series) || {};
-    $("plots").innerHTML = Object.entries(series).map(([k, v]) => plot(k, v)).join("");
+    const curves = (r.job.metrics && r.job.metrics.curves) || {};
+    $("plots").innerHTML = Object.entries(curves).map(([k, c]) => chart(k, c.series || {}, c.x, c.y)).join("") +
+      Object.entries(series).map(([k, v]) => plot(k, v)).join("");
   }
 
   // A paired difference: mean ± CI, the win rate, and whether the CI excludes zero.

@@ -275,8 +275,10 @@ async fn dpo_from_stored_preferences_is_trained_evaluated_and_tabled() {
     .await;
     let v = wait_job(b, id, 240).await;
     assert_eq!(v["job"]["state"], "succeeded", "{v}");
+    let curve = &v["job"]["metrics"]["curves"]["paired difference vs base"];
+    assert_eq!(curve["x"], "labelled pairs", "{curve}");
     for s in ["random", "gap", "uncertainty"] {
-        let points = v["job"]["metrics"]["series"][s].as_array().unwrap();
+        let points = curve["series"][s].as_array().unwrap();
         assert_eq!(
             points
                 .iter()
@@ -284,6 +286,11 @@ async fn dpo_from_stored_preferences_is_trained_evaluated_and_tabled() {
                 .collect::<Vec<_>>(),
             [2.0, 4.0],
             "{s}"
+        );
+        // [labels, paired difference, its 95% CI]: the CI of two paired episodes is finite.
+        assert!(
+            points.iter().all(|p| p[2].as_f64().unwrap() >= 0.0),
+            "{s}: {points:?}"
         );
     }
     assert!(v["logs"].as_array().unwrap().iter().any(|l| {
@@ -300,6 +307,82 @@ async fn dpo_from_stored_preferences_is_trained_evaluated_and_tabled() {
         .filter(|e| e["job_id"] == id && e["change"].is_f64())
         .count();
     assert_eq!(rows, 6);
+
+    // The iterative loop on the stored pairs: 2 random seed pairs, then 2 rounds of 1 pair
+    // chosen by each strategy under the current policy, retrained from the base each round.
+    let id = launch(
+        b,
+        "active_learning",
+        json!({"base": base, "mode": "iterative", "seed_pairs": 2, "rounds": 2, "batch": 1, "strategies": ["random", "uncertainty"], "epochs": 1, "eval_episodes": 2, "final_eval_episodes": 2}),
+    )
+    .await;
+    let v = wait_job(b, id, 240).await;
+    assert_eq!(v["job"]["state"], "succeeded", "{v}");
+    let rounds = v["job"]["metrics"]["summary"]["rounds"].as_array().unwrap();
+    assert_eq!(
+        rounds
+            .iter()
+            .map(|r| (
+                r["strategy"].as_str().unwrap(),
+                r["pairs"].as_u64().unwrap()
+            ))
+            .collect::<Vec<_>>(),
+        [
+            ("random", 2),
+            ("random", 3),
+            ("random", 4),
+            ("uncertainty", 2),
+            ("uncertainty", 3),
+            ("uncertainty", 4)
+        ],
+        "{rounds:?}"
+    );
+    assert!(rounds.iter().all(|r| r["paired"]["ci95"].is_f64()));
+    // Round 0 is the same for every strategy (the same seed pairs, the same DPO seed).
+    assert_eq!(rounds[0]["mean_return"], rounds[3]["mean_return"]);
+
+    // On-policy rounds: fresh candidate pairs from the current policy each round.
+    let id = launch(
+        b,
+        "active_learning",
+        json!({"base": base, "mode": "iterative", "on_policy": true, "pool": 3, "seed_pairs": 2, "rounds": 1, "batch": 2, "strategies": ["uncertainty"], "epochs": 1, "eval_episodes": 2, "final_eval_episodes": 2}),
+    )
+    .await;
+    let v = wait_job(b, id, 240).await;
+    assert_eq!(v["job"]["state"], "succeeded", "{v}");
+    let pts = v["job"]["metrics"]["curves"]["paired difference vs base"]["series"]["uncertainty"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| p[0].as_f64().unwrap())
+        .collect::<Vec<_>>();
+    assert_eq!(pts, [2.0, 4.0]);
+
+    // Iterative settings that cannot run are refused at queue time, naming the parameter.
+    for (params, says) in [
+        (
+            json!({"base": base, "mode": "iterative", "rounds": 0}),
+            "rounds",
+        ),
+        (
+            json!({"base": base, "mode": "iterative", "on_policy": true, "pool": 3, "batch": 5}),
+            "pool",
+        ),
+        (json!({"base": base, "strategies": ["largest"]}), "largest"),
+        (json!({"base": base, "strategies": []}), "strategies"),
+    ] {
+        let (s, v) = api_post(
+            b,
+            "/api/v1/jobs",
+            json!({"kind": "active_learning", "params": params}),
+        )
+        .await;
+        assert_eq!(s, 422, "{params}: {v}");
+        assert!(
+            v["error"]["message"].as_str().unwrap().contains(says),
+            "{params}: {v}"
+        );
+    }
 }
 
 #[tokio::test(flavor = "multi_thread")]

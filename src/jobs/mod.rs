@@ -22,7 +22,8 @@ use crate::learn::bc::{BcArch, BcConfig, train_bc};
 use crate::learn::dpo::{DpoConfig, DpoLoss, Variant, train_dpo};
 use crate::learn::eval::{EvalSummary, evaluate, paired};
 use crate::learn::ppo::{PpoConfig, train_ppo};
-use crate::learn::prefs::{Score, load_pairs};
+use crate::learn::prefs::{LoadedPair, Score, load_pairs};
+use crate::learn::select::{self, CandidateConfig, Strategy};
 use crate::render::job::RenderChoice;
 use crate::rollout::{PolicyChoice, RolloutConfig, rollout_to_file};
 use crate::sim::{EnvId, EnvSpec};
@@ -139,15 +140,46 @@ impl JobSpec {
             JobSpec::ActiveLearning(a) => {
                 exists("base checkpoint", &a.base)?;
                 a.variant.parse::<Variant>().map_err(|e| e.to_string())?;
-                if a.sizes.is_empty() || a.sizes.contains(&0) {
-                    return Err("sizes must be a non-empty list of positive dataset sizes".into());
+                if a.strategies.is_empty() {
+                    return Err(
+                        "strategies must name at least one of random, gap, uncertainty".into(),
+                    );
                 }
-                for s in &a.strategies {
-                    if !matches!(s.as_str(), "random" | "gap" | "uncertainty") {
-                        return Err(format!(
-                            "unknown strategy {s:?}: use random, gap or uncertainty"
-                        ));
+                match a.mode {
+                    ActiveMode::Sweep => {
+                        if a.sizes.is_empty() || a.sizes.contains(&0) {
+                            return Err(
+                                "sizes must be a non-empty list of positive dataset sizes".into()
+                            );
+                        }
                     }
+                    ActiveMode::Iterative => {
+                        if a.rounds == 0 || a.batch == 0 || a.seed_pairs < 2 {
+                            return Err(format!(
+                                "iterative active learning needs rounds >= 1, batch >= 1 and seed_pairs >= 2 (rounds {}, batch {}, seed_pairs {})",
+                                a.rounds, a.batch, a.seed_pairs
+                            ));
+                        }
+                        if a.on_policy && a.pool < a.batch.max(a.seed_pairs) {
+                            return Err(format!(
+                                "pool ({}) must hold at least batch ({}) and seed_pairs ({}) candidates",
+                                a.pool, a.batch, a.seed_pairs
+                            ));
+                        }
+                        if let Some(t) = a.temperature
+                            && !(t > 0.0 && t.is_finite())
+                        {
+                            return Err(format!("temperature must be > 0, got {t}"));
+                        }
+                        if a.branch == Some(0) {
+                            return Err("branch must be at least 1 step (or null)".into());
+                        }
+                    }
+                }
+                if a.final_eval_episodes < 2 {
+                    return Err(
+                        "final_eval_episodes must be at least 2 (for a confidence interval)".into(),
+                    );
                 }
                 Ok(())
             }
@@ -485,22 +517,68 @@ fn beta_step() -> f64 {
     0.05
 }
 
-/// The paper's active-learning sweep (its Algorithm 1): the dataset starts with `seed_pairs`
-/// (5) random pairs, the same for every strategy, and grows to each size with the pairs each
-/// strategy picks next — `random`, `gap` (largest return gap first, the paper's), `uncertainty`
-/// (the base policy's own smallest |log pi(chosen) - log pi(rejected)| first, the design the
-/// paper names as better; MLP bases) — DPO trained on each, each result evaluated in the env.
+/// How an active-learning job grows its dataset.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ActiveMode {
+    /// The paper's Algorithm 1: one ordering per strategy, fixed by the base policy; DPO on
+    /// each prefix of `sizes`.
+    #[default]
+    Sweep,
+    /// Rounds: `batch` more pairs chosen by the current policy (the last round's result),
+    /// then DPO retrained from the base on every pair chosen so far, evaluated, and made the
+    /// current policy. With `on_policy`, each round's candidates are fresh pairs rolled out
+    /// from the current policy and labelled synthetically.
+    Iterative,
+}
+
+/// The paper's active learning. `sweep` (its Algorithm 1): the dataset starts with
+/// `seed_pairs` (5) random pairs, the same for every strategy, and grows to each size with the
+/// pairs each strategy picks next — `random`, `gap` (largest return gap first, the paper's),
+/// `uncertainty` (the base policy's own smallest |log pi(chosen) - log pi(rejected)| first,
+/// the design the paper names as better) — DPO trained on each. `iterative`: the same start,
+/// then `rounds` rounds that re-select by the current policy (see [`ActiveMode`]). Every
+/// result is evaluated paired with the base on the same held-out seeds
+/// (`final_eval_seed..`), as a curve of the paired difference (with its 95% CI) against the
+/// label budget.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ActiveLearning {
     pub base: String,
+    #[serde(default)]
+    pub mode: ActiveMode,
+    /// `sweep`: the dataset sizes.
     #[serde(default = "sweep_sizes")]
     pub sizes: Vec<usize>,
     /// Random pairs every strategy starts from (the paper's 5).
     #[serde(default = "five")]
     pub seed_pairs: usize,
     #[serde(default = "strategies")]
-    pub strategies: Vec<String>,
+    pub strategies: Vec<Strategy>,
+    /// `iterative`: rounds after the seed pairs.
+    #[serde(default = "four")]
+    pub rounds: usize,
+    /// `iterative`: pairs added per round.
+    #[serde(default = "twenty_five")]
+    pub batch: usize,
+    /// `iterative`: candidates are fresh pairs from the current policy each round (synthetic
+    /// labels by `score`) instead of the stored labelled pairs.
+    #[serde(default)]
+    pub on_policy: bool,
+    /// `on_policy`: candidate pairs rolled out per round.
+    #[serde(default = "two_hundred")]
+    pub pool: usize,
+    /// `on_policy`: the pairs' noise scale (default: the paper's for the env, 1.25 Pusher,
+    /// 0.33 Humanoid).
+    #[serde(default)]
+    pub temperature: Option<f32>,
+    /// `on_policy`: a branch window (`rollout --group 2`'s default, 1 step); `null` samples
+    /// whole episodes.
+    #[serde(default = "default_branch")]
+    pub branch: Option<usize>,
+    /// `on_policy`: what the synthetic labels compare.
+    #[serde(default)]
+    pub score: Score,
     /// Synthetic by default: a sweep needs the largest size's labels.
     #[serde(default = "synthetic")]
     pub labels: Sources,
@@ -512,24 +590,35 @@ pub struct ActiveLearning {
     pub lr: f64,
     #[serde(default = "ten")]
     pub epochs: usize,
-    /// Per-epoch evaluation episodes (picks each run's best epoch).
-    #[serde(default = "ten")]
+    /// Per-epoch evaluation episodes (picks each run's kept epoch, on the selection seeds).
+    #[serde(default = "hundred")]
     pub eval_episodes: usize,
-    /// The evaluation of each run's result.
-    #[serde(default = "twenty")]
+    /// The evaluation of each run's result and of the base, on the same seeds.
+    #[serde(default = "two_hundred")]
     pub final_eval_episodes: usize,
+    #[serde(default = "final_seed")]
+    pub final_eval_seed: u64,
     #[serde(default)]
     pub seed: u64,
 }
 
+fn twenty_five() -> usize {
+    25
+}
+fn two_hundred() -> usize {
+    200
+}
+fn default_branch() -> Option<usize> {
+    Some(crate::rollout::DEFAULT_BRANCH_WINDOW)
+}
 fn five() -> usize {
     5
 }
 fn sweep_sizes() -> Vec<usize> {
     vec![5, 10, 25, 50, 100]
 }
-fn strategies() -> Vec<String> {
-    vec!["random".into(), "gap".into(), "uncertainty".into()]
+fn strategies() -> Vec<Strategy> {
+    vec![Strategy::Random, Strategy::Gap, Strategy::Uncertainty]
 }
 fn synthetic() -> Sources {
     Sources::Synthetic
@@ -617,7 +706,7 @@ impl Ctx {
             inner: Mutex::new(Inner {
                 progress: 0.0,
                 stage: "starting".into(),
-                metrics: json!({"series": {}, "summary": {}}),
+                metrics: json!({"series": {}, "curves": {}, "summary": {}}),
                 last_write: None,
             }),
         }
@@ -644,6 +733,23 @@ impl Ctx {
         }
         if let Some(a) = s.as_array_mut() {
             a.push(json!([x, y]));
+        }
+    }
+
+    /// Adds a point with its 95% CI to one series of a curve:
+    /// `metrics.curves[curve] = {"x": x label, "y": y label, "series": {name: [[x, y, ci], ...]}}`.
+    pub fn curve_point(&self, curve: &str, axes: [&str; 2], series: &str, point: [f64; 3]) {
+        let mut i = self.inner.lock().expect("job ctx");
+        let c = &mut i.metrics["curves"][curve];
+        if !c.is_object() {
+            *c = json!({"x": axes[0], "y": axes[1], "series": {}});
+        }
+        let s = &mut c["series"][series];
+        if !s.is_array() {
+            *s = json!([]);
+        }
+        if let Some(a) = s.as_array_mut() {
+            a.push(json!(point));
         }
     }
 
@@ -1285,12 +1391,148 @@ fn dpo_search(ctx: &Ctx, s: &DpoSearch) -> Result<(), JobEnd> {
     Ok(())
 }
 
+/// The paired-difference curve every active-learning job draws.
+const AL_CURVE: &str = "paired difference vs base";
+const AL_AXES: [&str; 2] = ["labelled pairs", "Δ return (95% CI)"];
+
+/// One DPO run of an active-learning job from the base on `subset`, saved as `name`, evaluated
+/// on the final seeds and paired with the base's evaluation there; reported as a point of the
+/// strategy's curve, a results-table row and a summary row. Returns the result's path.
+#[allow(clippy::too_many_arguments)]
+fn active_run(
+    ctx: &Ctx,
+    a: &ActiveLearning,
+    variant: Variant,
+    base: &str,
+    base_eval: &EvalSummary,
+    subset: &[LoadedPair],
+    strategy: Strategy,
+    name: &str,
+    progress: (usize, usize),
+    table: &mut Vec<Value>,
+) -> Result<PathBuf, JobEnd> {
+    let config = DpoConfig {
+        variant,
+        beta: a.beta,
+        lr: a.lr,
+        epochs: a.epochs,
+        eval_episodes: a.eval_episodes,
+        seed: a.seed,
+        ..DpoConfig::default()
+    };
+    let (run, runs) = progress;
+    let n = subset.len();
+    let r = train_dpo(Path::new(base), subset, &config, None, |e| {
+        ctx.progress(
+            (run as f64 + e.epoch as f64 / a.epochs as f64) / runs as f64,
+            &format!("{strategy} {n}: epoch {}", e.epoch),
+        )
+    });
+    let (policy, _, best_epoch) = stop(r, ctx.cancelled())?;
+    let dir = save_checkpoint(ctx, name, |d| policy.save(d))?;
+    let e = evaluate(
+        &dir,
+        a.final_eval_episodes,
+        a.final_eval_seed,
+        true,
+        1.0,
+        None,
+    )?;
+    let p = paired(&e, base_eval)?;
+    ctx.curve_point(
+        AL_CURVE,
+        AL_AXES,
+        &strategy.to_string(),
+        [n as f64, p.mean_diff, p.ci95],
+    );
+    ctx.log(format!(
+        "{strategy}, {n} pairs: {:.3} ± {:.3}, paired {:+.3} ± {:.3} ({}; kept epoch {best_epoch})",
+        e.mean_return,
+        e.ci95,
+        p.mean_diff,
+        p.ci95,
+        if p.significant() {
+            "the interval excludes zero"
+        } else {
+            "within noise"
+        }
+    ));
+    ctx.evaluation(
+        &format!("active learning job {}: {strategy}, {n} pairs", ctx.id),
+        Some(base),
+        &e,
+    )?;
+    table.push(json!({
+        "strategy": strategy, "pairs": n, "mean_return": e.mean_return, "ci95": e.ci95,
+        "paired": p, "best_epoch": best_epoch, "checkpoint": dir.display().to_string(),
+    }));
+    Ok(dir)
+}
+
 fn active_learning(ctx: &Ctx, a: &ActiveLearning) -> Result<(), JobEnd> {
-    use rand::SeedableRng;
-    use rand::seq::SliceRandom;
     let variant: Variant = a.variant.parse()?;
-    let pairs = preferences(ctx, a.labels, None, None)?;
     let base = canonical(&a.base);
+    let base_policy = crate::policy::Policy::load(Path::new(&base))?;
+    let stored = if a.mode == ActiveMode::Iterative && a.on_policy {
+        Vec::new()
+    } else {
+        preferences(ctx, a.labels, None, None)?
+    };
+    // The base on the final seeds, once: every point is paired with it.
+    let base_eval = evaluate(
+        Path::new(&base),
+        a.final_eval_episodes,
+        a.final_eval_seed,
+        true,
+        1.0,
+        None,
+    )?;
+    ctx.evaluation(&format!("base {base}"), None, &base_eval)?;
+    ctx.summary("base_eval_return", json!(base_eval.mean_return));
+    let mut table = Vec::new();
+    match a.mode {
+        ActiveMode::Sweep => sweep(
+            ctx,
+            a,
+            variant,
+            &base,
+            &base_policy,
+            &base_eval,
+            &stored,
+            &mut table,
+        )?,
+        ActiveMode::Iterative => iterate(
+            ctx,
+            a,
+            variant,
+            &base,
+            &base_policy,
+            &base_eval,
+            stored,
+            &mut table,
+        )?,
+    }
+    ctx.summary(
+        match a.mode {
+            ActiveMode::Sweep => "sweep",
+            ActiveMode::Iterative => "rounds",
+        },
+        json!(table),
+    );
+    Ok(())
+}
+
+#[allow(clippy::too_many_arguments)]
+fn sweep(
+    ctx: &Ctx,
+    a: &ActiveLearning,
+    variant: Variant,
+    base: &str,
+    base_policy: &crate::policy::Policy,
+    base_eval: &EvalSummary,
+    pairs: &[LoadedPair],
+    table: &mut Vec<Value>,
+) -> Result<(), JobEnd> {
     let sizes: Vec<usize> = a
         .sizes
         .iter()
@@ -1309,86 +1551,126 @@ fn active_learning(ctx: &Ctx, a: &ActiveLearning) -> Result<(), JobEnd> {
             pairs.len()
         )));
     }
-    let base_policy = crate::policy::Policy::load(Path::new(&base))?;
-    // The base, evaluated the same way, so each run's change shows in the results table.
-    let base_eval = evaluate(
-        Path::new(&base),
-        a.final_eval_episodes.max(2),
-        0,
-        true,
-        1.0,
-        None,
-    )?;
-    ctx.evaluation(&format!("base {base}"), None, &base_eval)?;
-    ctx.summary("base_eval_return", json!(base_eval.mean_return));
     let runs = a.strategies.len() * sizes.len();
     let mut run = 0usize;
-    let mut table = Vec::new();
-    for strategy in &a.strategies {
+    for &strategy in &a.strategies {
         // Algorithm 1: every strategy starts from the same `seed_pairs` random pairs and
-        // orders only the rest.
-        let mut shuffled: Vec<usize> = (0..pairs.len()).collect();
-        shuffled.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(a.seed));
+        // orders only the rest, by the base policy.
+        let shuffled = select::shuffled(pairs.len(), a.seed);
         let start = a.seed_pairs.min(shuffled.len());
-        let mut order: Vec<usize> = shuffled[start..].to_vec();
-        match strategy.as_str() {
-            "random" => {}
-            "gap" => {
-                let gap = |p: &crate::learn::prefs::LoadedPair| {
-                    (p.chosen.episode_return() - p.rejected.episode_return()).abs()
-                };
-                order.sort_by(|&i, &j| gap(&pairs[j]).total_cmp(&gap(&pairs[i])));
-            }
-            _ => {
-                let crate::policy::Policy::Mlp(net) = &base_policy else {
-                    return Err(JobEnd::Failed(
-                        "uncertainty selection needs a Gaussian MLP base".into(),
-                    ));
-                };
-                let mut margin = Vec::with_capacity(pairs.len());
-                for p in &pairs {
-                    let lc = crate::learn::dpo::mlp_trajectory_log_prob(net, &p.chosen)?;
-                    let lr = crate::learn::dpo::mlp_trajectory_log_prob(net, &p.rejected)?;
-                    margin.push((lc - lr).abs());
-                }
-                order.sort_by(|&i, &j| margin[i].total_cmp(&margin[j]));
-            }
-        }
-        let order: Vec<usize> = shuffled[..start].iter().chain(&order).copied().collect();
+        let rest = select::rank(strategy, &shuffled[start..], pairs, base_policy)?;
+        let order: Vec<usize> = shuffled[..start].iter().chain(&rest).copied().collect();
         for &size in &sizes {
             let subset: Vec<_> = order[..size].iter().map(|&i| pairs[i].clone()).collect();
-            let config = DpoConfig {
+            active_run(
+                ctx,
+                a,
                 variant,
-                beta: a.beta,
-                lr: a.lr,
-                epochs: a.epochs,
-                eval_episodes: a.eval_episodes,
-                seed: a.seed,
-                ..DpoConfig::default()
-            };
-            let r = train_dpo(Path::new(&base), &subset, &config, None, |e| {
-                ctx.progress(
-                    (run as f64 + e.epoch as f64 / a.epochs as f64) / runs as f64,
-                    &format!("{strategy} {size}: epoch {}", e.epoch),
-                )
-            });
-            let (policy, _, best_epoch) = stop(r, ctx.cancelled())?;
-            let dir = save_checkpoint(ctx, &format!("{strategy}-{size}"), |d| policy.save(d))?;
-            let e = evaluate(&dir, a.final_eval_episodes.max(2), 0, true, 1.0, None)?;
-            ctx.point(strategy, size as f64, e.mean_return);
-            ctx.log(format!(
-                "{strategy}, {size} pairs: {:.3} ± {:.3} (best epoch {best_epoch})",
-                e.mean_return, e.ci95
-            ));
-            ctx.evaluation(
-                &format!("active learning job {}: {strategy}, {size} pairs", ctx.id),
-                Some(&base),
-                &e,
+                base,
+                base_eval,
+                &subset,
+                strategy,
+                &format!("{strategy}-{size}"),
+                (run, runs),
+                table,
             )?;
-            table.push(json!({"strategy": strategy, "size": size, "mean_return": e.mean_return, "ci95": e.ci95}));
             run += 1;
         }
     }
-    ctx.summary("sweep", json!(table));
+    Ok(())
+}
+
+#[allow(clippy::too_many_arguments)]
+fn iterate(
+    ctx: &Ctx,
+    a: &ActiveLearning,
+    variant: Variant,
+    base: &str,
+    base_policy: &crate::policy::Policy,
+    base_eval: &EvalSummary,
+    stored: Vec<LoadedPair>,
+    table: &mut Vec<Value>,
+) -> Result<(), JobEnd> {
+    let env = base_policy.spec().id;
+    // On-policy candidates: `pool` pairs per round from seeds 3,000,000 + round * pool, apart
+    // from the selection (1,000,000..) and final (2,000,000..) seeds; the same for every
+    // strategy in round 0, where all start from the base.
+    let candidates = |policy: &crate::policy::Policy, path: &Path, round: usize| {
+        let mut c = CandidateConfig::defaults(env, a.pool, 3_000_000 + (round * a.pool) as u64);
+        c.temperature = a.temperature.unwrap_or(c.temperature);
+        c.branch = a.branch;
+        c.score = a.score;
+        select::candidate_pairs(policy, path, &c, None)
+    };
+    if !a.on_policy && stored.len() < a.seed_pairs + a.batch {
+        return Err(JobEnd::Failed(format!(
+            "only {} preference records: iterative active learning needs seed_pairs + batch = {} at least",
+            stored.len(),
+            a.seed_pairs + a.batch
+        )));
+    }
+    let runs = a.strategies.len() * (a.rounds + 1);
+    let mut run = 0usize;
+    for &strategy in &a.strategies {
+        // Round 0: the same random seed pairs for every strategy.
+        let (mut pool_pairs, order) = if a.on_policy {
+            let c = candidates(base_policy, Path::new(base), 0)?;
+            let n = c.len();
+            (c, select::shuffled(n, a.seed))
+        } else {
+            (stored.clone(), select::shuffled(stored.len(), a.seed))
+        };
+        let mut labelled: Vec<LoadedPair> = order[..a.seed_pairs]
+            .iter()
+            .map(|&i| pool_pairs[i].clone())
+            .collect();
+        // What is left to choose from (stored pools only; on-policy pools are replaced).
+        let mut left: Vec<usize> = order[a.seed_pairs..].to_vec();
+        let mut current_path = active_run(
+            ctx,
+            a,
+            variant,
+            base,
+            base_eval,
+            &labelled,
+            strategy,
+            &format!("{strategy}-r0"),
+            (run, runs),
+            table,
+        )?;
+        run += 1;
+        for round in 1..=a.rounds {
+            let current = crate::policy::Policy::load(&current_path)?;
+            if a.on_policy {
+                pool_pairs = candidates(&current, &current_path, round)?;
+                left = select::shuffled(pool_pairs.len(), a.seed + round as u64);
+            }
+            if left.is_empty() {
+                ctx.log(format!(
+                    "{strategy}: no unlabelled pairs left after {} labels; stopping",
+                    labelled.len()
+                ));
+                break;
+            }
+            let ranked = select::rank(strategy, &left, &pool_pairs, &current)?;
+            let take = a.batch.min(ranked.len());
+            labelled.extend(ranked[..take].iter().map(|&i| pool_pairs[i].clone()));
+            // Random's ranking is the pool's own order, so what is left keeps it.
+            left = ranked[take..].to_vec();
+            current_path = active_run(
+                ctx,
+                a,
+                variant,
+                base,
+                base_eval,
+                &labelled,
+                strategy,
+                &format!("{strategy}-r{round}"),
+                (run, runs),
+                table,
+            )?;
+            run += 1;
+        }
+    }
     Ok(())
 }

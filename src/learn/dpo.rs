@@ -308,6 +308,33 @@ pub fn mlp_trajectory_log_prob(
         .to_scalar::<f64>()?)
 }
 
+/// `sum_t log pi(a_t | o_t)` of a whole trajectory under either architecture (a GRU from
+/// h = 0 at reset over the whole episode, as rollouts run it).
+pub fn trajectory_log_prob(policy: &Policy, t: &Trajectory) -> Result<f64, DpoError> {
+    let gru = match policy {
+        Policy::Mlp(net) => return mlp_trajectory_log_prob(net, t),
+        Policy::Gru(g) => g,
+    };
+    let whole = DpoConfig {
+        window_only: false,
+        length_norm: false,
+        ..DpoConfig::default()
+    };
+    let r = rows(t, "selection", &whole)?;
+    if r.len == 0 {
+        return Ok(0.0);
+    }
+    let od = r.obs.len() / r.len;
+    let ad = r.act.len() / r.len;
+    let o = Tensor::from_vec(r.obs, (1, r.len, od), &Device::Cpu)?;
+    let a = Tensor::from_vec(r.act, (1, r.len, ad), &Device::Cpu)?;
+    Ok(gru
+        .log_prob(&o, &a)?
+        .to_dtype(candle_core::DType::F64)?
+        .sum_all()?
+        .to_scalar::<f64>()?)
+}
+
 /// Numerically stable `log σ(x) = −(relu(−x) + ln(1 + e^{−|x|}))`.
 pub fn log_sigmoid(x: &Tensor) -> candle_core::Result<Tensor> {
     let soft = (x.abs()?.neg()?.exp()? + 1.0)?.log()?;

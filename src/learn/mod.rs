@@ -6,3 +6,4 @@ pub mod eval;
 pub mod ppo;
 pub mod prefs;
 pub mod sac;
+pub mod select;
