@@ -92,6 +92,10 @@ pub struct ServeArgs {
     /// Job workers inside the server (0: leave jobs to `pairlab worker` processes) [default: 1]
     #[arg(long, env = "PAIRLAB_WORKERS")]
     pub workers: Option<usize>,
+    /// Run jobs on threads of the server process, not in supervised child processes (a job
+    /// that aborts or is killed for memory then takes the server with it).
+    #[arg(long, env = "PAIRLAB_JOBS_IN_PROCESS")]
+    pub jobs_in_process: bool,
     /// An admin API token to accept (at least 16 characters).
     #[arg(long, env = "PAIRLAB_ADMIN_TOKEN", hide_env_values = true)]
     pub admin_token: Option<String>,
@@ -209,6 +213,7 @@ pub fn serve(a: ServeArgs) -> anyhow::Result<()> {
         max_body: 1024 * file.max_body_kib.unwrap_or(1024),
         admin_token: a.admin_token.clone(),
         workers: a.workers.unwrap_or(1),
+        jobs_in_process: a.jobs_in_process,
     };
     tracing_subscriber::fmt()
         .with_env_filter(
@@ -243,6 +248,13 @@ pub struct WorkerArgs {
     /// Jobs run at once.
     #[arg(long, default_value_t = 1)]
     pub workers: usize,
+    /// Run jobs on threads of this process, not in supervised child processes.
+    #[arg(long)]
+    pub jobs_in_process: bool,
+    /// Run one job, already claimed by the worker that started this process, and exit (how a
+    /// worker runs each job in its own process).
+    #[arg(long, hide = true)]
+    pub job: Option<i64>,
 }
 
 /// Runs jobs from the project's database until Ctrl-C / SIGTERM (a job running then is marked
@@ -261,7 +273,17 @@ pub fn worker(a: WorkerArgs) -> anyhow::Result<()> {
         let objects =
             Objects::open(&data).with_context(|| format!("data dir {}", data.display()))?;
         let store = Store::open(&database, WriterConfig::default()).await?;
-        pairlab::jobs::worker::spawn(store, objects, a.workers);
+        if let Some(id) = a.job {
+            return pairlab::jobs::worker::run_one(store, objects, id)
+                .await
+                .map_err(anyhow::Error::msg);
+        }
+        let runner = if a.jobs_in_process {
+            pairlab::jobs::worker::Runner::InProcess
+        } else {
+            pairlab::jobs::worker::Runner::child(&data, &database)?
+        };
+        pairlab::jobs::worker::spawn(store, objects, a.workers, runner);
         println!("worker: {} job slots on {database}", a.workers);
         web::shutdown().await;
         anyhow::Ok(())

@@ -606,3 +606,109 @@ async fn datasets_and_checkpoints_upload_checked_and_become_artifacts() {
         .count();
     assert_eq!(leftovers, 2, "no temporary files left behind");
 }
+
+/// The pids of `pairlab worker ... --job ID` processes.
+fn job_processes(id: i64) -> Vec<i32> {
+    let mut pids = Vec::new();
+    for e in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Ok(pid) = e.file_name().to_string_lossy().parse::<i32>() else {
+            continue;
+        };
+        let Ok(cmd) = std::fs::read(e.path().join("cmdline")) else {
+            continue;
+        };
+        let args: Vec<String> = cmd
+            .split(|&b| b == 0)
+            .map(|a| String::from_utf8_lossy(a).into_owned())
+            .collect();
+        if args.iter().any(|a| a == "worker")
+            && args
+                .windows(2)
+                .any(|w| w[0] == "--job" && w[1] == id.to_string())
+        {
+            pids.push(pid);
+        }
+    }
+    pids
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn no_job_request_can_take_the_server_down() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = project(dir.path());
+    let server = start(&data, &[]);
+    let b = &server.base;
+    let base = small_base(dir.path());
+
+    // The requests: each refused at queue time, naming the parameter and its range
+    // (or what it would need against what the machine has).
+    for (kind, params, says) in [
+        (
+            "evaluate",
+            json!({"checkpoint": base, "episodes": 10_000_000_000_000u64}),
+            "episodes must be 2 to 1000000, got 10000000000000",
+        ),
+        (
+            "train_ppo",
+            json!({"n_envs": 100_000_000_000u64, "steps": 1}),
+            "n_envs must be 1 to 4096",
+        ),
+        (
+            "generate_pairs",
+            json!({"policy": "random", "pairs": 1_000_000}),
+            "GB in memory",
+        ),
+        (
+            "train_dpo",
+            json!({"base": base, "epochs": 0}),
+            "epochs must be 1 to",
+        ),
+        (
+            "active_learning",
+            json!({"base": base, "final_eval_episodes": 5_000_000}),
+            "final_eval_episodes must be 2 to 1000000",
+        ),
+    ] {
+        let (s, v) = api_post(b, "/api/v1/jobs", json!({"kind": kind, "params": params})).await;
+        assert_eq!(s, 422, "{kind} {params}: {v}");
+        assert_eq!(v["error"]["code"], "bad_job", "{v}");
+        assert!(
+            v["error"]["message"].as_str().unwrap().contains(says),
+            "{kind}: {v}"
+        );
+    }
+
+    // A job runs in its own process: killed there (as the OOM killer would), the job fails
+    // with the reason and the server goes on serving labelers and jobs.
+    let id = launch(
+        b,
+        "train_ppo",
+        json!({"env": "Pusher-v5", "steps": 5_000_000}),
+    )
+    .await;
+    wait_running(b, id).await;
+    let pids = job_processes(id);
+    assert_eq!(pids.len(), 1, "one process for job {id}: {pids:?}");
+    assert_ne!(pids[0] as u32, server.child.id(), "not the server itself");
+    assert!(
+        std::process::Command::new("kill")
+            .args(["-9", &pids[0].to_string()])
+            .status()
+            .unwrap()
+            .success()
+    );
+    let v = wait_job(b, id, 60).await;
+    assert_eq!(v["job"]["state"], "failed", "{v}");
+    assert!(
+        v["job"]["error"].as_str().unwrap().contains("SIGKILL"),
+        "{v}"
+    );
+    let ann = Labeler::join(b, &new_labeler(b, "ann").await).await;
+    let q = ann.queue().await;
+    assert_eq!(
+        ann.answer(q[0]["id"].as_str().unwrap(), "left").await.0,
+        200
+    );
+    let id = launch(b, "evaluate", json!({"checkpoint": base, "episodes": 2})).await;
+    assert_eq!(wait_job(b, id, 60).await["job"]["state"], "succeeded");
+}

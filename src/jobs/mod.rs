@@ -4,6 +4,7 @@
 //! and leaves a final state: succeeded, failed (with the error) or cancelled. Files a job makes
 //! go to `<data>/jobs/<id>/` and are recorded as artifacts once complete.
 
+pub mod limits;
 pub mod worker;
 
 use std::ops::ControlFlow;
@@ -61,8 +62,102 @@ impl JobSpec {
         }
     }
 
-    /// Checks what can be checked before queueing (values in range, files that must exist).
-    pub fn check(&self) -> Result<(), String> {
+    /// Checks what can be checked before queueing and again before running: every count in
+    /// its range ([`limits`]), the memory and disk a job plans against what `m` has free,
+    /// settings that could only fail later, files that must exist.
+    pub fn check(&self, m: &limits::Machine) -> Result<(), String> {
+        self.bounds(m)?;
+        self.settings()
+    }
+
+    /// Ranges and resource estimates ([`limits`]).
+    fn bounds(&self, m: &limits::Machine) -> Result<(), String> {
+        use limits::{
+            Estimate, MAX_BATCH, MAX_EPISODES, MAX_EPOCHS, MAX_PAIRS, MAX_ROUNDS, MAX_STEPS, range,
+        };
+        let base_env = |p: &str| {
+            crate::policy::read_config(Path::new(p))
+                .ok()
+                .map(|c| c.env_id)
+        };
+        match self {
+            JobSpec::GeneratePairs(g) => {
+                range("pairs", g.pairs, 1, MAX_PAIRS)?;
+                range("labels_per_pair", g.labels_per_pair as usize, 0, 1_000)?;
+                if let Ok(env) = g.env.parse::<EnvId>() {
+                    Estimate::pairs(env, g.pairs, g.render)
+                        .fits(&format!("generate_pairs of {} {env} pairs", g.pairs), m)?;
+                }
+            }
+            JobSpec::TrainDpo(d) => {
+                range("epochs", d.epochs, 1, MAX_EPOCHS)?;
+                range("batch", d.batch, 1, MAX_BATCH)?;
+                range("eval_episodes", d.eval_episodes, 0, MAX_EPISODES)?;
+                range(
+                    "final_eval_episodes",
+                    d.final_eval_episodes,
+                    0,
+                    MAX_EPISODES,
+                )?;
+            }
+            JobSpec::TrainBc(b) => {
+                range("epochs", b.epochs, 1, MAX_EPOCHS)?;
+                range("batch", b.batch, 1, MAX_BATCH)?;
+            }
+            JobSpec::TrainPpo(p) => {
+                range("steps", p.steps, 1, MAX_STEPS)?;
+                range("n_envs", p.n_envs, 1, 4_096)?;
+                range("eval_episodes", p.eval_episodes, 0, MAX_EPISODES)?;
+                if let Ok(env) = p.env.parse::<EnvId>()
+                    && let Ok(e) = EnvSpec::new(env).build()
+                {
+                    Estimate::ppo(p.n_envs, e.obs_dim(), e.action_space().dim())
+                        .fits(&format!("train_ppo with {} envs", p.n_envs), m)?;
+                }
+            }
+            JobSpec::Evaluate(e) => range("episodes", e.episodes, 2, MAX_EPISODES)?,
+            JobSpec::ImportMinari(_) => {}
+            JobSpec::RenderPairs(r) => range("pairs", r.pairs, 1, 10_000)?,
+            JobSpec::DpoSearch(s) => {
+                range("trials", s.trials, 1, 200)?;
+                range("epochs", s.epochs, 1, MAX_EPOCHS)?;
+                range("eval_episodes", s.eval_episodes, 0, MAX_EPISODES)?;
+                range(
+                    "final_eval_episodes",
+                    s.final_eval_episodes,
+                    0,
+                    MAX_EPISODES,
+                )?;
+            }
+            JobSpec::ActiveLearning(a) => {
+                for &size in &a.sizes {
+                    range("sizes", size, 1, MAX_PAIRS)?;
+                }
+                range("seed_pairs", a.seed_pairs, 0, MAX_PAIRS)?;
+                range("rounds", a.rounds, 1, MAX_ROUNDS)?;
+                range("batch", a.batch, 1, MAX_PAIRS)?;
+                range("pool", a.pool, 1, MAX_PAIRS)?;
+                range("epochs", a.epochs, 1, MAX_EPOCHS)?;
+                range("eval_episodes", a.eval_episodes, 0, MAX_EPISODES)?;
+                range(
+                    "final_eval_episodes",
+                    a.final_eval_episodes,
+                    2,
+                    MAX_EPISODES,
+                )?;
+                if a.on_policy
+                    && let Some(env) = base_env(&a.base)
+                {
+                    Estimate::pairs(env, a.pool, false)
+                        .fits(&format!("an on-policy pool of {} pairs", a.pool), m)?;
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Settings that could only fail later, and files that must exist.
+    fn settings(&self) -> Result<(), String> {
         let exists = |what: &str, p: &str| {
             if Path::new(p).exists() {
                 Ok(())
@@ -73,9 +168,6 @@ impl JobSpec {
         match self {
             JobSpec::GeneratePairs(g) => {
                 let env = g.env.parse::<EnvId>().map_err(|e| e.to_string())?;
-                if g.pairs == 0 || g.pairs > 100_000 {
-                    return Err(format!("pairs must be 1 to 100000, got {}", g.pairs));
-                }
                 if let Some(w) = g.branch {
                     let max = EnvSpec::new(env)
                         .build()
@@ -204,12 +296,7 @@ impl JobSpec {
                 }
                 Ok(())
             }
-            JobSpec::RenderPairs(r) => {
-                if r.pairs == 0 || r.pairs > 10_000 {
-                    return Err(format!("pairs must be 1 to 10000, got {}", r.pairs));
-                }
-                Ok(())
-            }
+            JobSpec::RenderPairs(_) => Ok(()),
         }
     }
 }

@@ -68,7 +68,7 @@ async fn create_job(
             format!("not a job: {e}"),
         )
     })?;
-    spec.check()
+    spec.check(&crate::jobs::limits::Machine::read(state.objects.root()))
         .map_err(|e| ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, "bad_job", e))?;
     let v = serde_json::to_value(&spec).map_err(ApiError::internal)?;
     let id = db::create(&state.store.write, spec.kind(), &v["params"]).await?;

@@ -40,6 +40,8 @@ pub struct ServerConfig {
     pub admin_token: Option<String>,
     /// Job workers inside the server (0: only `pairlab worker` processes run jobs).
     pub workers: usize,
+    /// Run jobs on threads of the server process instead of supervised child processes.
+    pub jobs_in_process: bool,
 }
 
 impl ServerConfig {
@@ -181,10 +183,17 @@ pub async fn prepare(config: ServerConfig) -> anyhow::Result<Prepared> {
 
 /// Serves until Ctrl-C or SIGTERM, then finishes the requests in flight.
 pub async fn serve(p: Prepared) -> anyhow::Result<()> {
+    let c = &p.state.config;
+    let runner = if c.jobs_in_process {
+        crate::jobs::worker::Runner::InProcess
+    } else {
+        crate::jobs::worker::Runner::child(&c.data, &c.database)?
+    };
     crate::jobs::worker::spawn(
         p.state.store.clone(),
         p.state.objects.clone(),
-        p.state.config.workers,
+        c.workers,
+        runner,
     );
     use axum::serve::ListenerExt;
     let app = app(p.state);
