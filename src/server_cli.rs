@@ -18,6 +18,7 @@ use pairlab::render::{Camera, Preset};
 use pairlab::store::auth::{self, Role};
 use pairlab::store::writer::WriterConfig;
 use pairlab::store::{Store, catalog};
+use pairlab::web::net::ConnLimits;
 use pairlab::web::{self, ServerConfig};
 
 /// Where a project lives; shared by every server subcommand.
@@ -96,6 +97,20 @@ pub struct ServeArgs {
     /// that aborts or is killed for memory then takes the server with it).
     #[arg(long, env = "PAIRLAB_JOBS_IN_PROCESS")]
     pub jobs_in_process: bool,
+    /// Seconds a client has to send a request's headers; also how long an idle keep-alive
+    /// connection stays open [default: 10]
+    #[arg(long, env = "PAIRLAB_HEADER_TIMEOUT_SECS")]
+    pub header_timeout_secs: Option<u64>,
+    /// Seconds a request's handler may take before the client gets 408 [default: 300]
+    #[arg(long, env = "PAIRLAB_REQUEST_TIMEOUT_SECS")]
+    pub request_timeout_secs: Option<u64>,
+    /// Connections open at once; one over it is answered 503 [default: half the open-file
+    /// limit]
+    #[arg(long, env = "PAIRLAB_MAX_CONNECTIONS")]
+    pub max_connections: Option<usize>,
+    /// Requests in flight per client address; more are answered 429 [default: 32]
+    #[arg(long, env = "PAIRLAB_MAX_IN_FLIGHT_PER_CLIENT")]
+    pub max_in_flight_per_client: Option<usize>,
     /// An admin API token to accept (at least 16 characters).
     #[arg(long, env = "PAIRLAB_ADMIN_TOKEN", hide_env_values = true)]
     pub admin_token: Option<String>,
@@ -214,6 +229,19 @@ pub fn serve(a: ServeArgs) -> anyhow::Result<()> {
         admin_token: a.admin_token.clone(),
         workers: a.workers.unwrap_or(1),
         jobs_in_process: a.jobs_in_process,
+        conn: {
+            let d = ConnLimits::default();
+            ConnLimits {
+                header_timeout: a
+                    .header_timeout_secs
+                    .map_or(d.header_timeout, Duration::from_secs),
+                request_timeout: a
+                    .request_timeout_secs
+                    .map_or(d.request_timeout, Duration::from_secs),
+                max_connections: a.max_connections.unwrap_or(d.max_connections).max(1),
+                per_client: a.max_in_flight_per_client.unwrap_or(d.per_client).max(1),
+            }
+        },
     };
     tracing_subscriber::fmt()
         .with_env_filter(

@@ -485,3 +485,134 @@ async fn the_openapi_document_lists_every_api_route() {
         assert!(paths.contains_key(r), "{r} is missing from openapi.json");
     }
 }
+
+/// A raw HTTP/1.1 request on a fresh connection; the response's status code (None: the
+/// connection was refused, reset or closed without an answer).
+fn raw_status(addr: &str, request: &str) -> Option<u16> {
+    use std::io::{Read, Write};
+    let mut s = std::net::TcpStream::connect(addr).ok()?;
+    s.set_read_timeout(Some(std::time::Duration::from_secs(10)))
+        .unwrap();
+    s.write_all(request.as_bytes()).ok()?;
+    let mut buf = [0u8; 64];
+    let n = s.read(&mut buf).ok()?;
+    let head = String::from_utf8_lossy(&buf[..n]);
+    head.strip_prefix("HTTP/1.1 ")?.get(..3)?.parse().ok()
+}
+
+/// Whether the server closed `s` within `secs` (a read returns end-of-file or an error).
+fn closed_within(s: &mut std::net::TcpStream, secs: u64) -> bool {
+    use std::io::Read;
+    s.set_read_timeout(Some(std::time::Duration::from_secs(secs)))
+        .unwrap();
+    let mut buf = [0u8; 4096];
+    loop {
+        match s.read(&mut buf) {
+            Ok(0) => return true,
+            Ok(_) => continue, // a response, then the close
+            Err(e)
+                if matches!(
+                    e.kind(),
+                    std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                ) =>
+            {
+                return false;
+            }
+            Err(_) => return true,
+        }
+    }
+}
+
+#[test]
+fn slow_and_greedy_clients_cannot_lock_labelers_out() {
+    use std::io::Write;
+    use std::time::{Duration, Instant};
+    let dir = tempfile::tempdir().unwrap();
+    let server = start(
+        &project(dir.path()),
+        &[
+            "--header-timeout-secs",
+            "2",
+            "--request-timeout-secs",
+            "3",
+            "--max-connections",
+            "40",
+            "--max-in-flight-per-client",
+            "2",
+        ],
+    );
+    let addr = server.base.trim_start_matches("http://").to_string();
+    let get = "GET / HTTP/1.1\r\nhost: x\r\nconnection: close\r\n\r\n";
+    assert_eq!(raw_status(&addr, get), Some(200));
+
+    // A slowloris: 60 connections (over the cap of 40), each sending a header line now and
+    // then but never finishing its headers.
+    let mut slow: Vec<std::net::TcpStream> = (0..60)
+        .filter_map(|_| {
+            let mut s = std::net::TcpStream::connect(&addr).ok()?;
+            s.write_all(b"GET / HTTP/1.1\r\nhost: x\r\n").ok()?;
+            Some(s)
+        })
+        .collect();
+    assert_eq!(slow.len(), 60);
+    let t0 = Instant::now();
+    // Over the cap, a new client is told to come back (503), never left hanging; once the
+    // slow clients' header time is up, it is served.
+    let mut statuses = Vec::new();
+    loop {
+        for s in &mut slow {
+            let _ = s.write_all(b"x-slow: 1\r\n");
+        }
+        let st = raw_status(&addr, get);
+        statuses.push(st);
+        if st == Some(200) {
+            break;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(20),
+            "never served while the slowloris ran: {statuses:?}"
+        );
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    assert!(
+        statuses.iter().all(|s| matches!(s, Some(200) | Some(503))),
+        "{statuses:?}"
+    );
+    // Every slow connection was closed by the server.
+    for s in &mut slow {
+        assert!(closed_within(s, 10), "a slow connection still open");
+    }
+
+    // An idle keep-alive connection is closed after the header timeout too.
+    let mut idle = std::net::TcpStream::connect(&addr).unwrap();
+    idle.write_all(b"GET / HTTP/1.1\r\nhost: x\r\n\r\n")
+        .unwrap();
+    assert!(
+        closed_within(&mut idle, 10),
+        "an idle keep-alive connection stays open"
+    );
+
+    // Two requests in flight from one address (bodies that never finish): a third gets 429,
+    // the two get 408 when the request timeout is up, then the address is served again.
+    let post = format!(
+        "POST /api/v1/uploads/trajectories?name=slow.jsonl HTTP/1.1\r\nhost: x\r\nauthorization: Bearer {ADMIN}\r\ncontent-length: 100000\r\n\r\n{{"
+    );
+    let mut hogs: Vec<std::net::TcpStream> = (0..2)
+        .map(|_| {
+            let mut s = std::net::TcpStream::connect(&addr).unwrap();
+            s.write_all(post.as_bytes()).unwrap();
+            s
+        })
+        .collect();
+    std::thread::sleep(Duration::from_millis(500));
+    assert_eq!(raw_status(&addr, get), Some(429));
+    for s in &mut hogs {
+        use std::io::Read;
+        s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+        let mut buf = [0u8; 64];
+        let n = s.read(&mut buf).unwrap();
+        let head = String::from_utf8_lossy(&buf[..n]).to_string();
+        assert!(head.starts_with("HTTP/1.1 408"), "{head}");
+    }
+    assert_eq!(raw_status(&addr, get), Some(200));
+}

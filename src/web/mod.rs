@@ -6,6 +6,7 @@ pub mod api;
 pub mod auth;
 pub mod error;
 pub mod label;
+pub mod net;
 pub mod uploads;
 
 use std::collections::HashMap;
@@ -42,6 +43,8 @@ pub struct ServerConfig {
     pub workers: usize,
     /// Run jobs on threads of the server process instead of supervised child processes.
     pub jobs_in_process: bool,
+    /// Timeouts and caps on connections and requests.
+    pub conn: net::ConnLimits,
 }
 
 impl ServerConfig {
@@ -195,16 +198,9 @@ pub async fn serve(p: Prepared) -> anyhow::Result<()> {
         c.workers,
         runner,
     );
-    use axum::serve::ListenerExt;
+    let limits = p.state.config.conn.clone();
     let app = app(p.state);
-    // No Nagle: a response written in two pieces would otherwise wait for the client's
-    // delayed ACK (40 ms on Linux) on keep-alive connections.
-    let listener = p.listener.tap_io(|tcp| {
-        let _ = tcp.set_nodelay(true);
-    });
-    axum::serve(listener, app)
-        .with_graceful_shutdown(shutdown())
-        .await?;
+    net::run(p.listener, app, limits, shutdown()).await?;
     Ok(())
 }
 
