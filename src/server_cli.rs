@@ -31,7 +31,7 @@ pub struct Project {
     #[arg(long, env = "PAIRLAB_DATABASE")]
     pub database: Option<String>,
     /// A TOML file with any of: bind, data, database, lease_secs, undo_secs, session_hours,
-    /// max_body_kib, seed. Flags and env vars win over it.
+    /// max_body_kib, seed, secure_cookies. Flags and env vars win over it.
     #[arg(long, env = "PAIRLAB_CONFIG")]
     pub config: Option<PathBuf>,
 }
@@ -47,6 +47,7 @@ struct FileConfig {
     session_hours: Option<u64>,
     max_body_kib: Option<usize>,
     seed: Option<u64>,
+    secure_cookies: Option<bool>,
 }
 
 impl Project {
@@ -108,9 +109,13 @@ pub struct ServeArgs {
     /// limit]
     #[arg(long, env = "PAIRLAB_MAX_CONNECTIONS")]
     pub max_connections: Option<usize>,
-    /// Requests in flight per client address; more are answered 429 [default: 32]
+    /// Requests in flight per client (its session cookie or bearer token, else its address);
+    /// more are answered 429 [default: 32]
     #[arg(long, env = "PAIRLAB_MAX_IN_FLIGHT_PER_CLIENT")]
     pub max_in_flight_per_client: Option<usize>,
+    /// Mark session cookies `Secure` (serve behind TLS, e.g. a TLS-terminating proxy).
+    #[arg(long, env = "PAIRLAB_SECURE_COOKIES")]
+    pub secure_cookies: bool,
     /// An admin API token to accept (at least 16 characters).
     #[arg(long, env = "PAIRLAB_ADMIN_TOKEN", hide_env_values = true)]
     pub admin_token: Option<String>,
@@ -229,6 +234,7 @@ pub fn serve(a: ServeArgs) -> anyhow::Result<()> {
         admin_token: a.admin_token.clone(),
         workers: a.workers.unwrap_or(1),
         jobs_in_process: a.jobs_in_process,
+        secure_cookies: a.secure_cookies || file.secure_cookies.unwrap_or(false),
         conn: {
             let d = ConnLimits::default();
             ConnLimits {

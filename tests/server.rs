@@ -592,8 +592,8 @@ fn slow_and_greedy_clients_cannot_lock_labelers_out() {
         "an idle keep-alive connection stays open"
     );
 
-    // Two requests in flight from one address (bodies that never finish): a third gets 429,
-    // the two get 408 when the request timeout is up, then the address is served again.
+    // Two requests in flight from one client (uploads whose bodies never finish): its third
+    // gets 429, the two get 408 when the request timeout is up, then it is served again.
     let post = format!(
         "POST /api/v1/uploads/trajectories?name=slow.jsonl HTTP/1.1\r\nhost: x\r\nauthorization: Bearer {ADMIN}\r\ncontent-length: 100000\r\n\r\n{{"
     );
@@ -605,7 +605,12 @@ fn slow_and_greedy_clients_cannot_lock_labelers_out() {
         })
         .collect();
     std::thread::sleep(Duration::from_millis(500));
-    assert_eq!(raw_status(&addr, get), Some(429));
+    let as_admin = format!(
+        "GET /api/v1/jobs HTTP/1.1\r\nhost: x\r\nauthorization: Bearer {ADMIN}\r\nconnection: close\r\n\r\n"
+    );
+    assert_eq!(raw_status(&addr, &as_admin), Some(429));
+    // Another client at the same address (a labeler behind the same NAT) is not capped.
+    assert_eq!(raw_status(&addr, get), Some(200));
     for s in &mut hogs {
         use std::io::Read;
         s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
@@ -614,5 +619,92 @@ fn slow_and_greedy_clients_cannot_lock_labelers_out() {
         let head = String::from_utf8_lossy(&buf[..n]).to_string();
         assert!(head.starts_with("HTTP/1.1 408"), "{head}");
     }
-    assert_eq!(raw_status(&addr, get), Some(200));
+    assert_eq!(raw_status(&addr, &as_admin), Some(200));
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn media_responses_do_not_tell_the_sides_or_the_repeats_apart() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = start(&project(dir.path()), &[]);
+    let b = &server.base;
+    // Every pair wants 2 labels: two labelers see the same videos, as a repeat would.
+    let mut shown: Vec<(Vec<u8>, Vec<u8>)> = Vec::new(); // (video as served, without padding)
+    for name in ["ann", "bob"] {
+        let l = Labeler::join(b, &new_labeler(b, name).await).await;
+        for _ in 0..PAIRS {
+            let q = l.queue().await;
+            let a = &q[0];
+            for side in ["left", "right"] {
+                for kind in ["video", "poster"] {
+                    let url = format!("{b}{}", a[side][kind].as_str().unwrap());
+                    let r = l
+                        .client
+                        .get(&url)
+                        .header("cookie", &l.cookie)
+                        .send()
+                        .await
+                        .unwrap();
+                    assert_eq!(r.status().as_u16(), 200);
+                    let mut names: Vec<String> =
+                        r.headers().keys().map(|k| k.to_string()).collect();
+                    names.sort();
+                    // Nothing that names the file (no ETag, no Last-Modified): only the type,
+                    // the length and headers every response has.
+                    assert_eq!(
+                        names,
+                        [
+                            "accept-ranges",
+                            "cache-control",
+                            "content-length",
+                            "content-security-policy",
+                            "content-type",
+                            "date",
+                            "referrer-policy",
+                            "x-content-type-options",
+                            "x-frame-options"
+                        ],
+                        "{url}"
+                    );
+                    let body = r.bytes().await.unwrap().to_vec();
+                    if kind == "video" {
+                        // Strip the trailing MP4 `free` box the server appended.
+                        let mut i = 0;
+                        let mut last = 0;
+                        while i + 8 <= body.len() {
+                            last = i;
+                            let n = u32::from_be_bytes(body[i..i + 4].try_into().unwrap()) as usize;
+                            assert!(n >= 8, "a box of {n} bytes at {i}");
+                            i += n;
+                        }
+                        assert_eq!(i, body.len(), "the video is whole MP4 boxes");
+                        assert_eq!(&body[last + 4..last + 8], b"free");
+                        let original = body[..last].to_vec();
+                        shown.push((body, original));
+                    }
+                }
+            }
+            let (s, _) = l.answer(a["id"].as_str().unwrap(), "left").await;
+            assert_eq!(s, 200);
+        }
+    }
+    // Each video was shown twice (once per labeler): the same picture, different bytes.
+    assert_eq!(shown.len(), 2 * 2 * PAIRS);
+    let mut by_original: std::collections::HashMap<&[u8], Vec<&[u8]>> = Default::default();
+    for (served, original) in &shown {
+        by_original.entry(original).or_default().push(served);
+    }
+    assert_eq!(
+        by_original.len(),
+        2 * PAIRS,
+        "every trajectory's video twice"
+    );
+    let differ = by_original
+        .values()
+        .filter(|v| v.len() == 2 && v[0].len() != v[1].len())
+        .count();
+    assert!(
+        differ >= 2 * PAIRS - 1,
+        "a video shown again has another length ({differ} of {} did)",
+        2 * PAIRS
+    );
 }

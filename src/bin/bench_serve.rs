@@ -28,6 +28,9 @@ struct Args {
     seconds: f64,
     warmup: f64,
     pairs: usize,
+    /// Slow clients held open during the run (each sends a header line a second and never
+    /// finishes; reconnects when the server closes it).
+    slowloris: usize,
 }
 
 fn args() -> Args {
@@ -36,6 +39,7 @@ fn args() -> Args {
         seconds: 10.0,
         warmup: 2.0,
         pairs: 60_000,
+        slowloris: 0,
     };
     let v: Vec<String> = std::env::args().skip(1).collect();
     let mut i = 0;
@@ -46,9 +50,10 @@ fn args() -> Args {
             "--seconds" => a.seconds = val().parse().expect("--seconds S"),
             "--warmup" => a.warmup = val().parse().expect("--warmup S"),
             "--pairs" => a.pairs = val().parse().expect("--pairs N"),
+            "--slowloris" => a.slowloris = val().parse().expect("--slowloris N"),
             _ => {
                 eprintln!(
-                    "usage: bench_serve [--labelers 100] [--seconds 10] [--warmup 2] [--pairs 60000]"
+                    "usage: bench_serve [--labelers 100] [--seconds 10] [--warmup 2] [--pairs 60000] [--slowloris 0]"
                 );
                 std::process::exit(2);
             }
@@ -283,6 +288,18 @@ async fn main() {
 
     let start = Instant::now();
     let until = start + Duration::from_secs_f64(a.warmup + a.seconds);
+    let (loris_open, loris_closed) = (
+        std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0)),
+        std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0)),
+    );
+    for _ in 0..a.slowloris {
+        let (addr, open, closed) = (addr.clone(), loris_open.clone(), loris_closed.clone());
+        tokio::spawn(slow_client(addr, until, open, closed));
+    }
+    if a.slowloris > 0 {
+        // The slow clients are in place before the labelers start.
+        tokio::time::sleep(Duration::from_millis(500)).await;
+    }
     let tasks: Vec<_> = sessions
         .iter()
         .map(|(c, x)| tokio::spawn(labeler(addr.clone(), c.clone(), x.clone(), start, until)))
@@ -343,6 +360,15 @@ async fn main() {
         pct(&mut qlat, 0.99)
     );
 
+    if a.slowloris > 0 {
+        println!(
+            "slowloris: {} slow clients, {} connections opened in all, {} closed by the server",
+            a.slowloris,
+            loris_open.load(std::sync::atomic::Ordering::Relaxed),
+            loris_closed.load(std::sync::atomic::Ordering::Relaxed)
+        );
+    }
+
     // Zero lost: the server's labels, per labeler, equal what it acknowledged.
     let mut c = Conn::open(&addr).await;
     let (s, body) = c
@@ -379,5 +405,48 @@ async fn main() {
     let _ = server.wait();
     if labels.len() != acked || mismatched != 0 {
         std::process::exit(1);
+    }
+}
+
+/// One slow client until `until`: sends a request line and then a header line a second, never
+/// the blank line that ends the headers; when the server closes the connection, opens another.
+async fn slow_client(
+    addr: String,
+    until: Instant,
+    open: std::sync::Arc<std::sync::atomic::AtomicUsize>,
+    closed: std::sync::Arc<std::sync::atomic::AtomicUsize>,
+) {
+    use std::sync::atomic::Ordering::Relaxed;
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    while Instant::now() < until {
+        let Ok(mut s) = tokio::net::TcpStream::connect(&addr).await else {
+            tokio::time::sleep(Duration::from_millis(100)).await;
+            continue;
+        };
+        open.fetch_add(1, Relaxed);
+        if s.write_all(b"GET / HTTP/1.1\r\nhost: x\r\n").await.is_err() {
+            closed.fetch_add(1, Relaxed);
+            continue;
+        }
+        let mut buf = [0u8; 512];
+        loop {
+            if Instant::now() >= until {
+                return;
+            }
+            tokio::select! {
+                r = s.read(&mut buf) => {
+                    if matches!(r, Ok(0) | Err(_)) {
+                        closed.fetch_add(1, Relaxed);
+                        break;
+                    }
+                }
+                _ = tokio::time::sleep(Duration::from_secs(1)) => {
+                    if s.write_all(b"x-slow: 1\r\n").await.is_err() {
+                        closed.fetch_add(1, Relaxed);
+                        break;
+                    }
+                }
+            }
+        }
     }
 }

@@ -175,6 +175,35 @@ impl Trajectory {
         {
             return Err(TrajectoryError::NoiseCost(c));
         }
+        // Every number finite: a NaN or an infinity would poison training and statistics.
+        finite("observations", self.observations.iter().map(Vec::as_slice))?;
+        finite("qpos0", [self.qpos0.as_slice()])?;
+        finite("qvel0", [self.qvel0.as_slice()])?;
+        finite("qpos", self.qpos.iter().map(Vec::as_slice))?;
+        finite("qvel", self.qvel.iter().map(Vec::as_slice))?;
+        if let Actions::Box(a) = &self.actions {
+            finite("actions", a.iter().map(Vec::as_slice))?;
+        }
+        for (row, v) in self.rewards.iter().enumerate() {
+            if !v.is_finite() {
+                return Err(TrajectoryError::NotFinite {
+                    what: "rewards".into(),
+                    row,
+                    col: 0,
+                    value: *v,
+                });
+            }
+        }
+        for (name, values) in &self.reward_terms {
+            if let Some((row, v)) = values.iter().enumerate().find(|(_, v)| !v.is_finite()) {
+                return Err(TrajectoryError::NotFinite {
+                    what: format!("reward_terms.{name}"),
+                    row,
+                    col: 0,
+                    value: *v,
+                });
+            }
+        }
         Ok(())
     }
 }
@@ -230,6 +259,35 @@ pub enum TrajectoryError {
     },
     #[error("noise_cost must be a finite number >= 0, got {0}")]
     NoiseCost(f64),
+    #[error("{what}[{row}][{col}] is {value}, not a finite number")]
+    NotFinite {
+        what: String,
+        row: usize,
+        col: usize,
+        value: f64,
+    },
+}
+
+/// The first non-finite value of `rows`, as an error naming where it is.
+fn finite<'a, T: Copy + Into<f64> + 'a>(
+    what: &str,
+    rows: impl IntoIterator<Item = &'a [T]>,
+) -> Result<(), TrajectoryError> {
+    for (row, r) in rows.into_iter().enumerate() {
+        if let Some((col, v)) = r
+            .iter()
+            .enumerate()
+            .find(|(_, v)| !(**v).into().is_finite())
+        {
+            return Err(TrajectoryError::NotFinite {
+                what: what.to_string(),
+                row,
+                col,
+                value: (*v).into(),
+            });
+        }
+    }
+    Ok(())
 }
 
 /// Reads a JSON-lines file of trajectories, checking each.

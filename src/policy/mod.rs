@@ -549,12 +549,26 @@ pub(crate) fn read_config(dir: &Path) -> Result<PolicyConfig, PolicyError> {
 }
 
 pub(crate) fn read_tensors(dir: &Path) -> Result<HashMap<String, Tensor>, PolicyError> {
-    candle_core::safetensors::load(dir.join("model.safetensors"), &Device::Cpu).map_err(|e| {
-        PolicyError::Checkpoint {
-            path: dir.to_path_buf(),
-            problem: format!("model.safetensors: {e}"),
+    let bad = |problem: String| PolicyError::Checkpoint {
+        path: dir.to_path_buf(),
+        problem,
+    };
+    let tensors = candle_core::safetensors::load(dir.join("model.safetensors"), &Device::Cpu)
+        .map_err(|e| bad(format!("model.safetensors: {e}")))?;
+    // Every weight finite: a NaN would make every action NaN.
+    for (name, t) in &tensors {
+        let v = t
+            .flatten_all()
+            .and_then(|t| t.to_dtype(candle_core::DType::F64))
+            .and_then(|t| t.to_vec1::<f64>())
+            .map_err(|e| bad(format!("model.safetensors: {name}: {e}")))?;
+        if let Some((i, x)) = v.iter().enumerate().find(|(_, x)| !x.is_finite()) {
+            return Err(bad(format!(
+                "model.safetensors: {name}[{i}] is {x}, not a finite number"
+            )));
         }
-    })
+    }
+    Ok(tensors)
 }
 
 /// Takes tensor `name` of exactly `shape` (f32) out of a loaded checkpoint.

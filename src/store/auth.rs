@@ -54,6 +54,7 @@ pub async fn ensure_token(
 
 /// Makes a new token; returns it (the only time it exists outside the caller's hands).
 pub async fn create_token(pool: &SqlitePool, name: &str, role: Role) -> Result<String, StoreError> {
+    let name = checked_name("a token's name", name)?;
     let token = new_secret();
     ensure_token(pool, name, role, &token).await?;
     Ok(token)
@@ -104,13 +105,33 @@ pub struct NewLabeler {
     pub invite: String,
 }
 
-pub async fn create_labeler(pool: &SqlitePool, name: &str) -> Result<NewLabeler, StoreError> {
+/// A name shown to people (labelers, tokens): trimmed, 1 to 100 characters of printable text —
+/// no control characters (NUL, newlines, escapes), no bidirectional overrides or isolates
+/// (U+202A–U+202E, U+2066–U+2069, which make a name display as another), no zero-width or
+/// other invisible format characters.
+pub fn checked_name<'a>(what: &str, name: &'a str) -> Result<&'a str, StoreError> {
     let name = name.trim();
-    if name.is_empty() || name.len() > 100 {
-        return Err(StoreError::Invalid(
-            "a labeler's name must be 1 to 100 characters".into(),
-        ));
+    let n = name.chars().count();
+    if n == 0 || n > 100 {
+        return Err(StoreError::Invalid(format!(
+            "{what} must be 1 to 100 characters, got {n}"
+        )));
     }
+    let invisible = |c: char| {
+        c.is_control()
+            || matches!(c, '\u{200B}'..='\u{200F}' | '\u{202A}'..='\u{202E}' | '\u{2060}'..='\u{2069}' | '\u{061C}' | '\u{FEFF}' | '\u{00AD}')
+    };
+    if let Some(c) = name.chars().find(|&c| invisible(c)) {
+        return Err(StoreError::Invalid(format!(
+            "{what} must be printable text; it holds U+{:04X}",
+            c as u32
+        )));
+    }
+    Ok(name)
+}
+
+pub async fn create_labeler(pool: &SqlitePool, name: &str) -> Result<NewLabeler, StoreError> {
+    let name = checked_name("a labeler's name", name)?;
     let invite = new_secret();
     let now = now_ms();
     let id: Result<i64, sqlx::Error> = sqlx::query_scalar(
@@ -224,4 +245,32 @@ pub async fn session(pool: &SqlitePool, secret: &str) -> Result<Option<Session>,
             csrf: r.get(2),
         })
     }))
+}
+
+#[cfg(test)]
+mod name_tests {
+    use super::checked_name;
+
+    #[test]
+    fn names_are_printable_text() {
+        assert_eq!(checked_name("a name", "  Ann Lee ").unwrap(), "Ann Lee");
+        assert_eq!(checked_name("a name", "Zoë 李").unwrap(), "Zoë 李");
+        for bad in [
+            "",
+            "   ",
+            "ann\u{0}",
+            "evil\u{202E}gnp.exe",
+            "a\nb",
+            "x\u{200B}y",
+            "\u{2066}z",
+        ] {
+            let e = checked_name("a name", bad).unwrap_err().to_string();
+            assert!(e.contains("a name"), "{bad:?}: {e}");
+        }
+        assert!(
+            checked_name("a name", &"é".repeat(100)).is_ok(),
+            "100 characters, 200 bytes"
+        );
+        assert!(checked_name("a name", &"a".repeat(101)).is_err());
+    }
 }

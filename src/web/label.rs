@@ -9,8 +9,6 @@ use axum::response::{Html, IntoResponse, Redirect, Response};
 use axum::routing::{get, post};
 use axum::{Json, Router};
 use serde::{Deserialize, Serialize};
-use tower::ServiceExt;
-use tower_http::services::ServeFile;
 
 use super::AppState;
 use super::auth::{LabelerPost, LabelerSession, SESSION_COOKIE};
@@ -60,8 +58,13 @@ async fn join(State(state): State<AppState>, Path(invite): Path<String>) -> Resp
     match auth::open_session(&state.store.write, &invite, state.config.session_ttl_ms()).await {
         Ok(Some((secret, _))) => {
             let cookie = format!(
-                "{SESSION_COOKIE}={secret}; Path=/; HttpOnly; SameSite=Strict; Max-Age={}",
-                state.config.session_ttl_ms() / 1000
+                "{SESSION_COOKIE}={secret}; Path=/; HttpOnly; SameSite=Strict; Max-Age={}{}",
+                state.config.session_ttl_ms() / 1000,
+                if state.config.secure_cookies {
+                    "; Secure"
+                } else {
+                    ""
+                }
             );
             let mut r = Redirect::to("/label").into_response();
             if let Ok(v) = HeaderValue::from_str(&cookie) {
@@ -286,16 +289,15 @@ async fn media(
             .ok_or_else(|| ApiError::not_found(format!("no assignment {assignment} of yours")))?;
     let object = if kind == "mp4" { video } else { poster };
     let path = state.objects.path(&object, kind)?;
-    let mut r = ServeFile::new(path)
-        .oneshot(req)
-        .await
-        .map_err(ApiError::internal)?
-        .map(axum::body::Body::new);
-    r.headers_mut().insert(
-        header::CACHE_CONTROL,
-        HeaderValue::from_static("private, max-age=86400"),
-    );
-    Ok(r)
+    let bytes = tokio::fs::read(&path).await.map_err(ApiError::internal)?;
+    let n = super::media::pad_len(&state.media_key, &assignment, &file);
+    let body = super::media::padded(bytes, kind, n);
+    let mime = if kind == "mp4" {
+        "video/mp4"
+    } else {
+        "image/png"
+    };
+    Ok(super::media::respond(body, mime, req.headers()))
 }
 
 async fn label_js() -> impl IntoResponse {

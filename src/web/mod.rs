@@ -6,6 +6,7 @@ pub mod api;
 pub mod auth;
 pub mod error;
 pub mod label;
+pub mod media;
 pub mod net;
 pub mod uploads;
 
@@ -45,6 +46,9 @@ pub struct ServerConfig {
     pub jobs_in_process: bool,
     /// Timeouts and caps on connections and requests.
     pub conn: net::ConnLimits,
+    /// Session cookies carry `Secure` (set when the server is reached over TLS, e.g. behind
+    /// a TLS-terminating proxy).
+    pub secure_cookies: bool,
 }
 
 impl ServerConfig {
@@ -63,6 +67,8 @@ pub struct AppState {
     open_pairs: Arc<std::sync::Mutex<(i64, i64)>>,
     /// Per labeler: (when, open pairs they touched), refreshed every two seconds.
     touched: Arc<std::sync::Mutex<HashMap<i64, (i64, i64)>>>,
+    /// The secret that fixes each assignment's media padding (`<data>/media.key`).
+    pub media_key: [u8; 32],
     /// Sessions looked up in the last few seconds, by cookie secret: (when, session).
     sessions: Arc<std::sync::Mutex<HashMap<String, (i64, Session)>>>,
 }
@@ -140,7 +146,28 @@ pub fn app(state: AppState) -> Router {
         .layer(RequestBodyLimitLayer::new(limit))
         // Added after the layers above: uploads have their own, larger limit.
         .merge(uploads::router())
+        .layer(axum::middleware::map_response(security_headers))
         .with_state(state)
+}
+
+/// Headers every response carries: scripts, styles, media and frames from this origin only
+/// (the pages have no inline script or style), no MIME sniffing, no framing by other sites,
+/// no referrer (invite links and assignment ids stay out of other sites' logs).
+async fn security_headers(mut r: axum::response::Response) -> axum::response::Response {
+    use axum::http::HeaderValue;
+    let h = r.headers_mut();
+    for (name, value) in [
+        (
+            "content-security-policy",
+            "default-src 'self'; img-src 'self' data: blob:; media-src 'self' blob:; object-src 'none'; base-uri 'none'; form-action 'self'; frame-ancestors 'none'",
+        ),
+        ("x-content-type-options", "nosniff"),
+        ("x-frame-options", "DENY"),
+        ("referrer-policy", "no-referrer"),
+    ] {
+        h.entry(name).or_insert(HeaderValue::from_static(value));
+    }
+    r
 }
 
 /// A started (not yet serving) server: its state, its bound listener, and the admin token it
@@ -174,6 +201,8 @@ pub async fn prepare(config: ServerConfig) -> anyhow::Result<Prepared> {
         state: AppState {
             store,
             objects,
+            media_key: media::secret(&config.data)
+                .with_context(|| format!("the media key in {}", config.data.display()))?,
             config: Arc::new(config),
             open_pairs: Arc::new(std::sync::Mutex::new((i64::MIN / 2, 0))),
             touched: Arc::default(),

@@ -1,9 +1,11 @@
 //! Connection hygiene: the accept loop the server runs instead of `axum::serve`, so that slow
 //! or many clients cannot lock labelers out. A client must send a request's headers within
 //! `header_timeout` (which also closes keep-alive connections idle that long); at most
-//! `max_connections` are open at once (one over it is answered 503 and closed); one client
-//! address has at most `per_client` requests in flight (more get 429); a request's handler
-//! gets `request_timeout` (then 408).
+//! `max_connections` are open at once (one over it is answered 503 and closed); one client has
+//! at most `per_client` requests in flight (more get 429) — a client being its credential (the
+//! session cookie or bearer token) when the request has one, else its address, so that a team
+//! of labelers behind one NAT address is not capped as one; a request's handler gets
+//! `request_timeout` (then 408).
 
 use std::collections::HashMap;
 use std::convert::Infallible;
@@ -58,22 +60,51 @@ fn open_file_limit() -> Option<usize> {
     (unsafe { libc::getrlimit(libc::RLIMIT_NOFILE, &mut r) } == 0).then_some(r.rlim_cur as usize)
 }
 
-/// Requests in flight per client address.
+/// Who a request counts against: its credential's digest, or its address.
+#[derive(Clone, Debug, PartialEq, Eq, Hash)]
+enum Client {
+    Credential([u8; 32]),
+    Addr(IpAddr),
+}
+
+impl Client {
+    fn of(headers: &axum::http::HeaderMap, peer: IpAddr) -> Client {
+        use sha2::Digest;
+        let bearer = headers
+            .get(axum::http::header::AUTHORIZATION)
+            .and_then(|v| v.to_str().ok())
+            .and_then(|v| v.strip_prefix("Bearer "));
+        let session = headers
+            .get_all(axum::http::header::COOKIE)
+            .iter()
+            .filter_map(|v| v.to_str().ok())
+            .flat_map(|v| v.split(';'))
+            .filter_map(|kv| kv.trim().split_once('='))
+            .find(|(k, _)| *k == super::auth::SESSION_COOKIE)
+            .map(|(_, v)| v);
+        match bearer.or(session) {
+            Some(secret) => Client::Credential(sha2::Sha256::digest(secret.as_bytes()).into()),
+            None => Client::Addr(peer),
+        }
+    }
+}
+
+/// Requests in flight per client.
 #[derive(Clone, Default)]
-struct InFlight(Arc<Mutex<HashMap<IpAddr, usize>>>);
+struct InFlight(Arc<Mutex<HashMap<Client, usize>>>);
 
 /// One request counted against its client until dropped.
-struct Slot(InFlight, IpAddr);
+struct Slot(InFlight, Client);
 
 impl InFlight {
-    fn enter(&self, ip: IpAddr, cap: usize) -> Option<Slot> {
+    fn enter(&self, client: Client, cap: usize) -> Option<Slot> {
         let mut m = self.0.lock().expect("in-flight map");
-        let n = m.entry(ip).or_insert(0);
+        let n = m.entry(client.clone()).or_insert(0);
         if *n >= cap {
             return None;
         }
         *n += 1;
-        Some(Slot(self.clone(), ip))
+        Some(Slot(self.clone(), client))
     }
 }
 
@@ -161,12 +192,12 @@ pub async fn run(
         let (cap, timeout) = (limits.per_client, limits.request_timeout);
         let svc = hyper::service::service_fn(move |req: Request<hyper::body::Incoming>| {
             let app = app.clone();
-            let slot = in_flight.enter(peer.ip(), cap);
+            let slot = in_flight.enter(Client::of(req.headers(), peer.ip()), cap);
             async move {
                 let Some(_slot) = slot else {
                     return Ok::<_, Infallible>(refusal(
                         StatusCode::TOO_MANY_REQUESTS,
-                        "too many requests in flight from this address; retry shortly",
+                        "too many requests in flight from this client; retry shortly",
                     ));
                 };
                 let req = req.map(Body::new);
@@ -200,19 +231,40 @@ mod tests {
     use super::*;
 
     #[test]
-    fn in_flight_slots_are_capped_per_address_and_given_back() {
+    fn in_flight_slots_are_capped_per_client_and_given_back() {
         let f = InFlight::default();
-        let a: IpAddr = "10.0.0.1".parse().unwrap();
-        let b: IpAddr = "10.0.0.2".parse().unwrap();
-        let s1 = f.enter(a, 2).unwrap();
-        let _s2 = f.enter(a, 2).unwrap();
-        assert!(f.enter(a, 2).is_none(), "a third request from a");
-        assert!(f.enter(b, 2).is_some(), "another address is not affected");
+        let a = Client::Addr("10.0.0.1".parse().unwrap());
+        let b = Client::Addr("10.0.0.2".parse().unwrap());
+        let s1 = f.enter(a.clone(), 2).unwrap();
+        let _s2 = f.enter(a.clone(), 2).unwrap();
+        assert!(f.enter(a.clone(), 2).is_none(), "a third request from a");
+        assert!(f.enter(b, 2).is_some(), "another client is not affected");
         drop(s1);
         assert!(
             f.enter(a, 2).is_some(),
             "a slot comes back when a request ends"
         );
+    }
+
+    #[test]
+    fn a_client_is_its_credential_else_its_address() {
+        use axum::http::{HeaderMap, HeaderValue};
+        let ip: IpAddr = "10.0.0.1".parse().unwrap();
+        let mut h = HeaderMap::new();
+        assert_eq!(Client::of(&h, ip), Client::Addr(ip));
+        h.insert(
+            "cookie",
+            HeaderValue::from_static("a=b; pairlab_session=s1"),
+        );
+        let s1 = Client::of(&h, ip);
+        h.insert("cookie", HeaderValue::from_static("pairlab_session=s2"));
+        let s2 = Client::of(&h, ip);
+        assert!(
+            matches!(s1, Client::Credential(_)) && s1 != s2,
+            "two labelers behind one address"
+        );
+        h.insert("authorization", HeaderValue::from_static("Bearer t"));
+        assert_ne!(Client::of(&h, ip), s2, "the bearer token wins");
     }
 
     #[test]
