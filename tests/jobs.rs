@@ -553,6 +553,24 @@ async fn datasets_and_checkpoints_upload_checked_and_become_artifacts() {
             .contains("not a loadable checkpoint"),
         "{v}"
     );
+    // A checkpoint whose last weight is NaN: refused, naming the tensor.
+    let mut nan = weights.clone();
+    let n = nan.len();
+    nan[n - 4..].copy_from_slice(&f32::NAN.to_le_bytes());
+    let (s, v) = api_post(
+        b,
+        "/api/v1/uploads/checkpoint?name=nan",
+        json!({"config": config, "weights": base64::engine::general_purpose::STANDARD.encode(&nan)}),
+    )
+    .await;
+    assert_eq!(s, 422, "{v}");
+    assert!(
+        v["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("is NaN, not a finite number"),
+        "{v}"
+    );
     let (s, _) = api_post(
         b,
         "/api/v1/uploads/checkpoint?name=../../x",
@@ -587,6 +605,20 @@ async fn datasets_and_checkpoints_upload_checked_and_become_artifacts() {
             .as_str()
             .unwrap()
             .contains("not a pairlab trajectory file"),
+        "{v}"
+    );
+    // An action too large for f32 (it would be stored as infinity): refused, naming where.
+    let text = std::fs::read_to_string(template_rollouts()).unwrap();
+    let at = text.find("\"actions\":[[").unwrap() + "\"actions\":[[".len();
+    let comma = at + text[at..].find(',').unwrap();
+    let inf = format!("{}1e39{}", &text[..at], &text[comma..]);
+    let (s, v) = json(up("inf.jsonl", inf.into_bytes()).await.unwrap()).await;
+    assert_eq!(s, 422, "{v}");
+    assert!(
+        v["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("actions[0][0] is inf, not a finite number"),
         "{v}"
     );
     let (_, arts) = api_get(b, "/api/v1/artifacts").await;

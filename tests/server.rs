@@ -708,3 +708,73 @@ async fn media_responses_do_not_tell_the_sides_or_the_repeats_apart() {
         2 * PAIRS
     );
 }
+
+#[tokio::test(flavor = "multi_thread")]
+async fn names_are_printable_pages_carry_security_headers_and_cookies_can_be_secure() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = project(dir.path());
+    {
+        let server = start(&data, &[]);
+        let b = &server.base;
+        for bad in [
+            "evil\u{202E}gnp.exe",
+            "nul\u{0}byte",
+            "zero\u{200B}width",
+            "  ",
+        ] {
+            let (s, v) = api_post(b, "/api/v1/labelers", json!({"name": bad})).await;
+            assert_eq!(s, 400, "{bad:?}: {v}");
+            assert!(
+                v["error"]["message"]
+                    .as_str()
+                    .unwrap()
+                    .contains("a labeler's name must be"),
+                "{v}"
+            );
+            let (s, _) =
+                api_post(b, "/api/v1/tokens", json!({"name": bad, "role": "reader"})).await;
+            assert_eq!(s, 400, "{bad:?}");
+        }
+        let (_, labelers) = api_get(b, "/api/v1/labelers").await;
+        assert_eq!(labelers.as_array().unwrap().len(), 0, "nothing written");
+        for path in ["/", "/admin", "/static/label.js", "/api/v1/labelers"] {
+            let r = client().get(format!("{b}{path}")).send().await.unwrap();
+            let h = r.headers();
+            assert!(
+                h["content-security-policy"]
+                    .to_str()
+                    .unwrap()
+                    .contains("default-src 'self'"),
+                "{path}"
+            );
+            assert_eq!(h["x-content-type-options"], "nosniff", "{path}");
+            assert_eq!(h["x-frame-options"], "DENY", "{path}");
+            assert_eq!(h["referrer-policy"], "no-referrer", "{path}");
+        }
+        let invite = new_labeler(b, "Zoë").await;
+        let r = no_redirects()
+            .get(format!("{b}{invite}"))
+            .send()
+            .await
+            .unwrap();
+        let cookie = r.headers()["set-cookie"].to_str().unwrap();
+        assert!(!cookie.contains("Secure"), "{cookie}");
+    }
+    let server = start(&data, &["--secure-cookies"]);
+    let b = &server.base;
+    let invite = new_labeler(b, "Yan").await;
+    let r = no_redirects()
+        .get(format!("{b}{invite}"))
+        .send()
+        .await
+        .unwrap();
+    let cookie = r.headers()["set-cookie"].to_str().unwrap();
+    assert!(cookie.contains("; Secure"), "{cookie}");
+}
+
+fn no_redirects() -> reqwest::Client {
+    reqwest::Client::builder()
+        .redirect(reqwest::redirect::Policy::none())
+        .build()
+        .unwrap()
+}

@@ -221,11 +221,13 @@ pub enum TrajectoryError {
         line: usize,
         source: serde_json::Error,
     },
-    #[error("{path}, line {line}: bad trajectory")]
+    /// `problem` is in the message itself (not a `source`), so every display of it, a job's
+    /// error or an API answer included, says what is wrong.
+    #[error("{path}, line {line}: bad trajectory: {problem}")]
     Invalid {
         path: PathBuf,
         line: usize,
-        source: Box<TrajectoryError>,
+        problem: Box<TrajectoryError>,
     },
     #[error("{what} has {got} rows, expected {want}")]
     Shape {
@@ -312,7 +314,7 @@ pub fn read_jsonl(path: &Path) -> Result<Vec<Trajectory>, TrajectoryError> {
         t.validate().map_err(|e| TrajectoryError::Invalid {
             path: path.to_path_buf(),
             line: i + 1,
-            source: Box::new(e),
+            problem: Box::new(e),
         })?;
         out.push(t);
     }
@@ -469,7 +471,9 @@ mod tests {
         std::fs::write(&path, serde_json::to_string(&t).unwrap()).unwrap();
         let e = read_jsonl(&path).unwrap_err();
         let TrajectoryError::Invalid {
-            line: 1, source, ..
+            line: 1,
+            problem: source,
+            ..
         } = &e
         else {
             panic!("{e}")
@@ -480,7 +484,10 @@ mod tests {
         t.observations[1].push(0.0);
         std::fs::write(&path, serde_json::to_string(&t).unwrap()).unwrap();
         let e = read_jsonl(&path).unwrap_err();
-        let TrajectoryError::Invalid { source, .. } = &e else {
+        let TrajectoryError::Invalid {
+            problem: source, ..
+        } = &e
+        else {
             panic!("{e}")
         };
         assert_eq!(
@@ -493,7 +500,7 @@ mod tests {
         std::fs::write(&path, serde_json::to_string(&t).unwrap()).unwrap();
         let e = read_jsonl(&path).unwrap_err();
         assert!(
-            matches!(&e, TrajectoryError::Invalid { source, .. } if matches!(**source, TrajectoryError::ActionKind { .. })),
+            matches!(&e, TrajectoryError::Invalid { problem: source, .. } if matches!(**source, TrajectoryError::ActionKind { .. })),
             "{e}"
         );
 
