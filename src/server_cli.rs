@@ -173,6 +173,27 @@ pub enum LabelerCmd {
         /// The server's public URL, to print a whole link.
         #[arg(long, default_value = "http://127.0.0.1:8080")]
         base_url: String,
+        /// Hours the invite link works.
+        #[arg(long, default_value_t = 168)]
+        invite_hours: u64,
+    },
+    /// Disable a labeler: their sessions end, their next request fails, their invite stops
+    /// working (until `labeler invite` makes a new one).
+    Disable {
+        #[command(flatten)]
+        project: Project,
+        name: String,
+    },
+    /// A new invite link for a labeler (the old one stops working; a disabled labeler is
+    /// enabled again).
+    Invite {
+        #[command(flatten)]
+        project: Project,
+        name: String,
+        #[arg(long, default_value = "http://127.0.0.1:8080")]
+        base_url: String,
+        #[arg(long, default_value_t = 168)]
+        invite_hours: u64,
     },
 }
 
@@ -187,6 +208,16 @@ pub enum TokenCmd {
         /// admin or reader
         #[arg(long, value_parser = parse_role)]
         role: Role,
+        /// Hours until the token stops working [default: until revoked]
+        #[arg(long)]
+        expires_hours: Option<u64>,
+    },
+    /// Revoke the live tokens with this name: their next request gets 401.
+    Revoke {
+        #[command(flatten)]
+        project: Project,
+        #[arg(long)]
+        name: String,
     },
 }
 
@@ -392,38 +423,87 @@ pub fn pairs(cmd: PairsCmd) -> anyhow::Result<()> {
     Ok(())
 }
 
-pub fn labeler(cmd: LabelerCmd) -> anyhow::Result<()> {
-    let LabelerCmd::Add {
-        project,
-        name,
-        base_url,
-    } = cmd;
+fn hours_ms(what: &str, h: u64, max: u64) -> anyhow::Result<i64> {
+    anyhow::ensure!((1..=max).contains(&h), "{what} must be 1 to {max}, got {h}");
+    Ok(h as i64 * 3_600_000)
+}
+
+async fn open_store(project: &Project) -> anyhow::Result<Store> {
     let (_, database) = project.resolve(&project.file()?);
-    let made = runtime()?.block_on(async {
-        let store = Store::open(&database, WriterConfig::default()).await?;
-        anyhow::Ok(auth::create_labeler(&store.write, &name).await?)
-    })?;
-    println!(
-        "labeler {} ({}): {}/join/{}",
-        made.labeler.id,
-        made.labeler.name,
-        base_url.trim_end_matches('/'),
-        made.invite
-    );
-    Ok(())
+    Ok(Store::open(&database, WriterConfig::default()).await?)
+}
+
+pub fn labeler(cmd: LabelerCmd) -> anyhow::Result<()> {
+    runtime()?.block_on(async {
+        match cmd {
+            LabelerCmd::Add {
+                project,
+                name,
+                base_url,
+                invite_hours,
+            } => {
+                let ttl = hours_ms("--invite-hours", invite_hours, 8760)?;
+                let store = open_store(&project).await?;
+                let made = auth::create_labeler(&store.write, &name, ttl).await?;
+                println!(
+                    "labeler {} ({}): {}/join/{}",
+                    made.labeler.id,
+                    made.labeler.name,
+                    base_url.trim_end_matches('/'),
+                    made.invite
+                );
+            }
+            LabelerCmd::Disable { project, name } => {
+                let store = open_store(&project).await?;
+                anyhow::ensure!(
+                    auth::disable_labeler(&store.write, &name).await?,
+                    "no labeler named {name:?}"
+                );
+                println!("labeler {name:?} disabled; their sessions ended");
+            }
+            LabelerCmd::Invite {
+                project,
+                name,
+                base_url,
+                invite_hours,
+            } => {
+                let ttl = hours_ms("--invite-hours", invite_hours, 8760)?;
+                let store = open_store(&project).await?;
+                let Some(invite) = auth::new_invite(&store.write, &name, ttl).await? else {
+                    anyhow::bail!("no labeler named {name:?}");
+                };
+                println!("{}/join/{invite}", base_url.trim_end_matches('/'));
+            }
+        }
+        anyhow::Ok(())
+    })
 }
 
 pub fn token(cmd: TokenCmd) -> anyhow::Result<()> {
-    let TokenCmd::Add {
-        project,
-        name,
-        role,
-    } = cmd;
-    let (_, database) = project.resolve(&project.file()?);
-    let token = runtime()?.block_on(async {
-        let store = Store::open(&database, WriterConfig::default()).await?;
-        anyhow::Ok(auth::create_token(&store.write, &name, role).await?)
-    })?;
-    println!("{token}");
-    Ok(())
+    runtime()?.block_on(async {
+        match cmd {
+            TokenCmd::Add {
+                project,
+                name,
+                role,
+                expires_hours,
+            } => {
+                let ttl = expires_hours
+                    .map(|h| hours_ms("--expires-hours", h, 87_600))
+                    .transpose()?;
+                let store = open_store(&project).await?;
+                println!(
+                    "{}",
+                    auth::create_token(&store.write, &name, role, ttl).await?
+                );
+            }
+            TokenCmd::Revoke { project, name } => {
+                let store = open_store(&project).await?;
+                let n = auth::revoke_token(&store.write, &name).await?;
+                anyhow::ensure!(n > 0, "no live token named {name:?}");
+                println!("revoked {n} token(s) named {name:?}");
+            }
+        }
+        anyhow::Ok(())
+    })
 }

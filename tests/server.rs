@@ -778,3 +778,202 @@ fn no_redirects() -> reqwest::Client {
         .build()
         .unwrap()
 }
+
+/// Runs one SQL statement on a project's database (to age a row past its expiry).
+async fn sql(data: &std::path::Path, statement: &str) {
+    use sqlx::ConnectOptions;
+    let mut c = sqlx::sqlite::SqliteConnectOptions::new()
+        .filename(data.join("pairlab.sqlite"))
+        .connect()
+        .await
+        .unwrap();
+    sqlx::query(statement).execute(&mut c).await.unwrap();
+}
+
+async fn sessions_of(data: &std::path::Path, name: &str) -> i64 {
+    use sqlx::ConnectOptions;
+    let mut c = sqlx::sqlite::SqliteConnectOptions::new()
+        .filename(data.join("pairlab.sqlite"))
+        .connect()
+        .await
+        .unwrap();
+    sqlx::query_scalar(
+        "SELECT COUNT(*) FROM sessions s JOIN labelers l ON l.id = s.labeler_id WHERE l.name = ?1",
+    )
+    .bind(name)
+    .fetch_one(&mut c)
+    .await
+    .unwrap()
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn access_can_be_taken_back_at_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = project(dir.path());
+    let server = start(&data, &[]);
+    let b = &server.base;
+    let get_as = |token: String, path: &str| {
+        let url = format!("{b}{path}");
+        async move {
+            client()
+                .get(url)
+                .bearer_auth(token)
+                .send()
+                .await
+                .unwrap()
+                .status()
+                .as_u16()
+        }
+    };
+
+    // A labeler disabled through the API fails on the very next request (no cache window),
+    // and their invite stops working.
+    let invite = new_labeler(b, "ann").await;
+    let ann = Labeler::join(b, &invite).await;
+    assert_eq!(ann.post("/label/queue", json!({})).await.0, 200);
+    let (s, v) = api_post(b, "/api/v1/labelers/disable", json!({"name": "ann"})).await;
+    assert_eq!(s, 200, "{v}");
+    assert_eq!(ann.post("/label/queue", json!({})).await.0, 401);
+    let r = no_redirects()
+        .get(format!("{b}{invite}"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 404);
+    assert!(r.headers().get("set-cookie").is_none());
+    // A new invite enables them again; the old link stays dead.
+    let (s, v) = api_post(b, "/api/v1/labelers/invite", json!({"name": "ann"})).await;
+    assert_eq!(s, 200, "{v}");
+    let ann = Labeler::join(b, v["invite_path"].as_str().unwrap()).await;
+    assert_eq!(ann.post("/label/queue", json!({})).await.0, 200);
+    let r = no_redirects()
+        .get(format!("{b}{invite}"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 404);
+    let (s, _) = api_post(b, "/api/v1/labelers/disable", json!({"name": "nobody"})).await;
+    assert_eq!(s, 404);
+
+    // Disabled from the command line, beside the running server: the same.
+    let bob = Labeler::join(b, &new_labeler(b, "bob").await).await;
+    assert_eq!(bob.post("/label/queue", json!({})).await.0, 200);
+    ok(pairlab(&[
+        "labeler",
+        "disable",
+        "--data",
+        data.to_str().unwrap(),
+        "bob",
+    ]));
+    assert_eq!(bob.post("/label/queue", json!({})).await.0, 401);
+
+    // Sessions are capped per labeler: following an invite link 30 times keeps 10.
+    let invite = new_labeler(b, "cyd").await;
+    for _ in 0..30 {
+        let r = no_redirects()
+            .get(format!("{b}{invite}"))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status().as_u16(), 303);
+    }
+    assert_eq!(sessions_of(&data, "cyd").await, 10);
+    // An expired invite does not open a session.
+    sql(
+        &data,
+        "UPDATE labelers SET invite_expires_at = 1 WHERE name = 'cyd'",
+    )
+    .await;
+    let r = no_redirects()
+        .get(format!("{b}{invite}"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 404);
+
+    // Tokens: revoked through the API or the CLI, or expired, fail on their next request.
+    for (name, how) in [
+        ("api-revoked", "api"),
+        ("cli-revoked", "cli"),
+        ("expired", "age"),
+    ] {
+        let (s, v) = api_post(
+            b,
+            "/api/v1/tokens",
+            json!({"name": name, "role": "reader", "expires_hours": 24}),
+        )
+        .await;
+        assert_eq!(s, 201, "{v}");
+        let t = v["token"].as_str().unwrap().to_string();
+        assert_eq!(get_as(t.clone(), "/api/v1/pairs").await, 200);
+        match how {
+            "api" => {
+                let (s, v) = api_post(b, "/api/v1/tokens/revoke", json!({"name": name})).await;
+                assert_eq!((s, &v["revoked"]), (200, &json!(1)), "{v}");
+            }
+            "cli" => {
+                ok(pairlab(&[
+                    "token",
+                    "revoke",
+                    "--data",
+                    data.to_str().unwrap(),
+                    "--name",
+                    name,
+                ]));
+            }
+            _ => {
+                sql(
+                    &data,
+                    &format!("UPDATE api_tokens SET expires_at = 1 WHERE name = '{name}'"),
+                )
+                .await
+            }
+        }
+        assert_eq!(get_as(t, "/api/v1/pairs").await, 401, "{name}");
+    }
+    let (_, list) = api_get(b, "/api/v1/tokens").await;
+    let listed: Vec<&str> = list
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|t| t["name"].as_str().unwrap())
+        .collect();
+    assert!(listed.contains(&"api-revoked") && listed.iter().all(|n| !n.is_empty()));
+    assert!(
+        list.as_array()
+            .unwrap()
+            .iter()
+            .all(|t| t.get("token").is_none() && t.get("token_hash").is_none()),
+        "secrets are never listed"
+    );
+    drop(server);
+
+    // An --admin-token lives only while the flag is given.
+    let mut plain = std::process::Command::new(env!("CARGO_BIN_EXE_pairlab"))
+        .args(["serve", "--bind", "127.0.0.1:0", "--data"])
+        .arg(&data)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut lines = std::io::BufRead::lines(std::io::BufReader::new(plain.stdout.take().unwrap()));
+    let base = loop {
+        let l = lines.next().unwrap().unwrap();
+        if let Some(u) = l.strip_prefix("listening on ") {
+            break u.trim().to_string();
+        }
+    };
+    let r = client()
+        .get(format!("{base}/api/v1/pairs"))
+        .bearer_auth(ADMIN)
+        .send()
+        .await
+        .unwrap();
+    let _ = plain.kill();
+    let _ = plain.wait();
+    assert_eq!(
+        r.status().as_u16(),
+        401,
+        "the old --admin-token still works"
+    );
+}

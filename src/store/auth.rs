@@ -39,45 +39,133 @@ pub async fn ensure_token(
     role: Role,
     token: &str,
 ) -> Result<(), StoreError> {
+    insert_token(pool, name, role, token, None).await
+}
+
+async fn insert_token(
+    pool: &SqlitePool,
+    name: &str,
+    role: Role,
+    token: &str,
+    expires_at: Option<i64>,
+) -> Result<(), StoreError> {
     sqlx::query(
-        "INSERT INTO api_tokens (name, role, token_hash, created_at) VALUES (?1, ?2, ?3, ?4) \
-         ON CONFLICT (token_hash) DO NOTHING",
+        "INSERT INTO api_tokens (name, role, token_hash, created_at, expires_at) \
+         VALUES (?1, ?2, ?3, ?4, ?5) \
+         ON CONFLICT (token_hash) DO UPDATE SET revoked_at = NULL WHERE api_tokens.name = 'from config'",
     )
     .bind(name)
     .bind(role.as_str())
     .bind(token_hash(token))
     .bind(now_ms())
+    .bind(expires_at)
     .execute(pool)
     .await?;
     Ok(())
 }
 
+/// The name of the token the server's `--admin-token` registers.
+pub const CONFIG_TOKEN: &str = "from config";
+
+/// Revokes every `from config` token other than `current` (the one configured now, if any):
+/// an admin token given by flag lives only as long as the flag does. Returns how many.
+pub async fn retire_config_tokens(
+    pool: &SqlitePool,
+    current: Option<&str>,
+) -> Result<u64, StoreError> {
+    let keep = current.map(token_hash).unwrap_or_default();
+    Ok(sqlx::query(
+        "UPDATE api_tokens SET revoked_at = ?1 \
+         WHERE name = ?2 AND revoked_at IS NULL AND token_hash != ?3",
+    )
+    .bind(now_ms())
+    .bind(CONFIG_TOKEN)
+    .bind(keep)
+    .execute(pool)
+    .await?
+    .rows_affected())
+}
+
+/// Revokes the live tokens named `name`; returns how many (0: none by that name).
+pub async fn revoke_token(pool: &SqlitePool, name: &str) -> Result<u64, StoreError> {
+    Ok(
+        sqlx::query("UPDATE api_tokens SET revoked_at = ?1 WHERE name = ?2 AND revoked_at IS NULL")
+            .bind(now_ms())
+            .bind(name)
+            .execute(pool)
+            .await?
+            .rows_affected(),
+    )
+}
+
+/// A token as listed (never its secret).
+#[derive(Clone, Debug, Serialize)]
+pub struct TokenInfo {
+    pub id: i64,
+    pub name: String,
+    pub role: String,
+    pub created_at: i64,
+    pub expires_at: Option<i64>,
+    pub revoked_at: Option<i64>,
+}
+
+pub async fn tokens(pool: &SqlitePool) -> Result<Vec<TokenInfo>, StoreError> {
+    Ok(sqlx::query(
+        "SELECT id, name, role, created_at, expires_at, revoked_at FROM api_tokens ORDER BY id",
+    )
+    .fetch_all(pool)
+    .await?
+    .iter()
+    .map(|r| TokenInfo {
+        id: r.get(0),
+        name: r.get(1),
+        role: r.get(2),
+        created_at: r.get(3),
+        expires_at: r.get(4),
+        revoked_at: r.get(5),
+    })
+    .collect())
+}
+
 /// Makes a new token; returns it (the only time it exists outside the caller's hands).
-pub async fn create_token(pool: &SqlitePool, name: &str, role: Role) -> Result<String, StoreError> {
+/// Makes a new token, valid for `ttl_ms` if given (else until revoked); returns it.
+pub async fn create_token(
+    pool: &SqlitePool,
+    name: &str,
+    role: Role,
+    ttl_ms: Option<i64>,
+) -> Result<String, StoreError> {
     let name = checked_name("a token's name", name)?;
+    if name == CONFIG_TOKEN {
+        return Err(StoreError::Invalid(format!(
+            "{CONFIG_TOKEN:?} is the name of the server's --admin-token; choose another"
+        )));
+    }
     let token = new_secret();
-    ensure_token(pool, name, role, &token).await?;
+    insert_token(pool, name, role, &token, ttl_ms.map(|t| now_ms() + t)).await?;
     Ok(token)
 }
 
 pub async fn count_tokens(pool: &SqlitePool, role: Role) -> Result<i64, StoreError> {
-    Ok(
-        sqlx::query_scalar(
-            "SELECT COUNT(*) FROM api_tokens WHERE role = ?1 AND revoked_at IS NULL",
-        )
-        .bind(role.as_str())
-        .fetch_one(pool)
-        .await?,
+    Ok(sqlx::query_scalar(
+        "SELECT COUNT(*) FROM api_tokens WHERE role = ?1 AND revoked_at IS NULL \
+             AND (expires_at IS NULL OR expires_at > ?2)",
     )
+    .bind(role.as_str())
+    .bind(now_ms())
+    .fetch_one(pool)
+    .await?)
 }
 
 /// The role of a bearer token, if it is a live one.
 pub async fn token_role(pool: &SqlitePool, token: &str) -> Result<Option<Role>, StoreError> {
     let hash = token_hash(token);
     let row = sqlx::query(
-        "SELECT role, token_hash FROM api_tokens WHERE token_hash = ?1 AND revoked_at IS NULL",
+        "SELECT role, token_hash FROM api_tokens WHERE token_hash = ?1 AND revoked_at IS NULL \
+         AND (expires_at IS NULL OR expires_at > ?2)",
     )
     .bind(&hash)
+    .bind(now_ms())
     .fetch_optional(pool)
     .await?;
     Ok(row.and_then(|r| {
@@ -130,16 +218,28 @@ pub fn checked_name<'a>(what: &str, name: &'a str) -> Result<&'a str, StoreError
     Ok(name)
 }
 
-pub async fn create_labeler(pool: &SqlitePool, name: &str) -> Result<NewLabeler, StoreError> {
+/// How long an invite link works unless told otherwise: 7 days.
+pub const INVITE_TTL_MS: i64 = 7 * 24 * 3600 * 1000;
+
+/// Sessions a labeler keeps at most (a new one pushes out the oldest).
+pub const SESSIONS_PER_LABELER: i64 = 10;
+
+pub async fn create_labeler(
+    pool: &SqlitePool,
+    name: &str,
+    invite_ttl_ms: i64,
+) -> Result<NewLabeler, StoreError> {
     let name = checked_name("a labeler's name", name)?;
     let invite = new_secret();
     let now = now_ms();
     let id: Result<i64, sqlx::Error> = sqlx::query_scalar(
-        "INSERT INTO labelers (name, invite_hash, created_at) VALUES (?1, ?2, ?3) RETURNING id",
+        "INSERT INTO labelers (name, invite_hash, created_at, invite_expires_at) \
+         VALUES (?1, ?2, ?3, ?4) RETURNING id",
     )
     .bind(name)
     .bind(token_hash(&invite))
     .bind(now)
+    .bind(now + invite_ttl_ms)
     .fetch_one(pool)
     .await;
     let id = match id {
@@ -193,9 +293,11 @@ pub async fn open_session(
 ) -> Result<Option<(String, Session)>, StoreError> {
     let hash = token_hash(invite);
     let row = sqlx::query(
-        "SELECT id, name, invite_hash FROM labelers WHERE invite_hash = ?1 AND disabled_at IS NULL",
+        "SELECT id, name, invite_hash FROM labelers WHERE invite_hash = ?1 AND disabled_at IS NULL \
+         AND (invite_expires_at IS NULL OR invite_expires_at > ?2)",
     )
     .bind(&hash)
+    .bind(now_ms())
     .fetch_optional(pool)
     .await?;
     let Some(r) = row else { return Ok(None) };
@@ -215,6 +317,21 @@ pub async fn open_session(
     .bind(now + ttl_ms)
     .execute(pool)
     .await?;
+    // Expired sessions go, and a labeler keeps only their newest few: following an invite
+    // link over and over cannot grow the table.
+    sqlx::query("DELETE FROM sessions WHERE expires_at <= ?1")
+        .bind(now)
+        .execute(pool)
+        .await?;
+    sqlx::query(
+        "DELETE FROM sessions WHERE labeler_id = ?1 AND token_hash NOT IN \
+         (SELECT token_hash FROM sessions WHERE labeler_id = ?1 \
+          ORDER BY created_at DESC, rowid DESC LIMIT ?2)",
+    )
+    .bind(r.get::<i64, _>(0))
+    .bind(SESSIONS_PER_LABELER)
+    .execute(pool)
+    .await?;
     Ok(Some((
         secret,
         Session {
@@ -223,6 +340,49 @@ pub async fn open_session(
             csrf,
         },
     )))
+}
+
+/// Disables the labeler named `name` and ends their sessions: their next request fails.
+/// Returns whether there was such a labeler (a disabled one is left as it is).
+pub async fn disable_labeler(pool: &SqlitePool, name: &str) -> Result<bool, StoreError> {
+    let mut tx = pool.begin().await?;
+    let id: Option<i64> = sqlx::query_scalar("SELECT id FROM labelers WHERE name = ?1")
+        .bind(name)
+        .fetch_optional(&mut *tx)
+        .await?;
+    let Some(id) = id else { return Ok(false) };
+    sqlx::query("UPDATE labelers SET disabled_at = ?1 WHERE id = ?2 AND disabled_at IS NULL")
+        .bind(now_ms())
+        .bind(id)
+        .execute(&mut *tx)
+        .await?;
+    sqlx::query("DELETE FROM sessions WHERE labeler_id = ?1")
+        .bind(id)
+        .execute(&mut *tx)
+        .await?;
+    tx.commit().await?;
+    Ok(true)
+}
+
+/// A new invite link for the labeler named `name` (the old one stops working), valid for
+/// `ttl_ms`; the labeler is enabled again. `None`: no such labeler.
+pub async fn new_invite(
+    pool: &SqlitePool,
+    name: &str,
+    ttl_ms: i64,
+) -> Result<Option<String>, StoreError> {
+    let invite = new_secret();
+    let n = sqlx::query(
+        "UPDATE labelers SET invite_hash = ?1, invite_expires_at = ?2, disabled_at = NULL \
+         WHERE name = ?3",
+    )
+    .bind(token_hash(&invite))
+    .bind(now_ms() + ttl_ms)
+    .bind(name)
+    .execute(pool)
+    .await?
+    .rows_affected();
+    Ok((n > 0).then_some(invite))
 }
 
 /// The live session of a cookie secret.

@@ -32,7 +32,13 @@ pub fn router() -> Router<AppState> {
         .route("/api/v1/pairs/{id}", get(get_pair))
         .route("/api/v1/labels", get(list_labels))
         .route("/api/v1/labelers", get(list_labelers).post(create_labeler))
-        .route("/api/v1/tokens", axum::routing::post(create_token))
+        .route(
+            "/api/v1/labelers/disable",
+            axum::routing::post(disable_labeler),
+        )
+        .route("/api/v1/labelers/invite", axum::routing::post(new_invite))
+        .route("/api/v1/tokens", get(list_tokens).post(create_token))
+        .route("/api/v1/tokens/revoke", axum::routing::post(revoke_token))
         .route("/api/v1/stats", get(get_stats))
         .route("/api/v1/export", get(export))
 }
@@ -226,6 +232,20 @@ async fn list_labelers(
 #[serde(deny_unknown_fields)]
 struct NewLabelerBody {
     name: String,
+    /// Hours the invite link works (default 168, a week; at most 8760, a year).
+    #[serde(default)]
+    invite_hours: Option<u64>,
+}
+
+/// An invite's lifetime in ms from `hours` (default a week, 1 to 8760 hours).
+fn invite_ttl(hours: Option<u64>) -> Result<i64, ApiError> {
+    match hours {
+        None => Ok(auth::INVITE_TTL_MS),
+        Some(h @ 1..=8760) => Ok(h as i64 * 3_600_000),
+        Some(h) => Err(ApiError::bad_request(format!(
+            "invite_hours must be 1 to 8760, got {h}"
+        ))),
+    }
 }
 
 async fn create_labeler(
@@ -233,7 +253,8 @@ async fn create_labeler(
     _: ApiAdmin,
     JsonBody(body): JsonBody<NewLabelerBody>,
 ) -> Result<(axum::http::StatusCode, Json<Value>), ApiError> {
-    let made = auth::create_labeler(&state.store.write, &body.name).await?;
+    let ttl = invite_ttl(body.invite_hours)?;
+    let made = auth::create_labeler(&state.store.write, &body.name, ttl).await?;
     Ok((
         axum::http::StatusCode::CREATED,
         Json(json!({
@@ -248,6 +269,9 @@ async fn create_labeler(
 struct NewTokenBody {
     name: String,
     role: Role,
+    /// Hours until the token stops working (default: until revoked).
+    #[serde(default)]
+    expires_hours: Option<u64>,
 }
 
 async fn create_token(
@@ -255,15 +279,90 @@ async fn create_token(
     _: ApiAdmin,
     JsonBody(body): JsonBody<NewTokenBody>,
 ) -> Result<(axum::http::StatusCode, Json<Value>), ApiError> {
-    if body.name.trim().is_empty() || body.name.len() > 100 {
-        return Err(ApiError::bad_request(
-            "a token's name must be 1 to 100 characters",
-        ));
-    }
-    let token = auth::create_token(&state.store.write, body.name.trim(), body.role).await?;
+    let ttl = match body.expires_hours {
+        None => None,
+        Some(h @ 1..=87_600) => Some(h as i64 * 3_600_000),
+        Some(h) => {
+            return Err(ApiError::bad_request(format!(
+                "expires_hours must be 1 to 87600, got {h}"
+            )));
+        }
+    };
+    let token = auth::create_token(&state.store.write, &body.name, body.role, ttl).await?;
     Ok((
         axum::http::StatusCode::CREATED,
         Json(json!({"name": body.name.trim(), "role": body.role, "token": token})),
+    ))
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct NameBody {
+    name: String,
+}
+
+async fn list_tokens(
+    State(state): State<AppState>,
+    _: ApiAdmin,
+) -> Result<Json<Vec<auth::TokenInfo>>, ApiError> {
+    Ok(Json(auth::tokens(&state.store.read).await?))
+}
+
+/// Revokes the live tokens named `name`: their next request gets 401.
+async fn revoke_token(
+    State(state): State<AppState>,
+    _: ApiAdmin,
+    JsonBody(body): JsonBody<NameBody>,
+) -> Result<Json<Value>, ApiError> {
+    let n = auth::revoke_token(&state.store.write, &body.name).await?;
+    if n == 0 {
+        return Err(ApiError::not_found(format!(
+            "no live token named {:?}",
+            body.name
+        )));
+    }
+    Ok(Json(json!({"name": body.name, "revoked": n})))
+}
+
+/// Disables a labeler and ends their sessions: their next request gets 401.
+async fn disable_labeler(
+    State(state): State<AppState>,
+    _: ApiAdmin,
+    JsonBody(body): JsonBody<NameBody>,
+) -> Result<Json<Value>, ApiError> {
+    if !auth::disable_labeler(&state.store.write, &body.name).await? {
+        return Err(ApiError::not_found(format!(
+            "no labeler named {:?}",
+            body.name
+        )));
+    }
+    Ok(Json(json!({"name": body.name, "disabled": true})))
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct InviteBody {
+    name: String,
+    #[serde(default)]
+    invite_hours: Option<u64>,
+}
+
+/// A new invite link for a labeler (the old one stops working; a disabled labeler is
+/// enabled again).
+async fn new_invite(
+    State(state): State<AppState>,
+    _: ApiAdmin,
+    JsonBody(body): JsonBody<InviteBody>,
+) -> Result<Json<Value>, ApiError> {
+    let ttl = invite_ttl(body.invite_hours)?;
+    let Some(invite) = auth::new_invite(&state.store.write, &body.name, ttl).await? else {
+        return Err(ApiError::not_found(format!(
+            "no labeler named {:?}",
+            body.name
+        )));
+    };
+    Ok(Json(
+        json!({"name": body.name, "invite_path": format!("/join/{invite}")}),
     ))
 }
 

@@ -75,7 +75,7 @@ async fn join(State(state): State<AppState>, Path(invite): Path<String>) -> Resp
         Ok(None) => message(
             StatusCode::NOT_FOUND,
             "Unknown invite",
-            "This invite link is unknown or its labeler was disabled; ask for a new one.",
+            "This invite link is unknown, expired, replaced by a newer one, or its labeler was disabled; ask for a new one.",
         ),
         Err(e) => ApiError::from(e).into_response(),
     }

@@ -69,12 +69,7 @@ pub struct AppState {
     touched: Arc<std::sync::Mutex<HashMap<i64, (i64, i64)>>>,
     /// The secret that fixes each assignment's media padding (`<data>/media.key`).
     pub media_key: [u8; 32],
-    /// Sessions looked up in the last few seconds, by cookie secret: (when, session).
-    sessions: Arc<std::sync::Mutex<HashMap<String, (i64, Session)>>>,
 }
-
-/// How long a looked-up session is trusted without asking the database again.
-const SESSION_CACHE_MS: i64 = 5_000;
 
 impl AppState {
     /// The number of open pairs, at most a second old.
@@ -110,28 +105,11 @@ impl AppState {
         Ok(n)
     }
 
-    /// The live session of a cookie secret (cached for a few seconds).
+    /// The live session of a cookie secret, read from the database on every request: a
+    /// disabled labeler's or an ended session fails on its next request, whichever process
+    /// (server, CLI) disabled it.
     pub async fn session(&self, secret: &str) -> Result<Option<Session>, crate::store::StoreError> {
-        let now = crate::store::now_ms();
-        if let Some((at, s)) = self.sessions.lock().expect("session cache").get(secret)
-            && now - *at < SESSION_CACHE_MS
-        {
-            return Ok(Some(s.clone()));
-        }
-        let s = store_auth::session(&self.store.read, secret).await?;
-        let mut cache = self.sessions.lock().expect("session cache");
-        if cache.len() > 10_000 {
-            cache.retain(|_, (at, _)| now - *at < SESSION_CACHE_MS);
-        }
-        match &s {
-            Some(s) => {
-                cache.insert(secret.to_string(), (now, s.clone()));
-            }
-            None => {
-                cache.remove(secret);
-            }
-        }
-        Ok(s)
+        store_auth::session(&self.store.read, secret).await
     }
 }
 
@@ -189,10 +167,19 @@ pub async fn prepare(config: ServerConfig) -> anyhow::Result<Prepared> {
         if t.len() < 16 {
             anyhow::bail!("the admin token must be at least 16 characters");
         }
-        store_auth::ensure_token(&store.write, "from config", Role::Admin, t).await?;
-    } else if store_auth::count_tokens(&store.read, Role::Admin).await? == 0 {
+        store_auth::ensure_token(&store.write, store_auth::CONFIG_TOKEN, Role::Admin, t).await?;
+    }
+    // A token given by flag lives only while it is given.
+    let retired =
+        store_auth::retire_config_tokens(&store.write, config.admin_token.as_deref()).await?;
+    if retired > 0 {
+        tracing::info!("revoked {retired} earlier --admin-token token(s) no longer configured");
+    }
+    if config.admin_token.is_none()
+        && store_auth::count_tokens(&store.read, Role::Admin).await? == 0
+    {
         new_admin_token =
-            Some(store_auth::create_token(&store.write, "first admin", Role::Admin).await?);
+            Some(store_auth::create_token(&store.write, "first admin", Role::Admin, None).await?);
     }
     let listener = tokio::net::TcpListener::bind(config.bind)
         .await
@@ -206,7 +193,6 @@ pub async fn prepare(config: ServerConfig) -> anyhow::Result<Prepared> {
             config: Arc::new(config),
             open_pairs: Arc::new(std::sync::Mutex::new((i64::MIN / 2, 0))),
             touched: Arc::default(),
-            sessions: Arc::default(),
         },
         listener,
         new_admin_token,
