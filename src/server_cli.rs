@@ -428,6 +428,14 @@ fn hours_ms(what: &str, h: u64, max: u64) -> anyhow::Result<i64> {
     Ok(h as i64 * 3_600_000)
 }
 
+/// Tells a running server on the project that access was taken back.
+fn touch_epoch(project: &Project) -> anyhow::Result<()> {
+    let (data, _) = project.resolve(&project.file()?);
+    std::fs::create_dir_all(&data)?;
+    auth::touch_epoch(&data)
+        .with_context(|| format!("touching {}", auth::epoch_path(&data).display()))
+}
+
 async fn open_store(project: &Project) -> anyhow::Result<Store> {
     let (_, database) = project.resolve(&project.file()?);
     Ok(Store::open(&database, WriterConfig::default()).await?)
@@ -455,10 +463,9 @@ pub fn labeler(cmd: LabelerCmd) -> anyhow::Result<()> {
             }
             LabelerCmd::Disable { project, name } => {
                 let store = open_store(&project).await?;
-                anyhow::ensure!(
-                    auth::disable_labeler(&store.write, &name).await?,
-                    "no labeler named {name:?}"
-                );
+                let found = auth::disable_labeler(&store.write, &name).await?;
+                touch_epoch(&project)?;
+                anyhow::ensure!(found, "no labeler named {name:?}");
                 println!("labeler {name:?} disabled; their sessions ended");
             }
             LabelerCmd::Invite {
@@ -469,7 +476,9 @@ pub fn labeler(cmd: LabelerCmd) -> anyhow::Result<()> {
             } => {
                 let ttl = hours_ms("--invite-hours", invite_hours, 8760)?;
                 let store = open_store(&project).await?;
-                let Some(invite) = auth::new_invite(&store.write, &name, ttl).await? else {
+                let invite = auth::new_invite(&store.write, &name, ttl).await?;
+                touch_epoch(&project)?;
+                let Some(invite) = invite else {
                     anyhow::bail!("no labeler named {name:?}");
                 };
                 println!("{}/join/{invite}", base_url.trim_end_matches('/'));
@@ -500,6 +509,7 @@ pub fn token(cmd: TokenCmd) -> anyhow::Result<()> {
             TokenCmd::Revoke { project, name } => {
                 let store = open_store(&project).await?;
                 let n = auth::revoke_token(&store.write, &name).await?;
+                touch_epoch(&project)?;
                 anyhow::ensure!(n > 0, "no live token named {name:?}");
                 println!("revoked {n} token(s) named {name:?}");
             }

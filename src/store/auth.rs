@@ -64,6 +64,19 @@ async fn insert_token(
     Ok(())
 }
 
+/// `<data>/auth.epoch`: touched after every change that takes access back (a disabled
+/// labeler, a revoked token, sessions pushed out), by whichever process made it; a server
+/// that caches sessions drops its cache when the file's modification time changes, so the
+/// change holds from the next request on.
+pub fn epoch_path(data: &std::path::Path) -> std::path::PathBuf {
+    data.join("auth.epoch")
+}
+
+/// Marks an access change (see [`epoch_path`]): rewrites the file, which moves its mtime.
+pub fn touch_epoch(data: &std::path::Path) -> std::io::Result<()> {
+    std::fs::write(epoch_path(data), now_ms().to_string())
+}
+
 /// The name of the token the server's `--admin-token` registers.
 pub const CONFIG_TOKEN: &str = "from config";
 
@@ -283,6 +296,8 @@ pub struct Session {
     pub labeler: i64,
     pub name: String,
     pub csrf: String,
+    /// When it expires (ms since the epoch).
+    pub expires_at: i64,
 }
 
 /// Opens a session for the invite's labeler; returns the cookie secret and the session.
@@ -338,6 +353,7 @@ pub async fn open_session(
             labeler: r.get(0),
             name: r.get(1),
             csrf,
+            expires_at: now + ttl_ms,
         },
     )))
 }
@@ -389,7 +405,7 @@ pub async fn new_invite(
 pub async fn session(pool: &SqlitePool, secret: &str) -> Result<Option<Session>, StoreError> {
     let hash = token_hash(secret);
     let row = sqlx::query(
-        "SELECT s.labeler_id, l.name, s.csrf, s.token_hash FROM sessions s \
+        "SELECT s.labeler_id, l.name, s.csrf, s.token_hash, s.expires_at FROM sessions s \
          JOIN labelers l ON l.id = s.labeler_id \
          WHERE s.token_hash = ?1 AND s.expires_at > ?2 AND l.disabled_at IS NULL",
     )
@@ -403,6 +419,7 @@ pub async fn session(pool: &SqlitePool, secret: &str) -> Result<Option<Session>,
             labeler: r.get(0),
             name: r.get(1),
             csrf: r.get(2),
+            expires_at: r.get(4),
         })
     }))
 }

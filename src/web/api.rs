@@ -315,6 +315,7 @@ async fn revoke_token(
     JsonBody(body): JsonBody<NameBody>,
 ) -> Result<Json<Value>, ApiError> {
     let n = auth::revoke_token(&state.store.write, &body.name).await?;
+    state.access_changed();
     if n == 0 {
         return Err(ApiError::not_found(format!(
             "no live token named {:?}",
@@ -330,7 +331,9 @@ async fn disable_labeler(
     _: ApiAdmin,
     JsonBody(body): JsonBody<NameBody>,
 ) -> Result<Json<Value>, ApiError> {
-    if !auth::disable_labeler(&state.store.write, &body.name).await? {
+    let found = auth::disable_labeler(&state.store.write, &body.name).await?;
+    state.access_changed();
+    if !found {
         return Err(ApiError::not_found(format!(
             "no labeler named {:?}",
             body.name
@@ -355,7 +358,9 @@ async fn new_invite(
     JsonBody(body): JsonBody<InviteBody>,
 ) -> Result<Json<Value>, ApiError> {
     let ttl = invite_ttl(body.invite_hours)?;
-    let Some(invite) = auth::new_invite(&state.store.write, &body.name, ttl).await? else {
+    let invite = auth::new_invite(&state.store.write, &body.name, ttl).await?;
+    state.access_changed();
+    let Some(invite) = invite else {
         return Err(ApiError::not_found(format!(
             "no labeler named {:?}",
             body.name

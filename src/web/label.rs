@@ -57,6 +57,8 @@ async fn home() -> Response {
 async fn join(State(state): State<AppState>, Path(invite): Path<String>) -> Response {
     match auth::open_session(&state.store.write, &invite, state.config.session_ttl_ms()).await {
         Ok(Some((secret, _))) => {
+            // Opening a session may have pushed out the labeler's oldest.
+            state.access_changed();
             let cookie = format!(
                 "{SESSION_COOKIE}={secret}; Path=/; HttpOnly; SameSite=Strict; Max-Age={}{}",
                 state.config.session_ttl_ms() / 1000,

@@ -57,6 +57,16 @@ impl ServerConfig {
     }
 }
 
+#[derive(Default)]
+struct SessionCache {
+    epoch: Option<std::time::SystemTime>,
+    entries: HashMap<String, (i64, Session)>,
+}
+
+/// How long a looked-up session is trusted without asking the database again (changes that
+/// take access back drop the cache at once; this bounds only edits made behind pairlab's back).
+const SESSION_CACHE_MS: i64 = 5_000;
+
 #[derive(Clone)]
 pub struct AppState {
     pub store: Store,
@@ -67,6 +77,10 @@ pub struct AppState {
     open_pairs: Arc<std::sync::Mutex<(i64, i64)>>,
     /// Per labeler: (when, open pairs they touched), refreshed every two seconds.
     touched: Arc<std::sync::Mutex<HashMap<i64, (i64, i64)>>>,
+    /// Sessions looked up in the last few seconds, by cookie secret, valid for one
+    /// modification time of `<data>/auth.epoch`.
+    sessions: Arc<std::sync::Mutex<SessionCache>>,
+    epoch_file: std::path::PathBuf,
     /// The secret that fixes each assignment's media padding (`<data>/media.key`).
     pub media_key: [u8; 32],
 }
@@ -105,11 +119,56 @@ impl AppState {
         Ok(n)
     }
 
-    /// The live session of a cookie secret, read from the database on every request: a
-    /// disabled labeler's or an ended session fails on its next request, whichever process
-    /// (server, CLI) disabled it.
+    /// The live session of a cookie secret. Looked-up sessions are cached for a few seconds,
+    /// and the cache is dropped whenever access was taken back (this process's own changes
+    /// call [`AppState::access_changed`]; other processes', e.g. `pairlab labeler disable`,
+    /// touch `<data>/auth.epoch`, whose mtime is checked on every lookup), so a disabled
+    /// labeler's or an ended session fails on its next request.
     pub async fn session(&self, secret: &str) -> Result<Option<Session>, crate::store::StoreError> {
-        store_auth::session(&self.store.read, secret).await
+        let now = crate::store::now_ms();
+        let epoch = std::fs::metadata(&self.epoch_file)
+            .and_then(|m| m.modified())
+            .ok();
+        {
+            let mut c = self.sessions.lock().expect("session cache");
+            if c.epoch != epoch {
+                c.entries.clear();
+                c.epoch = epoch;
+            }
+            if let Some((at, s)) = c.entries.get(secret)
+                && now - *at < SESSION_CACHE_MS
+                && s.expires_at > now
+            {
+                return Ok(Some(s.clone()));
+            }
+        }
+        let s = store_auth::session(&self.store.read, secret).await?;
+        let mut c = self.sessions.lock().expect("session cache");
+        if c.epoch != epoch {
+            // Access changed while we read: do not cache what we read before it.
+            return Ok(s);
+        }
+        if c.entries.len() > 10_000 {
+            c.entries.retain(|_, (at, _)| now - *at < SESSION_CACHE_MS);
+        }
+        match &s {
+            Some(s) => {
+                c.entries.insert(secret.to_string(), (now, s.clone()));
+            }
+            None => {
+                c.entries.remove(secret);
+            }
+        }
+        Ok(s)
+    }
+
+    /// Access was taken back by this process: drop the session cache and tell other
+    /// servers on the project (through `<data>/auth.epoch`).
+    pub fn access_changed(&self) {
+        self.sessions.lock().expect("session cache").entries.clear();
+        if let Err(e) = store_auth::touch_epoch(&self.config.data) {
+            tracing::warn!("touching {}: {e}", self.epoch_file.display());
+        }
     }
 }
 
@@ -188,6 +247,8 @@ pub async fn prepare(config: ServerConfig) -> anyhow::Result<Prepared> {
         state: AppState {
             store,
             objects,
+            sessions: Arc::default(),
+            epoch_file: store_auth::epoch_path(&config.data),
             media_key: media::secret(&config.data)
                 .with_context(|| format!("the media key in {}", config.data.display()))?,
             config: Arc::new(config),
