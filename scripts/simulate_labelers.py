@@ -402,7 +402,14 @@ def main():
     oracle_ok, oracle_n = 0, 0
     mismatches = []
     for lab in labelers:
-        stored = api.get("/api/v1/labels?labeler=" + urllib.parse.quote(lab.name))
+        stored, after = [], 0
+        while True:
+            page = api.get("/api/v1/labels?limit=1000&after=%d&labeler=%s"
+                           % (after, urllib.parse.quote(lab.name)))
+            stored += page["items"]
+            if page.get("next_after") is None:
+                break
+            after = page["next_after"]
         if len(stored) != len(lab.log):
             mismatches.append(f"{lab.name}: {len(stored)} stored labels, {len(lab.log)} answered")
         for s, e in zip(stored, lab.log):

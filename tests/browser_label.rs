@@ -55,7 +55,7 @@ async fn a_labeler_labels_with_the_keyboard_in_chromium() {
     // What was recorded: one live label per pair shown (the undone one kept aside).
     let base = &server.base;
     let (_, labels) = api_get(base, "/api/v1/labels").await;
-    let labels = labels.as_array().unwrap();
+    let labels = labels["items"].as_array().unwrap();
     assert_eq!(labels.len(), 3);
     let (_, stats) = api_get(base, "/api/v1/stats").await;
     assert_eq!(stats["counts"]["labels_undone"], 1);

@@ -218,6 +218,20 @@ async fn dpo_from_stored_preferences_is_trained_evaluated_and_tabled() {
     assert_eq!(r.status().as_u16(), 200);
     let config: serde_json::Value = r.json().await.unwrap();
     assert_eq!(config["env_id"], "Pusher-v5", "{config}");
+    // Streamed, with ranges (a large download can resume).
+    let r = client()
+        .get(format!(
+            "{b}/api/v1/artifacts/{}/files/model.safetensors",
+            ckpt["id"]
+        ))
+        .bearer_auth(ADMIN)
+        .header("range", "bytes=0-7")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 206);
+    assert_eq!(r.headers()["content-type"], "application/octet-stream");
+    assert_eq!(r.bytes().await.unwrap().len(), 8);
     let r = client()
         .get(format!(
             "{b}/api/v1/artifacts/{}/files/..%2F..%2Fpairlab.sqlite",
@@ -446,7 +460,7 @@ async fn cancel_stops_a_job_and_a_killed_server_leaves_no_job_running() {
         "{v}"
     );
     let (_, labels) = api_get(&b, "/api/v1/labels").await;
-    assert_eq!(labels.as_array().unwrap().len(), 1);
+    assert_eq!(labels["items"].as_array().unwrap().len(), 1);
     let (_, arts) = api_get(&b, "/api/v1/artifacts").await;
     let a = arts
         .as_array()

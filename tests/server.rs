@@ -66,7 +66,7 @@ async fn a_labelers_answers_land_on_the_sides_shown_and_export_exactly() {
     assert_eq!(s, 200);
 
     let (_, labels) = api_get(base, "/api/v1/labels").await;
-    let labels = labels.as_array().unwrap();
+    let labels = labels["items"].as_array().unwrap();
     assert_eq!(labels.len(), 2);
     let exported = export(base, "format=pairlab").await;
     assert_eq!(exported.len(), 2);
@@ -332,8 +332,23 @@ async fn every_pair_gets_k_labels_from_different_labelers_and_abandoned_leases_r
     }
     assert!(labelers[2].queue().await.is_empty());
     let (_, labels) = api_get(base, "/api/v1/labels").await;
-    let labels = labels.as_array().unwrap();
+    let labels = labels["items"].as_array().unwrap();
     assert_eq!(labels.len(), 2 * PAIRS);
+    // The same labels, a page of 3 at a time.
+    let (mut paged, mut after) = (Vec::new(), 0);
+    loop {
+        let (_, page) = api_get(base, &format!("/api/v1/labels?limit=3&after={after}")).await;
+        let items = page["items"].as_array().unwrap();
+        assert!(items.len() <= 3);
+        paged.extend(items.iter().cloned());
+        match page["next_after"].as_i64() {
+            Some(n) => after = n,
+            None => break,
+        }
+    }
+    assert_eq!(&paged, labels);
+    let (s, v) = api_get(base, "/api/v1/labels?limit=5000").await;
+    assert_eq!(s, 400, "{v}");
     for who in ["ann", "bob"] {
         let mut pairs: Vec<i64> = labels
             .iter()

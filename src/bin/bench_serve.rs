@@ -372,16 +372,25 @@ async fn main() {
 
     // Zero lost: the server's labels, per labeler, equal what it acknowledged.
     let mut c = Conn::open(&addr).await;
-    let (s, body) = c
-        .request(
-            "GET",
-            "/api/v1/labels",
-            &format!("Authorization: Bearer {admin}\r\n"),
-            "",
-        )
-        .await;
-    assert_eq!(s, 200);
-    let labels: Vec<serde_json::Value> = serde_json::from_slice(&body).unwrap();
+    let mut labels: Vec<serde_json::Value> = Vec::new();
+    let mut after = 0;
+    loop {
+        let (s, body) = c
+            .request(
+                "GET",
+                &format!("/api/v1/labels?limit=1000&after={after}"),
+                &format!("Authorization: Bearer {admin}\r\n"),
+                "",
+            )
+            .await;
+        assert_eq!(s, 200);
+        let page: serde_json::Value = serde_json::from_slice(&body).unwrap();
+        labels.extend(page["items"].as_array().unwrap().iter().cloned());
+        match page["next_after"].as_i64() {
+            Some(n) => after = n,
+            None => break,
+        }
+    }
     let mut per: HashMap<String, usize> = HashMap::new();
     for l in &labels {
         *per.entry(l["labeler"].as_str().unwrap().to_string())

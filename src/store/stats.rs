@@ -45,6 +45,16 @@ pub async fn human_labels(
     pool: &SqlitePool,
     f: &LabelFilter,
 ) -> Result<Vec<HumanLabel>, StoreError> {
+    human_labels_page(pool, f, None).await
+}
+
+/// [`human_labels`], one page: ids above `after`, at most `limit` of them (`page` =
+/// `(after, limit)`; `None`: all).
+pub async fn human_labels_page(
+    pool: &SqlitePool,
+    f: &LabelFilter,
+    page: Option<(i64, i64)>,
+) -> Result<Vec<HumanLabel>, StoreError> {
     let mut q: QueryBuilder<Sqlite> = QueryBuilder::new(
         "SELECT l.id, l.pair_id, lb.name, l.choice, l.left_is, l.chosen_traj, l.key, \
          l.decision_ms, l.created_at, p.traj_a, p.traj_b, ta.object, tb.object, p.gold, \
@@ -62,7 +72,13 @@ pub async fn human_labels(
     if let Some(t) = f.until {
         q.push(" AND l.created_at < ").push_bind(t);
     }
+    if let Some((after, _)) = page {
+        q.push(" AND l.id > ").push_bind(after);
+    }
     q.push(" ORDER BY l.id");
+    if let Some((_, limit)) = page {
+        q.push(" LIMIT ").push_bind(limit);
+    }
     let rows = q.build().fetch_all(pool).await?;
     rows.iter()
         .map(|r| {

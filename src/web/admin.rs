@@ -138,10 +138,13 @@ async fn list_artifacts(
 
 /// One file of an artifact (a checkpoint's config.json or weights, a trajectory or preference
 /// file). Only names the artifact itself lists can be fetched.
+/// One file of an artifact, streamed from disk (never read whole into memory), with Range
+/// requests answered (206) so large downloads can resume.
 async fn artifact_file(
     State(state): State<AppState>,
     _: ApiReader,
     Path((id, name)): Path<(i64, String)>,
+    req: axum::extract::Request,
 ) -> Result<Response, ApiError> {
     let a = db::artifact(&state.store.read, id)
         .await?
@@ -165,18 +168,21 @@ async fn artifact_file(
             "artifact {id} has no file {name:?}"
         )));
     };
-    let bytes = tokio::fs::read(&path).await.map_err(ApiError::internal)?;
-    Ok((
-        [
-            (header::CONTENT_TYPE, "application/octet-stream".to_string()),
-            (
-                header::CONTENT_DISPOSITION,
-                format!("attachment; filename=\"{name}\""),
-            ),
-        ],
-        bytes,
-    )
-        .into_response())
+    use tower::ServiceExt;
+    let mut r = tower_http::services::ServeFile::new(&path)
+        .oneshot(req)
+        .await
+        .map_err(ApiError::internal)?
+        .map(axum::body::Body::new);
+    let h = r.headers_mut();
+    h.insert(
+        header::CONTENT_TYPE,
+        header::HeaderValue::from_static("application/octet-stream"),
+    );
+    if let Ok(v) = header::HeaderValue::from_str(&format!("attachment; filename=\"{name}\"")) {
+        h.insert(header::CONTENT_DISPOSITION, v);
+    }
+    Ok(r)
 }
 
 /// The results table (the paper's Table 1): every evaluation with its 95% CI and its change

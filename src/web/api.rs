@@ -197,28 +197,52 @@ struct LabelOut {
     created_at: i64,
 }
 
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct LabelsQuery {
+    labeler: Option<String>,
+    since: Option<i64>,
+    until: Option<i64>,
+    #[serde(default)]
+    after: i64,
+    #[serde(default = "default_limit")]
+    limit: i64,
+}
+
+/// Live human labels, a page at a time (`after`, `limit` as every listing).
 async fn list_labels(
     State(state): State<AppState>,
     _: ApiReader,
-    Params(q): Params<FilterQuery>,
-) -> Result<Json<Vec<LabelOut>>, ApiError> {
-    let labels = stats::human_labels(&state.store.read, &q.filter()).await?;
-    Ok(Json(
-        labels
-            .into_iter()
-            .map(|l| LabelOut {
-                id: l.id,
-                pair_id: l.pair_id,
-                labeler: l.labeler,
-                choice: l.choice,
-                left_is: l.left_is,
-                chosen_traj: l.chosen_traj,
-                key: l.key,
-                decision_ms: l.decision_ms,
-                created_at: l.created_at,
-            })
-            .collect(),
-    ))
+    Params(q): Params<LabelsQuery>,
+) -> Result<Json<Listing<LabelOut>>, ApiError> {
+    let limit = Page {
+        after: q.after,
+        limit: q.limit,
+    }
+    .checked()?;
+    let filter = FilterQuery {
+        labeler: q.labeler,
+        since: q.since,
+        until: q.until,
+    }
+    .filter();
+    let labels =
+        stats::human_labels_page(&state.store.read, &filter, Some((q.after, limit))).await?;
+    let items: Vec<LabelOut> = labels
+        .into_iter()
+        .map(|l| LabelOut {
+            id: l.id,
+            pair_id: l.pair_id,
+            labeler: l.labeler,
+            choice: l.choice,
+            left_is: l.left_is,
+            chosen_traj: l.chosen_traj,
+            key: l.key,
+            decision_ms: l.decision_ms,
+            created_at: l.created_at,
+        })
+        .collect();
+    Ok(Json(listing(items, limit, |l| l.id)))
 }
 
 async fn list_labelers(
