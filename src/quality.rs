@@ -43,6 +43,20 @@ pub struct LabelerQuality {
     pub gold_accuracy: Share,
     /// A pair and its repeat answered the same way (same trajectory, or both equal).
     pub self_consistency: Share,
+    /// How far apart a labeler answered a pair and its repeat.
+    pub repeat_spacing: RepeatSpacing,
+}
+
+/// The distance between a labeler's answers to a pair and to its repeat (either first): the
+/// labeler's labels in between, and minutes. A short distance measures memory, not
+/// consistency.
+#[derive(Clone, Debug, Default, Serialize, PartialEq)]
+pub struct RepeatSpacing {
+    /// Original–repeat pairs answered by the same labeler.
+    pub n: usize,
+    pub min_labels_between: Option<usize>,
+    pub median_labels_between: Option<f64>,
+    pub min_minutes: Option<f64>,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -127,6 +141,31 @@ fn summarize(name: &str, labels: &[&HumanLabel], all: &[HumanLabel]) -> LabelerQ
             q.self_consistency.add(o.chosen_traj == l.chosen_traj);
         }
     }
+    // Repeat spacing: over this summary's labels, per labeler in label-id order.
+    let mut between = Vec::new();
+    let mut minutes: Vec<f64> = Vec::new();
+    for l in labels.iter().filter(|l| l.repeat_of.is_some()) {
+        let Some(o) = labels
+            .iter()
+            .find(|o| Some(o.pair_id) == l.repeat_of && o.labeler == l.labeler)
+        else {
+            continue;
+        };
+        let (lo, hi) = (o.id.min(l.id), o.id.max(l.id));
+        between.push(
+            labels
+                .iter()
+                .filter(|x| x.labeler == l.labeler && x.id > lo && x.id < hi)
+                .count() as i64,
+        );
+        minutes.push((l.created_at - o.created_at).abs() as f64 / 60_000.0);
+    }
+    q.repeat_spacing = RepeatSpacing {
+        n: between.len(),
+        min_labels_between: between.iter().min().map(|&b| b as usize),
+        median_labels_between: median(&mut between),
+        min_minutes: minutes.iter().copied().reduce(f64::min),
+    };
     q
 }
 

@@ -31,7 +31,8 @@ pub struct Project {
     #[arg(long, env = "PAIRLAB_DATABASE")]
     pub database: Option<String>,
     /// A TOML file with any of: bind, data, database, lease_secs, undo_secs, session_hours,
-    /// max_body_kib, seed, secure_cookies. Flags and env vars win over it.
+    /// max_body_kib, seed, secure_cookies, repeat_gap_pairs, repeat_gap_minutes. Flags and env
+    /// vars win over it.
     #[arg(long, env = "PAIRLAB_CONFIG")]
     pub config: Option<PathBuf>,
 }
@@ -48,6 +49,8 @@ struct FileConfig {
     max_body_kib: Option<usize>,
     seed: Option<u64>,
     secure_cookies: Option<bool>,
+    repeat_gap_pairs: Option<i64>,
+    repeat_gap_minutes: Option<i64>,
 }
 
 impl Project {
@@ -113,6 +116,12 @@ pub struct ServeArgs {
     /// more are answered 429 [default: 32]
     #[arg(long, env = "PAIRLAB_MAX_IN_FLIGHT_PER_CLIENT")]
     pub max_in_flight_per_client: Option<usize>,
+    /// A repeat is handed to a labeler only this many pairs after its original ... [default: 20]
+    #[arg(long, env = "PAIRLAB_REPEAT_GAP_PAIRS")]
+    pub repeat_gap_pairs: Option<i64>,
+    /// ... or this many minutes after it, whichever comes first [default: 10]
+    #[arg(long, env = "PAIRLAB_REPEAT_GAP_MINUTES")]
+    pub repeat_gap_minutes: Option<i64>,
     /// Mark session cookies `Secure` (serve behind TLS, e.g. a TLS-terminating proxy).
     #[arg(long, env = "PAIRLAB_SECURE_COOKIES")]
     pub secure_cookies: bool,
@@ -245,6 +254,17 @@ fn writer_config(file: &FileConfig, a: Option<&ServeArgs>) -> WriterConfig {
             .map(Duration::from_secs)
             .unwrap_or(d.undo_window),
         seed: a.and_then(|a| a.seed).or(file.seed),
+        repeat_gap: pairlab::store::labels::RepeatGap {
+            pairs: a
+                .and_then(|a| a.repeat_gap_pairs)
+                .or(file.repeat_gap_pairs)
+                .unwrap_or(d.repeat_gap.pairs)
+                .max(0),
+            ms: a
+                .and_then(|a| a.repeat_gap_minutes)
+                .or(file.repeat_gap_minutes)
+                .map_or(d.repeat_gap.ms, |m| m.max(0) * 60_000),
+        },
         ..d
     }
 }

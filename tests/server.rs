@@ -992,3 +992,51 @@ async fn access_can_be_taken_back_at_once() {
         "the old --admin-token still works"
     );
 }
+
+#[tokio::test(flavor = "multi_thread")]
+async fn repeats_come_well_after_their_originals() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    // Every pair repeated: 4 originals and 4 repeats, one label each.
+    ok(pairlab(&[
+        "pairs",
+        "add",
+        "--data",
+        data.to_str().unwrap(),
+        "--trajectories",
+        template_rollouts().to_str().unwrap(),
+        "--repeat-fraction",
+        "1",
+        "--gold-fraction",
+        "0",
+        "--preset",
+        "fast",
+        "--width",
+        "64",
+        "--height",
+        "64",
+    ]));
+    let server = start(
+        &data,
+        &["--repeat-gap-pairs", "3", "--repeat-gap-minutes", "60"],
+    );
+    let b = &server.base;
+    let ann = Labeler::join(b, &new_labeler(b, "ann").await).await;
+    let mut answered = 0;
+    loop {
+        let q = ann.queue().await;
+        let Some(a) = q.first() else { break };
+        assert_eq!(ann.answer(a["id"].as_str().unwrap(), "left").await.0, 200);
+        answered += 1;
+    }
+    // With a gap of 3 pairs, 4 groups of 2 can always be ordered; at least 7 of the 8 are
+    // handed out before a remaining repeat waits for its time gap.
+    assert!(answered >= 7, "{answered} answered");
+    let (_, stats) = api_get(b, "/api/v1/stats").await;
+    let spacing = &stats["quality"]["overall"]["repeat_spacing"];
+    assert!(spacing["n"].as_u64().unwrap() >= 3, "{spacing}");
+    assert!(
+        spacing["min_labels_between"].as_u64().unwrap() >= 3,
+        "a repeat came within 3 pairs of its original: {spacing}"
+    );
+}

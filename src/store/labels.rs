@@ -137,9 +137,31 @@ pub async fn expire_leases(conn: &mut SqliteConnection, now: i64) -> Result<u64,
     .rows_affected())
 }
 
+/// How far a repeat is kept from its original, per labeler: a pair is not handed out while
+/// another pair of its group (an original and its repeats) is among the labeler's last
+/// `pairs` assignments and was leased less than `ms` ago (so a repeat comes at least `pairs`
+/// pairs or `ms` after its original, whichever is first).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct RepeatGap {
+    pub pairs: i64,
+    pub ms: i64,
+}
+
+impl Default for RepeatGap {
+    /// 20 pairs or 10 minutes.
+    fn default() -> Self {
+        RepeatGap {
+            pairs: 20,
+            ms: 600_000,
+        }
+    }
+}
+
 /// Tops the labeler's open assignments up to `want` (a current pair and the next ones, so the
 /// page can preload) and returns them, oldest first. A labeler never gets a pair they already
-/// hold or answered.
+/// hold or answered. Open pairs are taken by batch (oldest first) and, within a batch, in a
+/// random order fixed when the pair was stored (`queue_key`), skipping pairs whose original or
+/// repeat the labeler saw recently ([`RepeatGap`]).
 pub async fn lease(
     conn: &mut SqliteConnection,
     rng: &mut impl Rng,
@@ -147,6 +169,7 @@ pub async fn lease(
     want: usize,
     now: i64,
     lease_ms: i64,
+    gap: RepeatGap,
 ) -> Result<Vec<AssignmentView>, LabelError> {
     let mut held: Vec<AssignmentView> = sqlx::query(
         "SELECT public_id, lease_until FROM assignments WHERE labeler_id = ?1 AND state = 'open' \
@@ -173,6 +196,20 @@ pub async fn lease(
             LeftIs::B
         };
         let id = hex::encode(id);
+        // The repeat groups (COALESCE(repeat_of, id)) of the labeler's recent pairs: the last
+        // `gap.pairs` assignments that are also younger than `gap.ms`.
+        let recent: Vec<i64> = sqlx::query_scalar(
+            "SELECT COALESCE(p.repeat_of, p.id) FROM \
+             (SELECT pair_id, leased_at FROM assignments WHERE labeler_id = ?1 \
+              ORDER BY id DESC LIMIT ?2) a JOIN pairs p ON p.id = a.pair_id \
+             WHERE a.leased_at > ?3",
+        )
+        .bind(labeler)
+        .bind(gap.pairs)
+        .bind(now - gap.ms)
+        .fetch_all(&mut *conn)
+        .await?;
+        let recent = serde_json::to_string(&recent).unwrap_or_else(|_| "[]".into());
         // Claim the first open pair this labeler has not touched, in one statement.
         let claimed = sqlx::query(
             "INSERT INTO assignments (public_id, pair_id, labeler_id, left_is, state, leased_at, \
@@ -181,13 +218,15 @@ pub async fn lease(
              WHERE p.ready = 1 AND p.taken < p.wanted \
              AND NOT EXISTS (SELECT 1 FROM assignments a WHERE a.pair_id = p.id \
                              AND a.labeler_id = ?2 AND a.state <> 'expired') \
-             ORDER BY p.id LIMIT 1",
+             AND COALESCE(p.repeat_of, p.id) NOT IN (SELECT value FROM json_each(?6)) \
+             ORDER BY p.batch_id, p.queue_key LIMIT 1",
         )
         .bind(&id)
         .bind(labeler)
         .bind(left.as_str())
         .bind(now)
         .bind(now + lease_ms)
+        .bind(&recent)
         .execute(&mut *conn)
         .await?
         .rows_affected();

@@ -23,6 +23,8 @@ pub struct WriterConfig {
     /// Seed of the side draw (a ChaCha20 CSPRNG); `None`: from the OS. Recorded in the log.
     pub seed: Option<u64>,
     pub max_batch: usize,
+    /// How far repeats are kept from their originals.
+    pub repeat_gap: super::labels::RepeatGap,
 }
 
 impl Default for WriterConfig {
@@ -32,6 +34,7 @@ impl Default for WriterConfig {
             undo_window: Duration::from_secs(30),
             seed: None,
             max_batch: 512,
+            repeat_gap: Default::default(),
         }
     }
 }
@@ -187,6 +190,7 @@ async fn run(
     mut rng: ChaCha20Rng,
 ) {
     let lease_ms = config.lease.as_millis() as i64;
+    let gap = config.repeat_gap;
     let undo_ms = config.undo_window.as_millis() as i64;
     let mut last_sweep = 0i64;
     let mut batch = Vec::with_capacity(config.max_batch);
@@ -222,7 +226,7 @@ async fn run(
                     reply,
                 } => Done::Lease(
                     reply,
-                    labels::lease(&mut conn, &mut rng, labeler, want, now, lease_ms).await,
+                    labels::lease(&mut conn, &mut rng, labeler, want, now, lease_ms, gap).await,
                 ),
                 Cmd::Submit {
                     labeler,
@@ -232,7 +236,7 @@ async fn run(
                 } => {
                     let r = match labels::submit(&mut conn, labeler, &sub, now).await {
                         Ok(receipt) => {
-                            labels::lease(&mut conn, &mut rng, labeler, refill, now, lease_ms)
+                            labels::lease(&mut conn, &mut rng, labeler, refill, now, lease_ms, gap)
                                 .await
                                 .map(|held| (receipt, held))
                         }
