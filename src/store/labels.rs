@@ -196,21 +196,10 @@ pub async fn lease(
             LeftIs::B
         };
         let id = hex::encode(id);
-        // The repeat groups (COALESCE(repeat_of, id)) of the labeler's recent pairs: the last
-        // `gap.pairs` assignments that are also younger than `gap.ms`.
-        let recent: Vec<i64> = sqlx::query_scalar(
-            "SELECT COALESCE(p.repeat_of, p.id) FROM \
-             (SELECT pair_id, leased_at FROM assignments WHERE labeler_id = ?1 \
-              ORDER BY id DESC LIMIT ?2) a JOIN pairs p ON p.id = a.pair_id \
-             WHERE a.leased_at > ?3",
-        )
-        .bind(labeler)
-        .bind(gap.pairs)
-        .bind(now - gap.ms)
-        .fetch_all(&mut *conn)
-        .await?;
-        let recent = serde_json::to_string(&recent).unwrap_or_else(|_| "[]".into());
-        // Claim the first open pair this labeler has not touched, in one statement.
+        // Claim the first open pair this labeler has not touched and whose repeat group
+        // (COALESCE(repeat_of, id)) is not among the labeler's recent pairs (the last
+        // `gap.pairs` assignments that are also younger than `gap.ms`), in one statement; the
+        // recent groups are an uncorrelated subquery, evaluated once.
         let claimed = sqlx::query(
             "INSERT INTO assignments (public_id, pair_id, labeler_id, left_is, state, leased_at, \
              lease_until, created_at) \
@@ -218,7 +207,11 @@ pub async fn lease(
              WHERE p.ready = 1 AND p.taken < p.wanted \
              AND NOT EXISTS (SELECT 1 FROM assignments a WHERE a.pair_id = p.id \
                              AND a.labeler_id = ?2 AND a.state <> 'expired') \
-             AND COALESCE(p.repeat_of, p.id) NOT IN (SELECT value FROM json_each(?6)) \
+             AND COALESCE(p.repeat_of, p.id) NOT IN \
+                 (SELECT COALESCE(q.repeat_of, q.id) FROM \
+                  (SELECT pair_id, leased_at FROM assignments WHERE labeler_id = ?2 \
+                   ORDER BY id DESC LIMIT ?6) r JOIN pairs q ON q.id = r.pair_id \
+                  WHERE r.leased_at > ?7) \
              ORDER BY p.batch_id, p.queue_key LIMIT 1",
         )
         .bind(&id)
@@ -226,7 +219,8 @@ pub async fn lease(
         .bind(left.as_str())
         .bind(now)
         .bind(now + lease_ms)
-        .bind(&recent)
+        .bind(gap.pairs)
+        .bind(now - gap.ms)
         .execute(&mut *conn)
         .await?
         .rows_affected();
