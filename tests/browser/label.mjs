@@ -30,8 +30,15 @@ try {
     return page.evaluate(() => window.pairlab.current());
   };
   const sides = async () => page.evaluate(async () => {
+    // The stored object's digest: the server pads each assignment's video with a trailing
+    // MP4 `free` box (src/web/media.rs), so that is dropped before hashing.
     const hash = async (url) => {
-      const buf = await (await fetch(url, { credentials: "same-origin" })).arrayBuffer();
+      let buf = await (await fetch(url, { credentials: "same-origin" })).arrayBuffer();
+      const view = new DataView(buf);
+      let at = 0, last = 0;
+      while (at + 8 <= buf.byteLength) { last = at; at += view.getUint32(at); }
+      const type = String.fromCharCode(...new Uint8Array(buf, last + 4, 4));
+      if (at === buf.byteLength && type === "free") buf = buf.slice(0, last);
       const d = await crypto.subtle.digest("SHA-256", buf);
       return [...new Uint8Array(d)].map((b) => b.toString(16).padStart(2, "0")).join("");
     };
