@@ -88,13 +88,31 @@ async fn the_admin_page_launches_a_job_and_its_progress_bar_moves() {
     let dir = tempfile::tempdir().unwrap();
     let server = start(&project(dir.path()), &[]);
     let base = server.base.clone();
-    let mut args = vec![base, ADMIN.to_string()];
+    let policy =
+        std::fs::canonicalize(concat!(env!("CARGO_MANIFEST_DIR"), "/assets/pusher-bc")).unwrap();
+    let mut args = vec![base, ADMIN.to_string(), policy.display().to_string()];
     args.extend(screenshot("admin.png"));
     let report = node("admin.mjs", args).await;
     assert_eq!(report["errors"], serde_json::json!([]), "{report}");
     assert!(report["second"].as_f64().unwrap() > report["first"].as_f64().unwrap());
+    // The active-learning curve: 2 strategies x (seed pairs + 1 round) points, each with its
+    // CI bar, a legend naming both strategies, values on hover.
+    let curve = &report["curve"];
+    assert_eq!(curve["points"], 4, "{curve}");
+    assert_eq!(curve["bars"], 4, "{curve}");
+    let legend = curve["legend"].to_string();
+    assert!(
+        legend.contains("random") && legend.contains("uncertainty"),
+        "{curve}"
+    );
+    assert!(curve["hover"].as_str().unwrap().contains(" ± "), "{curve}");
     let (_, jobs) = api_get(&server.base, "/api/v1/jobs").await;
-    assert_eq!(jobs[0]["kind"], "train_ppo");
-    assert_eq!(jobs[0]["params"]["steps"], 3_000_000);
-    assert_eq!(jobs[0]["state"], "cancelled");
+    assert_eq!(jobs[1]["kind"], "train_ppo");
+    assert_eq!(jobs[1]["params"]["steps"], 3_000_000);
+    assert_eq!(jobs[1]["state"], "cancelled");
+    assert_eq!(jobs[0]["kind"], "active_learning");
+    assert_eq!(
+        jobs[0]["params"]["strategies"],
+        serde_json::json!(["random", "uncertainty"])
+    );
 }

@@ -1,10 +1,12 @@
 // The admin page in Debian's headless Chromium on a running pairlab server:
-//   node tests/browser/admin.mjs BASE_URL ADMIN_TOKEN [SCREENSHOT.png]
+//   node tests/browser/admin.mjs BASE_URL ADMIN_TOKEN BASE_POLICY [SCREENSHOT.png]
 // Signs in with the token, launches a PPO job from the form, watches its progress bar move
-// without reloading, cancels it, and prints what it saw as JSON.
+// without reloading, cancels it; then launches an iterative active-learning job from the form
+// (list fields included), opens it when it is done and reads its curve; prints what it saw as
+// JSON.
 import { chromium } from "playwright-core";
 
-const [base, token, shot] = process.argv.slice(2);
+const [base, token, policy, shot] = process.argv.slice(2);
 const browser = await chromium.launch({
   executablePath: process.env.CHROMIUM || "/usr/bin/chromium",
   args: ["--no-sandbox", "--disable-gpu", "--no-first-run", "--disable-background-networking", "--disable-component-update", "--disable-sync"],
@@ -31,7 +33,26 @@ try {
   if (shot) { await row.locator("button[data-view]").click(); await page.waitForTimeout(1500); await page.screenshot({ path: shot, fullPage: true }); }
   await row.locator("button[data-cancel]").click();
   await row.locator("td.state", { hasText: "cancelled" }).waitFor({ timeout: 30000 });
-  console.log(JSON.stringify({ first, second, errors }));
+  // An iterative active-learning job from the form, and its curve with CI bars.
+  await page.selectOption("#kind", "active_learning");
+  const fill = async (name, value) => page.fill(`#fields input[name="${name}"]`, value);
+  await fill("base", policy);
+  await fill("mode", "iterative");
+  await fill("strategies", "random, uncertainty");
+  for (const [k, v] of [["seed_pairs", "2"], ["rounds", "1"], ["batch", "1"], ["epochs", "1"], ["eval_episodes", "2"], ["final_eval_episodes", "2"]]) await fill(k, v);
+  await page.click("#launch-button");
+  const al = page.locator("#jobs tbody tr").first();
+  await al.locator("td", { hasText: "active_learning" }).waitFor({ timeout: 30000 });
+  await al.locator("td.state", { hasText: "succeeded" }).waitFor({ timeout: 120000 });
+  await al.locator("button[data-view]").click();
+  const curve = page.locator('#plots svg[aria-label="paired difference vs base"]');
+  await curve.waitFor({ timeout: 10000 });
+  const points = await curve.locator("circle").count();
+  const bars = await curve.locator("line.ci").count();
+  const legend = await curve.locator("text").allTextContents();
+  const hover = await curve.locator("circle title").first().textContent();
+  if (shot) await page.screenshot({ path: shot.replace(/\.png$/, "-curve.png"), fullPage: true });
+  console.log(JSON.stringify({ first, second, errors, curve: { points, bars, legend, hover } }));
 } finally {
   await browser.close();
 }
