@@ -121,7 +121,13 @@
   }
 
   async function refresh() {
-    const [jobs, results, artifacts] = await Promise.all([api("/api/v1/jobs"), api("/api/v1/results"), api("/api/v1/artifacts")]);
+    const [jobs, results, artifacts, people, tokens] = await Promise.all([api("/api/v1/jobs"), api("/api/v1/results"), api("/api/v1/artifacts"), api("/api/v1/labelers"), api("/api/v1/tokens")]);
+    const when = (ms) => (ms ? new Date(ms).toLocaleString() : "");
+    $("people").tBodies[0].innerHTML = people.map((p) => `<tr><td>${esc(p.name)}</td><td>${p.disabled ? "disabled" : "active"}</td>` +
+      `<td>${p.disabled ? "" : `<button data-disable="${esc(p.name)}">disable</button> `}<button data-invite="${esc(p.name)}">new invite link</button></td></tr>`).join("");
+    $("tokens").tBodies[0].innerHTML = tokens.map((t) => `<tr><td>${esc(t.name)}</td><td>${esc(t.role)}</td><td>${when(t.expires_at)}</td>` +
+      `<td>${t.revoked_at ? "revoked " + when(t.revoked_at) : t.expires_at && t.expires_at < Date.now() ? "expired" : "live"}</td>` +
+      `<td>${t.revoked_at ? "" : `<button data-revoke="${esc(t.name)}">revoke</button>`}</td></tr>`).join("");
     $("jobs").tBodies[0].innerHTML = jobs.map((j) => `<tr class="state-${j.state}" data-id="${j.id}"><td>${j.id}</td><td>${esc(j.kind)}</td><td class="state">${esc(j.state)}${j.error ? ": " + esc(j.error) : ""}</td>` +
       `<td><progress max="1" value="${j.progress}"></progress> ${Math.round(j.progress * 100)}%</td><td>${esc(j.stage)}</td><td>${j.state === "running" && j.eta_s ? Math.round(j.eta_s) + " s" : ""}</td>` +
       `<td><button data-view="${j.id}">view</button>${j.state === "queued" || j.state === "running" ? ` <button data-cancel="${j.id}">cancel</button>` : ""}</td></tr>`).join("");
@@ -144,6 +150,19 @@
     try {
       if (t.dataset.view) { select(Number(t.dataset.view)); await refreshDetail(); }
       if (t.dataset.cancel) { await api(`/api/v1/jobs/${t.dataset.cancel}/cancel`, { method: "POST" }); await refresh(); }
+      if (t.dataset.disable && confirm(`Disable ${t.dataset.disable}? Their sessions end now.`)) {
+        await api("/api/v1/labelers/disable", { method: "POST", body: JSON.stringify({ name: t.dataset.disable }) });
+        say(`${t.dataset.disable} disabled`); await refresh();
+      }
+      if (t.dataset.invite) {
+        const r = await api("/api/v1/labelers/invite", { method: "POST", body: JSON.stringify({ name: t.dataset.invite }) });
+        $("invite").textContent = `New invite link for ${r.name} (the old one no longer works): ${location.origin}${r.invite_path}`;
+        await refresh();
+      }
+      if (t.dataset.revoke && confirm(`Revoke every live token named ${t.dataset.revoke}?`)) {
+        const r = await api("/api/v1/tokens/revoke", { method: "POST", body: JSON.stringify({ name: t.dataset.revoke }) });
+        say(`revoked ${r.revoked} token(s) named ${r.name}`); await refresh();
+      }
       if (t.dataset.artifact) {
         e.preventDefault();
         const blob = await api(`/api/v1/artifacts/${t.dataset.artifact}/files/${t.dataset.file}`);
@@ -154,6 +173,16 @@
       }
     } catch (err) { say(err.message, true); }
   });
+
+  $("new-labeler").onsubmit = async (e) => {
+    e.preventDefault();
+    try {
+      const r = await api("/api/v1/labelers", { method: "POST", body: JSON.stringify({ name: $("labeler-name").value, invite_hours: Number($("invite-hours").value) }) });
+      $("invite").textContent = `Invite link for ${r.labeler.name} (shown once): ${location.origin}${r.invite_path}`;
+      $("labeler-name").value = "";
+      await refresh();
+    } catch (err) { say(err.message, true); }
+  };
 
   const safeName = (n) => n.replace(/[^A-Za-z0-9._-]/g, "_").replace(/^\.+/, "") || "upload";
   $("upload-traj").onsubmit = async (e) => {

@@ -106,6 +106,11 @@ async fn the_admin_page_launches_a_job_and_its_progress_bar_moves() {
         "{curve}"
     );
     assert!(curve["hover"].as_str().unwrap().contains(" ± "), "{curve}");
+    // Access from the page: the labeler it added has an invite and was disabled by a click.
+    assert_eq!(report["access"]["invite"], true, "{report}");
+    let (_, people) = api_get(&server.base, "/api/v1/labelers").await;
+    assert_eq!(people[0]["name"], "zed");
+    assert_eq!(people[0]["disabled"], true);
     let (_, jobs) = api_get(&server.base, "/api/v1/jobs").await;
     assert_eq!(jobs[1]["kind"], "train_ppo");
     assert_eq!(jobs[1]["params"]["steps"], 3_000_000);

@@ -52,7 +52,15 @@ try {
   const legend = await curve.locator("text").allTextContents();
   const hover = await curve.locator("circle title").first().textContent();
   if (shot) await page.screenshot({ path: shot.replace(/\.png$/, "-curve.png"), fullPage: true });
-  console.log(JSON.stringify({ first, second, errors, curve: { points, bars, legend, hover } }));
+  // Access: a labeler added from the form gets an invite link, then is disabled by its button.
+  page.on("dialog", (d) => d.accept());
+  await page.fill("#labeler-name", "zed");
+  await page.click('#new-labeler button[type="submit"]');
+  await page.locator("#invite", { hasText: "/join/" }).waitFor({ timeout: 10000 });
+  const invite = (await page.locator("#invite").textContent()).includes(`${base}/join/`);
+  await page.locator('button[data-disable="zed"]').click();
+  await page.locator("#people tr", { hasText: "disabled" }).waitFor({ timeout: 10000 });
+  console.log(JSON.stringify({ first, second, errors, curve: { points, bars, legend, hover }, access: { invite } }));
 } finally {
   await browser.close();
 }
