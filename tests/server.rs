@@ -794,29 +794,30 @@ fn no_redirects() -> reqwest::Client {
         .unwrap()
 }
 
-/// Runs one SQL statement on a project's database (to age a row past its expiry).
-async fn sql(data: &std::path::Path, statement: &str) {
+/// A connection to a project's database, beside the server.
+async fn db(data: &std::path::Path) -> sqlx::SqliteConnection {
     use sqlx::ConnectOptions;
-    let mut c = sqlx::sqlite::SqliteConnectOptions::new()
+    sqlx::sqlite::SqliteConnectOptions::new()
         .filename(data.join("pairlab.sqlite"))
         .connect()
         .await
+        .unwrap()
+}
+
+/// Runs one SQL statement on a project's database (to age a row past its expiry).
+async fn sql(data: &std::path::Path, statement: &str) {
+    sqlx::query(statement)
+        .execute(&mut db(data).await)
+        .await
         .unwrap();
-    sqlx::query(statement).execute(&mut c).await.unwrap();
 }
 
 async fn sessions_of(data: &std::path::Path, name: &str) -> i64 {
-    use sqlx::ConnectOptions;
-    let mut c = sqlx::sqlite::SqliteConnectOptions::new()
-        .filename(data.join("pairlab.sqlite"))
-        .connect()
-        .await
-        .unwrap();
     sqlx::query_scalar(
         "SELECT COUNT(*) FROM sessions s JOIN labelers l ON l.id = s.labeler_id WHERE l.name = ?1",
     )
     .bind(name)
-    .fetch_one(&mut c)
+    .fetch_one(&mut db(data).await)
     .await
     .unwrap()
 }

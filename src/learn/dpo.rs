@@ -282,39 +282,10 @@ struct PreparedPair {
     ref_mean: Vec<f32>,
 }
 
-/// `sum_t log pi(a_t | o_t)` of a whole trajectory under a Gaussian MLP, in one batched call
-/// (for selecting pairs by the policy's own uncertainty).
-pub fn mlp_trajectory_log_prob(
-    net: &crate::policy::GaussianMlp,
-    t: &Trajectory,
-) -> Result<f64, DpoError> {
-    let whole = DpoConfig {
-        window_only: false,
-        length_norm: false,
-        ..DpoConfig::default()
-    };
-    let r = rows(t, "selection", &whole)?;
-    if r.len == 0 {
-        return Ok(0.0);
-    }
-    let od = r.obs.len() / r.len;
-    let ad = r.act.len() / r.len;
-    let o = Tensor::from_vec(r.obs, (r.len, od), &Device::Cpu)?;
-    let a = Tensor::from_vec(r.act, (r.len, ad), &Device::Cpu)?;
-    Ok(net
-        .log_prob(&o, &a)?
-        .to_dtype(candle_core::DType::F64)?
-        .sum_all()?
-        .to_scalar::<f64>()?)
-}
-
-/// `sum_t log pi(a_t | o_t)` of a whole trajectory under either architecture (a GRU from
-/// h = 0 at reset over the whole episode, as rollouts run it).
+/// `sum_t log pi(a_t | o_t)` of a whole trajectory under either architecture, in one batched
+/// call (a GRU from h = 0 at reset over the whole episode, as rollouts run it); for selecting
+/// pairs by the policy's own uncertainty.
 pub fn trajectory_log_prob(policy: &Policy, t: &Trajectory) -> Result<f64, DpoError> {
-    let gru = match policy {
-        Policy::Mlp(net) => return mlp_trajectory_log_prob(net, t),
-        Policy::Gru(g) => g,
-    };
     let whole = DpoConfig {
         window_only: false,
         length_norm: false,
@@ -326,10 +297,17 @@ pub fn trajectory_log_prob(policy: &Policy, t: &Trajectory) -> Result<f64, DpoEr
     }
     let od = r.obs.len() / r.len;
     let ad = r.act.len() / r.len;
-    let o = Tensor::from_vec(r.obs, (1, r.len, od), &Device::Cpu)?;
-    let a = Tensor::from_vec(r.act, (1, r.len, ad), &Device::Cpu)?;
-    Ok(gru
-        .log_prob(&o, &a)?
+    let lp = match policy {
+        Policy::Mlp(net) => net.log_prob(
+            &Tensor::from_vec(r.obs, (r.len, od), &Device::Cpu)?,
+            &Tensor::from_vec(r.act, (r.len, ad), &Device::Cpu)?,
+        )?,
+        Policy::Gru(g) => g.log_prob(
+            &Tensor::from_vec(r.obs, (1, r.len, od), &Device::Cpu)?,
+            &Tensor::from_vec(r.act, (1, r.len, ad), &Device::Cpu)?,
+        )?,
+    };
+    Ok(lp
         .to_dtype(candle_core::DType::F64)?
         .sum_all()?
         .to_scalar::<f64>()?)
