@@ -767,31 +767,16 @@ async fn names_are_printable_pages_carry_security_headers_and_cookies_can_be_sec
             assert_eq!(h["referrer-policy"], "no-referrer", "{path}");
         }
         let invite = new_labeler(b, "Zoë").await;
-        let r = no_redirects()
-            .get(format!("{b}{invite}"))
-            .send()
-            .await
-            .unwrap();
+        let r = client().get(format!("{b}{invite}")).send().await.unwrap();
         let cookie = r.headers()["set-cookie"].to_str().unwrap();
         assert!(!cookie.contains("Secure"), "{cookie}");
     }
     let server = start(&data, &["--secure-cookies"]);
     let b = &server.base;
     let invite = new_labeler(b, "Yan").await;
-    let r = no_redirects()
-        .get(format!("{b}{invite}"))
-        .send()
-        .await
-        .unwrap();
+    let r = client().get(format!("{b}{invite}")).send().await.unwrap();
     let cookie = r.headers()["set-cookie"].to_str().unwrap();
     assert!(cookie.contains("; Secure"), "{cookie}");
-}
-
-fn no_redirects() -> reqwest::Client {
-    reqwest::Client::builder()
-        .redirect(reqwest::redirect::Policy::none())
-        .build()
-        .unwrap()
 }
 
 /// A connection to a project's database, beside the server.
@@ -850,11 +835,7 @@ async fn access_can_be_taken_back_at_once() {
     let (s, v) = api_post(b, "/api/v1/labelers/disable", json!({"name": "ann"})).await;
     assert_eq!(s, 200, "{v}");
     assert_eq!(ann.post("/label/queue", json!({})).await.0, 401);
-    let r = no_redirects()
-        .get(format!("{b}{invite}"))
-        .send()
-        .await
-        .unwrap();
+    let r = client().get(format!("{b}{invite}")).send().await.unwrap();
     assert_eq!(r.status().as_u16(), 404);
     assert!(r.headers().get("set-cookie").is_none());
     // A new invite enables them again; the old link stays dead.
@@ -862,11 +843,7 @@ async fn access_can_be_taken_back_at_once() {
     assert_eq!(s, 200, "{v}");
     let ann = Labeler::join(b, v["invite_path"].as_str().unwrap()).await;
     assert_eq!(ann.post("/label/queue", json!({})).await.0, 200);
-    let r = no_redirects()
-        .get(format!("{b}{invite}"))
-        .send()
-        .await
-        .unwrap();
+    let r = client().get(format!("{b}{invite}")).send().await.unwrap();
     assert_eq!(r.status().as_u16(), 404);
     let (s, _) = api_post(b, "/api/v1/labelers/disable", json!({"name": "nobody"})).await;
     assert_eq!(s, 404);
@@ -886,11 +863,7 @@ async fn access_can_be_taken_back_at_once() {
     // Sessions are capped per labeler: following an invite link 30 times keeps 10.
     let invite = new_labeler(b, "cyd").await;
     for _ in 0..30 {
-        let r = no_redirects()
-            .get(format!("{b}{invite}"))
-            .send()
-            .await
-            .unwrap();
+        let r = client().get(format!("{b}{invite}")).send().await.unwrap();
         assert_eq!(r.status().as_u16(), 303);
     }
     assert_eq!(sessions_of(&data, "cyd").await, 10);
@@ -900,11 +873,7 @@ async fn access_can_be_taken_back_at_once() {
         "UPDATE labelers SET invite_expires_at = 1 WHERE name = 'cyd'",
     )
     .await;
-    let r = no_redirects()
-        .get(format!("{b}{invite}"))
-        .send()
-        .await
-        .unwrap();
+    let r = client().get(format!("{b}{invite}")).send().await.unwrap();
     assert_eq!(r.status().as_u16(), 404);
 
     // Tokens: revoked through the API or the CLI, or expired, fail on their next request.

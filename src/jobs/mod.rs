@@ -1696,36 +1696,58 @@ fn iterate(
             a.seed_pairs + a.batch
         )));
     }
-    let runs = a.strategies.len() * (a.rounds + 1);
-    let mut run = 0usize;
+    let runs = 1 + a.strategies.len() * a.rounds;
+    // Round 0, once: the same random seed pairs (and so the same DPO run) for every strategy.
+    let (pool0, order) = if a.on_policy {
+        let c = candidates(base_policy, Path::new(base), 0)?;
+        let n = c.len();
+        (c, select::shuffled(n, a.seed))
+    } else {
+        let n = stored.len();
+        (stored, select::shuffled(n, a.seed))
+    };
+    let seeds: Vec<LoadedPair> = order[..a.seed_pairs]
+        .iter()
+        .map(|&i| pool0[i].clone())
+        .collect();
+    let first = a.strategies[0];
+    let seed_run = active_run(
+        ctx,
+        a,
+        variant,
+        base,
+        base_eval,
+        &seeds,
+        first,
+        "seed-pairs",
+        (0, runs),
+        table,
+    )?;
+    let seed_row = table.last().cloned().unwrap_or_default();
+    let mut run = 1usize;
     for &strategy in &a.strategies {
-        // Round 0: the same random seed pairs for every strategy.
-        let (mut pool_pairs, order) = if a.on_policy {
-            let c = candidates(base_policy, Path::new(base), 0)?;
-            let n = c.len();
-            (c, select::shuffled(n, a.seed))
-        } else {
-            (stored.clone(), select::shuffled(stored.len(), a.seed))
-        };
-        let mut labelled: Vec<LoadedPair> = order[..a.seed_pairs]
-            .iter()
-            .map(|&i| pool_pairs[i].clone())
-            .collect();
+        if strategy != first {
+            // The seed-pairs run's point and row, on this strategy's curve too.
+            let p = &seed_row["paired"];
+            ctx.curve_point(
+                AL_CURVE,
+                AL_AXES,
+                &strategy.to_string(),
+                [
+                    seeds.len() as f64,
+                    p["mean_diff"].as_f64().unwrap_or(f64::NAN),
+                    p["ci95"].as_f64().unwrap_or(f64::NAN),
+                ],
+            );
+            let mut row = seed_row.clone();
+            row["strategy"] = json!(strategy);
+            table.push(row);
+        }
+        let mut pool_pairs = pool0.clone();
+        let mut labelled = seeds.clone();
         // What is left to choose from (stored pools only; on-policy pools are replaced).
         let mut left: Vec<usize> = order[a.seed_pairs..].to_vec();
-        let mut current_path = active_run(
-            ctx,
-            a,
-            variant,
-            base,
-            base_eval,
-            &labelled,
-            strategy,
-            &format!("{strategy}-r0"),
-            (run, runs),
-            table,
-        )?;
-        run += 1;
+        let mut current_path = seed_run.clone();
         for round in 1..=a.rounds {
             let current = crate::policy::Policy::load(&current_path)?;
             if a.on_policy {

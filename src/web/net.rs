@@ -74,14 +74,7 @@ impl Client {
             .get(axum::http::header::AUTHORIZATION)
             .and_then(|v| v.to_str().ok())
             .and_then(|v| v.strip_prefix("Bearer "));
-        let session = headers
-            .get_all(axum::http::header::COOKIE)
-            .iter()
-            .filter_map(|v| v.to_str().ok())
-            .flat_map(|v| v.split(';'))
-            .filter_map(|kv| kv.trim().split_once('='))
-            .find(|(k, _)| *k == super::auth::SESSION_COOKIE)
-            .map(|(_, v)| v);
+        let session = super::auth::cookie_in(headers, super::auth::SESSION_COOKIE);
         match bearer.or(session) {
             Some(secret) => Client::Credential(sha2::Sha256::digest(secret.as_bytes()).into()),
             None => Client::Addr(peer),
