@@ -5,12 +5,10 @@
 //! `store` (SQLite) -> `web` (labeling pages, API) -> `quality` / `data::export` -> `learn`.
 
 pub mod data;
-pub mod dataset;
-pub mod ingest;
 pub mod jobs;
 pub mod learn;
 pub mod policy;
-pub mod quality;
+pub mod project;
 pub mod render;
 pub mod rollout;
 pub mod sim;

@@ -5,12 +5,12 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 
 use pairlab::data::minari::import_to_jsonl;
+use pairlab::data::prefs::{Score, label_synthetic, load_pairs};
 use pairlab::data::trajectory::read_jsonl;
 use pairlab::learn::bc::{BcArch, BcConfig, train_bc};
 use pairlab::learn::dpo::{DpoConfig, DpoLoss, Variant, train_dpo};
 use pairlab::learn::eval::{evaluate, paired};
 use pairlab::learn::ppo::{PpoConfig, train_ppo};
-use pairlab::learn::prefs::{Score, label_synthetic, load_pairs};
 use pairlab::learn::sac::{SacConfig, train_sac};
 use pairlab::render::job::{RenderChoice, render_all};
 use pairlab::render::{Camera, Preset};

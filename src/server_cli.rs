@@ -11,8 +11,8 @@ use clap::{Args, Subcommand};
 use serde::Deserialize;
 
 use pairlab::data::objects::Objects;
-use pairlab::ingest::{AddPairs, prepare};
-use pairlab::learn::prefs::Score;
+use pairlab::data::prefs::Score;
+use pairlab::project::ingest::{AddPairs, prepare};
 use pairlab::render::job::RenderChoice;
 use pairlab::render::{Camera, Preset};
 use pairlab::store::auth::{self, Role};

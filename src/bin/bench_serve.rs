@@ -18,7 +18,7 @@ use tokio::io::{AsyncBufReadExt, AsyncReadExt, AsyncWriteExt, BufReader};
 use tokio::net::TcpStream;
 
 use pairlab::data::objects::Objects;
-use pairlab::ingest::{AddPairs, prepare};
+use pairlab::project::ingest::{AddPairs, prepare};
 use pairlab::render::job::RenderChoice;
 use pairlab::store::writer::WriterConfig;
 use pairlab::store::{Store, auth, catalog};

@@ -4,8 +4,8 @@
 
 use serde_json::{Value, json};
 
+use crate::data::prefs::{LabelSource, Preference, Provenance, TrajectoryRef};
 use crate::data::trajectory::{Actions, Trajectory};
-use crate::learn::prefs::{LabelSource, Preference, Provenance, TrajectoryRef};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum ExportFormat {

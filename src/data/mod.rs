@@ -4,4 +4,5 @@
 pub mod export;
 pub mod minari;
 pub mod objects;
+pub mod prefs;
 pub mod trajectory;

@@ -17,14 +17,14 @@ use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
 
 use crate::data::objects::Objects;
-use crate::dataset::{Selection, Sources};
-use crate::ingest::{AddPairs, prepare};
+use crate::data::prefs::{LoadedPair, Score, load_pairs};
 use crate::learn::bc::{BcArch, BcConfig, train_bc};
 use crate::learn::dpo::{DpoConfig, DpoLoss, Variant, train_dpo};
 use crate::learn::eval::{EvalSummary, evaluate, paired};
 use crate::learn::ppo::{PpoConfig, train_ppo};
-use crate::learn::prefs::{LoadedPair, Score, load_pairs};
 use crate::learn::select::{self, CandidateConfig, Strategy};
+use crate::project::dataset::{Selection, Sources};
+use crate::project::ingest::{AddPairs, prepare};
 use crate::render::job::RenderChoice;
 use crate::rollout::{PolicyChoice, RolloutConfig, rollout_to_file};
 use crate::sim::{EnvId, EnvSpec};
@@ -1050,7 +1050,7 @@ fn preferences(
     labels: Sources,
     labeler: Option<String>,
     min_agreement: Option<f64>,
-) -> Result<Vec<crate::learn::prefs::LoadedPair>, JobEnd> {
+) -> Result<Vec<crate::data::prefs::LoadedPair>, JobEnd> {
     let sel = Selection {
         sources: labels,
         filter: LabelFilter {
@@ -1060,9 +1060,9 @@ fn preferences(
         },
         min_agreement,
     };
-    let items = ctx.db(crate::dataset::items(&ctx.store.read, &sel))?;
+    let items = ctx.db(crate::project::dataset::items(&ctx.store.read, &sel))?;
     let prefs = ctx.dir.join("preferences.jsonl");
-    let n = crate::dataset::write_file(&ctx.objects, &items, &prefs)?;
+    let n = crate::project::dataset::write_file(&ctx.objects, &items, &prefs)?;
     let which = serde_json::to_value(labels).unwrap_or_default();
     if n < 2 {
         return Err(JobEnd::Failed(format!(

@@ -42,7 +42,7 @@ use candle_core::{Device, Tensor};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW};
 
 use super::eval::{EvalSummary, evaluate_net};
-use super::prefs::LoadedPair;
+use crate::data::prefs::LoadedPair;
 use crate::data::trajectory::{Actions, Trajectory};
 use crate::policy::{Policy, PolicyError, gaussian_log_prob};
 use crate::rollout::RolloutError;

@@ -4,6 +4,5 @@ pub mod bc;
 pub mod dpo;
 pub mod eval;
 pub mod ppo;
-pub mod prefs;
 pub mod sac;
 pub mod select;

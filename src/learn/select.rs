@@ -5,7 +5,7 @@ use rand::SeedableRng;
 use rand::seq::SliceRandom;
 
 use super::dpo::{DpoError, trajectory_log_prob};
-use super::prefs::{LoadedPair, Score};
+use crate::data::prefs::{LoadedPair, Score};
 use crate::data::trajectory::Trajectory;
 use crate::policy::Policy;
 use crate::rollout::{DEFAULT_BRANCH_WINDOW, PolicyChoice, RolloutConfig, rollout_with};

@@ -191,7 +191,7 @@ async fn results(State(state): State<AppState>, _: ApiReader) -> Result<Json<Val
     let rows = db::results(&state.store.read).await?;
     let counts = stats::counts(&state.store.read).await?;
     let labels = stats::human_labels(&state.store.read, &Default::default()).await?;
-    let q = tokio::task::spawn_blocking(move || crate::quality::quality(&labels))
+    let q = tokio::task::spawn_blocking(move || crate::project::quality::quality(&labels))
         .await
         .map_err(ApiError::internal)?;
     Ok(Json(json!({

@@ -2,6 +2,7 @@
 //! by `kill -9` after a periodic resume state) and resumed ends with the same bits as a run that
 //! never stopped; what cannot be resumed is refused; the exported actor loads in `eval`.
 
+use crate::common::ok;
 use std::path::Path;
 use std::process::{Command, Output};
 use std::time::{Duration, Instant};
@@ -39,11 +40,6 @@ fn sac(out: &Path, steps: usize, extra: &[&str]) -> Command {
         ])
         .args(extra);
     c
-}
-
-fn ok(o: Output) -> String {
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    String::from_utf8_lossy(&o.stdout).into_owned()
 }
 
 fn refused(o: Output, words: &str) {

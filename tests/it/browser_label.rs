@@ -3,9 +3,7 @@
 //! '2' record the trajectories on the sides shown, undo works, and the export holds exactly
 //! what was pressed.
 
-mod common;
-
-use common::*;
+use crate::common::*;
 use serde_json::Value;
 
 /// Runs a tests/browser script with node; returns its stdout as JSON (the run must succeed).

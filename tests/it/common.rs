@@ -1,6 +1,5 @@
-//! Shared by the server tests: a small rendered Pusher project made once with the real binary,
+//! Shared by the tests: running the real binary (`pairlab`, `ok`); a small rendered Pusher project made once with the real binary,
 //! copied per test; the real `pairlab serve` on an ephemeral port; labeler and API clients.
-#![allow(dead_code)]
 
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
@@ -31,7 +30,7 @@ pub fn ok(o: std::process::Output) -> String {
 /// Pairs in the template project.
 pub const PAIRS: usize = 4;
 
-/// A data dir with PAIRS rendered random-policy Pusher pairs (made once per test binary).
+/// A data dir with PAIRS rendered random-policy Pusher pairs (made once per test run).
 fn template() -> &'static Path {
     static T: OnceLock<PathBuf> = OnceLock::new();
     T.get_or_init(|| {

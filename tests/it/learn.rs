@@ -1,27 +1,15 @@
 //! Policies and behaviour cloning end to end: a teacher network's deterministic rollouts,
 //! cloned by `train_bc`, give back the teacher's actions; the CLI's checkpoint paths.
 
+use crate::common::{ok, pairlab};
 use std::ops::ControlFlow;
 use std::path::Path;
-use std::process::Command;
 
 use pairlab::data::trajectory::read_jsonl;
 use pairlab::learn::bc::{BcConfig, train_bc};
 use pairlab::policy::GaussianMlp;
 use pairlab::sim::rng::NpRandom;
 use pairlab::sim::{EnvId, EnvSpec};
-
-fn pairlab(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_pairlab"))
-        .args(args)
-        .output()
-        .unwrap()
-}
-
-fn ok(o: std::process::Output) -> String {
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    String::from_utf8_lossy(&o.stdout).into_owned()
-}
 
 fn rollout(policy: &Path, out: &Path, episodes: usize, seed: u64, extra: &[&str]) {
     let mut args = vec![
@@ -258,8 +246,8 @@ fn traj_logp(net: &GaussianMlp, t: &pairlab::data::trajectory::Trajectory) -> f6
 
 #[test]
 fn dpo_on_synthetic_labels_raises_the_chosen_rejected_margin() {
+    use pairlab::data::prefs::load_pairs;
     use pairlab::learn::dpo::{DpoConfig, Variant, train_dpo};
-    use pairlab::learn::prefs::load_pairs;
     let dir = tempfile::tempdir().unwrap();
     let p = |s: &str| dir.path().join(s);
     ok(pairlab(&[
@@ -560,8 +548,8 @@ fn gru_traj_logp(
 
 #[test]
 fn dpo_of_a_gru_base_raises_the_margin_over_whole_trajectories() {
+    use pairlab::data::prefs::load_pairs;
     use pairlab::learn::dpo::{DpoConfig, Variant, train_dpo};
-    use pairlab::learn::prefs::load_pairs;
     use pairlab::policy::Policy;
     use pairlab::policy::gru::GaussianGru;
     let dir = tempfile::tempdir().unwrap();

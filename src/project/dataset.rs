@@ -7,9 +7,9 @@ use std::path::Path;
 
 use crate::data::export::{ExportFormat, ExportItem, Outcome, record};
 use crate::data::objects::Objects;
+use crate::data::prefs::{LabelSource, Provenance};
 use crate::data::trajectory::Trajectory;
-use crate::learn::prefs::{LabelSource, Provenance};
-use crate::quality::pair_agreement;
+use crate::project::quality::pair_agreement;
 use crate::store::StoreError;
 use crate::store::labels::{Choice, LeftIs};
 use crate::store::stats::{self, HumanLabel, LabelFilter};

@@ -2,17 +2,11 @@
 //! errors, and a replay of what it wrote through Gymnasium itself (the peer venv that
 //! scripts/setup.sh installs).
 
+use crate::common::pairlab;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Command;
 
 use pairlab::data::trajectory::{Actions, read_jsonl};
-
-fn pairlab(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_pairlab"))
-        .args(args)
-        .output()
-        .expect("pairlab runs")
-}
 
 fn rollout(
     dir: &Path,

@@ -1,9 +1,7 @@
 //! The labeling server end to end: the real binary on an ephemeral port, a fresh SQLite file
 //! and data dir per test, real rendered videos.
 
-mod common;
-
-use common::*;
+use crate::common::*;
 use serde_json::{Value, json};
 
 #[tokio::test(flavor = "multi_thread")]
@@ -102,7 +100,7 @@ async fn a_labelers_answers_land_on_the_sides_shown_and_export_exactly() {
     let path = dir.path().join("prefs.jsonl");
     let text: String = exported.iter().map(|v| format!("{v}\n")).collect();
     std::fs::write(&path, text).unwrap();
-    let pairs = pairlab::learn::prefs::load_pairs(&path).unwrap();
+    let pairs = pairlab::data::prefs::load_pairs(&path).unwrap();
     assert_eq!(pairs.len(), 2);
 
     // The other views: TRL chosen/rejected and soft labels.
@@ -487,8 +485,8 @@ async fn the_openapi_document_lists_every_api_route() {
     let doc: Value = r.json().await.unwrap();
     let paths = doc["paths"].as_object().unwrap();
     let src = concat!(
-        include_str!("../src/web/api.rs"),
-        include_str!("../src/web/admin.rs")
+        include_str!("../../src/web/api.rs"),
+        include_str!("../../src/web/admin.rs")
     );
     let routes: Vec<&str> = src
         .split(".route(\"")

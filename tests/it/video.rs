@@ -1,20 +1,9 @@
 //! `pairlab render` end to end: real rollouts, real OSMesa rendering, real ffmpeg encoding,
 //! checked by decoding the files (ffprobe, ffmpeg) and by playing them in headless Chromium.
 
+use crate::common::{ok, pairlab};
 use std::path::{Path, PathBuf};
 use std::process::Command;
-
-fn pairlab(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_pairlab"))
-        .args(args)
-        .output()
-        .unwrap()
-}
-
-fn ok(o: std::process::Output) -> String {
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    String::from_utf8_lossy(&o.stdout).into_owned()
-}
 
 fn rollout(dir: &Path, env: &str, episodes: usize, seed: u64) -> PathBuf {
     let out = dir.join(format!("{}.jsonl", env.to_lowercase()));

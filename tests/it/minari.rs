@@ -3,8 +3,8 @@
 //! recording script gave and got from Gymnasium; damaged copies are refused with the file, the
 //! episode and the problem named, and nothing is written; `train bc` learns from the result.
 
+use crate::common::{ok, pairlab};
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 use hdf5_metno as hdf5;
 use pairlab::data::minari::{MinariError, read_dataset};
@@ -186,18 +186,6 @@ fn a_minari_dataset_imports_exactly() {
             );
         }
     }
-}
-
-fn pairlab(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_pairlab"))
-        .args(args)
-        .output()
-        .unwrap()
-}
-
-fn ok(o: std::process::Output) -> String {
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    String::from_utf8_lossy(&o.stdout).into_owned()
 }
 
 #[test]

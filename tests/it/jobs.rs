@@ -3,9 +3,7 @@
 //! cancel works; a server killed mid-job leaves the job failed (never "running") and loses no
 //! label or artifact.
 
-mod common;
-
-use common::*;
+use crate::common::*;
 use serde_json::json;
 
 async fn launch(base: &str, kind: &str, params: serde_json::Value) -> i64 {

@@ -10,8 +10,8 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::data::objects::Objects;
+use crate::data::prefs::Score;
 use crate::data::trajectory::read_jsonl;
-use crate::learn::prefs::Score;
 use crate::render::job::{RenderChoice, render_all};
 use crate::store::catalog::{NewBatch, NewPair, NewTrajectory};
 

@@ -1,0 +1,7 @@
+//! A labeling project's contents, above the store: trajectories brought in as pairs
+//! ([`ingest`]), the labelled pairs selected for training or export ([`dataset`]), and the
+//! labels' quality (agreement, gold pairs, labeler accuracy: [`quality`]).
+
+pub mod dataset;
+pub mod ingest;
+pub mod quality;

@@ -1,0 +1,14 @@
+//! The integration tests, one binary (one link of MuJoCo, candle and HDF5): each module runs
+//! the real `pairlab` binary or the real server, as a user would.
+
+mod browser_label;
+mod common;
+mod jobs;
+mod learn;
+mod minari;
+mod parity;
+mod render;
+mod rollout_cli;
+mod sac;
+mod server;
+mod video;
