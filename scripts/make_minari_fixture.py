@@ -1,4 +1,4 @@
-"""Records the small, real Minari datasets that tests/minari.rs imports.
+"""Records the small, real Minari datasets that tests/it/minari.rs imports.
 
 Minari's hub is unreachable from here, so the test data is made with Minari itself (0.5.4, the
 HDF5 backend) on Gymnasium 1.4.0 + MuJoCo 3.17.0 Pusher-v5, exactly as a user would make one.

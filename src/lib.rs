@@ -7,6 +7,7 @@
 pub mod data;
 pub mod jobs;
 pub mod learn;
+pub mod names;
 pub mod policy;
 pub mod project;
 pub mod render;

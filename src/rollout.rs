@@ -46,11 +46,32 @@ impl FromStr for PolicyChoice {
 
 impl PolicyChoice {
     fn name(&self) -> String {
+        self.to_string()
+    }
+}
+
+impl std::fmt::Display for PolicyChoice {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
-            PolicyChoice::Random => "random".into(),
-            PolicyChoice::Zero => "zero".into(),
-            PolicyChoice::Checkpoint(p) => p.display().to_string(),
+            PolicyChoice::Random => f.write_str("random"),
+            PolicyChoice::Zero => f.write_str("zero"),
+            PolicyChoice::Checkpoint(p) => write!(f, "{}", p.display()),
         }
+    }
+}
+
+/// As its name: `random`, `zero` or a checkpoint path (job parameters, stored specs).
+impl serde::Serialize for PolicyChoice {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.collect_str(self)
+    }
+}
+
+impl<'de> serde::Deserialize<'de> for PolicyChoice {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let s = String::deserialize(d)?;
+        Ok(s.parse()
+            .unwrap_or_else(|e: std::convert::Infallible| match e {}))
     }
 }
 

@@ -7,23 +7,15 @@ use serde_json::{Value, json};
 use crate::data::prefs::{LabelSource, Preference, Provenance, TrajectoryRef};
 use crate::data::trajectory::{Actions, Trajectory};
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum ExportFormat {
     Pairlab,
     Trl,
     Soft,
 }
 
-impl ExportFormat {
-    pub fn parse(s: &str) -> Option<ExportFormat> {
-        match s {
-            "pairlab" => Some(ExportFormat::Pairlab),
-            "trl" => Some(ExportFormat::Trl),
-            "soft" => Some(ExportFormat::Soft),
-            _ => None,
-        }
-    }
-}
+crate::serde_names!(ExportFormat, "export format");
 
 /// The verdict on a pair's two trajectories (`first`, `second` in storage order).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]

@@ -1,6 +1,6 @@
 //! Preference datasets (JSON lines; docs/formats.md): one record per labeled pair, with the
 //! chosen and rejected trajectories given by reference (file + line) or inline. The server's
-//! export will write this format; `pairlab train dpo` reads it.
+//! export (`format=pairlab`) and DPO jobs write this format; `pairlab train dpo` reads it.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -187,16 +187,7 @@ pub enum Score {
     Task,
 }
 
-impl std::str::FromStr for Score {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "return" => Ok(Score::Return),
-            "task" => Ok(Score::Task),
-            other => Err(format!("unknown score {other:?}; use return or task")),
-        }
-    }
-}
+crate::serde_names!(Score, "score");
 
 impl Score {
     /// A trajectory's score (`Task` on a trajectory without `noise_cost`: its return).

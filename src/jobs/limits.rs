@@ -42,6 +42,15 @@ impl Machine {
             cores: std::thread::available_parallelism().map_or(1, |n| n.get()),
         }
     }
+
+    /// A machine without limits: only the ranges and settings are checked (tests).
+    pub fn unlimited() -> Machine {
+        Machine {
+            mem_available: u64::MAX,
+            disk_free: u64::MAX,
+            cores: 1,
+        }
+    }
 }
 
 fn disk_free(path: &Path) -> Option<u64> {

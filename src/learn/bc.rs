@@ -15,34 +15,41 @@ use crate::sim::rng::NpRandom;
 /// Smallest observation std used for normalisation (observations are in m, rad, m/s, rad/s).
 const STD_FLOOR: f64 = 1e-2;
 
-#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+/// Behaviour cloning's settings: each default is in `impl Default` below; `train bc` and the
+/// `train_bc` job take theirs from it.
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize, clap::Args)]
+#[serde(default)]
 pub struct BcConfig {
     /// Windows per batch (the paper: 64).
+    #[arg(long, default_value_t = BcConfig::default().batch)]
     pub batch: usize,
     /// Steps per window (the paper: 32).
+    #[arg(long, default_value_t = BcConfig::default().window)]
     pub window: usize,
     /// Adam learning rate (the paper: 3e-3 Pusher, 1e-3 Humanoid).
+    #[arg(long, default_value_t = BcConfig::default().lr)]
     pub lr: f64,
     /// Passes over the training windows (the paper: 20 Pusher, 5 Humanoid).
+    #[arg(long, default_value_t = BcConfig::default().epochs)]
     pub epochs: usize,
     /// Share of episodes held out for validation.
+    #[arg(long, default_value_t = BcConfig::default().val_frac)]
     pub val_frac: f64,
-    /// `mlp` (the paper's Pusher model) or `gru` (its Humanoid model).
-    #[serde(default)]
+    /// mlp (Gaussian MLP, the paper's Pusher model) or gru (Gaussian GRU, its Humanoid model).
+    #[arg(long, default_value_t = BcConfig::default().arch)]
     pub arch: BcArch,
-    /// Hidden layer widths (MLP).
+    /// Hidden layer widths of the MLP, comma-separated.
+    #[arg(long, value_delimiter = ',', default_values_t = BcConfig::default().hidden)]
     pub hidden: Vec<usize>,
     /// GRU units (the paper: 256).
-    #[serde(default = "default_gru_hidden")]
+    #[arg(long, default_value_t = BcConfig::default().gru_hidden)]
     pub gru_hidden: usize,
     /// Initial log standard deviation of the policy.
+    #[arg(long, default_value_t = BcConfig::default().log_std_init, allow_negative_numbers = true)]
     pub log_std_init: f32,
     /// Seeds the initial weights, the split and the batch order.
+    #[arg(long, default_value_t = BcConfig::default().seed)]
     pub seed: u64,
-}
-
-fn default_gru_hidden() -> usize {
-    256
 }
 
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -53,16 +60,7 @@ pub enum BcArch {
     Gru,
 }
 
-impl std::str::FromStr for BcArch {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "mlp" => Ok(BcArch::Mlp),
-            "gru" => Ok(BcArch::Gru),
-            other => Err(format!("unknown architecture {other:?}; use mlp or gru")),
-        }
-    }
-}
+crate::serde_names!(BcArch, "architecture");
 
 impl Default for BcConfig {
     fn default() -> Self {

@@ -41,7 +41,7 @@ use std::path::Path;
 use candle_core::{Device, Tensor};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW};
 
-use super::eval::{EvalSummary, evaluate_net};
+use super::eval::{EvalConfig, EvalSummary, evaluate_net};
 use crate::data::prefs::LoadedPair;
 use crate::data::trajectory::{Actions, Trajectory};
 use crate::policy::{Policy, PolicyError, gaussian_log_prob};
@@ -58,29 +58,7 @@ pub enum Variant {
     Regularized,
 }
 
-impl std::fmt::Display for Variant {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(match self {
-            Variant::Ref => "ref",
-            Variant::RefFree => "ref-free",
-            Variant::Regularized => "regularized",
-        })
-    }
-}
-
-impl std::str::FromStr for Variant {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "ref" => Ok(Variant::Ref),
-            "ref-free" => Ok(Variant::RefFree),
-            "regularized" => Ok(Variant::Regularized),
-            other => Err(format!(
-                "unknown DPO variant {other:?}; use ref, ref-free or regularized"
-            )),
-        }
-    }
-}
+crate::serde_names!(Variant, "DPO variant");
 
 /// The per-pair loss.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -93,58 +71,59 @@ pub enum DpoLoss {
     Ipo,
 }
 
-impl std::fmt::Display for DpoLoss {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(match self {
-            DpoLoss::Sigmoid => "sigmoid",
-            DpoLoss::Ipo => "ipo",
-        })
-    }
-}
+crate::serde_names!(DpoLoss, "DPO loss");
 
-impl std::str::FromStr for DpoLoss {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "sigmoid" => Ok(DpoLoss::Sigmoid),
-            "ipo" => Ok(DpoLoss::Ipo),
-            other => Err(format!("unknown DPO loss {other:?}; use sigmoid or ipo")),
-        }
-    }
-}
-
-#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+/// DPO's settings: each field's default is in `impl Default` below, and the CLI (`train dpo`),
+/// the `train_dpo` job and the admin form take theirs from it.
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize, clap::Args)]
 #[serde(default)]
 pub struct DpoConfig {
+    /// ref, ref-free (the paper's) or regularized (ref-free + lambda * KL to the base).
+    #[arg(long, default_value_t = DpoConfig::default().variant)]
     pub variant: Variant,
     /// Inverse temperature of the preference model (the paper's fine grid: 0.15 to 0.5).
+    #[arg(long, default_value_t = DpoConfig::default().beta)]
     pub beta: f64,
     /// Adam learning rate (the paper's fine grid: 3.5e-6 to 7e-6).
+    #[arg(long, default_value_t = DpoConfig::default().lr)]
     pub lr: f64,
-    /// The paper stopped at 10: validation got worse after that.
+    /// Passes over the pairs (the paper stopped at 10: validation got worse after that).
+    #[arg(long, default_value_t = DpoConfig::default().epochs)]
     pub epochs: usize,
     /// Pairs per optimizer step (the paper's step counts imply 1).
+    #[arg(long, default_value_t = DpoConfig::default().batch)]
     pub batch: usize,
     /// Weight of the KL anchor (regularized only), on the margin's scale: the loss adds
     /// `λ β KL_traj` (module docs), so λ = 1 makes a nat of KL cost what a nat of margin earns
     /// at the DPO loss's steepest.
+    #[arg(long, default_value_t = DpoConfig::default().lambda)]
     pub lambda: f64,
-    /// The per-pair loss: sigmoid (DPO) or ipo.
+    /// The per-pair loss: sigmoid (DPO) or ipo (a bounded squared loss on the margin).
+    #[arg(long, default_value_t = DpoConfig::default().loss)]
     pub loss: DpoLoss,
-    /// Log-likelihoods as means over the counted steps instead of sums.
+    /// Log-likelihoods as means over the counted steps instead of sums (`--summed` turns it
+    /// off, as the paper).
+    #[arg(long = "summed", action = clap::ArgAction::SetFalse)]
     pub length_norm: bool,
     /// Train the log-std too (default: frozen at the base's).
+    #[arg(long)]
     pub train_log_std: bool,
-    /// In a branch pair only the noise window's steps count (default); off: every step.
+    /// In a branch pair only the noise window's steps count (default; `--all-steps`: every
+    /// step).
+    #[arg(long = "all-steps", action = clap::ArgAction::SetFalse)]
     pub window_only: bool,
     /// Share of pairs held out for validation loss and accuracy.
+    #[arg(long, default_value_t = DpoConfig::default().val_frac)]
     pub val_frac: f64,
     /// Episodes of the per-epoch evaluation in the env, on seeds `eval_seed..`, which choose
     /// the kept epoch (0 included: the base). 0: no evaluation, the last epoch is kept.
+    #[arg(long, default_value_t = DpoConfig::default().eval_episodes)]
     pub eval_episodes: usize,
     /// First selection seed; keep it apart from the seeds of any final evaluation.
+    #[arg(long, default_value_t = DpoConfig::default().eval_seed)]
     pub eval_seed: u64,
     /// Seeds the split and the batch order.
+    #[arg(long, default_value_t = DpoConfig::default().seed)]
     pub seed: u64,
 }
 
@@ -175,6 +154,22 @@ impl Default for DpoConfig {
 }
 
 impl DpoConfig {
+    /// `self`'s settings where `given(field)` (a flag given on the command line), `preset`'s
+    /// elsewhere: `train dpo --paper --lr 1e-5` is the paper's settings with that lr.
+    pub fn over(self, preset: DpoConfig, given: impl Fn(&str) -> bool) -> Result<Self, DpoError> {
+        let bad = |e: serde_json::Error| DpoError::Setting(e.to_string());
+        let mine = serde_json::to_value(&self).map_err(bad)?;
+        let mut out = serde_json::to_value(&preset).map_err(bad)?;
+        if let (Some(mine), Some(out)) = (mine.as_object(), out.as_object_mut()) {
+            for (k, v) in mine {
+                if given(k) {
+                    out.insert(k.clone(), v.clone());
+                }
+            }
+        }
+        serde_json::from_value(out).map_err(bad)
+    }
+
     /// The paper's Pusher settings: reference-free, β 0.3, lr 5e-6, 10 epochs, batch 1, summed
     /// log-likelihoods (with this crate's safeguards: frozen log-std, epoch 0 a candidate).
     pub fn paper() -> Self {
@@ -715,11 +710,10 @@ pub fn train_dpo(
             Some(evaluate_net(
                 &net,
                 Path::new("dpo"),
-                c.eval_episodes,
-                c.eval_seed,
-                true,
-                1.0,
-                threads,
+                &EvalConfig {
+                    threads,
+                    ..EvalConfig::greedy(c.eval_episodes, c.eval_seed)
+                },
             )?)
         } else {
             None

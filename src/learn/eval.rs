@@ -126,36 +126,68 @@ pub fn t975(df: usize) -> f64 {
     }
 }
 
-pub fn evaluate(
-    checkpoint: &Path,
-    episodes: usize,
-    seed: u64,
-    deterministic: bool,
-    temperature: f32,
-    threads: Option<usize>,
-) -> Result<EvalSummary, RolloutError> {
+/// How a policy is evaluated: `episodes` episodes reset with seeds `seed..`, acting with its
+/// mean (deterministic, the default) or sampling at `temperature`.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize, clap::Args)]
+#[serde(default)]
+pub struct EvalConfig {
+    #[arg(long, default_value_t = EvalConfig::default().episodes)]
+    pub episodes: usize,
+    /// Episode i resets with seed + i.
+    #[arg(long, default_value_t = EvalConfig::default().seed)]
+    pub seed: u64,
+    /// Act with the mean (default); `--sampled` draws actions at `--temperature`.
+    #[arg(long = "sampled", action = clap::ArgAction::SetFalse)]
+    pub deterministic: bool,
+    #[arg(long, default_value_t = EvalConfig::default().temperature)]
+    pub temperature: f32,
+    /// Rollout threads (default: all cores); the result does not depend on it.
+    #[arg(long)]
+    #[serde(skip)]
+    pub threads: Option<usize>,
+}
+
+impl Default for EvalConfig {
+    fn default() -> Self {
+        EvalConfig {
+            episodes: 20,
+            seed: 0,
+            deterministic: true,
+            temperature: 1.0,
+            threads: None,
+        }
+    }
+}
+
+impl EvalConfig {
+    /// The deterministic evaluation every results-table row uses.
+    pub fn greedy(episodes: usize, seed: u64) -> EvalConfig {
+        EvalConfig {
+            episodes,
+            seed,
+            ..EvalConfig::default()
+        }
+    }
+}
+
+pub fn evaluate(checkpoint: &Path, c: &EvalConfig) -> Result<EvalSummary, RolloutError> {
     let net = Policy::load(checkpoint)?;
-    evaluate_net(
-        &net,
-        checkpoint,
-        episodes,
-        seed,
-        deterministic,
-        temperature,
-        threads,
-    )
+    evaluate_net(&net, checkpoint, c)
 }
 
 /// [`evaluate`] for a network in memory; `name` is what the summary calls it.
 pub fn evaluate_net(
     net: &Policy,
     name: &Path,
-    episodes: usize,
-    seed: u64,
-    deterministic: bool,
-    temperature: f32,
-    threads: Option<usize>,
+    c: &EvalConfig,
 ) -> Result<EvalSummary, RolloutError> {
+    let EvalConfig {
+        episodes,
+        seed,
+        deterministic,
+        temperature,
+        threads,
+    } = c.clone();
     let checkpoint = name;
     let config = RolloutConfig {
         spec: net.spec(),

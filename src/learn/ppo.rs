@@ -15,35 +15,62 @@ use crate::policy::{Activation, GaussianMlp, PolicyConfig, PolicyError, gaussian
 use crate::sim::rng::NpRandom;
 use crate::sim::{Action, ActionSpace, Env, EnvSpec, SimError};
 
-#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+/// PPO's settings, Stable-Baselines3's defaults (the paper's baseline): each default is in
+/// `impl Default` below; `train ppo` and the `train_ppo` job take theirs from it.
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize, clap::Args)]
+#[serde(default)]
 pub struct PpoConfig {
     /// Environment steps in total (over all envs).
-    pub total_steps: usize,
+    #[arg(long, default_value_t = PpoConfig::default().steps)]
+    pub steps: usize,
     /// Envs stepped side by side.
+    #[arg(long, default_value_t = PpoConfig::default().n_envs)]
     pub n_envs: usize,
     /// Steps per env per update (rollout length).
+    #[arg(long, default_value_t = PpoConfig::default().n_steps)]
     pub n_steps: usize,
     /// Minibatch size.
+    #[arg(long, default_value_t = PpoConfig::default().batch)]
     pub batch: usize,
     /// Passes over each rollout.
+    #[arg(long, default_value_t = PpoConfig::default().epochs)]
     pub epochs: usize,
+    /// Adam learning rate.
+    #[arg(long, default_value_t = PpoConfig::default().lr)]
     pub lr: f64,
+    /// Discount.
+    #[arg(long, default_value_t = PpoConfig::default().gamma)]
     pub gamma: f64,
+    /// GAE's λ.
+    #[arg(long, default_value_t = PpoConfig::default().gae_lambda)]
     pub gae_lambda: f64,
     /// Surrogate clipping range.
+    #[arg(long, default_value_t = PpoConfig::default().clip)]
     pub clip: f64,
+    /// Value-loss weight.
+    #[arg(long, default_value_t = PpoConfig::default().vf_coef)]
     pub vf_coef: f64,
+    /// Entropy-bonus weight.
+    #[arg(long, default_value_t = PpoConfig::default().ent_coef)]
     pub ent_coef: f64,
+    /// Global gradient-norm clip.
+    #[arg(long, default_value_t = PpoConfig::default().max_grad_norm)]
     pub max_grad_norm: f64,
+    /// Advantages normalised per minibatch.
+    #[arg(long, action = clap::ArgAction::Set, default_value_t = PpoConfig::default().normalize_advantage)]
     pub normalize_advantage: bool,
+    /// Hidden widths of the actor and of the critic (tanh), comma-separated.
+    #[arg(long, value_delimiter = ',', default_values_t = PpoConfig::default().hidden)]
     pub hidden: Vec<usize>,
+    /// Seeds the weights, the sampling and the envs' resets.
+    #[arg(long, default_value_t = PpoConfig::default().seed)]
     pub seed: u64,
 }
 
 impl Default for PpoConfig {
     fn default() -> Self {
         PpoConfig {
-            total_steps: 100_000,
+            steps: 1_000_000,
             n_envs: 1,
             n_steps: 2048,
             batch: 64,
@@ -294,7 +321,7 @@ pub fn train_ppo(
     c: &PpoConfig,
     mut on_update: impl FnMut(&PpoUpdate) -> ControlFlow<()>,
 ) -> Result<PpoResult, PpoError> {
-    if c.n_envs == 0 || c.n_steps == 0 || c.batch == 0 || c.epochs == 0 || c.total_steps == 0 {
+    if c.n_envs == 0 || c.n_steps == 0 || c.batch == 0 || c.epochs == 0 || c.steps == 0 {
         return Err(PpoError::Setting(
             "steps, envs, batch and epochs must be at least 1".into(),
         ));
@@ -362,7 +389,7 @@ pub fn train_ppo(
     let mut episode_seed = c.seed.wrapping_mul(1000) + c.n_envs as u64;
     let mut ep_returns = vec![0.0f64; c.n_envs];
     let per_update = c.n_envs * c.n_steps;
-    let updates = c.total_steps.div_ceil(per_update);
+    let updates = c.steps.div_ceil(per_update);
     let mut history = Vec::new();
     let mut steps = 0usize;
     let t0 = std::time::Instant::now();

@@ -21,7 +21,7 @@
 //! progress is replayed from its seed and actions, which gives back the very same MuJoCo data
 //! (a state copy would not: MuJoCo's warm start and the stale positions a step leaves behind are
 //! part of what the next step computes). So a run stopped and resumed ends with the same bits
-//! as one that never stopped (`tests/sac.rs`).
+//! as one that never stopped (`tests/it/sac.rs`).
 //!
 //! Adam is written out here (PyTorch's update, moments kept as plain f32 vectors) because
 //! candle's `AdamW` does not expose its moments, and a resumed run needs them.
@@ -38,41 +38,60 @@ use crate::policy::{Activation, GaussianMlp, PolicyConfig, PolicyError, TanhBoun
 use crate::sim::rng::NpRandom;
 use crate::sim::{Action, ActionSpace, Env, EnvSpec, SimError};
 
-#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+/// SAC's settings, Stable-Baselines3's MuJoCo defaults: each default is in `impl Default`
+/// below; `train sac` takes its flags from here.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize, clap::Args)]
 pub struct SacConfig {
     /// Environment steps in total; a resumed run goes on until this count.
+    #[arg(long = "steps", default_value_t = SacConfig::default().total_steps)]
     pub total_steps: usize,
     /// Replay buffer capacity in transitions (the oldest is overwritten first).
+    #[arg(long, default_value_t = SacConfig::default().buffer_size)]
     pub buffer_size: usize,
     /// Steps of uniformly random actions before the first gradient step.
+    #[arg(long, default_value_t = SacConfig::default().learning_starts)]
     pub learning_starts: usize,
     /// Transitions per gradient step.
+    #[arg(long, default_value_t = SacConfig::default().batch)]
     pub batch: usize,
     /// Adam's learning rate for the actor, the critics and `log α`.
+    #[arg(long, default_value_t = SacConfig::default().lr)]
     pub lr: f64,
     /// Discount.
+    #[arg(long, default_value_t = SacConfig::default().gamma)]
     pub gamma: f64,
     /// Polyak coefficient: `target = (1 - tau) target + tau online`, after every gradient step.
+    #[arg(long, default_value_t = SacConfig::default().tau)]
     pub tau: f64,
     /// Gradient steps per env step (update-to-data ratio; SB3's `gradient_steps`).
+    #[arg(long, default_value_t = SacConfig::default().utd)]
     pub utd: usize,
-    /// Hidden widths of the actor and of each critic (ReLU).
+    /// Hidden widths of the actor and of each critic (ReLU), comma-separated.
+    #[arg(long, value_delimiter = ',', default_values_t = SacConfig::default().hidden)]
     pub hidden: Vec<usize>,
     /// The entropy coefficient α at the start (SB3's `"auto_1.0"`).
+    #[arg(long, default_value_t = SacConfig::default().alpha_init)]
     pub alpha_init: f64,
     /// Learn α towards the target entropy; false keeps α at `alpha_init`.
+    #[arg(long, action = clap::ArgAction::Set, default_value_t = SacConfig::default().autotune)]
     pub autotune: bool,
-    /// The entropy target; `None` is `-act_dim`.
+    /// The entropy target [default: -act_dim].
+    #[arg(long, allow_negative_numbers = true)]
     pub target_entropy: Option<f64>,
     /// The actor's log-std output is clamped to `[log_std_min, log_std_max]`.
+    #[arg(long, allow_negative_numbers = true, default_value_t = SacConfig::default().log_std_min)]
     pub log_std_min: f64,
+    #[arg(long, allow_negative_numbers = true, default_value_t = SacConfig::default().log_std_max)]
     pub log_std_max: f64,
     /// Seeds the weights, the exploration noise, the batches and the episodes' resets (episode
     /// `k` resets with `seed * 2^32 + k`).
+    #[arg(long, default_value_t = SacConfig::default().seed)]
     pub seed: u64,
     /// Write the resume state (and the current policy) every this many steps; 0: at the end only.
+    #[arg(long, default_value_t = SacConfig::default().checkpoint_every)]
     pub checkpoint_every: usize,
     /// A progress record every this many steps.
+    #[arg(long, default_value_t = SacConfig::default().log_every)]
     pub log_every: usize,
 }
 

@@ -24,29 +24,7 @@ pub enum Strategy {
     Uncertainty,
 }
 
-impl std::fmt::Display for Strategy {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(match self {
-            Strategy::Random => "random",
-            Strategy::Gap => "gap",
-            Strategy::Uncertainty => "uncertainty",
-        })
-    }
-}
-
-impl std::str::FromStr for Strategy {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "random" => Ok(Strategy::Random),
-            "gap" => Ok(Strategy::Gap),
-            "uncertainty" => Ok(Strategy::Uncertainty),
-            other => Err(format!(
-                "unknown strategy {other:?}: use random, gap or uncertainty"
-            )),
-        }
-    }
-}
+crate::serde_names!(Strategy, "strategy");
 
 /// The indices `0..n` in a random order fixed by `seed` (the pool order every strategy of one
 /// run shares).

@@ -14,24 +14,17 @@ use crate::store::StoreError;
 use crate::store::labels::{Choice, LeftIs};
 use crate::store::stats::{self, HumanLabel, LabelFilter};
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+/// Which labels: people's, the synthetic ones (the higher return wins), or both.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Sources {
+    #[default]
     Human,
     Synthetic,
     Both,
 }
 
-impl Sources {
-    pub fn parse(s: &str) -> Option<Sources> {
-        match s {
-            "human" => Some(Sources::Human),
-            "synthetic" => Some(Sources::Synthetic),
-            "both" => Some(Sources::Both),
-            _ => None,
-        }
-    }
-}
+crate::serde_names!(Sources, "label source");
 
 #[derive(Clone, Debug)]
 pub struct Selection {

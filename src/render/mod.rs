@@ -2,7 +2,7 @@
 //!
 //! Rendering replays the per-step states a trajectory recorded (set qpos/qvel, `mj_forward`); it
 //! never re-simulates. The `gymnasium` camera and preset reproduce Gymnasium's `rgb_array` render
-//! pixel for pixel (checked by tests/render.rs against frames Gymnasium rendered).
+//! pixel for pixel (checked by tests/it/render.rs against frames Gymnasium rendered).
 
 mod gl;
 pub mod job;

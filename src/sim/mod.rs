@@ -2,7 +2,7 @@
 //!
 //! Pusher-v5 and Humanoid-v5 run MuJoCo 3.17.0 through `mujoco-rs` and make the same calls in the
 //! same order as Gymnasium's `MujocoEnv`, so a trajectory matches Gymnasium's to the last bit
-//! (checked by `tests/parity.rs` against trajectories Gymnasium recorded). CartPole-v1 is native
+//! (checked by `tests/it/parity.rs` against trajectories Gymnasium recorded). CartPole-v1 is native
 //! Rust. Reset noise comes from [`rng::NpRandom`], NumPy's own generator, so `reset(seed)` gives
 //! the same initial state as Gymnasium's `env.reset(seed=seed)`.
 

@@ -5,7 +5,7 @@
 //! RNG with the same law) means `reset(seed)` here gives the very same initial state as
 //! `env.reset(seed=seed)` in Gymnasium, so a trajectory can be checked against Gymnasium from its
 //! seed alone. The algorithms follow NumPy's `bit_generator.pyx` (SeedSequence), `pcg64.h` and
-//! `distributions.c`; `tests/parity.rs` checks them against draws NumPy itself recorded.
+//! `distributions.c`; `tests/it/parity.rs` checks them against draws NumPy itself recorded.
 
 const POOL_SIZE: usize = 4;
 const INIT_A: u32 = 0x43b0_d7e5;

@@ -61,7 +61,7 @@ async fn create_job(
     _: ApiAdmin,
     JsonBody(body): JsonBody<Value>,
 ) -> Result<(StatusCode, Json<Value>), ApiError> {
-    let spec: JobSpec = serde_json::from_value(body).map_err(|e| {
+    let spec = JobSpec::parse(body).map_err(|e| {
         ApiError::new(
             StatusCode::UNPROCESSABLE_ENTITY,
             "bad_job",

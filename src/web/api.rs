@@ -438,18 +438,8 @@ async fn export(
     _: ApiReader,
     Params(q): Params<ExportQuery>,
 ) -> Result<Response, ApiError> {
-    let format = ExportFormat::parse(&q.format).ok_or_else(|| {
-        ApiError::bad_request(format!(
-            "format must be pairlab, trl or soft, got {:?}",
-            q.format
-        ))
-    })?;
-    let sources = Sources::parse(&q.source).ok_or_else(|| {
-        ApiError::bad_request(format!(
-            "source must be human, synthetic or both, got {:?}",
-            q.source
-        ))
-    })?;
+    let format: ExportFormat = q.format.parse().map_err(ApiError::bad_request)?;
+    let sources: Sources = q.source.parse().map_err(ApiError::bad_request)?;
     if let Some(a) = q.min_agreement
         && !(0.0..=1.0).contains(&a)
     {

@@ -4,6 +4,7 @@
 pub mod admin;
 pub mod api;
 pub mod auth;
+pub mod config;
 pub mod error;
 pub mod label;
 pub mod media;

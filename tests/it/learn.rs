@@ -406,7 +406,7 @@ fn dpo_on_synthetic_labels_raises_the_chosen_rejected_margin() {
 fn ppo_solves_cartpole_and_its_pusher_actor_is_a_policy_checkpoint() {
     use pairlab::learn::ppo::{PpoConfig, train_ppo};
     let c = PpoConfig {
-        total_steps: 100_000,
+        steps: 100_000,
         seed: 0,
         ..PpoConfig::default()
     };
@@ -435,7 +435,7 @@ fn ppo_solves_cartpole_and_its_pusher_actor_is_a_policy_checkpoint() {
     // Box actions: a short run on Pusher gives a tanh Gaussian-MLP checkpoint that the rest of
     // pairlab (rollout, eval, DPO) loads.
     let c = PpoConfig {
-        total_steps: 4096,
+        steps: 4096,
         n_envs: 2,
         n_steps: 1024,
         epochs: 2,

@@ -9,6 +9,7 @@ mod minari;
 mod parity;
 mod render;
 mod rollout_cli;
+mod router;
 mod sac;
 mod server;
 mod video;

@@ -1,0 +1,149 @@
+//! The `pairlab` command. Each subcommand is one `#[derive(Args)]` struct with a `run`: it
+//! parses its flags into the library's typed config (the algorithms' configs are flattened in,
+//! so their defaults live in one place) and calls into the library.
+
+use std::process::ExitCode;
+
+use clap::{CommandFactory, FromArgMatches, Parser, Subcommand};
+
+mod episodes;
+mod server;
+mod train;
+
+// glibc hands large freed blocks back to the OS, and candle's many short-lived tensors then
+// page-fault on every reuse; mimalloc keeps them (PPO on CartPole: sys time 15 s -> ~0).
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+/// pairlab: human preferences in, better robot policies out.
+#[derive(Parser)]
+#[command(version, about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run episodes and write them as JSON lines (one trajectory per line).
+    Rollout(episodes::Rollout),
+    /// Render trajectories into videos (H.264 MP4 at the env's real-time rate) and posters.
+    Render(episodes::Render),
+    /// Label preference pairs.
+    Label {
+        #[command(subcommand)]
+        how: episodes::Label,
+    },
+    /// Train a policy.
+    Train {
+        #[command(subcommand)]
+        what: train::Train,
+    },
+    /// Evaluate a policy checkpoint: return mean, std and 95% CI over episodes.
+    Eval(train::Eval),
+    /// List the environments with their spaces and limits.
+    Envs(episodes::Envs),
+    /// Run the labeling server (pages, videos, REST API).
+    Serve(pairlab::web::config::ServeArgs),
+    /// Add pairs to a project.
+    Pairs {
+        #[command(subcommand)]
+        how: server::PairsCmd,
+    },
+    /// Manage labelers.
+    Labeler {
+        #[command(subcommand)]
+        how: server::LabelerCmd,
+    },
+    /// Run queued jobs from a project's database (beside or instead of the server's workers).
+    Worker(server::WorkerArgs),
+    /// Manage API tokens.
+    Token {
+        #[command(subcommand)]
+        how: server::TokenCmd,
+    },
+    /// Import a dataset into a pairlab trajectory file.
+    Import {
+        #[command(subcommand)]
+        from: episodes::Import,
+    },
+}
+
+/// `println!` that stops quietly when stdout is closed (`pairlab ... | head -1`) instead of
+/// panicking on the broken pipe.
+#[macro_export]
+macro_rules! say {
+    ($($arg:tt)*) => {{
+        use std::io::Write;
+        if writeln!(std::io::stdout(), $($arg)*).is_err() {
+            std::process::exit(0);
+        }
+    }};
+}
+
+/// A line of progress: above the bar on a terminal, plain stderr otherwise.
+fn log_line(bar: &indicatif::ProgressBar, line: String) {
+    if bar.is_hidden() {
+        eprintln!("{line}");
+    } else {
+        bar.println(line);
+    }
+}
+
+/// A progress bar on stderr (drawn only when stderr is a terminal).
+fn progress_bar(len: usize, what: &str) -> indicatif::ProgressBar {
+    indicatif::ProgressBar::new(len as u64).with_style(
+        indicatif::ProgressStyle::with_template(&format!(
+            "{{pos}}/{{len}} {what} [{{elapsed_precise}}] {{wide_bar}} eta {{eta}}"
+        ))
+        .expect("valid template"),
+    )
+}
+
+fn main() -> ExitCode {
+    // candle splits its CPU ops over RAYON_NUM_THREADS threads (default: all cores); on this
+    // project's small networks the hand-offs cost more than they save (PPO on CartPole: 3.5k ->
+    // 10.9k steps/s with one thread). Rollouts and rendering use pools and threads of their own.
+    // A user's own RAYON_NUM_THREADS wins.
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        // SAFETY: the process is still single-threaded here.
+        unsafe { std::env::set_var("RAYON_NUM_THREADS", "1") };
+    }
+    // The matches are kept: `train dpo --paper` needs to know which flags were given.
+    let matches = Cli::command().get_matches();
+    let cli = match Cli::from_arg_matches(&matches) {
+        Ok(c) => c,
+        Err(e) => e.exit(),
+    };
+    match run(cli, &matches) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            // One line with the whole cause chain; no backtrace, whatever RUST_BACKTRACE says.
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn run(cli: Cli, matches: &clap::ArgMatches) -> anyhow::Result<()> {
+    match cli.command {
+        Command::Rollout(a) => a.run(),
+        Command::Render(a) => a.run(),
+        Command::Label { how } => how.run(),
+        Command::Train { what } => {
+            let sub = matches
+                .subcommand_matches("train")
+                .and_then(|m| m.subcommand())
+                .map(|(_, m)| m);
+            what.run(sub)
+        }
+        Command::Eval(a) => a.run(),
+        Command::Envs(a) => a.run(),
+        Command::Serve(a) => server::serve(a),
+        Command::Pairs { how } => server::pairs(how),
+        Command::Labeler { how } => server::labeler(how),
+        Command::Token { how } => server::token(how),
+        Command::Worker(a) => server::worker(a),
+        Command::Import { from } => from.run(),
+    }
+}

@@ -1,0 +1,210 @@
+//! The checks a job passes before it is queued and again before it runs: every count in its
+//! range ([`limits`]), the memory and disk it plans against what the machine has free,
+//! settings that could only fail later, files that must exist.
+
+use std::path::Path;
+
+use super::limits;
+use super::spec::{ActiveMode, JobSpec};
+use crate::rollout::PolicyChoice;
+use crate::sim::EnvSpec;
+
+impl JobSpec {
+    /// Checks what can be checked before queueing and again before running: every count in
+    /// its range ([`limits`]), the memory and disk a job plans against what `m` has free,
+    /// settings that could only fail later, files that must exist.
+    pub fn check(&self, m: &limits::Machine) -> Result<(), String> {
+        self.bounds(m)?;
+        self.settings()
+    }
+
+    /// Ranges and resource estimates ([`limits`]).
+    fn bounds(&self, m: &limits::Machine) -> Result<(), String> {
+        use limits::{
+            Estimate, MAX_BATCH, MAX_EPISODES, MAX_EPOCHS, MAX_PAIRS, MAX_ROUNDS, MAX_STEPS, range,
+        };
+        let base_env = |p: &str| {
+            crate::policy::read_config(Path::new(p))
+                .ok()
+                .map(|c| c.env_id)
+        };
+        match self {
+            JobSpec::GeneratePairs(g) => {
+                range("pairs", g.pairs, 1, MAX_PAIRS)?;
+                range("labels_per_pair", g.labels_per_pair as usize, 0, 1_000)?;
+                Estimate::pairs(g.env, g.pairs, g.render)
+                    .fits(&format!("generate_pairs of {} {} pairs", g.pairs, g.env), m)?;
+            }
+            JobSpec::TrainDpo(d) => {
+                range("epochs", d.dpo.epochs, 1, MAX_EPOCHS)?;
+                range("batch", d.dpo.batch, 1, MAX_BATCH)?;
+                range("eval_episodes", d.dpo.eval_episodes, 0, MAX_EPISODES)?;
+                range(
+                    "final_eval_episodes",
+                    d.final_eval.episodes,
+                    0,
+                    MAX_EPISODES,
+                )?;
+            }
+            JobSpec::TrainBc(b) => {
+                range("epochs", b.bc.epochs, 1, MAX_EPOCHS)?;
+                range("batch", b.bc.batch, 1, MAX_BATCH)?;
+            }
+            JobSpec::TrainPpo(p) => {
+                range("steps", p.ppo.steps, 1, MAX_STEPS)?;
+                range("n_envs", p.ppo.n_envs, 1, 4_096)?;
+                range("eval_episodes", p.eval_episodes, 0, MAX_EPISODES)?;
+                if let Ok(e) = EnvSpec::new(p.env).build() {
+                    Estimate::ppo(p.ppo.n_envs, e.obs_dim(), e.action_space().dim())
+                        .fits(&format!("train_ppo with {} envs", p.ppo.n_envs), m)?;
+                }
+            }
+            JobSpec::Evaluate(e) => range("episodes", e.episodes, 2, MAX_EPISODES)?,
+            JobSpec::ImportMinari(_) => {}
+            JobSpec::RenderPairs(r) => range("pairs", r.pairs, 1, 10_000)?,
+            JobSpec::DpoSearch(s) => {
+                range("trials", s.space.trials, 1, 200)?;
+                range("epochs", s.epochs, 1, MAX_EPOCHS)?;
+                range("eval_episodes", s.eval_episodes, 0, MAX_EPISODES)?;
+                range(
+                    "final_eval_episodes",
+                    s.final_eval.episodes,
+                    0,
+                    MAX_EPISODES,
+                )?;
+            }
+            JobSpec::ActiveLearning(a) => {
+                for &size in &a.sizes {
+                    range("sizes", size, 1, MAX_PAIRS)?;
+                }
+                range("seed_pairs", a.seed_pairs, 0, MAX_PAIRS)?;
+                range("rounds", a.rounds, 1, MAX_ROUNDS)?;
+                range("batch", a.batch, 1, MAX_PAIRS)?;
+                range("pool", a.pool, 1, MAX_PAIRS)?;
+                range("epochs", a.epochs, 1, MAX_EPOCHS)?;
+                range("eval_episodes", a.eval_episodes, 0, MAX_EPISODES)?;
+                range(
+                    "final_eval_episodes",
+                    a.final_eval_episodes,
+                    2,
+                    MAX_EPISODES,
+                )?;
+                if a.on_policy
+                    && let Some(env) = base_env(&a.base)
+                {
+                    Estimate::pairs(env, a.pool, false)
+                        .fits(&format!("an on-policy pool of {} pairs", a.pool), m)?;
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Settings that could only fail later, and files that must exist.
+    fn settings(&self) -> Result<(), String> {
+        let exists = |what: &str, p: &str| {
+            if p.is_empty() {
+                Err(format!("{what} is required"))
+            } else if Path::new(p).exists() {
+                Ok(())
+            } else {
+                Err(format!("{what} {p:?} does not exist on the server"))
+            }
+        };
+        match self {
+            JobSpec::GeneratePairs(g) => {
+                let sampling = matches!(g.policy, PolicyChoice::Checkpoint(_));
+                if let Some(w) = g.branch {
+                    let max = EnvSpec::new(g.env)
+                        .build()
+                        .map_err(|e| e.to_string())?
+                        .max_episode_steps();
+                    if w == 0 || w > max || !sampling {
+                        return Err(format!(
+                            "branch {w}: a branch window needs a checkpoint policy and 1 to {max} steps ({})",
+                            g.env
+                        ));
+                    }
+                }
+                if !(g.temperature > 0.0 && g.temperature.is_finite()) {
+                    return Err(format!("temperature must be > 0, got {}", g.temperature));
+                }
+                if let PolicyChoice::Checkpoint(p) = &g.policy {
+                    exists("policy checkpoint", &p.display().to_string())?;
+                }
+                Ok(())
+            }
+            JobSpec::TrainDpo(d) => {
+                exists("base checkpoint", &d.base)?;
+                let c = &d.dpo;
+                if !(c.beta > 0.0 && c.beta.is_finite() && c.lr > 0.0 && c.lr.is_finite()) {
+                    return Err(format!(
+                        "beta and lr must be > 0 (beta {}, lr {})",
+                        c.beta, c.lr
+                    ));
+                }
+                if !(c.lambda >= 0.0 && c.lambda.is_finite()) {
+                    return Err(format!("lambda must be >= 0, got {}", c.lambda));
+                }
+                if !(0.0..1.0).contains(&c.val_frac) {
+                    return Err(format!("val_frac must be in [0, 1), got {}", c.val_frac));
+                }
+                if let Some(a) = d.min_agreement
+                    && !(0.0..=1.0).contains(&a)
+                {
+                    return Err(format!("min_agreement must be in [0, 1], got {a}"));
+                }
+                Ok(())
+            }
+            JobSpec::TrainBc(b) => exists("demonstrations", &b.data),
+            JobSpec::TrainPpo(_) => Ok(()),
+            JobSpec::Evaluate(e) => exists("checkpoint", &e.checkpoint),
+            JobSpec::ImportMinari(m) => exists("dataset", &m.dataset),
+            JobSpec::ActiveLearning(a) => {
+                exists("base checkpoint", &a.base)?;
+                if a.strategies.is_empty() {
+                    return Err(
+                        "strategies must name at least one of random, gap, uncertainty".into(),
+                    );
+                }
+                match a.mode {
+                    ActiveMode::Sweep => {
+                        if a.sizes.is_empty() || a.sizes.contains(&0) {
+                            return Err(
+                                "sizes must be a non-empty list of positive dataset sizes".into()
+                            );
+                        }
+                    }
+                    ActiveMode::Iterative => {
+                        if a.rounds == 0 || a.batch == 0 || a.seed_pairs < 2 {
+                            return Err(format!(
+                                "iterative active learning needs rounds >= 1, batch >= 1 and seed_pairs >= 2 (rounds {}, batch {}, seed_pairs {})",
+                                a.rounds, a.batch, a.seed_pairs
+                            ));
+                        }
+                        if a.on_policy && a.pool < a.batch.max(a.seed_pairs) {
+                            return Err(format!(
+                                "pool ({}) must hold at least batch ({}) and seed_pairs ({}) candidates",
+                                a.pool, a.batch, a.seed_pairs
+                            ));
+                        }
+                        if let Some(t) = a.temperature
+                            && !(t > 0.0 && t.is_finite())
+                        {
+                            return Err(format!("temperature must be > 0, got {t}"));
+                        }
+                        if a.branch == Some(0) {
+                            return Err("branch must be at least 1 step (or null)".into());
+                        }
+                    }
+                }
+                Ok(())
+            }
+            JobSpec::DpoSearch(s) => {
+                exists("base checkpoint", &s.base)?;
+                s.space.check()
+            }
+            JobSpec::RenderPairs(_) => Ok(()),
+        }
+    }
+}

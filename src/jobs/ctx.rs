@@ -1,0 +1,369 @@
+//! What a running job reports through ([`Ctx`]: progress, log lines, metrics, artifacts,
+//! results-table rows) and how it ends short of succeeding ([`JobEnd`]), with the steps every
+//! runner shares: its preferences, a checkpoint saved whole, an evaluation against its base.
+
+use std::ops::ControlFlow;
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+
+use serde_json::{Value, json};
+
+use crate::data::objects::Objects;
+use crate::data::prefs::load_pairs;
+use crate::learn::eval::{EvalConfig, EvalSummary, evaluate, paired};
+use crate::project::dataset::{Selection, Sources};
+use crate::store::stats::LabelFilter;
+use crate::store::{Store, jobs as db};
+
+/// How a job ended, short of succeeding.
+#[derive(Debug)]
+pub enum JobEnd {
+    Cancelled,
+    /// The message the job's log and its row keep: the error with its whole cause chain.
+    Failed(String),
+}
+
+impl JobEnd {
+    pub fn failed(message: impl Into<String>) -> JobEnd {
+        JobEnd::Failed(message.into())
+    }
+}
+
+impl<E: std::error::Error> From<E> for JobEnd {
+    fn from(e: E) -> Self {
+        JobEnd::Failed(chain(&e))
+    }
+}
+
+/// An error and its causes, `outer: cause: root`, each cause once (a message that already
+/// quotes its source does not repeat it).
+pub fn chain(e: &dyn std::error::Error) -> String {
+    let mut out = e.to_string();
+    let mut cause = e.source();
+    while let Some(c) = cause {
+        let s = c.to_string();
+        if !out.contains(&s) {
+            out.push_str(": ");
+            out.push_str(&s);
+        }
+        cause = c.source();
+    }
+    out
+}
+
+struct Inner {
+    progress: f64,
+    stage: String,
+    metrics: Value,
+    last_write: Option<Instant>,
+}
+
+/// What a running job reports through. Its methods may be called from any thread.
+pub struct Ctx {
+    pub id: i64,
+    pub store: Store,
+    pub objects: Objects,
+    /// `<data>/jobs/<id>`: the job's files.
+    pub dir: PathBuf,
+    rt: tokio::runtime::Handle,
+    cancel: std::sync::Arc<AtomicBool>,
+    started: Instant,
+    inner: Mutex<Inner>,
+}
+
+impl Ctx {
+    pub fn new(
+        id: i64,
+        store: Store,
+        objects: Objects,
+        rt: tokio::runtime::Handle,
+        cancel: std::sync::Arc<AtomicBool>,
+    ) -> Ctx {
+        let dir = objects.root().join("jobs").join(id.to_string());
+        Ctx {
+            id,
+            store,
+            objects,
+            dir,
+            rt,
+            cancel,
+            started: Instant::now(),
+            inner: Mutex::new(Inner {
+                progress: 0.0,
+                stage: "starting".into(),
+                metrics: json!({"series": {}, "curves": {}, "summary": {}}),
+                last_write: None,
+            }),
+        }
+    }
+
+    pub fn cancelled(&self) -> bool {
+        self.cancel.load(Ordering::Relaxed)
+    }
+
+    pub fn log(&self, line: impl Into<String>) {
+        let line = line.into();
+        tracing::info!(job = self.id, "{line}");
+        if let Err(e) = self.rt.block_on(db::log(&self.store.write, self.id, &line)) {
+            tracing::warn!(job = self.id, "job log: {e}");
+        }
+    }
+
+    /// Adds a point to a curve (e.g. "train_loss" per epoch).
+    pub fn point(&self, series: &str, x: f64, y: f64) {
+        let mut i = self.inner.lock().expect("job ctx");
+        let s = &mut i.metrics["series"][series];
+        if !s.is_array() {
+            *s = json!([]);
+        }
+        if let Some(a) = s.as_array_mut() {
+            a.push(json!([x, y]));
+        }
+    }
+
+    /// Adds a point with its 95% CI to one series of a curve:
+    /// `metrics.curves[curve] = {"x": x label, "y": y label, "series": {name: [[x, y, ci], ...]}}`.
+    pub fn curve_point(&self, curve: &str, axes: [&str; 2], series: &str, point: [f64; 3]) {
+        let mut i = self.inner.lock().expect("job ctx");
+        let c = &mut i.metrics["curves"][curve];
+        if !c.is_object() {
+            *c = json!({"x": axes[0], "y": axes[1], "series": {}});
+        }
+        let s = &mut c["series"][series];
+        if !s.is_array() {
+            *s = json!([]);
+        }
+        if let Some(a) = s.as_array_mut() {
+            a.push(json!(point));
+        }
+    }
+
+    pub fn summary(&self, key: &str, value: Value) {
+        self.inner.lock().expect("job ctx").metrics["summary"][key] = value;
+    }
+
+    pub fn metrics(&self) -> Value {
+        self.inner.lock().expect("job ctx").metrics.clone()
+    }
+
+    /// Progress in [0, 1] of the whole job, with the current stage; written at most twice a
+    /// second. Breaks when the job was cancelled.
+    pub fn progress(&self, fraction: f64, stage: &str) -> ControlFlow<()> {
+        let write = {
+            let mut i = self.inner.lock().expect("job ctx");
+            let changed = i.stage != stage;
+            i.progress = fraction.clamp(0.0, 1.0);
+            i.stage = stage.to_string();
+            let due = i.last_write.is_none_or(|t| t.elapsed().as_millis() >= 500);
+            if changed || due {
+                i.last_write = Some(Instant::now());
+                let elapsed = self.started.elapsed().as_secs_f64();
+                let eta = (i.progress > 0.01).then(|| elapsed * (1.0 - i.progress) / i.progress);
+                Some((i.progress, i.stage.clone(), eta, i.metrics.clone()))
+            } else {
+                None
+            }
+        };
+        if let Some((p, stage, eta, metrics)) = write {
+            match self.rt.block_on(db::heartbeat(
+                &self.store.write,
+                self.id,
+                p,
+                &stage,
+                eta,
+                &metrics,
+            )) {
+                Ok(true) => self.cancel.store(true, Ordering::Relaxed),
+                Ok(false) => {}
+                Err(e) => tracing::warn!(job = self.id, "job progress: {e}"),
+            }
+        }
+        if self.cancelled() {
+            ControlFlow::Break(())
+        } else {
+            ControlFlow::Continue(())
+        }
+    }
+
+    pub(super) fn db<F: std::future::Future>(&self, f: F) -> F::Output {
+        self.rt.block_on(f)
+    }
+
+    pub(super) fn artifact(
+        &self,
+        kind: &str,
+        path: &Path,
+        env: Option<&str>,
+        what: &str,
+    ) -> Result<i64, JobEnd> {
+        Ok(self.db(db::add_artifact(
+            &self.store.write,
+            Some(self.id),
+            kind,
+            &path.display().to_string(),
+            env,
+            what,
+        ))?)
+    }
+
+    pub(super) fn evaluation(
+        &self,
+        name: &str,
+        base: Option<&str>,
+        e: &EvalSummary,
+    ) -> Result<(), JobEnd> {
+        self.db(db::add_evaluation(
+            &self.store.write,
+            Some(self.id),
+            name,
+            base,
+            e,
+        ))?;
+        Ok(())
+    }
+}
+
+pub(super) fn canonical(p: &str) -> String {
+    std::fs::canonicalize(p)
+        .map(|p| p.display().to_string())
+        .unwrap_or_else(|_| p.to_string())
+}
+
+pub(super) fn stop<T, E>(r: Result<T, E>, cancelled: bool) -> Result<T, JobEnd>
+where
+    E: std::error::Error,
+{
+    r.map_err(|e| {
+        if cancelled {
+            JobEnd::Cancelled
+        } else {
+            JobEnd::Failed(chain(&e))
+        }
+    })
+}
+
+/// Saves a checkpoint as `<job dir>/<name>` (`save` writes the files): into `<name>.tmp`,
+/// then renamed, so the path never holds half a checkpoint. Returns the path.
+pub(super) fn save_checkpoint(
+    ctx: &Ctx,
+    name: &str,
+    save: impl FnOnce(&Path) -> Result<(), crate::policy::PolicyError>,
+) -> Result<PathBuf, JobEnd> {
+    let tmp = ctx.dir.join(format!("{name}.tmp"));
+    let out = ctx.dir.join(name);
+    save(&tmp)?;
+    if out.exists() {
+        std::fs::remove_dir_all(&out)?;
+    }
+    std::fs::rename(&tmp, &out)?;
+    Ok(out)
+}
+
+/// Writes the selected labels to the job's `preferences.jsonl` (an artifact) and loads them.
+pub(super) fn preferences(
+    ctx: &Ctx,
+    labels: Sources,
+    labeler: Option<String>,
+    min_agreement: Option<f64>,
+) -> Result<Vec<crate::data::prefs::LoadedPair>, JobEnd> {
+    let sel = Selection {
+        sources: labels,
+        filter: LabelFilter {
+            labeler,
+            since: None,
+            until: None,
+        },
+        min_agreement,
+    };
+    let items = ctx.db(crate::project::dataset::items(&ctx.store.read, &sel))?;
+    let prefs = ctx.dir.join("preferences.jsonl");
+    let n = crate::project::dataset::write_file(&ctx.objects, &items, &prefs)?;
+    let which = serde_json::to_value(labels).unwrap_or_default();
+    if n < 2 {
+        return Err(JobEnd::Failed(format!(
+            "only {n} usable preference records for labels={which}; DPO needs at least 2 (label more pairs, or use synthetic labels)"
+        )));
+    }
+    ctx.artifact(
+        "preferences",
+        &prefs,
+        None,
+        &format!("{n} preference records"),
+    )?;
+    ctx.log(format!("{n} preference records (labels: {which})"));
+    Ok(load_pairs(&prefs)?)
+}
+
+/// Evaluates a fine-tuned checkpoint and its base (deterministic, the same seeds `seed..`) for
+/// the results table, with the paired difference.
+pub(super) fn evaluate_against_base(
+    ctx: &Ctx,
+    out: &Path,
+    base: &str,
+    episodes: usize,
+    seed: u64,
+    name: &str,
+) -> Result<(), JobEnd> {
+    let tuned = evaluate(out, &EvalConfig::greedy(episodes, seed))?;
+    let _ = ctx.progress(0.93, "evaluate base");
+    let base_eval = evaluate(Path::new(base), &EvalConfig::greedy(episodes, seed))?;
+    ctx.evaluation(&format!("base {base}"), None, &base_eval)?;
+    ctx.evaluation(
+        name,
+        Some(base),
+        &EvalSummary {
+            checkpoint: out.display().to_string(),
+            ..tuned.clone()
+        },
+    )?;
+    ctx.summary("eval_return", json!(tuned.mean_return));
+    ctx.summary("base_eval_return", json!(base_eval.mean_return));
+    ctx.log(format!(
+        "evaluation over {episodes} episodes (seeds {seed}..): {:.3} ± {:.3} (base {:.3} ± {:.3})",
+        tuned.mean_return, tuned.ci95, base_eval.mean_return, base_eval.ci95
+    ));
+    if let Ok(p) = paired(&tuned, &base_eval) {
+        ctx.log(format!(
+            "paired difference: {:+.3} ± {:.3} ({:+.2}%), wins {:.1}%: {}",
+            p.mean_diff,
+            p.ci95,
+            p.change_pct,
+            100.0 * p.win_rate,
+            if p.significant() {
+                "the interval excludes zero"
+            } else {
+                "within noise"
+            }
+        ));
+        ctx.summary("paired", json!(p));
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_failed_job_keeps_the_cause_of_its_error() {
+        let io = std::io::Error::new(std::io::ErrorKind::NotFound, "no such file");
+        let e = crate::data::minari::MinariError::Io {
+            path: "ds/main_data.hdf5".into(),
+            source: io,
+        };
+        let JobEnd::Failed(m) = JobEnd::from(e) else {
+            panic!("not failed")
+        };
+        assert_eq!(m, "ds/main_data.hdf5: cannot read it: no such file");
+        // A message that already quotes its source does not repeat it.
+        let e = crate::rollout::RolloutError::from(crate::sim::SimError::UnknownEnv(
+            "Hopper-v9".into(),
+        ));
+        let JobEnd::Failed(m) = JobEnd::from(e) else {
+            panic!("not failed")
+        };
+        assert_eq!(m.matches("Hopper-v9").count(), 1, "{m}");
+    }
+}

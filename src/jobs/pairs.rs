@@ -1,0 +1,148 @@
+//! Jobs that bring trajectories in: pairs rolled out and stored (rendered or not), the videos
+//! of stored pairs rendered ahead of the labelers, a Minari dataset imported.
+
+use std::path::Path;
+
+use serde_json::json;
+
+use super::ctx::{Ctx, JobEnd};
+use super::spec::{GeneratePairs, ImportMinari, RenderPairs};
+use crate::project::ingest::{AddPairs, prepare};
+use crate::render::job::RenderChoice;
+use crate::rollout::{RolloutConfig, rollout_to_file};
+use crate::sim::EnvSpec;
+use crate::store::catalog;
+
+pub(super) fn generate_pairs(ctx: &Ctx, g: &GeneratePairs) -> Result<(), JobEnd> {
+    let env = g.env;
+    let episodes = 2 * g.pairs;
+    let file = ctx.dir.join("pairs.jsonl");
+    let config = RolloutConfig {
+        spec: EnvSpec::new(env),
+        policy: g.policy.clone(),
+        episodes,
+        seed: g.seed,
+        threads: None,
+        temperature: g.temperature,
+        deterministic: false,
+        group: 2,
+        branch: g.branch,
+    };
+    ctx.log(format!(
+        "rolling out {} pairs of {env} from {}",
+        g.pairs, g.policy
+    ));
+    let s = rollout_to_file(&config, &file, |n| {
+        let _ = ctx.progress(0.3 * n as f64 / episodes as f64, "rollout");
+    })?;
+    ctx.log(format!(
+        "{} episodes, mean return {:.3}",
+        s.episodes, s.mean_return
+    ));
+    if ctx.progress(0.3, "render").is_break() {
+        return Err(JobEnd::Cancelled);
+    }
+    let add = AddPairs {
+        trajectories: file.clone(),
+        labels_per_pair: g.labels_per_pair,
+        render: g.render,
+        render_choice: RenderChoice::default(),
+        threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
+        gold_fraction: g.gold_fraction,
+        repeat_fraction: g.repeat_fraction,
+        seed: g.seed,
+        score: g.score,
+    };
+    let batch = prepare(&ctx.objects, &add, &|n| {
+        let _ = ctx.progress(0.3 + 0.65 * n as f64 / episodes as f64, "render");
+    })?;
+    if ctx.cancelled() {
+        return Err(JobEnd::Cancelled);
+    }
+    let added = ctx.db(catalog::add_batch(&ctx.store.write, &batch))?;
+    ctx.artifact(
+        "trajectories",
+        &file,
+        Some(env.as_str()),
+        &format!("{} pairs from {}", g.pairs, g.policy),
+    )?;
+    ctx.summary("batch", json!(added.batch));
+    ctx.summary("pairs", json!(added.pairs.len()));
+    ctx.summary("repeats", json!(added.repeats.len()));
+    ctx.summary("mean_return", json!(s.mean_return));
+    ctx.log(format!(
+        "batch {}: {} pairs ({} repeats){}",
+        added.batch,
+        added.pairs.len(),
+        added.repeats.len(),
+        if g.render {
+            ", rendered"
+        } else {
+            ", not rendered (synthetic labels only)"
+        }
+    ));
+    Ok(())
+}
+
+pub(super) fn minari(ctx: &Ctx, m: &ImportMinari) -> Result<(), JobEnd> {
+    let out = ctx.dir.join("trajectories.jsonl");
+    let s = crate::data::minari::import_to_jsonl(Path::new(&m.dataset), &out, |done, total| {
+        let _ = ctx.progress(done as f64 / total.max(1) as f64, "import");
+    })?;
+    ctx.artifact(
+        "trajectories",
+        &out,
+        None,
+        &format!("Minari dataset {}", m.dataset),
+    )?;
+    ctx.log(format!("imported {:?}", s));
+    Ok(())
+}
+
+pub(super) fn render_pairs(ctx: &Ctx, r: &RenderPairs) -> Result<(), JobEnd> {
+    let todo = ctx.db(catalog::unrendered(&ctx.store.read, r.pairs as i64))?;
+    if todo.is_empty() {
+        ctx.log("no pair is waiting for videos");
+        return Ok(());
+    }
+    // Each trajectory once (repeats share them).
+    let mut ids: Vec<(i64, String)> = Vec::new();
+    for (_, a, oa, b, ob) in &todo {
+        for (t, o) in [(*a, oa), (*b, ob)] {
+            if !ids.iter().any(|(x, _)| *x == t) {
+                ids.push((t, o.clone()));
+            }
+        }
+    }
+    let mut trajs = Vec::with_capacity(ids.len());
+    for (_, o) in &ids {
+        trajs.push(serde_json::from_slice(&ctx.objects.read(o, "json")?)?);
+    }
+    let tmp = tempfile::tempdir_in(ctx.objects.root().join("tmp"))?;
+    let n = trajs.len();
+    let rendered = crate::render::job::render_all(
+        &trajs,
+        tmp.path(),
+        "t",
+        RenderChoice::default(),
+        std::thread::available_parallelism().map_or(1, |n| n.get()),
+        &|k| {
+            let _ = ctx.progress(0.95 * k as f64 / n as f64, "render");
+        },
+    )?;
+    let mut videos = Vec::with_capacity(rendered.len());
+    for (v, (t, _)) in rendered.iter().zip(&ids) {
+        videos.push((
+            *t,
+            ctx.objects.put_file(&v.video, "mp4")?,
+            ctx.objects.put_file(&v.poster, "png")?,
+        ));
+    }
+    let ready = ctx.db(catalog::set_videos(&ctx.store.write, &videos))?;
+    ctx.summary("pairs_ready", json!(ready));
+    ctx.log(format!(
+        "{} videos rendered; {ready} pairs ready for labelers",
+        videos.len()
+    ));
+    Ok(())
+}

@@ -1,0 +1,228 @@
+//! Jobs that make or measure a policy: DPO on the stored preferences, the paper's DPO search,
+//! behaviour cloning, PPO, an evaluation. The algorithms live in [`crate::learn`]; these only
+//! feed them, report, save and evaluate.
+
+use std::path::Path;
+
+use serde_json::json;
+
+use super::ctx::{
+    Ctx, JobEnd, canonical, evaluate_against_base, preferences, save_checkpoint, stop,
+};
+use super::spec::{DpoSearch, Evaluate, TrainBc, TrainDpo, TrainPpo};
+use crate::learn::bc::train_bc;
+use crate::learn::dpo::train_dpo;
+use crate::learn::eval::{EvalConfig, evaluate};
+use crate::learn::ppo::train_ppo;
+use crate::learn::search::search;
+use crate::sim::EnvSpec;
+
+pub(super) fn dpo(ctx: &Ctx, t: &TrainDpo) -> Result<(), JobEnd> {
+    let pairs = preferences(ctx, t.labels, t.labeler.clone(), t.min_agreement)?;
+    let config = &t.dpo;
+    let base = canonical(&t.base);
+    let r = train_dpo(Path::new(&base), &pairs, config, None, |e| {
+        let x = e.epoch as f64;
+        ctx.point("train_loss", x, e.train_loss);
+        if let Some(v) = e.val_loss {
+            ctx.point("val_loss", x, v);
+        }
+        if let Some(v) = e.val_accuracy {
+            ctx.point("val_accuracy", x, v);
+        }
+        if let Some(ev) = &e.eval {
+            ctx.point("eval_return", x, ev.mean_return);
+        }
+        ctx.log(format!(
+            "epoch {}: train loss {:.4}, val loss {}, eval return {}",
+            e.epoch,
+            e.train_loss,
+            e.val_loss.map_or("-".into(), |v| format!("{v:.4}")),
+            e.eval
+                .as_ref()
+                .map_or("-".into(), |v| format!("{:.3}", v.mean_return))
+        ));
+        ctx.progress(
+            0.8 * x / config.epochs as f64,
+            &format!("epoch {}/{}", e.epoch, config.epochs),
+        )
+    });
+    let (policy, _history, best) = stop(r, ctx.cancelled())?;
+    let out = save_checkpoint(ctx, "checkpoint", |d| policy.save(d))?;
+    ctx.summary("best_epoch", json!(best));
+    ctx.artifact(
+        "checkpoint",
+        &out,
+        Some(pairs[0].chosen.env_id.as_str()),
+        &format!(
+            "DPO {} (beta {}, lr {}) of {base}, best epoch {best}",
+            config.variant, config.beta, config.lr
+        ),
+    )?;
+    ctx.log(format!("checkpoint {} (best epoch {best})", out.display()));
+    if t.final_eval.episodes >= 2 {
+        if ctx.progress(0.85, "evaluate").is_break() {
+            return Err(JobEnd::Cancelled);
+        }
+        evaluate_against_base(
+            ctx,
+            &out,
+            &base,
+            t.final_eval.episodes,
+            t.final_eval.seed,
+            &format!("DPO {} job {}", config.variant, ctx.id),
+        )?;
+    }
+    Ok(())
+}
+
+pub(super) fn dpo_search(ctx: &Ctx, s: &DpoSearch) -> Result<(), JobEnd> {
+    let pairs = preferences(ctx, s.labels, None, s.min_agreement)?;
+    let base = canonical(&s.base);
+    let total = s.space.total();
+    let epochs = s.epochs;
+    let r = search(
+        Path::new(&base),
+        &pairs,
+        &s.dpo(),
+        &s.space,
+        |trial, e| {
+            ctx.progress(
+                0.85 * (trial as f64 + e.epoch as f64 / epochs as f64) / total as f64,
+                &format!("trial {}/{total}, epoch {}", trial + 1, e.epoch),
+            )
+        },
+        |t| {
+            ctx.point("trial_score", t.index as f64 + 1.0, t.score);
+            ctx.log(format!(
+                "trial {}: lr {:.3e}, beta {:.3}, lambda {:.3}: score {:.3} (epoch {})",
+                t.index + 1,
+                t.trial.lr,
+                t.trial.beta,
+                t.trial.lambda,
+                t.score,
+                t.epoch
+            ));
+        },
+    );
+    let (best, policy) = stop(r, ctx.cancelled())?;
+    let (lr, beta, lambda) = (best.trial.lr, best.trial.beta, best.trial.lambda);
+    ctx.summary(
+        "best",
+        json!({"trial": best.index + 1, "lr": lr, "beta": beta, "lambda": lambda, "score": best.score}),
+    );
+    ctx.log(format!(
+        "best: trial {} (lr {lr:.3e}, beta {beta:.3}), score {:.3}",
+        best.index + 1,
+        best.score
+    ));
+    let out = save_checkpoint(ctx, "checkpoint", |d| policy.save(d))?;
+    ctx.artifact(
+        "checkpoint",
+        &out,
+        Some(pairs[0].chosen.env_id.as_str()),
+        &format!(
+            "DPO {} search best: lr {lr:.3e}, beta {beta:.3} of {base}",
+            s.variant
+        ),
+    )?;
+    if s.final_eval.episodes >= 2 {
+        if ctx.progress(0.85, "evaluate").is_break() {
+            return Err(JobEnd::Cancelled);
+        }
+        evaluate_against_base(
+            ctx,
+            &out,
+            &base,
+            s.final_eval.episodes,
+            s.final_eval.seed,
+            &format!(
+                "DPO {} search job {} (lr {lr:.2e}, beta {beta:.2})",
+                s.variant, ctx.id
+            ),
+        )?;
+    }
+    Ok(())
+}
+
+pub(super) fn bc(ctx: &Ctx, b: &TrainBc) -> Result<(), JobEnd> {
+    let demos = crate::data::trajectory::read_jsonl(Path::new(&b.data))?;
+    let config = &b.bc;
+    ctx.log(format!(
+        "behaviour cloning on {} demonstrations from {}",
+        demos.len(),
+        b.data
+    ));
+    let r = train_bc(&demos, config, |e| {
+        ctx.point("train_nll", e.epoch as f64, e.train_nll);
+        if let Some(v) = e.val_nll {
+            ctx.point("val_nll", e.epoch as f64, v);
+        }
+        ctx.progress(
+            e.epoch as f64 / config.epochs as f64,
+            &format!("epoch {}/{}", e.epoch, config.epochs),
+        )
+    });
+    let (policy, _) = stop(r, ctx.cancelled())?;
+    let out = save_checkpoint(ctx, "checkpoint", |d| policy.save(d))?;
+    let env = demos.first().map(|t| t.env_id.to_string());
+    ctx.artifact(
+        "checkpoint",
+        &out,
+        env.as_deref(),
+        &format!("BC ({}) on {}", config.arch, b.data),
+    )?;
+    ctx.log(format!("checkpoint {}", out.display()));
+    Ok(())
+}
+
+pub(super) fn ppo(ctx: &Ctx, p: &TrainPpo) -> Result<(), JobEnd> {
+    let (env, steps) = (p.env, p.ppo.steps);
+    ctx.log(format!("PPO on {env} for {steps} steps"));
+    let r = train_ppo(EnvSpec::new(env), &p.ppo, |u| {
+        if let Some(r) = u.mean_episode_return {
+            ctx.point("episode_return", u.steps as f64, r);
+        }
+        ctx.progress(u.steps as f64 / steps as f64, &format!("{} steps", u.steps))
+    });
+    let result = stop(r, ctx.cancelled())?;
+    let returns = result.evaluate(p.eval_episodes, 0)?;
+    let mean = returns.iter().sum::<f64>() / returns.len().max(1) as f64;
+    ctx.summary("eval_return", json!(mean));
+    ctx.log(format!(
+        "deterministic evaluation over {} episodes: {mean:.3}",
+        p.eval_episodes
+    ));
+    if let Some(policy) = &result.policy {
+        let out = save_checkpoint(ctx, "checkpoint", |d| policy.save(d))?;
+        ctx.artifact(
+            "checkpoint",
+            &out,
+            Some(env.as_str()),
+            &format!("PPO actor, {steps} steps, seed {}", p.ppo.seed),
+        )?;
+    }
+    Ok(())
+}
+
+pub(super) fn eval(ctx: &Ctx, e: &Evaluate) -> Result<(), JobEnd> {
+    let _ = ctx.progress(0.0, "evaluate");
+    let checkpoint = canonical(&e.checkpoint);
+    let s = evaluate(
+        Path::new(&checkpoint),
+        &EvalConfig::greedy(e.episodes, e.seed),
+    )?;
+    let base = e.base.as_deref().map(canonical);
+    ctx.evaluation(
+        e.name.as_deref().unwrap_or(&checkpoint),
+        base.as_deref(),
+        &s,
+    )?;
+    ctx.summary("mean_return", json!(s.mean_return));
+    ctx.summary("ci95", json!(s.ci95));
+    ctx.log(format!(
+        "{}: {:.3} ± {:.3} over {} episodes",
+        checkpoint, s.mean_return, s.ci95, e.episodes
+    ));
+    Ok(())
+}
