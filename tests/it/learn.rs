@@ -2,6 +2,7 @@
 //! cloned by `train_bc`, give back the teacher's actions; the CLI's checkpoint paths.
 
 use crate::common::{ok, pairlab};
+use serde_json::json;
 use std::ops::ControlFlow;
 use std::path::Path;
 
@@ -794,6 +795,27 @@ fn dpo_whose_every_epoch_is_worse_keeps_the_base() {
     let s: serde_json::Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
     assert_eq!(s["best_epoch"], 0, "{s}");
     assert_eq!(s["best_eval_return"], s["base_eval_return"], "{s}");
+    // --paper's preset, with the flags given beside it on top.
+    let c = &s["config"];
+    assert_eq!(
+        (
+            &c["variant"],
+            &c["lr"],
+            &c["epochs"],
+            &c["batch"],
+            &c["length_norm"],
+            &c["beta"]
+        ),
+        (
+            &json!("ref-free"),
+            &json!(3e-3),
+            &json!(3),
+            &json!(1),
+            &json!(false),
+            &json!(0.3)
+        ),
+        "{s}"
+    );
     let metrics: Vec<serde_json::Value> =
         serde_json::from_slice(&std::fs::read(p("dpo/metrics.json")).unwrap()).unwrap();
     let at = |e: usize| metrics[e]["eval"]["mean_return"].as_f64().unwrap();

@@ -171,6 +171,7 @@ impl Dpo {
             serde_json::json!({
                 "checkpoint": out.display().to_string(),
                 "variant": variant,
+                "config": config,
                 "pairs": pairs.len(),
                 "epochs": epochs,
                 "best_epoch": best,
