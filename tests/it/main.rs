@@ -3,6 +3,8 @@
 
 mod browser_label;
 mod common;
+mod hardening;
+mod job_limits;
 mod jobs;
 mod learn;
 mod minari;
