@@ -10,6 +10,7 @@ use std::time::Instant;
 
 use serde_json::{Value, json};
 
+use super::spec::FinalEval;
 use crate::data::objects::Objects;
 use crate::data::prefs::load_pairs;
 use crate::learn::eval::{EvalConfig, EvalSummary, evaluate, paired};
@@ -297,15 +298,21 @@ pub(super) fn preferences(
 }
 
 /// Evaluates a fine-tuned checkpoint and its base (deterministic, the same seeds `seed..`) for
-/// the results table, with the paired difference.
+/// the results table, with the paired difference; nothing with fewer than 2 episodes.
 pub(super) fn evaluate_against_base(
     ctx: &Ctx,
     out: &Path,
     base: &str,
-    episodes: usize,
-    seed: u64,
+    final_eval: &FinalEval,
     name: &str,
 ) -> Result<(), JobEnd> {
+    let (episodes, seed) = (final_eval.episodes, final_eval.seed);
+    if episodes < 2 {
+        return Ok(());
+    }
+    if ctx.progress(0.85, "evaluate").is_break() {
+        return Err(JobEnd::Cancelled);
+    }
     let tuned = evaluate(out, &EvalConfig::greedy(episodes, seed))?;
     let _ = ctx.progress(0.93, "evaluate base");
     let base_eval = evaluate(Path::new(base), &EvalConfig::greedy(episodes, seed))?;

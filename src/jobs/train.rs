@@ -60,20 +60,13 @@ pub(super) fn dpo(ctx: &Ctx, t: &TrainDpo) -> Result<(), JobEnd> {
         ),
     )?;
     ctx.log(format!("checkpoint {} (best epoch {best})", out.display()));
-    if t.final_eval.episodes >= 2 {
-        if ctx.progress(0.85, "evaluate").is_break() {
-            return Err(JobEnd::Cancelled);
-        }
-        evaluate_against_base(
-            ctx,
-            &out,
-            &base,
-            t.final_eval.episodes,
-            t.final_eval.seed,
-            &format!("DPO {} job {}", config.variant, ctx.id),
-        )?;
-    }
-    Ok(())
+    evaluate_against_base(
+        ctx,
+        &out,
+        &base,
+        &t.final_eval,
+        &format!("DPO {} job {}", config.variant, ctx.id),
+    )
 }
 
 pub(super) fn dpo_search(ctx: &Ctx, s: &DpoSearch) -> Result<(), JobEnd> {
@@ -126,23 +119,16 @@ pub(super) fn dpo_search(ctx: &Ctx, s: &DpoSearch) -> Result<(), JobEnd> {
             s.variant
         ),
     )?;
-    if s.final_eval.episodes >= 2 {
-        if ctx.progress(0.85, "evaluate").is_break() {
-            return Err(JobEnd::Cancelled);
-        }
-        evaluate_against_base(
-            ctx,
-            &out,
-            &base,
-            s.final_eval.episodes,
-            s.final_eval.seed,
-            &format!(
-                "DPO {} search job {} (lr {lr:.2e}, beta {beta:.2})",
-                s.variant, ctx.id
-            ),
-        )?;
-    }
-    Ok(())
+    evaluate_against_base(
+        ctx,
+        &out,
+        &base,
+        &s.final_eval,
+        &format!(
+            "DPO {} search job {} (lr {lr:.2e}, beta {beta:.2})",
+            s.variant, ctx.id
+        ),
+    )
 }
 
 pub(super) fn bc(ctx: &Ctx, b: &TrainBc) -> Result<(), JobEnd> {

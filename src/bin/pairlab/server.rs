@@ -67,12 +67,8 @@ pub enum LabelerCmd {
         #[command(flatten)]
         project: Project,
         name: String,
-        /// The server's public URL, to print a whole link.
-        #[arg(long, default_value = "http://127.0.0.1:8080")]
-        base_url: String,
-        /// Hours the invite link works.
-        #[arg(long, default_value_t = 168)]
-        invite_hours: u64,
+        #[command(flatten)]
+        invite: InviteArgs,
     },
     /// Disable a labeler: their sessions end, their next request fails, their invite stops
     /// working (until `labeler invite` makes a new one).
@@ -87,11 +83,30 @@ pub enum LabelerCmd {
         #[command(flatten)]
         project: Project,
         name: String,
-        #[arg(long, default_value = "http://127.0.0.1:8080")]
-        base_url: String,
-        #[arg(long, default_value_t = 168)]
-        invite_hours: u64,
+        #[command(flatten)]
+        invite: InviteArgs,
     },
+}
+
+/// How an invite link is made and printed.
+#[derive(Args, Debug)]
+pub struct InviteArgs {
+    /// The server's public URL, to print a whole link.
+    #[arg(long, default_value = "http://127.0.0.1:8080")]
+    base_url: String,
+    /// Hours the invite link works.
+    #[arg(long, default_value_t = 168)]
+    invite_hours: u64,
+}
+
+impl InviteArgs {
+    fn ttl_ms(&self) -> anyhow::Result<i64> {
+        hours_ms("--invite-hours", self.invite_hours, 8760)
+    }
+
+    fn link(&self, invite: &str) -> String {
+        format!("{}/join/{invite}", self.base_url.trim_end_matches('/'))
+    }
 }
 
 #[derive(Subcommand, Debug)]
@@ -297,18 +312,15 @@ pub fn labeler(cmd: LabelerCmd) -> anyhow::Result<()> {
             LabelerCmd::Add {
                 project,
                 name,
-                base_url,
-                invite_hours,
+                invite,
             } => {
-                let ttl = hours_ms("--invite-hours", invite_hours, 8760)?;
                 let store = open_store(&project).await?;
-                let made = auth::create_labeler(&store.write, &name, ttl).await?;
+                let made = auth::create_labeler(&store.write, &name, invite.ttl_ms()?).await?;
                 println!(
-                    "labeler {} ({}): {}/join/{}",
+                    "labeler {} ({}): {}",
                     made.labeler.id,
                     made.labeler.name,
-                    base_url.trim_end_matches('/'),
-                    made.invite
+                    invite.link(&made.invite)
                 );
             }
             LabelerCmd::Disable { project, name } => {
@@ -321,17 +333,15 @@ pub fn labeler(cmd: LabelerCmd) -> anyhow::Result<()> {
             LabelerCmd::Invite {
                 project,
                 name,
-                base_url,
-                invite_hours,
+                invite,
             } => {
-                let ttl = hours_ms("--invite-hours", invite_hours, 8760)?;
                 let store = open_store(&project).await?;
-                let invite = auth::new_invite(&store.write, &name, ttl).await?;
+                let made = auth::new_invite(&store.write, &name, invite.ttl_ms()?).await?;
                 touch_epoch(&project)?;
-                let Some(invite) = invite else {
+                let Some(made) = made else {
                     anyhow::bail!("no labeler named {name:?}");
                 };
-                println!("{}/join/{invite}", base_url.trim_end_matches('/'));
+                println!("{}", invite.link(&made));
             }
         }
         anyhow::Ok(())
