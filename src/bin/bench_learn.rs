@@ -16,7 +16,7 @@ use std::time::Instant;
 use candle_core::{Device, Tensor};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW};
 use pairlab::learn::dpo::log_sigmoid;
-use pairlab::policy::GaussianMlp;
+use pairlab::policy::{GaussianMlp, GaussianPolicy};
 use pairlab::sim::rng::NpRandom;
 use pairlab::sim::{EnvId, EnvSpec};
 

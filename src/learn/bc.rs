@@ -9,7 +9,7 @@ use std::ops::ControlFlow;
 
 use crate::data::trajectory::{Actions, Trajectory};
 use crate::policy::gru::GaussianGru;
-use crate::policy::{GaussianMlp, ObsNorm, Policy, PolicyError};
+use crate::policy::{GaussianMlp, GaussianPolicy, ObsNorm, Policy, PolicyError};
 use crate::sim::rng::NpRandom;
 
 /// Smallest observation std used for normalisation (observations are in m, rad, m/s, rad/s).

@@ -771,8 +771,8 @@ pub fn train_dpo(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::policy::GaussianMlp;
     use crate::policy::gru::GaussianGru;
+    use crate::policy::{GaussianMlp, GaussianPolicy};
     use crate::sim::{EnvId, EnvSpec};
 
     /// The defaults with summed log-likelihoods: the hand computations below sum.

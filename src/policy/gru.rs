@@ -1,30 +1,32 @@
 //! The Gaussian GRU policy of the paper's Humanoid model: one GRU layer (PyTorch's equations
 //! and tensor layout) -> linear mean head, one global learnable log-std. The hidden state is
 //! carried through an episode in rollouts and through a window in training.
+//!
+//! The GRU's input and hidden projections and the head are `candle_nn::Linear` layers over the
+//! policy's [`VarMap`], named as PyTorch's `nn.GRU` (`gru.weight_ih_l0`, ...) and `nn.Linear`
+//! (`head.*`). The cell is written out rather than taken from `candle_nn::rnn::GRU`, whose
+//! arithmetic (`z h - (z - 1) n`) rounds differently from the checkpoints' training code.
 
-use std::collections::HashMap;
 use std::path::Path;
 
-use candle_core::{Device, Tensor, Var};
+use candle_core::{DType, Device, Module, Tensor};
+use candle_nn::{Linear, VarBuilder, VarMap};
 
-use super::{
-    Activation, Normaliser, ObsNorm, PolicyConfig, PolicyError, gaussian_log_prob, read_config,
-    read_tensors, take_var, write_checkpoint,
-};
+use super::checkpoint::{Layout, read_config, read_varmap, varmap_of};
+use super::gaussian::{Normaliser, gaussian_log_prob, normalise, obs_row, perturb, uniform};
+use super::{Activation, GaussianPolicy, ObsNorm, PolicyConfig, PolicyError};
 use crate::sim::EnvSpec;
 use crate::sim::rng::NpRandom;
 
 pub struct GaussianGru {
     pub config: PolicyConfig,
-    /// `[W_ir; W_iz; W_in]`, `[3H, obs]`.
-    w_ih: Var,
-    /// `[W_hr; W_hz; W_hn]`, `[3H, H]`.
-    w_hh: Var,
-    b_ih: Var,
-    b_hh: Var,
-    head_w: Var,
-    head_b: Var,
-    log_std: Var,
+    varmap: VarMap,
+    /// `x -> [W_ir; W_iz; W_in] x + b_ih`, `[3H, obs]`.
+    ih: Linear,
+    /// `h -> [W_hr; W_hz; W_hn] h + b_hh`, `[3H, H]`.
+    hh: Linear,
+    head: Linear,
+    log_std: Tensor,
     norm: Option<Normaliser>,
     device: Device,
 }
@@ -40,90 +42,92 @@ impl GaussianGru {
     ) -> Result<Self, PolicyError> {
         let dims = spec.dims();
         let act_dim = dims.action.ok_or(PolicyError::Discrete { env: spec.id })?;
+        let config = PolicyConfig {
+            arch: "gaussian_gru".into(),
+            env_id: spec.id,
+            obs_layout: spec.humanoid_obs,
+            obs_dim: dims.obs,
+            act_dim,
+            hidden: vec![hidden],
+            activation: Activation::Tanh,
+            obs_norm: None,
+            tanh_mean: None,
+            provenance: serde_json::json!({ "init_seed": seed }),
+        };
         let device = Device::Cpu;
         let mut rng = NpRandom::from_seed(seed);
-        let mut var = |shape: (usize, usize), bound: f64| -> Result<Var, PolicyError> {
-            let n = shape.0 * shape.1;
-            let v: Vec<f32> = (0..n).map(|_| rng.uniform(-bound, bound) as f32).collect();
-            let t = Tensor::from_vec(v, shape, &device)?;
-            Ok(Var::from_tensor(&if shape.1 == 1 {
-                t.squeeze(1)?
-            } else {
-                t
-            })?)
-        };
+        // The head's fan_in is H too: one bound for every tensor but the log-std.
         let k = 1.0 / (hidden as f64).sqrt();
-        let (h3, obs) = (3 * hidden, dims.obs);
-        Ok(GaussianGru {
-            w_ih: var((h3, obs), k)?,
-            w_hh: var((h3, hidden), k)?,
-            b_ih: var((h3, 1), k)?,
-            b_hh: var((h3, 1), k)?,
-            head_w: var((act_dim, hidden), k)?,
-            head_b: var((act_dim, 1), k)?,
-            log_std: Var::from_tensor(&Tensor::full(log_std_init, act_dim, &device)?)?,
+        let mut init = Vec::new();
+        for (name, shape) in Self::layout(&config) {
+            let t = if name == "log_std" {
+                Tensor::full(log_std_init, act_dim, &device)?
+            } else {
+                uniform(&shape, k, &mut rng, &device)?
+            };
+            init.push((name, t));
+        }
+        Self::from_varmap(config, varmap_of(init)?)
+    }
+
+    /// The checkpoint's tensors for `config`, in PyTorch's layout.
+    pub fn layout(config: &PolicyConfig) -> Layout {
+        let (h, o, a) = (config.hidden[0], config.obs_dim, config.act_dim);
+        [
+            ("gru.weight_ih_l0", vec![3 * h, o]),
+            ("gru.weight_hh_l0", vec![3 * h, h]),
+            ("gru.bias_ih_l0", vec![3 * h]),
+            ("gru.bias_hh_l0", vec![3 * h]),
+            ("head.weight", vec![a, h]),
+            ("head.bias", vec![a]),
+            ("log_std", vec![a]),
+        ]
+        .into_iter()
+        .map(|(n, s)| (n.to_string(), s))
+        .collect()
+    }
+
+    /// Builds the layers over `varmap` (which holds the tensors of [`GaussianGru::layout`]).
+    fn from_varmap(config: PolicyConfig, varmap: VarMap) -> Result<Self, PolicyError> {
+        let device = Device::Cpu;
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &device);
+        let (h, o, a) = (config.hidden[0], config.obs_dim, config.act_dim);
+        let g = vb.pp("gru");
+        let ih = Linear::new(
+            g.get((3 * h, o), "weight_ih_l0")?,
+            Some(g.get(3 * h, "bias_ih_l0")?),
+        );
+        let hh = Linear::new(
+            g.get((3 * h, h), "weight_hh_l0")?,
+            Some(g.get(3 * h, "bias_hh_l0")?),
+        );
+        let head = candle_nn::linear(h, a, vb.pp("head"))?;
+        let log_std = vb.get(a, "log_std")?;
+        let norm = config.obs_norm.clone();
+        let mut p = GaussianGru {
+            config,
+            varmap,
+            ih,
+            hh,
+            head,
+            log_std,
             norm: None,
-            config: PolicyConfig {
-                arch: "gaussian_gru".into(),
-                env_id: spec.id,
-                obs_layout: spec.humanoid_obs,
-                obs_dim: obs,
-                act_dim,
-                hidden: vec![hidden],
-                activation: Activation::Tanh,
-                obs_norm: None,
-                tanh_mean: None,
-                provenance: serde_json::json!({ "init_seed": seed }),
-            },
             device,
-        })
+        };
+        if let Some(n) = norm {
+            p.set_obs_norm(n)?;
+        }
+        Ok(p)
     }
 
     pub fn hidden(&self) -> usize {
         self.config.hidden[0]
     }
 
-    pub fn spec(&self) -> EnvSpec {
-        EnvSpec {
-            id: self.config.env_id,
-            humanoid_obs: self.config.obs_layout,
-        }
-    }
-
-    pub fn set_obs_norm(&mut self, norm: ObsNorm) -> Result<(), PolicyError> {
-        self.norm = Some(Normaliser::new(&norm, self.config.obs_dim, &self.device)?);
-        self.config.obs_norm = Some(norm);
-        Ok(())
-    }
-
-    pub fn vars(&self) -> Vec<Var> {
-        [
-            &self.w_ih,
-            &self.w_hh,
-            &self.b_ih,
-            &self.b_hh,
-            &self.head_w,
-            &self.head_b,
-            &self.log_std,
-        ]
-        .into_iter()
-        .cloned()
-        .collect()
-    }
-
-    fn normalise(&self, obs: &Tensor) -> Result<Tensor, PolicyError> {
-        Ok(match &self.norm {
-            Some(n) => n.apply(obs)?,
-            None => obs.clone(),
-        })
-    }
-
     /// One GRU step from an input projection `gi = x W_ih^T + b_ih` (`[B, 3H]`).
     fn cell(&self, gi: &Tensor, h: &Tensor) -> Result<Tensor, PolicyError> {
         let hd = self.hidden();
-        let gh = h
-            .matmul(&self.w_hh.as_tensor().t()?)?
-            .broadcast_add(self.b_hh.as_tensor())?;
+        let gh = self.hh.forward(h)?;
         let part = |t: &Tensor, k: usize| t.narrow(1, k * hd, hd);
         let r = candle_nn::ops::sigmoid(&(part(gi, 0)? + part(&gh, 0)?)?)?;
         let z = candle_nn::ops::sigmoid(&(part(gi, 1)? + part(&gh, 1)?)?)?;
@@ -132,19 +136,13 @@ impl GaussianGru {
         Ok((&n + (z * (h - &n)?)?)?)
     }
 
-    pub fn log_std(&self) -> &Tensor {
-        self.log_std.as_tensor()
-    }
-
     /// Means for windows `obs` `[B, T, obs_dim]`, each starting from a zero hidden state:
     /// `[B, T, act_dim]`.
     pub fn means(&self, obs: &Tensor) -> Result<Tensor, PolicyError> {
         let (b, t, d) = obs.dims3()?;
-        let x = self.normalise(&obs.reshape((b * t, d))?)?;
+        let x = normalise(&self.norm, &obs.reshape((b * t, d))?)?;
         // The input projection of every step at once.
-        let gi = x
-            .matmul(&self.w_ih.as_tensor().t()?)?
-            .broadcast_add(self.b_ih.as_tensor())?;
+        let gi = self.ih.forward(&x)?;
         let gi = gi.reshape((b, t, 3 * self.hidden()))?;
         let steps = (0..t)
             .map(|k| Ok(gi.narrow(1, k, 1)?.squeeze(1)?))
@@ -163,18 +161,13 @@ impl GaussianGru {
     pub fn episode_means(&self, obs: &Tensor) -> Result<Tensor, PolicyError> {
         const BLOCK: usize = 32;
         let (b, t, d) = obs.dims3()?;
-        let x = self
-            .normalise(&obs.reshape((b * t, d))?)?
-            .reshape((b, t, d))?;
-        let w = self.w_ih.as_tensor().t()?;
+        let x = normalise(&self.norm, &obs.reshape((b * t, d))?)?.reshape((b, t, d))?;
         let mut steps = Vec::with_capacity(t);
         for start in (0..t).step_by(BLOCK) {
             let len = BLOCK.min(t - start);
-            let gi = x
-                .narrow(1, start, len)?
-                .reshape((b * len, d))?
-                .matmul(&w)?
-                .broadcast_add(self.b_ih.as_tensor())?
+            let gi = self
+                .ih
+                .forward(&x.narrow(1, start, len)?.reshape((b * len, d))?)?
                 .reshape((b, len, 3 * self.hidden()))?;
             for k in 0..len {
                 steps.push(gi.narrow(1, k, 1)?.squeeze(1)?);
@@ -187,17 +180,14 @@ impl GaussianGru {
     /// the mean head: `[B, T, act_dim]`.
     fn run(&self, steps: &[Tensor], b: usize) -> Result<Tensor, PolicyError> {
         let t = steps.len();
-        let mut h = Tensor::zeros((b, self.hidden()), candle_core::DType::F32, &self.device)?;
+        let mut h = Tensor::zeros((b, self.hidden()), DType::F32, &self.device)?;
         let mut hs = Vec::with_capacity(t);
         for gi in steps {
             h = self.cell(gi, &h)?;
             hs.push(h.clone());
         }
         let hs = Tensor::stack(&hs, 1)?; // [B, T, H]
-        let m = hs
-            .reshape((b * t, self.hidden()))?
-            .matmul(&self.head_w.as_tensor().t()?)?
-            .broadcast_add(self.head_b.as_tensor())?;
+        let m = self.head.forward(&hs.reshape((b * t, self.hidden()))?)?;
         Ok(m.reshape((b, t, self.config.act_dim))?)
     }
 
@@ -205,67 +195,9 @@ impl GaussianGru {
     pub fn log_prob(&self, obs: &Tensor, actions: &Tensor) -> Result<Tensor, PolicyError> {
         Ok(gaussian_log_prob(
             &self.means(obs)?,
-            self.log_std.as_tensor(),
+            &self.log_std,
             actions,
         )?)
-    }
-
-    /// One action for one observation, advancing the episode's hidden state `h` (a zero vector
-    /// of [`GaussianGru::hidden`] entries at reset).
-    pub fn act(
-        &self,
-        obs: &[f64],
-        h: &mut Vec<f32>,
-        temperature: f32,
-        deterministic: bool,
-        rng: &mut NpRandom,
-    ) -> Result<Vec<f32>, PolicyError> {
-        if obs.len() != self.config.obs_dim {
-            return Err(PolicyError::ObsSize {
-                got: obs.len(),
-                want: self.config.obs_dim,
-            });
-        }
-        let o: Vec<f32> = obs.iter().map(|&x| x as f32).collect();
-        let x = self.normalise(&Tensor::from_vec(
-            o,
-            (1, self.config.obs_dim),
-            &self.device,
-        )?)?;
-        let gi = x
-            .matmul(&self.w_ih.as_tensor().t()?)?
-            .broadcast_add(self.b_ih.as_tensor())?;
-        let hp = Tensor::from_vec(h.clone(), (1, self.hidden()), &self.device)?;
-        let hn = self.cell(&gi, &hp)?;
-        let mean: Vec<f32> = hn
-            .matmul(&self.head_w.as_tensor().t()?)?
-            .broadcast_add(self.head_b.as_tensor())?
-            .flatten_all()?
-            .to_vec1()?;
-        *h = hn.flatten_all()?.to_vec1()?;
-        if deterministic {
-            return Ok(mean);
-        }
-        let ls: Vec<f32> = self.log_std.as_tensor().to_vec1()?;
-        Ok(super::perturb(&mean, &ls, temperature, rng))
-    }
-
-    /// Tensor names as PyTorch's `nn.GRU` (`gru.weight_ih_l0`, ...) and `nn.Linear` (`head.*`).
-    pub fn save(&self, dir: &Path) -> Result<(), PolicyError> {
-        let t = |v: &Var| v.as_tensor().clone();
-        let tensors: HashMap<String, Tensor> = [
-            ("gru.weight_ih_l0", t(&self.w_ih)),
-            ("gru.weight_hh_l0", t(&self.w_hh)),
-            ("gru.bias_ih_l0", t(&self.b_ih)),
-            ("gru.bias_hh_l0", t(&self.b_hh)),
-            ("head.weight", t(&self.head_w)),
-            ("head.bias", t(&self.head_b)),
-            ("log_std", t(&self.log_std)),
-        ]
-        .into_iter()
-        .map(|(k, v)| (k.to_string(), v))
-        .collect();
-        write_checkpoint(dir, &tensors, &self.config)
     }
 
     pub fn load(dir: &Path) -> Result<Self, PolicyError> {
@@ -279,25 +211,63 @@ impl GaussianGru {
                 ),
             });
         }
-        let mut t = read_tensors(dir)?;
-        let (h, o, a) = (config.hidden[0], config.obs_dim, config.act_dim);
-        let mut take = |name: &str, shape: &[usize]| take_var(dir, &mut t, name.to_string(), shape);
-        let mut p = GaussianGru {
-            w_ih: take("gru.weight_ih_l0", &[3 * h, o])?,
-            w_hh: take("gru.weight_hh_l0", &[3 * h, h])?,
-            b_ih: take("gru.bias_ih_l0", &[3 * h])?,
-            b_hh: take("gru.bias_hh_l0", &[3 * h])?,
-            head_w: take("head.weight", &[a, h])?,
-            head_b: take("head.bias", &[a])?,
-            log_std: take("log_std", &[a])?,
-            norm: None,
-            config: config.clone(),
-            device: Device::Cpu,
-        };
-        if let Some(n) = config.obs_norm {
-            p.set_obs_norm(n)?;
+        let varmap = read_varmap(dir, &Self::layout(&config))?;
+        Self::from_varmap(config, varmap)
+    }
+}
+
+impl GaussianPolicy for GaussianGru {
+    fn config(&self) -> &PolicyConfig {
+        &self.config
+    }
+
+    fn config_mut(&mut self) -> &mut PolicyConfig {
+        &mut self.config
+    }
+
+    fn varmap(&self) -> &VarMap {
+        &self.varmap
+    }
+
+    fn log_std(&self) -> &Tensor {
+        &self.log_std
+    }
+
+    fn set_obs_norm(&mut self, norm: ObsNorm) -> Result<(), PolicyError> {
+        self.norm = Some(Normaliser::new(&norm, self.config.obs_dim, &self.device)?);
+        self.config.obs_norm = Some(norm);
+        Ok(())
+    }
+
+    /// A zero vector of [`GaussianGru::hidden`] entries.
+    fn initial_state(&self) -> Vec<f32> {
+        vec![0.0; self.hidden()]
+    }
+
+    /// One action for one observation, advancing the episode's hidden state `h` (from
+    /// [`GaussianPolicy::initial_state`] at reset).
+    fn act(
+        &self,
+        obs: &[f64],
+        h: &mut Vec<f32>,
+        temperature: f32,
+        deterministic: bool,
+        rng: &mut NpRandom,
+    ) -> Result<Vec<f32>, PolicyError> {
+        let x = normalise(
+            &self.norm,
+            &obs_row(obs, self.config.obs_dim, &self.device)?,
+        )?;
+        let gi = self.ih.forward(&x)?;
+        let hp = Tensor::from_vec(h.clone(), (1, self.hidden()), &self.device)?;
+        let hn = self.cell(&gi, &hp)?;
+        let mean: Vec<f32> = self.head.forward(&hn)?.flatten_all()?.to_vec1()?;
+        *h = hn.flatten_all()?.to_vec1()?;
+        if deterministic {
+            return Ok(mean);
         }
-        Ok(p)
+        let ls: Vec<f32> = self.log_std.to_vec1()?;
+        Ok(perturb(&mean, &ls, temperature, rng))
     }
 }
 
@@ -349,9 +319,9 @@ mod tests {
             }
         }
         // One step by hand: h0 = 0, so h1 = (1 - z) n with n = tanh(W_in x + b_in + r b_hn).
-        let w_ih: Vec<Vec<f32>> = p.w_ih.as_tensor().to_vec2().unwrap();
-        let b_ih: Vec<f32> = p.b_ih.as_tensor().to_vec1().unwrap();
-        let b_hh: Vec<f32> = p.b_hh.as_tensor().to_vec1().unwrap();
+        let w_ih: Vec<Vec<f32>> = p.ih.weight().to_vec2().unwrap();
+        let b_ih: Vec<f32> = p.ih.bias().unwrap().to_vec1().unwrap();
+        let b_hh: Vec<f32> = p.hh.bias().unwrap().to_vec1().unwrap();
         let sig = |v: f64| 1.0 / (1.0 + (-v).exp());
         let dot = |row: &[f32]| {
             row.iter()
@@ -367,8 +337,8 @@ mod tests {
                 (1.0 - z) * n
             })
             .collect();
-        let hw: Vec<Vec<f32>> = p.head_w.as_tensor().to_vec2().unwrap();
-        let hb: Vec<f32> = p.head_b.as_tensor().to_vec1().unwrap();
+        let hw: Vec<Vec<f32>> = p.head.weight().to_vec2().unwrap();
+        let hb: Vec<f32> = p.head.bias().unwrap().to_vec1().unwrap();
         for k in 0..7 {
             let m: f64 = hw[k]
                 .iter()
