@@ -7,11 +7,13 @@
 //! surrogate; value loss `mse(returns, values)`; global gradient-norm clipping; Adam (eps 1e-5);
 //! and a time-limit truncation bootstrapped as SB3 does: `r += γ V(final observation)`.
 
-use candle_core::{Device, Tensor, Var};
-use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+use candle_core::{DType, Device, Module, Tensor, Var};
+use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
 use std::ops::ControlFlow;
 
-use crate::policy::{Activation, GaussianMlp, PolicyConfig, PolicyError, gaussian_log_prob};
+use crate::policy::checkpoint::varmap_of;
+use crate::policy::mlp::Mlp;
+use crate::policy::{Activation, GaussianMlp, GaussianPolicy, PolicyError};
 use crate::sim::rng::NpRandom;
 use crate::sim::{Action, ActionSpace, Env, EnvSpec, SimError};
 
@@ -93,11 +95,6 @@ pub struct PpoUpdate {
     pub steps_per_second: f64,
 }
 
-/// A tanh MLP: (weight [out, in], bias [out]) per layer.
-struct Mlp {
-    layers: Vec<(Var, Var)>,
-}
-
 /// An orthogonal `[rows, cols]` matrix times `gain` (Gram-Schmidt on Gaussian draws), as
 /// `torch.nn.init.orthogonal_`.
 fn orthogonal(rows: usize, cols: usize, gain: f64, rng: &mut NpRandom) -> Vec<f32> {
@@ -133,77 +130,88 @@ fn orthogonal(rows: usize, cols: usize, gain: f64, rng: &mut NpRandom) -> Vec<f3
     w
 }
 
-impl Mlp {
-    fn new(
-        sizes: &[usize],
-        out_gain: f64,
-        rng: &mut NpRandom,
-        dev: &Device,
-    ) -> Result<Self, PpoError> {
-        let mut layers = Vec::new();
-        for (i, s) in sizes.windows(2).enumerate() {
-            let gain = if i + 2 == sizes.len() {
+/// The initial value of checkpoint tensor `name` of `shape` in an MLP whose last layer is
+/// `last`: orthogonal weights (gain √2, `out_gain` for the last layer), zero biases (and a zero
+/// log-std).
+fn orthogonal_init(
+    name: &str,
+    shape: &[usize],
+    last: usize,
+    out_gain: f64,
+    rng: &mut NpRandom,
+    dev: &Device,
+) -> candle_core::Result<Tensor> {
+    match *shape {
+        [rows, cols] => {
+            let gain = if name.starts_with(&format!("mlp.{last}.")) {
                 out_gain
             } else {
                 2f64.sqrt()
             };
-            let w = Tensor::from_vec(orthogonal(s[1], s[0], gain, rng), (s[1], s[0]), dev)?;
-            let b = Tensor::zeros(s[1], candle_core::DType::F32, dev)?;
-            layers.push((Var::from_tensor(&w)?, Var::from_tensor(&b)?));
+            Tensor::from_vec(orthogonal(rows, cols, gain, rng), (rows, cols), dev)
         }
-        Ok(Mlp { layers })
-    }
-
-    fn forward(&self, x: &Tensor) -> Result<Tensor, PpoError> {
-        let mut x = x.clone();
-        let last = self.layers.len() - 1;
-        for (i, (w, b)) in self.layers.iter().enumerate() {
-            x = x
-                .matmul(&w.as_tensor().t()?)?
-                .broadcast_add(b.as_tensor())?;
-            if i < last {
-                x = x.tanh()?;
-            }
-        }
-        Ok(x)
-    }
-
-    fn vars(&self) -> Vec<Var> {
-        self.layers
-            .iter()
-            .flat_map(|(w, b)| [w.clone(), b.clone()])
-            .collect()
+        _ => Tensor::zeros(shape, DType::F32, dev),
     }
 }
 
-/// The actor's head.
-enum Head {
+/// A tanh [`Mlp`] of `sizes` initialised by [`orthogonal_init`], over its own VarMap.
+fn orthogonal_mlp(
+    sizes: &[usize],
+    out_gain: f64,
+    rng: &mut NpRandom,
+    dev: &Device,
+) -> Result<(Mlp, VarMap), PpoError> {
+    let last = sizes.len() - 2;
+    let tensors = Mlp::layout("mlp", sizes)
+        .into_iter()
+        .map(|(name, shape)| {
+            let t = orthogonal_init(&name, &shape, last, out_gain, rng, dev)?;
+            Ok((name, t))
+        })
+        .collect::<Result<Vec<_>, PpoError>>()?;
+    let varmap = varmap_of(tensors)?;
+    let vb = VarBuilder::from_varmap(&varmap, DType::F32, dev);
+    Ok((Mlp::new(sizes, Activation::Tanh, vb.pp("mlp"))?, varmap))
+}
+
+/// The actor.
+enum Actor {
+    /// Box actions: the Gaussian MLP policy PPO returns, and the bounds actions are clipped to
+    /// when stepping.
     Gaussian {
-        log_std: Var,
+        policy: GaussianMlp,
         low: Vec<f32>,
         high: Vec<f32>,
     },
-    Categorical {
-        n: usize,
-    },
+    /// Discrete actions: the logits of a categorical.
+    Categorical { logits: Mlp, vars: VarMap, n: usize },
+}
+
+impl Actor {
+    /// Action means `[N, d]` or logits `[N, n]` for observations `[N, obs_dim]`.
+    fn forward(&self, obs: &Tensor) -> Result<Tensor, PpoError> {
+        Ok(match self {
+            Actor::Gaussian { policy, .. } => policy.mean(obs)?,
+            Actor::Categorical { logits, .. } => logits.forward(obs)?,
+        })
+    }
 }
 
 struct ActorCritic {
-    actor: Mlp,
+    actor: Actor,
     critic: Mlp,
-    head: Head,
+    critic_vars: VarMap,
 }
 
 impl ActorCritic {
     /// Log-probabilities `[N]` and entropies `[N]` of `actions` (`[N, d]` f32, or `[N]` u32 for
     /// a categorical head).
     fn evaluate(&self, obs: &Tensor, actions: &Tensor) -> Result<(Tensor, Tensor), PpoError> {
-        let out = self.actor.forward(obs)?;
-        match &self.head {
-            Head::Gaussian { log_std, .. } => {
-                let ls = log_std.as_tensor();
+        match &self.actor {
+            Actor::Gaussian { policy, .. } => {
+                let logp = policy.log_prob(obs, actions)?;
+                let ls = policy.log_std();
                 let d = ls.dims1()? as f64;
-                let logp = gaussian_log_prob(&out, ls, actions)?;
                 // Entropy of a diagonal Gaussian: sum(log σ) + d/2 (1 + ln 2π), per row.
                 let ent = ls
                     .sum_all()?
@@ -211,8 +219,8 @@ impl ActorCritic {
                 let n = obs.dims2()?.0;
                 Ok((logp, ent.broadcast_as(n)?.contiguous()?))
             }
-            Head::Categorical { .. } => {
-                let logp_all = candle_nn::ops::log_softmax(&out, 1)?;
+            Actor::Categorical { logits, .. } => {
+                let logp_all = candle_nn::ops::log_softmax(&logits.forward(obs)?, 1)?;
                 let idx = actions.unsqueeze(1)?;
                 let logp = logp_all.gather(&idx, 1)?.squeeze(1)?;
                 let ent = (logp_all.exp()? * &logp_all)?.sum(1)?.neg()?;
@@ -225,13 +233,28 @@ impl ActorCritic {
         Ok(self.critic.forward(obs)?.squeeze(1)?)
     }
 
+    /// What the optimizer trains: the actor's and the critic's VarMaps.
     fn vars(&self) -> Vec<Var> {
-        let mut v = self.actor.vars();
-        v.extend(self.critic.vars());
-        if let Head::Gaussian { log_std, .. } = &self.head {
-            v.push(log_std.clone());
-        }
+        let mut v = match &self.actor {
+            Actor::Gaussian { policy, .. } => policy.varmap().all_vars(),
+            Actor::Categorical { vars, .. } => vars.all_vars(),
+        };
+        v.extend(self.critic_vars.all_vars());
         v
+    }
+
+    /// Every parameter in one fixed order (actor layers, critic layers, log-std), the order
+    /// the gradient norm is summed in.
+    fn parameters(&self) -> Vec<Tensor> {
+        let mut t = match &self.actor {
+            Actor::Gaussian { policy, .. } => policy.mlp().tensors(),
+            Actor::Categorical { logits, .. } => logits.tensors(),
+        };
+        t.extend(self.critic.tensors());
+        if let Actor::Gaussian { policy, .. } = &self.actor {
+            t.push(policy.log_std().clone());
+        }
+        t
     }
 }
 
@@ -240,8 +263,15 @@ impl ActorCritic {
 pub struct PpoResult {
     pub policy: Option<GaussianMlp>,
     pub history: Vec<PpoUpdate>,
-    net: ActorCritic,
+    /// The bounds of a Box space; the categorical actor of a Discrete one.
+    greedy: Greedy,
     spec: EnvSpec,
+}
+
+/// What [`PpoResult::evaluate`] acts with besides the policy.
+enum Greedy {
+    Clipped { low: Vec<f32>, high: Vec<f32> },
+    Argmax(Mlp),
 }
 
 impl PpoResult {
@@ -260,13 +290,13 @@ impl PpoResult {
                     (1, obs.len()),
                     &dev,
                 )?;
-                let a = self.net.actor.forward(&o)?.squeeze(0)?;
-                let step = match &self.net.head {
-                    Head::Categorical { .. } => {
+                let step = match (&self.greedy, &self.policy) {
+                    (Greedy::Argmax(logits), _) => {
+                        let a = logits.forward(&o)?.squeeze(0)?;
                         env.step(Action::Discrete(a.argmax(0)?.to_scalar::<u32>()?))?
                     }
-                    Head::Gaussian { low, high, .. } => {
-                        let v: Vec<f32> = a.to_vec1()?;
+                    (Greedy::Clipped { low, high }, Some(policy)) => {
+                        let v: Vec<f32> = policy.mean(&o)?.squeeze(0)?.to_vec1()?;
                         let v: Vec<f32> = v
                             .iter()
                             .zip(low)
@@ -275,6 +305,7 @@ impl PpoResult {
                             .collect();
                         env.step(Action::Box(&v))?
                     }
+                    (Greedy::Clipped { .. }, None) => unreachable!("a Box space has a policy"),
                 };
                 ret += step.reward;
                 obs = step.obs;
@@ -311,36 +342,36 @@ pub fn train_ppo(
     let space = envs[0].action_space();
     let mut sizes = vec![obs_dim];
     sizes.extend_from_slice(&c.hidden);
-    let (head, out_dim) = match &space {
-        ActionSpace::Box { low, high } => (
-            Head::Gaussian {
-                log_std: Var::from_tensor(&Tensor::zeros(
-                    low.len(),
-                    candle_core::DType::F32,
-                    &dev,
-                )?)?,
+    let (actor, out_dim) = match &space {
+        ActionSpace::Box { low, high } => {
+            let last = c.hidden.len();
+            let policy =
+                GaussianMlp::with_init(spec, &c.hidden, Activation::Tanh, |name, shape| {
+                    orthogonal_init(name, shape, last, 0.01, &mut rng, &dev)
+                })?;
+            let actor = Actor::Gaussian {
+                policy,
                 low: low.clone(),
                 high: high.clone(),
-            },
-            low.len(),
-        ),
-        ActionSpace::Discrete(n) => (Head::Categorical { n: *n as usize }, *n as usize),
+            };
+            (actor, low.len())
+        }
+        ActionSpace::Discrete(n) => {
+            let n = *n as usize;
+            let (logits, vars) =
+                orthogonal_mlp(&[sizes.clone(), vec![n]].concat(), 0.01, &mut rng, &dev)?;
+            (Actor::Categorical { logits, vars, n }, n)
+        }
     };
-    let actor = Mlp::new(
-        &[sizes.clone(), vec![out_dim]].concat(),
-        0.01,
-        &mut rng,
-        &dev,
-    )?;
-    let critic = Mlp::new(&[sizes, vec![1]].concat(), 1.0, &mut rng, &dev)?;
+    let (critic, critic_vars) = orthogonal_mlp(&[sizes, vec![1]].concat(), 1.0, &mut rng, &dev)?;
     let net = ActorCritic {
         actor,
         critic,
-        head,
+        critic_vars,
     };
-    let vars = net.vars();
+    let params = net.parameters();
     let mut opt = AdamW::new(
-        vars.clone(),
+        net.vars(),
         ParamsAdamW {
             lr: c.lr,
             eps: 1e-5,
@@ -385,10 +416,10 @@ pub fn train_ppo(
             let out = net.actor.forward(&o)?;
             let values: Vec<f32> = net.value(&o)?.to_vec1()?;
             // Sample, then score the samples with the same code the update uses.
-            let (acts_f32, acts_u32): (Vec<f32>, Vec<u32>) = match &net.head {
-                Head::Gaussian { log_std, .. } => {
+            let (acts_f32, acts_u32): (Vec<f32>, Vec<u32>) = match &net.actor {
+                Actor::Gaussian { policy, .. } => {
                     let mean: Vec<f32> = out.flatten_all()?.to_vec1()?;
-                    let std: Vec<f32> = log_std.as_tensor().exp()?.to_vec1()?;
+                    let std: Vec<f32> = policy.log_std().exp()?.to_vec1()?;
                     let a = mean
                         .iter()
                         .enumerate()
@@ -398,7 +429,7 @@ pub fn train_ppo(
                         .collect();
                     (a, Vec::new())
                 }
-                Head::Categorical { n } => {
+                Actor::Categorical { n, .. } => {
                     let probs: Vec<Vec<f32>> = candle_nn::ops::softmax(&out, 1)?.to_vec2()?;
                     let a = probs
                         .iter()
@@ -427,8 +458,8 @@ pub fn train_ppo(
             for i in 0..c.n_envs {
                 let k = t * c.n_envs + i;
                 b_obs.extend(obs[i].iter().map(|&x| x as f32));
-                let step = match &net.head {
-                    Head::Gaussian { low, high, .. } => {
+                let step = match &net.actor {
+                    Actor::Gaussian { low, high, .. } => {
                         let a = &acts_f32[i * out_dim..(i + 1) * out_dim];
                         b_act.extend_from_slice(a);
                         let clipped: Vec<f32> = a
@@ -439,7 +470,7 @@ pub fn train_ppo(
                             .collect();
                         envs[i].step(Action::Box(&clipped))?
                     }
-                    Head::Categorical { .. } => {
+                    Actor::Categorical { .. } => {
                         b_act.push(acts_u32[i] as f32);
                         envs[i].step(Action::Discrete(acts_u32[i]))?
                     }
@@ -496,7 +527,7 @@ pub fn train_ppo(
         let returns: Vec<f32> = adv.iter().zip(&b_val).map(|(a, v)| a + v).collect();
 
         let all_obs = Tensor::from_vec(b_obs, (n, obs_dim), &dev)?;
-        let all_act = if matches!(net.head, Head::Gaussian { .. }) {
+        let all_act = if matches!(net.actor, Actor::Gaussian { .. }) {
             Tensor::from_vec(b_act, (n, out_dim), &dev)?
         } else {
             Tensor::from_vec(
@@ -547,17 +578,17 @@ pub fn train_ppo(
                 let mut grads = loss.backward()?;
                 // Clip the global gradient norm.
                 let mut sq = 0f64;
-                for v in &vars {
-                    if let Some(g) = grads.get(v.as_tensor()) {
+                for p in &params {
+                    if let Some(g) = grads.get(p) {
                         sq += g.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
                     }
                 }
                 let norm = sq.sqrt();
                 if norm > c.max_grad_norm {
                     let scale = c.max_grad_norm / (norm + 1e-6);
-                    for v in &vars {
-                        if let Some(g) = grads.remove(v.as_tensor()) {
-                            grads.insert(v.as_tensor(), g.affine(scale, 0.0)?);
+                    for p in &params {
+                        if let Some(g) = grads.remove(p) {
+                            grads.insert(p, g.affine(scale, 0.0)?);
                         }
                     }
                 }
@@ -598,34 +629,22 @@ pub fn train_ppo(
             return Err(PpoError::Cancelled);
         }
     }
-    let policy = match &net.head {
-        Head::Gaussian { log_std, .. } => {
-            let act_dim = out_dim;
-            let dims = spec.dims();
-            let config = PolicyConfig {
-                arch: "gaussian_mlp".into(),
-                env_id: spec.id,
-                obs_layout: spec.humanoid_obs,
-                obs_dim: dims.obs,
-                act_dim,
-                hidden: c.hidden.clone(),
-                activation: Activation::Tanh,
-                obs_norm: None,
-                tanh_mean: None,
-                provenance: serde_json::json!({ "trained_by": "pairlab train ppo", "ppo": c, "steps": steps }),
-            };
-            Some(GaussianMlp::from_parts(
-                config,
-                net.actor.layers.clone(),
-                log_std.clone(),
-            )?)
+    let (policy, greedy) = match net.actor {
+        Actor::Gaussian {
+            mut policy,
+            low,
+            high,
+        } => {
+            policy.config.provenance =
+                serde_json::json!({ "trained_by": "pairlab train ppo", "ppo": c, "steps": steps });
+            (Some(policy), Greedy::Clipped { low, high })
         }
-        Head::Categorical { .. } => None,
+        Actor::Categorical { logits, .. } => (None, Greedy::Argmax(logits)),
     };
     Ok(PpoResult {
         policy,
         history,
-        net,
+        greedy,
         spec,
     })
 }
