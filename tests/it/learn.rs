@@ -222,59 +222,61 @@ fn train_eval_and_rollout_from_the_command_line() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("lr must be > 0"));
 }
 
-fn traj_logp(net: &GaussianMlp, t: &pairlab::data::trajectory::Trajectory) -> f64 {
-    use candle_core::{Device, Tensor};
-    let pairlab::data::trajectory::Actions::Box(a) = &t.actions else {
-        panic!()
-    };
-    let o: Vec<f32> = t.observations[..a.len()]
-        .iter()
-        .flatten()
-        .map(|x| *x as f32)
-        .collect();
-    let a: Vec<f32> = a.iter().flatten().copied().collect();
-    let n = t.len();
-    let o = Tensor::from_vec(o, (n, 23), &Device::Cpu).unwrap();
-    let a = Tensor::from_vec(a, (n, 7), &Device::Cpu).unwrap();
-    net.log_prob(&o, &a)
-        .unwrap()
-        .sum_all()
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap() as f64
+/// The architectures a DPO base can have.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Arch {
+    Mlp,
+    Gru,
 }
 
-#[test]
-fn dpo_on_synthetic_labels_raises_the_chosen_rejected_margin() {
+/// DPO of a Pusher base of `arch` on synthetic labels of its own sampled pairs: every variant
+/// lowers the loss and raises the mean chosen-minus-rejected log-likelihood margin of whole
+/// trajectories (`trajectory_log_prob`, a GRU from reset through the episode); the command line
+/// writes a checkpoint of the same architecture with its metrics. The MLP base is cloned by
+/// `train bc` from random episodes (`rnd.jsonl`); the GRU base is a fresh network. The base is
+/// left at `base`, its labels at `prefs.jsonl`, in the returned directory.
+fn dpo_raises_the_margin(arch: Arch) -> tempfile::TempDir {
     use pairlab::data::prefs::load_pairs;
-    use pairlab::learn::dpo::{DpoConfig, Variant, train_dpo};
+    use pairlab::learn::dpo::{DpoConfig, Variant, train_dpo, trajectory_log_prob};
+    use pairlab::policy::Policy;
+    use pairlab::policy::gru::GaussianGru;
     let dir = tempfile::tempdir().unwrap();
     let p = |s: &str| dir.path().join(s);
-    ok(pairlab(&[
-        "rollout",
-        "--env",
-        "Pusher-v5",
-        "--episodes",
-        "20",
-        "--out",
-        p("rnd.jsonl").to_str().unwrap(),
-    ]));
-    ok(pairlab(&[
-        "train",
-        "bc",
-        "--data",
-        p("rnd.jsonl").to_str().unwrap(),
-        "--out",
-        p("bc").to_str().unwrap(),
-        "--epochs",
-        "3",
-        "--hidden",
-        "32,32",
-    ]));
+    let n_pairs = match arch {
+        Arch::Mlp => {
+            ok(pairlab(&[
+                "rollout",
+                "--env",
+                "Pusher-v5",
+                "--episodes",
+                "20",
+                "--out",
+                p("rnd.jsonl").to_str().unwrap(),
+            ]));
+            ok(pairlab(&[
+                "train",
+                "bc",
+                "--data",
+                p("rnd.jsonl").to_str().unwrap(),
+                "--out",
+                p("base").to_str().unwrap(),
+                "--epochs",
+                "3",
+                "--hidden",
+                "32,32",
+            ]));
+            12
+        }
+        Arch::Gru => {
+            let base = GaussianGru::new(EnvSpec::new(EnvId::PusherV5), 16, -0.5, 5).unwrap();
+            base.save(&p("base")).unwrap();
+            8
+        }
+    };
     rollout(
-        &p("bc"),
+        &p("base"),
         &p("pairs.jsonl"),
-        24,
+        2 * n_pairs,
         50,
         &["--group", "2", "--temperature", "1.0", "--whole-episode"],
     );
@@ -286,9 +288,9 @@ fn dpo_on_synthetic_labels_raises_the_chosen_rejected_margin() {
         "--out",
         p("prefs.jsonl").to_str().unwrap(),
     ]));
-    assert!(out.contains("12 pairs"), "{out}");
+    assert!(out.contains(&format!("{n_pairs} pairs")), "{out}");
     let pairs = load_pairs(&p("prefs.jsonl")).unwrap();
-    assert_eq!(pairs.len(), 12);
+    assert_eq!(pairs.len(), n_pairs);
     for pair in &pairs {
         assert!(
             pair.chosen.episode_return() >= pair.rejected.episode_return(),
@@ -296,74 +298,108 @@ fn dpo_on_synthetic_labels_raises_the_chosen_rejected_margin() {
         );
         assert_eq!(pair.chosen.qpos0, pair.rejected.qpos0, "same start state");
     }
-    let base = GaussianMlp::load(&p("bc")).unwrap();
-    let margin = |net: &GaussianMlp| -> f64 {
+    let base = Policy::load(&p("base")).unwrap();
+    let margin = |net: &Policy| -> f64 {
         pairs
             .iter()
-            .map(|x| traj_logp(net, &x.chosen) - traj_logp(net, &x.rejected))
+            .map(|x| {
+                trajectory_log_prob(net, &x.chosen).unwrap()
+                    - trajectory_log_prob(net, &x.rejected).unwrap()
+            })
             .sum::<f64>()
             / pairs.len() as f64
     };
+    let same_arch = |net: &Policy| {
+        matches!(
+            (arch, net),
+            (Arch::Mlp, Policy::Mlp(_)) | (Arch::Gru, Policy::Gru(_))
+        )
+    };
     for variant in [Variant::RefFree, Variant::Ref, Variant::Regularized] {
+        let paper = DpoConfig::paper();
         let c = DpoConfig {
             variant,
-            lr: 1e-3,
+            lr: if arch == Arch::Gru { 3e-3 } else { 1e-3 },
             epochs: 3,
+            batch: if arch == Arch::Gru { 2 } else { paper.batch },
             val_frac: 0.0,
             eval_episodes: 0,
             lambda: 0.1,
-            ..DpoConfig::paper()
+            ..paper
         };
-        let (net, history, best) =
-            train_dpo(&p("bc"), &pairs, &c, Some(2), |_| ControlFlow::Continue(())).unwrap();
-        let pairlab::policy::Policy::Mlp(net) = net else {
-            panic!("an MLP base gives an MLP")
-        };
+        let threads = if arch == Arch::Gru { 1 } else { 2 };
+        let (net, history, best) = train_dpo(&p("base"), &pairs, &c, Some(threads), |_| {
+            ControlFlow::Continue(())
+        })
+        .unwrap();
+        assert!(same_arch(&net), "a {arch:?} base gives a {arch:?}");
         // Epoch 0 (the base, before any step) comes first; with no evaluation the last
         // epoch is kept.
-        assert_eq!((history.len(), best), (4, 3));
+        assert_eq!((history.len(), best), (4, 3), "epochs 0..=3, the last kept");
         assert_eq!(history[0].epoch, 0);
         assert!(
             history[3].train_loss < history[0].train_loss,
-            "{variant:?}: loss did not fall"
+            "{arch:?} {variant:?}: loss did not fall: {:?}",
+            history.iter().map(|h| h.train_loss).collect::<Vec<_>>()
         );
         let (m0, m1) = (margin(&base), margin(&net));
-        eprintln!("{variant:?}: margin {m0:.2} -> {m1:.2}");
-        assert!(m1 > m0 + 1.0, "{variant:?}: margin {m0} -> {m1}");
+        eprintln!("{arch:?} {variant:?}: margin {m0:.2} -> {m1:.2}");
+        assert!(m1 > m0 + 1.0, "{arch:?} {variant:?}: margin {m0} -> {m1}");
     }
 
-    // The command line: best checkpoint, metrics, and errors that name the problem.
-    let out = ok(pairlab(&[
+    // The command line: the kept checkpoint, of the base's architecture, and its metrics.
+    let (epochs, eval_episodes) = match arch {
+        Arch::Mlp => (2, "3"),
+        Arch::Gru => (1, "2"),
+    };
+    let epochs_arg = epochs.to_string();
+    let mut args = vec![
         "train",
         "dpo",
         "--prefs",
         p("prefs.jsonl").to_str().unwrap(),
         "--base",
-        p("bc").to_str().unwrap(),
+        p("base").to_str().unwrap(),
         "--out",
         p("dpo").to_str().unwrap(),
-        "--variant",
-        "regularized",
         "--epochs",
-        "2",
+        &epochs_arg,
         "--eval-episodes",
-        "3",
+        eval_episodes,
         "--lr",
         "1e-4",
-    ]));
+    ]
+    .into_iter()
+    .map(String::from)
+    .collect::<Vec<_>>();
+    if arch == Arch::Mlp {
+        args.extend(["--variant".into(), "regularized".into()]);
+    }
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
+    let out = ok(pairlab(&args));
     let s: serde_json::Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
     assert!(s["best_eval_return"].as_f64().is_some(), "{s}");
-    GaussianMlp::load(&p("dpo")).unwrap();
+    let tuned = Policy::load(&p("dpo")).unwrap();
+    assert!(same_arch(&tuned), "the CLI keeps the architecture");
+    assert_eq!(tuned.config().provenance["trained_by"], "pairlab train dpo");
     let metrics: Vec<serde_json::Value> =
         serde_json::from_slice(&std::fs::read(p("dpo/metrics.json")).unwrap()).unwrap();
-    assert_eq!(metrics.len(), 3, "epochs 0, 1 and 2");
+    assert_eq!(metrics.len(), epochs + 1, "epochs 0 to {epochs}");
+    dir
+}
+
+#[test]
+fn dpo_on_synthetic_labels_raises_the_chosen_rejected_margin() {
+    let dir = dpo_raises_the_margin(Arch::Mlp);
+    let p = |s: &str| dir.path().join(s);
+    // Errors that name the problem.
     let o = pairlab(&[
         "train",
         "dpo",
         "--prefs",
         p("prefs.jsonl").to_str().unwrap(),
         "--base",
-        p("bc").to_str().unwrap(),
+        p("base").to_str().unwrap(),
         "--out",
         p("x").to_str().unwrap(),
         "--variant",
@@ -391,7 +427,7 @@ fn dpo_on_synthetic_labels_raises_the_chosen_rejected_margin() {
         "--prefs",
         p("broken.jsonl").to_str().unwrap(),
         "--base",
-        p("bc").to_str().unwrap(),
+        p("base").to_str().unwrap(),
         "--out",
         p("x").to_str().unwrap(),
     ]);
@@ -523,117 +559,9 @@ fn behaviour_cloning_of_a_gru_teacher_carries_the_hidden_state() {
     assert!(out.contains("mean_return"));
 }
 
-/// A whole trajectory's log-likelihood under a GRU acting step by step (its hidden state carried
-/// from reset through the episode), computed by hand from the means it acts with.
-fn gru_traj_logp(
-    net: &pairlab::policy::gru::GaussianGru,
-    t: &pairlab::data::trajectory::Trajectory,
-) -> f64 {
-    let pairlab::data::trajectory::Actions::Box(acts) = &t.actions else {
-        panic!()
-    };
-    let ls: Vec<f32> = net.log_std().to_vec1().unwrap();
-    let mut h = vec![0f32; net.hidden()];
-    let mut rng = NpRandom::from_seed(0);
-    let mut sum = 0.0;
-    for (o, a) in t.observations.iter().zip(acts) {
-        let m = net.act(o, &mut h, 1.0, true, &mut rng).unwrap();
-        for ((m, a), l) in m.iter().zip(a).zip(&ls) {
-            let (m, a, l) = (*m as f64, *a as f64, *l as f64);
-            sum += -0.5 * ((a - m) / l.exp()).powi(2) - l - 0.5 * (2.0 * std::f64::consts::PI).ln();
-        }
-    }
-    sum
-}
-
 #[test]
 fn dpo_of_a_gru_base_raises_the_margin_over_whole_trajectories() {
-    use pairlab::data::prefs::load_pairs;
-    use pairlab::learn::dpo::{DpoConfig, Variant, train_dpo};
-    use pairlab::policy::Policy;
-    use pairlab::policy::gru::GaussianGru;
-    let dir = tempfile::tempdir().unwrap();
-    let p = |s: &str| dir.path().join(s);
-    let base = GaussianGru::new(EnvSpec::new(EnvId::PusherV5), 16, -0.5, 5).unwrap();
-    base.save(&p("gru")).unwrap();
-    rollout(
-        &p("gru"),
-        &p("pairs.jsonl"),
-        16,
-        50,
-        &["--group", "2", "--temperature", "1.0", "--whole-episode"],
-    );
-    ok(pairlab(&[
-        "label",
-        "synthetic",
-        "--trajectories",
-        p("pairs.jsonl").to_str().unwrap(),
-        "--out",
-        p("prefs.jsonl").to_str().unwrap(),
-    ]));
-    let pairs = load_pairs(&p("prefs.jsonl")).unwrap();
-    assert_eq!(pairs.len(), 8);
-    let margin = |net: &GaussianGru| -> f64 {
-        pairs
-            .iter()
-            .map(|x| gru_traj_logp(net, &x.chosen) - gru_traj_logp(net, &x.rejected))
-            .sum::<f64>()
-            / pairs.len() as f64
-    };
-    for variant in [Variant::RefFree, Variant::Ref, Variant::Regularized] {
-        let c = DpoConfig {
-            variant,
-            lr: 3e-3,
-            epochs: 3,
-            batch: 2,
-            val_frac: 0.0,
-            eval_episodes: 0,
-            lambda: 0.1,
-            ..DpoConfig::paper()
-        };
-        let (net, history, best) =
-            train_dpo(
-                &p("gru"),
-                &pairs,
-                &c,
-                Some(1),
-                |_| ControlFlow::Continue(()),
-            )
-            .unwrap();
-        let Policy::Gru(net) = net else {
-            panic!("a GRU base gives a GRU")
-        };
-        assert_eq!((history.len(), best), (4, 3), "epochs 0..=3, the last kept");
-        assert!(
-            history[3].train_loss < history[0].train_loss,
-            "{variant:?}: loss did not fall: {:?}",
-            history.iter().map(|h| h.train_loss).collect::<Vec<_>>()
-        );
-        let (m0, m1) = (margin(&base), margin(&net));
-        eprintln!("GRU {variant:?}: margin {m0:.2} -> {m1:.2}");
-        assert!(m1 > m0 + 1.0, "{variant:?}: margin {m0} -> {m1}");
-    }
-    // The command line takes a GRU base, and the result is a GRU checkpoint that evaluates.
-    let out = ok(pairlab(&[
-        "train",
-        "dpo",
-        "--prefs",
-        p("prefs.jsonl").to_str().unwrap(),
-        "--base",
-        p("gru").to_str().unwrap(),
-        "--out",
-        p("dpo").to_str().unwrap(),
-        "--epochs",
-        "1",
-        "--eval-episodes",
-        "2",
-        "--lr",
-        "1e-4",
-    ]));
-    let s: serde_json::Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
-    assert!(s["best_eval_return"].as_f64().is_some(), "{s}");
-    let tuned = GaussianGru::load(&p("dpo")).unwrap();
-    assert_eq!(tuned.config.provenance["trained_by"], "pairlab train dpo");
+    dpo_raises_the_margin(Arch::Gru);
 }
 
 /// The shipped BC base, from the repository root.
@@ -812,4 +740,64 @@ fn dpo_whose_every_epoch_is_worse_keeps_the_base() {
         serde_json::from_str::<serde_json::Value>(o.trim()).unwrap()["returns"].clone()
     };
     assert_eq!(eval(&p("dpo")), eval(&base));
+}
+
+/// Checkpoints written before policies were built over a `VarMap` (the shipped BC base, and a
+/// GRU that `train bc --arch gru` wrote then) load, act exactly as they did then (a
+/// deterministic episode recorded then with `pairlab rollout`), and save back byte for byte.
+#[test]
+fn old_checkpoints_act_as_recorded_and_save_back_byte_identically() {
+    use pairlab::policy::Policy;
+    let fixtures = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/policy");
+    for (ckpt, episode) in [
+        (shipped_base(), fixtures.join("pusher-bc-episode.jsonl")),
+        (
+            fixtures.join("pusher-gru"),
+            fixtures.join("pusher-gru-episode.jsonl"),
+        ),
+    ] {
+        let policy = Policy::load(&ckpt).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        policy.save(dir.path()).unwrap();
+        for f in ["model.safetensors", "config.json"] {
+            let (a, b) = (
+                std::fs::read(ckpt.join(f)).unwrap(),
+                std::fs::read(dir.path().join(f)).unwrap(),
+            );
+            assert!(
+                a == b,
+                "{}: {f} is not written back as it was",
+                ckpt.display()
+            );
+        }
+        let back = Policy::load(dir.path()).unwrap();
+        let recorded = &read_jsonl(&episode).unwrap()[0];
+        let pairlab::data::trajectory::Actions::Box(actions) = &recorded.actions else {
+            panic!("Pusher has Box actions")
+        };
+        let mut rng = NpRandom::from_seed(0);
+        let (mut h, mut h_back) = (policy.initial_state(), back.initial_state());
+        for (k, (o, a)) in recorded.observations.iter().zip(actions).enumerate() {
+            let before = h.clone();
+            let now = policy.act(o, &mut h, 1.0, true, &mut rng).unwrap();
+            assert_eq!(&now, a, "{}: step {k}", ckpt.display());
+            // (The hidden state advances with the observation alone, sampled or not.)
+            let seed = k as u64;
+            assert_eq!(
+                policy
+                    .act(
+                        o,
+                        &mut before.clone(),
+                        1.3,
+                        false,
+                        &mut NpRandom::from_seed(seed)
+                    )
+                    .unwrap(),
+                back.act(o, &mut h_back, 1.3, false, &mut NpRandom::from_seed(seed))
+                    .unwrap(),
+                "{}: the saved copy samples differently at step {k}",
+                ckpt.display()
+            );
+        }
+    }
 }
