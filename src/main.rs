@@ -12,7 +12,6 @@ use pairlab::learn::dpo::{DpoConfig, DpoLoss, Variant, train_dpo};
 use pairlab::learn::eval::{evaluate, paired};
 use pairlab::learn::ppo::{PpoConfig, train_ppo};
 use pairlab::learn::sac::{SacConfig, train_sac};
-use pairlab::policy::GaussianPolicy;
 use pairlab::render::job::{RenderChoice, render_all};
 use pairlab::render::{Camera, Preset};
 use pairlab::rollout::{DEFAULT_BRANCH_WINDOW, PolicyChoice, RolloutConfig, rollout_to_file};

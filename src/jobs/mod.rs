@@ -23,7 +23,6 @@ use crate::learn::dpo::{DpoConfig, DpoLoss, Variant, train_dpo};
 use crate::learn::eval::{EvalSummary, evaluate, paired};
 use crate::learn::ppo::{PpoConfig, train_ppo};
 use crate::learn::select::{self, CandidateConfig, Strategy};
-use crate::policy::GaussianPolicy;
 use crate::project::dataset::{Selection, Sources};
 use crate::project::ingest::{AddPairs, prepare};
 use crate::render::job::RenderChoice;

@@ -34,9 +34,7 @@ use std::path::{Path, PathBuf};
 use candle_core::backprop::GradStore;
 use candle_core::{DType, Device, Tensor, Var};
 
-use crate::policy::{
-    Activation, GaussianMlp, GaussianPolicy, PolicyConfig, PolicyError, TanhBounds,
-};
+use crate::policy::{Activation, GaussianMlp, PolicyConfig, PolicyError, TanhBounds};
 use crate::sim::rng::NpRandom;
 use crate::sim::{Action, ActionSpace, Env, EnvSpec, SimError};
 

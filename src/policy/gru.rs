@@ -120,6 +120,12 @@ impl GaussianGru {
         Ok(p)
     }
 
+    /// Writes `dir/model.safetensors` and `dir/config.json`: [`GaussianPolicy::save`], callable
+    /// without the trait in scope.
+    pub fn save(&self, dir: &Path) -> Result<(), PolicyError> {
+        GaussianPolicy::save(self, dir)
+    }
+
     pub fn hidden(&self) -> usize {
         self.config.hidden[0]
     }

@@ -242,6 +242,12 @@ impl GaussianMlp {
         Self::from_varmap(config, varmap)
     }
 
+    /// Writes `dir/model.safetensors` and `dir/config.json`: [`GaussianPolicy::save`], callable
+    /// without the trait in scope.
+    pub fn save(&self, dir: &Path) -> Result<(), PolicyError> {
+        GaussianPolicy::save(self, dir)
+    }
+
     pub fn device(&self) -> &Device {
         &self.device
     }

@@ -7,7 +7,7 @@ use std::path::Path;
 
 use pairlab::data::trajectory::read_jsonl;
 use pairlab::learn::bc::{BcConfig, train_bc};
-use pairlab::policy::{GaussianMlp, GaussianPolicy};
+use pairlab::policy::GaussianMlp;
 use pairlab::sim::rng::NpRandom;
 use pairlab::sim::{EnvId, EnvSpec};
 
