@@ -1,5 +1,7 @@
-//! Behaviour cloning of a Gaussian MLP: negative log-likelihood of the demonstrated actions,
-//! over windows of consecutive steps, with Adam and a held-out validation split of episodes.
+//! Behaviour cloning of a Gaussian policy, an MLP (the paper's Pusher model) or a GRU (its
+//! Humanoid model): negative log-likelihood of the demonstrated actions, over windows of
+//! consecutive steps (the GRU from a zero state at each window's start), with Adam and a
+//! held-out validation split of episodes.
 //!
 //! Every hyperparameter is a field of [`BcConfig`] with the paper's Pusher default.
 
@@ -207,7 +209,8 @@ pub(crate) fn shuffle<T>(v: &mut [T], rng: &mut NpRandom) {
     }
 }
 
-/// Trains a Gaussian MLP on `demos`; `on_epoch` sees each epoch's statistics as it ends.
+/// Trains a Gaussian MLP or GRU (`config.arch`) on `demos`; `on_epoch` sees each epoch's
+/// statistics as it ends.
 pub fn train_bc(
     demos: &[Trajectory],
     config: &BcConfig,
