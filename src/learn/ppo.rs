@@ -179,7 +179,7 @@ enum Actor {
     /// Box actions: the Gaussian MLP policy PPO returns, and the bounds actions are clipped to
     /// when stepping.
     Gaussian {
-        policy: GaussianMlp,
+        policy: Box<GaussianMlp>,
         low: Vec<f32>,
         high: Vec<f32>,
     },
@@ -350,7 +350,7 @@ pub fn train_ppo(
                     orthogonal_init(name, shape, last, 0.01, &mut rng, &dev)
                 })?;
             let actor = Actor::Gaussian {
-                policy,
+                policy: Box::new(policy),
                 low: low.clone(),
                 high: high.clone(),
             };
@@ -637,7 +637,7 @@ pub fn train_ppo(
         } => {
             policy.config.provenance =
                 serde_json::json!({ "trained_by": "pairlab train ppo", "ppo": c, "steps": steps });
-            (Some(policy), Greedy::Clipped { low, high })
+            (Some(*policy), Greedy::Clipped { low, high })
         }
         Actor::Categorical { logits, .. } => (None, Greedy::Argmax(logits)),
     };
