@@ -1,7 +1,8 @@
 //! Behaviour cloning of a Gaussian policy, an MLP (the paper's Pusher model) or a GRU (its
 //! Humanoid model): negative log-likelihood of the demonstrated actions, over windows of
-//! consecutive steps (the GRU from a zero state at each window's start), with Adam and a
-//! held-out validation split of episodes.
+//! consecutive steps (the GRU first runs the `burn_in` steps before each window, uncounted, so
+//! it starts the window from a hidden state like a rollout's there), with Adam and a held-out
+//! validation split of episodes.
 //!
 //! Every hyperparameter is a field of [`BcConfig`] with the paper's Pusher default.
 
@@ -46,6 +47,11 @@ pub struct BcConfig {
     /// GRU units (the paper: 256).
     #[arg(long, default_value_t = BcConfig::default().gru_hidden)]
     pub gru_hidden: usize,
+    /// GRU: steps before each window run through the GRU first, uncounted, so the window
+    /// starts from a hidden state like the one a rollout carries there (at most the steps
+    /// since the episode began; 0: every window starts from the zero state).
+    #[arg(long, default_value_t = BcConfig::default().burn_in)]
+    pub burn_in: usize,
     /// Initial log standard deviation of the policy.
     #[arg(long, default_value_t = BcConfig::default().log_std_init, allow_negative_numbers = true)]
     pub log_std_init: f32,
@@ -75,6 +81,7 @@ impl Default for BcConfig {
             arch: BcArch::Mlp,
             hidden: vec![256, 256],
             gru_hidden: 256,
+            burn_in: 32,
             log_std_init: 0.0,
             seed: 0,
         }
@@ -137,14 +144,27 @@ fn steps(trajs: &[&Trajectory]) -> Steps {
     s
 }
 
-/// Windows `(first row, length)`: each episode cut into consecutive pieces of `window` steps
-/// (the last one shorter).
-fn windows(s: &Steps, window: usize) -> Vec<(usize, usize)> {
+/// A window of an episode: `len` counted steps from row `start`, after `burn` uncounted steps
+/// (rows `start - burn..start`, all in the same episode).
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Window {
+    start: usize,
+    len: usize,
+    burn: usize,
+}
+
+/// Each episode cut into consecutive windows of `window` steps (the last one shorter), each
+/// with up to `burn_in` steps before it.
+fn windows(s: &Steps, window: usize, burn_in: usize) -> Vec<Window> {
     let mut w = Vec::new();
     for &(start, len) in &s.episodes {
         let mut k = 0;
         while k < len {
-            w.push((start + k, window.min(len - k)));
+            w.push(Window {
+                start: start + k,
+                len: window.min(len - k),
+                burn: burn_in.min(k),
+            });
             k += window;
         }
     }
@@ -153,15 +173,15 @@ fn windows(s: &Steps, window: usize) -> Vec<(usize, usize)> {
 
 fn batch_tensors(
     s: &Steps,
-    wins: &[(usize, usize)],
+    wins: &[Window],
     obs_dim: usize,
     act_dim: usize,
     dev: &Device,
 ) -> Result<(Tensor, Tensor), candle_core::Error> {
-    let rows: usize = wins.iter().map(|w| w.1).sum();
+    let rows: usize = wins.iter().map(|w| w.len).sum();
     let mut o = Vec::with_capacity(rows * obs_dim);
     let mut a = Vec::with_capacity(rows * act_dim);
-    for &(start, len) in wins {
+    for &Window { start, len, .. } in wins {
         o.extend_from_slice(&s.obs[start * obs_dim..(start + len) * obs_dim]);
         a.extend_from_slice(&s.act[start * act_dim..(start + len) * act_dim]);
     }
@@ -171,31 +191,32 @@ fn batch_tensors(
     ))
 }
 
-/// Windows padded to `window` steps: `[B, window, obs]`, `[B, window, act]` and a `[B, window]`
-/// mask that is 1 on real steps.
+/// Windows with their burn-in, padded to `width` steps: `[B, width, obs]`, `[B, width, act]`
+/// and a `[B, width]` mask that is 1 on counted steps (0 on burn-in and padding).
 fn padded_tensors(
     s: &Steps,
-    wins: &[(usize, usize)],
-    window: usize,
+    wins: &[Window],
+    width: usize,
     obs_dim: usize,
     act_dim: usize,
     dev: &Device,
 ) -> Result<(Tensor, Tensor, Tensor), candle_core::Error> {
     let b = wins.len();
-    let mut o = vec![0f32; b * window * obs_dim];
-    let mut a = vec![0f32; b * window * act_dim];
-    let mut m = vec![0f32; b * window];
-    for (k, &(start, len)) in wins.iter().enumerate() {
-        o[k * window * obs_dim..(k * window + len) * obs_dim]
-            .copy_from_slice(&s.obs[start * obs_dim..(start + len) * obs_dim]);
-        a[k * window * act_dim..(k * window + len) * act_dim]
-            .copy_from_slice(&s.act[start * act_dim..(start + len) * act_dim]);
-        m[k * window..k * window + len].fill(1.0);
+    let mut o = vec![0f32; b * width * obs_dim];
+    let mut a = vec![0f32; b * width * act_dim];
+    let mut m = vec![0f32; b * width];
+    for (k, w) in wins.iter().enumerate() {
+        let (first, n) = (w.start - w.burn, w.burn + w.len);
+        o[k * width * obs_dim..(k * width + n) * obs_dim]
+            .copy_from_slice(&s.obs[first * obs_dim..(first + n) * obs_dim]);
+        a[k * width * act_dim..(k * width + n) * act_dim]
+            .copy_from_slice(&s.act[first * act_dim..(first + n) * act_dim]);
+        m[k * width + w.burn..k * width + n].fill(1.0);
     }
     Ok((
-        Tensor::from_vec(o, (b, window, obs_dim), dev)?,
-        Tensor::from_vec(a, (b, window, act_dim), dev)?,
-        Tensor::from_vec(m, (b, window), dev)?,
+        Tensor::from_vec(o, (b, width, obs_dim), dev)?,
+        Tensor::from_vec(a, (b, width, act_dim), dev)?,
+        Tensor::from_vec(m, (b, width), dev)?,
     ))
 }
 
@@ -299,15 +320,21 @@ pub fn train_bc(
         }
     };
     let dev = Device::Cpu;
-    // Mean NLL per step over a set of windows (the GRU sees o_1..t within each window).
-    let nll = |s: &Steps, wins: &[(usize, usize)]| -> Result<Tensor, BcError> {
+    // Mean NLL per counted step over a set of windows (the GRU sees the burn-in, then
+    // o_1..t within the window).
+    let burn_in = match config.arch {
+        BcArch::Mlp => 0,
+        BcArch::Gru => config.burn_in,
+    };
+    let nll = |s: &Steps, wins: &[Window]| -> Result<Tensor, BcError> {
         Ok(match &net {
             Policy::Mlp(p) => {
                 let (o, a) = batch_tensors(s, wins, obs_dim, act_dim, &dev)?;
                 p.log_prob(&o, &a)?.mean_all()?.neg()?
             }
             Policy::Gru(p) => {
-                let (o, a, m) = padded_tensors(s, wins, config.window, obs_dim, act_dim, &dev)?;
+                let width = wins.iter().map(|w| w.burn + w.len).max().unwrap_or(0);
+                let (o, a, m) = padded_tensors(s, wins, width, obs_dim, act_dim, &dev)?;
                 let lp = p.log_prob(&o, &a)?;
                 ((lp * &m)?.sum_all()? / m.sum_all()?.to_scalar::<f32>()? as f64)?.neg()?
             }
@@ -321,8 +348,8 @@ pub fn train_bc(
             ..Default::default()
         },
     )?;
-    let mut train_windows = windows(&train, config.window);
-    let val_windows = windows(&val, config.window);
+    let mut train_windows = windows(&train, config.window, burn_in);
+    let val_windows = windows(&val, config.window, burn_in);
     let mut history = Vec::new();
     for epoch in 1..=config.epochs {
         shuffle(&mut train_windows, &mut rng);
@@ -330,7 +357,7 @@ pub fn train_bc(
         for chunk in train_windows.chunks(config.batch) {
             let loss = nll(&train, chunk)?;
             opt.backward_step(&loss)?;
-            let rows: usize = chunk.iter().map(|w| w.1).sum();
+            let rows: usize = chunk.iter().map(|w| w.len).sum();
             sum += loss.to_scalar::<f32>()? as f64 * rows as f64;
             n += rows;
         }
@@ -363,4 +390,24 @@ pub fn train_bc(
         Policy::Gru(p) => p.config.provenance = provenance,
     }
     Ok((net, history))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn windows_burn_in_only_steps_of_their_own_episode() {
+        let s = Steps {
+            obs: Vec::new(),
+            act: Vec::new(),
+            episodes: vec![(0, 70), (70, 10)],
+        };
+        let w = windows(&s, 32, 40);
+        let got: Vec<(usize, usize, usize)> = w.iter().map(|w| (w.start, w.len, w.burn)).collect();
+        // Episode 1: windows at 0, 32, 64 (burn-in clamped at its start); episode 2 starts
+        // fresh at row 70.
+        assert_eq!(got, vec![(0, 32, 0), (32, 32, 32), (64, 6, 40), (70, 10, 0)]);
+        assert!(windows(&s, 32, 0).iter().all(|w| w.burn == 0));
+    }
 }
