@@ -1,11 +1,15 @@
 //! Jobs, their logs, artifacts and evaluations.
+//!
+//! The evaluation record and the paired statistics of the results table come from
+//! [`crate::data::evaluation`], a leaf module below the store: the store never imports `learn`
+//! (which runs the evaluations), `jobs` or `web`.
 
 use serde::Serialize;
 use serde_json::Value;
 use sqlx::{Row, SqlitePool};
 
 use super::{StoreError, now_ms};
-use crate::learn::eval::{EvalSummary, Paired, paired_returns};
+use crate::data::evaluation::{EvalSummary, Paired, paired_returns};
 
 #[derive(Clone, Debug, Serialize)]
 pub struct JobRow {
