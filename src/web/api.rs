@@ -121,7 +121,7 @@ async fn load_trajectory(objects: Objects, object: String) -> Result<Trajectory,
     tokio::task::spawn_blocking(move || -> Result<Trajectory, ApiError> {
         let bytes = objects.read(&object, "json")?;
         serde_json::from_slice(&bytes)
-            .map_err(|e| ApiError::internal(format!("object {object}: {e}")))
+            .map_err(|e| ApiError::internal_message(format!("object {object}: {e}")))
     })
     .await
     .map_err(ApiError::internal)?

@@ -1,5 +1,10 @@
 //! One error type for every handler; it owns the mapping to HTTP status codes. Every error
 //! answers JSON `{"error": {"code": ..., "message": ...}}` naming the problem.
+//!
+//! A failure of the server itself (code `internal`, status 500) is the exception: its cause
+//! (database paths, SQL, file names) is for the operator, not for whoever sent the request. The
+//! full cause chain goes to the log under a short random reference, and the client gets only
+//! `internal error (ref 3f9a01c2); the server log has the details`, which is enough to find it.
 
 use axum::Json;
 use axum::extract::FromRequest;
@@ -39,14 +44,44 @@ impl ApiError {
     pub fn forbidden(message: impl Into<String>) -> Self {
         Self::new(StatusCode::FORBIDDEN, "forbidden", message)
     }
-    pub fn internal(message: impl std::fmt::Display) -> Self {
-        tracing::error!("internal error: {message}");
+    /// A failure of the server: `cause` and its whole source chain are logged under a fresh
+    /// reference; the client sees only the reference (see the module's doc).
+    pub fn internal(cause: impl std::error::Error) -> Self {
+        Self::logged(cause_chain(&cause))
+    }
+
+    /// [`ApiError::internal`] for a cause that is only a message.
+    pub fn internal_message(cause: impl std::fmt::Display) -> Self {
+        Self::logged(cause.to_string())
+    }
+
+    fn logged(cause: String) -> Self {
+        let mut id = [0u8; 4];
+        rand::RngCore::fill_bytes(&mut rand::rng(), &mut id);
+        let reference = hex::encode(id);
+        tracing::error!(reference = %reference, "internal error (ref {reference}): {cause}");
         Self::new(
             StatusCode::INTERNAL_SERVER_ERROR,
             "internal",
-            format!("internal error: {message}"),
+            format!("internal error (ref {reference}); the server log has the details"),
         )
     }
+}
+
+/// `e: its source: the source's source: ...`, each link once (an error whose message already
+/// ends with its source's, as `thiserror`'s `{0}` with `#[from]` makes, does not repeat it).
+fn cause_chain(e: &dyn std::error::Error) -> String {
+    let mut out = e.to_string();
+    let mut next = e.source();
+    while let Some(s) = next {
+        let m = s.to_string();
+        if !out.ends_with(&m) {
+            out.push_str(": ");
+            out.push_str(&m);
+        }
+        next = s.source();
+    }
+    out
 }
 
 impl IntoResponse for ApiError {
@@ -67,7 +102,7 @@ impl From<LabelError> for ApiError {
             LabelError::Expired(_) => (StatusCode::GONE, "lease_expired"),
             LabelError::AlreadyAnswered { .. } => (StatusCode::CONFLICT, "already_answered"),
             LabelError::NothingToUndo { .. } => (StatusCode::CONFLICT, "nothing_to_undo"),
-            LabelError::Internal(m) => return ApiError::internal(m),
+            LabelError::Internal(_) => return ApiError::internal(e),
         };
         ApiError::new(status, code, e.to_string())
     }
@@ -103,5 +138,39 @@ impl From<JsonRejection> for ApiError {
             _ => "bad_body",
         };
         ApiError::new(status, code, r.body_text())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[derive(Debug, thiserror::Error)]
+    #[error("reading /secret/path/db.sqlite")]
+    struct Outer(#[source] std::io::Error);
+
+    #[test]
+    fn internal_errors_tell_the_client_only_a_reference() {
+        let e = ApiError::internal(Outer(std::io::Error::other("disk on fire")));
+        assert_eq!(e.status, StatusCode::INTERNAL_SERVER_ERROR);
+        assert_eq!(e.code, "internal");
+        assert!(!e.message.contains("secret") && !e.message.contains("fire"));
+        let reference = e
+            .message
+            .strip_prefix("internal error (ref ")
+            .and_then(|m| m.strip_suffix("); the server log has the details"))
+            .unwrap_or_else(|| panic!("{}", e.message));
+        assert!(reference.len() == 8 && reference.chars().all(|c| c.is_ascii_hexdigit()));
+        let again = ApiError::internal_message("x");
+        assert_ne!(again.message, e.message, "a fresh reference each time");
+    }
+
+    #[test]
+    fn the_log_gets_the_whole_chain_once() {
+        let chain = cause_chain(&Outer(std::io::Error::other("disk on fire")));
+        assert_eq!(chain, "reading /secret/path/db.sqlite: disk on fire");
+        // thiserror's "database: {0}" with #[from] already holds its source's text.
+        let e = StoreError::Invalid("x".into());
+        assert_eq!(cause_chain(&e), "x");
     }
 }
