@@ -1317,8 +1317,8 @@ fn render_pairs(ctx: &Ctx, r: &RenderPairs) -> Result<(), JobEnd> {
     }
     // Each trajectory once (repeats share them).
     let mut ids: Vec<(i64, String)> = Vec::new();
-    for (_, a, oa, b, ob) in &todo {
-        for (t, o) in [(*a, oa), (*b, ob)] {
+    for u in &todo {
+        for (t, o) in [(u.traj_a, &u.object_a), (u.traj_b, &u.object_b)] {
             if !ids.iter().any(|(x, _)| *x == t) {
                 ids.push((t, o.clone()));
             }

@@ -11,7 +11,8 @@ use serde_json::json;
 use super::limits::Machine;
 use super::{Ctx, JobEnd, JobSpec, run};
 use crate::data::objects::Objects;
-use crate::store::{Store, jobs as db, now_ms};
+use crate::store::jobs::{self as db, JobState};
+use crate::store::{Store, now_ms};
 
 /// This machine's name, for worker ids (`host:pid:start:n`).
 pub fn host() -> String {
@@ -173,11 +174,13 @@ async fn supervise(
     let Some(reason) = ended else { return };
     // The child may have recorded its end before it died; only a job still running fails.
     match db::get(&store.read, id).await {
-        Ok(Some(j)) if j.state == "running" => {
+        Ok(Some(j)) if j.state == JobState::Running => {
             tracing::warn!(job = id, "{reason}");
             let _ = db::log(&store.write, id, &format!("failed: {reason}")).await;
             let metrics = j.metrics.clone().unwrap_or_else(|| json!({}));
-            if let Err(e) = db::finish(&store.write, id, "failed", Some(&reason), &metrics).await {
+            if let Err(e) =
+                db::finish(&store.write, id, JobState::Failed, Some(&reason), &metrics).await
+            {
                 tracing::error!(job = id, "recording the end of the job: {e}");
             }
         }
@@ -211,7 +214,7 @@ pub async fn run_one(store: Store, objects: Objects, id: i64) -> Result<(), Stri
         .await
         .map_err(|e| format!("reading job {id}: {e}"))?
         .ok_or_else(|| format!("no job {id}"))?;
-    if job.state != "running" {
+    if job.state != JobState::Running {
         return Err(format!(
             "job {id} is {}, not running: a job process runs a job its worker claimed",
             job.state
@@ -243,7 +246,7 @@ async fn execute(store: &Store, objects: &Objects, job: db::JobRow, parent: Opti
         Ok(s) => s,
         Err(e) => {
             let _ = db::log(&store.write, id, &format!("failed: {e}")).await;
-            let _ = db::finish(&store.write, id, "failed", Some(&e), &json!({})).await;
+            let _ = db::finish(&store.write, id, JobState::Failed, Some(&e), &json!({})).await;
             return;
         }
     };
@@ -272,7 +275,7 @@ async fn execute(store: &Store, objects: &Objects, job: db::JobRow, parent: Opti
                     std::process::exit(1);
                 }
                 if let Ok(Some(j)) = db::get(&store.read, id).await
-                    && (j.cancel_requested || j.state != "running")
+                    && (j.cancel_requested || j.state != JobState::Running)
                 {
                     cancel.store(true, Ordering::Relaxed);
                 }
@@ -282,10 +285,10 @@ async fn execute(store: &Store, objects: &Objects, job: db::JobRow, parent: Opti
     };
     let metrics = ctx.metrics();
     let (state, error) = match result {
-        Ok(Ok(())) => ("succeeded", None),
-        Ok(Err(JobEnd::Cancelled)) => ("cancelled", Some("cancelled".to_string())),
-        Ok(Err(JobEnd::Failed(e))) => ("failed", Some(e)),
-        Err(e) => ("failed", Some(format!("the job panicked: {e}"))),
+        Ok(Ok(())) => (JobState::Succeeded, None),
+        Ok(Err(JobEnd::Cancelled)) => (JobState::Cancelled, Some("cancelled".to_string())),
+        Ok(Err(JobEnd::Failed(e))) => (JobState::Failed, Some(e)),
+        Err(e) => (JobState::Failed, Some(format!("the job panicked: {e}"))),
     };
     if let Some(e) = &error {
         let _ = db::log(&store.write, id, &format!("{state}: {e}")).await;
@@ -293,5 +296,5 @@ async fn execute(store: &Store, objects: &Objects, job: db::JobRow, parent: Opti
     if let Err(e) = db::finish(&store.write, id, state, error.as_deref(), &metrics).await {
         tracing::error!(job = id, "recording the end of the job: {e}");
     }
-    tracing::info!(job = id, state, "job ended");
+    tracing::info!(job = id, state = state.as_str(), "job ended");
 }

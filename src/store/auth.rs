@@ -2,13 +2,15 @@
 //! hashes only; a looked-up hash is compared again in constant time.
 
 use serde::Serialize;
-use sqlx::{Row, SqlitePool};
+use sqlx::SqlitePool;
 use subtle::ConstantTimeEq;
 
 use super::{StoreError, new_secret, now_ms, token_hash};
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, serde::Deserialize)]
+/// What a token may do (`api_tokens.role`, TEXT with the serde spellings).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, serde::Deserialize, sqlx::Type)]
 #[serde(rename_all = "lowercase")]
+#[sqlx(rename_all = "lowercase")]
 pub enum Role {
     /// Everything: the admin page, creating labelers and tokens, jobs.
     Admin,
@@ -55,7 +57,7 @@ async fn insert_token(
          ON CONFLICT (token_hash) DO UPDATE SET revoked_at = NULL WHERE api_tokens.name = 'from config'",
     )
     .bind(name)
-    .bind(role.as_str())
+    .bind(role)
     .bind(token_hash(token))
     .bind(now_ms())
     .bind(expires_at)
@@ -112,32 +114,22 @@ pub async fn revoke_token(pool: &SqlitePool, name: &str) -> Result<u64, StoreErr
 }
 
 /// A token as listed (never its secret).
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, sqlx::FromRow)]
 pub struct TokenInfo {
     pub id: i64,
     pub name: String,
-    pub role: String,
+    pub role: Role,
     pub created_at: i64,
     pub expires_at: Option<i64>,
     pub revoked_at: Option<i64>,
 }
 
 pub async fn tokens(pool: &SqlitePool) -> Result<Vec<TokenInfo>, StoreError> {
-    Ok(sqlx::query(
+    Ok(sqlx::query_as(
         "SELECT id, name, role, created_at, expires_at, revoked_at FROM api_tokens ORDER BY id",
     )
     .fetch_all(pool)
-    .await?
-    .iter()
-    .map(|r| TokenInfo {
-        id: r.get(0),
-        name: r.get(1),
-        role: r.get(2),
-        created_at: r.get(3),
-        expires_at: r.get(4),
-        revoked_at: r.get(5),
-    })
-    .collect())
+    .await?)
 }
 
 /// Makes a new token; returns it (the only time it exists outside the caller's hands).
@@ -164,16 +156,23 @@ pub async fn count_tokens(pool: &SqlitePool, role: Role) -> Result<i64, StoreErr
         "SELECT COUNT(*) FROM api_tokens WHERE role = ?1 AND revoked_at IS NULL \
              AND (expires_at IS NULL OR expires_at > ?2)",
     )
-    .bind(role.as_str())
+    .bind(role)
     .bind(now_ms())
     .fetch_one(pool)
     .await?)
 }
 
+/// A looked-up token: its role and the hash that found it (compared again in constant time).
+#[derive(sqlx::FromRow)]
+struct TokenHit {
+    role: Role,
+    token_hash: Vec<u8>,
+}
+
 /// The role of a bearer token, if it is a live one.
 pub async fn token_role(pool: &SqlitePool, token: &str) -> Result<Option<Role>, StoreError> {
     let hash = token_hash(token);
-    let row = sqlx::query(
+    let row: Option<TokenHit> = sqlx::query_as(
         "SELECT role, token_hash FROM api_tokens WHERE token_hash = ?1 AND revoked_at IS NULL \
          AND (expires_at IS NULL OR expires_at > ?2)",
     )
@@ -181,17 +180,10 @@ pub async fn token_role(pool: &SqlitePool, token: &str) -> Result<Option<Role>, 
     .bind(now_ms())
     .fetch_optional(pool)
     .await?;
-    Ok(row.and_then(|r| {
-        let stored: Vec<u8> = r.get(1);
-        if bool::from(stored.ct_eq(&hash)) {
-            Role::parse(&r.get::<String, _>(0))
-        } else {
-            None
-        }
-    }))
+    Ok(row.and_then(|r| bool::from(r.token_hash.ct_eq(&hash)).then_some(r.role)))
 }
 
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, sqlx::FromRow)]
 pub struct Labeler {
     pub id: i64,
     pub name: String,
@@ -275,19 +267,12 @@ pub async fn create_labeler(
 }
 
 pub async fn labelers(pool: &SqlitePool) -> Result<Vec<Labeler>, StoreError> {
-    Ok(sqlx::query(
-        "SELECT id, name, created_at, disabled_at IS NOT NULL FROM labelers ORDER BY id",
+    Ok(sqlx::query_as(
+        "SELECT id, name, created_at, disabled_at IS NOT NULL AS disabled FROM labelers \
+         ORDER BY id",
     )
     .fetch_all(pool)
-    .await?
-    .iter()
-    .map(|r| Labeler {
-        id: r.get(0),
-        name: r.get(1),
-        created_at: r.get(2),
-        disabled: r.get(3),
-    })
-    .collect())
+    .await?)
 }
 
 /// A labeler's session: the cookie's secret and the CSRF token its pages send back.
@@ -300,6 +285,14 @@ pub struct Session {
     pub expires_at: i64,
 }
 
+/// A labeler found by an invite hash.
+#[derive(sqlx::FromRow)]
+struct Invited {
+    id: i64,
+    name: String,
+    invite_hash: Vec<u8>,
+}
+
 /// Opens a session for the invite's labeler; returns the cookie secret and the session.
 pub async fn open_session(
     pool: &SqlitePool,
@@ -307,7 +300,7 @@ pub async fn open_session(
     ttl_ms: i64,
 ) -> Result<Option<(String, Session)>, StoreError> {
     let hash = token_hash(invite);
-    let row = sqlx::query(
+    let row: Option<Invited> = sqlx::query_as(
         "SELECT id, name, invite_hash FROM labelers WHERE invite_hash = ?1 AND disabled_at IS NULL \
          AND (invite_expires_at IS NULL OR invite_expires_at > ?2)",
     )
@@ -316,8 +309,7 @@ pub async fn open_session(
     .fetch_optional(pool)
     .await?;
     let Some(r) = row else { return Ok(None) };
-    let stored: Vec<u8> = r.get(2);
-    if !bool::from(stored.ct_eq(&hash)) {
+    if !bool::from(r.invite_hash.ct_eq(&hash)) {
         return Ok(None);
     }
     let (secret, csrf, now) = (new_secret(), new_secret(), now_ms());
@@ -326,7 +318,7 @@ pub async fn open_session(
          VALUES (?1, ?2, ?3, ?4, ?5)",
     )
     .bind(token_hash(&secret))
-    .bind(r.get::<i64, _>(0))
+    .bind(r.id)
     .bind(&csrf)
     .bind(now)
     .bind(now + ttl_ms)
@@ -343,15 +335,15 @@ pub async fn open_session(
          (SELECT token_hash FROM sessions WHERE labeler_id = ?1 \
           ORDER BY created_at DESC, rowid DESC LIMIT ?2)",
     )
-    .bind(r.get::<i64, _>(0))
+    .bind(r.id)
     .bind(SESSIONS_PER_LABELER)
     .execute(pool)
     .await?;
     Ok(Some((
         secret,
         Session {
-            labeler: r.get(0),
-            name: r.get(1),
+            labeler: r.id,
+            name: r.name,
             csrf,
             expires_at: now + ttl_ms,
         },
@@ -401,10 +393,20 @@ pub async fn new_invite(
     Ok((n > 0).then_some(invite))
 }
 
+/// A session found by its hash, with its labeler's name.
+#[derive(sqlx::FromRow)]
+struct SessionHit {
+    labeler_id: i64,
+    name: String,
+    csrf: String,
+    token_hash: Vec<u8>,
+    expires_at: i64,
+}
+
 /// The live session of a cookie secret.
 pub async fn session(pool: &SqlitePool, secret: &str) -> Result<Option<Session>, StoreError> {
     let hash = token_hash(secret);
-    let row = sqlx::query(
+    let row: Option<SessionHit> = sqlx::query_as(
         "SELECT s.labeler_id, l.name, s.csrf, s.token_hash, s.expires_at FROM sessions s \
          JOIN labelers l ON l.id = s.labeler_id \
          WHERE s.token_hash = ?1 AND s.expires_at > ?2 AND l.disabled_at IS NULL",
@@ -414,12 +416,11 @@ pub async fn session(pool: &SqlitePool, secret: &str) -> Result<Option<Session>,
     .fetch_optional(pool)
     .await?;
     Ok(row.and_then(|r| {
-        let stored: Vec<u8> = r.get(3);
-        bool::from(stored.ct_eq(&hash)).then(|| Session {
-            labeler: r.get(0),
-            name: r.get(1),
-            csrf: r.get(2),
-            expires_at: r.get(4),
+        bool::from(r.token_hash.ct_eq(&hash)).then(|| Session {
+            labeler: r.labeler_id,
+            name: r.name,
+            csrf: r.csrf,
+            expires_at: r.expires_at,
         })
     }))
 }

@@ -1,7 +1,7 @@
 //! Policies, rollout batches, trajectories, pairs and synthetic labels: what there is to label.
 
 use serde::Serialize;
-use sqlx::{Row, SqlitePool};
+use sqlx::SqlitePool;
 
 use super::labels::LeftIs;
 use super::{StoreError, now_ms};
@@ -175,7 +175,7 @@ pub async fn add_batch(pool: &SqlitePool, b: &NewBatch) -> Result<AddedBatch, St
 }
 
 /// A trajectory's metadata.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, sqlx::FromRow)]
 pub struct TrajectoryRow {
     pub id: i64,
     pub batch_id: i64,
@@ -196,31 +196,9 @@ pub struct TrajectoryRow {
 const TRAJ_COLS: &str = "id, batch_id, env_id, object, seed, policy_seed, temperature, steps, \
     episode_return, terminated, truncated, video, created_at";
 
-fn traj_row(r: &sqlx::sqlite::SqliteRow) -> TrajectoryRow {
-    TrajectoryRow {
-        id: r.get(0),
-        batch_id: r.get(1),
-        env_id: r.get(2),
-        object: r.get(3),
-        seed: r.get(4),
-        policy_seed: r.get(5),
-        temperature: r.get(6),
-        steps: r.get(7),
-        episode_return: r.get(8),
-        terminated: r.get(9),
-        truncated: r.get(10),
-        video: r.get(11),
-        created_at: r.get(12),
-    }
-}
-
 pub async fn trajectory(pool: &SqlitePool, id: i64) -> Result<Option<TrajectoryRow>, StoreError> {
     let q = format!("SELECT {TRAJ_COLS} FROM trajectories WHERE id = ?1");
-    Ok(sqlx::query(&q)
-        .bind(id)
-        .fetch_optional(pool)
-        .await?
-        .map(|r| traj_row(&r)))
+    Ok(sqlx::query_as(&q).bind(id).fetch_optional(pool).await?)
 }
 
 /// Trajectories with id > `after`, in id order (keyset pagination).
@@ -230,17 +208,14 @@ pub async fn trajectories(
     limit: i64,
 ) -> Result<Vec<TrajectoryRow>, StoreError> {
     let q = format!("SELECT {TRAJ_COLS} FROM trajectories WHERE id > ?1 ORDER BY id LIMIT ?2");
-    Ok(sqlx::query(&q)
+    Ok(sqlx::query_as(&q)
         .bind(after)
         .bind(limit)
         .fetch_all(pool)
-        .await?
-        .iter()
-        .map(traj_row)
-        .collect())
+        .await?)
 }
 
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, sqlx::FromRow)]
 pub struct PairRow {
     pub id: i64,
     pub batch_id: i64,
@@ -262,50 +237,32 @@ pub struct PairRow {
 
 const PAIR_SELECT: &str = "SELECT p.id, p.batch_id, p.traj_a, p.traj_b, p.seed, p.temperature, \
     p.wanted, p.taken, p.gold, p.repeat_of, p.ready, \
-    (SELECT COUNT(*) FROM labels l WHERE l.pair_id = p.id AND l.undone_at IS NULL), \
-    s.return_a, s.return_b, s.chosen_traj, p.created_at \
+    (SELECT COUNT(*) FROM labels l WHERE l.pair_id = p.id AND l.undone_at IS NULL) AS labels, \
+    s.return_a, s.return_b, s.chosen_traj AS synthetic_chosen, p.created_at \
     FROM pairs p LEFT JOIN synthetic_labels s ON s.pair_id = p.id";
-
-fn pair_row(r: &sqlx::sqlite::SqliteRow) -> PairRow {
-    PairRow {
-        id: r.get(0),
-        batch_id: r.get(1),
-        traj_a: r.get(2),
-        traj_b: r.get(3),
-        seed: r.get(4),
-        temperature: r.get(5),
-        wanted: r.get(6),
-        taken: r.get(7),
-        gold: r.get(8),
-        repeat_of: r.get(9),
-        ready: r.get(10),
-        labels: r.get(11),
-        return_a: r.get(12),
-        return_b: r.get(13),
-        synthetic_chosen: r.get(14),
-        created_at: r.get(15),
-    }
-}
 
 pub async fn pair(pool: &SqlitePool, id: i64) -> Result<Option<PairRow>, StoreError> {
     let q = format!("{PAIR_SELECT} WHERE p.id = ?1");
-    Ok(sqlx::query(&q)
-        .bind(id)
-        .fetch_optional(pool)
-        .await?
-        .map(|r| pair_row(&r)))
+    Ok(sqlx::query_as(&q).bind(id).fetch_optional(pool).await?)
 }
 
 pub async fn pairs(pool: &SqlitePool, after: i64, limit: i64) -> Result<Vec<PairRow>, StoreError> {
     let q = format!("{PAIR_SELECT} WHERE p.id > ?1 ORDER BY p.id LIMIT ?2");
-    Ok(sqlx::query(&q)
+    Ok(sqlx::query_as(&q)
         .bind(after)
         .bind(limit)
         .fetch_all(pool)
-        .await?
-        .iter()
-        .map(pair_row)
-        .collect())
+        .await?)
+}
+
+/// Both sides' media of an assignment, as [`assignment_media`] reads them.
+#[derive(sqlx::FromRow)]
+struct AssignmentMedia {
+    left_is: LeftIs,
+    video_a: Option<String>,
+    poster_a: Option<String>,
+    video_b: Option<String>,
+    poster_b: Option<String>,
 }
 
 /// The media of one side of an assignment, if `labeler` holds it: (video, poster) objects.
@@ -315,8 +272,9 @@ pub async fn assignment_media(
     labeler: i64,
     left: bool,
 ) -> Result<Option<(String, String)>, StoreError> {
-    let row = sqlx::query(
-        "SELECT a.left_is, ta.video, ta.poster, tb.video, tb.poster FROM assignments a \
+    let row: Option<AssignmentMedia> = sqlx::query_as(
+        "SELECT a.left_is, ta.video AS video_a, ta.poster AS poster_a, tb.video AS video_b, \
+         tb.poster AS poster_b FROM assignments a \
          JOIN pairs p ON p.id = a.pair_id JOIN trajectories ta ON ta.id = p.traj_a \
          JOIN trajectories tb ON tb.id = p.traj_b \
          WHERE a.public_id = ?1 AND a.labeler_id = ?2",
@@ -325,37 +283,37 @@ pub async fn assignment_media(
     .bind(labeler)
     .fetch_optional(pool)
     .await?;
-    let Some(r) = row else { return Ok(None) };
-    let left_is = LeftIs::parse(&r.get::<String, _>(0));
-    let a_side = matches!(
-        (left_is, left),
-        (Some(LeftIs::A), true) | (Some(LeftIs::B), false)
-    );
-    let (v, p): (Option<String>, Option<String>) = if a_side {
-        (r.get(1), r.get(2))
+    let Some(m) = row else { return Ok(None) };
+    let a_side = matches!((m.left_is, left), (LeftIs::A, true) | (LeftIs::B, false));
+    Ok(if a_side {
+        m.video_a.zip(m.poster_a)
     } else {
-        (r.get(3), r.get(4))
-    };
-    Ok(v.zip(p))
+        m.video_b.zip(m.poster_b)
+    })
 }
 
-/// Pairs that want human labels but have no videos yet, oldest first: (pair, trajectory a, its
-/// object, trajectory b, its object).
-pub async fn unrendered(
-    pool: &SqlitePool,
-    limit: i64,
-) -> Result<Vec<(i64, i64, String, i64, String)>, StoreError> {
-    Ok(sqlx::query(
-        "SELECT p.id, ta.id, ta.object, tb.id, tb.object FROM pairs p \
+/// A pair that wants human labels but has no videos yet, with its two trajectories.
+#[derive(Clone, Debug, PartialEq, sqlx::FromRow)]
+pub struct Unrendered {
+    pub pair: i64,
+    pub traj_a: i64,
+    /// Trajectory a's object (its JSON in the data dir).
+    pub object_a: String,
+    pub traj_b: i64,
+    pub object_b: String,
+}
+
+/// Pairs that want human labels but have no videos yet, oldest first.
+pub async fn unrendered(pool: &SqlitePool, limit: i64) -> Result<Vec<Unrendered>, StoreError> {
+    Ok(sqlx::query_as(
+        "SELECT p.id AS pair, ta.id AS traj_a, ta.object AS object_a, tb.id AS traj_b, \
+         tb.object AS object_b FROM pairs p \
          JOIN trajectories ta ON ta.id = p.traj_a JOIN trajectories tb ON tb.id = p.traj_b \
          WHERE p.ready = 0 AND p.wanted > 0 ORDER BY p.id LIMIT ?1",
     )
     .bind(limit)
     .fetch_all(pool)
-    .await?
-    .iter()
-    .map(|r| (r.get(0), r.get(1), r.get(2), r.get(3), r.get(4)))
-    .collect())
+    .await?)
 }
 
 /// Records rendered videos (trajectory, video object, poster object) and makes every pair
@@ -395,29 +353,43 @@ pub async fn open_pairs(pool: &SqlitePool) -> Result<i64, StoreError> {
     )
 }
 
-/// A labeler's answered pairs (live labels) and the pairs they hold now: cheap (index-only).
-pub async fn done_and_held(pool: &SqlitePool, labeler: i64) -> Result<(i64, i64), StoreError> {
-    let r = sqlx::query(
-        "SELECT (SELECT COUNT(*) FROM labels WHERE labeler_id = ?1 AND undone_at IS NULL), \
-         (SELECT COUNT(*) FROM assignments WHERE labeler_id = ?1 AND state = 'open')",
+/// A labeler's answered pairs (live labels) and the pairs they hold now.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, sqlx::FromRow)]
+pub struct DoneAndHeld {
+    pub done: i64,
+    pub held: i64,
+}
+
+/// [`DoneAndHeld`] of `labeler`: cheap (index-only).
+pub async fn done_and_held(pool: &SqlitePool, labeler: i64) -> Result<DoneAndHeld, StoreError> {
+    Ok(sqlx::query_as(
+        "SELECT (SELECT COUNT(*) FROM labels WHERE labeler_id = ?1 AND undone_at IS NULL) AS done, \
+         (SELECT COUNT(*) FROM assignments WHERE labeler_id = ?1 AND state = 'open') AS held",
     )
     .bind(labeler)
     .fetch_one(pool)
-    .await?;
-    Ok((r.get(0), r.get(1)))
+    .await?)
 }
 
-/// Open pairs (still wanting labels) that the labeler holds or answered: those are not "to go"
-/// for them. Reads the labeler's whole history, so callers may cache it for a moment; returns
-/// (that count, how many assignments it read).
-pub async fn touched_open(pool: &SqlitePool, labeler: i64) -> Result<(i64, i64), StoreError> {
-    let r = sqlx::query(
-        "SELECT COALESCE(SUM(p.ready = 1 AND p.taken < p.wanted), 0), COUNT(*) \
+/// Open pairs (still wanting labels) that a labeler holds or answered, and what counting them
+/// read.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, sqlx::FromRow)]
+pub struct TouchedOpen {
+    /// Open pairs the labeler holds or answered: those are not "to go" for them.
+    pub open: i64,
+    /// How many assignments the count read (the labeler's whole history).
+    pub scanned: i64,
+}
+
+/// [`TouchedOpen`] of `labeler`. Reads the labeler's whole history, so callers may cache it
+/// for a moment.
+pub async fn touched_open(pool: &SqlitePool, labeler: i64) -> Result<TouchedOpen, StoreError> {
+    Ok(sqlx::query_as(
+        "SELECT COALESCE(SUM(p.ready = 1 AND p.taken < p.wanted), 0) AS open, COUNT(*) AS scanned \
          FROM assignments a JOIN pairs p ON p.id = a.pair_id \
          WHERE a.labeler_id = ?1 AND a.state <> 'expired'",
     )
     .bind(labeler)
     .fetch_one(pool)
-    .await?;
-    Ok((r.get(0), r.get(1)))
+    .await?)
 }

@@ -6,17 +6,55 @@
 
 use serde::Serialize;
 use serde_json::Value;
-use sqlx::{Row, SqlitePool};
+use sqlx::SqlitePool;
 
 use super::{StoreError, now_ms};
 use crate::data::evaluation::{EvalSummary, Paired, paired_returns};
+
+/// Where a job is (`jobs.state`, TEXT with these spellings, in the JSON too).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, serde::Deserialize, sqlx::Type)]
+#[serde(rename_all = "lowercase")]
+#[sqlx(rename_all = "lowercase")]
+pub enum JobState {
+    Queued,
+    Running,
+    Succeeded,
+    Failed,
+    Cancelled,
+}
+
+impl JobState {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            JobState::Queued => "queued",
+            JobState::Running => "running",
+            JobState::Succeeded => "succeeded",
+            JobState::Failed => "failed",
+            JobState::Cancelled => "cancelled",
+        }
+    }
+
+    /// A state a job ends in (what [`finish`] records).
+    pub fn is_final(self) -> bool {
+        matches!(
+            self,
+            JobState::Succeeded | JobState::Failed | JobState::Cancelled
+        )
+    }
+}
+
+impl std::fmt::Display for JobState {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
 
 #[derive(Clone, Debug, Serialize)]
 pub struct JobRow {
     pub id: i64,
     pub kind: String,
     pub params: Value,
-    pub state: String,
+    pub state: JobState,
     pub progress: f64,
     pub stage: Option<String>,
     pub eta_s: Option<f64>,
@@ -32,23 +70,45 @@ pub struct JobRow {
 const JOB_COLS: &str = "id, kind, params_json, state, progress, stage, eta_s, metrics_json, error, \
     cancel_requested, worker, created_at, started_at, finished_at";
 
-fn job_row(r: &sqlx::sqlite::SqliteRow) -> JobRow {
-    let json = |s: Option<String>| s.and_then(|s| serde_json::from_str(&s).ok());
-    JobRow {
-        id: r.get(0),
-        kind: r.get(1),
-        params: json(r.get(2)).unwrap_or(Value::Null),
-        state: r.get(3),
-        progress: r.get(4),
-        stage: r.get(5),
-        eta_s: r.get(6),
-        metrics: json(r.get(7)),
-        error: r.get(8),
-        cancel_requested: r.get(9),
-        worker: r.get(10),
-        created_at: r.get(11),
-        started_at: r.get(12),
-        finished_at: r.get(13),
+/// A `jobs` row as stored: [`JobRow`] with its JSON columns still text.
+#[derive(sqlx::FromRow)]
+struct JobRecord {
+    id: i64,
+    kind: String,
+    params_json: String,
+    state: JobState,
+    progress: f64,
+    stage: Option<String>,
+    eta_s: Option<f64>,
+    metrics_json: Option<String>,
+    error: Option<String>,
+    cancel_requested: bool,
+    worker: Option<String>,
+    created_at: i64,
+    started_at: Option<i64>,
+    finished_at: Option<i64>,
+}
+
+impl From<JobRecord> for JobRow {
+    /// JSON that does not parse reads as null (params) or none (metrics).
+    fn from(r: JobRecord) -> JobRow {
+        let json = |s: &str| serde_json::from_str::<Value>(s).ok();
+        JobRow {
+            id: r.id,
+            kind: r.kind,
+            params: json(&r.params_json).unwrap_or(Value::Null),
+            state: r.state,
+            progress: r.progress,
+            stage: r.stage,
+            eta_s: r.eta_s,
+            metrics: r.metrics_json.as_deref().and_then(json),
+            error: r.error,
+            cancel_requested: r.cancel_requested,
+            worker: r.worker,
+            created_at: r.created_at,
+            started_at: r.started_at,
+            finished_at: r.finished_at,
+        }
     }
 }
 
@@ -66,21 +126,21 @@ pub async fn create(pool: &SqlitePool, kind: &str, params: &Value) -> Result<i64
 
 pub async fn get(pool: &SqlitePool, id: i64) -> Result<Option<JobRow>, StoreError> {
     let q = format!("SELECT {JOB_COLS} FROM jobs WHERE id = ?1");
-    Ok(sqlx::query(&q)
+    Ok(sqlx::query_as::<_, JobRecord>(&q)
         .bind(id)
         .fetch_optional(pool)
         .await?
-        .map(|r| job_row(&r)))
+        .map(JobRow::from))
 }
 
 pub async fn list(pool: &SqlitePool, limit: i64) -> Result<Vec<JobRow>, StoreError> {
     let q = format!("SELECT {JOB_COLS} FROM jobs ORDER BY id DESC LIMIT ?1");
-    Ok(sqlx::query(&q)
+    Ok(sqlx::query_as::<_, JobRecord>(&q)
         .bind(limit)
         .fetch_all(pool)
         .await?
-        .iter()
-        .map(job_row)
+        .into_iter()
+        .map(JobRow::from)
         .collect())
 }
 
@@ -148,7 +208,7 @@ pub async fn log(pool: &SqlitePool, id: i64, line: &str) -> Result<(), StoreErro
     Ok(())
 }
 
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, sqlx::FromRow)]
 pub struct LogLine {
     pub id: i64,
     pub at: i64,
@@ -156,30 +216,24 @@ pub struct LogLine {
 }
 
 pub async fn logs(pool: &SqlitePool, id: i64, after: i64) -> Result<Vec<LogLine>, StoreError> {
-    Ok(sqlx::query(
+    Ok(sqlx::query_as(
         "SELECT id, at, line FROM job_logs WHERE job_id = ?1 AND id > ?2 ORDER BY id LIMIT 1000",
     )
     .bind(id)
     .bind(after)
     .fetch_all(pool)
-    .await?
-    .iter()
-    .map(|r| LogLine {
-        id: r.get(0),
-        at: r.get(1),
-        line: r.get(2),
-    })
-    .collect())
+    .await?)
 }
 
-/// The final state of a job run by this worker.
+/// The final state of a job run by this worker (`state`: one that [`JobState::is_final`]).
 pub async fn finish(
     pool: &SqlitePool,
     id: i64,
-    state: &str,
+    state: JobState,
     error: Option<&str>,
     metrics: &Value,
 ) -> Result<(), StoreError> {
+    debug_assert!(state.is_final(), "finish({id}, {state})");
     sqlx::query(
         "UPDATE jobs SET state = ?2, error = ?3, metrics_json = ?4, finished_at = ?5, \
          progress = CASE WHEN ?2 = 'succeeded' THEN 1.0 ELSE progress END \
@@ -196,15 +250,15 @@ pub async fn finish(
 }
 
 /// Cancels a queued job at once; asks a running one to stop. Returns the state after.
-pub async fn cancel(pool: &SqlitePool, id: i64) -> Result<Option<String>, StoreError> {
+pub async fn cancel(pool: &SqlitePool, id: i64) -> Result<Option<JobState>, StoreError> {
     let now = now_ms();
     let mut tx = pool.begin_with("BEGIN IMMEDIATE").await?;
-    let state: Option<String> = sqlx::query_scalar("SELECT state FROM jobs WHERE id = ?1")
+    let state: Option<JobState> = sqlx::query_scalar("SELECT state FROM jobs WHERE id = ?1")
         .bind(id)
         .fetch_optional(&mut *tx)
         .await?;
-    match state.as_deref() {
-        Some("queued") => {
+    match state {
+        Some(JobState::Queued) => {
             sqlx::query(
                 "UPDATE jobs SET state = 'cancelled', finished_at = ?2, error = 'cancelled before it started' WHERE id = ?1",
             )
@@ -213,7 +267,7 @@ pub async fn cancel(pool: &SqlitePool, id: i64) -> Result<Option<String>, StoreE
             .execute(&mut *tx)
             .await?;
         }
-        Some("running") => {
+        Some(JobState::Running) => {
             sqlx::query("UPDATE jobs SET cancel_requested = 1 WHERE id = ?1")
                 .bind(id)
                 .execute(&mut *tx)
@@ -233,12 +287,23 @@ pub async fn fail_orphans(
     stale_ms: i64,
 ) -> Result<Vec<i64>, StoreError> {
     let now = now_ms();
-    let rows = sqlx::query("SELECT id, worker, heartbeat_at FROM jobs WHERE state = 'running'")
-        .fetch_all(pool)
-        .await?;
+    #[derive(sqlx::FromRow)]
+    struct Running {
+        id: i64,
+        worker: Option<String>,
+        heartbeat_at: Option<i64>,
+    }
+    let rows: Vec<Running> =
+        sqlx::query_as("SELECT id, worker, heartbeat_at FROM jobs WHERE state = 'running'")
+            .fetch_all(pool)
+            .await?;
     let mut failed = Vec::new();
-    for r in rows {
-        let (id, worker, beat): (i64, Option<String>, Option<i64>) = (r.get(0), r.get(1), r.get(2));
+    for Running {
+        id,
+        worker,
+        heartbeat_at: beat,
+    } in rows
+    {
         let gone = match worker.as_deref().and_then(|w| {
             w.split(':')
                 .collect::<Vec<_>>()
@@ -270,7 +335,7 @@ pub async fn fail_orphans(
     Ok(failed)
 }
 
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, sqlx::FromRow)]
 pub struct Artifact {
     pub id: i64,
     pub job_id: Option<i64>,
@@ -303,39 +368,23 @@ pub async fn add_artifact(
     .await?)
 }
 
-fn artifact_row(r: &sqlx::sqlite::SqliteRow) -> Artifact {
-    Artifact {
-        id: r.get(0),
-        job_id: r.get(1),
-        kind: r.get(2),
-        path: r.get(3),
-        env_id: r.get(4),
-        description: r.get(5),
-        created_at: r.get(6),
-    }
-}
-
 pub async fn artifacts(pool: &SqlitePool) -> Result<Vec<Artifact>, StoreError> {
-    Ok(sqlx::query(
+    Ok(sqlx::query_as(
         "SELECT id, job_id, kind, path, env_id, description, created_at FROM artifacts \
          ORDER BY id DESC",
     )
     .fetch_all(pool)
-    .await?
-    .iter()
-    .map(artifact_row)
-    .collect())
+    .await?)
 }
 
 pub async fn artifact(pool: &SqlitePool, id: i64) -> Result<Option<Artifact>, StoreError> {
-    Ok(sqlx::query(
+    Ok(sqlx::query_as(
         "SELECT id, job_id, kind, path, env_id, description, created_at FROM artifacts \
          WHERE id = ?1",
     )
     .bind(id)
     .fetch_optional(pool)
-    .await?
-    .map(|r| artifact_row(&r)))
+    .await?)
 }
 
 pub async fn add_evaluation(
@@ -398,52 +447,80 @@ pub struct ResultRow {
     pub created_at: i64,
 }
 
+/// An evaluation joined with its base's, as [`results`] reads it.
+#[derive(sqlx::FromRow)]
+struct ResultRecord {
+    id: i64,
+    job_id: Option<i64>,
+    name: String,
+    checkpoint: String,
+    env_id: String,
+    episodes: i64,
+    seed: i64,
+    deterministic: bool,
+    mean_return: f64,
+    std_return: f64,
+    ci95: f64,
+    mean_length: f64,
+    base_checkpoint: Option<String>,
+    base_mean_return: Option<f64>,
+    base_ci95: Option<f64>,
+    created_at: i64,
+    /// JSON arrays of every episode's return (this evaluation's, its base's).
+    returns: Option<String>,
+    base_returns: Option<String>,
+}
+
 pub async fn results(pool: &SqlitePool) -> Result<Vec<ResultRow>, StoreError> {
-    Ok(sqlx::query(
+    let rows: Vec<ResultRecord> = sqlx::query_as(
         "SELECT e.id, e.job_id, e.name, e.checkpoint, e.env_id, e.episodes, e.seed, \
          e.deterministic, e.mean_return, e.std_return, e.ci95, e.mean_length, \
-         e.base_checkpoint, b.mean_return, b.ci95, e.created_at, e.returns, b.returns \
+         e.base_checkpoint, b.mean_return AS base_mean_return, b.ci95 AS base_ci95, \
+         e.created_at, e.returns, b.returns AS base_returns \
          FROM evaluations e LEFT JOIN evaluations b ON b.id = (SELECT id FROM evaluations x \
            WHERE x.checkpoint = e.base_checkpoint AND x.episodes = e.episodes \
            AND x.seed = e.seed AND x.deterministic = e.deterministic ORDER BY x.id DESC LIMIT 1) \
          ORDER BY e.id",
     )
     .fetch_all(pool)
-    .await?
-    .iter()
-    .map(|r| {
-        let mean: f64 = r.get(8);
-        let base: Option<f64> = r.get(13);
-        let returns = |i: usize| {
-            r.get::<Option<String>, _>(i)
-                .and_then(|s| serde_json::from_str::<Vec<f64>>(&s).ok())
-        };
-        let paired = match (returns(16), returns(17), base) {
-            (Some(a), Some(b), Some(bm)) => paired_returns(&a, &b, bm).ok(),
-            _ => None,
-        };
-        ResultRow {
-            id: r.get(0),
-            job_id: r.get(1),
-            name: r.get(2),
-            checkpoint: r.get(3),
-            env_id: r.get(4),
-            episodes: r.get(5),
-            seed: r.get(6),
-            deterministic: r.get(7),
-            mean_return: mean,
-            std_return: r.get(9),
-            ci95: r.get(10),
-            mean_length: r.get(11),
-            base_checkpoint: r.get(12),
-            base_mean_return: base,
-            base_ci95: r.get(14),
-            change: base.map(|b| mean - b),
-            paired,
-            created_at: r.get(15),
-        }
-    })
-    .collect())
+    .await?;
+    Ok(rows
+        .into_iter()
+        .map(|r| {
+            let returns = |s: &Option<String>| {
+                s.as_deref()
+                    .and_then(|s| serde_json::from_str::<Vec<f64>>(s).ok())
+            };
+            let paired = match (
+                returns(&r.returns),
+                returns(&r.base_returns),
+                r.base_mean_return,
+            ) {
+                (Some(a), Some(b), Some(bm)) => paired_returns(&a, &b, bm).ok(),
+                _ => None,
+            };
+            ResultRow {
+                id: r.id,
+                job_id: r.job_id,
+                name: r.name,
+                checkpoint: r.checkpoint,
+                env_id: r.env_id,
+                episodes: r.episodes,
+                seed: r.seed,
+                deterministic: r.deterministic,
+                mean_return: r.mean_return,
+                std_return: r.std_return,
+                ci95: r.ci95,
+                mean_length: r.mean_length,
+                base_checkpoint: r.base_checkpoint,
+                base_mean_return: r.base_mean_return,
+                base_ci95: r.base_ci95,
+                change: r.base_mean_return.map(|b| r.mean_return - b),
+                paired,
+                created_at: r.created_at,
+            }
+        })
+        .collect())
 }
 
 /// Queues a `render_pairs` job when fewer than `low` pairs are ready for labelers, some wait
@@ -454,16 +531,24 @@ pub async fn render_ahead(
     batch: i64,
 ) -> Result<Option<i64>, StoreError> {
     let mut tx = pool.begin_with("BEGIN IMMEDIATE").await?;
-    let (ready, waiting, busy): (i64, i64, i64) = {
-        let r = sqlx::query(
-            "SELECT (SELECT COUNT(*) FROM pairs WHERE ready = 1 AND taken < wanted), \
-             (SELECT COUNT(*) FROM pairs WHERE ready = 0 AND wanted > 0), \
-             (SELECT COUNT(*) FROM jobs WHERE kind = 'render_pairs' AND state IN ('queued', 'running'))",
-        )
-        .fetch_one(&mut *tx)
-        .await?;
-        (r.get(0), r.get(1), r.get(2))
-    };
+    #[derive(sqlx::FromRow)]
+    struct Backlog {
+        ready: i64,
+        waiting: i64,
+        busy: i64,
+    }
+    let Backlog {
+        ready,
+        waiting,
+        busy,
+    } = sqlx::query_as(
+        "SELECT (SELECT COUNT(*) FROM pairs WHERE ready = 1 AND taken < wanted) AS ready, \
+         (SELECT COUNT(*) FROM pairs WHERE ready = 0 AND wanted > 0) AS waiting, \
+         (SELECT COUNT(*) FROM jobs WHERE kind = 'render_pairs' \
+          AND state IN ('queued', 'running')) AS busy",
+    )
+    .fetch_one(&mut *tx)
+    .await?;
     let mut queued = None;
     if ready < low && waiting > 0 && busy == 0 {
         queued = Some(

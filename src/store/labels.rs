@@ -6,13 +6,14 @@
 
 use rand::Rng;
 use serde::{Deserialize, Serialize};
-use sqlx::{Row, SqliteConnection};
+use sqlx::SqliteConnection;
 
 use super::StoreError;
 
-/// What a labeler pressed, by side of the screen.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+/// What a labeler pressed, by side of the screen (stored as TEXT, the serde spelling).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, sqlx::Type)]
 #[serde(rename_all = "snake_case")]
+#[sqlx(rename_all = "snake_case")]
 pub enum Choice {
     Left,
     Right,
@@ -44,8 +45,9 @@ impl Choice {
 }
 
 /// Which stored trajectory of a pair (`a` or `b`) was on the left.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, sqlx::Type)]
 #[serde(rename_all = "lowercase")]
+#[sqlx(rename_all = "lowercase")]
 pub enum LeftIs {
     A,
     B,
@@ -67,6 +69,19 @@ impl LeftIs {
     }
 }
 
+/// Where an assignment is (`assignments.state`, TEXT with these spellings).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, sqlx::Type)]
+#[serde(rename_all = "lowercase")]
+#[sqlx(rename_all = "lowercase")]
+pub enum AssignmentState {
+    /// Leased to its labeler until `lease_until`.
+    Open,
+    /// Has a live label.
+    Answered,
+    /// The lease ran out before an answer; its slot went back to the pair.
+    Expired,
+}
+
 /// A labeler's answer to one assignment, as parsed from the request.
 #[derive(Clone, Debug)]
 pub struct Submission {
@@ -80,7 +95,7 @@ pub struct Submission {
 
 /// An assignment as the labeling page sees it: nothing in it tells the pair, the trajectories
 /// or their order.
-#[derive(Clone, Debug, Serialize, PartialEq)]
+#[derive(Clone, Debug, Serialize, PartialEq, sqlx::FromRow)]
 pub struct AssignmentView {
     pub id: String,
     pub lease_until: i64,
@@ -171,20 +186,14 @@ pub async fn lease(
     lease_ms: i64,
     gap: RepeatGap,
 ) -> Result<Vec<AssignmentView>, LabelError> {
-    let mut held: Vec<AssignmentView> = sqlx::query(
-        "SELECT public_id, lease_until FROM assignments WHERE labeler_id = ?1 AND state = 'open' \
-         AND lease_until >= ?2 ORDER BY leased_at, id",
+    let mut held: Vec<AssignmentView> = sqlx::query_as(
+        "SELECT public_id AS id, lease_until FROM assignments WHERE labeler_id = ?1 \
+         AND state = 'open' AND lease_until >= ?2 ORDER BY leased_at, id",
     )
     .bind(labeler)
     .bind(now)
     .fetch_all(&mut *conn)
-    .await?
-    .iter()
-    .map(|r| AssignmentView {
-        id: r.get(0),
-        lease_until: r.get(1),
-    })
-    .collect();
+    .await?;
     while held.len() < want {
         // The id comes from the OS-seeded thread generator, apart from the side draw, so
         // knowing ids says nothing about sides.
@@ -216,7 +225,7 @@ pub async fn lease(
         )
         .bind(&id)
         .bind(labeler)
-        .bind(left.as_str())
+        .bind(left)
         .bind(now)
         .bind(now + lease_ms)
         .bind(gap.pairs)
@@ -235,6 +244,19 @@ pub async fn lease(
     Ok(held)
 }
 
+/// An assignment with its pair, as [`submit`] reads it.
+#[derive(sqlx::FromRow)]
+struct Answering {
+    id: i64,
+    pair_id: i64,
+    labeler_id: i64,
+    left_is: LeftIs,
+    state: AssignmentState,
+    lease_until: i64,
+    traj_a: i64,
+    traj_b: i64,
+}
+
 /// Records an answer. Retrying the same answer is a no-op that reports `replayed`.
 pub async fn submit(
     conn: &mut SqliteConnection,
@@ -242,7 +264,7 @@ pub async fn submit(
     sub: &Submission,
     now: i64,
 ) -> Result<Receipt, LabelError> {
-    let row = sqlx::query(
+    let a: Answering = sqlx::query_as(
         "SELECT a.id, a.pair_id, a.labeler_id, a.left_is, a.state, a.lease_until, p.traj_a, \
          p.traj_b FROM assignments a JOIN pairs p ON p.id = a.pair_id WHERE a.public_id = ?1",
     )
@@ -250,22 +272,17 @@ pub async fn submit(
     .fetch_optional(&mut *conn)
     .await?
     .ok_or_else(|| LabelError::NoSuchAssignment(sub.assignment.clone()))?;
-    let (id, pair, owner): (i64, i64, i64) = (row.get(0), row.get(1), row.get(2));
-    let left_is: String = row.get(3);
-    let state: String = row.get(4);
-    let lease_until: i64 = row.get(5);
-    let (traj_a, traj_b): (i64, i64) = (row.get(6), row.get(7));
-    if owner != labeler {
+    if a.labeler_id != labeler {
         return Err(LabelError::Foreign(sub.assignment.clone()));
     }
-    if state == "answered" {
-        let previous: String = sqlx::query_scalar(
+    if a.state == AssignmentState::Answered {
+        let previous: Choice = sqlx::query_scalar(
             "SELECT choice FROM labels WHERE assignment_id = ?1 AND undone_at IS NULL",
         )
-        .bind(id)
+        .bind(a.id)
         .fetch_one(&mut *conn)
         .await?;
-        return if previous == sub.choice.as_str() {
+        return if previous == sub.choice {
             Ok(Receipt {
                 assignment: sub.assignment.clone(),
                 choice: sub.choice,
@@ -274,18 +291,16 @@ pub async fn submit(
         } else {
             Err(LabelError::AlreadyAnswered {
                 assignment: sub.assignment.clone(),
-                previous,
+                previous: previous.as_str().to_string(),
             })
         };
     }
-    if state == "expired" || lease_until < now {
+    if a.state == AssignmentState::Expired || a.lease_until < now {
         return Err(LabelError::Expired(sub.assignment.clone()));
     }
-    let left = LeftIs::parse(&left_is)
-        .ok_or_else(|| LabelError::Internal(format!("assignment {id}: left_is {left_is}")))?;
-    let (left_traj, right_traj) = match left {
-        LeftIs::A => (traj_a, traj_b),
-        LeftIs::B => (traj_b, traj_a),
+    let (left_traj, right_traj) = match a.left_is {
+        LeftIs::A => (a.traj_a, a.traj_b),
+        LeftIs::B => (a.traj_b, a.traj_a),
     };
     let chosen = match sub.choice {
         Choice::Left => Some(left_traj),
@@ -296,11 +311,11 @@ pub async fn submit(
         "INSERT INTO labels (assignment_id, pair_id, labeler_id, choice, left_is, chosen_traj, \
          key, decision_ms, created_at) VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9)",
     )
-    .bind(id)
-    .bind(pair)
+    .bind(a.id)
+    .bind(a.pair_id)
     .bind(labeler)
-    .bind(sub.choice.as_str())
-    .bind(left.as_str())
+    .bind(sub.choice)
+    .bind(a.left_is)
     .bind(chosen)
     .bind(&sub.key)
     .bind(sub.decision_ms)
@@ -314,6 +329,15 @@ pub async fn submit(
     })
 }
 
+/// A labeler's last live label, as [`undo`] reads it.
+#[derive(sqlx::FromRow)]
+struct LastLabel {
+    id: i64,
+    assignment_id: i64,
+    created_at: i64,
+    public_id: String,
+}
+
 /// Takes back the labeler's last answer if it is younger than `window_ms`: the label is kept
 /// but marked undone, and its assignment is open again (with a fresh lease) for the same
 /// labeler. Returns that assignment.
@@ -324,7 +348,7 @@ pub async fn undo(
     window_ms: i64,
     lease_ms: i64,
 ) -> Result<AssignmentView, LabelError> {
-    let row = sqlx::query(
+    let last: Option<LastLabel> = sqlx::query_as(
         "SELECT l.id, l.assignment_id, l.created_at, a.public_id FROM labels l \
          JOIN assignments a ON a.id = l.assignment_id \
          WHERE l.labeler_id = ?1 AND l.undone_at IS NULL ORDER BY l.id DESC LIMIT 1",
@@ -335,14 +359,15 @@ pub async fn undo(
     let nothing = LabelError::NothingToUndo {
         window_s: (window_ms / 1000) as u64,
     };
-    let Some(row) = row else { return Err(nothing) };
-    let (label, assignment, created): (i64, i64, i64) = (row.get(0), row.get(1), row.get(2));
-    if created < now - window_ms {
+    let Some(last) = last else {
+        return Err(nothing);
+    };
+    if last.created_at < now - window_ms {
         return Err(nothing);
     }
     sqlx::query("UPDATE labels SET undone_at = ?1 WHERE id = ?2")
         .bind(now)
-        .bind(label)
+        .bind(last.id)
         .execute(&mut *conn)
         .await?;
     // Back to the front of the labeler's queue.
@@ -350,11 +375,12 @@ pub async fn undo(
         "UPDATE assignments SET state = 'open', leased_at = 0, lease_until = ?1 WHERE id = ?2",
     )
     .bind(now + lease_ms)
-    .bind(assignment)
+    .bind(last.assignment_id)
     .execute(&mut *conn)
     .await?;
     Ok(AssignmentView {
-        id: row.get(3),
+        id: last.public_id,
         lease_until: now + lease_ms,
     })
 }
+

@@ -1,7 +1,7 @@
 //! Reading labels back: for the export, the label listing and the quality statistics.
 
 use serde::Serialize;
-use sqlx::{QueryBuilder, Row, Sqlite, SqlitePool};
+use sqlx::{QueryBuilder, Sqlite, SqlitePool};
 
 use super::StoreError;
 use super::labels::{Choice, LeftIs};
@@ -18,7 +18,7 @@ pub struct LabelFilter {
 }
 
 /// One live human label with what it refers to.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, sqlx::FromRow)]
 pub struct HumanLabel {
     pub id: i64,
     pub pair_id: i64,
@@ -56,9 +56,10 @@ pub async fn human_labels_page(
     page: Option<(i64, i64)>,
 ) -> Result<Vec<HumanLabel>, StoreError> {
     let mut q: QueryBuilder<Sqlite> = QueryBuilder::new(
-        "SELECT l.id, l.pair_id, lb.name, l.choice, l.left_is, l.chosen_traj, l.key, \
-         l.decision_ms, l.created_at, p.traj_a, p.traj_b, ta.object, tb.object, p.gold, \
-         p.repeat_of, s.chosen_traj, s.return_a, s.return_b \
+        "SELECT l.id, l.pair_id, lb.name AS labeler, l.choice, l.left_is, l.chosen_traj, l.key, \
+         l.decision_ms, l.created_at, p.traj_a, p.traj_b, ta.object AS object_a, \
+         tb.object AS object_b, p.gold, p.repeat_of, s.chosen_traj AS synthetic_chosen, \
+         s.return_a, s.return_b \
          FROM labels l JOIN labelers lb ON lb.id = l.labeler_id JOIN pairs p ON p.id = l.pair_id \
          JOIN trajectories ta ON ta.id = p.traj_a JOIN trajectories tb ON tb.id = p.traj_b \
          JOIN synthetic_labels s ON s.pair_id = p.id WHERE l.undone_at IS NULL",
@@ -79,39 +80,11 @@ pub async fn human_labels_page(
     if let Some((_, limit)) = page {
         q.push(" LIMIT ").push_bind(limit);
     }
-    let rows = q.build().fetch_all(pool).await?;
-    rows.iter()
-        .map(|r| {
-            let choice: String = r.get(3);
-            let left: String = r.get(4);
-            Ok(HumanLabel {
-                id: r.get(0),
-                pair_id: r.get(1),
-                labeler: r.get(2),
-                choice: Choice::parse(&choice)
-                    .ok_or_else(|| StoreError::Invalid(format!("stored choice {choice:?}")))?,
-                left_is: LeftIs::parse(&left)
-                    .ok_or_else(|| StoreError::Invalid(format!("stored side {left:?}")))?,
-                chosen_traj: r.get(5),
-                key: r.get(6),
-                decision_ms: r.get(7),
-                created_at: r.get(8),
-                traj_a: r.get(9),
-                traj_b: r.get(10),
-                object_a: r.get(11),
-                object_b: r.get(12),
-                gold: r.get(13),
-                repeat_of: r.get(14),
-                synthetic_chosen: r.get(15),
-                return_a: r.get(16),
-                return_b: r.get(17),
-            })
-        })
-        .collect()
+    Ok(q.build_query_as().fetch_all(pool).await?)
 }
 
 /// One synthetic label with what it refers to.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, sqlx::FromRow)]
 pub struct SyntheticLabel {
     pub pair_id: i64,
     pub traj_a: i64,
@@ -130,8 +103,8 @@ pub async fn synthetic_labels(
     f: &LabelFilter,
 ) -> Result<Vec<SyntheticLabel>, StoreError> {
     let mut q: QueryBuilder<Sqlite> = QueryBuilder::new(
-        "SELECT s.pair_id, p.traj_a, p.traj_b, ta.object, tb.object, s.chosen_traj, s.return_a, \
-         s.return_b, s.created_at FROM synthetic_labels s JOIN pairs p ON p.id = s.pair_id \
+        "SELECT s.pair_id, p.traj_a, p.traj_b, ta.object AS object_a, tb.object AS object_b, \
+         s.chosen_traj, s.return_a, s.return_b, s.created_at FROM synthetic_labels s JOIN pairs p ON p.id = s.pair_id \
          JOIN trajectories ta ON ta.id = p.traj_a JOIN trajectories tb ON tb.id = p.traj_b \
          WHERE p.repeat_of IS NULL",
     );
@@ -142,26 +115,11 @@ pub async fn synthetic_labels(
         q.push(" AND s.created_at < ").push_bind(t);
     }
     q.push(" ORDER BY s.pair_id");
-    Ok(q.build()
-        .fetch_all(pool)
-        .await?
-        .iter()
-        .map(|r| SyntheticLabel {
-            pair_id: r.get(0),
-            traj_a: r.get(1),
-            traj_b: r.get(2),
-            object_a: r.get(3),
-            object_b: r.get(4),
-            chosen_traj: r.get(5),
-            return_a: r.get(6),
-            return_b: r.get(7),
-            created_at: r.get(8),
-        })
-        .collect())
+    Ok(q.build_query_as().fetch_all(pool).await?)
 }
 
 /// Table sizes for the stats page.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, sqlx::FromRow)]
 pub struct Counts {
     pub trajectories: i64,
     pub pairs: i64,
@@ -173,23 +131,15 @@ pub struct Counts {
 }
 
 pub async fn counts(pool: &SqlitePool) -> Result<Counts, StoreError> {
-    let r = sqlx::query(
-        "SELECT (SELECT COUNT(*) FROM trajectories), (SELECT COUNT(*) FROM pairs), \
-         (SELECT COUNT(*) FROM pairs WHERE ready = 1), \
-         (SELECT COUNT(*) FROM labels WHERE undone_at IS NULL), \
-         (SELECT COUNT(*) FROM labels WHERE undone_at IS NOT NULL), \
-         (SELECT COUNT(*) FROM labelers), \
-         (SELECT COUNT(*) FROM assignments WHERE state = 'open')",
+    Ok(sqlx::query_as(
+        "SELECT (SELECT COUNT(*) FROM trajectories) AS trajectories, \
+         (SELECT COUNT(*) FROM pairs) AS pairs, \
+         (SELECT COUNT(*) FROM pairs WHERE ready = 1) AS pairs_ready, \
+         (SELECT COUNT(*) FROM labels WHERE undone_at IS NULL) AS labels, \
+         (SELECT COUNT(*) FROM labels WHERE undone_at IS NOT NULL) AS labels_undone, \
+         (SELECT COUNT(*) FROM labelers) AS labelers, \
+         (SELECT COUNT(*) FROM assignments WHERE state = 'open') AS open_assignments",
     )
     .fetch_one(pool)
-    .await?;
-    Ok(Counts {
-        trajectories: r.get(0),
-        pairs: r.get(1),
-        pairs_ready: r.get(2),
-        labels: r.get(3),
-        labels_undone: r.get(4),
-        labelers: r.get(5),
-        open_assignments: r.get(6),
-    })
+    .await?)
 }

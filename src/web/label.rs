@@ -165,7 +165,8 @@ struct QueueAnswer {
 async fn progress(state: &AppState, labeler: i64) -> Result<Progress, ApiError> {
     let open = state.open_pairs().await?;
     let touched = state.touched_open(labeler).await?;
-    let (done, held) = catalog::done_and_held(&state.store.read, labeler).await?;
+    let catalog::DoneAndHeld { done, held } =
+        catalog::done_and_held(&state.store.read, labeler).await?;
     Ok(Progress {
         done,
         remaining: (open - touched).max(0) + held,

@@ -109,7 +109,8 @@ impl AppState {
         {
             return Ok(n);
         }
-        let (n, scanned) = crate::store::catalog::touched_open(&self.store.read, labeler).await?;
+        let crate::store::catalog::TouchedOpen { open: n, scanned } =
+            crate::store::catalog::touched_open(&self.store.read, labeler).await?;
         if scanned >= 200 {
             self.touched
                 .lock()
