@@ -384,3 +384,416 @@ pub async fn undo(
     })
 }
 
+#[cfg(test)]
+mod tests {
+    use rand::SeedableRng;
+    use rand_chacha::ChaCha20Rng;
+    use sqlx::SqlitePool;
+    use sqlx::pool::PoolConnection;
+
+    use super::*;
+    use crate::store::catalog::{self, NewBatch, NewPair, NewTrajectory};
+    use crate::store::{auth, memory_pool};
+
+    const LEASE: i64 = 60_000;
+    const T0: i64 = 1_000_000;
+
+    /// Labelers `ann` and `bob`, and `pairs` ready pairs (each wanting `wanted` labels, with
+    /// a repeat each if `repeats`) over trajectories of returns 0, 1, 2, ...
+    struct Fixture {
+        pool: SqlitePool,
+        ann: i64,
+        bob: i64,
+        added: catalog::AddedBatch,
+        rng: ChaCha20Rng,
+    }
+
+    async fn fixture(pairs: usize, wanted: u32, repeats: bool) -> Fixture {
+        let pool = memory_pool().await;
+        let ann = auth::create_labeler(&pool, "ann", auth::INVITE_TTL_MS)
+            .await
+            .unwrap()
+            .labeler
+            .id;
+        let bob = auth::create_labeler(&pool, "bob", auth::INVITE_TTL_MS)
+            .await
+            .unwrap()
+            .labeler
+            .id;
+        let trajectories = (0..2 * pairs)
+            .map(|i| NewTrajectory {
+                object: format!("obj{i}"),
+                seed: i as u64,
+                policy_seed: None,
+                temperature: None,
+                steps: 10,
+                episode_return: i as f64,
+                label_score: i as f64,
+                terminated: false,
+                truncated: true,
+                video: Some((format!("v{i}"), format!("p{i}"))),
+            })
+            .collect();
+        let batch = NewBatch {
+            env_id: "Pusher-v5".into(),
+            policy: "test".into(),
+            policy_config: None,
+            temperature: None,
+            source: "unit test".into(),
+            wanted,
+            trajectories,
+            pairs: (0..pairs)
+                .map(|i| NewPair {
+                    a: 2 * i,
+                    b: 2 * i + 1,
+                    seed: i as u64,
+                    gold: false,
+                    repeat: repeats,
+                })
+                .collect(),
+        };
+        let added = catalog::add_batch(&pool, &batch).await.unwrap();
+        Fixture {
+            pool,
+            ann,
+            bob,
+            added,
+            rng: ChaCha20Rng::seed_from_u64(7),
+        }
+    }
+
+    impl Fixture {
+        async fn conn(&self) -> PoolConnection<sqlx::Sqlite> {
+            self.pool.acquire().await.unwrap()
+        }
+    }
+
+    fn answer(assignment: &str, choice: Choice) -> Submission {
+        Submission {
+            assignment: assignment.to_string(),
+            choice,
+            key: "1".into(),
+            decision_ms: 1234,
+        }
+    }
+
+    async fn scalar(c: &mut SqliteConnection, sql: &str) -> i64 {
+        sqlx::query_scalar(sql).fetch_one(&mut *c).await.unwrap()
+    }
+
+    #[tokio::test]
+    async fn a_lease_tops_up_to_want_and_holds_what_it_leased() {
+        let mut f = fixture(3, 1, false).await;
+        let mut c = f.conn().await;
+        let gap = RepeatGap::default();
+        let held = lease(&mut c, &mut f.rng, f.ann, 2, T0, LEASE, gap)
+            .await
+            .unwrap();
+        assert_eq!(held.len(), 2);
+        assert!(held.iter().all(|a| a.lease_until == T0 + LEASE));
+        assert_ne!(held[0].id, held[1].id);
+        // Asking again hands back the same two, oldest first, and claims nothing new.
+        let again = lease(&mut c, &mut f.rng, f.ann, 2, T0 + 1, LEASE, gap)
+            .await
+            .unwrap();
+        assert_eq!(again, held);
+        assert_eq!(scalar(&mut c, "SELECT SUM(taken) FROM pairs").await, 2);
+        // One label wanted per pair: bob gets the one pair left, no more.
+        let bobs = lease(&mut c, &mut f.rng, f.bob, 2, T0, LEASE, gap)
+            .await
+            .unwrap();
+        assert_eq!(bobs.len(), 1);
+        assert_eq!(
+            scalar(&mut c, "SELECT COUNT(*) FROM pairs WHERE taken < wanted").await,
+            0
+        );
+    }
+
+    #[tokio::test]
+    async fn a_labeler_never_gets_a_pair_twice() {
+        // Two labels wanted: both labelers may get the pair, each once.
+        let mut f = fixture(1, 2, false).await;
+        let mut c = f.conn().await;
+        let gap = RepeatGap::default();
+        let first = lease(&mut c, &mut f.rng, f.ann, 1, T0, LEASE, gap)
+            .await
+            .unwrap();
+        submit(&mut c, f.ann, &answer(&first[0].id, Choice::Left), T0 + 10)
+            .await
+            .unwrap();
+        let after = lease(&mut c, &mut f.rng, f.ann, 1, T0 + 20, LEASE, gap)
+            .await
+            .unwrap();
+        assert!(after.is_empty(), "ann answered the only pair: {after:?}");
+        let bobs = lease(&mut c, &mut f.rng, f.bob, 1, T0 + 20, LEASE, gap)
+            .await
+            .unwrap();
+        assert_eq!(bobs.len(), 1);
+    }
+
+    #[tokio::test]
+    async fn an_answer_records_the_chosen_trajectory_by_side() {
+        let mut f = fixture(1, 1, false).await;
+        let mut c = f.conn().await;
+        let held = lease(
+            &mut c,
+            &mut f.rng,
+            f.ann,
+            1,
+            T0,
+            LEASE,
+            RepeatGap::default(),
+        )
+        .await
+        .unwrap();
+        let receipt = submit(&mut c, f.ann, &answer(&held[0].id, Choice::Right), T0 + 5)
+            .await
+            .unwrap();
+        assert_eq!(
+            receipt,
+            Receipt {
+                assignment: held[0].id.clone(),
+                choice: Choice::Right,
+                replayed: false
+            }
+        );
+        let left: LeftIs = sqlx::query_scalar("SELECT left_is FROM assignments")
+            .fetch_one(&mut *c)
+            .await
+            .unwrap();
+        let (ta, tb) = (f.added.trajectories[0], f.added.trajectories[1]);
+        let right = if left == LeftIs::A { tb } else { ta };
+        let (choice, chosen, side, state): (Choice, Option<i64>, LeftIs, AssignmentState) =
+            sqlx::query_as(
+                "SELECT l.choice, l.chosen_traj, l.left_is, a.state FROM labels l \
+                 JOIN assignments a ON a.id = l.assignment_id",
+            )
+            .fetch_one(&mut *c)
+            .await
+            .unwrap();
+        assert_eq!(
+            (choice, chosen, side, state),
+            (Choice::Right, Some(right), left, AssignmentState::Answered)
+        );
+        // A tie names no trajectory.
+        let mut g = fixture(1, 1, false).await;
+        let mut d = g.conn().await;
+        let held = lease(
+            &mut d,
+            &mut g.rng,
+            g.ann,
+            1,
+            T0,
+            LEASE,
+            RepeatGap::default(),
+        )
+        .await
+        .unwrap();
+        submit(&mut d, g.ann, &answer(&held[0].id, Choice::Equal), T0 + 5)
+            .await
+            .unwrap();
+        assert_eq!(
+            scalar(
+                &mut d,
+                "SELECT COUNT(*) FROM labels WHERE chosen_traj IS NULL"
+            )
+            .await,
+            1
+        );
+    }
+
+    #[tokio::test]
+    async fn a_repeated_answer_replays_and_a_different_one_is_refused() {
+        let mut f = fixture(1, 1, false).await;
+        let mut c = f.conn().await;
+        let held = lease(
+            &mut c,
+            &mut f.rng,
+            f.ann,
+            1,
+            T0,
+            LEASE,
+            RepeatGap::default(),
+        )
+        .await
+        .unwrap();
+        let id = held[0].id.clone();
+        submit(&mut c, f.ann, &answer(&id, Choice::Left), T0 + 5)
+            .await
+            .unwrap();
+        let again = submit(&mut c, f.ann, &answer(&id, Choice::Left), T0 + 6)
+            .await
+            .unwrap();
+        assert!(again.replayed);
+        assert_eq!(scalar(&mut c, "SELECT COUNT(*) FROM labels").await, 1);
+        let other = submit(&mut c, f.ann, &answer(&id, Choice::Right), T0 + 7).await;
+        assert_eq!(
+            other,
+            Err(LabelError::AlreadyAnswered {
+                assignment: id,
+                previous: "left".into()
+            })
+        );
+        assert_eq!(scalar(&mut c, "SELECT COUNT(*) FROM labels").await, 1);
+    }
+
+    #[tokio::test]
+    async fn only_the_holder_may_answer_a_known_assignment() {
+        let mut f = fixture(1, 1, false).await;
+        let mut c = f.conn().await;
+        let held = lease(
+            &mut c,
+            &mut f.rng,
+            f.ann,
+            1,
+            T0,
+            LEASE,
+            RepeatGap::default(),
+        )
+        .await
+        .unwrap();
+        let id = held[0].id.clone();
+        assert_eq!(
+            submit(&mut c, f.bob, &answer(&id, Choice::Left), T0 + 5).await,
+            Err(LabelError::Foreign(id.clone()))
+        );
+        assert_eq!(
+            submit(&mut c, f.ann, &answer("nope", Choice::Left), T0 + 5).await,
+            Err(LabelError::NoSuchAssignment("nope".into()))
+        );
+        assert_eq!(scalar(&mut c, "SELECT COUNT(*) FROM labels").await, 0);
+    }
+
+    #[tokio::test]
+    async fn an_expired_lease_refuses_the_answer_and_frees_the_pair() {
+        let mut f = fixture(1, 1, false).await;
+        let mut c = f.conn().await;
+        let gap = RepeatGap::default();
+        let held = lease(&mut c, &mut f.rng, f.ann, 1, T0, LEASE, gap)
+            .await
+            .unwrap();
+        let id = held[0].id.clone();
+        let late = T0 + LEASE + 1;
+        // Past its lease but not yet swept: still refused.
+        assert_eq!(
+            submit(&mut c, f.ann, &answer(&id, Choice::Left), late).await,
+            Err(LabelError::Expired(id.clone()))
+        );
+        // The sweep takes only leases that ended before its time.
+        assert_eq!(expire_leases(&mut c, T0 + LEASE).await.unwrap(), 0);
+        assert_eq!(expire_leases(&mut c, late).await.unwrap(), 1);
+        assert_eq!(
+            submit(&mut c, f.ann, &answer(&id, Choice::Left), T0 + 10).await,
+            Err(LabelError::Expired(id.clone())),
+            "a swept lease stays expired"
+        );
+        assert_eq!(scalar(&mut c, "SELECT taken FROM pairs").await, 0);
+        // The slot went back: bob gets the pair.
+        let bobs = lease(&mut c, &mut f.rng, f.bob, 1, late, LEASE, gap)
+            .await
+            .unwrap();
+        assert_eq!(bobs.len(), 1);
+        assert_eq!(scalar(&mut c, "SELECT COUNT(*) FROM labels").await, 0);
+    }
+
+    #[tokio::test]
+    async fn undo_reopens_the_last_answer_within_its_window() {
+        let mut f = fixture(1, 1, false).await;
+        let mut c = f.conn().await;
+        let window = 30_000;
+        assert_eq!(
+            undo(&mut c, f.ann, T0, window, LEASE).await,
+            Err(LabelError::NothingToUndo { window_s: 30 })
+        );
+        let held = lease(
+            &mut c,
+            &mut f.rng,
+            f.ann,
+            1,
+            T0,
+            LEASE,
+            RepeatGap::default(),
+        )
+        .await
+        .unwrap();
+        let id = held[0].id.clone();
+        submit(&mut c, f.ann, &answer(&id, Choice::Left), T0 + 5)
+            .await
+            .unwrap();
+        let reopened = undo(&mut c, f.ann, T0 + 100, window, LEASE).await.unwrap();
+        assert_eq!(
+            reopened,
+            AssignmentView {
+                id: id.clone(),
+                lease_until: T0 + 100 + LEASE
+            }
+        );
+        assert_eq!(
+            scalar(
+                &mut c,
+                "SELECT COUNT(*) FROM labels WHERE undone_at IS NULL"
+            )
+            .await,
+            0
+        );
+        // Open again: a different answer now goes in.
+        let r = submit(&mut c, f.ann, &answer(&id, Choice::Right), T0 + 200)
+            .await
+            .unwrap();
+        assert!(!r.replayed);
+        // Too late to undo that one.
+        assert_eq!(
+            undo(&mut c, f.ann, T0 + 200 + window + 1, window, LEASE).await,
+            Err(LabelError::NothingToUndo { window_s: 30 })
+        );
+        assert_eq!(
+            scalar(
+                &mut c,
+                "SELECT COUNT(*) FROM labels WHERE undone_at IS NULL"
+            )
+            .await,
+            1
+        );
+    }
+
+    #[tokio::test]
+    async fn a_repeat_waits_for_the_gap_after_its_original() {
+        // One pair and its repeat: with the default gap the labeler gets only one of them.
+        let mut f = fixture(1, 1, true).await;
+        let mut c = f.conn().await;
+        assert_eq!(f.added.repeats.len(), 1);
+        let held = lease(
+            &mut c,
+            &mut f.rng,
+            f.ann,
+            2,
+            T0,
+            LEASE,
+            RepeatGap::default(),
+        )
+        .await
+        .unwrap();
+        assert_eq!(held.len(), 1);
+        // Once the original is older than the gap's time, the repeat comes.
+        let gap = RepeatGap { pairs: 20, ms: 10 };
+        let later = lease(&mut c, &mut f.rng, f.ann, 2, T0 + 11, LEASE, gap)
+            .await
+            .unwrap();
+        assert_eq!(later.len(), 2);
+    }
+
+    #[test]
+    fn spellings_match_the_schema() {
+        for (c, s) in [
+            (Choice::Left, "\"left\""),
+            (Choice::CantTell, "\"cant_tell\""),
+        ] {
+            assert_eq!(serde_json::to_string(&c).unwrap(), s);
+            assert_eq!(format!("\"{}\"", c.as_str()), s);
+        }
+        assert_eq!(
+            serde_json::to_string(&AssignmentState::Expired).unwrap(),
+            "\"expired\""
+        );
+    }
+}

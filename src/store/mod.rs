@@ -150,3 +150,23 @@ pub fn new_secret() -> String {
     rand::RngCore::fill_bytes(&mut rand::rng(), &mut b);
     hex::encode(b)
 }
+
+/// A fresh in-memory database with the real migrations, for the store's unit tests: one
+/// connection that never closes (an in-memory SQLite database lives as long as its
+/// connection), so hold at most one `acquire()` at a time.
+#[cfg(test)]
+pub(crate) async fn memory_pool() -> SqlitePool {
+    let opts = SqliteConnectOptions::from_str("sqlite::memory:")
+        .expect("in-memory url")
+        .foreign_keys(true);
+    let pool = SqlitePoolOptions::new()
+        .max_connections(1)
+        .min_connections(1)
+        .idle_timeout(None)
+        .max_lifetime(None)
+        .connect_with(opts)
+        .await
+        .expect("in-memory database");
+    MIGRATOR.run(&pool).await.expect("migrations");
+    pool
+}
