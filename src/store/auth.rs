@@ -416,7 +416,7 @@ pub async fn session(pool: &SqlitePool, secret: &str) -> Result<Option<Session>,
     .fetch_optional(pool)
     .await?;
     Ok(row.and_then(|r| {
-        bool::from(r.token_hash.ct_eq(&hash)).then(|| Session {
+        bool::from(r.token_hash.ct_eq(&hash)).then_some(Session {
             labeler: r.labeler_id,
             name: r.name,
             csrf: r.csrf,
