@@ -565,3 +565,213 @@ pub async fn render_ahead(
     tx.commit().await?;
     Ok(queued)
 }
+
+#[cfg(test)]
+mod tests {
+    use serde_json::json;
+
+    use super::*;
+    use crate::store::memory_pool;
+
+    #[tokio::test]
+    async fn a_job_goes_from_queued_through_running_to_its_end() {
+        let pool = memory_pool().await;
+        let id = create(&pool, "train_dpo", &json!({"beta": 0.1}))
+            .await
+            .unwrap();
+        let job = get(&pool, id).await.unwrap().unwrap();
+        assert_eq!(job.state, JobState::Queued);
+        assert_eq!(job.params, json!({"beta": 0.1}));
+        assert_eq!(job.metrics, None);
+        let claimed = claim(&pool, "here:1:0:0").await.unwrap().unwrap();
+        assert_eq!((claimed.id, claimed.state), (id, JobState::Running));
+        assert_eq!(claimed.worker.as_deref(), Some("here:1:0:0"));
+        assert!(claim(&pool, "here:1:0:1").await.unwrap().is_none());
+        let m = json!({"summary": {"loss": 0.5}});
+        assert!(
+            !heartbeat(&pool, id, 0.5, "train", Some(3.0), &m)
+                .await
+                .unwrap()
+        );
+        // A cancel asks a running job to stop; the heartbeat answers it.
+        assert_eq!(cancel(&pool, id).await.unwrap(), Some(JobState::Running));
+        assert!(heartbeat(&pool, id, 0.6, "train", None, &m).await.unwrap());
+        finish(&pool, id, JobState::Cancelled, Some("cancelled"), &m)
+            .await
+            .unwrap();
+        let done = get(&pool, id).await.unwrap().unwrap();
+        assert_eq!(done.state, JobState::Cancelled);
+        assert_eq!(done.progress, 0.6, "only success sets progress to 1");
+        assert_eq!(done.metrics, Some(m.clone()));
+        assert!(done.finished_at.is_some() && done.cancel_requested);
+        // A job no longer running ignores a second end and stops at its next heartbeat.
+        finish(&pool, id, JobState::Succeeded, None, &m)
+            .await
+            .unwrap();
+        assert_eq!(
+            get(&pool, id).await.unwrap().unwrap().state,
+            JobState::Cancelled
+        );
+        assert!(heartbeat(&pool, id, 0.7, "train", None, &m).await.unwrap());
+        assert_eq!(
+            serde_json::to_value(&done).unwrap()["state"],
+            json!("cancelled")
+        );
+    }
+
+    #[tokio::test]
+    async fn a_queued_job_cancels_at_once_and_success_fills_progress() {
+        let pool = memory_pool().await;
+        let a = create(&pool, "render_pairs", &json!({})).await.unwrap();
+        let b = create(&pool, "render_pairs", &json!({})).await.unwrap();
+        assert_eq!(cancel(&pool, a).await.unwrap(), Some(JobState::Cancelled));
+        assert_eq!(
+            get(&pool, a).await.unwrap().unwrap().error.as_deref(),
+            Some("cancelled before it started")
+        );
+        assert_eq!(cancel(&pool, 99).await.unwrap(), None);
+        // The cancelled job is not claimed; the next one is.
+        let j = claim(&pool, "w").await.unwrap().unwrap();
+        assert_eq!(j.id, b);
+        finish(&pool, b, JobState::Succeeded, None, &json!({}))
+            .await
+            .unwrap();
+        let j = get(&pool, b).await.unwrap().unwrap();
+        assert_eq!((j.state, j.progress), (JobState::Succeeded, 1.0));
+        let listed: Vec<(i64, JobState)> = list(&pool, 10)
+            .await
+            .unwrap()
+            .iter()
+            .map(|j| (j.id, j.state))
+            .collect();
+        assert_eq!(
+            listed,
+            vec![(b, JobState::Succeeded), (a, JobState::Cancelled)]
+        );
+    }
+
+    #[tokio::test]
+    async fn orphans_of_gone_workers_fail_and_live_ones_stay() {
+        let pool = memory_pool().await;
+        let elsewhere = create(&pool, "k", &json!({})).await.unwrap();
+        claim(&pool, "elsewhere:1:0:0").await.unwrap();
+        let dead = create(&pool, "k", &json!({})).await.unwrap();
+        claim(&pool, "here:999999999:0:0").await.unwrap();
+        // A fresh heartbeat from another host is alive; a pid gone from this host is not.
+        assert_eq!(
+            fail_orphans(&pool, "here", 60_000).await.unwrap(),
+            vec![dead]
+        );
+        let j = get(&pool, dead).await.unwrap().unwrap();
+        assert_eq!(j.state, JobState::Failed);
+        assert!(j.error.unwrap().contains("here:999999999:0:0"));
+        assert_eq!(
+            get(&pool, elsewhere).await.unwrap().unwrap().state,
+            JobState::Running
+        );
+        // No heartbeat within the limit: gone too.
+        assert_eq!(
+            fail_orphans(&pool, "here", -1).await.unwrap(),
+            vec![elsewhere]
+        );
+    }
+
+    fn summary(checkpoint: &str, returns: Vec<f64>) -> EvalSummary {
+        let n = returns.len() as f64;
+        let mean = returns.iter().sum::<f64>() / n;
+        EvalSummary {
+            env_id: "Pusher-v5".into(),
+            checkpoint: checkpoint.into(),
+            episodes: returns.len(),
+            seed: 3,
+            deterministic: true,
+            temperature: 1.0,
+            mean_return: mean,
+            std_return: 1.0,
+            ci95: 2.0,
+            min_return: 0.0,
+            max_return: 0.0,
+            mean_length: 100.0,
+            time_limit_share: 1.0,
+            returns,
+        }
+    }
+
+    #[tokio::test]
+    async fn results_compare_an_evaluation_with_its_base_seed_by_seed() {
+        let pool = memory_pool().await;
+        let base = summary("base", vec![-10.0, -12.0, -11.0]);
+        let tuned = summary("tuned", vec![-9.0, -11.5, -10.0]);
+        add_evaluation(&pool, None, "base", None, &base)
+            .await
+            .unwrap();
+        add_evaluation(&pool, None, "tuned", Some("base"), &tuned)
+            .await
+            .unwrap();
+        // Another seed: no base on the same seeds, so no comparison.
+        let other = EvalSummary {
+            seed: 4,
+            ..tuned.clone()
+        };
+        add_evaluation(&pool, None, "other", Some("base"), &other)
+            .await
+            .unwrap();
+        let rows = results(&pool).await.unwrap();
+        assert_eq!(rows.len(), 3);
+        assert!(rows[0].base_mean_return.is_none() && rows[0].paired.is_none());
+        let r = &rows[1];
+        assert_eq!(r.base_checkpoint.as_deref(), Some("base"));
+        assert_eq!(r.base_mean_return, Some(-11.0));
+        assert_eq!(r.base_ci95, Some(2.0));
+        assert!((r.change.unwrap() - (tuned.mean_return + 11.0)).abs() < 1e-12);
+        let expected = paired_returns(&tuned.returns, &base.returns, -11.0).unwrap();
+        assert_eq!(r.paired.as_ref(), Some(&expected));
+        assert!(rows[2].base_mean_return.is_none() && rows[2].paired.is_none());
+    }
+
+    #[tokio::test]
+    async fn render_ahead_queues_one_render_job_while_pairs_wait() {
+        let pool = memory_pool().await;
+        // Nothing waits for videos: nothing to render.
+        assert_eq!(render_ahead(&pool, 10, 20).await.unwrap(), None);
+        let b = crate::store::catalog::NewBatch {
+            env_id: "Pusher-v5".into(),
+            policy: "p".into(),
+            policy_config: None,
+            temperature: None,
+            source: "test".into(),
+            wanted: 1,
+            trajectories: (0..2)
+                .map(|i| crate::store::catalog::NewTrajectory {
+                    object: format!("o{i}"),
+                    seed: 0,
+                    policy_seed: None,
+                    temperature: None,
+                    steps: 1,
+                    episode_return: i as f64,
+                    label_score: i as f64,
+                    terminated: false,
+                    truncated: false,
+                    video: None,
+                })
+                .collect(),
+            pairs: vec![crate::store::catalog::NewPair {
+                a: 0,
+                b: 1,
+                seed: 0,
+                gold: false,
+                repeat: false,
+            }],
+        };
+        crate::store::catalog::add_batch(&pool, &b).await.unwrap();
+        let id = render_ahead(&pool, 10, 20).await.unwrap().unwrap();
+        let j = get(&pool, id).await.unwrap().unwrap();
+        assert_eq!(
+            (j.kind.as_str(), j.state),
+            ("render_pairs", JobState::Queued)
+        );
+        assert_eq!(j.params, json!({"pairs": 20}));
+        // One is queued: no second.
+        assert_eq!(render_ahead(&pool, 10, 20).await.unwrap(), None);
+    }
+}

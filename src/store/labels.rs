@@ -385,7 +385,7 @@ pub async fn undo(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use rand::SeedableRng;
     use rand_chacha::ChaCha20Rng;
     use sqlx::SqlitePool;
@@ -400,15 +400,15 @@ mod tests {
 
     /// Labelers `ann` and `bob`, and `pairs` ready pairs (each wanting `wanted` labels, with
     /// a repeat each if `repeats`) over trajectories of returns 0, 1, 2, ...
-    struct Fixture {
-        pool: SqlitePool,
-        ann: i64,
-        bob: i64,
-        added: catalog::AddedBatch,
-        rng: ChaCha20Rng,
+    pub(crate) struct Fixture {
+        pub pool: SqlitePool,
+        pub ann: i64,
+        pub bob: i64,
+        pub added: catalog::AddedBatch,
+        pub rng: ChaCha20Rng,
     }
 
-    async fn fixture(pairs: usize, wanted: u32, repeats: bool) -> Fixture {
+    pub(crate) async fn fixture(pairs: usize, wanted: u32, repeats: bool) -> Fixture {
         let pool = memory_pool().await;
         let ann = auth::create_labeler(&pool, "ann", auth::INVITE_TTL_MS)
             .await
@@ -468,7 +468,7 @@ mod tests {
         }
     }
 
-    fn answer(assignment: &str, choice: Choice) -> Submission {
+    pub(crate) fn answer(assignment: &str, choice: Choice) -> Submission {
         Submission {
             assignment: assignment.to_string(),
             choice,

@@ -143,3 +143,119 @@ pub async fn counts(pool: &SqlitePool) -> Result<Counts, StoreError> {
     .fetch_one(pool)
     .await?)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::store::labels::tests::{answer, fixture};
+    use crate::store::labels::{self, RepeatGap};
+
+    const T0: i64 = 1_000_000;
+    const LEASE: i64 = 60_000;
+
+    #[tokio::test]
+    async fn live_human_labels_read_back_with_what_they_refer_to() {
+        // Two pairs, two labels wanted each: ann answers both, bob answers one and undoes it.
+        let mut f = fixture(2, 2, false).await;
+        {
+            let mut c = f.pool.acquire().await.unwrap();
+            let gap = RepeatGap::default();
+            let held = labels::lease(&mut c, &mut f.rng, f.ann, 2, T0, LEASE, gap)
+                .await
+                .unwrap();
+            labels::submit(&mut c, f.ann, &answer(&held[0].id, Choice::Left), T0 + 1)
+                .await
+                .unwrap();
+            labels::submit(
+                &mut c,
+                f.ann,
+                &answer(&held[1].id, Choice::CantTell),
+                T0 + 2,
+            )
+            .await
+            .unwrap();
+            let bobs = labels::lease(&mut c, &mut f.rng, f.bob, 1, T0, LEASE, gap)
+                .await
+                .unwrap();
+            labels::submit(&mut c, f.bob, &answer(&bobs[0].id, Choice::Right), T0 + 3)
+                .await
+                .unwrap();
+            labels::undo(&mut c, f.bob, T0 + 4, 30_000, LEASE)
+                .await
+                .unwrap();
+        }
+        let all = human_labels(&f.pool, &LabelFilter::default())
+            .await
+            .unwrap();
+        assert_eq!(all.len(), 2, "bob's undone label is left out");
+        assert!(all.iter().all(|l| l.labeler == "ann"));
+        assert_eq!(
+            all.iter().map(|l| l.choice).collect::<Vec<_>>(),
+            vec![Choice::Left, Choice::CantTell]
+        );
+        let t = &f.added.trajectories;
+        for l in &all {
+            let i = f.added.pairs.iter().position(|&p| p == l.pair_id).unwrap();
+            assert_eq!((l.traj_a, l.traj_b), (t[2 * i], t[2 * i + 1]));
+            assert_eq!(l.object_a, format!("obj{}", 2 * i));
+            assert_eq!(l.object_b, format!("obj{}", 2 * i + 1));
+            // b has the higher return.
+            assert_eq!(l.synthetic_chosen, Some(l.traj_b));
+            assert_eq!(
+                (l.return_a, l.return_b),
+                ((2 * i) as f64, (2 * i + 1) as f64)
+            );
+            assert_eq!((l.key.as_str(), l.decision_ms), ("1", 1234));
+            assert!(!l.gold && l.repeat_of.is_none());
+        }
+        let left = &all[0];
+        let expected = match left.left_is {
+            LeftIs::A => left.traj_a,
+            LeftIs::B => left.traj_b,
+        };
+        assert_eq!(left.chosen_traj, Some(expected));
+        assert_eq!(all[1].chosen_traj, None);
+
+        let bob = LabelFilter {
+            labeler: Some("bob".into()),
+            ..Default::default()
+        };
+        assert!(human_labels(&f.pool, &bob).await.unwrap().is_empty());
+        let later = LabelFilter {
+            since: Some(T0 + 2),
+            ..Default::default()
+        };
+        assert_eq!(human_labels(&f.pool, &later).await.unwrap().len(), 1);
+        let page = human_labels_page(&f.pool, &LabelFilter::default(), Some((all[0].id, 5)))
+            .await
+            .unwrap();
+        assert_eq!(
+            page.iter().map(|l| l.id).collect::<Vec<_>>(),
+            vec![all[1].id]
+        );
+
+        let c = counts(&f.pool).await.unwrap();
+        assert_eq!(
+            (
+                c.trajectories,
+                c.pairs,
+                c.pairs_ready,
+                c.labels,
+                c.labels_undone,
+                c.labelers,
+                c.open_assignments
+            ),
+            (4, 2, 2, 2, 1, 2, 1),
+            "bob's undone assignment is open again"
+        );
+        let synthetic = synthetic_labels(&f.pool, &LabelFilter::default())
+            .await
+            .unwrap();
+        assert_eq!(synthetic.len(), 2);
+        assert!(
+            synthetic
+                .iter()
+                .all(|s| s.chosen_traj == Some(s.traj_b) && s.object_b.starts_with("obj"))
+        );
+    }
+}
