@@ -407,7 +407,10 @@ mod tests {
         let got: Vec<(usize, usize, usize)> = w.iter().map(|w| (w.start, w.len, w.burn)).collect();
         // Episode 1: windows at 0, 32, 64 (burn-in clamped at its start); episode 2 starts
         // fresh at row 70.
-        assert_eq!(got, vec![(0, 32, 0), (32, 32, 32), (64, 6, 40), (70, 10, 0)]);
+        assert_eq!(
+            got,
+            vec![(0, 32, 0), (32, 32, 32), (64, 6, 40), (70, 10, 0)]
+        );
         assert!(windows(&s, 32, 0).iter().all(|w| w.burn == 0));
     }
 }

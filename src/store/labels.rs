@@ -6,13 +6,14 @@
 
 use rand::Rng;
 use serde::{Deserialize, Serialize};
-use sqlx::{Row, SqliteConnection};
+use sqlx::SqliteConnection;
 
 use super::StoreError;
 
-/// What a labeler pressed, by side of the screen.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+/// What a labeler pressed, by side of the screen (stored as TEXT, the serde spelling).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, sqlx::Type)]
 #[serde(rename_all = "snake_case")]
+#[sqlx(rename_all = "snake_case")]
 pub enum Choice {
     Left,
     Right,
@@ -44,8 +45,9 @@ impl Choice {
 }
 
 /// Which stored trajectory of a pair (`a` or `b`) was on the left.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, sqlx::Type)]
 #[serde(rename_all = "lowercase")]
+#[sqlx(rename_all = "lowercase")]
 pub enum LeftIs {
     A,
     B,
@@ -67,6 +69,19 @@ impl LeftIs {
     }
 }
 
+/// Where an assignment is (`assignments.state`, TEXT with these spellings).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, sqlx::Type)]
+#[serde(rename_all = "lowercase")]
+#[sqlx(rename_all = "lowercase")]
+pub enum AssignmentState {
+    /// Leased to its labeler until `lease_until`.
+    Open,
+    /// Has a live label.
+    Answered,
+    /// The lease ran out before an answer; its slot went back to the pair.
+    Expired,
+}
+
 /// A labeler's answer to one assignment, as parsed from the request.
 #[derive(Clone, Debug)]
 pub struct Submission {
@@ -80,7 +95,7 @@ pub struct Submission {
 
 /// An assignment as the labeling page sees it: nothing in it tells the pair, the trajectories
 /// or their order.
-#[derive(Clone, Debug, Serialize, PartialEq)]
+#[derive(Clone, Debug, Serialize, PartialEq, sqlx::FromRow)]
 pub struct AssignmentView {
     pub id: String,
     pub lease_until: i64,
@@ -171,20 +186,14 @@ pub async fn lease(
     lease_ms: i64,
     gap: RepeatGap,
 ) -> Result<Vec<AssignmentView>, LabelError> {
-    let mut held: Vec<AssignmentView> = sqlx::query(
-        "SELECT public_id, lease_until FROM assignments WHERE labeler_id = ?1 AND state = 'open' \
-         AND lease_until >= ?2 ORDER BY leased_at, id",
+    let mut held: Vec<AssignmentView> = sqlx::query_as(
+        "SELECT public_id AS id, lease_until FROM assignments WHERE labeler_id = ?1 \
+         AND state = 'open' AND lease_until >= ?2 ORDER BY leased_at, id",
     )
     .bind(labeler)
     .bind(now)
     .fetch_all(&mut *conn)
-    .await?
-    .iter()
-    .map(|r| AssignmentView {
-        id: r.get(0),
-        lease_until: r.get(1),
-    })
-    .collect();
+    .await?;
     while held.len() < want {
         // The id comes from the OS-seeded thread generator, apart from the side draw, so
         // knowing ids says nothing about sides.
@@ -216,7 +225,7 @@ pub async fn lease(
         )
         .bind(&id)
         .bind(labeler)
-        .bind(left.as_str())
+        .bind(left)
         .bind(now)
         .bind(now + lease_ms)
         .bind(gap.pairs)
@@ -235,6 +244,19 @@ pub async fn lease(
     Ok(held)
 }
 
+/// An assignment with its pair, as [`submit`] reads it.
+#[derive(sqlx::FromRow)]
+struct Answering {
+    id: i64,
+    pair_id: i64,
+    labeler_id: i64,
+    left_is: LeftIs,
+    state: AssignmentState,
+    lease_until: i64,
+    traj_a: i64,
+    traj_b: i64,
+}
+
 /// Records an answer. Retrying the same answer is a no-op that reports `replayed`.
 pub async fn submit(
     conn: &mut SqliteConnection,
@@ -242,7 +264,7 @@ pub async fn submit(
     sub: &Submission,
     now: i64,
 ) -> Result<Receipt, LabelError> {
-    let row = sqlx::query(
+    let a: Answering = sqlx::query_as(
         "SELECT a.id, a.pair_id, a.labeler_id, a.left_is, a.state, a.lease_until, p.traj_a, \
          p.traj_b FROM assignments a JOIN pairs p ON p.id = a.pair_id WHERE a.public_id = ?1",
     )
@@ -250,22 +272,17 @@ pub async fn submit(
     .fetch_optional(&mut *conn)
     .await?
     .ok_or_else(|| LabelError::NoSuchAssignment(sub.assignment.clone()))?;
-    let (id, pair, owner): (i64, i64, i64) = (row.get(0), row.get(1), row.get(2));
-    let left_is: String = row.get(3);
-    let state: String = row.get(4);
-    let lease_until: i64 = row.get(5);
-    let (traj_a, traj_b): (i64, i64) = (row.get(6), row.get(7));
-    if owner != labeler {
+    if a.labeler_id != labeler {
         return Err(LabelError::Foreign(sub.assignment.clone()));
     }
-    if state == "answered" {
-        let previous: String = sqlx::query_scalar(
+    if a.state == AssignmentState::Answered {
+        let previous: Choice = sqlx::query_scalar(
             "SELECT choice FROM labels WHERE assignment_id = ?1 AND undone_at IS NULL",
         )
-        .bind(id)
+        .bind(a.id)
         .fetch_one(&mut *conn)
         .await?;
-        return if previous == sub.choice.as_str() {
+        return if previous == sub.choice {
             Ok(Receipt {
                 assignment: sub.assignment.clone(),
                 choice: sub.choice,
@@ -274,18 +291,16 @@ pub async fn submit(
         } else {
             Err(LabelError::AlreadyAnswered {
                 assignment: sub.assignment.clone(),
-                previous,
+                previous: previous.as_str().to_string(),
             })
         };
     }
-    if state == "expired" || lease_until < now {
+    if a.state == AssignmentState::Expired || a.lease_until < now {
         return Err(LabelError::Expired(sub.assignment.clone()));
     }
-    let left = LeftIs::parse(&left_is)
-        .ok_or_else(|| LabelError::Internal(format!("assignment {id}: left_is {left_is}")))?;
-    let (left_traj, right_traj) = match left {
-        LeftIs::A => (traj_a, traj_b),
-        LeftIs::B => (traj_b, traj_a),
+    let (left_traj, right_traj) = match a.left_is {
+        LeftIs::A => (a.traj_a, a.traj_b),
+        LeftIs::B => (a.traj_b, a.traj_a),
     };
     let chosen = match sub.choice {
         Choice::Left => Some(left_traj),
@@ -296,11 +311,11 @@ pub async fn submit(
         "INSERT INTO labels (assignment_id, pair_id, labeler_id, choice, left_is, chosen_traj, \
          key, decision_ms, created_at) VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9)",
     )
-    .bind(id)
-    .bind(pair)
+    .bind(a.id)
+    .bind(a.pair_id)
     .bind(labeler)
-    .bind(sub.choice.as_str())
-    .bind(left.as_str())
+    .bind(sub.choice)
+    .bind(a.left_is)
     .bind(chosen)
     .bind(&sub.key)
     .bind(sub.decision_ms)
@@ -314,6 +329,15 @@ pub async fn submit(
     })
 }
 
+/// A labeler's last live label, as [`undo`] reads it.
+#[derive(sqlx::FromRow)]
+struct LastLabel {
+    id: i64,
+    assignment_id: i64,
+    created_at: i64,
+    public_id: String,
+}
+
 /// Takes back the labeler's last answer if it is younger than `window_ms`: the label is kept
 /// but marked undone, and its assignment is open again (with a fresh lease) for the same
 /// labeler. Returns that assignment.
@@ -324,7 +348,7 @@ pub async fn undo(
     window_ms: i64,
     lease_ms: i64,
 ) -> Result<AssignmentView, LabelError> {
-    let row = sqlx::query(
+    let last: Option<LastLabel> = sqlx::query_as(
         "SELECT l.id, l.assignment_id, l.created_at, a.public_id FROM labels l \
          JOIN assignments a ON a.id = l.assignment_id \
          WHERE l.labeler_id = ?1 AND l.undone_at IS NULL ORDER BY l.id DESC LIMIT 1",
@@ -335,14 +359,15 @@ pub async fn undo(
     let nothing = LabelError::NothingToUndo {
         window_s: (window_ms / 1000) as u64,
     };
-    let Some(row) = row else { return Err(nothing) };
-    let (label, assignment, created): (i64, i64, i64) = (row.get(0), row.get(1), row.get(2));
-    if created < now - window_ms {
+    let Some(last) = last else {
+        return Err(nothing);
+    };
+    if last.created_at < now - window_ms {
         return Err(nothing);
     }
     sqlx::query("UPDATE labels SET undone_at = ?1 WHERE id = ?2")
         .bind(now)
-        .bind(label)
+        .bind(last.id)
         .execute(&mut *conn)
         .await?;
     // Back to the front of the labeler's queue.
@@ -350,11 +375,425 @@ pub async fn undo(
         "UPDATE assignments SET state = 'open', leased_at = 0, lease_until = ?1 WHERE id = ?2",
     )
     .bind(now + lease_ms)
-    .bind(assignment)
+    .bind(last.assignment_id)
     .execute(&mut *conn)
     .await?;
     Ok(AssignmentView {
-        id: row.get(3),
+        id: last.public_id,
         lease_until: now + lease_ms,
     })
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use rand::SeedableRng;
+    use rand_chacha::ChaCha20Rng;
+    use sqlx::SqlitePool;
+    use sqlx::pool::PoolConnection;
+
+    use super::*;
+    use crate::store::catalog::{self, NewBatch, NewPair, NewTrajectory};
+    use crate::store::{auth, memory_pool};
+
+    const LEASE: i64 = 60_000;
+    const T0: i64 = 1_000_000;
+
+    /// Labelers `ann` and `bob`, and `pairs` ready pairs (each wanting `wanted` labels, with
+    /// a repeat each if `repeats`) over trajectories of returns 0, 1, 2, ...
+    pub(crate) struct Fixture {
+        pub pool: SqlitePool,
+        pub ann: i64,
+        pub bob: i64,
+        pub added: catalog::AddedBatch,
+        pub rng: ChaCha20Rng,
+    }
+
+    pub(crate) async fn fixture(pairs: usize, wanted: u32, repeats: bool) -> Fixture {
+        let pool = memory_pool().await;
+        let ann = auth::create_labeler(&pool, "ann", auth::INVITE_TTL_MS)
+            .await
+            .unwrap()
+            .labeler
+            .id;
+        let bob = auth::create_labeler(&pool, "bob", auth::INVITE_TTL_MS)
+            .await
+            .unwrap()
+            .labeler
+            .id;
+        let trajectories = (0..2 * pairs)
+            .map(|i| NewTrajectory {
+                object: format!("obj{i}"),
+                seed: i as u64,
+                policy_seed: None,
+                temperature: None,
+                steps: 10,
+                episode_return: i as f64,
+                label_score: i as f64,
+                terminated: false,
+                truncated: true,
+                video: Some((format!("v{i}"), format!("p{i}"))),
+            })
+            .collect();
+        let batch = NewBatch {
+            env_id: "Pusher-v5".into(),
+            policy: "test".into(),
+            policy_config: None,
+            temperature: None,
+            source: "unit test".into(),
+            wanted,
+            trajectories,
+            pairs: (0..pairs)
+                .map(|i| NewPair {
+                    a: 2 * i,
+                    b: 2 * i + 1,
+                    seed: i as u64,
+                    gold: false,
+                    repeat: repeats,
+                })
+                .collect(),
+        };
+        let added = catalog::add_batch(&pool, &batch).await.unwrap();
+        Fixture {
+            pool,
+            ann,
+            bob,
+            added,
+            rng: ChaCha20Rng::seed_from_u64(7),
+        }
+    }
+
+    impl Fixture {
+        async fn conn(&self) -> PoolConnection<sqlx::Sqlite> {
+            self.pool.acquire().await.unwrap()
+        }
+    }
+
+    pub(crate) fn answer(assignment: &str, choice: Choice) -> Submission {
+        Submission {
+            assignment: assignment.to_string(),
+            choice,
+            key: "1".into(),
+            decision_ms: 1234,
+        }
+    }
+
+    async fn scalar(c: &mut SqliteConnection, sql: &str) -> i64 {
+        sqlx::query_scalar(sql).fetch_one(&mut *c).await.unwrap()
+    }
+
+    #[tokio::test]
+    async fn a_lease_tops_up_to_want_and_holds_what_it_leased() {
+        let mut f = fixture(3, 1, false).await;
+        let mut c = f.conn().await;
+        let gap = RepeatGap::default();
+        let held = lease(&mut c, &mut f.rng, f.ann, 2, T0, LEASE, gap)
+            .await
+            .unwrap();
+        assert_eq!(held.len(), 2);
+        assert!(held.iter().all(|a| a.lease_until == T0 + LEASE));
+        assert_ne!(held[0].id, held[1].id);
+        // Asking again hands back the same two, oldest first, and claims nothing new.
+        let again = lease(&mut c, &mut f.rng, f.ann, 2, T0 + 1, LEASE, gap)
+            .await
+            .unwrap();
+        assert_eq!(again, held);
+        assert_eq!(scalar(&mut c, "SELECT SUM(taken) FROM pairs").await, 2);
+        // One label wanted per pair: bob gets the one pair left, no more.
+        let bobs = lease(&mut c, &mut f.rng, f.bob, 2, T0, LEASE, gap)
+            .await
+            .unwrap();
+        assert_eq!(bobs.len(), 1);
+        assert_eq!(
+            scalar(&mut c, "SELECT COUNT(*) FROM pairs WHERE taken < wanted").await,
+            0
+        );
+    }
+
+    #[tokio::test]
+    async fn a_labeler_never_gets_a_pair_twice() {
+        // Two labels wanted: both labelers may get the pair, each once.
+        let mut f = fixture(1, 2, false).await;
+        let mut c = f.conn().await;
+        let gap = RepeatGap::default();
+        let first = lease(&mut c, &mut f.rng, f.ann, 1, T0, LEASE, gap)
+            .await
+            .unwrap();
+        submit(&mut c, f.ann, &answer(&first[0].id, Choice::Left), T0 + 10)
+            .await
+            .unwrap();
+        let after = lease(&mut c, &mut f.rng, f.ann, 1, T0 + 20, LEASE, gap)
+            .await
+            .unwrap();
+        assert!(after.is_empty(), "ann answered the only pair: {after:?}");
+        let bobs = lease(&mut c, &mut f.rng, f.bob, 1, T0 + 20, LEASE, gap)
+            .await
+            .unwrap();
+        assert_eq!(bobs.len(), 1);
+    }
+
+    #[tokio::test]
+    async fn an_answer_records_the_chosen_trajectory_by_side() {
+        let mut f = fixture(1, 1, false).await;
+        let mut c = f.conn().await;
+        let held = lease(
+            &mut c,
+            &mut f.rng,
+            f.ann,
+            1,
+            T0,
+            LEASE,
+            RepeatGap::default(),
+        )
+        .await
+        .unwrap();
+        let receipt = submit(&mut c, f.ann, &answer(&held[0].id, Choice::Right), T0 + 5)
+            .await
+            .unwrap();
+        assert_eq!(
+            receipt,
+            Receipt {
+                assignment: held[0].id.clone(),
+                choice: Choice::Right,
+                replayed: false
+            }
+        );
+        let left: LeftIs = sqlx::query_scalar("SELECT left_is FROM assignments")
+            .fetch_one(&mut *c)
+            .await
+            .unwrap();
+        let (ta, tb) = (f.added.trajectories[0], f.added.trajectories[1]);
+        let right = if left == LeftIs::A { tb } else { ta };
+        let (choice, chosen, side, state): (Choice, Option<i64>, LeftIs, AssignmentState) =
+            sqlx::query_as(
+                "SELECT l.choice, l.chosen_traj, l.left_is, a.state FROM labels l \
+                 JOIN assignments a ON a.id = l.assignment_id",
+            )
+            .fetch_one(&mut *c)
+            .await
+            .unwrap();
+        assert_eq!(
+            (choice, chosen, side, state),
+            (Choice::Right, Some(right), left, AssignmentState::Answered)
+        );
+        // A tie names no trajectory.
+        let mut g = fixture(1, 1, false).await;
+        let mut d = g.conn().await;
+        let held = lease(
+            &mut d,
+            &mut g.rng,
+            g.ann,
+            1,
+            T0,
+            LEASE,
+            RepeatGap::default(),
+        )
+        .await
+        .unwrap();
+        submit(&mut d, g.ann, &answer(&held[0].id, Choice::Equal), T0 + 5)
+            .await
+            .unwrap();
+        assert_eq!(
+            scalar(
+                &mut d,
+                "SELECT COUNT(*) FROM labels WHERE chosen_traj IS NULL"
+            )
+            .await,
+            1
+        );
+    }
+
+    #[tokio::test]
+    async fn a_repeated_answer_replays_and_a_different_one_is_refused() {
+        let mut f = fixture(1, 1, false).await;
+        let mut c = f.conn().await;
+        let held = lease(
+            &mut c,
+            &mut f.rng,
+            f.ann,
+            1,
+            T0,
+            LEASE,
+            RepeatGap::default(),
+        )
+        .await
+        .unwrap();
+        let id = held[0].id.clone();
+        submit(&mut c, f.ann, &answer(&id, Choice::Left), T0 + 5)
+            .await
+            .unwrap();
+        let again = submit(&mut c, f.ann, &answer(&id, Choice::Left), T0 + 6)
+            .await
+            .unwrap();
+        assert!(again.replayed);
+        assert_eq!(scalar(&mut c, "SELECT COUNT(*) FROM labels").await, 1);
+        let other = submit(&mut c, f.ann, &answer(&id, Choice::Right), T0 + 7).await;
+        assert_eq!(
+            other,
+            Err(LabelError::AlreadyAnswered {
+                assignment: id,
+                previous: "left".into()
+            })
+        );
+        assert_eq!(scalar(&mut c, "SELECT COUNT(*) FROM labels").await, 1);
+    }
+
+    #[tokio::test]
+    async fn only_the_holder_may_answer_a_known_assignment() {
+        let mut f = fixture(1, 1, false).await;
+        let mut c = f.conn().await;
+        let held = lease(
+            &mut c,
+            &mut f.rng,
+            f.ann,
+            1,
+            T0,
+            LEASE,
+            RepeatGap::default(),
+        )
+        .await
+        .unwrap();
+        let id = held[0].id.clone();
+        assert_eq!(
+            submit(&mut c, f.bob, &answer(&id, Choice::Left), T0 + 5).await,
+            Err(LabelError::Foreign(id.clone()))
+        );
+        assert_eq!(
+            submit(&mut c, f.ann, &answer("nope", Choice::Left), T0 + 5).await,
+            Err(LabelError::NoSuchAssignment("nope".into()))
+        );
+        assert_eq!(scalar(&mut c, "SELECT COUNT(*) FROM labels").await, 0);
+    }
+
+    #[tokio::test]
+    async fn an_expired_lease_refuses_the_answer_and_frees_the_pair() {
+        let mut f = fixture(1, 1, false).await;
+        let mut c = f.conn().await;
+        let gap = RepeatGap::default();
+        let held = lease(&mut c, &mut f.rng, f.ann, 1, T0, LEASE, gap)
+            .await
+            .unwrap();
+        let id = held[0].id.clone();
+        let late = T0 + LEASE + 1;
+        // Past its lease but not yet swept: still refused.
+        assert_eq!(
+            submit(&mut c, f.ann, &answer(&id, Choice::Left), late).await,
+            Err(LabelError::Expired(id.clone()))
+        );
+        // The sweep takes only leases that ended before its time.
+        assert_eq!(expire_leases(&mut c, T0 + LEASE).await.unwrap(), 0);
+        assert_eq!(expire_leases(&mut c, late).await.unwrap(), 1);
+        assert_eq!(
+            submit(&mut c, f.ann, &answer(&id, Choice::Left), T0 + 10).await,
+            Err(LabelError::Expired(id.clone())),
+            "a swept lease stays expired"
+        );
+        assert_eq!(scalar(&mut c, "SELECT taken FROM pairs").await, 0);
+        // The slot went back: bob gets the pair.
+        let bobs = lease(&mut c, &mut f.rng, f.bob, 1, late, LEASE, gap)
+            .await
+            .unwrap();
+        assert_eq!(bobs.len(), 1);
+        assert_eq!(scalar(&mut c, "SELECT COUNT(*) FROM labels").await, 0);
+    }
+
+    #[tokio::test]
+    async fn undo_reopens_the_last_answer_within_its_window() {
+        let mut f = fixture(1, 1, false).await;
+        let mut c = f.conn().await;
+        let window = 30_000;
+        assert_eq!(
+            undo(&mut c, f.ann, T0, window, LEASE).await,
+            Err(LabelError::NothingToUndo { window_s: 30 })
+        );
+        let held = lease(
+            &mut c,
+            &mut f.rng,
+            f.ann,
+            1,
+            T0,
+            LEASE,
+            RepeatGap::default(),
+        )
+        .await
+        .unwrap();
+        let id = held[0].id.clone();
+        submit(&mut c, f.ann, &answer(&id, Choice::Left), T0 + 5)
+            .await
+            .unwrap();
+        let reopened = undo(&mut c, f.ann, T0 + 100, window, LEASE).await.unwrap();
+        assert_eq!(
+            reopened,
+            AssignmentView {
+                id: id.clone(),
+                lease_until: T0 + 100 + LEASE
+            }
+        );
+        assert_eq!(
+            scalar(
+                &mut c,
+                "SELECT COUNT(*) FROM labels WHERE undone_at IS NULL"
+            )
+            .await,
+            0
+        );
+        // Open again: a different answer now goes in.
+        let r = submit(&mut c, f.ann, &answer(&id, Choice::Right), T0 + 200)
+            .await
+            .unwrap();
+        assert!(!r.replayed);
+        // Too late to undo that one.
+        assert_eq!(
+            undo(&mut c, f.ann, T0 + 200 + window + 1, window, LEASE).await,
+            Err(LabelError::NothingToUndo { window_s: 30 })
+        );
+        assert_eq!(
+            scalar(
+                &mut c,
+                "SELECT COUNT(*) FROM labels WHERE undone_at IS NULL"
+            )
+            .await,
+            1
+        );
+    }
+
+    #[tokio::test]
+    async fn a_repeat_waits_for_the_gap_after_its_original() {
+        // One pair and its repeat: with the default gap the labeler gets only one of them.
+        let mut f = fixture(1, 1, true).await;
+        let mut c = f.conn().await;
+        assert_eq!(f.added.repeats.len(), 1);
+        let held = lease(
+            &mut c,
+            &mut f.rng,
+            f.ann,
+            2,
+            T0,
+            LEASE,
+            RepeatGap::default(),
+        )
+        .await
+        .unwrap();
+        assert_eq!(held.len(), 1);
+        // Once the original is older than the gap's time, the repeat comes.
+        let gap = RepeatGap { pairs: 20, ms: 10 };
+        let later = lease(&mut c, &mut f.rng, f.ann, 2, T0 + 11, LEASE, gap)
+            .await
+            .unwrap();
+        assert_eq!(later.len(), 2);
+    }
+
+    #[test]
+    fn spellings_match_the_schema() {
+        for (c, s) in [
+            (Choice::Left, "\"left\""),
+            (Choice::CantTell, "\"cant_tell\""),
+        ] {
+            assert_eq!(serde_json::to_string(&c).unwrap(), s);
+            assert_eq!(format!("\"{}\"", c.as_str()), s);
+        }
+        assert_eq!(
+            serde_json::to_string(&AssignmentState::Expired).unwrap(),
+            "\"expired\""
+        );
+    }
 }
