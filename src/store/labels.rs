@@ -188,7 +188,7 @@ pub async fn lease(
 ) -> Result<Vec<AssignmentView>, LabelError> {
     let mut held: Vec<AssignmentView> = sqlx::query_as(
         "SELECT public_id AS id, lease_until FROM assignments WHERE labeler_id = ?1 \
-         AND state = 'open' AND lease_until >= ?2 ORDER BY leased_at, id",
+         AND state = 'open' AND lease_until >= ?2 ORDER BY leased_at, assignments.id",
     )
     .bind(labeler)
     .bind(now)
