@@ -59,6 +59,25 @@ impl JobSpec {
                         .fits(&format!("train_ppo with {} envs", p.ppo.n_envs), m)?;
                 }
             }
+            JobSpec::TrainSac(t) => {
+                range("total_steps", t.sac.total_steps, 1, MAX_STEPS)?;
+                range("buffer_size", t.sac.buffer_size, 1, MAX_STEPS)?;
+                range("batch", t.sac.batch, 1, MAX_BATCH)?;
+                range("utd", t.sac.utd, 1, 64)?;
+                range("log_every", t.sac.log_every, 1, MAX_STEPS)?;
+                range("eval_episodes", t.eval_episodes, 0, MAX_EPISODES)?;
+                if let Ok(e) = EnvSpec::new(t.env).build() {
+                    Estimate::sac(
+                        t.sac.buffer_size.min(t.sac.total_steps),
+                        e.obs_dim(),
+                        e.action_space().dim(),
+                    )
+                    .fits(
+                        &format!("train_sac with a {}-transition buffer", t.sac.buffer_size),
+                        m,
+                    )?;
+                }
+            }
             JobSpec::Evaluate(e) => range("episodes", e.episodes, 2, MAX_EPISODES)?,
             JobSpec::ImportMinari(_) => {}
             JobSpec::RenderPairs(r) => range("pairs", r.pairs, 1, 10_000)?,
@@ -158,6 +177,28 @@ impl JobSpec {
             }
             JobSpec::TrainBc(b) => exists("demonstrations", &b.data),
             JobSpec::TrainPpo(_) => Ok(()),
+            JobSpec::TrainSac(t) => {
+                let ok = !t.run.is_empty()
+                    && t.run.len() <= 64
+                    && t.run
+                        .chars()
+                        .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
+                if !ok {
+                    return Err(format!(
+                        "run must be 1 to 64 letters, digits, '-' or '_', got {:?}",
+                        t.run
+                    ));
+                }
+                if let Ok(e) = EnvSpec::new(t.env).build()
+                    && !matches!(e.action_space(), crate::sim::ActionSpace::Box { .. })
+                {
+                    return Err(format!(
+                        "SAC needs Box actions; {} has discrete ones",
+                        t.env
+                    ));
+                }
+                Ok(())
+            }
             JobSpec::Evaluate(e) => exists("checkpoint", &e.checkpoint),
             JobSpec::ImportMinari(m) => exists("dataset", &m.dataset),
             JobSpec::ActiveLearning(a) => {

@@ -149,6 +149,17 @@ impl Estimate {
         }
     }
 
+    /// SAC's replay buffer (observations, next observations, actions, reward and termination
+    /// as f32) plus about 50 MB of networks and env, held in memory and written with each
+    /// resume checkpoint (twice while one replaces the other).
+    pub fn sac(buffer: usize, obs_dim: usize, act_dim: usize) -> Estimate {
+        let bytes = (buffer as u64).saturating_mul(4 * (2 * obs_dim + act_dim + 2) as u64);
+        Estimate {
+            memory: bytes.saturating_add(50_000_000),
+            disk: bytes.saturating_mul(2),
+        }
+    }
+
     /// Refuses what does not fit in this machine's free memory and disk shares.
     pub fn fits(self, what: &str, m: &Machine) -> Result<(), String> {
         let gb = |b: u64| b as f64 / 1e9;

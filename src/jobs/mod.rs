@@ -32,6 +32,7 @@ pub fn run(ctx: &Ctx, spec: &JobSpec) -> Result<(), JobEnd> {
         JobSpec::DpoSearch(s) => train::dpo_search(ctx, s),
         JobSpec::TrainBc(b) => train::bc(ctx, b),
         JobSpec::TrainPpo(p) => train::ppo(ctx, p),
+        JobSpec::TrainSac(t) => train::sac(ctx, t),
         JobSpec::Evaluate(e) => train::eval(ctx, e),
         JobSpec::ActiveLearning(a) => active::active_learning(ctx, a),
     }

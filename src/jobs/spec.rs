@@ -10,6 +10,7 @@ use crate::data::prefs::Score;
 use crate::learn::bc::BcConfig;
 use crate::learn::dpo::{DpoConfig, DpoLoss, Variant};
 use crate::learn::ppo::PpoConfig;
+use crate::learn::sac::SacConfig;
 use crate::learn::search::SearchSpace;
 use crate::learn::select::Strategy;
 use crate::project::dataset::Sources;
@@ -24,6 +25,7 @@ pub enum JobSpec {
     TrainDpo(TrainDpo),
     TrainBc(TrainBc),
     TrainPpo(TrainPpo),
+    TrainSac(TrainSac),
     Evaluate(Evaluate),
     ImportMinari(ImportMinari),
     RenderPairs(RenderPairs),
@@ -142,6 +144,35 @@ impl Default for TrainPpo {
             env: EnvId::PusherV5,
             ppo: PpoConfig::default(),
             eval_episodes: 20,
+        }
+    }
+}
+
+/// SAC from scratch into a named run, `<data>/runs/<run>/`: the deterministic actor as a
+/// checkpoint, `metrics.json`, and the resume state in `resume/`. A run that exists is resumed
+/// where its last checkpoint left it (bit for bit as if never stopped), so a cancelled, failed
+/// or killed job loses at most `checkpoint_every` steps and the next job with the same `run`
+/// goes on; the settings that shape the run must then be the same. Every `SacConfig` field is a
+/// parameter (`total_steps`: how far the run goes).
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(default)]
+pub struct TrainSac {
+    pub env: EnvId,
+    /// The run's name: letters, digits, `-` and `_`.
+    pub run: String,
+    #[serde(flatten)]
+    pub sac: SacConfig,
+    /// Deterministic evaluation episodes at the end (seeds 1,000,000..), a results-table row.
+    pub eval_episodes: usize,
+}
+
+impl Default for TrainSac {
+    fn default() -> Self {
+        TrainSac {
+            env: EnvId::HumanoidV5,
+            run: String::new(),
+            sac: SacConfig::default(),
+            eval_episodes: 10,
         }
     }
 }
@@ -364,6 +395,7 @@ pub fn defaults() -> Value {
         JobSpec::TrainDpo(Default::default()),
         JobSpec::TrainBc(Default::default()),
         JobSpec::TrainPpo(Default::default()),
+        JobSpec::TrainSac(Default::default()),
         JobSpec::Evaluate(Default::default()),
         JobSpec::ImportMinari(Default::default()),
         JobSpec::ActiveLearning(Default::default()),
@@ -385,6 +417,7 @@ impl JobSpec {
             JobSpec::TrainDpo(_) => "train_dpo",
             JobSpec::TrainBc(_) => "train_bc",
             JobSpec::TrainPpo(_) => "train_ppo",
+            JobSpec::TrainSac(_) => "train_sac",
             JobSpec::Evaluate(_) => "evaluate",
             JobSpec::ImportMinari(_) => "import_minari",
             JobSpec::RenderPairs(_) => "render_pairs",
@@ -502,5 +535,25 @@ mod tests {
             let s = JobSpec::parse(v.clone()).unwrap();
             assert_eq!(serde_json::to_value(&s).unwrap(), v, "{kind}");
         }
+    }
+
+    #[test]
+    fn the_openapi_document_names_every_kind() {
+        fn kinds(v: &Value) -> Option<Vec<String>> {
+            if let Some(e) = v.pointer("/properties/kind/enum") {
+                return serde_json::from_value(e.clone()).ok();
+            }
+            match v {
+                Value::Object(m) => m.values().find_map(kinds),
+                Value::Array(a) => a.iter().find_map(kinds),
+                _ => None,
+            }
+        }
+        let doc: Value = serde_json::from_str(include_str!("../web/openapi.json")).unwrap();
+        let mut listed = kinds(&doc).expect("a kind enum");
+        let mut known: Vec<String> = defaults().as_object().unwrap().keys().cloned().collect();
+        listed.sort();
+        known.sort();
+        assert_eq!(listed, known);
     }
 }

@@ -9,11 +9,12 @@ use serde_json::json;
 use super::ctx::{
     Ctx, JobEnd, canonical, evaluate_against_base, preferences, save_checkpoint, stop,
 };
-use super::spec::{DpoSearch, Evaluate, TrainBc, TrainDpo, TrainPpo};
+use super::spec::{DpoSearch, Evaluate, TrainBc, TrainDpo, TrainPpo, TrainSac};
 use crate::learn::bc::train_bc;
 use crate::learn::dpo::train_dpo;
 use crate::learn::eval::{EvalConfig, evaluate};
 use crate::learn::ppo::train_ppo;
+use crate::learn::sac::{resume_dir, train_sac};
 use crate::learn::search::search;
 use crate::sim::EnvSpec;
 
@@ -191,6 +192,65 @@ pub(super) fn ppo(ctx: &Ctx, p: &TrainPpo) -> Result<(), JobEnd> {
     Ok(())
 }
 
+pub(super) fn sac(ctx: &Ctx, t: &TrainSac) -> Result<(), JobEnd> {
+    let runs = ctx.objects.root().join("runs");
+    std::fs::create_dir_all(&runs)?;
+    let out = runs.join(&t.run);
+    // One job at a time per run: the lock goes with the process, however it ends.
+    let _lock = lock_run(&runs.join(format!("{}.lock", t.run)))
+        .map_err(|e| JobEnd::failed(format!("run {:?}: {e}", t.run)))?;
+    let resume = resume_dir(&out).is_some();
+    let steps = t.sac.total_steps;
+    ctx.log(if resume {
+        format!(
+            "SAC on {}: resuming run {} ({})",
+            t.env,
+            t.run,
+            out.display()
+        )
+    } else {
+        format!("SAC on {}: new run {} ({})", t.env, t.run, out.display())
+    });
+    let r = train_sac(EnvSpec::new(t.env), &t.sac, &out, resume, |l| {
+        if let Some(r) = l.mean_episode_return {
+            ctx.point("episode_return", l.steps as f64, r);
+        }
+        if let Some(q) = l.q_loss {
+            ctx.point("q_loss", l.steps as f64, q);
+        }
+        ctx.progress(
+            0.95 * l.steps as f64 / steps as f64,
+            &format!("{} steps ({:.0}/s)", l.steps, l.steps_per_second),
+        )
+    });
+    let result = stop(r, ctx.cancelled())?;
+    ctx.summary("steps", json!(result.steps));
+    ctx.summary("resumed_from", json!(result.resumed_from));
+    ctx.artifact(
+        "checkpoint",
+        &out,
+        Some(t.env.as_str()),
+        &format!("SAC actor, run {}, {} steps", t.run, result.steps),
+    )?;
+    if t.eval_episodes >= 2 {
+        if ctx.progress(0.95, "evaluate").is_break() {
+            return Err(JobEnd::Cancelled);
+        }
+        let e = evaluate(&out, &EvalConfig::greedy(t.eval_episodes, 1_000_000))?;
+        ctx.evaluation(
+            &format!("SAC run {} at {} steps", t.run, result.steps),
+            None,
+            &e,
+        )?;
+        ctx.summary("eval_return", json!(e.mean_return));
+        ctx.log(format!(
+            "evaluation over {} episodes (seeds 1000000..): {:.3} ± {:.3}, mean length {:.1}",
+            e.episodes, e.mean_return, e.ci95, e.mean_length
+        ));
+    }
+    Ok(())
+}
+
 pub(super) fn eval(ctx: &Ctx, e: &Evaluate) -> Result<(), JobEnd> {
     let _ = ctx.progress(0.0, "evaluate");
     let checkpoint = canonical(&e.checkpoint);
@@ -211,4 +271,21 @@ pub(super) fn eval(ctx: &Ctx, e: &Evaluate) -> Result<(), JobEnd> {
         checkpoint, s.mean_return, s.ci95, e.episodes
     ));
     Ok(())
+}
+
+/// An exclusive `flock` on `path`, held while the returned file is open.
+fn lock_run(path: &Path) -> Result<std::fs::File, String> {
+    use std::os::fd::AsRawFd;
+    let f = std::fs::OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(path)
+        .map_err(|e| format!("cannot open {}: {e}", path.display()))?;
+    // SAFETY: a valid open descriptor; flock only takes an advisory lock on it.
+    let r = unsafe { libc::flock(f.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) };
+    if r != 0 {
+        return Err("another job is training this run now".into());
+    }
+    Ok(f)
 }

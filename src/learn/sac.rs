@@ -41,6 +41,7 @@ use crate::sim::{Action, ActionSpace, Env, EnvSpec, SimError};
 /// SAC's settings, Stable-Baselines3's MuJoCo defaults: each default is in `impl Default`
 /// below; `train sac` takes its flags from here.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize, clap::Args)]
+#[serde(default)]
 pub struct SacConfig {
     /// Environment steps in total; a resumed run goes on until this count.
     #[arg(long = "steps", default_value_t = SacConfig::default().total_steps)]

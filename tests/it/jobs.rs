@@ -520,3 +520,66 @@ async fn the_server_renders_ahead_of_the_labelers_and_never_renders_synthetic_on
     // And they still have synthetic labels.
     assert_eq!(export(b, "source=synthetic").await.len(), PAIRS + 4);
 }
+
+/// A `train_sac` job trains a named run; the next job with that name resumes it where the
+/// first one stopped, and a second job cannot train the same run at once.
+#[tokio::test(flavor = "multi_thread")]
+async fn a_sac_run_goes_on_across_jobs() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = project(dir.path());
+    let server = start(&data, &[]);
+    let b = &server.base;
+    let params = |steps: usize| {
+        json!({"env": "Pusher-v5", "run": "pusher-a", "total_steps": steps, "buffer_size": 2000,
+               "learning_starts": 200, "batch": 32, "hidden": [32, 32], "checkpoint_every": 300,
+               "log_every": 100, "eval_episodes": 2})
+    };
+    let first = launch(b, "train_sac", params(600)).await;
+    let v = wait_job(b, first, 300).await;
+    assert_eq!(v["job"]["state"], "succeeded", "{v}");
+    assert_eq!(v["job"]["metrics"]["summary"]["steps"], 600, "{v}");
+    assert_eq!(v["job"]["metrics"]["summary"]["resumed_from"], 0, "{v}");
+    assert!(data.join("runs/pusher-a/resume").is_dir());
+    let second = launch(b, "train_sac", params(900)).await;
+    let v = wait_job(b, second, 300).await;
+    assert_eq!(v["job"]["state"], "succeeded", "{v}");
+    assert_eq!(v["job"]["metrics"]["summary"]["resumed_from"], 600, "{v}");
+    assert_eq!(v["job"]["metrics"]["summary"]["steps"], 900, "{v}");
+    let logs = v["logs"].to_string();
+    assert!(logs.contains("resuming run pusher-a"), "{logs}");
+    // While something holds the run's lock, a job for it fails and says why.
+    let lock = std::fs::File::create(data.join("runs/pusher-a.lock")).unwrap();
+    use std::os::fd::AsRawFd;
+    // SAFETY: a valid open descriptor.
+    assert_eq!(
+        unsafe { libc::flock(lock.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) },
+        0
+    );
+    let third = launch(b, "train_sac", params(1200)).await;
+    let v = wait_job(b, third, 120).await;
+    assert_eq!(v["job"]["state"], "failed", "{v}");
+    assert!(
+        v["job"]["error"]
+            .as_str()
+            .unwrap_or_default()
+            .contains("another job is training this run now"),
+        "{v}"
+    );
+    drop(lock);
+    // A bad run name or a discrete env is refused before queueing.
+    let (s, e) = api_post(
+        b,
+        "/api/v1/jobs",
+        json!({"kind": "train_sac", "params": {"run": "../x"}}),
+    )
+    .await;
+    assert_eq!(s, 422, "{e}");
+    assert!(e.to_string().contains("run must be"), "{e}");
+    let (s, e) = api_post(
+        b,
+        "/api/v1/jobs",
+        json!({"kind": "train_sac", "params": {"run": "c", "env": "CartPole-v1"}}),
+    )
+    .await;
+    assert_eq!(s, 422, "{e}");
+}
