@@ -20,7 +20,7 @@ use pairlab::policy::{GaussianMlp, GaussianPolicy};
 use pairlab::sim::rng::NpRandom;
 use pairlab::sim::{EnvId, EnvSpec};
 
-// As in the pairlab binary: see src/main.rs.
+// As in the pairlab binary: see src/bin/pairlab/main.rs.
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
