@@ -143,8 +143,8 @@ fn runtime() -> anyhow::Result<tokio::runtime::Runtime> {
         .build()?)
 }
 
-pub fn serve(a: ServeArgs) -> anyhow::Result<()> {
-    let config = a.server_config()?;
+/// Log lines on stderr, `RUST_LOG` or pairlab's info level.
+fn init_logging() {
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
@@ -152,6 +152,11 @@ pub fn serve(a: ServeArgs) -> anyhow::Result<()> {
         )
         .with_writer(std::io::stderr)
         .init();
+}
+
+pub fn serve(a: ServeArgs) -> anyhow::Result<()> {
+    let config = a.server_config()?;
+    init_logging();
     runtime()?.block_on(async {
         let p = web::prepare(config.clone()).await?;
         let addr = p.listener.local_addr()?;
@@ -192,13 +197,7 @@ pub struct WorkerArgs {
 pub fn worker(a: WorkerArgs) -> anyhow::Result<()> {
     let file = a.project.file()?;
     let (data, database) = a.project.resolve(&file);
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| "pairlab=info".into()),
-        )
-        .with_writer(std::io::stderr)
-        .init();
+    init_logging();
     runtime()?.block_on(async {
         let objects =
             Objects::open(&data).with_context(|| format!("data dir {}", data.display()))?;
