@@ -17,7 +17,7 @@ use std::str::FromStr;
 
 use rayon::prelude::*;
 
-use crate::data::trajectory::{Actions, JsonlWriter, Trajectory, TrajectoryError};
+use crate::data::trajectory::{Actions, Trajectory, TrajectoryError, TrajectoryWriter};
 use crate::policy::{Policy, PolicyError, perturb};
 use crate::sim::rng::NpRandom;
 use crate::sim::{Action, ActionSpace, Env, EnvId, EnvSpec, SimError};
@@ -480,14 +480,15 @@ pub fn rollout_with(
     Ok(summary.finish(&returns))
 }
 
-/// `pairlab rollout`: runs episodes and writes them to `out` as JSON lines, atomically.
+/// `pairlab rollout`: runs episodes and writes them to `out` (Parquet or JSON lines, by its
+/// extension), atomically.
 /// `progress` is called with the number of episodes written so far.
 pub fn rollout_to_file(
     config: &RolloutConfig,
     out: &Path,
     progress: impl Fn(usize),
 ) -> Result<RolloutSummary, RolloutError> {
-    let mut writer = JsonlWriter::create(out)?;
+    let mut writer = TrajectoryWriter::create(out)?;
     let mut written = 0;
     let summary = rollout(config, |t| {
         writer.write(t)?;

@@ -20,7 +20,7 @@ use std::path::{Path, PathBuf};
 use hdf5::types::{FloatSize, TypeDescriptor};
 use hdf5_metno as hdf5;
 
-use super::trajectory::{Actions, JsonlWriter, Trajectory, TrajectoryError};
+use super::trajectory::{Actions, Trajectory, TrajectoryError, TrajectoryWriter};
 use crate::sim::{Action, Env, EnvId, EnvSpec, SimError};
 
 #[derive(Debug, thiserror::Error)]
@@ -127,20 +127,20 @@ pub fn read_dataset(dir: &Path) -> Result<MinariImport, MinariError> {
     })
 }
 
-/// Imports a dataset into a pairlab trajectory file, one episode at a time (a large dataset
+/// Imports a dataset into a pairlab trajectory file (Parquet or JSON lines, by `out`'s name), one episode at a time (a large dataset
 /// is never held in memory whole), written atomically: on any error the target is left as it
 /// was. `progress` sees (episodes done, episodes in all).
-pub fn import_to_jsonl(
+pub fn import_to_file(
     dir: &Path,
     out: &Path,
     mut progress: impl FnMut(usize, usize),
 ) -> Result<MinariSummary, MinariError> {
-    let mut w: Option<JsonlWriter> = None;
+    let mut w: Option<TrajectoryWriter> = None;
     let summary = visit(dir, &mut |t, done, total| {
         // Created only once the metadata passed its checks.
         let writer = match &mut w {
             Some(w) => w,
-            None => w.insert(JsonlWriter::create(out)?),
+            None => w.insert(TrajectoryWriter::create(out)?),
         };
         writer.write(&t)?;
         progress(done, total);
@@ -149,7 +149,7 @@ pub fn import_to_jsonl(
     match w {
         Some(w) => w.finish()?,
         // No episode at all: still an (empty) file, written the same way.
-        None => JsonlWriter::create(out)?.finish()?,
+        None => TrajectoryWriter::create(out)?.finish()?,
     }
     Ok(summary)
 }

@@ -1,7 +1,8 @@
-//! Data formats: trajectories (JSON lines), the Minari (HDF5) import, the data dir's
+//! Data formats: trajectories (Parquet and JSON lines), the Minari (HDF5) import, the data dir's
 //! content-addressed objects, the preference-dataset export views, and evaluation records with
 //! their statistics.
 
+pub mod columnar;
 pub mod evaluation;
 pub mod export;
 pub mod minari;

@@ -7,6 +7,8 @@ use std::path::{Path, PathBuf};
 
 use sha2::{Digest, Sha256};
 
+use crate::data::trajectory::Trajectory;
+
 #[derive(Debug, thiserror::Error)]
 pub enum ObjectError {
     #[error("{path}: {source}")]
@@ -18,10 +20,14 @@ pub enum ObjectError {
     BadId(String),
     #[error("not an object kind: {0:?}")]
     BadKind(String),
+    #[error(transparent)]
+    Trajectory(#[from] crate::data::trajectory::TrajectoryError),
+    #[error("cannot store the trajectory as Parquet: {0}")]
+    Encode(String),
 }
 
 /// Kinds of object files (the extension).
-pub const KINDS: [&str; 3] = ["json", "mp4", "png"];
+pub const KINDS: [&str; 4] = ["json", "mp4", "parquet", "png"];
 
 #[derive(Clone, Debug)]
 pub struct Objects {
@@ -108,6 +114,30 @@ impl Objects {
     pub fn read(&self, id: &str, kind: &str) -> Result<Vec<u8>, ObjectError> {
         let p = self.path(id, kind)?;
         std::fs::read(&p).map_err(io(&p))
+    }
+
+    /// Stores a trajectory in the store's format (a one-row Parquet file); returns its id.
+    pub fn put_trajectory(&self, t: &Trajectory) -> Result<String, ObjectError> {
+        let bytes = crate::data::columnar::encode(t).map_err(ObjectError::Encode)?;
+        self.put(&bytes, "parquet")
+    }
+
+    /// Where trajectory `id` is: its Parquet object, or the JSON object of a data dir written
+    /// before the store was Parquet (`pairlab migrate` converts those).
+    pub fn trajectory_path(&self, id: &str) -> Result<PathBuf, ObjectError> {
+        let p = self.path(id, "parquet")?;
+        if p.exists() {
+            return Ok(p);
+        }
+        let json = self.path(id, "json")?;
+        Ok(if json.exists() { json } else { p })
+    }
+
+    /// Trajectory `id`, read and checked.
+    pub fn read_trajectory(&self, id: &str) -> Result<Trajectory, ObjectError> {
+        let p = self.trajectory_path(id)?;
+        let bytes = std::fs::read(&p).map_err(io(&p))?;
+        Ok(crate::data::trajectory::decode_object(&bytes, &p)?)
     }
 }
 

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::data::trajectory::{JsonlWriter, Trajectory, TrajectoryError, read_jsonl};
+use crate::data::trajectory::{JsonlWriter, Trajectory, TrajectoryError, read_file};
 
 /// Where a trajectory of a pair is.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -131,7 +131,7 @@ pub fn load_pairs(path: &Path) -> Result<Vec<LoadedPair>, PrefsError> {
                         base.join(file)
                     };
                     if !files.contains_key(&full) {
-                        let t = read_jsonl(&full)?;
+                        let t = read_file(&full)?;
                         files.insert(full.clone(), t);
                     }
                     let trajs = &files[&full];
@@ -204,7 +204,7 @@ impl Score {
 /// without the noise's own control cost); equal scores are ties.
 /// Returns the number of pairs written.
 pub fn label_synthetic(trajectories: &Path, out: &Path, score: Score) -> Result<usize, PrefsError> {
-    let trajs = read_jsonl(trajectories)?;
+    let trajs = read_file(trajectories)?;
     let file_err = |problem: String| PrefsError::File {
         path: trajectories.to_path_buf(),
         problem,

@@ -1,4 +1,5 @@
-//! The trajectory record (see docs/formats.md) and its JSON-lines files.
+//! The trajectory record (see docs/formats.md) and its files: Parquet (`.parquet`, the store's
+//! native format, see `columnar`) and JSON lines (`.jsonl`, for import and export).
 
 use std::collections::BTreeMap;
 use std::fs::File;
@@ -215,6 +216,19 @@ pub enum TrajectoryError {
         path: PathBuf,
         source: std::io::Error,
     },
+    #[error("{path}: {problem}")]
+    Format { path: PathBuf, problem: String },
+    #[error("{path}: not a readable Parquet file")]
+    Parquet {
+        path: PathBuf,
+        source: parquet::errors::ParquetError,
+    },
+    #[error("{path}, row {row}: bad trajectory: {problem}")]
+    InvalidRow {
+        path: PathBuf,
+        row: usize,
+        problem: Box<TrajectoryError>,
+    },
     #[error("{path}, line {line}: not a trajectory")]
     Parse {
         path: PathBuf,
@@ -305,20 +319,409 @@ pub fn read_jsonl(path: &Path) -> Result<Vec<Trajectory>, TrajectoryError> {
         if line.trim().is_empty() {
             continue;
         }
-        let t: Trajectory =
-            serde_json::from_str(&line).map_err(|source| TrajectoryError::Parse {
-                path: path.to_path_buf(),
-                line: i + 1,
-                source,
-            })?;
-        t.validate().map_err(|e| TrajectoryError::Invalid {
-            path: path.to_path_buf(),
-            line: i + 1,
-            problem: Box::new(e),
-        })?;
-        out.push(t);
+        out.push(parse_line(path, i + 1, &line)?);
     }
     Ok(out)
+}
+
+/// The two trajectory file formats.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum FileFormat {
+    Jsonl,
+    Parquet,
+}
+
+impl FileFormat {
+    /// The format a file to be written gets from its name: `.parquet`, or `.jsonl` (`.ndjson`,
+    /// `.json` too).
+    pub fn for_path(path: &Path) -> Result<FileFormat, TrajectoryError> {
+        match path.extension().and_then(|e| e.to_str()) {
+            Some("parquet") => Ok(FileFormat::Parquet),
+            Some("jsonl" | "ndjson" | "json") => Ok(FileFormat::Jsonl),
+            other => Err(TrajectoryError::Format {
+                path: path.to_path_buf(),
+                problem: format!(
+                    "cannot tell the trajectory format from the extension {}: name the file .parquet or .jsonl",
+                    other
+                        .map(|e| format!(".{e}"))
+                        .unwrap_or_else(|| "(none)".into())
+                ),
+            }),
+        }
+    }
+
+    /// The format of an existing file, from its first bytes (Parquet's magic), whatever its name.
+    pub fn sniff(path: &Path) -> Result<FileFormat, TrajectoryError> {
+        use std::io::Read;
+        let io = |source| TrajectoryError::Io {
+            path: path.to_path_buf(),
+            source,
+        };
+        let mut head = [0u8; 4];
+        let mut f = File::open(path).map_err(io)?;
+        let mut n = 0;
+        while n < 4 {
+            match f.read(&mut head[n..]).map_err(io)? {
+                0 => break,
+                k => n += k,
+            }
+        }
+        Ok(if n == 4 && &head == super::columnar::MAGIC {
+            FileFormat::Parquet
+        } else {
+            FileFormat::Jsonl
+        })
+    }
+}
+
+/// Reads a trajectory file of either format, checking each trajectory.
+pub fn read_file(path: &Path) -> Result<Vec<Trajectory>, TrajectoryError> {
+    TrajectoryReader::open(path)?.collect()
+}
+
+/// The trajectories of a file, one at a time (a Parquet file is decoded a few rows at a time, so
+/// a large file is never held whole).
+pub enum TrajectoryReader {
+    Jsonl {
+        path: PathBuf,
+        lines: std::iter::Enumerate<std::io::Lines<BufReader<File>>>,
+    },
+    Parquet {
+        path: PathBuf,
+        batches: parquet::arrow::arrow_reader::ParquetRecordBatchReader,
+        pending: std::collections::VecDeque<Trajectory>,
+        row: usize,
+    },
+}
+
+impl TrajectoryReader {
+    pub fn open(path: &Path) -> Result<TrajectoryReader, TrajectoryError> {
+        let io = |source| TrajectoryError::Io {
+            path: path.to_path_buf(),
+            source,
+        };
+        let file = File::open(path).map_err(io)?;
+        Ok(match FileFormat::sniff(path)? {
+            FileFormat::Jsonl => TrajectoryReader::Jsonl {
+                path: path.to_path_buf(),
+                lines: BufReader::new(file).lines().enumerate(),
+            },
+            FileFormat::Parquet => {
+                let pq = |source| TrajectoryError::Parquet {
+                    path: path.to_path_buf(),
+                    source,
+                };
+                let builder =
+                    parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file)
+                        .map_err(pq)?;
+                super::columnar::check_schema(builder.schema()).map_err(|problem| {
+                    TrajectoryError::Format {
+                        path: path.to_path_buf(),
+                        problem,
+                    }
+                })?;
+                TrajectoryReader::Parquet {
+                    path: path.to_path_buf(),
+                    batches: builder.with_batch_size(8).build().map_err(pq)?,
+                    pending: Default::default(),
+                    row: 0,
+                }
+            }
+        })
+    }
+}
+
+impl Iterator for TrajectoryReader {
+    type Item = Result<Trajectory, TrajectoryError>;
+
+    fn next(&mut self) -> Option<Self::Item> {
+        match self {
+            TrajectoryReader::Jsonl { path, lines } => loop {
+                let (i, line) = lines.next()?;
+                let line = match line {
+                    Ok(l) => l,
+                    Err(source) => {
+                        return Some(Err(TrajectoryError::Io {
+                            path: path.clone(),
+                            source,
+                        }));
+                    }
+                };
+                if line.trim().is_empty() {
+                    continue;
+                }
+                return Some(parse_line(path, i + 1, &line));
+            },
+            TrajectoryReader::Parquet {
+                path,
+                batches,
+                pending,
+                row,
+            } => {
+                while pending.is_empty() {
+                    let b = match batches.next()? {
+                        Ok(b) => b,
+                        Err(e) => {
+                            return Some(Err(TrajectoryError::Parquet {
+                                path: path.clone(),
+                                source: e.into(),
+                            }));
+                        }
+                    };
+                    match super::columnar::rows(&b) {
+                        Ok(ts) => pending.extend(ts),
+                        Err(problem) => {
+                            return Some(Err(TrajectoryError::Format {
+                                path: path.clone(),
+                                problem: format!("row {} on: {problem}", *row),
+                            }));
+                        }
+                    }
+                }
+                let t = pending.pop_front()?;
+                let r = *row;
+                *row += 1;
+                Some(
+                    t.validate()
+                        .map(|()| t)
+                        .map_err(|e| TrajectoryError::InvalidRow {
+                            path: path.clone(),
+                            row: r,
+                            problem: Box::new(e),
+                        }),
+                )
+            }
+        }
+    }
+}
+
+fn parse_line(path: &Path, line: usize, text: &str) -> Result<Trajectory, TrajectoryError> {
+    let t: Trajectory = serde_json::from_str(text).map_err(|source| TrajectoryError::Parse {
+        path: path.to_path_buf(),
+        line,
+        source,
+    })?;
+    t.validate().map_err(|e| TrajectoryError::Invalid {
+        path: path.to_path_buf(),
+        line,
+        problem: Box::new(e),
+    })?;
+    Ok(t)
+}
+
+/// One trajectory from a store object's bytes, either format.
+pub fn decode_object(bytes: &[u8], what: &Path) -> Result<Trajectory, TrajectoryError> {
+    let t = if bytes.starts_with(super::columnar::MAGIC) {
+        let builder = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(
+            bytes::Bytes::copy_from_slice(bytes),
+        )
+        .map_err(|source| TrajectoryError::Parquet {
+            path: what.to_path_buf(),
+            source,
+        })?;
+        let format = |problem| TrajectoryError::Format {
+            path: what.to_path_buf(),
+            problem,
+        };
+        super::columnar::check_schema(builder.schema()).map_err(format)?;
+        let mut ts = Vec::new();
+        for b in builder.build().map_err(|source| TrajectoryError::Parquet {
+            path: what.to_path_buf(),
+            source,
+        })? {
+            let b = b.map_err(|e| TrajectoryError::Parquet {
+                path: what.to_path_buf(),
+                source: e.into(),
+            })?;
+            ts.extend(super::columnar::rows(&b).map_err(format)?);
+        }
+        if ts.len() != 1 {
+            return Err(format(format!(
+                "a trajectory object holds one trajectory, this one {}",
+                ts.len()
+            )));
+        }
+        ts.pop().expect("one")
+    } else {
+        serde_json::from_slice(bytes).map_err(|source| TrajectoryError::Parse {
+            path: what.to_path_buf(),
+            line: 1,
+            source,
+        })?
+    };
+    t.validate().map_err(|e| TrajectoryError::Invalid {
+        path: what.to_path_buf(),
+        line: 1,
+        problem: Box::new(e),
+    })?;
+    Ok(t)
+}
+
+/// A trajectory file being written, in the format its name says (`FileFormat::for_path`); like
+/// `JsonlWriter`, nothing is at `path` until `finish`.
+pub enum TrajectoryWriter {
+    Jsonl(JsonlWriter),
+    Parquet(Box<ParquetWriter>),
+}
+
+impl TrajectoryWriter {
+    pub fn create(path: &Path) -> Result<Self, TrajectoryError> {
+        Ok(match FileFormat::for_path(path)? {
+            FileFormat::Jsonl => TrajectoryWriter::Jsonl(JsonlWriter::create(path)?),
+            FileFormat::Parquet => {
+                TrajectoryWriter::Parquet(Box::new(ParquetWriter::create(path)?))
+            }
+        })
+    }
+
+    pub fn write(&mut self, t: &Trajectory) -> Result<(), TrajectoryError> {
+        match self {
+            TrajectoryWriter::Jsonl(w) => w.write(t),
+            TrajectoryWriter::Parquet(w) => w.write(t),
+        }
+    }
+
+    pub fn finish(self) -> Result<(), TrajectoryError> {
+        match self {
+            TrajectoryWriter::Jsonl(w) => w.finish(),
+            TrajectoryWriter::Parquet(w) => (*w).finish(),
+        }
+    }
+}
+
+/// Writes trajectories (of one env) as Parquet to a temporary file beside `path`, in row groups
+/// of about `ROW_GROUP_BYTES`, then renames it into place.
+pub struct ParquetWriter {
+    tmp: PathBuf,
+    path: PathBuf,
+    file: Option<File>,
+    writer: Option<(super::columnar::Layout, parquet::arrow::ArrowWriter<File>)>,
+    held: Vec<Trajectory>,
+    held_bytes: usize,
+}
+
+/// Buffered rows are encoded once they hold this many bytes of floats; the writer closes a row
+/// group at about the same size, so a reader holds no more than that at once.
+const ROW_GROUP_BYTES: usize = 32 << 20;
+
+fn partial_path(path: &Path) -> PathBuf {
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned());
+    path.with_file_name(format!(
+        ".{}.{}.partial",
+        name.unwrap_or_else(|| "trajectories".into()),
+        std::process::id()
+    ))
+}
+
+impl ParquetWriter {
+    pub fn create(path: &Path) -> Result<Self, TrajectoryError> {
+        let tmp = partial_path(path);
+        let file = File::create(&tmp).map_err(|source| TrajectoryError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Ok(ParquetWriter {
+            tmp,
+            path: path.to_path_buf(),
+            file: Some(file),
+            writer: None,
+            held: Vec::new(),
+            held_bytes: 0,
+        })
+    }
+
+    fn format_err(&self, problem: String) -> TrajectoryError {
+        TrajectoryError::Format {
+            path: self.path.clone(),
+            problem,
+        }
+    }
+
+    fn pq_err(&self, source: parquet::errors::ParquetError) -> TrajectoryError {
+        TrajectoryError::Parquet {
+            path: self.tmp.clone(),
+            source,
+        }
+    }
+
+    pub fn write(&mut self, t: &Trajectory) -> Result<(), TrajectoryError> {
+        if self.writer.is_none() {
+            let layout = super::columnar::Layout::of(t);
+            let file = self.file.take().expect("file is open until the first row");
+            let w = super::columnar::writer(&layout, file).map_err(|p| self.format_err(p))?;
+            self.writer = Some((layout, w));
+        }
+        let (layout, _) = self.writer.as_ref().expect("set above");
+        if let Some(m) = layout.mismatch(t) {
+            return Err(self.format_err(m));
+        }
+        let floats = t.observations.len() * (t.observations.first().map_or(0, Vec::len) + 2)
+            + t.qpos.len() * (t.qpos0.len() + t.qvel0.len());
+        self.held_bytes += 8 * floats;
+        self.held.push(t.clone());
+        if self.held_bytes >= ROW_GROUP_BYTES / 4 {
+            self.encode_held()?;
+        }
+        Ok(())
+    }
+
+    fn encode_held(&mut self) -> Result<(), TrajectoryError> {
+        if self.held.is_empty() {
+            return Ok(());
+        }
+        let held = std::mem::take(&mut self.held);
+        self.held_bytes = 0;
+        let (layout, w) = self.writer.as_mut().expect("a row was written");
+        let refs: Vec<&Trajectory> = held.iter().collect();
+        let batch = super::columnar::batch(layout, &refs).map_err(|p| TrajectoryError::Format {
+            path: self.path.clone(),
+            problem: p,
+        })?;
+        let r = w.write(&batch).and_then(|()| {
+            if w.in_progress_size() >= ROW_GROUP_BYTES {
+                w.flush()
+            } else {
+                Ok(())
+            }
+        });
+        r.map_err(|e| self.pq_err(e))
+    }
+
+    /// Encodes what is held, writes the footer, syncs and moves the file into place.
+    pub fn finish(mut self) -> Result<(), TrajectoryError> {
+        self.encode_held()?;
+        let file = match self.writer.take() {
+            Some((_, w)) => w.into_inner().map_err(|e| self.pq_err(e))?,
+            None => {
+                // No trajectory: a valid file of no rows (its env unknown, so CartPole's schema).
+                let layout = super::columnar::Layout {
+                    env_id: crate::sim::EnvId::CartPoleV1,
+                    obs_layout: None,
+                    obs: 4,
+                    obs_f32: true,
+                    nq: 2,
+                    nv: 2,
+                    action: None,
+                    terms: Vec::new(),
+                };
+                let file = self.file.take().expect("no row was written");
+                let w = super::columnar::writer(&layout, file).map_err(|p| self.format_err(p))?;
+                w.into_inner().map_err(|e| self.pq_err(e))?
+            }
+        };
+        let io = |p: &Path, source| TrajectoryError::Io {
+            path: p.to_path_buf(),
+            source,
+        };
+        file.sync_all().map_err(|e| io(&self.tmp, e))?;
+        std::fs::rename(&self.tmp, &self.path).map_err(|e| io(&self.path, e))
+    }
+}
+
+impl Drop for ParquetWriter {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.tmp);
+    }
 }
 
 /// Writes trajectories as JSON lines to a temporary file beside `path`, then renames it into
@@ -336,12 +739,7 @@ const SYNC_EVERY: usize = 16 << 20;
 
 impl JsonlWriter {
     pub fn create(path: &Path) -> Result<Self, TrajectoryError> {
-        let name = path.file_name().map(|n| n.to_string_lossy().into_owned());
-        let tmp = path.with_file_name(format!(
-            ".{}.{}.partial",
-            name.unwrap_or_else(|| "trajectories".into()),
-            std::process::id()
-        ));
+        let tmp = partial_path(path);
         // Named after the file the user asked for: the temporary one is an implementation detail.
         let file = File::create(&tmp).map_err(|source| TrajectoryError::Io {
             path: path.to_path_buf(),
@@ -414,7 +812,7 @@ mod tests {
             temperature: None,
             qpos0: vec![0.0, 0.0],
             qvel0: vec![0.0, 0.0],
-            observations: vec![vec![0.0; 4], vec![0.1; 4]],
+            observations: vec![vec![0.0; 4], vec![0.5; 4]],
             actions: Actions::Discrete(vec![1]),
             rewards: vec![1.0],
             reward_terms: BTreeMap::new(),
@@ -443,6 +841,192 @@ mod tests {
             std::fs::read_dir(dir.path()).unwrap().count(),
             1,
             "no temporary left"
+        );
+    }
+
+    /// Real episodes of every env, with the optional fields set on some.
+    fn real() -> Vec<Trajectory> {
+        use crate::rollout::{PolicyChoice, RolloutConfig, rollout};
+        let mut out = Vec::new();
+        for env in EnvId::ALL {
+            let config = RolloutConfig {
+                spec: EnvSpec::new(env),
+                policy: PolicyChoice::Random,
+                episodes: 3,
+                seed: 11,
+                threads: Some(1),
+                temperature: 1.0,
+                deterministic: false,
+                group: 1,
+                branch: None,
+            };
+            let mut ts = Vec::new();
+            rollout(&config, |t| {
+                ts.push(t.clone());
+                Ok(())
+            })
+            .unwrap();
+            ts[1].noise_window = Some([1, 3]);
+            ts[1].noise_cost = Some(0.25);
+            ts[1].temperature = Some(1.25);
+            ts[2].policy_seed = None;
+            out.push(ts);
+        }
+        out.into_iter().flatten().collect()
+    }
+
+    fn by_env(ts: &[Trajectory]) -> Vec<Vec<Trajectory>> {
+        EnvId::ALL
+            .iter()
+            .map(|e| ts.iter().filter(|t| t.env_id == *e).cloned().collect())
+            .collect()
+    }
+
+    #[test]
+    fn parquet_files_round_trip_bit_for_bit_and_convert_back_to_the_same_json() {
+        let dir = tempfile::tempdir().unwrap();
+        for ts in by_env(&real()) {
+            assert!(ts[0].is_empty() || ts[0].validate().is_ok());
+            let pq = dir.path().join(format!("{}.parquet", ts[0].env_id));
+            let mut w = TrajectoryWriter::create(&pq).unwrap();
+            for t in &ts {
+                w.write(t).unwrap();
+            }
+            w.finish().unwrap();
+            assert_eq!(FileFormat::sniff(&pq).unwrap(), FileFormat::Parquet);
+            let back = read_file(&pq).unwrap();
+            assert_eq!(back, ts, "{}", ts[0].env_id);
+            // Every float's bits, not only its value.
+            let bits = |t: &Trajectory| serde_json::to_string(t).unwrap();
+            assert_eq!(
+                back.iter().map(bits).collect::<Vec<_>>(),
+                ts.iter().map(bits).collect::<Vec<_>>()
+            );
+            // JSON -> Parquet -> JSON gives the same bytes.
+            let jl = dir.path().join("a.jsonl");
+            let mut w = TrajectoryWriter::create(&jl).unwrap();
+            for t in &back {
+                w.write(t).unwrap();
+            }
+            w.finish().unwrap();
+            let mut direct = JsonlWriter::create(&dir.path().join("b.jsonl")).unwrap();
+            for t in &ts {
+                direct.write(t).unwrap();
+            }
+            direct.finish().unwrap();
+            assert_eq!(
+                std::fs::read(&jl).unwrap(),
+                std::fs::read(dir.path().join("b.jsonl")).unwrap()
+            );
+            // A store object of one trajectory decodes to it, and the same trajectory always
+            // makes the same bytes (the store addresses objects by content).
+            let obj = crate::data::columnar::encode(&ts[1]).unwrap();
+            assert_eq!(obj, crate::data::columnar::encode(&ts[1].clone()).unwrap());
+            assert_eq!(decode_object(&obj, Path::new("obj")).unwrap(), ts[1]);
+        }
+    }
+
+    #[test]
+    fn parquet_is_several_times_smaller_than_json() {
+        let dir = tempfile::tempdir().unwrap();
+        let ts: Vec<Trajectory> = real()
+            .into_iter()
+            .filter(|t| t.env_id == EnvId::PusherV5)
+            .collect();
+        let (pq, jl) = (dir.path().join("t.parquet"), dir.path().join("t.jsonl"));
+        for p in [&pq, &jl] {
+            let mut w = TrajectoryWriter::create(p).unwrap();
+            for t in &ts {
+                w.write(t).unwrap();
+            }
+            w.finish().unwrap();
+        }
+        let size = |p: &Path| std::fs::metadata(p).unwrap().len();
+        assert!(size(&pq) * 2 < size(&jl), "{} vs {}", size(&pq), size(&jl));
+    }
+
+    #[test]
+    fn parquet_refusals_say_what_is_wrong() {
+        let dir = tempfile::tempdir().unwrap();
+        let ts = real();
+        // One env per file.
+        let p = dir.path().join("mixed.parquet");
+        let mut w = TrajectoryWriter::create(&p).unwrap();
+        w.write(&ts[0]).unwrap();
+        let e = w
+            .write(ts.iter().find(|t| t.env_id != ts[0].env_id).unwrap())
+            .unwrap_err();
+        assert!(e.to_string().contains("holds one env"), "{e}");
+        drop(w);
+        assert_eq!(
+            std::fs::read_dir(dir.path()).unwrap().count(),
+            0,
+            "nothing left behind"
+        );
+        // Not a float32 CartPole observation.
+        let mut t = tiny();
+        t.observations[1][0] = 0.1;
+        let e = crate::data::columnar::encode(&t).unwrap_err();
+        assert!(e.contains("float32"), "{e}");
+        // An unknown extension.
+        let e = TrajectoryWriter::create(&dir.path().join("t.csv"))
+            .err()
+            .unwrap();
+        assert!(e.to_string().contains(".csv"), "{e}");
+        // A Parquet file that is not of trajectories, and one from a newer pairlab.
+        let layout = crate::data::columnar::Layout::of(&tiny());
+        let write_with = |meta: &[(&str, &str)], name: &str| {
+            let schema = layout.schema();
+            let mut m = schema.metadata().clone();
+            for (k, v) in meta {
+                m.insert(k.to_string(), v.to_string());
+            }
+            let schema = std::sync::Arc::new(arrow_schema::Schema::new_with_metadata(
+                schema.fields().clone(),
+                m,
+            ));
+            let batch = crate::data::columnar::batch(&layout, &[&tiny()]).unwrap();
+            let batch = arrow_array::RecordBatch::try_new(schema.clone(), batch.columns().to_vec())
+                .unwrap();
+            let path = dir.path().join(name);
+            let mut w =
+                parquet::arrow::ArrowWriter::try_new(File::create(&path).unwrap(), schema, None)
+                    .unwrap();
+            w.write(&batch).unwrap();
+            w.close().unwrap();
+            path
+        };
+        let e = read_file(&write_with(
+            &[("pairlab.format", "something-else")],
+            "other.parquet",
+        ))
+        .unwrap_err();
+        assert!(e.to_string().contains("not of pairlab trajectories"), "{e}");
+        let e = read_file(&write_with(&[("pairlab.version", "9")], "newer.parquet")).unwrap_err();
+        assert!(e.to_string().contains("version 9"), "{e}");
+        assert_eq!(
+            read_file(&write_with(&[], "fine.parquet")).unwrap(),
+            vec![tiny()]
+        );
+        // A truncated file.
+        let good = write_with(&[], "cut.parquet");
+        let bytes = std::fs::read(&good).unwrap();
+        std::fs::write(&good, &bytes[..bytes.len() / 2]).unwrap();
+        let e = read_file(&good).unwrap_err();
+        assert!(e.to_string().contains("not a readable Parquet file"), "{e}");
+        // A row that breaks a trajectory's own rules is named.
+        let mut t = tiny();
+        t.rewards[0] = f64::NAN;
+        let p = dir.path().join("nan.parquet");
+        let mut w = ParquetWriter::create(&p).unwrap();
+        w.write(&tiny()).unwrap();
+        w.write(&t).unwrap();
+        w.finish().unwrap();
+        let e = read_file(&p).unwrap_err();
+        assert!(
+            e.to_string()
+                .contains("row 1: bad trajectory: rewards[0][0] is NaN"),
+            "{e}"
         );
     }
 

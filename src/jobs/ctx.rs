@@ -262,7 +262,8 @@ pub(super) fn save_checkpoint(
     Ok(out)
 }
 
-/// Writes the selected labels to the job's `preferences.jsonl` (an artifact) and loads them.
+/// Writes the selected labels to the job's `preferences.jsonl` (an artifact, naming the store's
+/// trajectory objects by reference) and loads them.
 pub(super) fn preferences(
     ctx: &Ctx,
     labels: Sources,
@@ -280,7 +281,7 @@ pub(super) fn preferences(
     };
     let items = ctx.db(crate::project::dataset::items(&ctx.store.read, &sel))?;
     let prefs = ctx.dir.join("preferences.jsonl");
-    let n = crate::project::dataset::write_file(&ctx.objects, &items, &prefs)?;
+    let n = crate::project::dataset::write_refs(&ctx.objects, &items, &prefs)?;
     let which = serde_json::to_value(labels).unwrap_or_default();
     if n < 2 {
         return Err(JobEnd::Failed(format!(

@@ -16,7 +16,7 @@ use crate::store::catalog;
 pub(super) fn generate_pairs(ctx: &Ctx, g: &GeneratePairs) -> Result<(), JobEnd> {
     let env = g.env;
     let episodes = 2 * g.pairs;
-    let file = ctx.dir.join("pairs.jsonl");
+    let file = ctx.dir.join("pairs.parquet");
     let config = RolloutConfig {
         spec: EnvSpec::new(env),
         policy: g.policy.clone(),
@@ -85,8 +85,8 @@ pub(super) fn generate_pairs(ctx: &Ctx, g: &GeneratePairs) -> Result<(), JobEnd>
 }
 
 pub(super) fn minari(ctx: &Ctx, m: &ImportMinari) -> Result<(), JobEnd> {
-    let out = ctx.dir.join("trajectories.jsonl");
-    let s = crate::data::minari::import_to_jsonl(Path::new(&m.dataset), &out, |done, total| {
+    let out = ctx.dir.join("trajectories.parquet");
+    let s = crate::data::minari::import_to_file(Path::new(&m.dataset), &out, |done, total| {
         let _ = ctx.progress(done as f64 / total.max(1) as f64, "import");
     })?;
     ctx.artifact(
@@ -116,7 +116,7 @@ pub(super) fn render_pairs(ctx: &Ctx, r: &RenderPairs) -> Result<(), JobEnd> {
     }
     let mut trajs = Vec::with_capacity(ids.len());
     for (_, o) in &ids {
-        trajs.push(serde_json::from_slice(&ctx.objects.read(o, "json")?)?);
+        trajs.push(ctx.objects.read_trajectory(o)?);
     }
     let tmp = tempfile::tempdir_in(ctx.objects.root().join("tmp"))?;
     let n = trajs.len();

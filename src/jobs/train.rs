@@ -133,7 +133,7 @@ pub(super) fn dpo_search(ctx: &Ctx, s: &DpoSearch) -> Result<(), JobEnd> {
 }
 
 pub(super) fn bc(ctx: &Ctx, b: &TrainBc) -> Result<(), JobEnd> {
-    let demos = crate::data::trajectory::read_jsonl(Path::new(&b.data))?;
+    let demos = crate::data::trajectory::read_file(Path::new(&b.data))?;
     let config = &b.bc;
     ctx.log(format!(
         "behaviour cloning on {} demonstrations from {}",

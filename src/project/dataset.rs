@@ -128,8 +128,8 @@ pub fn write_lines(
         if let Some(t) = cache.get(id) {
             return Ok(t.clone());
         }
-        let bytes = objects.read(id, "json").map_err(std::io::Error::other)?;
-        let t: Trajectory = serde_json::from_slice(&bytes)
+        let t: Trajectory = objects
+            .read_trajectory(id)
             .map_err(|e| std::io::Error::other(format!("object {id}: {e}")))?;
         if cache.len() > 256 {
             cache.clear();
@@ -164,6 +164,69 @@ pub fn write_file(objects: &Objects, items: &[ExportItem], path: &Path) -> std::
         w.flush()?;
         n
     };
+    tmp.as_file().sync_data()?;
+    tmp.persist(path).map_err(|e| e.error)?;
+    Ok(n)
+}
+
+/// Writes the records to `path` as pairlab preference records whose trajectories are named by
+/// reference to the store's objects (relative to `path`'s folder when it lies in the data dir),
+/// atomically; nothing is read or copied, so a DPO job's preference file stays small however
+/// long the episodes. Returns the records written.
+pub fn write_refs(objects: &Objects, items: &[ExportItem], path: &Path) -> std::io::Result<usize> {
+    use crate::data::prefs::{Preference, TrajectoryRef};
+    use std::io::Write;
+    let dir = path.parent().unwrap_or(Path::new("."));
+    // `../` once per folder between `dir` and the data dir.
+    let up = dir
+        .strip_prefix(objects.root())
+        .ok()
+        .map(|rel| "../".repeat(rel.components().count()));
+    let file_of = |id: &str| -> std::io::Result<std::path::PathBuf> {
+        let p = objects.trajectory_path(id).map_err(std::io::Error::other)?;
+        Ok(match (&up, p.strip_prefix(objects.root())) {
+            (Some(up), Ok(rel)) => Path::new(up).join(rel),
+            _ => p,
+        })
+    };
+    let mut tmp = tempfile::NamedTempFile::new_in(dir)?;
+    let mut n = 0;
+    {
+        let mut w = std::io::BufWriter::new(tmp.as_file_mut());
+        for item in items {
+            let (chosen, rejected, chosen_is_first) = match item.outcome {
+                Outcome::First | Outcome::Tie => (&item.first, &item.second, true),
+                Outcome::Second => (&item.second, &item.first, false),
+            };
+            let p = Preference {
+                pair_id: item.pair_id.to_string(),
+                source: item.source,
+                labeler: item.labeler.clone(),
+                tie: item.outcome == Outcome::Tie,
+                chosen: TrajectoryRef::File {
+                    file: file_of(chosen)?,
+                    index: 0,
+                },
+                rejected: TrajectoryRef::File {
+                    file: file_of(rejected)?,
+                    index: 0,
+                },
+                shown_left: item.first_on_left.map(|f| {
+                    if f == chosen_is_first {
+                        "chosen"
+                    } else {
+                        "rejected"
+                    }
+                    .to_string()
+                }),
+                provenance: Some(item.provenance.clone()),
+            };
+            serde_json::to_writer(&mut w, &p)?;
+            w.write_all(b"\n")?;
+            n += 1;
+        }
+        w.flush()?;
+    }
     tmp.as_file().sync_data()?;
     tmp.persist(path).map_err(|e| e.error)?;
     Ok(n)

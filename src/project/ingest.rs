@@ -11,7 +11,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::data::objects::Objects;
 use crate::data::prefs::Score;
-use crate::data::trajectory::read_jsonl;
+use crate::data::trajectory::read_file;
 use crate::render::job::{RenderChoice, render_all};
 use crate::store::catalog::{NewBatch, NewPair, NewTrajectory};
 
@@ -71,7 +71,7 @@ pub fn prepare(
             )));
         }
     }
-    let trajs = read_jsonl(path)?;
+    let trajs = read_file(path)?;
     if trajs.len() < 2 || trajs.len() % 2 != 0 {
         return Err(input(format!(
             "holds {} trajectories; pairs need an even number of at least 2 (lines 2k, 2k+1)",
@@ -130,9 +130,8 @@ pub fn prepare(
     };
     let mut out = Vec::with_capacity(trajs.len());
     for (t, video) in trajs.iter().zip(videos) {
-        let bytes = serde_json::to_vec(t).map_err(|e| input(e.to_string()))?;
         out.push(NewTrajectory {
-            object: objects.put(&bytes, "json")?,
+            object: objects.put_trajectory(t)?,
             seed: t.seed,
             policy_seed: t.policy_seed,
             temperature: t.temperature,

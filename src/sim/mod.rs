@@ -82,18 +82,21 @@ impl EnvSpec {
         match self.id {
             EnvId::PusherV5 => Dims {
                 obs: pusher::OBS_DIM,
+                obs_f32: false,
                 action: Some(7),
                 nq: 11,
                 nv: 11,
             },
             EnvId::HumanoidV5 => Dims {
                 obs: self.humanoid_obs.dim(),
+                obs_f32: false,
                 action: Some(17),
                 nq: 24,
                 nv: 23,
             },
             EnvId::CartPoleV1 => Dims {
                 obs: 4,
+                obs_f32: true,
                 action: None,
                 nq: 2,
                 nv: 2,
@@ -114,6 +117,8 @@ impl EnvSpec {
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Dims {
     pub obs: usize,
+    /// Gymnasium's observation dtype is float32 (CartPole), not float64 (the MuJoCo envs).
+    pub obs_f32: bool,
     /// Components of a Box action; `None` for a discrete action.
     pub action: Option<usize>,
     pub nq: usize,

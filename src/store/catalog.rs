@@ -393,3 +393,31 @@ pub async fn touched_open(pool: &SqlitePool, labeler: i64) -> Result<TouchedOpen
     .fetch_one(pool)
     .await?)
 }
+
+/// The distinct trajectory objects the catalog names, in first-use order.
+pub async fn trajectory_objects(pool: &SqlitePool) -> Result<Vec<String>, StoreError> {
+    Ok(
+        sqlx::query_scalar("SELECT object FROM trajectories GROUP BY object ORDER BY MIN(id)")
+            .fetch_all(pool)
+            .await?,
+    )
+}
+
+/// Points every trajectory row naming object `old` to `new` (one transaction for the list).
+pub async fn replace_objects(
+    pool: &SqlitePool,
+    pairs: &[(String, String)],
+) -> Result<u64, StoreError> {
+    let mut tx = pool.begin_with("BEGIN IMMEDIATE").await?;
+    let mut n = 0;
+    for (old, new) in pairs {
+        n += sqlx::query("UPDATE trajectories SET object = ?2 WHERE object = ?1")
+            .bind(old)
+            .bind(new)
+            .execute(&mut *tx)
+            .await?
+            .rows_affected();
+    }
+    tx.commit().await?;
+    Ok(n)
+}

@@ -119,8 +119,8 @@ struct TrajectoryQuery {
 
 async fn load_trajectory(objects: Objects, object: String) -> Result<Trajectory, ApiError> {
     tokio::task::spawn_blocking(move || -> Result<Trajectory, ApiError> {
-        let bytes = objects.read(&object, "json")?;
-        serde_json::from_slice(&bytes)
+        objects
+            .read_trajectory(&object)
             .map_err(|e| ApiError::internal_message(format!("object {object}: {e}")))
     })
     .await

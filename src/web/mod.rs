@@ -223,6 +223,13 @@ pub async fn prepare(config: ServerConfig) -> anyhow::Result<Prepared> {
     let objects = Objects::open(&config.data)
         .with_context(|| format!("data dir {}", config.data.display()))?;
     let store = Store::open(&config.database, config.writer.clone()).await?;
+    let json = crate::project::migrate::json_objects_left(&store, &objects).await?;
+    if json > 0 {
+        tracing::warn!(
+            "{json} trajectory objects are still JSON from an older pairlab: they are read as they are; `pairlab migrate --data {}` converts them to Parquet",
+            config.data.display()
+        );
+    }
     let mut new_admin_token = None;
     if let Some(t) = &config.admin_token {
         if t.len() < 16 {

@@ -68,7 +68,7 @@ async fn trajectories(
         let mut tmp = tempfile::NamedTempFile::new_in(&root).map_err(ApiError::internal)?;
         std::io::Write::write_all(&mut tmp, &body).map_err(ApiError::internal)?;
         tmp.as_file().sync_data().map_err(ApiError::internal)?;
-        let trajs = crate::data::trajectory::read_jsonl(tmp.path())
+        let trajs = crate::data::trajectory::read_file(tmp.path())
             .map_err(|e| bad(format!("not a pairlab trajectory file: {e}")))?;
         if trajs.is_empty() {
             return Err(bad("the file holds no trajectories".into()));

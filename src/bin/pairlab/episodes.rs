@@ -7,9 +7,9 @@ use std::time::Instant;
 use anyhow::Context;
 use clap::{Args, Subcommand};
 
-use pairlab::data::minari::import_to_jsonl;
+use pairlab::data::minari::import_to_file;
 use pairlab::data::prefs::{Score, label_synthetic};
-use pairlab::data::trajectory::read_jsonl;
+use pairlab::data::trajectory::read_file;
 use pairlab::render::job::{RenderChoice, render_all};
 use pairlab::render::{Camera, Preset};
 use pairlab::rollout::{DEFAULT_BRANCH_WINDOW, PolicyChoice, RolloutConfig, rollout_to_file};
@@ -171,7 +171,7 @@ impl Render {
             height,
             threads,
         } = self;
-        let trajs = read_jsonl(&trajectories)?;
+        let trajs = read_file(&trajectories)?;
         if trajs.is_empty() {
             anyhow::bail!("{} holds no trajectories", trajectories.display());
         }
@@ -274,7 +274,7 @@ impl Import {
         };
         let t0 = Instant::now();
         let bar = progress_bar(0, "episodes");
-        let s = import_to_jsonl(&dataset, &out, |done, total| {
+        let s = import_to_file(&dataset, &out, |done, total| {
             bar.set_length(total as u64);
             bar.set_position(done as u64);
         })
@@ -319,6 +319,54 @@ impl Envs {
                 env.reward_terms().join(", ")
             );
         }
+        Ok(())
+    }
+}
+
+#[derive(Args)]
+pub struct Convert {
+    /// The trajectory file to read (Parquet or JSON lines, told apart by its content).
+    pub input: PathBuf,
+    /// The file to write: its extension picks the format (`.parquet` or `.jsonl`).
+    pub output: PathBuf,
+}
+
+impl Convert {
+    pub fn run(self) -> anyhow::Result<()> {
+        use pairlab::data::trajectory::{TrajectoryReader, TrajectoryWriter};
+        let same = match (
+            std::fs::canonicalize(&self.input),
+            std::fs::canonicalize(&self.output),
+        ) {
+            (Ok(a), Ok(b)) => a == b,
+            _ => false,
+        };
+        anyhow::ensure!(
+            !same,
+            "{} is both the input and the output: write to another file",
+            self.input.display()
+        );
+        let t0 = Instant::now();
+        let mut w = TrajectoryWriter::create(&self.output)?;
+        let (mut n, mut steps) = (0usize, 0usize);
+        for t in TrajectoryReader::open(&self.input)? {
+            let t = t?;
+            w.write(&t)?;
+            n += 1;
+            steps += t.len();
+        }
+        w.finish()?;
+        let size = |p: &PathBuf| std::fs::metadata(p).map(|m| m.len()).unwrap_or(0);
+        say!(
+            "{}",
+            serde_json::json!({
+                "trajectories": n,
+                "steps": steps,
+                "input_bytes": size(&self.input),
+                "output_bytes": size(&self.output),
+                "seconds": t0.elapsed().as_secs_f64(),
+            })
+        );
         Ok(())
     }
 }

@@ -25,8 +25,13 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Run episodes and write them as JSON lines (one trajectory per line).
+    /// Run episodes and write them to a trajectory file (Parquet or JSON lines, by its name).
     Rollout(episodes::Rollout),
+    /// Convert a trajectory file between Parquet and JSON lines, losslessly.
+    Convert(episodes::Convert),
+    /// Bring a data dir from before the Parquet store up to date (JSON trajectory objects to
+    /// Parquet; safe to stop and run again).
+    Migrate(server::MigrateArgs),
     /// Render trajectories into videos (H.264 MP4 at the env's real-time rate) and posters.
     Render(episodes::Render),
     /// Label preference pairs.
@@ -128,6 +133,8 @@ fn main() -> ExitCode {
 fn run(cli: Cli, matches: &clap::ArgMatches) -> anyhow::Result<()> {
     match cli.command {
         Command::Rollout(a) => a.run(),
+        Command::Convert(a) => a.run(),
+        Command::Migrate(a) => server::migrate(a),
         Command::Render(a) => a.run(),
         Command::Label { how } => how.run(),
         Command::Train { what } => {

@@ -376,3 +376,29 @@ pub fn token(cmd: TokenCmd) -> anyhow::Result<()> {
         anyhow::Ok(())
     })
 }
+
+#[derive(Args)]
+pub struct MigrateArgs {
+    #[command(flatten)]
+    project: Project,
+}
+
+pub fn migrate(a: MigrateArgs) -> anyhow::Result<()> {
+    let file = a.project.file()?;
+    let (data, database) = a.project.resolve(&file);
+    let objects = Objects::open(&data).with_context(|| format!("data dir {}", data.display()))?;
+    let rt = runtime()?;
+    let m = rt.block_on(async {
+        let store = Store::open(&database, WriterConfig::default()).await?;
+        anyhow::Ok(
+            pairlab::project::migrate::trajectories_to_parquet(&store, &objects, |done, all| {
+                if done % 256 == 0 || done == all {
+                    eprintln!("converted {done} of {all}");
+                }
+            })
+            .await?,
+        )
+    })?;
+    println!("{}", serde_json::to_string(&m)?);
+    Ok(())
+}

@@ -8,7 +8,7 @@ use anyhow::Context;
 use clap::{ArgMatches, Args, Subcommand};
 
 use pairlab::data::prefs::load_pairs;
-use pairlab::data::trajectory::read_jsonl;
+use pairlab::data::trajectory::read_file;
 use pairlab::learn::bc::{BcConfig, train_bc};
 use pairlab::learn::dpo::{DpoConfig, train_dpo};
 use pairlab::learn::eval::{EvalConfig, evaluate, paired};
@@ -60,7 +60,7 @@ impl Bc {
         let config = &config;
         let mut demos = Vec::new();
         for f in &data {
-            demos.extend(read_jsonl(f)?);
+            demos.extend(read_file(f)?);
         }
         let epochs = config.epochs;
         let bar = progress_bar(epochs, "epochs");
