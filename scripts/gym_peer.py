@@ -200,11 +200,25 @@ def maxdiff(a, b):
     return float(np.max(np.abs(a - b))) if a.size else 0.0
 
 
+def trajectories(path):
+    """The trajectories of a pairlab file: Parquet (read with pyarrow, as a user would) or JSON lines."""
+    with open(path, "rb") as f:
+        parquet = f.read(4) == b"PAR1"
+    if parquet:
+        import pyarrow.parquet as pq
+        for t in pq.read_table(path).to_pylist():
+            t["reward_terms"] = t.get("reward_terms") or {}
+            yield t
+    else:
+        with open(path) as f:
+            for line in f:
+                yield json.loads(line)
+
+
 def replay(path, json_out):
     report = []
-    with open(path) as f:
-        for line in f:
-            t = json.loads(line)
+    if True:
+        for t in trajectories(path):
             ref = run(t["env_id"], t["seed"], t["actions"], stop_at_end=True)
             d = {
                 "env_id": t["env_id"], "seed": t["seed"], "steps": len(t["rewards"]),

@@ -10,7 +10,8 @@
 #   - MuJoCo 3.17.0's shared library and headers, taken from the PyPI wheel mujoco==3.17.0
 #   - Gymnasium 1.4.0's model files (pusher_v5.xml, humanoid.xml), taken from the PyPI wheel
 #   - a Python venv with gymnasium 1.4.0 + mujoco 3.17.0, the peer that the parity tests replay
-#     pairlab's trajectories through
+#     pairlab's trajectories through, plus pyarrow, pandas and datasets (the tests load the
+#     Parquet exports with them, as users do)
 # into .deps/ (git-ignored). Nothing is downloaded by build.rs. Re-running it is cheap: each step
 # is skipped when its result is already in place and verified.
 set -euo pipefail
@@ -26,6 +27,9 @@ GYM_SHA256=1cb947c59e7c72d8eabb2c2274c00cd20948e69f8452a9ef4092223be24fdf0e
 NUMPY_VERSION=2.4.6
 IMAGEIO_VERSION=2.38.2
 PACKAGING_VERSION=25.0
+PYARROW_VERSION=26.0.1
+PANDAS_VERSION=3.1.2
+DATASETS_VERSION=5.2.0
 
 say() { printf 'setup: %s\n' "$*"; }
 
@@ -125,6 +129,16 @@ if [ ! -f "$stamp" ]; then
     "$( [ "$(python3 -c 'import sys; print(sys.version_info[:2] == (3, 11))')" = True ] \
         && echo "$deps/wheels/$MUJOCO_WHEEL" || echo mujoco==3.17.0 )"
   "$venv/bin/python" -c 'import gymnasium, mujoco; assert gymnasium.__version__ == "1.4.0" and mujoco.__version__ == "3.17.0", (gymnasium.__version__, mujoco.__version__)'
+  touch "$stamp"
+fi
+
+# --- the data tools users read exports with (tests load the Parquet exports with them) ---------
+stamp="$venv/.pairlab-data-$PYARROW_VERSION-$PANDAS_VERSION-$DATASETS_VERSION"
+if [ ! -f "$stamp" ]; then
+  say "installing pyarrow, pandas and datasets into the peer venv"
+  "$venv/bin/pip" install -q --disable-pip-version-check \
+    "pyarrow==$PYARROW_VERSION" "pandas==$PANDAS_VERSION" "datasets==$DATASETS_VERSION" "numpy==$NUMPY_VERSION"
+  "$venv/bin/python" -c 'import pyarrow, pandas, datasets'
   touch "$stamp"
 fi
 

@@ -599,3 +599,24 @@ pub fn rows(b: &RecordBatch) -> Result<Vec<Trajectory>, String> {
     }
     Ok(out)
 }
+
+/// `layout`'s schema with a first column `id` (a trajectory's object id), for exports whose
+/// preference rows name trajectories by id.
+pub fn schema_with_ids(layout: &Layout) -> SchemaRef {
+    let s = layout.schema();
+    let mut fields = vec![Arc::new(Field::new("id", DataType::Utf8, false))];
+    fields.extend(s.fields().iter().cloned());
+    Arc::new(Schema::new_with_metadata(fields, s.metadata().clone()))
+}
+
+/// `batch(layout, ts)` with the `id` column of [`schema_with_ids`] in front.
+pub fn batch_with_ids(
+    layout: &Layout,
+    ts: &[&Trajectory],
+    ids: &[&str],
+) -> Result<RecordBatch, String> {
+    let b = batch(layout, ts)?;
+    let mut columns: Vec<ArrayRef> = vec![Arc::new(StringArray::from(ids.to_vec()))];
+    columns.extend(b.columns().iter().cloned());
+    RecordBatch::try_new(schema_with_ids(layout), columns).map_err(|e| e.to_string())
+}

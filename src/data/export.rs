@@ -1,6 +1,8 @@
-//! The preference dataset's three export views (docs/formats.md): pairlab's own preference
-//! records (what `pairlab train dpo` reads), TRL-style chosen/rejected records, and soft labels
-//! as `imitation`'s preference comparisons use (probability that fragment 1 is preferred).
+//! The preference dataset's export views (docs/formats.md): pairlab's own preference records
+//! (what `pairlab train dpo` reads), chosen/rejected records of float arrays, soft labels as
+//! `imitation`'s preference comparisons use (probability that fragment 1 is preferred), and
+//! Parquet: one row per label naming its trajectories by id, beside a trajectories file that
+//! holds each trajectory once (what pandas, pyarrow and `datasets` read as they are).
 
 use serde_json::{Value, json};
 
@@ -11,8 +13,12 @@ use crate::data::trajectory::{Actions, Trajectory};
 #[serde(rename_all = "lowercase")]
 pub enum ExportFormat {
     Pairlab,
-    Trl,
+    /// Chosen/rejected records of float arrays (the layout of TRL's preference datasets, but
+    /// of trajectories: TRL's trainers themselves take text).
+    #[serde(rename = "chosen-rejected", alias = "trl")]
+    ChosenRejected,
     Soft,
+    Parquet,
 }
 
 crate::serde_names!(ExportFormat, "export format");
@@ -80,7 +86,9 @@ pub fn record(
             shown_left: chosen_on_left.map(|c| if c { "chosen" } else { "rejected" }.to_string()),
             provenance: Some(item.provenance.clone()),
         })?,
-        ExportFormat::Trl => {
+        // Not a line format: `project::dataset::write_parquet` writes it.
+        ExportFormat::Parquet => return Ok(None),
+        ExportFormat::ChosenRejected => {
             if item.outcome == Outcome::Tie {
                 return Ok(None);
             }
@@ -123,4 +131,105 @@ pub fn record(
         }
     };
     serde_json::to_string(&v).map(Some)
+}
+
+/// The `pairlab.format` metadata value of a preference Parquet file.
+pub const PREFERENCES_FORMAT: &str = "pairlab-preferences";
+
+/// The schema of the Parquet preference rows.
+pub fn preferences_schema() -> arrow_schema::SchemaRef {
+    use arrow_schema::{DataType, Field, Schema, TimeUnit};
+    let fields = vec![
+        Field::new("pair_id", DataType::Int64, false),
+        Field::new("source", DataType::Utf8, false),
+        Field::new("labeler", DataType::Utf8, true),
+        Field::new("tie", DataType::Boolean, false),
+        Field::new("chosen", DataType::Utf8, false),
+        Field::new("rejected", DataType::Utf8, false),
+        Field::new("shown_left", DataType::Utf8, true),
+        Field::new("label_id", DataType::Int64, false),
+        Field::new(
+            "labeled_at",
+            DataType::Timestamp(TimeUnit::Millisecond, Some("UTC".into())),
+            false,
+        ),
+        Field::new("key", DataType::Utf8, true),
+        Field::new("decision_ms", DataType::Int64, true),
+    ];
+    let meta = std::collections::HashMap::from([
+        ("pairlab.format".to_string(), PREFERENCES_FORMAT.to_string()),
+        ("pairlab.version".to_string(), "1".to_string()),
+    ]);
+    std::sync::Arc::new(Schema::new_with_metadata(fields, meta))
+}
+
+/// The labels as Parquet preference rows: `chosen` and `rejected` are trajectory object ids
+/// (the `id` column of the trajectories file); a tie keeps storage order.
+pub fn preferences_batch(items: &[ExportItem]) -> Result<arrow_array::RecordBatch, String> {
+    use arrow_array::{ArrayRef, BooleanArray, Int64Array, StringArray, TimestampMillisecondArray};
+    use std::sync::Arc;
+    let sides: Vec<(&str, &str, Option<&str>)> = items
+        .iter()
+        .map(|i| {
+            let (c, r, chosen_is_first) = match i.outcome {
+                Outcome::First | Outcome::Tie => (&i.first, &i.second, true),
+                Outcome::Second => (&i.second, &i.first, false),
+            };
+            let left = i.first_on_left.map(|f| {
+                if f == chosen_is_first {
+                    "chosen"
+                } else {
+                    "rejected"
+                }
+            });
+            (c.as_str(), r.as_str(), left)
+        })
+        .collect();
+    let columns: Vec<ArrayRef> = vec![
+        Arc::new(Int64Array::from_iter_values(
+            items.iter().map(|i| i.pair_id),
+        )),
+        Arc::new(StringArray::from_iter_values(
+            items.iter().map(|i| source_str(i.source)),
+        )),
+        Arc::new(StringArray::from(
+            items
+                .iter()
+                .map(|i| i.labeler.as_deref())
+                .collect::<Vec<_>>(),
+        )),
+        Arc::new(BooleanArray::from(
+            items
+                .iter()
+                .map(|i| i.outcome == Outcome::Tie)
+                .collect::<Vec<_>>(),
+        )),
+        Arc::new(StringArray::from_iter_values(sides.iter().map(|s| s.0))),
+        Arc::new(StringArray::from_iter_values(sides.iter().map(|s| s.1))),
+        Arc::new(StringArray::from(
+            sides.iter().map(|s| s.2).collect::<Vec<_>>(),
+        )),
+        Arc::new(Int64Array::from_iter_values(
+            items.iter().map(|i| i.provenance.label_id),
+        )),
+        Arc::new(
+            TimestampMillisecondArray::from_iter_values(
+                items.iter().map(|i| i.provenance.labeled_at),
+            )
+            .with_timezone("UTC"),
+        ),
+        Arc::new(StringArray::from(
+            items
+                .iter()
+                .map(|i| i.provenance.key.as_deref())
+                .collect::<Vec<_>>(),
+        )),
+        Arc::new(Int64Array::from(
+            items
+                .iter()
+                .map(|i| i.provenance.decision_ms)
+                .collect::<Vec<_>>(),
+        )),
+    ];
+    arrow_array::RecordBatch::try_new(preferences_schema(), columns).map_err(|e| e.to_string())
 }

@@ -123,6 +123,11 @@ pub fn write_lines(
     items: &[ExportItem],
     mut sink: impl FnMut(String) -> std::io::Result<()>,
 ) -> std::io::Result<usize> {
+    if format == ExportFormat::Parquet {
+        return Err(std::io::Error::other(
+            "parquet is not a line format (write_parquet writes it)",
+        ));
+    }
     let mut cache: HashMap<String, Trajectory> = HashMap::new();
     let mut load = |id: &str| -> std::io::Result<Trajectory> {
         if let Some(t) = cache.get(id) {
@@ -230,4 +235,114 @@ pub fn write_refs(objects: &Objects, items: &[ExportItem], path: &Path) -> std::
     tmp.as_file().sync_data()?;
     tmp.persist(path).map_err(|e| e.error)?;
     Ok(n)
+}
+
+/// What `write_parquet` wrote.
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize)]
+pub struct ParquetExport {
+    pub preferences: usize,
+    pub trajectories: usize,
+}
+
+/// Writes the labels as Parquet preference rows to `prefs`, and, with `trajectories`, each
+/// trajectory they name once (its object id in column `id`) to that file; both atomically
+/// (temporary files renamed into place once whole). The trajectories file holds one env:
+/// labels of several envs are refused, naming them.
+pub fn write_parquet(
+    objects: &Objects,
+    items: &[ExportItem],
+    prefs: Option<&Path>,
+    trajectories: Option<&Path>,
+) -> std::io::Result<ParquetExport> {
+    use crate::data::columnar;
+    fn other<E: Into<Box<dyn std::error::Error + Send + Sync>>>(e: E) -> std::io::Error {
+        std::io::Error::other(e)
+    }
+    let temp_beside = |p: &Path| {
+        let dir = p.parent().filter(|d| !d.as_os_str().is_empty());
+        tempfile::NamedTempFile::new_in(dir.unwrap_or(Path::new(".")))
+    };
+    let mut done = ParquetExport {
+        preferences: items.len(),
+        trajectories: 0,
+    };
+    // The trajectories first: a refusal (several envs) leaves neither file.
+    let traj_tmp = match trajectories {
+        None => None,
+        Some(path) => {
+            let mut seen = std::collections::HashSet::new();
+            let ids: Vec<&str> = items
+                .iter()
+                .flat_map(|i| [i.first.as_str(), i.second.as_str()])
+                .filter(|id| seen.insert(*id))
+                .collect();
+            let tmp = temp_beside(path)?;
+            let mut writer: Option<(columnar::Layout, parquet::arrow::ArrowWriter<std::fs::File>)> =
+                None;
+            for chunk in ids.chunks(16) {
+                let ts: Vec<Trajectory> = chunk
+                    .iter()
+                    .map(|id| objects.read_trajectory(id).map_err(other))
+                    .collect::<Result<_, _>>()?;
+                let (layout, w) = match &mut writer {
+                    Some(w) => w,
+                    None => {
+                        let layout = columnar::Layout::of(&ts[0]);
+                        let schema = columnar::schema_with_ids(&layout);
+                        let w = parquet::arrow::ArrowWriter::try_new(
+                            tmp.as_file().try_clone()?,
+                            schema.clone(),
+                            Some(columnar::properties(&schema)),
+                        )
+                        .map_err(other)?;
+                        writer.insert((layout, w))
+                    }
+                };
+                if let Some(t) = ts.iter().find(|t| layout.mismatch(t).is_some()) {
+                    return Err(std::io::Error::new(
+                        std::io::ErrorKind::InvalidInput,
+                        format!(
+                            "the labels cover trajectories of {} and {}: a trajectories file holds one env",
+                            layout.env_id, t.env_id
+                        ),
+                    ));
+                }
+                let refs: Vec<&Trajectory> = ts.iter().collect();
+                let b = columnar::batch_with_ids(layout, &refs, chunk).map_err(other)?;
+                w.write(&b).map_err(other)?;
+                done.trajectories += ts.len();
+            }
+            if let Some((_, w)) = writer {
+                w.close().map_err(other)?;
+            } else {
+                return Err(std::io::Error::new(
+                    std::io::ErrorKind::InvalidInput,
+                    "no labels selected: there are no trajectories to export",
+                ));
+            }
+            tmp.as_file().sync_all()?;
+            Some((tmp, path))
+        }
+    };
+    if let Some(prefs) = prefs {
+        let tmp = temp_beside(prefs)?;
+        let schema = crate::data::export::preferences_schema();
+        let props = parquet::file::properties::WriterProperties::builder()
+            .set_compression(parquet::basic::Compression::ZSTD(Default::default()))
+            .build();
+        let mut w =
+            parquet::arrow::ArrowWriter::try_new(tmp.as_file().try_clone()?, schema, Some(props))
+                .map_err(other)?;
+        for chunk in items.chunks(8192) {
+            w.write(&crate::data::export::preferences_batch(chunk).map_err(other)?)
+                .map_err(other)?;
+        }
+        w.close().map_err(other)?;
+        tmp.as_file().sync_all()?;
+        tmp.persist(prefs).map_err(|e| e.error)?;
+    }
+    if let Some((tmp, path)) = traj_tmp {
+        tmp.persist(path).map_err(|e| e.error)?;
+    }
+    Ok(done)
 }

@@ -41,6 +41,7 @@ pub fn router() -> Router<AppState> {
         .route("/api/v1/tokens/revoke", axum::routing::post(revoke_token))
         .route("/api/v1/stats", get(get_stats))
         .route("/api/v1/export", get(export))
+        .route("/api/v1/export/trajectories", get(export_trajectories))
 }
 
 /// `Query<T>` whose rejections name the bad parameter.
@@ -431,6 +432,112 @@ fn default_source() -> String {
     "human".into()
 }
 
+fn selection(
+    source: &str,
+    labeler: &Option<String>,
+    since: Option<i64>,
+    until: Option<i64>,
+    min_agreement: Option<f64>,
+) -> Result<Selection, ApiError> {
+    let sources: Sources = source.parse().map_err(ApiError::bad_request)?;
+    if let Some(a) = min_agreement
+        && !(0.0..=1.0).contains(&a)
+    {
+        return Err(ApiError::bad_request(format!(
+            "min_agreement must be between 0 and 1, got {a}"
+        )));
+    }
+    Ok(Selection {
+        sources,
+        filter: LabelFilter {
+            labeler: labeler.clone(),
+            since,
+            until,
+        },
+        min_agreement,
+    })
+}
+
+/// The label selection of `/api/v1/export/trajectories` (the export's, without a format).
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct TrajectoriesQuery {
+    #[serde(default = "default_source")]
+    source: String,
+    labeler: Option<String>,
+    since: Option<i64>,
+    until: Option<i64>,
+    min_agreement: Option<f64>,
+}
+
+/// The trajectories the selected labels name, each once, as one Parquet file (column `id` is
+/// what the preference rows of `format=parquet` name).
+async fn export_trajectories(
+    State(state): State<AppState>,
+    _: ApiReader,
+    Params(q): Params<TrajectoriesQuery>,
+) -> Result<Response, ApiError> {
+    let sel = selection(&q.source, &q.labeler, q.since, q.until, q.min_agreement)?;
+    let items = dataset::items(&state.store.read, &sel).await?;
+    parquet_file(state.objects.clone(), items, true).await
+}
+
+/// Writes a Parquet export into the data dir's `tmp/` on a blocking thread, then streams the
+/// file (already unlinked, so nothing is left behind whatever the client does).
+async fn parquet_file(
+    objects: crate::data::objects::Objects,
+    items: Vec<crate::data::export::ExportItem>,
+    trajectories: bool,
+) -> Result<Response, ApiError> {
+    let (file, name) = tokio::task::spawn_blocking(move || -> Result<_, ApiError> {
+        let tmp = tempfile::NamedTempFile::new_in(objects.root().join("tmp"))
+            .map_err(ApiError::internal)?;
+        let path = tmp.path().to_path_buf();
+        let r = if trajectories {
+            dataset::write_parquet(&objects, &items, None, Some(&path))
+        } else {
+            dataset::write_parquet(&objects, &items, Some(&path), None)
+        };
+        r.map_err(|e| {
+            if e.kind() == std::io::ErrorKind::InvalidInput {
+                ApiError::bad_request(e.to_string())
+            } else {
+                ApiError::internal(e)
+            }
+        })?;
+        // write_parquet replaced the temporary file by a whole one at the same path.
+        let file = std::fs::File::open(&path).map_err(ApiError::internal)?;
+        drop(tmp);
+        Ok((
+            file,
+            if trajectories {
+                "trajectories.parquet"
+            } else {
+                "preferences.parquet"
+            },
+        ))
+    })
+    .await
+    .map_err(ApiError::internal)??;
+    let len = file.metadata().map_err(ApiError::internal)?.len();
+    let stream = tokio_util::io::ReaderStream::new(tokio::fs::File::from_std(file));
+    Ok((
+        [
+            (
+                header::CONTENT_TYPE,
+                "application/vnd.apache.parquet".to_string(),
+            ),
+            (
+                header::CONTENT_DISPOSITION,
+                format!("attachment; filename=\"{name}\""),
+            ),
+            (header::CONTENT_LENGTH, len.to_string()),
+        ],
+        Body::from_stream(stream),
+    )
+        .into_response())
+}
+
 /// Streams the dataset as JSON lines: the records are built one at a time on a blocking
 /// thread (trajectories are read from the data dir) and sent as they are made.
 async fn export(
@@ -439,24 +546,11 @@ async fn export(
     Params(q): Params<ExportQuery>,
 ) -> Result<Response, ApiError> {
     let format: ExportFormat = q.format.parse().map_err(ApiError::bad_request)?;
-    let sources: Sources = q.source.parse().map_err(ApiError::bad_request)?;
-    if let Some(a) = q.min_agreement
-        && !(0.0..=1.0).contains(&a)
-    {
-        return Err(ApiError::bad_request(format!(
-            "min_agreement must be between 0 and 1, got {a}"
-        )));
-    }
-    let sel = Selection {
-        sources,
-        filter: LabelFilter {
-            labeler: q.labeler.clone(),
-            since: q.since,
-            until: q.until,
-        },
-        min_agreement: q.min_agreement,
-    };
+    let sel = selection(&q.source, &q.labeler, q.since, q.until, q.min_agreement)?;
     let items = dataset::items(&state.store.read, &sel).await?;
+    if format == ExportFormat::Parquet {
+        return parquet_file(state.objects.clone(), items, false).await;
+    }
     let (tx, rx) = tokio::sync::mpsc::channel::<Result<Bytes, std::io::Error>>(8);
     let objects = state.objects.clone();
     tokio::task::spawn_blocking(move || {

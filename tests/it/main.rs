@@ -3,6 +3,7 @@
 
 mod browser_label;
 mod common;
+mod data_files;
 mod hardening;
 mod job_limits;
 mod jobs;

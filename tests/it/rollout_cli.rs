@@ -2,7 +2,7 @@
 //! errors, and a replay of what it wrote through Gymnasium itself (the peer venv that
 //! scripts/setup.sh installs).
 
-use crate::common::pairlab;
+use crate::common::{ok, pairlab};
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -190,9 +190,28 @@ fn gymnasium_replays_pairlab_rollouts_exactly() {
     let dir = tempfile::tempdir().unwrap();
     for (env, n) in [("Pusher-v5", 3), ("Humanoid-v5", 3), ("CartPole-v1", 3)] {
         let file = rollout(dir.path(), env, "random", n, 7, 2);
+        // Converted to Parquet, read there by pyarrow, replayed by Gymnasium; and converted
+        // back, the same JSON bytes as the rollout wrote.
+        let pq = dir.path().join(format!("{env}.parquet"));
+        ok(pairlab(&[
+            "convert",
+            file.to_str().unwrap(),
+            pq.to_str().unwrap(),
+        ]));
+        let back = dir.path().join(format!("{env}-back.jsonl"));
+        ok(pairlab(&[
+            "convert",
+            pq.to_str().unwrap(),
+            back.to_str().unwrap(),
+        ]));
+        assert_eq!(
+            std::fs::read(&back).unwrap(),
+            std::fs::read(&file).unwrap(),
+            "{env}"
+        );
         let o = Command::new(&py)
             .arg(root.join("scripts/gym_peer.py"))
-            .args(["replay", file.to_str().unwrap()])
+            .args(["replay", pq.to_str().unwrap()])
             .output()
             .unwrap();
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));

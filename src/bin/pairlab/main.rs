@@ -32,6 +32,9 @@ enum Command {
     /// Bring a data dir from before the Parquet store up to date (JSON trajectory objects to
     /// Parquet; safe to stop and run again).
     Migrate(server::MigrateArgs),
+    /// Export a project's labels: Parquet (preference rows beside a trajectories file) or one of
+    /// the JSON-lines views (as `GET /api/v1/export`).
+    Export(server::ExportArgs),
     /// Render trajectories into videos (H.264 MP4 at the env's real-time rate) and posters.
     Render(episodes::Render),
     /// Label preference pairs.
@@ -135,6 +138,7 @@ fn run(cli: Cli, matches: &clap::ArgMatches) -> anyhow::Result<()> {
         Command::Rollout(a) => a.run(),
         Command::Convert(a) => a.run(),
         Command::Migrate(a) => server::migrate(a),
+        Command::Export(a) => server::export(a),
         Command::Render(a) => a.run(),
         Command::Label { how } => how.run(),
         Command::Train { what } => {

@@ -402,3 +402,85 @@ pub fn migrate(a: MigrateArgs) -> anyhow::Result<()> {
     println!("{}", serde_json::to_string(&m)?);
     Ok(())
 }
+
+#[derive(Args)]
+pub struct ExportArgs {
+    #[command(flatten)]
+    project: Project,
+    /// parquet, pairlab, chosen-rejected or soft (docs/formats.md).
+    #[arg(long, default_value = "parquet")]
+    format: pairlab::data::export::ExportFormat,
+    /// Which labels: human, synthetic or both.
+    #[arg(long, default_value = "human")]
+    source: pairlab::project::dataset::Sources,
+    /// Only this labeler's labels.
+    #[arg(long)]
+    labeler: Option<String>,
+    /// Human labels only on pairs whose labels agree at least this much (0 to 1).
+    #[arg(long)]
+    min_agreement: Option<f64>,
+    /// The preference file to write.
+    #[arg(long)]
+    out: PathBuf,
+    /// With `--format parquet`: also write the trajectories the labels name, each once, here.
+    #[arg(long)]
+    trajectories: Option<PathBuf>,
+}
+
+pub fn export(a: ExportArgs) -> anyhow::Result<()> {
+    use pairlab::data::export::ExportFormat;
+    use pairlab::project::dataset::{self, Selection};
+    use pairlab::store::stats::LabelFilter;
+    anyhow::ensure!(
+        a.trajectories.is_none() || a.format == ExportFormat::Parquet,
+        "--trajectories goes with --format parquet (the JSON-lines views carry their trajectories)"
+    );
+    if let Some(m) = a.min_agreement {
+        anyhow::ensure!(
+            (0.0..=1.0).contains(&m),
+            "--min-agreement must be 0 to 1, got {m}"
+        );
+    }
+    let file = a.project.file()?;
+    let (data, database) = a.project.resolve(&file);
+    let objects = Objects::open(&data).with_context(|| format!("data dir {}", data.display()))?;
+    let sel = Selection {
+        sources: a.source,
+        filter: LabelFilter {
+            labeler: a.labeler.clone(),
+            since: None,
+            until: None,
+        },
+        min_agreement: a.min_agreement,
+    };
+    let items = runtime()?.block_on(async {
+        let store = Store::open(&database, WriterConfig::default()).await?;
+        anyhow::Ok(dataset::items(&store.read, &sel).await?)
+    })?;
+    let summary = if a.format == ExportFormat::Parquet {
+        let done =
+            dataset::write_parquet(&objects, &items, Some(&a.out), a.trajectories.as_deref())
+                .with_context(|| format!("writing {}", a.out.display()))?;
+        serde_json::to_value(done)?
+    } else {
+        let dir = a
+            .out
+            .parent()
+            .filter(|p| !p.as_os_str().is_empty())
+            .unwrap_or(std::path::Path::new("."));
+        let mut tmp = tempfile::NamedTempFile::new_in(dir)?;
+        let n = {
+            use std::io::Write;
+            let mut w = std::io::BufWriter::new(tmp.as_file_mut());
+            let n =
+                dataset::write_lines(&objects, a.format, &items, |l| w.write_all(l.as_bytes()))?;
+            w.flush()?;
+            n
+        };
+        tmp.as_file().sync_all()?;
+        tmp.persist(&a.out).map_err(|e| e.error)?;
+        serde_json::json!({ "preferences": n })
+    };
+    println!("{summary}");
+    Ok(())
+}

@@ -1,0 +1,217 @@
+//! The data files users take away and bring back: the Parquet export read by pyarrow, pandas
+//! and `datasets` as they are (and by the CLI, byte for byte the same), and a data dir from
+//! before the Parquet store read as it is, then migrated without changing what it exports.
+
+use std::path::Path;
+use std::process::Command;
+
+use crate::common::*;
+
+async fn get_bytes(base: &str, path: &str) -> (u16, Vec<u8>) {
+    let r = client()
+        .get(format!("{base}{path}"))
+        .bearer_auth(ADMIN)
+        .send()
+        .await
+        .unwrap();
+    (r.status().as_u16(), r.bytes().await.unwrap().to_vec())
+}
+
+fn python() -> std::path::PathBuf {
+    let py = Path::new(env!("CARGO_MANIFEST_DIR")).join(".deps/venv/bin/python");
+    assert!(py.exists(), "{} is missing: run `make setup`", py.display());
+    py
+}
+
+/// What a user runs on the two Parquet files and the JSON-lines export of the same labels:
+/// pandas joins preference rows to trajectories by id, every array matches the JSON export
+/// exactly and has Gymnasium's dtype, and `datasets` and pyarrow load both files.
+const READ_EXPORT: &str = r#"
+import json, sys, os, numpy as np, pandas as pd, pyarrow.parquet as pq, datasets
+prefs_path, trajs_path, jsonl = sys.argv[1:4]
+prefs = pd.read_parquet(prefs_path)
+trajs = pd.read_parquet(trajs_path).set_index("id")
+records = {r["pair_id"]: r for r in map(json.loads, open(jsonl))}
+assert len(prefs) == len(records), (len(prefs), len(records))
+assert trajs.index.is_unique
+checked = 0
+for row in prefs.itertuples():
+    rec = records[str(row.pair_id)]
+    for side in ("chosen", "rejected"):
+        t = trajs.loc[getattr(row, side)]
+        ref = rec[side]["trajectory"]
+        obs = np.stack(t.observations)
+        acts = np.stack(t.actions)
+        assert obs.dtype == np.float64 and acts.dtype == np.float32, (obs.dtype, acts.dtype)
+        assert np.array_equal(obs, np.array(ref["observations"])), side
+        assert np.array_equal(acts, np.array(ref["actions"], dtype=np.float32)), side
+        assert np.array_equal(np.stack(t.qpos), np.array(ref["qpos"])), side
+        assert list(t.rewards) == ref["rewards"], side
+        assert list(t.reward_terms["reward_dist"]) == ref["reward_terms"]["reward_dist"]
+        assert t.seed == ref["seed"] and t.env_id == ref["env_id"]
+        checked += 1
+    assert sum(trajs.loc[row.chosen].rewards) >= sum(trajs.loc[row.rejected].rewards)
+assert pq.read_schema(trajs_path).metadata[b"pairlab.format"] == b"pairlab-trajectories"
+os.environ["HF_DATASETS_OFFLINE"] = "1"
+cache = sys.argv[4]
+p = datasets.load_dataset("parquet", data_files={"train": prefs_path}, split="train", cache_dir=cache)
+t = datasets.load_dataset("parquet", data_files={"train": trajs_path}, split="train", cache_dir=cache)
+assert p.num_rows == len(prefs) and t.num_rows == len(trajs)
+assert {"chosen", "rejected", "tie", "labeled_at"} <= set(p.column_names), p.column_names
+t0 = t.with_format("numpy")[0]
+assert t0["observations"].shape == (101, 23), t0["observations"].shape
+print(json.dumps({"preferences": len(prefs), "trajectories": len(trajs), "sides_checked": checked}))
+"#;
+
+#[tokio::test(flavor = "multi_thread")]
+async fn the_parquet_export_loads_in_pandas_pyarrow_and_datasets_as_is() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = project(dir.path());
+    let server = start(&data, &[]);
+    let base = &server.base;
+    let (s, prefs) = get_bytes(base, "/api/v1/export?format=parquet&source=synthetic").await;
+    assert_eq!(s, 200);
+    assert!(prefs.starts_with(b"PAR1"));
+    let (s, trajs) = get_bytes(base, "/api/v1/export/trajectories?source=synthetic").await;
+    assert_eq!(s, 200);
+    let (s, jsonl) = get_bytes(base, "/api/v1/export?format=pairlab&source=synthetic").await;
+    assert_eq!(s, 200);
+    let p = |n: &str| dir.path().join(n);
+    std::fs::write(p("prefs.parquet"), &prefs).unwrap();
+    std::fs::write(p("trajs.parquet"), &trajs).unwrap();
+    std::fs::write(p("prefs.jsonl"), &jsonl).unwrap();
+    let o = Command::new(python())
+        .args(["-c", READ_EXPORT])
+        .args([
+            p("prefs.parquet"),
+            p("trajs.parquet"),
+            p("prefs.jsonl"),
+            p("hf-cache"),
+        ])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(
+        v,
+        serde_json::json!({"preferences": PAIRS, "trajectories": 2 * PAIRS, "sides_checked": 2 * PAIRS})
+    );
+
+    // The CLI writes the same bytes.
+    let out = ok(pairlab(&[
+        "export",
+        "--data",
+        data.to_str().unwrap(),
+        "--source",
+        "synthetic",
+        "--out",
+        p("cli.parquet").to_str().unwrap(),
+        "--trajectories",
+        p("cli-trajs.parquet").to_str().unwrap(),
+    ]));
+    assert!(
+        out.contains(&format!("\"trajectories\":{}", 2 * PAIRS)),
+        "{out}"
+    );
+    assert_eq!(std::fs::read(p("cli.parquet")).unwrap(), prefs);
+    assert_eq!(std::fs::read(p("cli-trajs.parquet")).unwrap(), trajs);
+
+    // Nothing selected: a clear refusal, not an empty file.
+    let (s, body) = get_bytes(base, "/api/v1/export/trajectories?source=human").await;
+    assert_eq!(s, 400, "{}", String::from_utf8_lossy(&body));
+    assert!(String::from_utf8_lossy(&body).contains("no labels selected"));
+    let (s, _) = get_bytes(base, "/api/v1/export/trajectories?format=parquet").await;
+    assert_eq!(s, 400, "unknown parameters are refused");
+    assert!(
+        std::fs::read_dir(data.join("tmp"))
+            .unwrap()
+            .next()
+            .is_none(),
+        "no temporary file left in the data dir"
+    );
+}
+
+/// Turns the project's Parquet trajectory objects back into the JSON objects pairlab stored
+/// before (the JSON line of the trajectory, addressed by its SHA-256), repointing the catalog
+/// the way that pairlab wrote it: a data dir from before the Parquet store.
+fn make_old_data_dir(data: &Path) {
+    let script = r#"
+import hashlib, os, sqlite3, subprocess, sys
+data, pairlab = sys.argv[1:3]
+db = sqlite3.connect(os.path.join(data, "pairlab.sqlite"))
+for (obj,) in db.execute("SELECT DISTINCT object FROM trajectories").fetchall():
+    src = os.path.join(data, "objects", obj[:2], obj + ".parquet")
+    out = os.path.join(data, "tmp", "one.jsonl")
+    subprocess.run([pairlab, "convert", src, out], check=True, capture_output=True)
+    line = open(out, "rb").read().rstrip(b"\n")
+    new = hashlib.sha256(line).hexdigest()
+    os.makedirs(os.path.join(data, "objects", new[:2]), exist_ok=True)
+    open(os.path.join(data, "objects", new[:2], new + ".json"), "wb").write(line)
+    os.remove(src)
+    os.remove(out)
+    db.execute("UPDATE trajectories SET object = ? WHERE object = ?", (new, obj))
+db.commit()
+"#;
+    let o = Command::new(python())
+        .args(["-c", script])
+        .arg(data)
+        .arg(env!("CARGO_BIN_EXE_pairlab"))
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
+fn objects_of(data: &Path, ext: &str) -> usize {
+    let mut n = 0;
+    for d in std::fs::read_dir(data.join("objects")).unwrap() {
+        for f in std::fs::read_dir(d.unwrap().path()).unwrap() {
+            n += f.unwrap().path().extension().is_some_and(|e| e == ext) as usize;
+        }
+    }
+    n
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn an_old_json_data_dir_is_read_as_it_is_and_migrates_to_parquet_exporting_the_same() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = project(dir.path());
+    let export_now = |data: &Path| {
+        let server = start(data, &[]);
+        let base = server.base.clone();
+        async move {
+            let (s, b) = get_bytes(&base, "/api/v1/export?format=pairlab&source=synthetic").await;
+            assert_eq!(s, 200);
+            drop(server);
+            b
+        }
+    };
+    let before = export_now(&data).await;
+    make_old_data_dir(&data);
+    assert_eq!(objects_of(&data, "parquet"), 0);
+    assert_eq!(objects_of(&data, "json"), 2 * PAIRS);
+    // The server reads the old objects as they are.
+    assert_eq!(export_now(&data).await, before);
+
+    let out = ok(pairlab(&["migrate", "--data", data.to_str().unwrap()]));
+    let m: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+    assert_eq!(m["converted"], 2 * PAIRS, "{m}");
+    assert_eq!(m["rows"], 2 * PAIRS, "{m}");
+    assert!(
+        m["parquet_bytes"].as_u64().unwrap() * 2 < m["json_bytes"].as_u64().unwrap(),
+        "{m}"
+    );
+    assert_eq!(objects_of(&data, "json"), 0);
+    assert_eq!(objects_of(&data, "parquet"), 2 * PAIRS);
+    assert_eq!(
+        export_now(&data).await,
+        before,
+        "the same dataset after migrating"
+    );
+    // Again: nothing left to do.
+    let out = ok(pairlab(&["migrate", "--data", data.to_str().unwrap()]));
+    let m: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+    assert_eq!(
+        (m["converted"].as_u64(), m["already"].as_u64()),
+        (Some(0), Some(2 * PAIRS as u64))
+    );
+}
