@@ -9,7 +9,9 @@
 //! (the paper's pairs), or, in a branch pair (`branch: Some(W)`), acts with its mean except for
 //! `W` consecutive steps at a start drawn per group: both episodes of a pair then share the
 //! prefix, differ only through their noise in the window, and continue deterministically, so
-//! the return difference is caused by the window's actions alone.
+//! the return difference is caused by the window's actions alone. A categorical checkpoint
+//! (discrete actions) samples from its softmax at the temperature, one uniform draw per step,
+//! and acts with its most likely action where a Gaussian one would act with its mean.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -18,7 +20,7 @@ use std::str::FromStr;
 use rayon::prelude::*;
 
 use crate::data::trajectory::{Actions, JsonlWriter, Trajectory, TrajectoryError};
-use crate::policy::{Policy, PolicyError, perturb};
+use crate::policy::{AnyPolicy, CategoricalMlp, Policy, PolicyError, PolicyRef, perturb};
 use crate::sim::rng::NpRandom;
 use crate::sim::{Action, ActionSpace, Env, EnvId, EnvSpec, SimError};
 
@@ -120,6 +122,14 @@ enum Actor<'a> {
         ctrl_weight: f64,
         noise_cost: f64,
     },
+    /// A categorical checkpoint: samples in `window` (as a Gaussian one does), its most likely
+    /// action elsewhere.
+    Categorical {
+        net: &'a CategoricalMlp,
+        rng: NpRandom,
+        temperature: f32,
+        window: [usize; 2],
+    },
 }
 
 impl Actor<'_> {
@@ -154,6 +164,21 @@ impl Actor<'_> {
                     .sum::<f64>();
             return Ok(OwnedAction::Box(a));
         }
+        if let Actor::Categorical {
+            net,
+            rng,
+            temperature,
+            window,
+        } = self
+        {
+            let greedy = !(window[0] <= step && step < window[1]);
+            return Ok(OwnedAction::Discrete(net.act(
+                obs,
+                *temperature,
+                greedy,
+                rng,
+            )?));
+        }
         Ok(match (self, space) {
             (Actor::Random(rng), ActionSpace::Box { low, high }) => OwnedAction::Box(
                 low.iter()
@@ -166,7 +191,7 @@ impl Actor<'_> {
             }
             (Actor::Zero, ActionSpace::Box { low, .. }) => OwnedAction::Box(vec![0.0; low.len()]),
             (Actor::Zero, ActionSpace::Discrete(_)) => OwnedAction::Discrete(0),
-            (Actor::Net { .. }, _) => unreachable!("handled above"),
+            (Actor::Net { .. } | Actor::Categorical { .. }, _) => unreachable!("handled above"),
         })
     }
 }
@@ -188,30 +213,39 @@ pub fn policy_seed(episode_seed: u64) -> u64 {
 fn run_episode(
     env: &mut dyn Env,
     config: &RolloutConfig,
-    net: Option<&Policy>,
+    net: Option<PolicyRef<'_>>,
     index: usize,
 ) -> Result<Trajectory, RolloutError> {
     let (spec, policy) = (&config.spec, &config.policy);
     // Episodes of one group share the start state; every episode has its own policy noise.
     let seed = config.seed.wrapping_add((index / config.group) as u64);
     let s = policy_seed(config.seed.wrapping_add(index as u64));
+    let window = match (config.deterministic, config.branch) {
+        (true, _) => [0, 0],
+        (false, None) => [0, usize::MAX],
+        (false, Some(w)) => branch_window(seed, w, env.max_episode_steps()),
+    };
     let (mut actor, pseed, temperature) = match (policy, net) {
         (PolicyChoice::Random, _) => (Actor::Random(NpRandom::from_seed(s)), Some(s), None),
         (PolicyChoice::Zero, _) => (Actor::Zero, None, None),
         (PolicyChoice::Checkpoint(_), Some(net)) => (
-            Actor::Net {
-                net,
-                state: net.initial_state(),
-                rng: NpRandom::from_seed(s),
-                temperature: config.temperature,
-                log_std: net.log_std().to_vec1().map_err(PolicyError::from)?,
-                window: match (config.deterministic, config.branch) {
-                    (true, _) => [0, 0],
-                    (false, None) => [0, usize::MAX],
-                    (false, Some(w)) => branch_window(seed, w, env.max_episode_steps()),
+            match net {
+                PolicyRef::Gaussian(net) => Actor::Net {
+                    net,
+                    state: net.initial_state(),
+                    rng: NpRandom::from_seed(s),
+                    temperature: config.temperature,
+                    log_std: net.log_std().to_vec1().map_err(PolicyError::from)?,
+                    window,
+                    ctrl_weight: env.ctrl_cost_weight(),
+                    noise_cost: 0.0,
                 },
-                ctrl_weight: env.ctrl_cost_weight(),
-                noise_cost: 0.0,
+                PolicyRef::Categorical(net) => Actor::Categorical {
+                    net,
+                    rng: NpRandom::from_seed(s),
+                    temperature: config.temperature,
+                    window,
+                },
             },
             (!config.deterministic).then_some(s),
             Some(if config.deterministic {
@@ -265,15 +299,17 @@ fn run_episode(
                 ActionSpace::Discrete(_) => Actions::Discrete(discrete_actions),
             };
             let steps = rewards.len();
+            let clamp = |w: &[usize; 2]| [w[0].min(steps), w[1].min(steps)];
             let (noise_window, noise_cost) = match &actor {
                 Actor::Net {
                     window, noise_cost, ..
-                } if !config.deterministic => (
-                    config
-                        .branch
-                        .map(|_| [window[0].min(steps), window[1].min(steps)]),
-                    Some(*noise_cost),
-                ),
+                } if !config.deterministic => {
+                    (config.branch.map(|_| clamp(window)), Some(*noise_cost))
+                }
+                // A discrete action has no control cost, nor has its noise.
+                Actor::Categorical { window, .. } if !config.deterministic => {
+                    (config.branch.map(|_| clamp(window)), Some(0.0))
+                }
                 _ => (None, None),
             };
             return Ok(Trajectory {
@@ -386,7 +422,7 @@ pub fn rollout(
 ) -> Result<RolloutSummary, RolloutError> {
     let net = match &config.policy {
         PolicyChoice::Checkpoint(p) => {
-            let net = Policy::load(p)?;
+            let net = AnyPolicy::load(p)?;
             if net.spec() != config.spec {
                 return Err(RolloutError::PolicyEnv {
                     path: p.clone(),
@@ -398,14 +434,14 @@ pub fn rollout(
         }
         _ => None,
     };
-    rollout_with(config, net.as_ref(), sink)
+    rollout_with(config, net.as_ref().map(AnyPolicy::as_policy_ref), sink)
 }
 
 /// [`rollout`] with a network already in memory (for a `PolicyChoice::Checkpoint`; its path
 /// is then only the name recorded in the trajectories).
 pub fn rollout_with(
     config: &RolloutConfig,
-    net: Option<&Policy>,
+    net: Option<PolicyRef<'_>>,
     mut sink: impl FnMut(&Trajectory) -> Result<(), RolloutError>,
 ) -> Result<RolloutSummary, RolloutError> {
     if config.episodes == 0 {

@@ -130,6 +130,15 @@ impl JobSpec {
                 Err(format!("{what} {p:?} does not exist on the server"))
             }
         };
+        // DPO (and the active-learning and search jobs built on it) fine-tunes a Gaussian
+        // policy: a categorical one has no continuous log-likelihood to move.
+        let gaussian = |what: &str, p: &str| match crate::policy::read_config(Path::new(p)) {
+            Ok(c) if c.is_categorical() => Err(format!(
+                "{what} {p:?} is a categorical policy for {} (discrete actions); DPO fine-tunes Gaussian policies (Box actions) only",
+                c.env_id
+            )),
+            _ => Ok(()),
+        };
         match self {
             JobSpec::GeneratePairs(g) => {
                 let sampling = matches!(g.policy, PolicyChoice::Checkpoint(_));
@@ -155,6 +164,7 @@ impl JobSpec {
             }
             JobSpec::TrainDpo(d) => {
                 exists("base checkpoint", &d.base)?;
+                gaussian("base checkpoint", &d.base)?;
                 let c = &d.dpo;
                 if !(c.beta > 0.0 && c.beta.is_finite() && c.lr > 0.0 && c.lr.is_finite()) {
                     return Err(format!(
@@ -203,6 +213,7 @@ impl JobSpec {
             JobSpec::ImportMinari(m) => exists("dataset", &m.dataset),
             JobSpec::ActiveLearning(a) => {
                 exists("base checkpoint", &a.base)?;
+                gaussian("base checkpoint", &a.base)?;
                 if a.strategies.is_empty() {
                     return Err(
                         "strategies must name at least one of random, gap, uncertainty".into(),
@@ -243,6 +254,7 @@ impl JobSpec {
             }
             JobSpec::DpoSearch(s) => {
                 exists("base checkpoint", &s.base)?;
+                gaussian("base checkpoint", &s.base)?;
                 s.space.check()
             }
             JobSpec::RenderPairs(_) => Ok(()),

@@ -180,15 +180,19 @@ pub(super) fn ppo(ctx: &Ctx, p: &TrainPpo) -> Result<(), JobEnd> {
         "deterministic evaluation over {} episodes: {mean:.3}",
         p.eval_episodes
     ));
-    if let Some(policy) = &result.policy {
-        let out = save_checkpoint(ctx, "checkpoint", |d| policy.save(d))?;
-        ctx.artifact(
-            "checkpoint",
-            &out,
-            Some(env.as_str()),
-            &format!("PPO actor, {steps} steps, seed {}", p.ppo.seed),
-        )?;
-    }
+    let policy = &result.policy;
+    let out = save_checkpoint(ctx, "checkpoint", |d| policy.save(d))?;
+    ctx.artifact(
+        "checkpoint",
+        &out,
+        Some(env.as_str()),
+        &format!(
+            "PPO actor ({}), {steps} steps, seed {}",
+            policy.config().arch,
+            p.ppo.seed
+        ),
+    )?;
+    ctx.log(format!("checkpoint {}", out.display()));
     Ok(())
 }
 

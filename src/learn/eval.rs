@@ -9,11 +9,12 @@
 use std::path::Path;
 
 pub use crate::data::evaluation::{EvalSummary, Paired, paired, paired_returns, t975};
-use crate::policy::Policy;
+use crate::policy::{AnyPolicy, PolicyRef};
 use crate::rollout::{PolicyChoice, RolloutConfig, RolloutError, rollout_with};
 
 /// How a policy is evaluated: `episodes` episodes reset with seeds `seed..`, acting with its
-/// mean (deterministic, the default) or sampling at `temperature`.
+/// mean (deterministic, the default; a categorical policy's most likely action) or sampling at
+/// `temperature` (a categorical policy: from `softmax(logits / temperature)`).
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize, clap::Args)]
 #[serde(default)]
 pub struct EvalConfig {
@@ -56,17 +57,19 @@ impl EvalConfig {
     }
 }
 
+/// Evaluates the checkpoint in directory `checkpoint`, of any architecture.
 pub fn evaluate(checkpoint: &Path, c: &EvalConfig) -> Result<EvalSummary, RolloutError> {
-    let net = Policy::load(checkpoint)?;
+    let net = AnyPolicy::load(checkpoint)?;
     evaluate_net(&net, checkpoint, c)
 }
 
 /// [`evaluate`] for a network in memory; `name` is what the summary calls it.
-pub fn evaluate_net(
-    net: &Policy,
+pub fn evaluate_net<'a>(
+    net: impl Into<PolicyRef<'a>>,
     name: &Path,
     c: &EvalConfig,
 ) -> Result<EvalSummary, RolloutError> {
+    let net = net.into();
     let EvalConfig {
         episodes,
         seed,

@@ -6,14 +6,20 @@
 //! 0.01 policy head, 1 value head); GAE; per-minibatch advantage normalisation; the clipped
 //! surrogate; value loss `mse(returns, values)`; global gradient-norm clipping; Adam (eps 1e-5);
 //! and a time-limit truncation bootstrapped as SB3 does: `r += γ V(final observation)`.
+//!
+//! The actor is a policy checkpoint either way: a tanh [`GaussianMlp`] for Box actions, a tanh
+//! [`CategoricalMlp`] for Discrete ones.
 
 use candle_core::{DType, Device, Module, Tensor, Var};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
 use std::ops::ControlFlow;
 
+use crate::policy::categorical::sample;
 use crate::policy::checkpoint::varmap_of;
 use crate::policy::mlp::Mlp;
-use crate::policy::{Activation, GaussianMlp, GaussianPolicy, PolicyError};
+use crate::policy::{
+    Activation, AnyPolicy, CategoricalMlp, GaussianMlp, GaussianPolicy, Policy, PolicyError,
+};
 use crate::sim::rng::NpRandom;
 use crate::sim::{Action, ActionSpace, Env, EnvSpec, SimError};
 
@@ -210,8 +216,8 @@ enum Actor {
         low: Vec<f32>,
         high: Vec<f32>,
     },
-    /// Discrete actions: the logits of a categorical.
-    Categorical { logits: Mlp, vars: VarMap, n: usize },
+    /// Discrete actions: the categorical policy PPO returns.
+    Categorical(Box<CategoricalMlp>),
 }
 
 impl Actor {
@@ -219,7 +225,7 @@ impl Actor {
     fn forward(&self, obs: &Tensor) -> Result<Tensor, PpoError> {
         Ok(match self {
             Actor::Gaussian { policy, .. } => policy.mean(obs)?,
-            Actor::Categorical { logits, .. } => logits.forward(obs)?,
+            Actor::Categorical(policy) => policy.logits(obs)?,
         })
     }
 }
@@ -246,13 +252,7 @@ impl ActorCritic {
                 let n = obs.dims2()?.0;
                 Ok((logp, ent.broadcast_as(n)?.contiguous()?))
             }
-            Actor::Categorical { logits, .. } => {
-                let logp_all = candle_nn::ops::log_softmax(&logits.forward(obs)?, 1)?;
-                let idx = actions.unsqueeze(1)?;
-                let logp = logp_all.gather(&idx, 1)?.squeeze(1)?;
-                let ent = (logp_all.exp()? * &logp_all)?.sum(1)?.neg()?;
-                Ok((logp, ent))
-            }
+            Actor::Categorical(policy) => Ok(policy.log_prob_entropy(obs, actions)?),
         }
     }
 
@@ -264,7 +264,7 @@ impl ActorCritic {
     fn vars(&self) -> Vec<Var> {
         let mut v = match &self.actor {
             Actor::Gaussian { policy, .. } => policy.varmap().all_vars(),
-            Actor::Categorical { vars, .. } => vars.all_vars(),
+            Actor::Categorical(policy) => policy.varmap().all_vars(),
         };
         v.extend(self.critic_vars.all_vars());
         v
@@ -275,7 +275,7 @@ impl ActorCritic {
     fn parameters(&self) -> Vec<Tensor> {
         let mut t = match &self.actor {
             Actor::Gaussian { policy, .. } => policy.mlp().tensors(),
-            Actor::Categorical { logits, .. } => logits.tensors(),
+            Actor::Categorical(policy) => policy.mlp().tensors(),
         };
         t.extend(self.critic.tensors());
         if let Actor::Gaussian { policy, .. } = &self.actor {
@@ -285,20 +285,15 @@ impl ActorCritic {
     }
 }
 
-/// What PPO returns: for a Box space, its actor as a policy checkpoint (`GaussianMlp` with tanh,
-/// usable by rollout, eval and DPO); the history of updates either way, and a greedy evaluator.
+/// What PPO returns: its actor as a policy checkpoint (for a Box space a tanh `GaussianMlp`,
+/// usable by rollout, eval and DPO; for a Discrete one a tanh `CategoricalMlp`, usable by
+/// rollout and eval), the history of updates, and a greedy evaluator.
 pub struct PpoResult {
-    pub policy: Option<GaussianMlp>,
+    pub policy: AnyPolicy,
     pub history: Vec<PpoUpdate>,
-    /// The bounds of a Box space; the categorical actor of a Discrete one.
-    greedy: Greedy,
+    /// The bounds a Box space's actions are clipped to (none for a Discrete space).
+    bounds: Option<(Vec<f32>, Vec<f32>)>,
     spec: EnvSpec,
-}
-
-/// What [`PpoResult::evaluate`] acts with besides the policy.
-enum Greedy {
-    Clipped { low: Vec<f32>, high: Vec<f32> },
-    Argmax(Mlp),
 }
 
 impl PpoResult {
@@ -317,12 +312,12 @@ impl PpoResult {
                     (1, obs.len()),
                     &dev,
                 )?;
-                let step = match (&self.greedy, &self.policy) {
-                    (Greedy::Argmax(logits), _) => {
-                        let a = logits.forward(&o)?.squeeze(0)?;
+                let step = match (&self.policy, &self.bounds) {
+                    (AnyPolicy::Categorical(policy), _) => {
+                        let a = policy.logits(&o)?.squeeze(0)?;
                         env.step(Action::Discrete(a.argmax(0)?.to_scalar::<u32>()?))?
                     }
-                    (Greedy::Clipped { low, high }, Some(policy)) => {
+                    (AnyPolicy::Gaussian(Policy::Mlp(policy)), Some((low, high))) => {
                         let v: Vec<f32> = policy.mean(&o)?.squeeze(0)?.to_vec1()?;
                         let v: Vec<f32> = v
                             .iter()
@@ -332,7 +327,9 @@ impl PpoResult {
                             .collect();
                         env.step(Action::Box(&v))?
                     }
-                    (Greedy::Clipped { .. }, None) => unreachable!("a Box space has a policy"),
+                    (AnyPolicy::Gaussian(_), _) => {
+                        unreachable!("PPO's Gaussian actor is an MLP with its Box bounds")
+                    }
                 };
                 ret += step.reward;
                 obs = step.obs;
@@ -384,10 +381,12 @@ pub fn train_ppo(
             (actor, low.len())
         }
         ActionSpace::Discrete(n) => {
-            let n = *n as usize;
-            let (logits, vars) =
-                orthogonal_mlp(&[sizes.clone(), vec![n]].concat(), 0.01, &mut rng, &dev)?;
-            (Actor::Categorical { logits, vars, n }, n)
+            let last = c.hidden.len();
+            let policy =
+                CategoricalMlp::with_init(spec, &c.hidden, Activation::Tanh, |name, shape| {
+                    orthogonal_init(name, shape, last, 0.01, &mut rng, &dev)
+                })?;
+            (Actor::Categorical(Box::new(policy)), *n as usize)
         }
     };
     let (critic, critic_vars) = orthogonal_mlp(&[sizes, vec![1]].concat(), 1.0, &mut rng, &dev)?;
@@ -456,22 +455,10 @@ pub fn train_ppo(
                         .collect();
                     (a, Vec::new())
                 }
-                Actor::Categorical { n, .. } => {
+                Actor::Categorical(_) => {
+                    // As `CategoricalMlp::act` samples: one uniform per env, inverse CDF.
                     let probs: Vec<Vec<f32>> = candle_nn::ops::softmax(&out, 1)?.to_vec2()?;
-                    let a = probs
-                        .iter()
-                        .map(|p| {
-                            let u = rng.next_f64() as f32;
-                            let mut acc = 0.0;
-                            for (k, q) in p.iter().enumerate() {
-                                acc += q;
-                                if u < acc {
-                                    return k as u32;
-                                }
-                            }
-                            (*n - 1) as u32
-                        })
-                        .collect();
+                    let a = probs.iter().map(|p| sample(p, &mut rng)).collect();
                     (Vec::new(), a)
                 }
             };
@@ -497,7 +484,7 @@ pub fn train_ppo(
                             .collect();
                         envs[i].step(Action::Box(&clipped))?
                     }
-                    Actor::Categorical { .. } => {
+                    Actor::Categorical(_) => {
                         b_act.push(acts_u32[i] as f32);
                         envs[i].step(Action::Discrete(acts_u32[i]))?
                     }
@@ -656,22 +643,26 @@ pub fn train_ppo(
             return Err(PpoError::Cancelled);
         }
     }
-    let (policy, greedy) = match net.actor {
+    let provenance =
+        serde_json::json!({ "trained_by": "pairlab train ppo", "ppo": c, "steps": steps });
+    let (policy, bounds) = match net.actor {
         Actor::Gaussian {
             mut policy,
             low,
             high,
         } => {
-            policy.config.provenance =
-                serde_json::json!({ "trained_by": "pairlab train ppo", "ppo": c, "steps": steps });
-            (Some(*policy), Greedy::Clipped { low, high })
+            policy.config.provenance = provenance;
+            (AnyPolicy::Gaussian(Policy::Mlp(*policy)), Some((low, high)))
         }
-        Actor::Categorical { logits, .. } => (None, Greedy::Argmax(logits)),
+        Actor::Categorical(mut policy) => {
+            policy.config.provenance = provenance;
+            (AnyPolicy::Categorical(*policy), None)
+        }
     };
     Ok(PpoResult {
         policy,
         history,
-        greedy,
+        bounds,
         spec,
     })
 }

@@ -975,6 +975,7 @@ impl Sac {
         }
         let log_std = Var::from_tensor(&Tensor::from_vec(log_std, self.act_dim, &self.dev)?)?;
         let config = PolicyConfig {
+            format_version: None,
             arch: "gaussian_mlp".into(),
             env_id: self.spec.id,
             obs_layout: self.spec.humanoid_obs,

@@ -120,7 +120,7 @@ pub fn candidate_pairs(
         branch: c.branch,
     };
     let mut trajs: Vec<Trajectory> = Vec::with_capacity(2 * c.pairs);
-    rollout_with(&config, Some(policy), |t| {
+    rollout_with(&config, Some(policy.into()), |t| {
         trajs.push(t.clone());
         Ok(())
     })?;

@@ -10,12 +10,22 @@ use candle_nn::VarMap;
 use serde::{Deserialize, Serialize};
 
 use super::PolicyError;
-use crate::sim::{EnvId, EnvSpec, HumanoidObs};
+use crate::sim::{ActionSpace, EnvId, EnvSpec, HumanoidObs};
+
+/// The newest checkpoint format this pairlab reads and writes. Format 1 (the Gaussian MLP and
+/// GRU checkpoints) has no `format_version` field, and Gaussian checkpoints are still written
+/// without one, so they load and save back byte-identically; format 2 added the categorical
+/// MLP, whose `config.json` says `"format_version": 2` so that an older reader cannot take it
+/// for a Gaussian one.
+pub const CHECKPOINT_FORMAT: u32 = 2;
 
 /// What a checkpoint's `config.json` holds.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct PolicyConfig {
-    /// `"gaussian_mlp"` or `"gaussian_gru"`.
+    /// The checkpoint format ([`CHECKPOINT_FORMAT`]); absent: format 1.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub format_version: Option<u32>,
+    /// [`ARCH_GAUSSIAN_MLP`], [`ARCH_GAUSSIAN_GRU`] or [`ARCH_CATEGORICAL_MLP`].
     pub arch: String,
     pub env_id: EnvId,
     #[serde(default)]
@@ -39,12 +49,24 @@ pub struct PolicyConfig {
     pub provenance: serde_json::Value,
 }
 
+/// A Gaussian MLP ([`super::GaussianMlp`]): Box actions.
+pub const ARCH_GAUSSIAN_MLP: &str = "gaussian_mlp";
+/// A Gaussian GRU ([`super::gru::GaussianGru`]): Box actions.
+pub const ARCH_GAUSSIAN_GRU: &str = "gaussian_gru";
+/// A categorical MLP ([`super::CategoricalMlp`]): Discrete actions, `act_dim` of them.
+pub const ARCH_CATEGORICAL_MLP: &str = "categorical_mlp";
+
 impl PolicyConfig {
     pub fn spec(&self) -> EnvSpec {
         EnvSpec {
             id: self.env_id,
             humanoid_obs: self.obs_layout,
         }
+    }
+
+    /// A categorical policy (Discrete actions), not a Gaussian one.
+    pub fn is_categorical(&self) -> bool {
+        self.arch == ARCH_CATEGORICAL_MLP
     }
 }
 
@@ -139,7 +161,8 @@ pub(crate) fn write_checkpoint(
     std::fs::rename(&tmp, &path).map_err(|e| io(&path, e))
 }
 
-/// Reads and checks `dir/config.json` (sizes against the env).
+/// Reads and checks `dir/config.json`: its format version, its architecture, and its sizes
+/// and kind of actions against the env.
 pub fn read_config(dir: &Path) -> Result<PolicyConfig, PolicyError> {
     let path = dir.join("config.json");
     let text = std::fs::read(&path).map_err(|source| PolicyError::Io {
@@ -148,15 +171,60 @@ pub fn read_config(dir: &Path) -> Result<PolicyConfig, PolicyError> {
     })?;
     let config: PolicyConfig =
         serde_json::from_slice(&text).map_err(|source| PolicyError::Config { path, source })?;
+    let bad = |problem: String| PolicyError::Checkpoint {
+        path: dir.to_path_buf(),
+        problem,
+    };
+    let version = config.format_version.unwrap_or(1);
+    if !(1..=CHECKPOINT_FORMAT).contains(&version) {
+        return Err(bad(format!(
+            "format_version {version}: this pairlab reads checkpoint formats 1 to {CHECKPOINT_FORMAT}"
+        )));
+    }
+    let categorical = match config.arch.as_str() {
+        ARCH_GAUSSIAN_MLP | ARCH_GAUSSIAN_GRU => false,
+        ARCH_CATEGORICAL_MLP => true,
+        other => {
+            return Err(bad(format!(
+                "unknown architecture {other:?} (expected {ARCH_GAUSSIAN_MLP}, {ARCH_GAUSSIAN_GRU} or {ARCH_CATEGORICAL_MLP})"
+            )));
+        }
+    };
+    if categorical && version < 2 {
+        return Err(bad(format!(
+            "{ARCH_CATEGORICAL_MLP} needs format_version 2, the config says {version}"
+        )));
+    }
     let dims = config.spec().dims();
-    if dims.obs != config.obs_dim || dims.action != Some(config.act_dim) {
-        return Err(PolicyError::Checkpoint {
-            path: dir.to_path_buf(),
-            problem: format!(
-                "config sizes obs {} / action {} do not fit {}",
-                config.obs_dim, config.act_dim, config.env_id
-            ),
-        });
+    // A categorical head has one logit per discrete action; a Gaussian one a mean per Box
+    // component.
+    let actions = match (categorical, dims.action) {
+        (false, Some(d)) => d,
+        (true, None) => match config.spec().build() {
+            Ok(env) => match env.action_space() {
+                ActionSpace::Discrete(n) => n as usize,
+                ActionSpace::Box { .. } => unreachable!("dims say the space is discrete"),
+            },
+            Err(e) => return Err(bad(e.to_string())),
+        },
+        (false, None) => {
+            return Err(bad(format!(
+                "{} {} has a discrete action space; a Gaussian policy needs a Box space",
+                config.arch, config.env_id
+            )));
+        }
+        (true, Some(_)) => {
+            return Err(bad(format!(
+                "{ARCH_CATEGORICAL_MLP} is for discrete actions; {} has a Box action space",
+                config.env_id
+            )));
+        }
+    };
+    if dims.obs != config.obs_dim || actions != config.act_dim {
+        return Err(bad(format!(
+            "config sizes obs {} / action {} do not fit {}",
+            config.obs_dim, config.act_dim, config.env_id
+        )));
     }
     Ok(config)
 }

@@ -43,6 +43,7 @@ impl GaussianGru {
         let dims = spec.dims();
         let act_dim = dims.action.ok_or(PolicyError::Discrete { env: spec.id })?;
         let config = PolicyConfig {
+            format_version: None,
             arch: "gaussian_gru".into(),
             env_id: spec.id,
             obs_layout: spec.humanoid_obs,

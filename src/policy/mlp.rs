@@ -146,6 +146,7 @@ impl GaussianMlp {
         let dims = spec.dims();
         let act_dim = dims.action.ok_or(PolicyError::Discrete { env: spec.id })?;
         Ok(PolicyConfig {
+            format_version: None,
             arch: "gaussian_mlp".into(),
             env_id: spec.id,
             obs_layout: spec.humanoid_obs,

@@ -1,7 +1,12 @@
 //! Policies on candle: a Gaussian over actions whose mean comes from a network, a Gaussian MLP
 //! ([`GaussianMlp`], the paper's Pusher model) or a Gaussian GRU ([`gru::GaussianGru`], its
-//! Humanoid model), each with one learnable state-independent log-std; their checkpoints; and
-//! sampling with a temperature.
+//! Humanoid model), each with one learnable state-independent log-std; a categorical MLP over
+//! discrete actions ([`CategoricalMlp`], PPO's CartPole actor); their checkpoints; and sampling
+//! with a temperature.
+//!
+//! [`Policy`] is a Gaussian checkpoint (what DPO, BC and the selection strategies need: a
+//! log-std and continuous log-likelihoods); [`AnyPolicy`] is any checkpoint (what rollouts and
+//! evaluation act with). Loading a categorical checkpoint as a [`Policy`] is refused by name.
 //!
 //! A network is a struct of `candle_nn` layers built through a `VarBuilder` over its own
 //! `VarMap`: the VarMap is what optimizers train (`vars()`) and what `model.safetensors` holds
@@ -11,8 +16,10 @@
 //! - [`checkpoint`]: the config, reading and writing a checkpoint directory;
 //! - [`gaussian`]: log-density, sampling, normal draws, initialisation, observation normaliser;
 //! - [`mlp`]: the Gaussian MLP and its `Linear` stack;
-//! - [`gru`]: the Gaussian GRU.
+//! - [`gru`]: the Gaussian GRU;
+//! - [`categorical`]: the categorical MLP.
 
+pub mod categorical;
 pub mod checkpoint;
 pub mod gaussian;
 pub mod gru;
@@ -23,7 +30,11 @@ use std::path::Path;
 use candle_core::{Tensor, Var};
 use candle_nn::VarMap;
 
-pub use checkpoint::{Activation, ObsNorm, PolicyConfig, TanhBounds, read_config};
+pub use categorical::CategoricalMlp;
+pub use checkpoint::{
+    ARCH_CATEGORICAL_MLP, ARCH_GAUSSIAN_GRU, ARCH_GAUSSIAN_MLP, Activation, CHECKPOINT_FORMAT,
+    ObsNorm, PolicyConfig, TanhBounds, read_config,
+};
 pub use gaussian::{gaussian_log_prob, perturb, standard_normal};
 pub use mlp::GaussianMlp;
 
@@ -51,6 +62,15 @@ pub enum PolicyError {
     },
     #[error("{env} has a discrete action space; a Gaussian policy needs a Box space")]
     Discrete { env: EnvId },
+    #[error("{env} has a Box action space; a categorical policy needs a discrete one")]
+    NotDiscrete { env: EnvId },
+    #[error(
+        "{path}: a categorical policy for {env} (discrete actions), but this needs a Gaussian policy (Box actions): DPO, BC and the selection strategies work on Gaussian policies only"
+    )]
+    NotGaussian {
+        path: std::path::PathBuf,
+        env: EnvId,
+    },
     #[error("observation has {got} entries, the policy takes {want}")]
     ObsSize { got: usize, want: usize },
 }
@@ -103,12 +123,96 @@ pub enum Policy {
 }
 
 impl Policy {
-    /// Loads a checkpoint directory of either architecture.
+    /// Loads a Gaussian checkpoint directory of either architecture; a categorical one is
+    /// refused ([`PolicyError::NotGaussian`]).
     pub fn load(dir: &Path) -> Result<Self, PolicyError> {
-        match read_config(dir)?.arch.as_str() {
-            "gaussian_gru" => Ok(Policy::Gru(gru::GaussianGru::load(dir)?)),
+        let config = read_config(dir)?;
+        match config.arch.as_str() {
+            ARCH_GAUSSIAN_GRU => Ok(Policy::Gru(gru::GaussianGru::load(dir)?)),
+            ARCH_CATEGORICAL_MLP => Err(PolicyError::NotGaussian {
+                path: dir.to_path_buf(),
+                env: config.env_id,
+            }),
             _ => Ok(Policy::Mlp(GaussianMlp::load(dir)?)),
         }
+    }
+}
+
+/// Any policy checkpoint: a Gaussian one (Box actions) or a categorical one (Discrete).
+pub enum AnyPolicy {
+    Gaussian(Policy),
+    Categorical(CategoricalMlp),
+}
+
+impl AnyPolicy {
+    /// Loads a checkpoint directory of any architecture.
+    pub fn load(dir: &Path) -> Result<Self, PolicyError> {
+        if read_config(dir)?.is_categorical() {
+            Ok(AnyPolicy::Categorical(CategoricalMlp::load(dir)?))
+        } else {
+            Ok(AnyPolicy::Gaussian(Policy::load(dir)?))
+        }
+    }
+
+    pub fn as_policy_ref(&self) -> PolicyRef<'_> {
+        match self {
+            AnyPolicy::Gaussian(p) => PolicyRef::Gaussian(p),
+            AnyPolicy::Categorical(p) => PolicyRef::Categorical(p),
+        }
+    }
+
+    pub fn config(&self) -> &PolicyConfig {
+        self.as_policy_ref().config()
+    }
+
+    pub fn spec(&self) -> EnvSpec {
+        self.config().spec()
+    }
+
+    /// Writes `dir/model.safetensors` and `dir/config.json`.
+    pub fn save(&self, dir: &Path) -> Result<(), PolicyError> {
+        match self {
+            AnyPolicy::Gaussian(p) => p.save(dir),
+            AnyPolicy::Categorical(p) => p.save(dir),
+        }
+    }
+}
+
+/// A borrowed [`AnyPolicy`]: what a rollout acts with (a [`Policy`] converts into it).
+#[derive(Clone, Copy)]
+pub enum PolicyRef<'a> {
+    Gaussian(&'a Policy),
+    Categorical(&'a CategoricalMlp),
+}
+
+impl<'a> PolicyRef<'a> {
+    pub fn config(&self) -> &'a PolicyConfig {
+        match self {
+            PolicyRef::Gaussian(p) => p.config(),
+            PolicyRef::Categorical(p) => &p.config,
+        }
+    }
+
+    pub fn spec(&self) -> EnvSpec {
+        self.config().spec()
+    }
+}
+
+impl<'a> From<&'a Policy> for PolicyRef<'a> {
+    fn from(p: &'a Policy) -> Self {
+        PolicyRef::Gaussian(p)
+    }
+}
+
+impl<'a> From<&'a CategoricalMlp> for PolicyRef<'a> {
+    fn from(p: &'a CategoricalMlp) -> Self {
+        PolicyRef::Categorical(p)
+    }
+}
+
+impl<'a> From<&'a AnyPolicy> for PolicyRef<'a> {
+    fn from(p: &'a AnyPolicy) -> Self {
+        p.as_policy_ref()
     }
 }
 

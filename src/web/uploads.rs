@@ -124,7 +124,7 @@ async fn checkpoint(
             .map_err(ApiError::internal)?;
         std::fs::write(tmp.path().join("model.safetensors"), &weights)
             .map_err(ApiError::internal)?;
-        let policy = crate::policy::Policy::load(tmp.path())
+        let policy = crate::policy::AnyPolicy::load(tmp.path())
             .map_err(|e| bad(format!("not a loadable checkpoint: {e}")))?;
         let env = policy.spec().id.to_string();
         let dest = root.join(format!("{}-{name}", crate::store::now_ms()));

@@ -583,3 +583,47 @@ async fn a_sac_run_goes_on_across_jobs() {
     .await;
     assert_eq!(s, 422, "{e}");
 }
+
+#[tokio::test(flavor = "multi_thread")]
+async fn a_cartpole_ppo_job_records_its_categorical_checkpoint_which_dpo_jobs_refuse() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = start(&project(dir.path()), &[]);
+    let b = &server.base;
+    let id = launch(
+        b,
+        "train_ppo",
+        json!({"env": "CartPole-v1", "steps": 2048, "n_steps": 1024, "epochs": 2, "eval_episodes": 3}),
+    )
+    .await;
+    let v = wait_job(b, id, 120).await;
+    assert_eq!(v["job"]["state"], "succeeded", "{v}");
+    let (_, arts) = api_get(b, "/api/v1/artifacts").await;
+    let ckpt = arts
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|a| a["job_id"] == id && a["kind"] == "checkpoint")
+        .unwrap_or_else(|| panic!("no checkpoint artifact for job {id}: {arts}"))
+        .clone();
+    assert_eq!(ckpt["env_id"], "CartPole-v1", "{ckpt}");
+    let path = ckpt["path"].as_str().unwrap();
+    assert!(path.ends_with("/checkpoint"), "{path}");
+    // It evaluates (an evaluate job, as the admin page runs one).
+    let e = launch(b, "evaluate", json!({"checkpoint": path, "episodes": 3})).await;
+    let v = wait_job(b, e, 60).await;
+    assert_eq!(v["job"]["state"], "succeeded", "{v}");
+    // A DPO job on it is refused before it is queued, saying why.
+    let (s, v) = api_post(
+        b,
+        "/api/v1/jobs",
+        json!({"kind": "train_dpo", "params": {"base": path}}),
+    )
+    .await;
+    assert_eq!(s, 422, "{v}");
+    let msg = v["error"]["message"].as_str().unwrap();
+    assert!(
+        msg.contains("categorical policy for CartPole-v1")
+            && msg.contains("DPO fine-tunes Gaussian policies"),
+        "{v}"
+    );
+}

@@ -452,8 +452,8 @@ fn ppo_solves_cartpole_and_its_pusher_actor_is_a_policy_checkpoint() {
     })
     .unwrap();
     assert!(
-        r.policy.is_none(),
-        "a categorical actor is not a Gaussian checkpoint"
+        r.policy.config().is_categorical(),
+        "a Discrete space gives a categorical actor"
     );
     let returns = r.evaluate(20, 1_000_000).unwrap();
     let mean = returns.iter().sum::<f64>() / 20.0;
@@ -483,7 +483,10 @@ fn ppo_solves_cartpole_and_its_pusher_actor_is_a_policy_checkpoint() {
     })
     .unwrap();
     let dir = tempfile::tempdir().unwrap();
-    let policy = r.policy.as_ref().unwrap();
+    let pairlab::policy::AnyPolicy::Gaussian(pairlab::policy::Policy::Mlp(policy)) = &r.policy
+    else {
+        panic!("a Box space gives a Gaussian MLP actor")
+    };
     policy.save(dir.path()).unwrap();
     let back = GaussianMlp::load(dir.path()).unwrap();
     let obs = vec![0.1; 23];
@@ -822,4 +825,192 @@ fn old_checkpoints_act_as_recorded_and_save_back_byte_identically() {
             );
         }
     }
+}
+
+/// The last line of a command's stdout as JSON (the summary `train` commands print).
+fn summary(stdout: &str) -> serde_json::Value {
+    serde_json::from_str(stdout.lines().last().expect("a summary line")).unwrap()
+}
+
+#[test]
+fn a_cartpole_ppo_checkpoint_is_evaluated_rolled_out_and_refused_by_dpo() {
+    use pairlab::data::trajectory::Actions;
+    use pairlab::policy::CategoricalMlp;
+    let dir = tempfile::tempdir().unwrap();
+    let p = |n: &str| dir.path().join(n);
+    let ckpt = p("ppo");
+    let s = |x: &Path| x.to_str().unwrap().to_owned();
+    // A short run: a policy that balances a little, so returns differ episode to episode.
+    let out = ok(pairlab(&[
+        "train",
+        "ppo",
+        "--env",
+        "CartPole-v1",
+        "--out",
+        &s(&ckpt),
+        "--steps",
+        "6144",
+        "--n-steps",
+        "1024",
+        "--epochs",
+        "4",
+        "--eval-episodes",
+        "8",
+    ]));
+    let trained = summary(&out);
+    assert_eq!(trained["checkpoint"], json!(s(&ckpt)), "{trained}");
+    assert_eq!(trained["policy"], "categorical_mlp", "{trained}");
+    let config: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(ckpt.join("config.json")).unwrap()).unwrap();
+    assert_eq!(config["arch"], "categorical_mlp");
+    assert_eq!(config["format_version"], 2);
+    assert_eq!(config["act_dim"], 2);
+    assert_eq!(config["provenance"]["trained_by"], "pairlab train ppo");
+
+    // `eval` on the checkpoint, greedy, on the seeds `train ppo` evaluated on: the same
+    // returns, episode by episode.
+    let eval = |extra: &[&str]| {
+        let mut args = vec![
+            "eval",
+            "--checkpoint",
+            ckpt.to_str().unwrap(),
+            "--episodes",
+            "8",
+            "--seed",
+            "1000000",
+            "--json",
+        ];
+        args.extend(extra);
+        summary(&ok(pairlab(&args)))
+    };
+    let greedy = eval(&[]);
+    assert_eq!(greedy["deterministic"], true);
+    assert_eq!(greedy["env_id"], "CartPole-v1");
+    assert_eq!(greedy["returns"], trained["eval_returns"], "{greedy}");
+    assert_eq!(greedy["mean_return"], trained["eval_mean_return"]);
+    // Sampled: seeded, so the same twice.
+    let sampled = eval(&["--sampled"]);
+    assert_eq!(sampled["deterministic"], false);
+    assert_eq!(sampled["returns"], eval(&["--sampled"])["returns"]);
+
+    // `rollout --policy` on it: valid Discrete trajectories whose sampled actions are the
+    // policy's own draws from each episode's recorded seed.
+    let traj = p("cart.jsonl");
+    ok(pairlab(&[
+        "rollout",
+        "--env",
+        "CartPole-v1",
+        "--policy",
+        &s(&ckpt),
+        "--episodes",
+        "4",
+        "--seed",
+        "7",
+        "--out",
+        &s(&traj),
+    ]));
+    let trajs = read_jsonl(&traj).unwrap();
+    assert_eq!(trajs.len(), 4);
+    let policy = CategoricalMlp::load(&ckpt).unwrap();
+    let mut off_argmax = 0;
+    for (i, t) in trajs.iter().enumerate() {
+        assert_eq!(t.env_id, EnvId::CartPoleV1);
+        assert_eq!(t.seed, 7 + i as u64);
+        assert_eq!(t.temperature, Some(1.0));
+        assert_eq!(t.policy, s(&ckpt));
+        let Actions::Discrete(actions) = &t.actions else {
+            panic!("CartPole has Discrete actions")
+        };
+        assert_eq!(actions.len(), t.len());
+        let mut rng = NpRandom::from_seed(t.policy_seed.expect("a sampling policy's seed"));
+        for (k, (o, a)) in t.observations.iter().zip(actions).enumerate() {
+            assert_eq!(
+                policy.act(o, 1.0, false, &mut rng).unwrap(),
+                *a,
+                "episode {i} step {k}"
+            );
+            off_argmax += (policy.act(o, 1.0, true, &mut rng).unwrap() != *a) as usize;
+        }
+    }
+    assert!(off_argmax > 0, "the sampled rollouts never left the argmax");
+    // Deterministic rollouts on the evaluation seeds give the evaluation's returns.
+    let det = p("det.jsonl");
+    ok(pairlab(&[
+        "rollout",
+        "--env",
+        "CartPole-v1",
+        "--policy",
+        &s(&ckpt),
+        "--episodes",
+        "8",
+        "--seed",
+        "1000000",
+        "--deterministic",
+        "--out",
+        &s(&det),
+    ]));
+    let returns: Vec<f64> = read_jsonl(&det)
+        .unwrap()
+        .iter()
+        .map(|t| t.episode_return())
+        .collect();
+    assert_eq!(json!(returns), trained["eval_returns"]);
+    // Another env: refused by name.
+    let o = pairlab(&[
+        "rollout",
+        "--env",
+        "Pusher-v5",
+        "--policy",
+        &s(&ckpt),
+        "--out",
+        &s(&p("x.jsonl")),
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("trained for CartPole-v1"),
+        "{err}"
+    );
+
+    // DPO needs a Gaussian base: refused, saying why, before any training.
+    let pairs = p("pairs.jsonl");
+    ok(pairlab(&[
+        "rollout",
+        "--env",
+        "CartPole-v1",
+        "--policy",
+        &s(&ckpt),
+        "--episodes",
+        "4",
+        "--group",
+        "2",
+        "--out",
+        &s(&pairs),
+    ]));
+    let prefs = p("prefs.jsonl");
+    ok(pairlab(&[
+        "label",
+        "synthetic",
+        "--trajectories",
+        &s(&pairs),
+        "--out",
+        &s(&prefs),
+    ]));
+    let o = pairlab(&[
+        "train",
+        "dpo",
+        "--prefs",
+        &s(&prefs),
+        "--base",
+        &s(&ckpt),
+        "--out",
+        &s(&p("dpo")),
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "{err}");
+    assert!(
+        err.contains("a categorical policy for CartPole-v1")
+            && err.contains("needs a Gaussian policy"),
+        "{err}"
+    );
+    assert!(!p("dpo").exists());
 }

@@ -190,12 +190,13 @@ impl Dpo {
 pub struct Ppo {
     #[arg(long)]
     env: EnvId,
-    /// Output directory: metrics.json, and for Box envs the actor as a policy checkpoint.
+    /// Output directory: metrics.json and the actor as a policy checkpoint (Gaussian for Box
+    /// envs, categorical for Discrete ones).
     #[arg(long)]
     out: PathBuf,
     #[command(flatten)]
     config: PpoConfig,
-    /// Deterministic evaluation episodes at the end.
+    /// Deterministic evaluation episodes at the end (seeds 1000000..).
     #[arg(long, default_value_t = 20)]
     eval_episodes: usize,
 }
@@ -236,9 +237,10 @@ impl Ppo {
         let returns = result.evaluate(eval_episodes, 1_000_000)?;
         let mean = returns.iter().sum::<f64>() / returns.len().max(1) as f64;
         std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
-        if let Some(policy) = &result.policy {
-            policy.save(&out)?;
-        }
+        result
+            .policy
+            .save(&out)
+            .with_context(|| format!("writing the checkpoint {}", out.display()))?;
         std::fs::write(
             out.join("metrics.json"),
             serde_json::to_vec_pretty(&result.history)?,
@@ -253,7 +255,9 @@ impl Ppo {
                 "steps_per_second": result.history.last().map(|u| u.steps_per_second),
                 "eval_episodes": returns.len(),
                 "eval_mean_return": mean,
-                "checkpoint": result.policy.as_ref().map(|_| out.display().to_string()),
+                "eval_returns": returns,
+                "checkpoint": out.display().to_string(),
+                "policy": result.policy.config().arch,
             })
         );
         Ok(())
