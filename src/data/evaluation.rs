@@ -33,7 +33,7 @@ pub struct EvalSummary {
 
 /// Policy A against policy B on the same seeds: statistics of the per-episode differences
 /// `return_A(seed) - return_B(seed)`.
-#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize, utoipa::ToSchema)]
 pub struct Paired {
     pub episodes: usize,
     pub mean_diff: f64,

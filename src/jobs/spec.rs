@@ -549,7 +549,7 @@ mod tests {
                 _ => None,
             }
         }
-        let doc: Value = serde_json::from_str(include_str!("../web/openapi.json")).unwrap();
+        let doc = serde_json::to_value(crate::web::openapi::document()).unwrap();
         let mut listed = kinds(&doc).expect("a kind enum");
         let mut known: Vec<String> = defaults().as_object().unwrap().keys().cloned().collect();
         listed.sort();

@@ -8,7 +8,9 @@ use subtle::ConstantTimeEq;
 use super::{StoreError, new_secret, now_ms, token_hash};
 
 /// What a token may do (`api_tokens.role`, TEXT with the serde spellings).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, serde::Deserialize, sqlx::Type)]
+#[derive(
+    Clone, Copy, Debug, PartialEq, Eq, Serialize, serde::Deserialize, sqlx::Type, utoipa::ToSchema,
+)]
 #[serde(rename_all = "lowercase")]
 #[sqlx(rename_all = "lowercase")]
 pub enum Role {
@@ -114,7 +116,7 @@ pub async fn revoke_token(pool: &SqlitePool, name: &str) -> Result<u64, StoreErr
 }
 
 /// A token as listed (never its secret).
-#[derive(Clone, Debug, Serialize, sqlx::FromRow)]
+#[derive(Clone, Debug, Serialize, sqlx::FromRow, utoipa::ToSchema)]
 pub struct TokenInfo {
     pub id: i64,
     pub name: String,
@@ -183,7 +185,7 @@ pub async fn token_role(pool: &SqlitePool, token: &str) -> Result<Option<Role>, 
     Ok(row.and_then(|r| bool::from(r.token_hash.ct_eq(&hash)).then_some(r.role)))
 }
 
-#[derive(Clone, Debug, Serialize, sqlx::FromRow)]
+#[derive(Clone, Debug, Serialize, sqlx::FromRow, utoipa::ToSchema)]
 pub struct Labeler {
     pub id: i64,
     pub name: String,

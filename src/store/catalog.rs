@@ -175,7 +175,7 @@ pub async fn add_batch(pool: &SqlitePool, b: &NewBatch) -> Result<AddedBatch, St
 }
 
 /// A trajectory's metadata.
-#[derive(Clone, Debug, Serialize, sqlx::FromRow)]
+#[derive(Clone, Debug, Serialize, sqlx::FromRow, utoipa::ToSchema)]
 pub struct TrajectoryRow {
     pub id: i64,
     pub batch_id: i64,
@@ -215,7 +215,7 @@ pub async fn trajectories(
         .await?)
 }
 
-#[derive(Clone, Debug, Serialize, sqlx::FromRow)]
+#[derive(Clone, Debug, Serialize, sqlx::FromRow, utoipa::ToSchema)]
 pub struct PairRow {
     pub id: i64,
     pub batch_id: i64,

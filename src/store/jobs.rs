@@ -12,7 +12,9 @@ use super::{StoreError, now_ms};
 use crate::data::evaluation::{EvalSummary, Paired, paired_returns};
 
 /// Where a job is (`jobs.state`, TEXT with these spellings, in the JSON too).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, serde::Deserialize, sqlx::Type)]
+#[derive(
+    Clone, Copy, Debug, PartialEq, Eq, Serialize, serde::Deserialize, sqlx::Type, utoipa::ToSchema,
+)]
 #[serde(rename_all = "lowercase")]
 #[sqlx(rename_all = "lowercase")]
 pub enum JobState {
@@ -49,15 +51,17 @@ impl std::fmt::Display for JobState {
     }
 }
 
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, utoipa::ToSchema)]
 pub struct JobRow {
     pub id: i64,
     pub kind: String,
+    #[schema(value_type = Object)]
     pub params: Value,
     pub state: JobState,
     pub progress: f64,
     pub stage: Option<String>,
     pub eta_s: Option<f64>,
+    #[schema(value_type = Option<Object>)]
     pub metrics: Option<Value>,
     pub error: Option<String>,
     pub cancel_requested: bool,
@@ -208,7 +212,7 @@ pub async fn log(pool: &SqlitePool, id: i64, line: &str) -> Result<(), StoreErro
     Ok(())
 }
 
-#[derive(Clone, Debug, Serialize, sqlx::FromRow)]
+#[derive(Clone, Debug, Serialize, sqlx::FromRow, utoipa::ToSchema)]
 pub struct LogLine {
     pub id: i64,
     pub at: i64,
@@ -335,7 +339,7 @@ pub async fn fail_orphans(
     Ok(failed)
 }
 
-#[derive(Clone, Debug, Serialize, sqlx::FromRow)]
+#[derive(Clone, Debug, Serialize, sqlx::FromRow, utoipa::ToSchema)]
 pub struct Artifact {
     pub id: i64,
     pub job_id: Option<i64>,
@@ -423,7 +427,7 @@ pub async fn add_evaluation(
 
 /// One row of the results table: an evaluation and its change against its base's evaluation
 /// (same episodes, seed and mode), when there is one.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, utoipa::ToSchema)]
 pub struct ResultRow {
     pub id: i64,
     pub job_id: Option<i64>,

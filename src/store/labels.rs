@@ -11,7 +11,9 @@ use sqlx::SqliteConnection;
 use super::StoreError;
 
 /// What a labeler pressed, by side of the screen (stored as TEXT, the serde spelling).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, sqlx::Type)]
+#[derive(
+    Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, sqlx::Type, utoipa::ToSchema,
+)]
 #[serde(rename_all = "snake_case")]
 #[sqlx(rename_all = "snake_case")]
 pub enum Choice {
@@ -45,7 +47,9 @@ impl Choice {
 }
 
 /// Which stored trajectory of a pair (`a` or `b`) was on the left.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, sqlx::Type)]
+#[derive(
+    Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, sqlx::Type, utoipa::ToSchema,
+)]
 #[serde(rename_all = "lowercase")]
 #[sqlx(rename_all = "lowercase")]
 pub enum LeftIs {

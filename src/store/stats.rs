@@ -119,7 +119,7 @@ pub async fn synthetic_labels(
 }
 
 /// Table sizes for the stats page.
-#[derive(Clone, Debug, Serialize, sqlx::FromRow)]
+#[derive(Clone, Debug, Serialize, sqlx::FromRow, utoipa::ToSchema)]
 pub struct Counts {
     pub trajectories: i64,
     pub pairs: i64,

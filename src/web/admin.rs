@@ -3,33 +3,39 @@
 //! in the tab's sessionStorage): no cookie, so no CSRF surface.
 
 use askama::Template;
+use axum::Json;
 use axum::extract::{Path, State};
 use axum::http::{StatusCode, header};
 use axum::response::{Html, IntoResponse, Response};
-use axum::routing::{get, post};
-use axum::{Json, Router};
-use serde::Deserialize;
-use serde_json::{Value, json};
+use axum::routing::get;
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+use utoipa::{IntoParams, ToSchema};
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
 
 use super::AppState;
 use super::api::Params;
 use super::auth::{ApiAdmin, ApiReader};
-use super::error::{ApiError, JsonBody};
+use super::error::{ApiError, ErrorBody, JsonBody};
+use super::openapi::JobRequest;
 use crate::jobs::{JobSpec, defaults};
 use crate::store::jobs as db;
 use crate::store::stats;
 
-pub fn router() -> Router<AppState> {
-    Router::new()
+/// The page (not part of the API document) and the job API, each API route served and
+/// described by one `routes!`.
+pub fn router() -> OpenApiRouter<AppState> {
+    OpenApiRouter::new()
         .route("/admin", get(page))
         .route("/static/admin.js", get(admin_js))
-        .route("/api/v1/jobs", get(list_jobs).post(create_job))
-        .route("/api/v1/jobs/defaults", get(job_defaults))
-        .route("/api/v1/jobs/{id}", get(get_job))
-        .route("/api/v1/jobs/{id}/cancel", post(cancel_job))
-        .route("/api/v1/artifacts", get(list_artifacts))
-        .route("/api/v1/artifacts/{id}/files/{name}", get(artifact_file))
-        .route("/api/v1/results", get(results))
+        .routes(routes!(list_jobs, create_job))
+        .routes(routes!(job_defaults))
+        .routes(routes!(get_job))
+        .routes(routes!(cancel_job))
+        .routes(routes!(list_artifacts))
+        .routes(routes!(artifact_file))
+        .routes(routes!(results))
 }
 
 #[derive(Template)]
@@ -50,17 +56,40 @@ async fn admin_js() -> impl IntoResponse {
     )
 }
 
+#[utoipa::path(
+    get,
+    path = "/api/v1/jobs/defaults",
+    tag = "jobs",
+    security(("bearer" = [])),
+    responses(
+        (status = 200, description = "every job kind with its parameters' defaults: `{kind: {param: default}}`", body = Object),
+        (status = "4XX", description = "refused: the error names the problem", body = ErrorBody),
+        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+    )
+)]
 async fn job_defaults(_: ApiReader) -> Json<Value> {
     Json(defaults())
 }
 
 /// Queues a job: `{"kind": ..., "params": {...}}`; unknown kinds and parameters, values out
 /// of range and missing files are refused before anything is queued.
+#[utoipa::path(
+    post,
+    path = "/api/v1/jobs",
+    tag = "jobs",
+    security(("bearer" = [])),
+    request_body = JobRequest,
+    responses(
+        (status = 201, description = "the queued job, every default filled in", body = db::JobRow),
+        (status = "4XX", description = "refused: the error names the problem", body = ErrorBody),
+        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+    )
+)]
 async fn create_job(
     State(state): State<AppState>,
     _: ApiAdmin,
     JsonBody(body): JsonBody<Value>,
-) -> Result<(StatusCode, Json<Value>), ApiError> {
+) -> Result<(StatusCode, Json<db::JobRow>), ApiError> {
     let spec = JobSpec::parse(body).map_err(|e| {
         ApiError::new(
             StatusCode::UNPROCESSABLE_ENTITY,
@@ -72,14 +101,19 @@ async fn create_job(
         .map_err(|e| ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, "bad_job", e))?;
     let v = serde_json::to_value(&spec).map_err(ApiError::internal)?;
     let id = db::create(&state.store.write, spec.kind(), &v["params"]).await?;
-    let job = db::get(&state.store.read, id).await?;
-    Ok((StatusCode::CREATED, Json(json!(job))))
+    let job = db::get(&state.store.read, id)
+        .await?
+        .ok_or_else(|| ApiError::internal_message(format!("job {id} vanished once queued")))?;
+    Ok((StatusCode::CREATED, Json(job)))
 }
 
-#[derive(Deserialize)]
+#[derive(Deserialize, IntoParams)]
 #[serde(deny_unknown_fields)]
+#[into_params(parameter_in = Query)]
 struct ListQuery {
+    /// The newest this many jobs (1 to 1000).
     #[serde(default = "hundred")]
+    #[param(default = 100, minimum = 1, maximum = 1000)]
     limit: i64,
 }
 
@@ -87,6 +121,18 @@ fn hundred() -> i64 {
     100
 }
 
+#[utoipa::path(
+    get,
+    path = "/api/v1/jobs",
+    tag = "jobs",
+    security(("bearer" = [])),
+    params(ListQuery),
+    responses(
+        (status = 200, description = "the newest jobs", body = Vec<db::JobRow>),
+        (status = "4XX", description = "refused: the error names the problem", body = ErrorBody),
+        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+    )
+)]
 async fn list_jobs(
     State(state): State<AppState>,
     _: ApiReader,
@@ -98,37 +144,88 @@ async fn list_jobs(
     Ok(Json(db::list(&state.store.read, q.limit).await?))
 }
 
-#[derive(Deserialize)]
+#[derive(Deserialize, IntoParams)]
 #[serde(deny_unknown_fields)]
+#[into_params(parameter_in = Query)]
 struct LogQuery {
+    /// Only log lines after this id (the page polls with the last one it has).
     #[serde(default)]
     logs_after: i64,
 }
 
+/// A job and its log lines.
+#[derive(Serialize, ToSchema)]
+struct JobDetail {
+    job: db::JobRow,
+    logs: Vec<db::LogLine>,
+}
+
+#[utoipa::path(
+    get,
+    path = "/api/v1/jobs/{id}",
+    tag = "jobs",
+    security(("bearer" = [])),
+    params(("id" = i64, Path, description = "job id"), LogQuery),
+    responses(
+        (status = 200, description = "the job and its newer log lines (at most 1000)", body = JobDetail),
+        (status = "4XX", description = "refused: the error names the problem", body = ErrorBody),
+        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+    )
+)]
 async fn get_job(
     State(state): State<AppState>,
     _: ApiReader,
     Path(id): Path<i64>,
     Params(q): Params<LogQuery>,
-) -> Result<Json<Value>, ApiError> {
+) -> Result<Json<JobDetail>, ApiError> {
     let job = db::get(&state.store.read, id)
         .await?
         .ok_or_else(|| ApiError::not_found(format!("no job {id}")))?;
     let logs = db::logs(&state.store.read, id, q.logs_after).await?;
-    Ok(Json(json!({"job": job, "logs": logs})))
+    Ok(Json(JobDetail { job, logs }))
 }
 
+/// The job's state after the cancel request: `cancelled` at once if it was queued.
+#[derive(Serialize, ToSchema)]
+struct CancelReply {
+    id: i64,
+    state: db::JobState,
+}
+
+#[utoipa::path(
+    post,
+    path = "/api/v1/jobs/{id}/cancel",
+    tag = "jobs",
+    security(("bearer" = [])),
+    params(("id" = i64, Path, description = "job id")),
+    responses(
+        (status = 200, description = "cancel requested", body = CancelReply),
+        (status = "4XX", description = "refused: the error names the problem", body = ErrorBody),
+        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+    )
+)]
 async fn cancel_job(
     State(state): State<AppState>,
     _: ApiAdmin,
     Path(id): Path<i64>,
-) -> Result<Json<Value>, ApiError> {
+) -> Result<Json<CancelReply>, ApiError> {
     let s = db::cancel(&state.store.write, id)
         .await?
         .ok_or_else(|| ApiError::not_found(format!("no job {id}")))?;
-    Ok(Json(json!({"id": id, "state": s})))
+    Ok(Json(CancelReply { id, state: s }))
 }
 
+#[utoipa::path(
+    get,
+    path = "/api/v1/artifacts",
+    tag = "jobs",
+    security(("bearer" = [])),
+    responses(
+        (status = 200, description = "every artifact", body = Vec<db::Artifact>),
+        (status = "4XX", description = "refused: the error names the problem", body = ErrorBody),
+        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+    )
+)]
 async fn list_artifacts(
     State(state): State<AppState>,
     _: ApiReader,
@@ -140,6 +237,19 @@ async fn list_artifacts(
 /// file). Only names the artifact itself lists can be fetched.
 /// One file of an artifact, streamed from disk (never read whole into memory), with Range
 /// requests answered (206) so large downloads can resume.
+#[utoipa::path(
+    get,
+    path = "/api/v1/artifacts/{id}/files/{name}",
+    tag = "jobs",
+    security(("bearer" = [])),
+    params(("id" = i64, Path, description = "artifact id"), ("name" = String, Path, description = "a file the artifact lists")),
+    responses(
+        (status = 200, description = "the file", content_type = "application/octet-stream", body = Vec<u8>),
+        (status = 206, description = "the requested range of the file", content_type = "application/octet-stream", body = Vec<u8>),
+        (status = "4XX", description = "refused: the error names the problem", body = ErrorBody),
+        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+    )
+)]
 async fn artifact_file(
     State(state): State<AppState>,
     _: ApiReader,
@@ -185,19 +295,43 @@ async fn artifact_file(
     Ok(r)
 }
 
+/// The results table and what the labels look like.
+#[derive(Serialize, ToSchema)]
+struct Results {
+    evaluations: Vec<db::ResultRow>,
+    /// The human labels' agreement with the synthetic ones.
+    #[schema(value_type = Object)]
+    human_vs_synthetic: crate::project::quality::Share,
+    counts: stats::Counts,
+    /// Per-labeler quality.
+    #[schema(value_type = Vec<Object>)]
+    labelers: Vec<crate::project::quality::LabelerQuality>,
+}
+
 /// The results table (the paper's Table 1): every evaluation with its 95% CI and its change
 /// against its base; plus the human-vs-synthetic agreement and label counts.
-async fn results(State(state): State<AppState>, _: ApiReader) -> Result<Json<Value>, ApiError> {
+#[utoipa::path(
+    get,
+    path = "/api/v1/results",
+    tag = "jobs",
+    security(("bearer" = [])),
+    responses(
+        (status = 200, description = "the results table", body = Results),
+        (status = "4XX", description = "refused: the error names the problem", body = ErrorBody),
+        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+    )
+)]
+async fn results(State(state): State<AppState>, _: ApiReader) -> Result<Json<Results>, ApiError> {
     let rows = db::results(&state.store.read).await?;
     let counts = stats::counts(&state.store.read).await?;
     let labels = stats::human_labels(&state.store.read, &Default::default()).await?;
     let q = tokio::task::spawn_blocking(move || crate::project::quality::quality(&labels))
         .await
         .map_err(ApiError::internal)?;
-    Ok(Json(json!({
-        "evaluations": rows,
-        "human_vs_synthetic": q.overall.synthetic_agreement,
-        "counts": counts,
-        "labelers": q.labelers,
-    })))
+    Ok(Json(Results {
+        evaluations: rows,
+        human_vs_synthetic: q.overall.synthetic_agreement,
+        counts,
+        labelers: q.labelers,
+    }))
 }

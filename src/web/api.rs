@@ -1,18 +1,19 @@
 //! The REST API under /api/v1 (JSON, bearer tokens; docs/api.md and /api/v1/openapi.json).
 
+use axum::Json;
 use axum::body::{Body, Bytes};
 use axum::extract::rejection::QueryRejection;
 use axum::extract::{FromRequestParts, Path, Query, State};
 use axum::http::header;
 use axum::response::{IntoResponse, Response};
-use axum::routing::get;
-use axum::{Json, Router};
 use serde::{Deserialize, Serialize};
-use serde_json::{Value, json};
+use utoipa::{IntoParams, ToSchema};
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
 
 use super::AppState;
 use super::auth::{ApiAdmin, ApiReader};
-use super::error::{ApiError, JsonBody};
+use super::error::{ApiError, ErrorBody, JsonBody};
 use crate::data::export::ExportFormat;
 use crate::data::objects::Objects;
 use crate::data::trajectory::Trajectory;
@@ -23,24 +24,22 @@ use crate::store::labels::{Choice, LeftIs};
 use crate::store::stats::{self, LabelFilter};
 use crate::store::{catalog, now_ms};
 
-pub fn router() -> Router<AppState> {
-    Router::new()
-        .route("/api/v1/openapi.json", get(openapi))
-        .route("/api/v1/trajectories", get(list_trajectories))
-        .route("/api/v1/trajectories/{id}", get(get_trajectory))
-        .route("/api/v1/pairs", get(list_pairs))
-        .route("/api/v1/pairs/{id}", get(get_pair))
-        .route("/api/v1/labels", get(list_labels))
-        .route("/api/v1/labelers", get(list_labelers).post(create_labeler))
-        .route(
-            "/api/v1/labelers/disable",
-            axum::routing::post(disable_labeler),
-        )
-        .route("/api/v1/labelers/invite", axum::routing::post(new_invite))
-        .route("/api/v1/tokens", get(list_tokens).post(create_token))
-        .route("/api/v1/tokens/revoke", axum::routing::post(revoke_token))
-        .route("/api/v1/stats", get(get_stats))
-        .route("/api/v1/export", get(export))
+/// The routes, each served and described by one `routes!` (docs: [`super::openapi`]).
+pub fn router() -> OpenApiRouter<AppState> {
+    OpenApiRouter::new()
+        .routes(routes!(super::openapi::openapi))
+        .routes(routes!(list_trajectories))
+        .routes(routes!(get_trajectory))
+        .routes(routes!(list_pairs))
+        .routes(routes!(get_pair))
+        .routes(routes!(list_labels))
+        .routes(routes!(list_labelers, create_labeler))
+        .routes(routes!(disable_labeler))
+        .routes(routes!(new_invite))
+        .routes(routes!(list_tokens, create_token))
+        .routes(routes!(revoke_token))
+        .routes(routes!(get_stats))
+        .routes(routes!(export))
 }
 
 /// `Query<T>` whose rejections name the bad parameter.
@@ -54,19 +53,15 @@ impl From<QueryRejection> for ApiError {
     }
 }
 
-async fn openapi() -> impl IntoResponse {
-    (
-        [(header::CONTENT_TYPE, "application/json")],
-        include_str!("openapi.json"),
-    )
-}
-
-#[derive(Deserialize)]
+/// A page of a listing: the items after id `after`, at most `limit` (1 to 1000) of them.
+#[derive(Deserialize, IntoParams)]
 #[serde(deny_unknown_fields)]
+#[into_params(parameter_in = Query)]
 struct Page {
     #[serde(default)]
     after: i64,
     #[serde(default = "default_limit")]
+    #[param(default = 100, minimum = 1, maximum = 1000)]
     limit: i64,
 }
 
@@ -86,8 +81,8 @@ impl Page {
     }
 }
 
-/// A page of items and the `after` to pass for the next (absent at the end).
-#[derive(Serialize)]
+/// A page of items and the `after` to pass for the next (null at the end).
+#[derive(Serialize, ToSchema)]
 struct Listing<T> {
     items: Vec<T>,
     next_after: Option<i64>,
@@ -100,6 +95,18 @@ fn listing<T>(items: Vec<T>, limit: i64, id: impl Fn(&T) -> i64) -> Listing<T> {
     Listing { items, next_after }
 }
 
+#[utoipa::path(
+    get,
+    path = "/api/v1/trajectories",
+    tag = "api",
+    security(("bearer" = [])),
+    params(Page),
+    responses(
+        (status = 200, description = "trajectories' metadata, by id", body = Listing<catalog::TrajectoryRow>),
+        (status = "4XX", description = "refused: the error names the problem", body = ErrorBody),
+        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+    )
+)]
 async fn list_trajectories(
     State(state): State<AppState>,
     _: ApiReader,
@@ -110,11 +117,24 @@ async fn list_trajectories(
     Ok(Json(listing(items, limit, |t| t.id)))
 }
 
-#[derive(Deserialize)]
+#[derive(Deserialize, IntoParams)]
 #[serde(deny_unknown_fields)]
+#[into_params(parameter_in = Query)]
 struct TrajectoryQuery {
+    /// Also the stored trajectory itself (observations, actions, rewards, states).
     #[serde(default)]
     arrays: bool,
+}
+
+/// A trajectory's metadata, with the trajectory when `arrays=true`.
+#[derive(Serialize, ToSchema)]
+struct TrajectoryDetail {
+    #[serde(flatten)]
+    row: catalog::TrajectoryRow,
+    /// The trajectory record of docs/formats.md.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    #[schema(value_type = Option<Object>)]
+    trajectory: Option<Trajectory>,
 }
 
 async fn load_trajectory(objects: Objects, object: String) -> Result<Trajectory, ApiError> {
@@ -127,23 +147,47 @@ async fn load_trajectory(objects: Objects, object: String) -> Result<Trajectory,
     .map_err(ApiError::internal)?
 }
 
+#[utoipa::path(
+    get,
+    path = "/api/v1/trajectories/{id}",
+    tag = "api",
+    security(("bearer" = [])),
+    params(("id" = i64, Path, description = "trajectory id"), TrajectoryQuery),
+    responses(
+        (status = 200, description = "one trajectory", body = TrajectoryDetail),
+        (status = "4XX", description = "refused: the error names the problem", body = ErrorBody),
+        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+    )
+)]
 async fn get_trajectory(
     State(state): State<AppState>,
     _: ApiReader,
     Path(id): Path<i64>,
     Params(q): Params<TrajectoryQuery>,
-) -> Result<Json<Value>, ApiError> {
+) -> Result<Json<TrajectoryDetail>, ApiError> {
     let row = catalog::trajectory(&state.store.read, id)
         .await?
         .ok_or_else(|| ApiError::not_found(format!("no trajectory {id}")))?;
-    let mut v = serde_json::to_value(&row).map_err(ApiError::internal)?;
-    if q.arrays {
-        let t = load_trajectory(state.objects.clone(), row.object.clone()).await?;
-        v["trajectory"] = serde_json::to_value(t).map_err(ApiError::internal)?;
-    }
-    Ok(Json(v))
+    let trajectory = if q.arrays {
+        Some(load_trajectory(state.objects.clone(), row.object.clone()).await?)
+    } else {
+        None
+    };
+    Ok(Json(TrajectoryDetail { row, trajectory }))
 }
 
+#[utoipa::path(
+    get,
+    path = "/api/v1/pairs",
+    tag = "api",
+    security(("bearer" = [])),
+    params(Page),
+    responses(
+        (status = 200, description = "pairs with their label counts and synthetic labels, by id", body = Listing<catalog::PairRow>),
+        (status = "4XX", description = "refused: the error names the problem", body = ErrorBody),
+        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+    )
+)]
 async fn list_pairs(
     State(state): State<AppState>,
     _: ApiReader,
@@ -154,6 +198,18 @@ async fn list_pairs(
     Ok(Json(listing(items, limit, |p| p.id)))
 }
 
+#[utoipa::path(
+    get,
+    path = "/api/v1/pairs/{id}",
+    tag = "api",
+    security(("bearer" = [])),
+    params(("id" = i64, Path, description = "pair id")),
+    responses(
+        (status = 200, description = "one pair", body = catalog::PairRow),
+        (status = "4XX", description = "refused: the error names the problem", body = ErrorBody),
+        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+    )
+)]
 async fn get_pair(
     State(state): State<AppState>,
     _: ApiReader,
@@ -165,8 +221,10 @@ async fn get_pair(
         .ok_or_else(|| ApiError::not_found(format!("no pair {id}")))
 }
 
-#[derive(Deserialize)]
+/// Which human labels: by labeler name, created in `[since, until)` (ms since the epoch).
+#[derive(Deserialize, IntoParams)]
 #[serde(deny_unknown_fields)]
+#[into_params(parameter_in = Query)]
 struct FilterQuery {
     labeler: Option<String>,
     since: Option<i64>,
@@ -183,7 +241,7 @@ impl FilterQuery {
     }
 }
 
-#[derive(Serialize)]
+#[derive(Serialize, ToSchema)]
 struct LabelOut {
     id: i64,
     pair_id: i64,
@@ -197,8 +255,9 @@ struct LabelOut {
     created_at: i64,
 }
 
-#[derive(Deserialize)]
+#[derive(Deserialize, IntoParams)]
 #[serde(deny_unknown_fields)]
+#[into_params(parameter_in = Query)]
 struct LabelsQuery {
     labeler: Option<String>,
     since: Option<i64>,
@@ -206,10 +265,23 @@ struct LabelsQuery {
     #[serde(default)]
     after: i64,
     #[serde(default = "default_limit")]
+    #[param(default = 100, minimum = 1, maximum = 1000)]
     limit: i64,
 }
 
 /// Live human labels, a page at a time (`after`, `limit` as every listing).
+#[utoipa::path(
+    get,
+    path = "/api/v1/labels",
+    tag = "api",
+    security(("bearer" = [])),
+    params(LabelsQuery),
+    responses(
+        (status = 200, description = "live human labels, by id", body = Listing<LabelOut>),
+        (status = "4XX", description = "refused: the error names the problem", body = ErrorBody),
+        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+    )
+)]
 async fn list_labels(
     State(state): State<AppState>,
     _: ApiReader,
@@ -245,6 +317,17 @@ async fn list_labels(
     Ok(Json(listing(items, limit, |l| l.id)))
 }
 
+#[utoipa::path(
+    get,
+    path = "/api/v1/labelers",
+    tag = "api",
+    security(("bearer" = [])),
+    responses(
+        (status = 200, description = "every labeler", body = Vec<auth::Labeler>),
+        (status = "4XX", description = "refused: the error names the problem", body = ErrorBody),
+        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+    )
+)]
 async fn list_labelers(
     State(state): State<AppState>,
     _: ApiReader,
@@ -252,7 +335,7 @@ async fn list_labelers(
     Ok(Json(auth::labelers(&state.store.read).await?))
 }
 
-#[derive(Deserialize)]
+#[derive(Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 struct NewLabelerBody {
     name: String,
@@ -272,23 +355,43 @@ fn invite_ttl(hours: Option<u64>) -> Result<i64, ApiError> {
     }
 }
 
+/// A new labeler and their invite link (shown once).
+#[derive(Serialize, ToSchema)]
+struct CreatedLabeler {
+    labeler: auth::Labeler,
+    /// `/join/<invite>`: the labeler's link to the labeling page.
+    invite_path: String,
+}
+
+#[utoipa::path(
+    post,
+    path = "/api/v1/labelers",
+    tag = "api",
+    security(("bearer" = [])),
+    request_body = NewLabelerBody,
+    responses(
+        (status = 201, description = "the labeler and their invite link", body = CreatedLabeler),
+        (status = "4XX", description = "refused: the error names the problem", body = ErrorBody),
+        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+    )
+)]
 async fn create_labeler(
     State(state): State<AppState>,
     _: ApiAdmin,
     JsonBody(body): JsonBody<NewLabelerBody>,
-) -> Result<(axum::http::StatusCode, Json<Value>), ApiError> {
+) -> Result<(axum::http::StatusCode, Json<CreatedLabeler>), ApiError> {
     let ttl = invite_ttl(body.invite_hours)?;
     let made = auth::create_labeler(&state.store.write, &body.name, ttl).await?;
     Ok((
         axum::http::StatusCode::CREATED,
-        Json(json!({
-            "labeler": made.labeler,
-            "invite_path": format!("/join/{}", made.invite),
-        })),
+        Json(CreatedLabeler {
+            labeler: made.labeler,
+            invite_path: format!("/join/{}", made.invite),
+        }),
     ))
 }
 
-#[derive(Deserialize)]
+#[derive(Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 struct NewTokenBody {
     name: String,
@@ -298,11 +401,31 @@ struct NewTokenBody {
     expires_hours: Option<u64>,
 }
 
+/// A new API token (its secret shown once).
+#[derive(Serialize, ToSchema)]
+struct CreatedToken {
+    name: String,
+    role: Role,
+    token: String,
+}
+
+#[utoipa::path(
+    post,
+    path = "/api/v1/tokens",
+    tag = "api",
+    security(("bearer" = [])),
+    request_body = NewTokenBody,
+    responses(
+        (status = 201, description = "the token", body = CreatedToken),
+        (status = "4XX", description = "refused: the error names the problem", body = ErrorBody),
+        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+    )
+)]
 async fn create_token(
     State(state): State<AppState>,
     _: ApiAdmin,
     JsonBody(body): JsonBody<NewTokenBody>,
-) -> Result<(axum::http::StatusCode, Json<Value>), ApiError> {
+) -> Result<(axum::http::StatusCode, Json<CreatedToken>), ApiError> {
     let ttl = match body.expires_hours {
         None => None,
         Some(h @ 1..=87_600) => Some(h as i64 * 3_600_000),
@@ -315,16 +438,31 @@ async fn create_token(
     let token = auth::create_token(&state.store.write, &body.name, body.role, ttl).await?;
     Ok((
         axum::http::StatusCode::CREATED,
-        Json(json!({"name": body.name.trim(), "role": body.role, "token": token})),
+        Json(CreatedToken {
+            name: body.name.trim().to_string(),
+            role: body.role,
+            token,
+        }),
     ))
 }
 
-#[derive(Deserialize)]
+#[derive(Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 struct NameBody {
     name: String,
 }
 
+#[utoipa::path(
+    get,
+    path = "/api/v1/tokens",
+    tag = "api",
+    security(("bearer" = [])),
+    responses(
+        (status = 200, description = "every token (never a secret)", body = Vec<auth::TokenInfo>),
+        (status = "4XX", description = "refused: the error names the problem", body = ErrorBody),
+        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+    )
+)]
 async fn list_tokens(
     State(state): State<AppState>,
     _: ApiAdmin,
@@ -332,12 +470,31 @@ async fn list_tokens(
     Ok(Json(auth::tokens(&state.store.read).await?))
 }
 
+#[derive(Serialize, ToSchema)]
+struct Revoked {
+    name: String,
+    /// How many live tokens of that name were revoked.
+    revoked: u64,
+}
+
 /// Revokes the live tokens named `name`: their next request gets 401.
+#[utoipa::path(
+    post,
+    path = "/api/v1/tokens/revoke",
+    tag = "api",
+    security(("bearer" = [])),
+    request_body = NameBody,
+    responses(
+        (status = 200, description = "the tokens revoked", body = Revoked),
+        (status = "4XX", description = "refused: the error names the problem", body = ErrorBody),
+        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+    )
+)]
 async fn revoke_token(
     State(state): State<AppState>,
     _: ApiAdmin,
     JsonBody(body): JsonBody<NameBody>,
-) -> Result<Json<Value>, ApiError> {
+) -> Result<Json<Revoked>, ApiError> {
     let n = auth::revoke_token(&state.store.write, &body.name).await?;
     state.access_changed();
     if n == 0 {
@@ -346,15 +503,36 @@ async fn revoke_token(
             body.name
         )));
     }
-    Ok(Json(json!({"name": body.name, "revoked": n})))
+    Ok(Json(Revoked {
+        name: body.name,
+        revoked: n,
+    }))
+}
+
+#[derive(Serialize, ToSchema)]
+struct Disabled {
+    name: String,
+    disabled: bool,
 }
 
 /// Disables a labeler and ends their sessions: their next request gets 401.
+#[utoipa::path(
+    post,
+    path = "/api/v1/labelers/disable",
+    tag = "api",
+    security(("bearer" = [])),
+    request_body = NameBody,
+    responses(
+        (status = 200, description = "the labeler is disabled", body = Disabled),
+        (status = "4XX", description = "refused: the error names the problem", body = ErrorBody),
+        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+    )
+)]
 async fn disable_labeler(
     State(state): State<AppState>,
     _: ApiAdmin,
     JsonBody(body): JsonBody<NameBody>,
-) -> Result<Json<Value>, ApiError> {
+) -> Result<Json<Disabled>, ApiError> {
     let found = auth::disable_labeler(&state.store.write, &body.name).await?;
     state.access_changed();
     if !found {
@@ -363,10 +541,13 @@ async fn disable_labeler(
             body.name
         )));
     }
-    Ok(Json(json!({"name": body.name, "disabled": true})))
+    Ok(Json(Disabled {
+        name: body.name,
+        disabled: true,
+    }))
 }
 
-#[derive(Deserialize)]
+#[derive(Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 struct InviteBody {
     name: String,
@@ -374,13 +555,31 @@ struct InviteBody {
     invite_hours: Option<u64>,
 }
 
+#[derive(Serialize, ToSchema)]
+struct Invite {
+    name: String,
+    invite_path: String,
+}
+
 /// A new invite link for a labeler (the old one stops working; a disabled labeler is
 /// enabled again).
+#[utoipa::path(
+    post,
+    path = "/api/v1/labelers/invite",
+    tag = "api",
+    security(("bearer" = [])),
+    request_body = InviteBody,
+    responses(
+        (status = 200, description = "the new invite link", body = Invite),
+        (status = "4XX", description = "refused: the error names the problem", body = ErrorBody),
+        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+    )
+)]
 async fn new_invite(
     State(state): State<AppState>,
     _: ApiAdmin,
     JsonBody(body): JsonBody<InviteBody>,
-) -> Result<Json<Value>, ApiError> {
+) -> Result<Json<Invite>, ApiError> {
     let ttl = invite_ttl(body.invite_hours)?;
     let invite = auth::new_invite(&state.store.write, &body.name, ttl).await?;
     state.access_changed();
@@ -390,32 +589,63 @@ async fn new_invite(
             body.name
         )));
     };
-    Ok(Json(
-        json!({"name": body.name, "invite_path": format!("/join/{invite}")}),
-    ))
+    Ok(Json(Invite {
+        name: body.name,
+        invite_path: format!("/join/{invite}"),
+    }))
 }
 
+/// Label counts and label quality.
+#[derive(Serialize, ToSchema)]
+pub(super) struct Stats {
+    counts: stats::Counts,
+    /// Per-labeler and overall label quality (docs/api.md, `/api/v1/stats`).
+    #[schema(value_type = Object)]
+    quality: crate::project::quality::Quality,
+    /// When it was computed (ms since the epoch).
+    at: i64,
+}
+
+#[utoipa::path(
+    get,
+    path = "/api/v1/stats",
+    tag = "api",
+    security(("bearer" = [])),
+    params(FilterQuery),
+    responses(
+        (status = 200, description = "counts and label quality", body = Stats),
+        (status = "4XX", description = "refused: the error names the problem", body = ErrorBody),
+        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+    )
+)]
 async fn get_stats(
     State(state): State<AppState>,
     _: ApiReader,
     Params(q): Params<FilterQuery>,
-) -> Result<Json<Value>, ApiError> {
+) -> Result<Json<Stats>, ApiError> {
     let counts = stats::counts(&state.store.read).await?;
     let labels = stats::human_labels(&state.store.read, &q.filter()).await?;
     let q = tokio::task::spawn_blocking(move || quality(&labels))
         .await
         .map_err(ApiError::internal)?;
-    Ok(Json(
-        json!({"counts": counts, "quality": q, "at": now_ms()}),
-    ))
+    Ok(Json(Stats {
+        counts,
+        quality: q,
+        at: now_ms(),
+    }))
 }
 
-#[derive(Deserialize)]
+#[derive(Deserialize, IntoParams)]
 #[serde(deny_unknown_fields)]
+#[into_params(parameter_in = Query)]
 struct ExportQuery {
+    /// `pairlab`, `trl` or `soft` (docs/formats.md).
     #[serde(default = "default_format")]
+    #[param(default = "pairlab")]
     format: String,
+    /// `human`, `synthetic` or `both`.
     #[serde(default = "default_source")]
+    #[param(default = "human")]
     source: String,
     labeler: Option<String>,
     since: Option<i64>,
@@ -433,6 +663,18 @@ fn default_source() -> String {
 
 /// Streams the dataset as JSON lines: the records are built one at a time on a blocking
 /// thread (trajectories are read from the data dir) and sent as they are made.
+#[utoipa::path(
+    get,
+    path = "/api/v1/export",
+    tag = "api",
+    security(("bearer" = [])),
+    params(ExportQuery),
+    responses(
+        (status = 200, description = "the preference records, one JSON object a line (docs/formats.md)", content_type = "application/x-ndjson", body = String),
+        (status = "4XX", description = "refused: the error names the problem", body = ErrorBody),
+        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+    )
+)]
 async fn export(
     State(state): State<AppState>,
     _: ApiReader,

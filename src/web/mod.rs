@@ -9,6 +9,7 @@ pub mod error;
 pub mod label;
 pub mod media;
 pub mod net;
+pub mod openapi;
 pub mod uploads;
 
 use std::collections::HashMap;
@@ -20,6 +21,8 @@ use std::time::Duration;
 use axum::Router;
 use axum::extract::DefaultBodyLimit;
 use tower_http::limit::RequestBodyLimitLayer;
+use utoipa::OpenApi;
+use utoipa_axum::router::OpenApiRouter;
 
 use crate::data::objects::Objects;
 use crate::store::auth::{Role, Session};
@@ -174,17 +177,23 @@ impl AppState {
     }
 }
 
-/// The application: every route, with the body-size limit.
-pub fn app(state: AppState) -> Router {
-    let limit = state.config.max_body;
-    Router::new()
-        .merge(label::router())
+/// Every route, with the body-size limit `limit`; the API routes with their OpenAPI
+/// description ([`openapi`]), so what is served and what is documented come from one place.
+pub fn routes(limit: usize) -> OpenApiRouter<AppState> {
+    OpenApiRouter::with_openapi(openapi::ApiDoc::openapi())
+        .merge(label::router().into())
         .merge(api::router())
         .merge(admin::router())
         .layer(DefaultBodyLimit::max(limit))
         .layer(RequestBodyLimitLayer::new(limit))
         // Added after the layers above: uploads have their own, larger limit.
         .merge(uploads::router())
+}
+
+/// The application: every route, with the body-size limit.
+pub fn app(state: AppState) -> Router {
+    let (router, _) = routes(state.config.max_body).split_for_parts();
+    router
         .layer(axum::middleware::map_response(security_headers))
         .with_state(state)
 }

@@ -3,36 +3,54 @@
 //! into `<data>/uploads/` and recorded as artifacts. Nothing half written: the checks run on a
 //! temporary copy in the data dir, which is renamed into place only when they pass.
 
+use axum::Json;
 use axum::extract::{DefaultBodyLimit, State};
 use axum::http::StatusCode;
-use axum::routing::post;
-use axum::{Json, Router};
 use base64::Engine;
-use serde::Deserialize;
-use serde_json::{Value, json};
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
 use tower_http::limit::RequestBodyLimitLayer;
+use utoipa::{IntoParams, ToSchema};
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
 
 use super::AppState;
 use super::api::Params;
 use super::auth::ApiAdmin;
-use super::error::{ApiError, JsonBody};
+use super::error::{ApiError, ErrorBody, JsonBody};
 use crate::store::jobs as db;
 
 /// Uploads may be large (a demonstration set); everything else keeps the small limit.
 pub const MAX_UPLOAD: usize = 512 << 20;
 
-pub fn router() -> Router<AppState> {
-    Router::new()
-        .route("/api/v1/uploads/trajectories", post(trajectories))
-        .route("/api/v1/uploads/checkpoint", post(checkpoint))
+pub fn router() -> OpenApiRouter<AppState> {
+    OpenApiRouter::new()
+        .routes(routes!(trajectories))
+        .routes(routes!(checkpoint))
         .layer(DefaultBodyLimit::max(MAX_UPLOAD))
         .layer(RequestBodyLimitLayer::new(MAX_UPLOAD))
 }
 
-#[derive(Deserialize)]
+#[derive(Deserialize, IntoParams)]
 #[serde(deny_unknown_fields)]
+#[into_params(parameter_in = Query)]
 struct Name {
+    /// What to call the upload: 1 to 100 of A-Z a-z 0-9 - _ . (not starting with '.').
     name: String,
+}
+
+/// The artifact an upload became.
+#[derive(Serialize, ToSchema)]
+struct Uploaded {
+    artifact: i64,
+    /// Where it lies on the server (what job parameters name).
+    path: String,
+    /// Trajectory files: how many trajectories it holds.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    trajectories: Option<usize>,
+    /// Checkpoints: the env it is for.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    env_id: Option<String>,
 }
 
 fn checked_name(n: &str) -> Result<String, ApiError> {
@@ -55,12 +73,25 @@ fn bad(message: String) -> ApiError {
 }
 
 /// A pairlab trajectory file (JSON lines), as the raw body.
+#[utoipa::path(
+    post,
+    path = "/api/v1/uploads/trajectories",
+    tag = "uploads",
+    security(("bearer" = [])),
+    params(Name),
+    request_body(content = String, content_type = "application/x-ndjson", description = "a pairlab trajectory file (docs/formats.md)"),
+    responses(
+        (status = 201, description = "stored and recorded as an artifact", body = Uploaded),
+        (status = "4XX", description = "refused: the error names the problem", body = ErrorBody),
+        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+    )
+)]
 async fn trajectories(
     State(state): State<AppState>,
     _: ApiAdmin,
     Params(q): Params<Name>,
     body: axum::body::Bytes,
-) -> Result<(StatusCode, Json<Value>), ApiError> {
+) -> Result<(StatusCode, Json<Uploaded>), ApiError> {
     let name = checked_name(&q.name)?;
     let root = state.objects.root().join("uploads");
     let (path, n, env) = tokio::task::spawn_blocking(move || -> Result<_, ApiError> {
@@ -92,26 +123,45 @@ async fn trajectories(
     .await?;
     Ok((
         StatusCode::CREATED,
-        Json(json!({"artifact": id, "path": path, "trajectories": n})),
+        Json(Uploaded {
+            artifact: id,
+            path: path.display().to_string(),
+            trajectories: Some(n),
+            env_id: None,
+        }),
     ))
 }
 
-#[derive(Deserialize)]
+#[derive(Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 struct CheckpointBody {
-    /// The checkpoint's config.json, as JSON.
+    /// The checkpoint's config.json, as JSON (docs/formats.md).
+    #[schema(value_type = Object)]
     config: Value,
     /// model.safetensors, base64.
     weights: String,
 }
 
 /// A policy checkpoint: `{"config": {...}, "weights": "<base64 of model.safetensors>"}`.
+#[utoipa::path(
+    post,
+    path = "/api/v1/uploads/checkpoint",
+    tag = "uploads",
+    security(("bearer" = [])),
+    params(Name),
+    request_body = CheckpointBody,
+    responses(
+        (status = 201, description = "loaded as a policy, stored and recorded as an artifact", body = Uploaded),
+        (status = "4XX", description = "refused: the error names the problem", body = ErrorBody),
+        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+    )
+)]
 async fn checkpoint(
     State(state): State<AppState>,
     _: ApiAdmin,
     Params(q): Params<Name>,
     JsonBody(body): JsonBody<CheckpointBody>,
-) -> Result<(StatusCode, Json<Value>), ApiError> {
+) -> Result<(StatusCode, Json<Uploaded>), ApiError> {
     let name = checked_name(&q.name)?;
     let weights = base64::engine::general_purpose::STANDARD
         .decode(body.weights.as_bytes())
@@ -145,6 +195,11 @@ async fn checkpoint(
     .await?;
     Ok((
         StatusCode::CREATED,
-        Json(json!({"artifact": id, "path": path, "env_id": env})),
+        Json(Uploaded {
+            artifact: id,
+            path: path.display().to_string(),
+            trajectories: None,
+            env_id: Some(env),
+        }),
     ))
 }

@@ -473,7 +473,9 @@ async fn acknowledged_labels_survive_kill_9() {
 }
 
 #[tokio::test(flavor = "multi_thread")]
-async fn the_openapi_document_lists_every_api_route() {
+async fn the_real_server_serves_the_generated_openapi_document() {
+    // What it describes is checked against the router in `router::`; here: the real binary
+    // serves that document at the same URL, without a token.
     let dir = tempfile::tempdir().unwrap();
     let server = start(&project(dir.path()), &[]);
     let r = client()
@@ -483,18 +485,9 @@ async fn the_openapi_document_lists_every_api_route() {
         .unwrap();
     assert_eq!(r.status().as_u16(), 200);
     let doc: Value = r.json().await.unwrap();
-    let paths = doc["paths"].as_object().unwrap();
-    let src = concat!(
-        include_str!("../../src/web/api.rs"),
-        include_str!("../../src/web/admin.rs")
+    assert_eq!(
+        doc,
+        serde_json::to_value(pairlab::web::openapi::document()).unwrap()
     );
-    let routes: Vec<&str> = src
-        .split(".route(\"")
-        .skip(1)
-        .map(|s| s.split('"').next().unwrap())
-        .collect();
-    assert!(routes.len() >= 9);
-    for r in routes.into_iter().filter(|r| r.starts_with("/api/")) {
-        assert!(paths.contains_key(r), "{r} is missing from openapi.json");
-    }
+    assert!(doc["paths"]["/api/v1/jobs"]["post"]["requestBody"].is_object());
 }
