@@ -119,7 +119,10 @@ fn bench(env: EnvId, pairs: usize, policy: PolicyChoice, dir: &Path) -> anyhow::
         });
         r?;
         let (back, read_s) = secs(|| read_file(&file));
-        anyhow::ensure!(back? == ts, "{format}: what was read differs from what was written");
+        anyhow::ensure!(
+            back? == ts,
+            "{format}: what was read differs from what was written"
+        );
         // A DPO job's loading: its preference file, then the pairs.
         let data = dir.join(format!("data-{env}-{format}"));
         let objects = Objects::open(&data)?;
@@ -158,7 +161,14 @@ fn bench(env: EnvId, pairs: usize, policy: PolicyChoice, dir: &Path) -> anyhow::
     }
     println!(
         "{:8} {:>14} {:>10} {:>12} {:>12} {:>12} {:>12} {:>14}",
-        "format", "bytes", "B/step", "write MB/s", "write st/s", "read MB/s", "read st/s", "DPO load s"
+        "format",
+        "bytes",
+        "B/step",
+        "write MB/s",
+        "write st/s",
+        "read MB/s",
+        "read st/s",
+        "DPO load s"
     );
     for r in &rows {
         let mb = r.bytes as f64 / 1e6;
@@ -235,13 +245,9 @@ fn main() -> anyhow::Result<()> {
         let pairs = pairs?;
         let c = pairlab::learn::dpo::DpoConfig::default();
         let (r, train_s) = secs(|| {
-            pairlab::learn::dpo::train_dpo(
-                Path::new(&a.pusher_policy),
-                &pairs,
-                &c,
-                None,
-                |_| std::ops::ControlFlow::Continue(()),
-            )
+            pairlab::learn::dpo::train_dpo(Path::new(&a.pusher_policy), &pairs, &c, None, |_| {
+                std::ops::ControlFlow::Continue(())
+            })
         });
         r?;
         println!(

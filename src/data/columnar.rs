@@ -385,10 +385,18 @@ pub fn writer<W: Write + Send>(layout: &Layout, out: W) -> Result<ArrowWriter<W>
     ArrowWriter::try_new(out, schema, Some(props)).map_err(|e| e.to_string())
 }
 
-/// One trajectory as a whole Parquet file (a store object).
+/// One trajectory as a whole Parquet file (a store object). Objects are many small files, each
+/// read whole and often (DPO jobs, exports, rendering): LZ4 rather than zstd, whose per-column
+/// decoder set-up cost 2.5x the whole decode of a 100-step Pusher object (measured by
+/// `columnar::tests::decode_cost`: 211 against 520 µs, 41 against 35 KB, JSON 317 µs, 92 KB).
 pub fn encode(t: &Trajectory) -> Result<Vec<u8>, String> {
     let layout = Layout::of(t);
-    let mut w = writer(&layout, Vec::new())?;
+    let schema = layout.schema();
+    let props = properties(&schema)
+        .into_builder()
+        .set_compression(Compression::LZ4_RAW)
+        .build();
+    let mut w = ArrowWriter::try_new(Vec::new(), schema, Some(props)).map_err(|e| e.to_string())?;
     w.write(&batch(&layout, &[t])?).map_err(|e| e.to_string())?;
     w.into_inner().map_err(|e| e.to_string())
 }
@@ -619,4 +627,88 @@ pub fn batch_with_ids(
     let mut columns: Vec<ArrayRef> = vec![Arc::new(StringArray::from(ids.to_vec()))];
     columns.extend(b.columns().iter().cloned());
     RecordBatch::try_new(schema_with_ids(layout), columns).map_err(|e| e.to_string())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Not a test of behaviour: how long one store object takes to decode, by codec
+    /// (`cargo test --lib columnar::tests::decode_cost -- --ignored --nocapture`).
+    #[test]
+    #[ignore]
+    fn decode_cost() {
+        use crate::rollout::{PolicyChoice, RolloutConfig, rollout};
+        let config = RolloutConfig {
+            spec: crate::sim::EnvSpec::new(EnvId::PusherV5),
+            policy: PolicyChoice::Random,
+            episodes: 1,
+            seed: 1,
+            threads: Some(1),
+            temperature: 1.0,
+            deterministic: false,
+            group: 1,
+            branch: None,
+        };
+        let mut t = None;
+        rollout(&config, |x| {
+            t = Some(x.clone());
+            Ok(())
+        })
+        .unwrap();
+        let t = t.unwrap();
+        for (name, c) in [
+            ("zstd", Compression::ZSTD(ZstdLevel::try_new(3).unwrap())),
+            ("zstd1", Compression::ZSTD(ZstdLevel::try_new(1).unwrap())),
+            ("lz4raw", Compression::LZ4_RAW),
+            ("snappy", Compression::SNAPPY),
+            ("none", Compression::UNCOMPRESSED),
+        ] {
+            let layout = Layout::of(&t);
+            let schema = layout.schema();
+            let props = properties(&schema)
+                .into_builder()
+                .set_compression(c)
+                .build();
+            let mut w = ArrowWriter::try_new(Vec::new(), schema, Some(props)).unwrap();
+            w.write(&batch(&layout, &[&t]).unwrap()).unwrap();
+            let bytes = w.into_inner().unwrap();
+            let n = 300;
+            let t0 = std::time::Instant::now();
+            for _ in 0..n {
+                let b = bytes::Bytes::from(bytes.clone());
+                let r = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(b)
+                    .unwrap();
+                let t1 = std::time::Instant::now();
+                let mut rr = r.build().unwrap();
+                let batch = rr.next().unwrap().unwrap();
+                let _ = rows(&batch).unwrap();
+                let _ = t1;
+            }
+            let per = t0.elapsed().as_secs_f64() / n as f64;
+            // The metadata part alone.
+            let t0 = std::time::Instant::now();
+            for _ in 0..n {
+                let b = bytes::Bytes::from(bytes.clone());
+                let _ = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(b)
+                    .unwrap();
+            }
+            let meta = t0.elapsed().as_secs_f64() / n as f64;
+            // JSON for comparison.
+            let json = serde_json::to_vec(&t).unwrap();
+            let t0 = std::time::Instant::now();
+            for _ in 0..n {
+                let _: Trajectory = serde_json::from_slice(&json).unwrap();
+            }
+            let js = t0.elapsed().as_secs_f64() / n as f64;
+            println!(
+                "{name}: {} bytes, decode {:.0} us (metadata {:.0} us); json {} bytes {:.0} us",
+                bytes.len(),
+                per * 1e6,
+                meta * 1e6,
+                json.len(),
+                js * 1e6
+            );
+        }
+    }
 }
