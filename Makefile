@@ -4,7 +4,7 @@
 CARGO ?= cargo
 OUT ?= out
 
-.PHONY: setup build demo test lint bench bench-render bench-serve fixtures clean-deps
+.PHONY: setup build demo test lint bench bench-render bench-serve bench-data fixtures clean-deps
 
 setup:
 	@bash scripts/setup.sh
@@ -34,6 +34,10 @@ bench-render: setup
 	$(CARGO) run --release --bin bench_render
 
 ## Labeling-server load: 100 concurrent labelers on loopback against the real server (docs/perf.md).
+## Trajectory storage: JSON lines against Parquet (bytes, throughput, DPO loading; docs/perf.md; ~10 min).
+bench-data: setup
+	$(CARGO) run --release --bin bench_data -- --dpo
+
 bench-serve: setup
 	$(CARGO) build --release --bin pairlab --bin bench_serve
 	./target/release/bench_serve

@@ -72,20 +72,26 @@ pub fn record(
     };
     let chosen_on_left = item.first_on_left.map(|f| f == chosen_is_first);
     let v = match format {
-        ExportFormat::Pairlab => serde_json::to_value(Preference {
-            pair_id: item.pair_id.to_string(),
-            source: item.source,
-            labeler: item.labeler.clone(),
-            tie: item.outcome == Outcome::Tie,
-            chosen: TrajectoryRef::Inline {
-                trajectory: Box::new(chosen.clone()),
-            },
-            rejected: TrajectoryRef::Inline {
-                trajectory: Box::new(rejected.clone()),
-            },
-            shown_left: chosen_on_left.map(|c| if c { "chosen" } else { "rejected" }.to_string()),
-            provenance: Some(item.provenance.clone()),
-        })?,
+        // Serialized as it is (not through a `Value`), so float32 actions keep their shortest
+        // float32 spelling, as in trajectory files and the trajectory API.
+        ExportFormat::Pairlab => {
+            return serde_json::to_string(&Preference {
+                pair_id: item.pair_id.to_string(),
+                source: item.source,
+                labeler: item.labeler.clone(),
+                tie: item.outcome == Outcome::Tie,
+                chosen: TrajectoryRef::Inline {
+                    trajectory: Box::new(chosen.clone()),
+                },
+                rejected: TrajectoryRef::Inline {
+                    trajectory: Box::new(rejected.clone()),
+                },
+                shown_left: chosen_on_left
+                    .map(|c| if c { "chosen" } else { "rejected" }.to_string()),
+                provenance: Some(item.provenance.clone()),
+            })
+            .map(Some);
+        }
         // Not a line format: `project::dataset::write_parquet` writes it.
         ExportFormat::Parquet => return Ok(None),
         ExportFormat::ChosenRejected => {

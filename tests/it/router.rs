@@ -438,6 +438,24 @@ async fn real_responses_fit_their_schemas() {
     assert_eq!(s, 200, "{v}");
     let (s, _) = check!("get", "/api/v1/export", "/api/v1/export?format=csv", None);
     assert_eq!(s, 400);
+    let (s, v) = check!(
+        "get",
+        "/api/v1/export/trajectories",
+        "/api/v1/export/trajectories?source=synthetic",
+        None
+    );
+    assert_eq!(s, 200);
+    assert!(
+        v.as_str().is_some_and(|b| b.starts_with("PAR1")),
+        "a Parquet file"
+    );
+    let (s, v) = check!(
+        "get",
+        "/api/v1/export/trajectories",
+        "/api/v1/export/trajectories?source=human",
+        None
+    );
+    assert_eq!(s, 400, "no labels selected: {v}");
     let (s, _) = check!(
         "get",
         "/api/v1/jobs/defaults",

@@ -106,9 +106,16 @@ async fn a_labelers_answers_land_on_the_sides_shown_and_export_exactly() {
     // The other views: TRL chosen/rejected and soft labels.
     let trl = export(base, "format=trl").await;
     assert_eq!(trl.len(), 2);
+    // The same float32 actions (this view writes them widened to float64 digits).
+    let f32s = |v: &Value| -> Vec<Vec<f32>> { serde_json::from_value(v.clone()).unwrap() };
     assert_eq!(
-        trl[0]["chosen"]["actions"],
-        exported[0]["chosen"]["trajectory"]["actions"]
+        f32s(&trl[0]["chosen"]["actions"]),
+        f32s(&exported[0]["chosen"]["trajectory"]["actions"])
+    );
+    assert_eq!(
+        export(base, "format=chosen-rejected").await,
+        trl,
+        "trl is its old name"
     );
     let soft = export(base, "format=soft").await;
     assert!(
