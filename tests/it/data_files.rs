@@ -116,6 +116,30 @@ async fn the_parquet_export_loads_in_pandas_pyarrow_and_datasets_as_is() {
     assert_eq!(std::fs::read(p("cli.parquet")).unwrap(), prefs);
     assert_eq!(std::fs::read(p("cli-trajs.parquet")).unwrap(), trajs);
 
+    // A Parquet trajectory file uploads like a JSON-lines one; half of one is refused.
+    let upload = |body: Vec<u8>| {
+        let base = base.clone();
+        async move {
+            let r = client()
+                .post(format!("{base}/api/v1/uploads/trajectories?name=t.parquet"))
+                .bearer_auth(ADMIN)
+                .body(body)
+                .send()
+                .await
+                .unwrap();
+            (r.status().as_u16(), r.text().await.unwrap())
+        }
+    };
+    let (s, body) = upload(trajs.clone()).await;
+    assert_eq!(s, 201, "{body}");
+    assert!(
+        body.contains(&format!("\"trajectories\":{}", 2 * PAIRS)),
+        "{body}"
+    );
+    let (s, body) = upload(trajs[..trajs.len() / 2].to_vec()).await;
+    assert_eq!(s, 422, "{body}");
+    assert!(body.contains("not a readable Parquet file"), "{body}");
+
     // Nothing selected: a clear refusal, not an empty file.
     let (s, body) = get_bytes(base, "/api/v1/export/trajectories?source=human").await;
     assert_eq!(s, 400, "{}", String::from_utf8_lossy(&body));
