@@ -30,6 +30,8 @@ PACKAGING_VERSION=25.0
 PYARROW_VERSION=26.0.1
 PANDAS_VERSION=3.1.2
 DATASETS_VERSION=5.2.0
+MINARI_VERSION=0.5.4
+H5PY_VERSION=3.16.0
 
 say() { printf 'setup: %s\n' "$*"; }
 
@@ -133,12 +135,13 @@ if [ ! -f "$stamp" ]; then
 fi
 
 # --- the data tools users read exports with (tests load the Parquet exports with them) ---------
-stamp="$venv/.pairlab-data-$PYARROW_VERSION-$PANDAS_VERSION-$DATASETS_VERSION"
+stamp="$venv/.pairlab-data-$PYARROW_VERSION-$PANDAS_VERSION-$DATASETS_VERSION-$MINARI_VERSION-$H5PY_VERSION"
 if [ ! -f "$stamp" ]; then
-  say "installing pyarrow, pandas and datasets into the peer venv"
+  say "installing pyarrow, pandas, datasets and minari into the peer venv"
   "$venv/bin/pip" install -q --disable-pip-version-check \
-    "pyarrow==$PYARROW_VERSION" "pandas==$PANDAS_VERSION" "datasets==$DATASETS_VERSION" "numpy==$NUMPY_VERSION"
-  "$venv/bin/python" -c 'import pyarrow, pandas, datasets'
+    "pyarrow==$PYARROW_VERSION" "pandas==$PANDAS_VERSION" "datasets==$DATASETS_VERSION" "numpy==$NUMPY_VERSION" \
+    "minari==$MINARI_VERSION" "h5py==$H5PY_VERSION"
+  "$venv/bin/python" -c 'import pyarrow, pandas, datasets, minari, h5py; assert minari.__version__ == "'"$MINARI_VERSION"'"'
   touch "$stamp"
 fi
 

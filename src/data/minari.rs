@@ -14,6 +14,8 @@
 //! rewards exactly; where it does not, the episode is refused rather than imported with states
 //! that do not belong to it.
 
+pub mod write;
+
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 

@@ -244,6 +244,45 @@ pub struct ParquetExport {
     pub trajectories: usize,
 }
 
+/// The trajectories `items` name, each once, in order of first mention.
+fn trajectory_ids(items: &[ExportItem]) -> Vec<&str> {
+    let mut seen = std::collections::HashSet::new();
+    items
+        .iter()
+        .flat_map(|i| [i.first.as_str(), i.second.as_str()])
+        .filter(|id| seen.insert(*id))
+        .collect()
+}
+
+/// Writes the trajectories the labels name, each once, as Minari dataset `dataset_id` under
+/// `root` (`minari.load_dataset(dataset_id)` with `MINARI_DATASETS_PATH=root`). Each episode's
+/// `pairlab_id` attribute is its object id, the `chosen`/`rejected` of the Parquet preference
+/// export. One env only; nothing is left behind on a refusal.
+pub fn write_minari(
+    objects: &Objects,
+    items: &[ExportItem],
+    root: &Path,
+    dataset_id: &str,
+    about: crate::data::minari::write::Description,
+) -> anyhow::Result<crate::data::minari::write::MinariExport> {
+    use crate::data::minari::write::MinariWriter;
+    let ids = trajectory_ids(items);
+    let Some(first) = ids.first() else {
+        anyhow::bail!("no labels selected: there are no trajectories to export");
+    };
+    let t0 = objects.read_trajectory(first)?;
+    let spec = crate::sim::EnvSpec {
+        id: t0.env_id,
+        humanoid_obs: t0.obs_layout.unwrap_or_default(),
+    };
+    let mut w = MinariWriter::create(root, dataset_id, spec, about)?;
+    w.write(&t0, first)?;
+    for id in &ids[1..] {
+        w.write(&objects.read_trajectory(id)?, id)?;
+    }
+    Ok(w.finish()?)
+}
+
 /// Writes the labels as Parquet preference rows to `prefs`, and, with `trajectories`, each
 /// trajectory they name once (its object id in column `id`) to that file; both atomically
 /// (temporary files renamed into place once whole). The trajectories file holds one env:
@@ -270,12 +309,7 @@ pub fn write_parquet(
     let traj_tmp = match trajectories {
         None => None,
         Some(path) => {
-            let mut seen = std::collections::HashSet::new();
-            let ids: Vec<&str> = items
-                .iter()
-                .flat_map(|i| [i.first.as_str(), i.second.as_str()])
-                .filter(|id| seen.insert(*id))
-                .collect();
+            let ids = trajectory_ids(items);
             let tmp = temp_beside(path)?;
             let mut writer: Option<(columnar::Layout, parquet::arrow::ArrowWriter<std::fs::File>)> =
                 None;

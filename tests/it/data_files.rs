@@ -239,3 +239,130 @@ async fn an_old_json_data_dir_is_read_as_it_is_and_migrates_to_parquet_exporting
         (Some(0), Some(2 * PAIRS as u64))
     );
 }
+
+/// What a Minari user runs on the export: `minari.load_dataset` finds it, the env it names is
+/// Gymnasium's and resets to each episode's first observation from its seed, and every array
+/// equals the trajectory the Parquet export holds under the episode's `pairlab_id`. Prints
+/// the ids in episode order.
+const READ_MINARI: &str = r#"
+import json, sys, numpy as np, pandas as pd, minari
+dataset_id, trajs_path, prefs_path = sys.argv[1:4]
+ds = minari.load_dataset(dataset_id)
+trajs = pd.read_parquet(trajs_path).set_index("id")
+prefs = pd.read_parquet(prefs_path)
+assert ds.total_episodes == len(trajs), (ds.total_episodes, len(trajs))
+assert ds.spec.env_spec.id == "Pusher-v5", ds.spec.env_spec
+env = ds.recover_environment()
+meta = list(ds.storage.get_episode_metadata(ds.episode_indices))
+ids = []
+for ep, m in zip(ds.iterate_episodes(), meta):
+    t = trajs.loc[m["pairlab_id"]]
+    ids.append(m["pairlab_id"])
+    assert ep.observations.dtype == np.float64 and ep.actions.dtype == np.float32
+    assert np.array_equal(ep.observations, np.stack(t.observations))
+    assert np.array_equal(ep.actions, np.stack(t.actions))
+    assert np.array_equal(ep.rewards, np.array(t.rewards))
+    assert np.array_equal(ep.infos["qpos"], np.stack(t.qpos))
+    assert np.array_equal(ep.infos["reward_dist"][1:], np.array(t.reward_terms["reward_dist"]))
+    assert bool(ep.truncations[-1]) == bool(t.truncated) and not ep.truncations[:-1].any()
+    assert m["seed"] == t.seed and m["total_steps"] == len(t.actions)
+    obs0, _ = env.reset(seed=int(m["seed"]))
+    assert np.array_equal(obs0, ep.observations[0]), "Gymnasium's reset gives the first observation"
+assert set(prefs.chosen) | set(prefs.rejected) == set(ids)
+print(json.dumps(ids))
+"#;
+
+#[test]
+fn the_minari_export_loads_in_minari_and_imports_back_to_the_same_trajectories() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = project(dir.path());
+    let p = |n: &str| dir.path().join(n);
+    let s = |p: &Path| p.to_str().unwrap().to_string();
+    let export = |extra: &[&str]| {
+        let mut args = vec![
+            "export",
+            "--data",
+            data.to_str().unwrap(),
+            "--source",
+            "synthetic",
+        ];
+        args.extend_from_slice(extra);
+        pairlab(&args)
+    };
+    let root = p("minari");
+    let id = "pairlab/pusher/labeled-v0";
+    let out = ok(export(&[
+        "--format",
+        "minari",
+        "--out",
+        &s(&root),
+        "--dataset-id",
+        id,
+    ]));
+    assert!(
+        out.contains(&format!("\"episodes\":{}", 2 * PAIRS)),
+        "{out}"
+    );
+    ok(export(&[
+        "--out",
+        &s(&p("prefs.parquet")),
+        "--trajectories",
+        &s(&p("trajs.parquet")),
+    ]));
+    let o = Command::new(python())
+        .env("MINARI_DATASETS_PATH", &root)
+        .args(["-c", READ_MINARI, id])
+        .args([p("trajs.parquet"), p("prefs.parquet")])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let ids: Vec<String> = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(ids.len(), 2 * PAIRS);
+
+    // `pairlab import minari` reads it back: the same trajectories, bit for bit, but for what
+    // Minari does not keep (who made them).
+    ok(pairlab(&[
+        "import",
+        "minari",
+        &s(&root.join(id)),
+        "--out",
+        &s(&p("back.parquet")),
+    ]));
+    let back = pairlab::data::trajectory::read_file(&p("back.parquet")).unwrap();
+    let objects = pairlab::data::objects::Objects::open(&data).unwrap();
+    assert_eq!(back.len(), ids.len());
+    for (b, id) in back.iter().zip(&ids) {
+        let mut t = objects.read_trajectory(id).unwrap();
+        assert_eq!(b.policy, format!("minari:{}", "pairlab/pusher/labeled-v0"));
+        t.policy.clone_from(&b.policy);
+        (t.policy_seed, t.temperature) = (None, None);
+        (t.noise_window, t.noise_cost) = (None, None);
+        assert_eq!(*b, t, "{id}");
+    }
+
+    // The same id again is refused (Minari ids are versioned), as is a malformed id; nothing
+    // half-written is left in the folder.
+    let err = String::from_utf8(
+        export(&["--format", "minari", "--out", &s(&root), "--dataset-id", id]).stderr,
+    )
+    .unwrap();
+    assert!(err.contains("exists already"), "{err}");
+    let err = String::from_utf8(
+        export(&[
+            "--format",
+            "minari",
+            "--out",
+            &s(&root),
+            "--dataset-id",
+            "labeled",
+        ])
+        .stderr,
+    )
+    .unwrap();
+    assert!(err.contains("Minari ids are `name-vN`"), "{err}");
+    let left: Vec<_> = std::fs::read_dir(&root)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .collect();
+    assert_eq!(left, ["pairlab"], "only the dataset's namespace: {left:?}");
+}

@@ -407,9 +407,10 @@ pub fn migrate(a: MigrateArgs) -> anyhow::Result<()> {
 pub struct ExportArgs {
     #[command(flatten)]
     project: Project,
-    /// parquet, pairlab, chosen-rejected or soft (docs/formats.md).
+    /// parquet, pairlab, chosen-rejected, soft (docs/formats.md), or minari: the labeled
+    /// trajectories as a Minari dataset under the folder `--out`.
     #[arg(long, default_value = "parquet")]
-    format: pairlab::data::export::ExportFormat,
+    format: CliExportFormat,
     /// Which labels: human, synthetic or both.
     #[arg(long, default_value = "human")]
     source: pairlab::project::dataset::Sources,
@@ -425,15 +426,44 @@ pub struct ExportArgs {
     /// With `--format parquet`: also write the trajectories the labels name, each once, here.
     #[arg(long)]
     trajectories: Option<PathBuf>,
+    /// With `--format minari`: the dataset id (`namespace/name-vN`); it goes in
+    /// `<out>/<id>/data`, read with `MINARI_DATASETS_PATH=<out>` and `minari.load_dataset(id)`.
+    #[arg(long)]
+    dataset_id: Option<String>,
+}
+
+/// `--format`: one of the label views, or a Minari dataset (a folder, so not served by the API).
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum CliExportFormat {
+    View(pairlab::data::export::ExportFormat),
+    Minari,
+}
+
+impl std::str::FromStr for CliExportFormat {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "minari" => Ok(CliExportFormat::Minari),
+            s => s
+                .parse()
+                .map(CliExportFormat::View)
+                .map_err(|e: String| format!("{e}, or minari (a Minari dataset folder)")),
+        }
+    }
 }
 
 pub fn export(a: ExportArgs) -> anyhow::Result<()> {
     use pairlab::data::export::ExportFormat;
     use pairlab::project::dataset::{self, Selection};
     use pairlab::store::stats::LabelFilter;
+    let format = a.format;
     anyhow::ensure!(
-        a.trajectories.is_none() || a.format == ExportFormat::Parquet,
+        a.trajectories.is_none() || format == CliExportFormat::View(ExportFormat::Parquet),
         "--trajectories goes with --format parquet (the JSON-lines views carry their trajectories)"
+    );
+    anyhow::ensure!(
+        a.dataset_id.is_none() || format == CliExportFormat::Minari,
+        "--dataset-id goes with --format minari"
     );
     if let Some(m) = a.min_agreement {
         anyhow::ensure!(
@@ -457,7 +487,28 @@ pub fn export(a: ExportArgs) -> anyhow::Result<()> {
         let store = Store::open(&database, WriterConfig::default()).await?;
         anyhow::Ok(dataset::items(&store.read, &sel).await?)
     })?;
-    let summary = if a.format == ExportFormat::Parquet {
+    let format = match format {
+        CliExportFormat::View(f) => f,
+        CliExportFormat::Minari => {
+            let id = a.dataset_id.as_deref().unwrap_or("pairlab/labeled-v0");
+            let about = pairlab::data::minari::write::Description {
+                author: "pairlab".into(),
+                algorithm_name: format!(
+                    "pairlab export of the trajectories of {} {} labels",
+                    items.len(),
+                    a.source
+                ),
+                description: format!(
+                    "Trajectories labeled in the pairlab project at {}; each episode's pairlab_id attribute is the id the Parquet preference export names (chosen, rejected).",
+                    data.display()
+                ),
+            };
+            let done = dataset::write_minari(&objects, &items, &a.out, id, about)?;
+            println!("{}", serde_json::to_string(&done)?);
+            return Ok(());
+        }
+    };
+    let summary = if format == ExportFormat::Parquet {
         let done =
             dataset::write_parquet(&objects, &items, Some(&a.out), a.trajectories.as_deref())
                 .with_context(|| format!("writing {}", a.out.display()))?;
@@ -472,8 +523,7 @@ pub fn export(a: ExportArgs) -> anyhow::Result<()> {
         let n = {
             use std::io::Write;
             let mut w = std::io::BufWriter::new(tmp.as_file_mut());
-            let n =
-                dataset::write_lines(&objects, a.format, &items, |l| w.write_all(l.as_bytes()))?;
+            let n = dataset::write_lines(&objects, format, &items, |l| w.write_all(l.as_bytes()))?;
             w.flush()?;
             n
         };
