@@ -141,7 +141,8 @@
     $("labelers").tBodies[0].innerHTML = results.labelers.map((l) => `<tr><td>${esc(l.labeler)}</td><td>${l.labels}</td><td>${l.median_decision_ms === null ? "–" : (l.median_decision_ms / 1000).toFixed(1) + " s"}</td>` +
       `<td>${l.left_rate === null ? "–" : (100 * l.left_rate).toFixed(0) + "%"}</td><td>${share(l.synthetic_agreement)}</td><td>${share(l.gold_accuracy)}</td><td>${share(l.self_consistency)}</td></tr>`).join("");
     $("artifacts").tBodies[0].innerHTML = artifacts.map((x) => `<tr><td>${x.id}</td><td>${x.job_id ?? ""}</td><td>${esc(x.kind)}</td><td>${esc(x.description)}<br><small>${esc(x.path)}</small></td>` +
-      `<td>${x.kind === "checkpoint" ? ["config.json", "model.safetensors"].map((f) => `<a href="#" data-artifact="${x.id}" data-file="${f}">${f}</a>`).join(" ") : `<a href="#" data-artifact="${x.id}" data-file="${esc(x.path.split("/").pop())}">download</a>`}</td></tr>`).join("");
+      `<td>${x.kind === "checkpoint" ? ["config.json", "model.safetensors"].map((f) => `<a href="#" data-artifact="${x.id}" data-file="${f}">${f}</a>`).join(" ") : `<a href="#" data-artifact="${x.id}" data-file="${esc(x.path.split("/").pop())}">download</a>`}` +
+      `${x.kind === "image" ? ` <a href="#" data-show="${x.id}" data-file="${esc(x.path.split("/").pop())}" data-what="${esc(x.description)}">show</a>` : ""}</td></tr>`).join("");
     await refreshDetail();
   }
 
@@ -162,6 +163,16 @@
       if (t.dataset.revoke && confirm(`Revoke every live token named ${t.dataset.revoke}?`)) {
         const r = await api("/api/v1/tokens/revoke", { method: "POST", body: JSON.stringify({ name: t.dataset.revoke }) });
         say(`revoked ${r.revoked} token(s) named ${r.name}`); await refresh();
+      }
+      if (t.dataset.show) {
+        e.preventDefault();
+        const blob = await api(`/api/v1/artifacts/${t.dataset.show}/files/${t.dataset.file}`);
+        const img = $("preview");
+        if (img.src) URL.revokeObjectURL(img.src);
+        img.src = URL.createObjectURL(new Blob([blob], { type: "image/png" }));
+        img.alt = t.dataset.what;
+        $("preview-caption").textContent = `artifact ${t.dataset.show}: ${t.dataset.what}`;
+        $("preview-box").hidden = false;
       }
       if (t.dataset.artifact) {
         e.preventDefault();

@@ -66,6 +66,22 @@ pub(super) fn generate_pairs(ctx: &Ctx, g: &GeneratePairs) -> Result<(), JobEnd>
         Some(env.as_str()),
         &format!("{} pairs from {}", g.pairs, g.policy),
     )?;
+    if g.render {
+        let posters: Vec<(String, String)> = batch
+            .pairs
+            .iter()
+            .filter_map(|p| {
+                let poster = |i: usize| batch.trajectories[i].video.as_ref().map(|v| v.1.clone());
+                Some((poster(p.a)?, poster(p.b)?))
+            })
+            .collect();
+        contact_sheet(
+            ctx,
+            &posters,
+            &format!("batch {}", added.batch),
+            Some(env.as_str()),
+        )?;
+    }
     ctx.summary("batch", json!(added.batch));
     ctx.summary("pairs", json!(added.pairs.len()));
     ctx.summary("repeats", json!(added.repeats.len()));
@@ -81,6 +97,39 @@ pub(super) fn generate_pairs(ctx: &Ctx, g: &GeneratePairs) -> Result<(), JobEnd>
             ", not rendered (synthetic labels only)"
         }
     ));
+    Ok(())
+}
+
+/// Writes the contact sheet of `posters` (object ids of each pair's a and b posters) to the
+/// job's folder and lists it as an `image` artifact.
+fn contact_sheet(
+    ctx: &Ctx,
+    posters: &[(String, String)],
+    what: &str,
+    env: Option<&str>,
+) -> Result<(), JobEnd> {
+    if posters.is_empty() {
+        return Ok(());
+    }
+    let mut paths = Vec::with_capacity(posters.len());
+    for (a, b) in posters {
+        paths.push((ctx.objects.path(a, "png")?, ctx.objects.path(b, "png")?));
+    }
+    let out = ctx.dir.join("contact-sheet.png");
+    let shown = crate::render::sheet::write_contact_sheet(&paths, &out)?;
+    let more = if shown < posters.len() {
+        format!(" (the first {shown} of {})", posters.len())
+    } else {
+        String::new()
+    };
+    ctx.artifact(
+        "image",
+        &out,
+        env,
+        &format!(
+            "contact sheet of {what}{more}: each pair's first frames, a left (blue), b right (orange)"
+        ),
+    )?;
     Ok(())
 }
 
@@ -139,6 +188,17 @@ pub(super) fn render_pairs(ctx: &Ctx, r: &RenderPairs) -> Result<(), JobEnd> {
         ));
     }
     let ready = ctx.db(catalog::set_videos(&ctx.store.write, &videos))?;
+    let poster_of = |t: i64| videos.iter().find(|v| v.0 == t).map(|v| v.2.clone());
+    let posters: Vec<(String, String)> = todo
+        .iter()
+        .filter_map(|u| Some((poster_of(u.traj_a)?, poster_of(u.traj_b)?)))
+        .collect();
+    contact_sheet(
+        ctx,
+        &posters,
+        &format!("the {} pairs rendered", todo.len()),
+        None,
+    )?;
     ctx.summary("pairs_ready", json!(ready));
     ctx.log(format!(
         "{} videos rendered; {ready} pairs ready for labelers",

@@ -7,6 +7,7 @@
 mod gl;
 pub mod job;
 mod scene;
+pub mod sheet;
 pub mod video;
 
 use std::fmt;

@@ -163,21 +163,34 @@ impl Drop for VideoEncoder {
 
 /// Writes an RGB frame as a PNG (the poster image), atomically.
 pub fn write_png(path: &Path, width: u32, height: u32, rgb: &[u8]) -> Result<(), RenderError> {
+    let img = image::RgbImage::from_raw(width, height, rgb.to_vec()).ok_or_else(|| {
+        RenderError::Encoder(format!(
+            "a {width}x{height} RGB frame needs {} bytes, got {}",
+            width as usize * height as usize * 3,
+            rgb.len()
+        ))
+    })?;
+    write_image(path, &img)
+}
+
+/// Writes `img` as a PNG at `path`, atomically (a temporary file beside it, renamed once whole).
+pub fn write_image(path: &Path, img: &image::RgbImage) -> Result<(), RenderError> {
     let io = |source| RenderError::Io {
         path: path.to_path_buf(),
         source,
     };
     let tmp = path.with_extension("png.partial");
-    let file = std::fs::File::create(&tmp).map_err(io)?;
-    let mut enc = png::Encoder::new(std::io::BufWriter::new(file), width, height);
-    enc.set_color(png::ColorType::Rgb);
-    enc.set_depth(png::BitDepth::Eight);
-    let mut w = enc
-        .write_header()
-        .map_err(|e| io(std::io::Error::other(e)))?;
-    w.write_image_data(rgb)
-        .map_err(|e| io(std::io::Error::other(e)))?;
-    w.finish().map_err(|e| io(std::io::Error::other(e)))?;
+    let write = || -> std::io::Result<()> {
+        let mut w = std::io::BufWriter::new(std::fs::File::create(&tmp)?);
+        img.write_to(&mut w, image::ImageFormat::Png)
+            .map_err(std::io::Error::other)?;
+        std::io::Write::flush(&mut w)?;
+        Ok(())
+    };
+    if let Err(e) = write() {
+        let _ = std::fs::remove_file(&tmp);
+        return Err(io(e));
+    }
     std::fs::rename(&tmp, path).map_err(io)
 }
 

@@ -198,20 +198,16 @@ mod tests {
         assert_eq!(mp4.len(), 23);
         assert_eq!(&mp4[3..11], &[0, 0, 0, 20, b'f', b'r', b'e', b'e']);
         // A real PNG stays decodable with the chunk in.
-        let mut png = Vec::new();
-        {
-            let mut enc = png::Encoder::new(&mut png, 2, 1);
-            enc.set_color(png::ColorType::Rgb);
-            let mut w = enc.write_header().unwrap();
-            w.write_image_data(&[1, 2, 3, 4, 5, 6]).unwrap();
-        }
+        let mut png = std::io::Cursor::new(Vec::new());
+        image::RgbImage::from_raw(2, 1, vec![1, 2, 3, 4, 5, 6])
+            .unwrap()
+            .write_to(&mut png, image::ImageFormat::Png)
+            .unwrap();
+        let png = png.into_inner();
         let p = padded(png.clone(), "png", 100);
         assert_eq!(p.len(), png.len() + 112);
-        let dec = png::Decoder::new(std::io::Cursor::new(p));
-        let mut r = dec.read_info().unwrap();
-        let mut buf = vec![0; r.output_buffer_size().unwrap()];
-        r.next_frame(&mut buf).unwrap();
-        assert_eq!(&buf[..6], &[1, 2, 3, 4, 5, 6]);
+        let back = image::load_from_memory_with_format(&p, image::ImageFormat::Png).unwrap();
+        assert_eq!(back.to_rgb8().into_raw(), [1, 2, 3, 4, 5, 6]);
     }
 
     #[test]

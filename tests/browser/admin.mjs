@@ -52,6 +52,20 @@ try {
   const legend = await curve.locator("text").allTextContents();
   const hover = await curve.locator("circle title").first().textContent();
   if (shot) await page.screenshot({ path: shot.replace(/\.png$/, "-curve.png"), fullPage: true });
+  // A rendered batch from the form; its contact sheet opens from the artifacts table.
+  await page.selectOption("#kind", "generate_pairs");
+  await fill("policy", "random");
+  await fill("pairs", "2");
+  await page.click("#launch-button");
+  const gp = page.locator("#jobs tbody tr").first();
+  await gp.locator("td", { hasText: "generate_pairs" }).waitFor({ timeout: 30000 });
+  await gp.locator("td.state", { hasText: "succeeded" }).waitFor({ timeout: 180000 });
+  const show = page.locator("#artifacts a[data-show]").first();
+  await show.waitFor({ timeout: 30000 });
+  await show.click();
+  await page.waitForFunction(() => { const i = document.getElementById("preview"); return i.complete && i.naturalWidth > 0; }, null, { timeout: 10000 });
+  const sheet = await page.evaluate(() => { const i = document.getElementById("preview"); return { width: i.naturalWidth, height: i.naturalHeight, caption: document.getElementById("preview-caption").textContent, visible: !document.getElementById("preview-box").hidden }; });
+  if (shot) { await page.locator("#preview-box").scrollIntoViewIfNeeded(); await page.screenshot({ path: shot.replace(/\.png$/, "-sheet.png") }); }
   // Access: a labeler added from the form gets an invite link, then is disabled by its button.
   page.on("dialog", (d) => d.accept());
   await page.fill("#labeler-name", "zed");
@@ -60,7 +74,7 @@ try {
   const invite = (await page.locator("#invite").textContent()).includes(`${base}/join/`);
   await page.locator('button[data-disable="zed"]').click();
   await page.locator("#people tr", { hasText: "disabled" }).waitFor({ timeout: 10000 });
-  console.log(JSON.stringify({ first, second, errors, curve: { points, bars, legend, hover }, access: { invite } }));
+  console.log(JSON.stringify({ first, second, errors, curve: { points, bars, legend, hover }, sheet, access: { invite } }));
 } finally {
   await browser.close();
 }

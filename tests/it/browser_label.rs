@@ -104,18 +104,31 @@ async fn the_admin_page_launches_a_job_and_its_progress_bar_moves() {
         "{curve}"
     );
     assert!(curve["hover"].as_str().unwrap().contains(" ± "), "{curve}");
+    // The rendered batch's contact sheet shows on the page: two pairs in a row.
+    let sheet = &report["sheet"];
+    assert_eq!(sheet["visible"], true, "{sheet}");
+    assert_eq!(sheet["width"], 2 * 324 + 3 * 12, "{sheet}");
+    assert!(
+        sheet["caption"]
+            .as_str()
+            .unwrap()
+            .contains("contact sheet of batch"),
+        "{sheet}"
+    );
     // Access from the page: the labeler it added has an invite and was disabled by a click.
     assert_eq!(report["access"]["invite"], true, "{report}");
     let (_, people) = api_get(&server.base, "/api/v1/labelers").await;
     assert_eq!(people[0]["name"], "zed");
     assert_eq!(people[0]["disabled"], true);
     let (_, jobs) = api_get(&server.base, "/api/v1/jobs").await;
-    assert_eq!(jobs[1]["kind"], "train_ppo");
-    assert_eq!(jobs[1]["params"]["steps"], 3_000_000);
-    assert_eq!(jobs[1]["state"], "cancelled");
-    assert_eq!(jobs[0]["kind"], "active_learning");
+    assert_eq!(jobs[2]["kind"], "train_ppo");
+    assert_eq!(jobs[2]["params"]["steps"], 3_000_000);
+    assert_eq!(jobs[2]["state"], "cancelled");
+    assert_eq!(jobs[1]["kind"], "active_learning");
     assert_eq!(
-        jobs[0]["params"]["strategies"],
+        jobs[1]["params"]["strategies"],
         serde_json::json!(["random", "uncertainty"])
     );
+    assert_eq!(jobs[0]["kind"], "generate_pairs");
+    assert_eq!(jobs[0]["params"]["pairs"], 2);
 }

@@ -146,6 +146,7 @@ async fn dpo_from_stored_preferences_is_trained_evaluated_and_tabled() {
             .iter()
             .all(|p| p["ready"] == true)
     );
+    check_contact_sheet(b, id, 2).await;
 
     // DPO on the synthetic labels.
     let id = launch(
@@ -474,6 +475,67 @@ async fn cancel_stops_a_job_and_a_killed_server_leaves_no_job_running() {
     );
 }
 
+/// Job `job` listed its batch's contact sheet as an `image` artifact: a PNG, served by the API,
+/// with one cell per pair (`pairs` of them, in a row), a's blue bar left, b's orange bar right,
+/// and real pictures under them (not a blank frame).
+async fn check_contact_sheet(b: &str, job: i64, pairs: u32) {
+    use pairlab::render::sheet::{A_BAR, B_BAR, BAR, CELL_GAP, GAP, THUMB_WIDTH};
+    let (_, arts) = api_get(b, "/api/v1/artifacts").await;
+    let sheet = arts
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|a| a["job_id"] == job && a["kind"] == "image")
+        .unwrap_or_else(|| panic!("job {job} lists no contact sheet: {arts}"));
+    assert!(
+        sheet["description"]
+            .as_str()
+            .unwrap()
+            .starts_with("contact sheet of"),
+        "{sheet}"
+    );
+    let r = client()
+        .get(format!(
+            "{b}/api/v1/artifacts/{}/files/contact-sheet.png",
+            sheet["id"]
+        ))
+        .bearer_auth(ADMIN)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    let img =
+        image::load_from_memory_with_format(&r.bytes().await.unwrap(), image::ImageFormat::Png)
+            .unwrap()
+            .into_rgb8();
+    let cell = 2 * THUMB_WIDTH + GAP;
+    assert_eq!(img.width(), pairs * cell + (pairs + 1) * CELL_GAP);
+    for k in 0..pairs {
+        let x = CELL_GAP + k * (cell + CELL_GAP);
+        assert_eq!(
+            img.get_pixel(x + 5, CELL_GAP + 1).0,
+            A_BAR.0,
+            "pair {k}: a's bar"
+        );
+        assert_eq!(
+            img.get_pixel(x + THUMB_WIDTH + GAP + 5, CELL_GAP + 1).0,
+            B_BAR.0,
+            "pair {k}: b's bar"
+        );
+        let mut colours = std::collections::HashSet::new();
+        for y in CELL_GAP + BAR..img.height() - CELL_GAP {
+            for dx in 0..THUMB_WIDTH {
+                colours.insert(img.get_pixel(x + dx, y).0);
+            }
+        }
+        assert!(
+            colours.len() > 50,
+            "pair {k}: a blank thumbnail ({} colours)",
+            colours.len()
+        );
+    }
+}
+
 #[tokio::test(flavor = "multi_thread")]
 async fn the_server_renders_ahead_of_the_labelers_and_never_renders_synthetic_only_pairs() {
     let dir = tempfile::tempdir().unwrap();
@@ -505,6 +567,7 @@ async fn the_server_renders_ahead_of_the_labelers_and_never_renders_synthetic_on
     }
     let render = render.expect("a render_pairs job was queued");
     assert_eq!(wait_job(b, render, 120).await["job"]["state"], "succeeded");
+    check_contact_sheet(b, render, 2).await;
     let (_, pairs) = api_get(b, "/api/v1/pairs").await;
     let items = pairs["items"].as_array().unwrap();
     assert_eq!(items.len(), PAIRS + 4);

@@ -27,15 +27,10 @@ fn dir() -> PathBuf {
 }
 
 fn read_png(name: &str) -> (u32, u32, Vec<u8>) {
-    let file = std::fs::File::open(dir().join(name)).unwrap();
-    let mut reader = png::Decoder::new(std::io::BufReader::new(file))
-        .read_info()
-        .unwrap();
-    let mut buf = vec![0; reader.output_buffer_size().unwrap()];
-    let info = reader.next_frame(&mut buf).unwrap();
-    assert_eq!(info.color_type, png::ColorType::Rgb);
-    buf.truncate(info.buffer_size());
-    (info.width, info.height, buf)
+    let img = image::open(dir().join(name)).unwrap();
+    assert_eq!(img.color(), image::ColorType::Rgb8, "{name}");
+    let img = img.into_rgb8();
+    (img.width(), img.height(), img.into_raw())
 }
 
 fn mean_abs_diff(a: &[u8], b: &[u8]) -> f64 {

@@ -112,13 +112,7 @@ fn rendered_videos_have_every_frame_at_real_time_and_play_in_chromium() {
 
             // The poster is the first frame.
             let poster = out.join(format!("{stem}-{i:04}.png"));
-            let mut r = png::Decoder::new(std::io::BufReader::new(
-                std::fs::File::open(&poster).unwrap(),
-            ))
-            .read_info()
-            .unwrap();
-            let mut buf = vec![0; r.output_buffer_size().unwrap()];
-            r.next_frame(&mut buf).unwrap();
+            let buf = image::open(&poster).unwrap().into_rgb8().into_raw();
             assert!(
                 mean_abs(&buf, &decoded[0]) < 4.0,
                 "{env}: poster differs from frame 0"
