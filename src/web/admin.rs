@@ -7,7 +7,6 @@ use axum::Json;
 use axum::extract::{Path, State};
 use axum::http::{StatusCode, header};
 use axum::response::{Html, IntoResponse, Response};
-use axum::routing::get;
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
 use utoipa::{IntoParams, ToSchema};
@@ -18,17 +17,16 @@ use super::AppState;
 use super::api::Params;
 use super::auth::{ApiAdmin, ApiReader};
 use super::error::{ApiError, ErrorBody, JsonBody};
-use super::openapi::JobRequest;
+use super::openapi::{Binary, JobRequest};
 use crate::jobs::{JobSpec, defaults};
 use crate::store::jobs as db;
 use crate::store::stats;
 
-/// The page (not part of the API document) and the job API, each API route served and
-/// described by one `routes!`.
+/// The page and the job API, each route served and described by one `routes!`.
 pub fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new()
-        .route("/admin", get(page))
-        .route("/static/admin.js", get(admin_js))
+        .routes(routes!(page))
+        .routes(routes!(admin_js))
         .routes(routes!(list_jobs, create_job))
         .routes(routes!(job_defaults))
         .routes(routes!(get_job))
@@ -42,6 +40,17 @@ pub fn router() -> OpenApiRouter<AppState> {
 #[template(path = "admin.html")]
 struct AdminPage;
 
+/// The admin page (it asks for an admin token and calls the API with it).
+#[utoipa::path(
+    get,
+    path = "/admin",
+    operation_id = "admin_page",
+    tag = "pages",
+    responses(
+        (status = 200, description = "the admin page", content_type = "text/html", body = String),
+        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+    )
+)]
 async fn page() -> Response {
     match AdminPage.render() {
         Ok(h) => Html(h).into_response(),
@@ -49,6 +58,13 @@ async fn page() -> Response {
     }
 }
 
+/// The admin page's script.
+#[utoipa::path(
+    get,
+    path = "/static/admin.js",
+    tag = "pages",
+    responses((status = 200, description = "JavaScript", content_type = "text/javascript", body = String))
+)]
 async fn admin_js() -> impl IntoResponse {
     (
         [(header::CONTENT_TYPE, "text/javascript; charset=utf-8")],
@@ -244,8 +260,8 @@ async fn list_artifacts(
     security(("bearer" = [])),
     params(("id" = i64, Path, description = "artifact id"), ("name" = String, Path, description = "a file the artifact lists")),
     responses(
-        (status = 200, description = "the file", content_type = "application/octet-stream", body = Vec<u8>),
-        (status = 206, description = "the requested range of the file", content_type = "application/octet-stream", body = Vec<u8>),
+        (status = 200, description = "the file", content_type = "application/octet-stream", body = inline(Binary)),
+        (status = 206, description = "the requested range of the file", content_type = "application/octet-stream", body = inline(Binary)),
         (status = "4XX", description = "refused: the error names the problem", body = ErrorBody),
         (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
     )

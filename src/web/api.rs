@@ -712,7 +712,7 @@ struct TrajectoriesQuery {
     security(("bearer" = [])),
     params(TrajectoriesQuery),
     responses(
-        (status = 200, description = "the trajectories, each once, a Parquet file with an id column (docs/formats.md)", content_type = "application/vnd.apache.parquet", body = Vec<u8>),
+        (status = 200, description = "the trajectories, each once, a Parquet file with an id column (docs/formats.md)", content_type = "application/vnd.apache.parquet", body = inline(super::openapi::Binary)),
         (status = "4XX", description = "refused: no labels selected, labels of several envs, or a bad parameter", body = ErrorBody),
         (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
     )
@@ -792,8 +792,10 @@ async fn parquet_file(
     security(("bearer" = [])),
     params(ExportQuery),
     responses(
-        (status = 200, description = "the preference records, one JSON object a line (docs/formats.md)", content_type = "application/x-ndjson", body = String),
-        (status = 200, description = "with format=parquet: the preference rows, a Parquet file (docs/formats.md)", content_type = "application/vnd.apache.parquet", body = Vec<u8>),
+        (status = 200, description = "the preference records, one JSON object a line (docs/formats.md); with format=parquet, the preference rows, a Parquet file", content(
+            (String = "application/x-ndjson"),
+            (inline(super::openapi::Binary) = "application/vnd.apache.parquet")
+        )),
         (status = "4XX", description = "refused: the error names the problem", body = ErrorBody),
         (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
     )

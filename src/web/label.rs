@@ -1,33 +1,42 @@
 //! The labeling pages: invite links, the labeling page, its queue/answer/undo calls and the
 //! videos. Nothing a labeler's browser receives names a pair, a trajectory, a return or the
 //! pair's stored order: assignments are opaque random ids and so are their media URLs.
+//!
+//! Every route is in the OpenAPI document (tags `pages`, `label` and `media`), described by
+//! its handler's `#[utoipa::path]` and served through `routes!` as the API is: the JSON calls
+//! with their schemas, the pages as `text/html`, the labeler session cookie as the
+//! `pairlab_session` security scheme.
 
 use askama::Template;
+use axum::Json;
 use axum::extract::{Path, Request, State};
 use axum::http::{HeaderValue, StatusCode, header};
 use axum::response::{Html, IntoResponse, Redirect, Response};
-use axum::routing::{get, post};
-use axum::{Json, Router};
 use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
 
 use super::AppState;
 use super::auth::{LabelerPost, LabelerSession, SESSION_COOKIE};
-use super::error::{ApiError, JsonBody};
+use super::error::{ApiError, ErrorBody, JsonBody};
+use super::openapi::Binary;
 use crate::store::labels::{AssignmentView, Choice, Submission};
 use crate::store::{auth, catalog};
 
-pub fn router() -> Router<AppState> {
-    Router::new()
-        .route("/", get(home))
-        .route("/join/{invite}", get(join))
-        .route("/label", get(page))
-        .route("/label/queue", post(queue))
-        .route("/label/answer", post(answer))
-        .route("/label/undo", post(undo))
-        .route("/media/{assignment}/{file}", get(media))
-        .route("/static/label.js", get(label_js))
-        .route("/static/style.css", get(style_css))
-        .route("/favicon.ico", get(|| async { StatusCode::NO_CONTENT }))
+/// The labeling routes, each served and described by one `routes!`.
+pub fn router() -> OpenApiRouter<AppState> {
+    OpenApiRouter::new()
+        .routes(routes!(home))
+        .routes(routes!(join))
+        .routes(routes!(page))
+        .routes(routes!(queue))
+        .routes(routes!(answer))
+        .routes(routes!(undo))
+        .routes(routes!(media))
+        .routes(routes!(label_js))
+        .routes(routes!(style_css))
+        .routes(routes!(favicon))
 }
 
 #[derive(Template)]
@@ -44,6 +53,13 @@ fn message(status: StatusCode, title: &str, message: &str) -> Response {
     (status, Html(html)).into_response()
 }
 
+/// The front page: where labelers and admins go from here.
+#[utoipa::path(
+    get,
+    path = "/",
+    tag = "pages",
+    responses((status = 200, description = "an HTML page", content_type = "text/html", body = String))
+)]
 async fn home() -> Response {
     message(
         StatusCode::OK,
@@ -53,7 +69,22 @@ async fn home() -> Response {
     )
 }
 
-/// Opens a session for the invite's labeler and sends them to the labeling page.
+/// Opens a session for the invite's labeler (the `pairlab_session` cookie) and sends them to
+/// the labeling page.
+#[utoipa::path(
+    get,
+    path = "/join/{invite}",
+    tag = "pages",
+    params(("invite" = String, Path, description = "the invite secret of the labeler's invite link")),
+    responses(
+        (status = 303, description = "a session is open: on to the labeling page", headers(
+            ("Location" = String, description = "`/label`"),
+            ("Set-Cookie" = String, description = "`pairlab_session=<secret>; Path=/; HttpOnly; SameSite=Strict; Max-Age=<session TTL s>` (`; Secure` when configured)")
+        )),
+        (status = 404, description = "the invite is unknown, expired, replaced or its labeler disabled (an HTML page)", content_type = "text/html", body = String),
+        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+    )
+)]
 async fn join(State(state): State<AppState>, Path(invite): Path<String>) -> Response {
     match auth::open_session(&state.store.write, &invite, state.config.session_ttl_ms()).await {
         Ok(Some((secret, _))) => {
@@ -91,6 +122,19 @@ struct LabelPage<'a> {
     undo_s: u64,
 }
 
+/// The labeling page (its CSRF token in `<meta name="csrf-token">`).
+#[utoipa::path(
+    get,
+    path = "/label",
+    operation_id = "label_page",
+    tag = "pages",
+    security(("pairlab_session" = [])),
+    responses(
+        (status = 200, description = "the labeling page", content_type = "text/html", body = String),
+        (status = 401, description = "no live session: an HTML page saying to open the invite link", content_type = "text/html", body = String),
+        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+    )
+)]
 async fn page(
     State(state): State<AppState>,
     session: Result<LabelerSession, ApiError>,
@@ -118,15 +162,21 @@ async fn page(
     }
 }
 
-#[derive(Serialize)]
+/// One side of an assignment: its media URLs (`GET /media/{assignment}/{file}`).
+#[derive(Serialize, ToSchema)]
 struct Media {
+    /// The side's video, `/media/<assignment>/<side>.mp4`.
     video: String,
+    /// The side's poster (a still of the video), `/media/<assignment>/<side>.png`.
     poster: String,
 }
 
-#[derive(Serialize)]
+/// An assignment as the labeler sees it: an opaque id and two sides.
+#[derive(Serialize, ToSchema)]
 struct Shown {
+    /// The assignment's id (32 hex characters, random: it names no pair).
     id: String,
+    /// When the lease ends (ms since the Unix epoch); answers after it are refused.
     lease_until: i64,
     left: Media,
     right: Media,
@@ -147,13 +197,17 @@ impl From<AssignmentView> for Shown {
     }
 }
 
-#[derive(Serialize)]
+/// The labeler's progress.
+#[derive(Serialize, ToSchema)]
 struct Progress {
+    /// Answers the labeler has given.
     done: i64,
+    /// Pairs still to go for them (the open pairs they have not touched, plus what they hold).
     remaining: i64,
 }
 
-#[derive(Serialize)]
+/// What the labeler holds, oldest first, and their progress.
+#[derive(Serialize, ToSchema)]
 struct QueueAnswer {
     assignments: Vec<Shown>,
     progress: Progress,
@@ -177,6 +231,18 @@ async fn progress(state: &AppState, labeler: i64) -> Result<Progress, ApiError> 
 const QUEUE: usize = 2;
 
 /// Leases pairs so the labeler holds [`QUEUE`]; returns what they hold, oldest first.
+#[utoipa::path(
+    post,
+    path = "/label/queue",
+    tag = "label",
+    security(("pairlab_session" = [])),
+    params(CsrfHeader),
+    responses(
+        (status = 200, description = "the assignments the labeler holds (at most 2: the current and the next), oldest first", body = QueueAnswer),
+        (status = "4XX", description = "refused (no session, a wrong CSRF token): the error names the problem", body = ErrorBody),
+        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+    )
+)]
 async fn queue(
     State(state): State<AppState>,
     LabelerPost(s): LabelerPost,
@@ -188,19 +254,39 @@ async fn queue(
     }))
 }
 
-#[derive(Deserialize)]
+/// The `X-CSRF-Token` header every labeler POST carries: the session's CSRF token, from the
+/// labeling page's `<meta name="csrf-token">`.
+#[derive(utoipa::IntoParams)]
+#[into_params(parameter_in = Header)]
+#[allow(dead_code)] // Only its description is used: `LabelerPost` reads the header.
+struct CsrfHeader {
+    /// The session's CSRF token (the labeling page's `<meta name="csrf-token">`).
+    #[param(rename = "X-CSRF-Token")]
+    x_csrf_token: String,
+}
+
+/// An answer to an assignment the labeler holds.
+#[derive(Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 struct AnswerBody {
+    /// The assignment's id (32 hex characters).
+    #[schema(pattern = "^[0-9a-fA-F]{32}$")]
     assignment: String,
     choice: Choice,
+    /// The key or button that gave the answer (1 to 32 characters).
+    #[schema(min_length = 1, max_length = 32)]
     key: String,
+    /// How long the labeler took, in ms (0 to 86400000).
+    #[schema(minimum = 0, maximum = 86_400_000)]
     decision_ms: i64,
 }
 
-#[derive(Serialize)]
+/// The answer as recorded, and what the labeler holds now.
+#[derive(Serialize, ToSchema)]
 struct AnswerReply {
     assignment: String,
     choice: Choice,
+    /// The same answer was already recorded (a retry): nothing new was stored.
     replayed: bool,
     /// What the labeler holds now, topped up: the page goes straight on to the next.
     assignments: Vec<Shown>,
@@ -208,6 +294,19 @@ struct AnswerReply {
 }
 
 /// Records an answer; replies only once it is on disk.
+#[utoipa::path(
+    post,
+    path = "/label/answer",
+    tag = "label",
+    security(("pairlab_session" = [])),
+    params(CsrfHeader),
+    request_body = AnswerBody,
+    responses(
+        (status = 200, description = "the answer is on disk; the labeler's assignments, topped up", body = AnswerReply),
+        (status = "4XX", description = "refused (a bad body, an unknown, foreign, expired or already answered assignment, no session, a wrong CSRF token): the error names the problem", body = ErrorBody),
+        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+    )
+)]
 async fn answer(
     State(state): State<AppState>,
     LabelerPost(s): LabelerPost,
@@ -251,12 +350,27 @@ async fn answer(
     }))
 }
 
-#[derive(Serialize)]
+/// The assignment given back to the labeler by an undo.
+#[derive(Serialize, ToSchema)]
 struct UndoReply {
     assignment: Shown,
     progress: Progress,
 }
 
+/// Takes back the labeler's last answer (within the undo window): its assignment is theirs
+/// again, to answer anew.
+#[utoipa::path(
+    post,
+    path = "/label/undo",
+    tag = "label",
+    security(("pairlab_session" = [])),
+    params(CsrfHeader),
+    responses(
+        (status = 200, description = "the answer is taken back; its assignment", body = UndoReply),
+        (status = "4XX", description = "refused (nothing to undo, no session, a wrong CSRF token): the error names the problem", body = ErrorBody),
+        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+    )
+)]
 async fn undo(
     State(state): State<AppState>,
     LabelerPost(s): LabelerPost,
@@ -269,6 +383,29 @@ async fn undo(
 }
 
 /// One side's video or poster, with Range support (seeking needs 206 answers).
+#[utoipa::path(
+    get,
+    path = "/media/{assignment}/{file}",
+    tag = "media",
+    security(("pairlab_session" = [])),
+    params(
+        ("assignment" = String, Path, description = "an assignment the labeler holds or held"),
+        ("file" = String, Path, description = "`left.mp4`, `right.mp4` (the videos) or `left.png`, `right.png` (their posters)")
+    ),
+    responses(
+        (status = 200, description = "the file", content(
+            (inline(Binary) = "video/mp4"),
+            (inline(Binary) = "image/png")
+        )),
+        (status = 206, description = "the requested range of the file", content(
+            (inline(Binary) = "video/mp4"),
+            (inline(Binary) = "image/png")
+        ), headers(("Content-Range" = String, description = "`bytes <first>-<last>/<length>`"))),
+        (status = 416, description = "the range is outside the file", headers(("Content-Range" = String, description = "`bytes */<length>`"))),
+        (status = "4XX", description = "refused (no session, not the labeler's assignment, no such file): the error names the problem", body = ErrorBody),
+        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+    )
+)]
 async fn media(
     State(state): State<AppState>,
     LabelerSession(s): LabelerSession,
@@ -303,6 +440,13 @@ async fn media(
     Ok(super::media::respond(body, mime, req.headers()))
 }
 
+/// The labeling page's script.
+#[utoipa::path(
+    get,
+    path = "/static/label.js",
+    tag = "pages",
+    responses((status = 200, description = "JavaScript", content_type = "text/javascript", body = String))
+)]
 async fn label_js() -> impl IntoResponse {
     (
         [(header::CONTENT_TYPE, "text/javascript; charset=utf-8")],
@@ -310,9 +454,27 @@ async fn label_js() -> impl IntoResponse {
     )
 }
 
+/// The pages' style sheet.
+#[utoipa::path(
+    get,
+    path = "/static/style.css",
+    tag = "pages",
+    responses((status = 200, description = "CSS", content_type = "text/css", body = String))
+)]
 async fn style_css() -> impl IntoResponse {
     (
         [(header::CONTENT_TYPE, "text/css; charset=utf-8")],
         include_str!("../../static/style.css"),
     )
+}
+
+/// No icon: an empty answer, so browsers stop asking.
+#[utoipa::path(
+    get,
+    path = "/favicon.ico",
+    tag = "pages",
+    responses((status = 204, description = "no icon"))
+)]
+async fn favicon() -> StatusCode {
+    StatusCode::NO_CONTENT
 }

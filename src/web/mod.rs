@@ -177,11 +177,11 @@ impl AppState {
     }
 }
 
-/// Every route, with the body-size limit `limit`; the API routes with their OpenAPI
-/// description ([`openapi`]), so what is served and what is documented come from one place.
+/// Every route, with the body-size limit `limit`, each with its OpenAPI description
+/// ([`openapi`]): what is served and what is documented come from one place.
 pub fn routes(limit: usize) -> OpenApiRouter<AppState> {
     OpenApiRouter::with_openapi(openapi::ApiDoc::openapi())
-        .merge(label::router().into())
+        .merge(label::router())
         .merge(api::router())
         .merge(admin::router())
         .layer(DefaultBodyLimit::max(limit))

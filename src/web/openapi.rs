@@ -1,4 +1,5 @@
-//! The OpenAPI 3.1 document of `/api/v1`, generated from the code: each API handler carries a
+//! The OpenAPI 3.1 document of every route the server serves (the API under `/api/v1`, the
+//! labeling calls, the pages and the media), generated from the code: each handler carries a
 //! `#[utoipa::path]` and is registered through `utoipa_axum::routes!`, so a route is served and
 //! described by the same line ([`super::routes`]), and its request and response types derive
 //! `ToSchema`. Served at `/api/v1/openapi.json`.
@@ -7,10 +8,11 @@ use std::sync::OnceLock;
 
 use axum::http::header;
 use axum::response::IntoResponse;
-use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
+use utoipa::openapi::security::{ApiKey, ApiKeyValue, HttpAuthScheme, HttpBuilder, SecurityScheme};
 use utoipa::openapi::{RefOr, Schema};
 use utoipa::{Modify, OpenApi, PartialSchema, ToSchema};
 
+use super::auth::SESSION_COOKIE;
 use crate::jobs::defaults;
 
 #[derive(OpenApi)]
@@ -20,15 +22,28 @@ use crate::jobs::defaults;
         version = "1",
         description = "Preference labels for robot trajectories, jobs that learn from them, and their results. See docs/api.md."
     ),
-    modifiers(&Bearer),
-    components(schemas(super::error::ErrorBody))
+    modifiers(&Schemes),
+    components(schemas(super::error::ErrorBody)),
+    tags(
+        (name = "api", description = "labels, pairs, trajectories, labelers, tokens, statistics and exports (bearer token)"),
+        (name = "jobs", description = "jobs that learn from the labels, their artifacts and the results table (bearer token)"),
+        (name = "uploads", description = "checkpoints and trajectory files brought in (admin bearer token)"),
+        (name = "label", description = "the labeling page's calls (session cookie and X-CSRF-Token)"),
+        (name = "media", description = "the videos and posters of a labeler's assignments (session cookie)"),
+        (name = "pages", description = "HTML pages, their scripts and style sheet, and the invite link")
+    )
 )]
 pub struct ApiDoc;
 
-/// The `bearer` security scheme every protected operation names.
-struct Bearer;
+/// The security schemes the operations name: `bearer` (API tokens) and `pairlab_session`
+/// (the labeler session cookie an invite link opens).
+struct Schemes;
 
-impl Modify for Bearer {
+/// The name of the cookie scheme, the cookie's own name: the labeling operations'
+/// `security(("pairlab_session" = []))` must spell it so (a unit test checks).
+pub const SESSION_SCHEME: &str = "pairlab_session";
+
+impl Modify for Schemes {
     fn modify(&self, openapi: &mut utoipa::openapi::OpenApi) {
         let components = openapi.components.get_or_insert_with(Default::default);
         components.add_security_scheme(
@@ -39,6 +54,14 @@ impl Modify for Bearer {
                     .description(Some("an API token (role reader or admin)"))
                     .build(),
             ),
+        );
+        components.add_security_scheme(
+            SESSION_SCHEME,
+            SecurityScheme::ApiKey(ApiKey::Cookie(ApiKeyValue::with_description(
+                SESSION_COOKIE,
+                "a labeler session, opened by the labeler's invite link (GET /join/{invite}); \
+                 POSTs also carry the session's CSRF token in X-CSRF-Token",
+            ))),
         );
     }
 }
@@ -64,6 +87,23 @@ pub(super) async fn openapi() -> impl IntoResponse {
             .expect("the document serialises")
     });
     ([(header::CONTENT_TYPE, "application/json")], json.as_str())
+}
+
+/// A file's bytes as they are (`{"type": "string", "format": "binary"}`): a video, a poster,
+/// a Parquet file, an upload, an artifact's file. (`Vec<u8>`'s own schema, an array of
+/// integers, would describe a JSON array, which none of these bodies is.)
+pub struct Binary;
+
+impl ToSchema for Binary {}
+
+impl PartialSchema for Binary {
+    fn schema() -> RefOr<Schema> {
+        use utoipa::openapi::schema::{KnownFormat, ObjectBuilder, SchemaFormat, Type};
+        ObjectBuilder::new()
+            .schema_type(Type::String)
+            .format(Some(SchemaFormat::KnownFormat(KnownFormat::Binary)))
+            .into()
+    }
 }
 
 /// `POST /api/v1/jobs`'s body: `{"kind": ..., "params": {...}}`. Its schema is built from
@@ -143,4 +183,44 @@ fn typed_like(default: &serde_json::Value) -> utoipa::openapi::schema::Object {
         .schema_type(t)
         .default(Some(default.clone()))
         .build()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_security_requirement_names_a_scheme_of_the_document() {
+        assert_eq!(
+            SESSION_SCHEME, SESSION_COOKIE,
+            "the scheme is named after the cookie"
+        );
+        let doc = serde_json::to_value(document()).unwrap();
+        let schemes = doc["components"]["securitySchemes"].as_object().unwrap();
+        assert_eq!(
+            schemes[SESSION_SCHEME],
+            serde_json::json!({
+                "type": "apiKey",
+                "in": "cookie",
+                "name": SESSION_COOKIE,
+                "description": schemes[SESSION_SCHEME]["description"],
+            })
+        );
+        let mut named = std::collections::BTreeSet::new();
+        for (path, item) in doc["paths"].as_object().unwrap() {
+            for (method, op) in item.as_object().unwrap() {
+                for req in op["security"].as_array().into_iter().flatten() {
+                    for name in req.as_object().unwrap().keys() {
+                        assert!(schemes.contains_key(name), "{method} {path}: {name}");
+                        named.insert(name.clone());
+                    }
+                }
+            }
+        }
+        assert_eq!(
+            named.len(),
+            schemes.len(),
+            "every scheme is used: {named:?}"
+        );
+    }
 }

@@ -72,14 +72,14 @@ fn bad(message: String) -> ApiError {
     ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, "bad_upload", message)
 }
 
-/// A pairlab trajectory file (JSON lines), as the raw body.
+/// A pairlab trajectory file (JSON lines or Parquet), as the raw body.
 #[utoipa::path(
     post,
     path = "/api/v1/uploads/trajectories",
     tag = "uploads",
     security(("bearer" = [])),
     params(Name),
-    request_body(content = String, content_type = "application/x-ndjson", description = "a pairlab trajectory file (docs/formats.md)"),
+    request_body(content = inline(super::openapi::Binary), content_type = "application/octet-stream", description = "a pairlab trajectory file, JSON lines or Parquet (read by its content, whatever the Content-Type; docs/formats.md)"),
     responses(
         (status = 201, description = "stored and recorded as an artifact", body = Uploaded),
         (status = "4XX", description = "refused: the error names the problem", body = ErrorBody),

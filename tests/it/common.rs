@@ -204,12 +204,49 @@ pub async fn new_labeler(base: &str, name: &str) -> String {
     v["invite_path"].as_str().unwrap().to_string()
 }
 
-/// A labeler's browser, minus the browser: session cookie and CSRF token.
+/// Checks `body` against the schema the OpenAPI document `doc` gives for `method path`
+/// answering `status` (or its `4XX`/`5XX` range) with `content_type`.
+pub fn validates(
+    doc: &Value,
+    method: &str,
+    path: &str,
+    status: u16,
+    content_type: &str,
+    body: &Value,
+) {
+    let responses = &doc["paths"][path][method]["responses"];
+    let code = status.to_string();
+    let range = format!("{}XX", code.chars().next().unwrap());
+    let response = if responses[&code].is_object() {
+        &responses[&code]
+    } else {
+        &responses[&range]
+    };
+    let schema = &response["content"][content_type]["schema"];
+    assert!(
+        schema.is_object(),
+        "{method} {path} {status} {content_type}: no schema in {responses}"
+    );
+    // The schema with the document's components beside it, so `#/components/...` resolves.
+    let root = serde_json::json!({"allOf": [schema], "components": doc["components"]});
+    let validator = jsonschema::draft202012::new(&root)
+        .unwrap_or_else(|e| panic!("{method} {path}: not a schema: {e}"));
+    let errors: Vec<String> = validator.iter_errors(body).map(|e| e.to_string()).collect();
+    assert!(
+        errors.is_empty(),
+        "{method} {path} {status}: the response does not fit its schema: {errors:?}\n{body}"
+    );
+}
+
+/// A labeler's browser, minus the browser: session cookie and CSRF token. Every JSON answer
+/// it gets is checked against the server's OpenAPI document.
 pub struct Labeler {
     pub client: reqwest::Client,
     pub base: String,
     pub cookie: String,
     pub csrf: String,
+    /// The server's OpenAPI document.
+    pub doc: Value,
 }
 
 impl Labeler {
@@ -238,26 +275,43 @@ impl Labeler {
             .and_then(|s| s.split('"').next())
             .expect("csrf meta")
             .to_string();
+        let doc = c
+            .get(format!("{base}/api/v1/openapi.json"))
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
         Labeler {
             client: c,
             base: base.to_string(),
             cookie,
             csrf,
+            doc,
         }
     }
 
+    /// POSTs `body` to `path` with the session; a JSON answer must fit the document's schema.
     pub async fn post(&self, path: &str, body: Value) -> (u16, Value) {
-        json(
-            self.client
-                .post(format!("{}{path}", self.base))
-                .header("cookie", &self.cookie)
-                .header("x-csrf-token", &self.csrf)
-                .json(&body)
-                .send()
-                .await
-                .unwrap(),
-        )
-        .await
+        let r = self
+            .client
+            .post(format!("{}{path}", self.base))
+            .header("cookie", &self.cookie)
+            .header("x-csrf-token", &self.csrf)
+            .json(&body)
+            .send()
+            .await
+            .unwrap();
+        let is_json = r
+            .headers()
+            .get("content-type")
+            .is_some_and(|v| v.as_bytes() == b"application/json");
+        let (status, v) = json(r).await;
+        if is_json {
+            validates(&self.doc, "post", path, status, "application/json", &v);
+        }
+        (status, v)
     }
 
     pub async fn queue(&self) -> Vec<Value> {

@@ -13,7 +13,7 @@ use tower::ServiceExt;
 
 use pairlab::web::{self, ServerConfig};
 
-use crate::common::ADMIN;
+use crate::common::{ADMIN, validates};
 
 /// The server's router on a fresh project, with an admin token.
 struct TestApp {
@@ -54,23 +54,6 @@ impl TestApp {
             router: web::app(p.state),
             _dir: dir,
         }
-    }
-
-    /// The status and the body (as JSON, else as a string) with the content type.
-    async fn send_typed(&self, req: Request<Body>) -> (u16, Option<String>, Value) {
-        let r = self.router.clone().oneshot(req).await.unwrap();
-        let status = r.status().as_u16();
-        let ct = r
-            .headers()
-            .get(header::CONTENT_TYPE)
-            .map(|v| v.to_str().unwrap().to_owned());
-        let bytes = r.into_body().collect().await.unwrap().to_bytes();
-        (
-            status,
-            ct,
-            serde_json::from_slice(&bytes)
-                .unwrap_or(Value::String(String::from_utf8_lossy(&bytes).into_owned())),
-        )
     }
 
     async fn send(&self, req: Request<Body>) -> (u16, Value) {
@@ -199,8 +182,51 @@ fn served_paths(router: &Router) -> Vec<String> {
 
 const METHODS: [&str; 5] = ["get", "post", "put", "delete", "patch"];
 
+/// The response the document gives for `method path` answering `status`: the status's own,
+/// else its range's (`4XX`).
+fn described<'a>(doc: &'a Value, method: &str, path: &str, status: u16) -> Option<&'a Value> {
+    let responses = &doc["paths"][path][method]["responses"];
+    let code = status.to_string();
+    let range = format!("{}XX", &code[..1]);
+    [&responses[&code], &responses[&range]]
+        .into_iter()
+        .find(|r| r.is_object())
+}
+
+/// Checks an answer against the document: its status is described; its content type is one
+/// the response describes (or it has no body where the response describes no content); a
+/// JSON body fits its schema.
+fn fits(doc: &Value, method: &str, path: &str, status: u16, ct: Option<&str>, body: &[u8]) {
+    let r = described(doc, method, path, status)
+        .unwrap_or_else(|| panic!("{method} {path} answered {status}, which is not described"));
+    let content = r["content"].as_object();
+    let Some(content) = content.filter(|c| !c.is_empty()) else {
+        assert!(
+            body.is_empty(),
+            "{method} {path} {status}: a body where none is described"
+        );
+        return;
+    };
+    let ct = ct
+        .unwrap_or_else(|| panic!("{method} {path} {status}: no content type"))
+        .split(';')
+        .next()
+        .unwrap()
+        .trim();
+    assert!(
+        content.contains_key(ct),
+        "{method} {path} {status}: {ct} is not among the described {:?}",
+        content.keys()
+    );
+    if ct == "application/json" {
+        let v: Value = serde_json::from_slice(body)
+            .unwrap_or_else(|e| panic!("{method} {path} {status}: not JSON: {e}"));
+        validates(doc, method, path, status, ct, &v);
+    }
+}
+
 #[tokio::test]
-async fn the_openapi_document_describes_every_api_route_the_router_serves() {
+async fn the_openapi_document_describes_every_route_the_router_serves() {
     let app = TestApp::new().await;
     let (s, doc) = app.get("/api/v1/openapi.json", None).await;
     assert_eq!(s, 200, "{doc}");
@@ -209,23 +235,43 @@ async fn the_openapi_document_describes_every_api_route_the_router_serves() {
         Some("3.1"),
         "{doc}"
     );
-    let described = doc["paths"].as_object().unwrap();
+    let described_paths = doc["paths"].as_object().unwrap();
     let served = served_paths(&app.router);
-    // The labeling and admin pages (HTML, cookies) are the pages' own, not the API.
-    let api: Vec<&String> = served.iter().filter(|p| p.starts_with("/api/")).collect();
-    assert!(api.len() >= 20, "routes read from the router: {served:?}");
-    assert!(served.iter().any(|p| p == "/label/answer"), "{served:?}");
-    for p in &api {
+    // Every route: the API, the labeling calls, the pages, the media.
+    assert!(
+        served.iter().filter(|p| p.starts_with("/api/")).count() >= 20,
+        "routes read from the router: {served:?}"
+    );
+    for p in ["/", "/label/answer", "/media/{assignment}/{file}", "/admin"] {
+        assert!(served.iter().any(|s| s == p), "{p}: {served:?}");
+    }
+    for p in &served {
         assert!(
-            described.contains_key(p.as_str()),
+            described_paths.contains_key(p.as_str()),
             "{p} is served but not described"
         );
     }
-    for (p, item) in described {
+    let schemes = doc["components"]["securitySchemes"].as_object().unwrap();
+    assert_eq!(
+        schemes["pairlab_session"],
+        json!({
+            "type": "apiKey",
+            "in": "cookie",
+            "name": pairlab::web::auth::SESSION_COOKIE,
+            "description": schemes["pairlab_session"]["description"],
+        })
+    );
+    let mut operation_ids = std::collections::BTreeSet::new();
+    for (p, item) in described_paths {
         assert!(served.contains(p), "{p} is described but not served");
         // Every method the router answers on the path is described, and no other: an
         // undescribed one is refused with 405 before any handler runs.
-        let concrete = p.replace("{id}", "1").replace("{name}", "config.json");
+        let concrete = p
+            .replace("{id}", "1")
+            .replace("{name}", "config.json")
+            .replace("{invite}", "not-an-invite")
+            .replace("{assignment}", &"0".repeat(32))
+            .replace("{file}", "left.mp4");
         for m in METHODS {
             let req = Request::builder()
                 .method(m.to_uppercase().as_str())
@@ -233,77 +279,94 @@ async fn the_openapi_document_describes_every_api_route_the_router_serves() {
                 .header(header::CONTENT_TYPE, "application/json")
                 .body(Body::from("{}"))
                 .unwrap();
-            let (status, _) = app.send(req).await;
+            let r = app.router.clone().oneshot(req).await.unwrap();
+            let status = r.status().as_u16();
+            let ct = r
+                .headers()
+                .get(header::CONTENT_TYPE)
+                .map(|v| v.to_str().unwrap().to_owned());
+            let body = r.into_body().collect().await.unwrap().to_bytes();
             let op = &item[m];
             if op.is_null() {
                 assert_eq!(status, 405, "{m} {p} is answered but not described");
                 continue;
             }
             assert_ne!(status, 405, "{m} {p} is described but not served");
-            // Each operation has a success response with a schema, the error schema, and the
-            // bearer scheme where a token is needed.
-            let ok = op["responses"]
-                .as_object()
-                .unwrap()
-                .iter()
-                .find(|(code, _)| code.starts_with('2'))
-                .unwrap_or_else(|| panic!("{m} {p}: no success response"))
-                .1;
-            let content = ok["content"].as_object().unwrap();
+            // What it answered (no credentials, an empty JSON body) is described.
+            fits(&doc, m, p, status, ct.as_deref(), &body);
+            let id = op["operationId"].as_str().unwrap_or_default();
             assert!(
-                content.values().all(|c| c["schema"].is_object()),
-                "{m} {p}: a response without a schema: {ok}"
+                !id.is_empty() && operation_ids.insert(id.to_owned()),
+                "{m} {p}: operationId {id:?} missing or not unique"
             );
-            // Whatever can be refused (a token, parameters or a body to check) describes the
-            // error body.
+            let tag = op["tags"][0].as_str().unwrap_or_default();
+            assert!(
+                ["api", "jobs", "uploads", "label", "media", "pages"].contains(&tag),
+                "{m} {p}: tag {tag:?}"
+            );
+            // Each operation has a success response (a redirect for the invite link), and each
+            // content of each response has a schema; JSON errors are ErrorBody.
+            let responses = op["responses"].as_object().unwrap();
+            assert!(
+                responses
+                    .keys()
+                    .any(|code| code.starts_with('2') || code.starts_with('3')),
+                "{m} {p}: no success response"
+            );
+            for (code, r) in responses {
+                for (ct, c) in r["content"].as_object().into_iter().flatten() {
+                    assert!(
+                        c["schema"].is_object(),
+                        "{m} {p} {code} {ct}: no schema: {r}"
+                    );
+                    if !code.starts_with('2') && ct == "application/json" {
+                        assert_eq!(
+                            c["schema"]["$ref"], "#/components/schemas/ErrorBody",
+                            "{m} {p} {code}"
+                        );
+                    }
+                }
+            }
+            // Whatever can be refused (a token, a session, parameters or a body to check)
+            // describes its refusals.
             let refusable = ["security", "parameters", "requestBody"]
                 .iter()
                 .any(|k| !op[*k].is_null());
             if refusable {
-                assert_eq!(
-                    op["responses"]["4XX"]["content"]["application/json"]["schema"]["$ref"],
-                    "#/components/schemas/ErrorBody",
-                    "{m} {p}"
+                assert!(
+                    responses.keys().any(|c| c.starts_with('4')),
+                    "{m} {p}: refusals not described"
                 );
             }
             if status == 401 {
-                assert_eq!(op["security"][0]["bearer"], json!([]), "{m} {p}");
+                let scheme = if p.starts_with("/api/") {
+                    "bearer"
+                } else {
+                    "pairlab_session"
+                };
+                assert_eq!(op["security"][0][scheme], json!([]), "{m} {p}");
+            }
+            // A labeler's POST carries the session's CSRF token.
+            if m == "post" && !op["security"][0]["pairlab_session"].is_null() {
+                let csrf = op["parameters"]
+                    .as_array()
+                    .into_iter()
+                    .flatten()
+                    .find(|q| q["in"] == "header" && q["name"] == "X-CSRF-Token");
+                assert_eq!(
+                    csrf.map(|q| &q["required"]),
+                    Some(&json!(true)),
+                    "{m} {p}: no required X-CSRF-Token header"
+                );
             }
             if m == "post" && op["requestBody"].is_null() {
                 assert!(
-                    p.ends_with("/cancel"),
+                    p.ends_with("/cancel") || p == "/label/queue" || p == "/label/undo",
                     "{m} {p} takes a body it does not describe"
                 );
             }
         }
     }
-}
-
-/// Checks `body` against the schema the document gives for `method path` answering
-/// `status` (or its `4XX`/`5XX` range) with `content_type`.
-fn validates(doc: &Value, method: &str, path: &str, status: u16, content_type: &str, body: &Value) {
-    let responses = &doc["paths"][path][method]["responses"];
-    let code = status.to_string();
-    let range = format!("{}XX", code.chars().next().unwrap());
-    let response = if responses[&code].is_object() {
-        &responses[&code]
-    } else {
-        &responses[&range]
-    };
-    let schema = &response["content"][content_type]["schema"];
-    assert!(
-        schema.is_object(),
-        "{method} {path} {status} {content_type}: no schema in {responses}"
-    );
-    // The schema with the document's components beside it, so `#/components/...` resolves.
-    let root = json!({"allOf": [schema], "components": doc["components"]});
-    let validator = jsonschema::draft202012::new(&root)
-        .unwrap_or_else(|e| panic!("{method} {path}: not a schema: {e}"));
-    let errors: Vec<String> = validator.iter_errors(body).map(|e| e.to_string()).collect();
-    assert!(
-        errors.is_empty(),
-        "{method} {path} {status}: the response does not fit its schema: {errors:?}\n{body}"
-    );
 }
 
 #[tokio::test(flavor = "multi_thread")]
@@ -312,7 +375,25 @@ async fn real_responses_fit_their_schemas() {
     let app = TestApp::with_pairs().await;
     let (_, doc) = app.get("/api/v1/openapi.json", None).await;
     let mut checked = std::collections::BTreeSet::new();
-    // `method path` with a concrete URI and body; the answer is checked against the document.
+    // Sends `req` for `method path`; the answer (status, content type, JSON body) is checked
+    // against the document. Gives the status, headers and body (JSON, else a string).
+    macro_rules! checked {
+        ($method:literal, $path:literal, $req:expr) => {{
+            let r = app.router.clone().oneshot($req).await.unwrap();
+            let status = r.status().as_u16();
+            let headers = r.headers().clone();
+            let bytes = r.into_body().collect().await.unwrap().to_bytes();
+            let ct = headers
+                .get(header::CONTENT_TYPE)
+                .map(|v| v.to_str().unwrap().to_owned());
+            fits(&doc, $method, $path, status, ct.as_deref(), &bytes);
+            checked.insert(format!("{} {} {status}", $method, $path));
+            let v = serde_json::from_slice(&bytes)
+                .unwrap_or(Value::String(String::from_utf8_lossy(&bytes).into_owned()));
+            (status, headers, v)
+        }};
+    }
+    // `method path` with a concrete URI and body and the admin token.
     macro_rules! check {
         ($method:literal, $path:literal, $uri:expr, $body:expr) => {{
             let uri: String = $uri.into();
@@ -331,13 +412,7 @@ async fn real_responses_fit_their_schemas() {
                 }
             }
             .unwrap();
-            let (status, ct, v) = app.send_typed(req).await;
-            let ct = ct.unwrap_or_default();
-            let ct = ct.split(';').next().unwrap().to_owned();
-            if ct == "application/json" {
-                validates(&doc, $method, $path, status, &ct, &v);
-            }
-            checked.insert(format!("{} {} {status}", $method, $path));
+            let (status, _, v) = checked!($method, $path, req);
             (status, v)
         }};
     }
@@ -521,17 +596,8 @@ async fn real_responses_fit_their_schemas() {
         .header(header::AUTHORIZATION, format!("Bearer {ADMIN}"))
         .body(Body::from(std::fs::read(&episode).unwrap()))
         .unwrap();
-    let (s, _, v) = app.send_typed(req).await;
+    let (s, _, v) = checked!("post", "/api/v1/uploads/trajectories", req);
     assert_eq!(s, 201, "{v}");
-    validates(
-        &doc,
-        "post",
-        "/api/v1/uploads/trajectories",
-        s,
-        "application/json",
-        &v,
-    );
-    checked.insert("post /api/v1/uploads/trajectories 201".into());
     let (s, v) = check!("get", "/api/v1/artifacts", "/api/v1/artifacts", None);
     assert_eq!(s, 200);
     let art = v[0]["id"].as_i64().unwrap();
@@ -545,6 +611,160 @@ async fn real_responses_fit_their_schemas() {
     let (s, _) = check!("get", "/api/v1/results", "/api/v1/results", None);
     assert_eq!(s, 200);
     let (s, _) = check!("get", "/api/v1/openapi.json", "/api/v1/openapi.json", None);
+    assert_eq!(s, 200);
+
+    // The labeling routes, as a labeler's browser calls them.
+    let (s, v) = check!(
+        "post",
+        "/api/v1/labelers",
+        "/api/v1/labelers",
+        Some(json!({"name": "bob"}))
+    );
+    assert_eq!(s, 201, "{v}");
+    let invite = v["invite_path"].as_str().unwrap().to_owned();
+    let get = |uri: &str, cookie: Option<&str>| {
+        let mut b = Request::get(uri);
+        if let Some(c) = cookie {
+            b = b.header(header::COOKIE, c);
+        }
+        b.body(Body::empty()).unwrap()
+    };
+    let (s, h, _) = checked!("get", "/join/{invite}", get(&invite, None));
+    assert_eq!(s, 303);
+    let cookie = h[header::SET_COOKIE].to_str().unwrap();
+    let cookie = cookie.split(';').next().unwrap().to_owned();
+    assert!(cookie.starts_with("pairlab_session="), "{cookie}");
+    let (s, _, _) = checked!("get", "/join/{invite}", get("/join/nope", None));
+    assert_eq!(s, 404);
+    let (s, _, page) = checked!("get", "/label", get("/label", Some(&cookie)));
+    assert_eq!(s, 200);
+    let csrf = page
+        .as_str()
+        .unwrap()
+        .split("name=\"csrf-token\" content=\"")
+        .nth(1)
+        .and_then(|s| s.split('"').next())
+        .expect("csrf meta")
+        .to_owned();
+    let (s, _, _) = checked!("get", "/label", get("/label", None));
+    assert_eq!(s, 401);
+    let post = |uri: &str, csrf: Option<&str>, body: Option<Value>| {
+        let mut b = Request::post(uri).header(header::COOKIE, &cookie);
+        if let Some(t) = csrf {
+            b = b.header("x-csrf-token", t);
+        }
+        match body {
+            Some(v) => b
+                .header(header::CONTENT_TYPE, "application/json")
+                .body(Body::from(v.to_string())),
+            None => b.body(Body::empty()),
+        }
+        .unwrap()
+    };
+    let (s, _, v) = checked!(
+        "post",
+        "/label/queue",
+        post("/label/queue", Some(&csrf), None)
+    );
+    assert_eq!(s, 200, "{v}");
+    let a = v["assignments"][0]["id"].as_str().unwrap().to_owned();
+    assert_eq!(
+        v["assignments"][0]["left"]["video"],
+        format!("/media/{a}/left.mp4")
+    );
+    let (s, _, v) = checked!("post", "/label/queue", post("/label/queue", None, None));
+    assert_eq!(s, 403, "{v}");
+    for file in ["left.mp4", "right.png"] {
+        let uri = format!("/media/{a}/{file}");
+        let (s, h, _) = checked!(
+            "get",
+            "/media/{assignment}/{file}",
+            get(&uri, Some(&cookie))
+        );
+        assert_eq!(s, 200);
+        assert!(
+            h[header::CONTENT_TYPE]
+                .to_str()
+                .unwrap()
+                .starts_with(if file.ends_with("mp4") {
+                    "video/mp4"
+                } else {
+                    "image/png"
+                })
+        );
+        let mut req = get(&uri, Some(&cookie));
+        req.headers_mut()
+            .insert(header::RANGE, "bytes=0-9".parse().unwrap());
+        let (s, _, _) = checked!("get", "/media/{assignment}/{file}", req);
+        assert_eq!(s, 206);
+    }
+    let uri = format!("/media/{a}/left.mp4");
+    let mut req = get(&uri, Some(&cookie));
+    req.headers_mut()
+        .insert(header::RANGE, "bytes=999999999-".parse().unwrap());
+    let (s, _, _) = checked!("get", "/media/{assignment}/{file}", req);
+    assert_eq!(s, 416);
+    let uri = format!("/media/{a}/top.mp4");
+    let (s, _, _) = checked!(
+        "get",
+        "/media/{assignment}/{file}",
+        get(&uri, Some(&cookie))
+    );
+    assert_eq!(s, 404);
+    let answer = json!({"assignment": a, "choice": "left", "key": "1", "decision_ms": 1234});
+    let (s, _, v) = checked!(
+        "post",
+        "/label/answer",
+        post("/label/answer", Some(&csrf), Some(answer.clone()))
+    );
+    assert_eq!((s, &v["replayed"]), (200, &json!(false)), "{v}");
+    let (s, _, v) = checked!(
+        "post",
+        "/label/answer",
+        post("/label/answer", Some(&csrf), Some(answer))
+    );
+    assert_eq!((s, &v["replayed"]), (200, &json!(true)), "{v}");
+    let (s, _, _) = checked!(
+        "post",
+        "/label/answer",
+        post(
+            "/label/answer",
+            Some(&csrf),
+            Some(json!({"assignment": "x", "choice": "left", "key": "1", "decision_ms": 1}))
+        )
+    );
+    assert_eq!(s, 400);
+    let (s, _, _) = checked!(
+        "post",
+        "/label/answer",
+        post("/label/answer", Some(&csrf), Some(json!({"assignment": a})))
+    );
+    assert_eq!(s, 422);
+    let (s, _, v) = checked!(
+        "post",
+        "/label/undo",
+        post("/label/undo", Some(&csrf), None)
+    );
+    assert_eq!(s, 200, "{v}");
+    assert_eq!(v["assignment"]["id"], a.as_str());
+    let (s, _, v) = checked!(
+        "post",
+        "/label/undo",
+        post("/label/undo", Some(&csrf), None)
+    );
+    assert_eq!((s, &v["error"]["code"]), (409, &json!("nothing_to_undo")));
+    // The pages and their files.
+    let (s, _, _) = checked!("get", "/", get("/", None));
+    assert_eq!(s, 200);
+    let (s, _, _) = checked!("get", "/static/label.js", get("/static/label.js", None));
+    assert_eq!(s, 200);
+    let (s, _, _) = checked!("get", "/static/style.css", get("/static/style.css", None));
+    assert_eq!(s, 200);
+    let (s, _, _) = checked!("get", "/favicon.ico", get("/favicon.ico", None));
+    assert_eq!(s, 204);
+    let (s, _, _) = checked!("get", "/admin", get("/admin", None));
+    assert_eq!(s, 200);
+    let (s, _, _) = checked!("get", "/static/admin.js", get("/static/admin.js", None));
     assert_eq!(s, 200);
     // Every described operation was called at least once.
     for (p, item) in doc["paths"].as_object().unwrap() {
