@@ -11,7 +11,8 @@
 #   - Gymnasium 1.4.0's model files (pusher_v5.xml, humanoid.xml), taken from the PyPI wheel
 #   - a Python venv with gymnasium 1.4.0 + mujoco 3.17.0, the peer that the parity tests replay
 #     pairlab's trajectories through, plus pyarrow, pandas and datasets (the tests load the
-#     Parquet exports with them, as users do)
+#     Parquet exports with them, as users do), and openapi-python-client (the tests generate a
+#     Python client from the server's OpenAPI document and call the server with it)
 # into .deps/ (git-ignored). Nothing is downloaded by build.rs. Re-running it is cheap: each step
 # is skipped when its result is already in place and verified.
 set -euo pipefail
@@ -30,6 +31,9 @@ PACKAGING_VERSION=25.0
 PYARROW_VERSION=26.0.1
 PANDAS_VERSION=3.1.2
 DATASETS_VERSION=5.2.0
+OPENAPI_PYTHON_CLIENT_VERSION=0.29.1
+HTTPX_VERSION=0.28.1
+ATTRS_VERSION=26.1.0
 
 say() { printf 'setup: %s\n' "$*"; }
 
@@ -142,10 +146,21 @@ if [ ! -f "$stamp" ]; then
   touch "$stamp"
 fi
 
+# --- the OpenAPI client generator (tests/it/api_client.rs generates a client and calls with it) --
+stamp="$venv/.pairlab-openapi-$OPENAPI_PYTHON_CLIENT_VERSION-$HTTPX_VERSION-$ATTRS_VERSION"
+if [ ! -f "$stamp" ]; then
+  say "installing openapi-python-client into the peer venv"
+  "$venv/bin/pip" install -q --disable-pip-version-check \
+    "openapi-python-client==$OPENAPI_PYTHON_CLIENT_VERSION" "httpx==$HTTPX_VERSION" "attrs==$ATTRS_VERSION"
+  "$venv/bin/openapi-python-client" --version | grep -qx "openapi-python-client version: $OPENAPI_PYTHON_CLIENT_VERSION"
+  "$venv/bin/python" -c 'import httpx, attrs'
+  touch "$stamp"
+fi
+
 # --- browser test driver ------------------------------------------------------------------------
 if [ ! -d "$root/tests/browser/node_modules/playwright-core" ]; then
   say "installing playwright-core (tests/browser)"
   (cd "$root/tests/browser" && npm ci --no-audit --no-fund --loglevel=error >/dev/null)
 fi
 
-say "ready (.deps: MuJoCo 3.17.0, Gymnasium 1.4.0 assets, peer venv; ffmpeg, chromium, playwright-core)"
+say "ready (.deps: MuJoCo 3.17.0, Gymnasium 1.4.0 assets, peer venv with openapi-python-client $OPENAPI_PYTHON_CLIENT_VERSION; ffmpeg, chromium, playwright-core)"

@@ -1,6 +1,7 @@
 //! The integration tests, one binary (one link of MuJoCo, candle and HDF5): each module runs
 //! the real `pairlab` binary or the real server, as a user would.
 
+mod api_client;
 mod browser_label;
 mod common;
 mod data_files;
