@@ -89,6 +89,7 @@
     $("right").replaceWith(els.right);
     current = { a, left: els.left, right: els.right, readyAt: null, shownAt: performance.now() };
     both((v) => { v.playbackRate = rate; v.loop = false; });
+    watchFrames(els.left);
     const ready = () => {
       if (current && current.left.readyState >= 3 && current.right.readyState >= 3 && current.readyAt === null) {
         current.readyAt = performance.now();
@@ -106,6 +107,29 @@
   function playing() { return current && !lead()[0].paused; }
   function seek(t) {
     both((v) => { v.currentTime = Math.min(t, v.duration || t); });
+  }
+
+  // One frame's duration: 1/20 s until the clips have played, then the smallest gap between
+  // two frames the browser presented (the videos run at the env's real-time rate).
+  let frame = 0.05;
+  function watchFrames(v) {
+    if (!v.requestVideoFrameCallback) return;
+    let last = null;
+    const cb = (_, m) => {
+      if (last !== null) {
+        const d = m.mediaTime - last;
+        if (d > 0.001 && d < frame + 1e-6) frame = d;
+      }
+      last = m.mediaTime;
+      v.requestVideoFrameCallback(cb);
+    };
+    v.requestVideoFrameCallback(cb);
+  }
+  function step(n) {
+    if (!current) return;
+    pause();
+    const m = lead()[0];
+    seek(Math.max(0, Math.min((m.duration || 0), m.currentTime + n * frame)));
   }
 
   function tick() {
@@ -146,19 +170,36 @@
     else preloadNext();
   }
 
+  function saved(msg) { say(msg); $("status").className = "saved"; }
+
+  // An answer that could not reach the server is sent again (the server takes a repeat of
+  // the same answer once: it replies as it did the first time), every 2 s for a minute.
+  async function retrying(f) {
+    for (let i = 1; ; i++) {
+      try { return await f(); } catch (e) {
+        if (!(e instanceof TypeError) || i >= 30) {
+          if (e instanceof TypeError) e.message = "the server cannot be reached; your answer was not recorded, press the key again";
+          throw e;
+        }
+        say(`The server cannot be reached; trying again (${i})…`, true);
+        await new Promise((ok) => setTimeout(ok, 2000));
+      }
+    }
+  }
+
   async function answer(choice, key) {
     if (busy || !current) return;
     busy = true;
     const started = current.readyAt ?? current.shownAt;
     const body = { assignment: current.a.id, choice, key, decision_ms: Math.max(0, Math.round(performance.now() - started)) };
     try {
-      const r = await post("/label/answer", body);
+      const r = await retrying(() => post("/label/answer", body));
       window.pairlab.answered.push({ assignment: body.assignment, choice, key });
       // The answer comes back with the topped-up queue: the next pair is already loading.
       queue = r.assignments.filter((a) => a.id !== body.assignment);
       showProgress(r.progress);
-      if (queue.length) show(queue[0]);
-      else { current = null; pause(); say("All done: no pairs left to label. Thank you!"); }
+      if (queue.length) { show(queue[0]); saved(`Saved (${r.progress.done} done).`); }
+      else { current = null; pause(); saved("Saved. All done: no pairs left to label. Thank you!"); }
     } catch (e) {
       if (e.code === "lease_expired") { say("That pair's time ran out; here is another."); current = null; await refill().catch(() => {}); }
       else say(`Not recorded: ${e.message}`, true);
@@ -188,16 +229,28 @@
   document.addEventListener("keydown", (ev) => {
     if (ev.ctrlKey || ev.metaKey || ev.altKey || ev.repeat) return;
     const k = ev.key;
+    // While the shortcut overlay is open, keys do not answer (Esc closes it, as does `?`).
+    if ($("help").open) { if (k === "?") { ev.preventDefault(); toggleHelp(); } return; }
     if (keys[k]) { ev.preventDefault(); answer(keys[k][0], keys[k][1]); }
     else if (k === "u" || k === "Backspace") { ev.preventDefault(); undo(); }
     else if (k === " ") { ev.preventDefault(); playing() ? pause() : play(); }
     else if (k === "r") { seek(0); play(); }
+    else if (k === "," || k === ".") { ev.preventDefault(); step(k === "." ? 1 : -1); }
+    else if (k === "?") { ev.preventDefault(); toggleHelp(); }
     else if (k === "l") { loop = !loop; $("loop").checked = loop; }
     else if (k === "[" || k === "]") {
       const i = Math.max(0, Math.min(rates.length - 1, rates.indexOf(rate) + (k === "]" ? 1 : -1)));
       setRate(rates[i]);
     }
   });
+
+  function toggleHelp() {
+    const d = $("help");
+    if (d.open) d.close(); else { d.showModal(); $("help-close").focus(); }
+  }
+  $("help-button").onclick = () => toggleHelp();
+  $("step-back").onclick = () => step(-1);
+  $("step-forward").onclick = () => step(1);
 
   function setRate(r) { rate = r; $("speed").value = String(r); both((v) => { v.playbackRate = r; }); }
   $("play").onclick = () => (playing() ? pause() : play());
@@ -218,6 +271,7 @@
     busy: () => busy,
     videos: () => current && { left: current.left.src, right: current.right.src },
     drift: () => current ? Math.abs(current.left.currentTime - current.right.currentTime) : null,
+    frame: () => frame,
   };
   refill().catch((e) => say(`Could not load pairs: ${e.message}`, true));
   requestAnimationFrame(tick);

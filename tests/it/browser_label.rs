@@ -82,6 +82,86 @@ async fn a_labeler_labels_with_the_keyboard_in_chromium() {
 }
 
 #[tokio::test(flavor = "multi_thread")]
+async fn the_labeling_page_has_help_frame_steps_a_saved_state_a_narrow_layout_and_dark_mode() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = start(&project(dir.path()), &[]);
+    let base = server.base.clone();
+    let invite = new_labeler(&base, "bea").await;
+    let mut args = vec![base, invite];
+    args.extend(std::env::var("PAIRLAB_SCREENSHOTS").ok());
+    let r = node("label_ux.mjs", args).await;
+    assert_eq!(r["errors"], serde_json::json!([]), "{r}");
+    // The overlay: open on `?`, focus inside, every key listed, closed by Escape.
+    let help = &r["help"];
+    assert_eq!(help["open"], true, "{help}");
+    assert_eq!(help["focusInside"], true, "{help}");
+    assert_eq!(help["closed"], true, "{help}");
+    let text = help["text"].as_str().unwrap();
+    for k in ["1", "2", "Space", ",", ".", "Backspace", "Esc"] {
+        assert!(text.contains(k), "{k} missing from the overlay: {text}");
+    }
+    // Frame steps: paused, both clips together, one frame (Pusher's 20 fps) per press.
+    let frame = r["frame"].as_f64().unwrap();
+    assert!((frame - 0.05).abs() < 0.002, "frame {frame}");
+    let t: Vec<(f64, f64, bool)> = r["steps"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| {
+            (
+                s["left"].as_f64().unwrap(),
+                s["right"].as_f64().unwrap(),
+                s["paused"].as_bool().unwrap(),
+            )
+        })
+        .collect();
+    for (k, (l, rt, paused)) in t.iter().enumerate() {
+        assert!(*paused, "step {k}: {t:?}");
+        assert!((l - rt).abs() < 0.03, "step {k}: the clips apart {t:?}");
+    }
+    for (k, want) in [(1, 1.0), (2, 2.0), (3, 1.0)] {
+        let moved = (t[k].0 - t[0].0) / frame;
+        assert!(
+            (moved - want).abs() < 0.2,
+            "after press {k}: {moved} frames, want {want}: {t:?}"
+        );
+    }
+    assert!(
+        r["saved"].as_str().unwrap().starts_with("Saved (1 done)"),
+        "{r}"
+    );
+    // Narrow: stacked (right below left, same x), full width, no sideways scrolling.
+    let n = &r["narrow"];
+    assert!(
+        n["right"]["y"].as_f64()
+            >= Some(n["left"]["y"].as_f64().unwrap() + n["left"]["h"].as_f64().unwrap()),
+        "{n}"
+    );
+    assert_eq!(n["left"]["x"], n["right"]["x"], "{n}");
+    assert!(n["left"]["w"].as_f64().unwrap() > 500.0, "{n}");
+    assert_eq!(n["scrollX"], false, "{n}");
+    let w = &r["wide"];
+    assert_eq!(
+        w["left"]["y"], w["right"]["y"],
+        "side by side when wide: {w}"
+    );
+    // Dark mode: a dark background with light text when the system asks for it.
+    assert_eq!(r["light"]["body"], "rgb(244, 244, 242)", "{r}");
+    assert_eq!(r["dark"]["body"], "rgb(22, 24, 28)", "{r}");
+    assert_eq!(r["dark"]["text"], "rgb(230, 230, 230)", "{r}");
+    let a = &r["a11y"];
+    assert_eq!(a["status"], "polite");
+    assert_eq!(a["progress"], "polite");
+    assert_eq!(
+        a["stepLabels"],
+        serde_json::json!(["one frame back", "one frame forward"])
+    );
+    // The answer given was stored once.
+    let (_, labels) = api_get(&server.base, "/api/v1/labels").await;
+    assert_eq!(labels["items"].as_array().unwrap().len(), 1);
+}
+
+#[tokio::test(flavor = "multi_thread")]
 async fn the_admin_page_launches_a_job_and_its_progress_bar_moves() {
     let dir = tempfile::tempdir().unwrap();
     let server = start(&project(dir.path()), &[]);
