@@ -4,13 +4,10 @@
 // without reloading, cancels it; then launches an iterative active-learning job from the form
 // (list fields included), opens it when it is done and reads its curve; prints what it saw as
 // JSON.
-import { chromium } from "playwright-core";
+import { launch } from "./chromium.mjs";
 
 const [base, token, policy, shot] = process.argv.slice(2);
-const browser = await chromium.launch({
-  executablePath: process.env.CHROMIUM || "/usr/bin/chromium",
-  args: ["--no-sandbox", "--disable-gpu", "--no-first-run", "--disable-background-networking", "--disable-component-update", "--disable-sync"],
-});
+const browser = await launch();
 try {
   const page = await browser.newPage({ viewport: { width: 1200, height: 900 } });
   const errors = [];

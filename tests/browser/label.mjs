@@ -3,17 +3,10 @@
 // Checks the shared controls (both clips play, stay frame-locked, scrub and speed act on
 // both), records what each side showed (SHA-256 of the video bytes the page got), presses
 // 1, 2, 1 + undo + 2, and prints JSON for the Rust test to compare with the API and export.
-import { chromium } from "playwright-core";
+import { launch } from "./chromium.mjs";
 
 const [base, invite, shot] = process.argv.slice(2);
-const browser = await chromium.launch({
-  executablePath: process.env.CHROMIUM || "/usr/bin/chromium",
-  args: [
-    "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-    "--disable-background-networking", "--disable-component-update", "--disable-sync",
-    "--autoplay-policy=no-user-gesture-required",
-  ],
-});
+const browser = await launch();
 const fail = (msg) => { throw new Error(msg); };
 try {
   const page = await browser.newPage({ viewport: { width: 1200, height: 720 } });

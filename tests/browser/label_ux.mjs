@@ -2,17 +2,10 @@
 // Debian's headless Chromium on a running pairlab server:
 //   node tests/browser/label_ux.mjs BASE_URL INVITE_PATH [SCREENSHOT_DIR]
 // Prints JSON for the Rust test (tests/it/browser_label.rs) to check.
-import { chromium } from "playwright-core";
+import { launch } from "./chromium.mjs";
 
 const [base, invite, shots] = process.argv.slice(2);
-const browser = await chromium.launch({
-  executablePath: process.env.CHROMIUM || "/usr/bin/chromium",
-  args: [
-    "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-    "--disable-background-networking", "--disable-component-update", "--disable-sync",
-    "--autoplay-policy=no-user-gesture-required",
-  ],
-});
+const browser = await launch();
 try {
   const page = await browser.newPage({ viewport: { width: 1200, height: 720 } });
   const errors = [];

@@ -1,7 +1,7 @@
 // Plays a video in Debian's headless Chromium and reports what the browser saw, as JSON:
 //   node tests/browser/play_video.mjs VIDEO.mp4
 // Loads it in a <video> element, plays ~1 s, seeks to the middle, and counts presented frames.
-import { chromium } from "playwright-core";
+import { launch } from "./chromium.mjs";
 import { mkdtempSync, writeFileSync } from "node:fs";
 import { tmpdir } from "node:os";
 import { join, resolve } from "node:path";
@@ -15,14 +15,7 @@ writeFileSync(
   `<!doctype html><video id="v" muted playsinline preload="auto" src="${pathToFileURL(video)}"></video>`,
 );
 
-const browser = await chromium.launch({
-  executablePath: process.env.CHROMIUM || "/usr/bin/chromium",
-  args: [
-    "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-    "--disable-background-networking", "--disable-component-update", "--disable-sync",
-    "--autoplay-policy=no-user-gesture-required",
-  ],
-});
+const browser = await launch();
 try {
   const page = await browser.newPage();
   await page.goto(pathToFileURL(page_path).href);
