@@ -65,6 +65,9 @@ fn items(ids: &[String]) -> Vec<ExportItem> {
         .collect()
 }
 
+/// How many times each format's DPO load is timed.
+const ROUNDS: usize = 5;
+
 struct Row {
     format: &'static str,
     bytes: u64,
@@ -99,6 +102,7 @@ fn bench(env: EnvId, pairs: usize, policy: PolicyChoice, dir: &Path) -> anyhow::
         steps as f64 / ts.len() as f64
     );
     let mut rows = Vec::new();
+    let mut loads = Vec::new();
     for format in ["jsonl", "parquet"] {
         let file = dir.join(format!("{env}.{format}"));
         let (r, write_s) = secs(|| -> anyhow::Result<()> {
@@ -123,7 +127,7 @@ fn bench(env: EnvId, pairs: usize, policy: PolicyChoice, dir: &Path) -> anyhow::
             back? == ts,
             "{format}: what was read differs from what was written"
         );
-        // A DPO job's loading: its preference file, then the pairs.
+        // A DPO job's store: one object per trajectory.
         let data = dir.join(format!("data-{env}-{format}"));
         let objects = Objects::open(&data)?;
         let ids: Vec<String> = ts
@@ -136,28 +140,53 @@ fn bench(env: EnvId, pairs: usize, policy: PolicyChoice, dir: &Path) -> anyhow::
                 })
             })
             .collect::<Result<_, _>>()?;
-        let items = items(&ids);
         let job = data.join("jobs").join("1");
         std::fs::create_dir_all(&job)?;
-        let prefs = job.join("preferences.jsonl");
-        let (loaded, dpo_load_s) = secs(|| -> anyhow::Result<usize> {
-            if format == "jsonl" {
-                pairlab::project::dataset::write_file(&objects, &items, &prefs)?;
-            } else {
-                pairlab::project::dataset::write_refs(&objects, &items, &prefs)?;
-            }
-            Ok(load_pairs(&prefs)?.len())
-        });
-        anyhow::ensure!(loaded? == pairs);
-        std::fs::remove_dir_all(&data)?;
+        loads.push((
+            format,
+            data,
+            objects,
+            items(&ids),
+            job.join("preferences.jsonl"),
+        ));
         rows.push(Row {
             format,
             bytes: size(&file),
             write_s,
             read_s,
-            dpo_load_s,
+            dpo_load_s: f64::NAN,
         });
         std::fs::remove_file(&file)?;
+    }
+    // A DPO job's loading: its preference file, then the pairs. The two formats take turns,
+    // ROUNDS times, so a neighbour's load falls on both; the table has each one's median.
+    let mut times = vec![Vec::new(); loads.len()];
+    for _ in 0..ROUNDS {
+        for (k, (format, _, objects, items, prefs)) in loads.iter().enumerate() {
+            let (loaded, s) = secs(|| -> anyhow::Result<usize> {
+                if *format == "jsonl" {
+                    pairlab::project::dataset::write_file(objects, items, prefs)?;
+                } else {
+                    pairlab::project::dataset::write_refs(objects, items, prefs)?;
+                }
+                Ok(load_pairs(prefs)?.len())
+            });
+            anyhow::ensure!(loaded? == pairs);
+            times[k].push(s);
+        }
+    }
+    for ((row, mut t), (_, data, ..)) in rows.iter_mut().zip(times).zip(&loads) {
+        t.sort_by(f64::total_cmp);
+        row.dpo_load_s = t[t.len() / 2];
+        println!(
+            "{} DPO loads: {}",
+            row.format,
+            t.iter()
+                .map(|x| format!("{x:.2} s"))
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+        std::fs::remove_dir_all(data)?;
     }
     println!(
         "{:8} {:>14} {:>10} {:>12} {:>12} {:>12} {:>12} {:>14}",

@@ -23,7 +23,7 @@ use parquet::arrow::{ArrowSchemaConverter, ArrowWriter};
 use parquet::basic::{Compression, Encoding, ZstdLevel};
 use parquet::file::properties::{EnabledStatistics, WriterProperties};
 
-use super::trajectory::{Actions, Trajectory};
+use super::trajectory::{Actions, Columns, Trajectory};
 use crate::sim::{EnvId, HumanoidObs};
 
 /// The `pairlab.format` metadata value of a trajectory file.
@@ -478,10 +478,17 @@ fn rows_of(inner: &ArrayRef, name: &str) -> Result<Vec<Vec<f64>>, String> {
             )
         })?;
     let w = fsl.value_length() as usize;
-    let flat = floats(fsl.values().as_ref(), name)?;
     if w == 0 {
         return Ok(vec![Vec::new(); fsl.len()]);
     }
+    let values = fsl.values();
+    if values.null_count() == 0
+        && let Some(x) = values.as_any().downcast_ref::<Float64Array>()
+    {
+        // Straight from the decoded buffer: no flat copy in between.
+        return Ok(x.values().chunks(w).map(<[f64]>::to_vec).collect());
+    }
+    let flat = floats(values.as_ref(), name)?;
     Ok(flat.chunks(w).map(<[f64]>::to_vec).collect())
 }
 
@@ -496,6 +503,18 @@ fn fixed_at(b: &RecordBatch, name: &str, row: usize) -> Result<Vec<f64>, String>
 
 /// The trajectories of a record batch (each still to be validated by the caller).
 pub fn rows(b: &RecordBatch) -> Result<Vec<Trajectory>, String> {
+    rows_of_batch(b, Columns::All)
+}
+
+/// [`rows`] of a batch read with `columns` (for [`Columns::Training`], without its `qpos`,
+/// `qvel` and `reward_terms` columns; those are then left empty).
+pub fn rows_of_batch(b: &RecordBatch, columns: Columns) -> Result<Vec<Trajectory>, String> {
+    let states = |name: &str, i: usize| -> Result<Vec<Vec<f64>>, String> {
+        match columns {
+            Columns::All => rows_of(&list_at(b, name, i)?, name),
+            Columns::Training => Ok(Vec::new()),
+        }
+    };
     let env = column::<StringArray>(b, "env_id", false)?;
     let layout = column::<StringArray>(b, "obs_layout", true)?;
     let seed = column::<UInt64Array>(b, "seed", false)?;
@@ -506,9 +525,9 @@ pub fn rows(b: &RecordBatch) -> Result<Vec<Trajectory>, String> {
     let truncated = column::<BooleanArray>(b, "truncated", false)?;
     let window = column::<FixedSizeListArray>(b, "noise_window", true)?;
     let cost = column::<Float64Array>(b, "noise_cost", true)?;
-    let terms = match b.column_by_name("reward_terms") {
-        None => None,
-        Some(_) => Some(column::<StructArray>(b, "reward_terms", false)?),
+    let terms = match (b.column_by_name("reward_terms"), columns) {
+        (None, _) | (_, Columns::Training) => None,
+        (Some(_), Columns::All) => Some(column::<StructArray>(b, "reward_terms", false)?),
     };
     let opt = |valid: bool| valid.then_some(());
     let mut out = Vec::with_capacity(b.num_rows());
@@ -589,8 +608,8 @@ pub fn rows(b: &RecordBatch) -> Result<Vec<Trajectory>, String> {
             reward_terms,
             terminated: terminated.value(i),
             truncated: truncated.value(i),
-            qpos: rows_of(&list_at(b, "qpos", i)?, "qpos")?,
-            qvel: rows_of(&list_at(b, "qvel", i)?, "qvel")?,
+            qpos: states("qpos", i)?,
+            qvel: states("qvel", i)?,
             noise_window: match opt(window.is_valid(i)) {
                 None => None,
                 Some(()) => {

@@ -7,7 +7,9 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::data::trajectory::{JsonlWriter, Trajectory, TrajectoryError, read_file};
+use crate::data::trajectory::{
+    Columns, JsonlWriter, Trajectory, TrajectoryError, read_file, read_file_columns,
+};
 
 /// Where a trajectory of a pair is.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -63,7 +65,8 @@ pub struct Provenance {
     pub decision_ms: Option<i64>,
 }
 
-/// A pair with its trajectories loaded.
+/// A pair with its trajectories loaded, for training: without their per-step physics states
+/// and reward terms (see [`Columns::Training`]).
 #[derive(Clone, Debug)]
 pub struct LoadedPair {
     pub pair_id: String,
@@ -93,15 +96,17 @@ pub enum PrefsError {
 }
 
 /// Reads a preference file and the trajectories it refers to, checking each pair (same env,
-/// same start state).
+/// same start state). The trajectories come without their per-step physics states and reward
+/// terms (training does not use them, and not decoding them is much of what loading saves). Each trajectory
+/// file is read once, the files on all cores at once, and a trajectory is copied only where
+/// several records name it.
 pub fn load_pairs(path: &Path) -> Result<Vec<LoadedPair>, PrefsError> {
     let text = std::fs::read_to_string(path).map_err(|source| TrajectoryError::Io {
         path: path.to_path_buf(),
         source,
     })?;
     let base = path.parent().unwrap_or(Path::new("."));
-    let mut files: HashMap<PathBuf, Vec<Trajectory>> = HashMap::new();
-    let mut out = Vec::new();
+    let mut records = Vec::new();
     for (i, line) in text.lines().enumerate() {
         if line.trim().is_empty() {
             continue;
@@ -111,42 +116,74 @@ pub fn load_pairs(path: &Path) -> Result<Vec<LoadedPair>, PrefsError> {
             line: i + 1,
             source,
         })?;
+        records.push(p);
+    }
+    // The files named, in order of first use, and how often each (file, index) is named.
+    let full = |file: &PathBuf| {
+        if file.is_absolute() {
+            file.clone()
+        } else {
+            base.join(file)
+        }
+    };
+    let mut file_ix: HashMap<PathBuf, usize> = HashMap::new();
+    let mut files: Vec<PathBuf> = Vec::new();
+    let mut uses: HashMap<(usize, usize), usize> = HashMap::new();
+    for p in &records {
+        for r in [&p.chosen, &p.rejected] {
+            if let TrajectoryRef::File { file, index } = r {
+                let f = full(file);
+                let k = *file_ix.entry(f.clone()).or_insert_with(|| {
+                    files.push(f);
+                    files.len() - 1
+                });
+                *uses.entry((k, *index)).or_default() += 1;
+            }
+        }
+    }
+    let mut loaded: Vec<Vec<Option<Trajectory>>> = read_files(&files)?
+        .into_iter()
+        .map(|ts| ts.into_iter().map(Some).collect())
+        .collect();
+    let mut out = Vec::with_capacity(records.len());
+    for p in records {
         let pair_err = |problem: String| PrefsError::Pair {
             path: path.to_path_buf(),
             pair: p.pair_id.clone(),
             problem,
         };
-        let mut resolve = |r: &TrajectoryRef| -> Result<Trajectory, PrefsError> {
+        let mut resolve = |r: TrajectoryRef| -> Result<Trajectory, PrefsError> {
             match r {
-                TrajectoryRef::Inline { trajectory } => {
+                TrajectoryRef::Inline { mut trajectory } => {
                     trajectory
                         .validate()
                         .map_err(|e| pair_err(format!("inline trajectory: {e}")))?;
-                    Ok((**trajectory).clone())
+                    trajectory.keep_training_columns();
+                    Ok(*trajectory)
                 }
                 TrajectoryRef::File { file, index } => {
-                    let full = if file.is_absolute() {
-                        file.clone()
-                    } else {
-                        base.join(file)
-                    };
-                    if !files.contains_key(&full) {
-                        let t = read_file(&full)?;
-                        files.insert(full.clone(), t);
-                    }
-                    let trajs = &files[&full];
-                    trajs.get(*index).cloned().ok_or_else(|| {
+                    let k = file_ix[&full(&file)];
+                    let trajs = &mut loaded[k];
+                    let n = trajs.len();
+                    let slot = trajs.get_mut(index).ok_or_else(|| {
                         pair_err(format!(
-                            "{} has {} trajectories, no index {index}",
-                            full.display(),
-                            trajs.len()
+                            "{} has {n} trajectories, no index {index}",
+                            files[k].display()
                         ))
-                    })
+                    })?;
+                    let left = uses.get_mut(&(k, index)).expect("counted above");
+                    *left -= 1;
+                    let t = if *left == 0 {
+                        slot.take()
+                    } else {
+                        slot.clone()
+                    };
+                    Ok(t.expect("taken only at its last use"))
                 }
             }
         };
-        let chosen = resolve(&p.chosen)?;
-        let rejected = resolve(&p.rejected)?;
+        let chosen = resolve(p.chosen)?;
+        let rejected = resolve(p.rejected)?;
         if chosen.spec() != rejected.spec() {
             return Err(pair_err(format!(
                 "the trajectories are of different envs ({} and {})",
@@ -170,6 +207,55 @@ pub fn load_pairs(path: &Path) -> Result<Vec<LoadedPair>, PrefsError> {
             path: path.to_path_buf(),
             problem: "holds no preference pairs".into(),
         });
+    }
+    Ok(out)
+}
+
+/// The trajectories of each file, read on as many threads as there are cores (a DPO job's
+/// preference file names one store object per trajectory: thousands of small files). The first
+/// file, in `files` order, that cannot be read is the error.
+fn read_files(files: &[PathBuf]) -> Result<Vec<Vec<Trajectory>>, PrefsError> {
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    let threads = std::thread::available_parallelism()
+        .map_or(1, |n| n.get())
+        .min(files.len());
+    if threads <= 1 {
+        return files
+            .iter()
+            .map(|f| read_file_columns(f, Columns::Training).map_err(PrefsError::from))
+            .collect();
+    }
+    let next = AtomicUsize::new(0);
+    let mut got: Vec<(usize, Result<Vec<Trajectory>, TrajectoryError>)> = std::thread::scope(|s| {
+        let workers: Vec<_> = (0..threads)
+            .map(|_| {
+                s.spawn(|| {
+                    let mut mine = Vec::new();
+                    loop {
+                        let k = next.fetch_add(1, Ordering::Relaxed);
+                        let Some(f) = files.get(k) else { break };
+                        let r = read_file_columns(f, Columns::Training);
+                        let failed = r.is_err();
+                        mine.push((k, r));
+                        if failed {
+                            // Stop handing out files; the others finish theirs.
+                            next.fetch_add(files.len(), Ordering::Relaxed);
+                            break;
+                        }
+                    }
+                    mine
+                })
+            })
+            .collect();
+        workers
+            .into_iter()
+            .flat_map(|w| w.join().expect("a file reader panicked"))
+            .collect()
+    });
+    got.sort_by_key(|(k, _)| *k);
+    let mut out = Vec::with_capacity(files.len());
+    for (_, r) in got {
+        out.push(r?);
     }
     Ok(out)
 }
@@ -262,4 +348,134 @@ pub fn label_synthetic(trajectories: &Path, out: &Path, score: Score) -> Result<
     }
     w.finish()?;
     Ok(trajs.len() / 2)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::data::trajectory::ParquetWriter;
+    use crate::rollout::{PolicyChoice, RolloutConfig, rollout};
+    use crate::sim::{EnvId, EnvSpec};
+
+    /// Two pairs of random Pusher episodes, each pair from one start state.
+    fn episodes() -> Vec<Trajectory> {
+        let config = RolloutConfig {
+            spec: EnvSpec::new(EnvId::PusherV5),
+            policy: PolicyChoice::Random,
+            episodes: 4,
+            seed: 3,
+            threads: Some(1),
+            temperature: 1.0,
+            deterministic: false,
+            group: 2,
+            branch: None,
+        };
+        let mut ts = Vec::new();
+        rollout(&config, |t| {
+            ts.push(t.clone());
+            Ok(())
+        })
+        .unwrap();
+        ts
+    }
+
+    fn at(file: &str, index: usize) -> TrajectoryRef {
+        TrajectoryRef::File {
+            file: file.into(),
+            index,
+        }
+    }
+
+    fn record(id: &str, chosen: TrajectoryRef, rejected: TrajectoryRef) -> String {
+        let p = Preference {
+            pair_id: id.into(),
+            source: LabelSource::Synthetic,
+            labeler: None,
+            tie: false,
+            chosen,
+            rejected,
+            shown_left: None,
+            provenance: None,
+        };
+        serde_json::to_string(&p).unwrap() + "\n"
+    }
+
+    fn for_training(t: &Trajectory) -> Trajectory {
+        let mut t = t.clone();
+        t.keep_training_columns();
+        t
+    }
+
+    #[test]
+    fn loads_training_columns_alike_from_parquet_jsonl_and_inline_and_names_repeats_twice() {
+        let ts = episodes();
+        let dir = tempfile::tempdir().unwrap();
+        let mut w = ParquetWriter::create(&dir.path().join("a.parquet")).unwrap();
+        for t in &ts {
+            w.write(t).unwrap();
+        }
+        w.finish().unwrap();
+        let mut w = JsonlWriter::create(&dir.path().join("b.jsonl")).unwrap();
+        for t in &ts {
+            w.write(t).unwrap();
+        }
+        w.finish().unwrap();
+        let inline = |t: &Trajectory| TrajectoryRef::Inline {
+            trajectory: Box::new(t.clone()),
+        };
+        let text = [
+            record("p0", at("a.parquet", 0), at("a.parquet", 1)),
+            record("p1", at("b.jsonl", 3), at("b.jsonl", 2)),
+            // The same two trajectories again, the other way round.
+            record("p2", at("a.parquet", 1), at("a.parquet", 0)),
+            record("p3", inline(&ts[2]), inline(&ts[3])),
+        ]
+        .concat();
+        let prefs = dir.path().join("prefs.jsonl");
+        std::fs::write(&prefs, text).unwrap();
+        let pairs = load_pairs(&prefs).unwrap();
+        let want = [(0, 1), (3, 2), (1, 0), (2, 3)];
+        assert_eq!(pairs.len(), want.len());
+        for (p, (c, r)) in pairs.iter().zip(want) {
+            assert_eq!(p.chosen, for_training(&ts[c]), "{}", p.pair_id);
+            assert_eq!(p.rejected, for_training(&ts[r]), "{}", p.pair_id);
+            assert!(p.chosen.qpos.is_empty() && p.chosen.reward_terms.is_empty());
+            assert_eq!(p.chosen.observations.len(), ts[c].len() + 1);
+            assert_eq!(p.chosen.episode_return(), ts[c].episode_return());
+        }
+        assert!(!ts[0].qpos.is_empty() && !ts[0].reward_terms.is_empty());
+    }
+
+    #[test]
+    fn a_bad_reference_names_the_pair_and_the_file() {
+        let ts = episodes();
+        let dir = tempfile::tempdir().unwrap();
+        let mut w = ParquetWriter::create(&dir.path().join("a.parquet")).unwrap();
+        for t in &ts {
+            w.write(t).unwrap();
+        }
+        w.finish().unwrap();
+        let prefs = dir.path().join("prefs.jsonl");
+        let load = |text: String| {
+            std::fs::write(&prefs, text).unwrap();
+            load_pairs(&prefs).unwrap_err().to_string()
+        };
+        let e = load(record("p0", at("a.parquet", 0), at("a.parquet", 9)));
+        assert!(
+            e.contains("pair p0") && e.contains("has 4 trajectories, no index 9"),
+            "{e}"
+        );
+        let e = load(record("p1", at("a.parquet", 0), at("a.parquet", 2)));
+        assert!(
+            e.contains("pair p1") && e.contains("do not start from the same state"),
+            "{e}"
+        );
+        let e = load(
+            record("p0", at("a.parquet", 0), at("a.parquet", 1))
+                + &record("p1", at("gone.parquet", 0), at("a.parquet", 1)),
+        );
+        assert!(e.contains("gone.parquet"), "{e}");
+        let e = load("{not json\n".into());
+        assert!(e.contains("line 1"), "{e}");
+    }
 }

@@ -3,7 +3,7 @@
 
 use std::collections::BTreeMap;
 use std::fs::File;
-use std::io::{BufRead, BufReader, BufWriter, Write};
+use std::io::{BufRead, BufReader, BufWriter, Read, Write};
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
@@ -104,6 +104,18 @@ impl Trajectory {
     /// Checks that the arrays fit together (T+1 observations and states, T actions and rewards)
     /// and fit the env (row widths, action kind).
     pub fn validate(&self) -> Result<(), TrajectoryError> {
+        self.check(Columns::All)
+    }
+
+    /// Drops what training does not read (see [`Columns::Training`]).
+    pub fn keep_training_columns(&mut self) {
+        self.qpos = Vec::new();
+        self.qvel = Vec::new();
+        self.reward_terms.clear();
+    }
+
+    /// [`Trajectory::validate`] for a trajectory loaded with `columns`.
+    pub fn check(&self, columns: Columns) -> Result<(), TrajectoryError> {
         let t = self.rewards.len();
         let rows = |what: &'static str, got: usize, want: usize| {
             if got == want {
@@ -114,8 +126,16 @@ impl Trajectory {
         };
         rows("observations", self.observations.len(), t + 1)?;
         rows("actions", self.actions.len(), t)?;
-        rows("qpos", self.qpos.len(), t + 1)?;
-        rows("qvel", self.qvel.len(), t + 1)?;
+        if columns == Columns::All {
+            rows("qpos", self.qpos.len(), t + 1)?;
+            rows("qvel", self.qvel.len(), t + 1)?;
+        } else if !(self.qpos.is_empty() && self.qvel.is_empty()) {
+            return Err(TrajectoryError::Shape {
+                what: "qpos (loaded for training, without states)",
+                got: self.qpos.len(),
+                want: 0,
+            });
+        }
         let dims = self.spec().dims();
         let widths =
             |what: &'static str, rows: &mut dyn Iterator<Item = usize>, want: usize| match rows
@@ -352,7 +372,6 @@ impl FileFormat {
 
     /// The format of an existing file, from its first bytes (Parquet's magic), whatever its name.
     pub fn sniff(path: &Path) -> Result<FileFormat, TrajectoryError> {
-        use std::io::Read;
         let io = |source| TrajectoryError::Io {
             path: path.to_path_buf(),
             source,
@@ -374,9 +393,34 @@ impl FileFormat {
     }
 }
 
+/// Which of a trajectory's arrays a reader fills in.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Columns {
+    /// Everything.
+    All,
+    /// What training reads: all but the per-step physics states `qpos`/`qvel` (left empty;
+    /// the start state `qpos0`/`qvel0` is kept) and the reward terms (left out; the rewards
+    /// stay). In a Parquet file those columns are not decoded at all.
+    Training,
+}
+
+/// The columns [`Columns::Training`] leaves out.
+const NOT_FOR_TRAINING: [&str; 3] = ["qpos", "qvel", "reward_terms"];
+
+/// Parquet files up to this size are read into memory whole before decoding.
+const WHOLE_READ_BYTES: u64 = 32 << 20;
+
 /// Reads a trajectory file of either format, checking each trajectory.
 pub fn read_file(path: &Path) -> Result<Vec<Trajectory>, TrajectoryError> {
     TrajectoryReader::open(path)?.collect()
+}
+
+/// [`read_file`] of only `columns`.
+pub fn read_file_columns(
+    path: &Path,
+    columns: Columns,
+) -> Result<Vec<Trajectory>, TrajectoryError> {
+    TrajectoryReader::open_columns(path, columns)?.collect()
 }
 
 /// The trajectories of a file, one at a time (a Parquet file is decoded a few rows at a time, so
@@ -385,17 +429,27 @@ pub enum TrajectoryReader {
     Jsonl {
         path: PathBuf,
         lines: std::iter::Enumerate<std::io::Lines<BufReader<File>>>,
+        columns: Columns,
     },
     Parquet {
         path: PathBuf,
         batches: parquet::arrow::arrow_reader::ParquetRecordBatchReader,
         pending: std::collections::VecDeque<Trajectory>,
         row: usize,
+        columns: Columns,
     },
 }
 
 impl TrajectoryReader {
     pub fn open(path: &Path) -> Result<TrajectoryReader, TrajectoryError> {
+        Self::open_columns(path, Columns::All)
+    }
+
+    /// A reader of only `columns` (a Parquet file's other columns are not decoded).
+    pub fn open_columns(
+        path: &Path,
+        columns: Columns,
+    ) -> Result<TrajectoryReader, TrajectoryError> {
         let io = |source| TrajectoryError::Io {
             path: path.to_path_buf(),
             source,
@@ -405,26 +459,63 @@ impl TrajectoryReader {
             FileFormat::Jsonl => TrajectoryReader::Jsonl {
                 path: path.to_path_buf(),
                 lines: BufReader::new(file).lines().enumerate(),
+                columns,
             },
             FileFormat::Parquet => {
                 let pq = |source| TrajectoryError::Parquet {
                     path: path.to_path_buf(),
                     source,
                 };
-                let builder =
-                    parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file)
-                        .map_err(pq)?;
-                super::columnar::check_schema(builder.schema()).map_err(|problem| {
-                    TrajectoryError::Format {
-                        path: path.to_path_buf(),
-                        problem,
+                use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder as Builder;
+                let check = |schema: &arrow_schema::Schema| {
+                    super::columnar::check_schema(schema).map_err(|problem| {
+                        TrajectoryError::Format {
+                            path: path.to_path_buf(),
+                            problem,
+                        }
+                    })
+                };
+                // A small file (a store object, a short run) is read whole, in one system
+                // call, rather than a read per column chunk; a large one is streamed.
+                let len = file.metadata().map_err(io)?.len();
+                fn finish<T: parquet::file::reader::ChunkReader + 'static>(
+                    builder: Builder<T>,
+                    columns: Columns,
+                ) -> parquet::errors::Result<parquet::arrow::arrow_reader::ParquetRecordBatchReader>
+                {
+                    let builder = builder.with_batch_size(8);
+                    if columns == Columns::All {
+                        return builder.build();
                     }
-                })?;
+                    let keep: Vec<usize> = builder
+                        .schema()
+                        .fields()
+                        .iter()
+                        .enumerate()
+                        .filter(|(_, f)| !NOT_FOR_TRAINING.contains(&f.name().as_str()))
+                        .map(|(i, _)| i)
+                        .collect();
+                    let mask =
+                        parquet::arrow::ProjectionMask::roots(builder.parquet_schema(), keep);
+                    builder.with_projection(mask).build()
+                }
+                let batches = if len <= WHOLE_READ_BYTES {
+                    let mut bytes = Vec::with_capacity(len as usize);
+                    (&file).read_to_end(&mut bytes).map_err(io)?;
+                    let builder = Builder::try_new(bytes::Bytes::from(bytes)).map_err(pq)?;
+                    check(builder.schema())?;
+                    finish(builder, columns)
+                } else {
+                    let builder = Builder::try_new(file).map_err(pq)?;
+                    check(builder.schema())?;
+                    finish(builder, columns)
+                };
                 TrajectoryReader::Parquet {
                     path: path.to_path_buf(),
-                    batches: builder.with_batch_size(8).build().map_err(pq)?,
+                    batches: batches.map_err(pq)?,
                     pending: Default::default(),
                     row: 0,
+                    columns,
                 }
             }
         })
@@ -436,7 +527,11 @@ impl Iterator for TrajectoryReader {
 
     fn next(&mut self) -> Option<Self::Item> {
         match self {
-            TrajectoryReader::Jsonl { path, lines } => loop {
+            TrajectoryReader::Jsonl {
+                path,
+                lines,
+                columns,
+            } => loop {
                 let (i, line) = lines.next()?;
                 let line = match line {
                     Ok(l) => l,
@@ -450,13 +545,19 @@ impl Iterator for TrajectoryReader {
                 if line.trim().is_empty() {
                     continue;
                 }
-                return Some(parse_line(path, i + 1, &line));
+                return Some(parse_line(path, i + 1, &line).map(|mut t| {
+                    if *columns == Columns::Training {
+                        t.keep_training_columns();
+                    }
+                    t
+                }));
             },
             TrajectoryReader::Parquet {
                 path,
                 batches,
                 pending,
                 row,
+                columns,
             } => {
                 while pending.is_empty() {
                     let b = match batches.next()? {
@@ -468,7 +569,7 @@ impl Iterator for TrajectoryReader {
                             }));
                         }
                     };
-                    match super::columnar::rows(&b) {
+                    match super::columnar::rows_of_batch(&b, *columns) {
                         Ok(ts) => pending.extend(ts),
                         Err(problem) => {
                             return Some(Err(TrajectoryError::Format {
@@ -482,7 +583,7 @@ impl Iterator for TrajectoryReader {
                 let r = *row;
                 *row += 1;
                 Some(
-                    t.validate()
+                    t.check(*columns)
                         .map(|()| t)
                         .map_err(|e| TrajectoryError::InvalidRow {
                             path: path.clone(),
