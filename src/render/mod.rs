@@ -28,7 +28,32 @@ pub enum Camera {
     Gymnasium,
     /// Follows the torso (Humanoid); the same as `gymnasium` for Pusher.
     Track,
+    /// Framed for labeling, per env, so the task fills the picture: for Pusher a closer view
+    /// of the arm, the puck and the goal (Gymnasium's camera shows them small in a mostly
+    /// black frame); for Humanoid the `track` view.
+    Task,
 }
+
+/// A fixed free camera: where it looks, from how far, from which direction (degrees).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct View {
+    pub lookat: [f64; 3],
+    pub distance: f64,
+    pub azimuth: f64,
+    pub elevation: f64,
+}
+
+/// Pusher's `task` view: the middle of what the task spans on the table (z -0.325: the shoulder
+/// at (0, -0.6), the puck's start range x 0.25 to 0.65 and y -0.35 to -0.05, the goal at
+/// (0.45, -0.05)), from 1.8 m instead of Gymnasium's 4, and from a corner (azimuth 135) a little
+/// more from above (elevation -55) than Gymnasium's side view (90, -45), where the arm often
+/// hides the puck.
+pub const PUSHER_TASK_VIEW: View = View {
+    lookat: [0.35, -0.3, -0.3],
+    distance: 1.8,
+    azimuth: 135.0,
+    elevation: -55.0,
+};
 
 /// Render quality.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -64,7 +89,7 @@ macro_rules! str_enum {
         }
     };
 }
-str_enum!(Camera, "gymnasium" => Camera::Gymnasium, "track" => Camera::Track);
+str_enum!(Camera, "gymnasium" => Camera::Gymnasium, "track" => Camera::Track, "task" => Camera::Task);
 str_enum!(Preset, "gymnasium" => Preset::Gymnasium, "fast" => Preset::Fast);
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -86,16 +111,13 @@ impl RenderOptions {
         }
     }
 
-    /// What labelers watch by default: 480x480, fast preset, torso-tracking for Humanoid.
-    pub fn for_labeling(env: EnvId) -> Self {
+    /// What labelers watch by default: 480x480, fast preset, the `task` camera (Pusher's
+    /// close view, Humanoid's torso tracking).
+    pub fn for_labeling(_env: EnvId) -> Self {
         RenderOptions {
             width: 480,
             height: 480,
-            camera: if env == EnvId::HumanoidV5 {
-                Camera::Track
-            } else {
-                Camera::Gymnasium
-            },
+            camera: Camera::Task,
             preset: Preset::Fast,
         }
     }

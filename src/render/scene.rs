@@ -119,6 +119,24 @@ impl Renderer {
                     EnvId::CartPoleV1 => {}
                 }
             }
+            Camera::Task => match self.env {
+                EnvId::PusherV5 => {
+                    let v = super::PUSHER_TASK_VIEW;
+                    cam.type_ = MjtCamera::mjCAMERA_FREE as i32;
+                    cam.fixedcamid = -1;
+                    cam.trackbodyid = -1;
+                    cam.lookat = v.lookat;
+                    cam.distance = v.distance;
+                    cam.azimuth = v.azimuth;
+                    cam.elevation = v.elevation;
+                }
+                _ => {
+                    self.options.camera = Camera::Track;
+                    self.place_camera();
+                    self.options.camera = Camera::Task;
+                    return;
+                }
+            },
             Camera::Track => match self.env {
                 EnvId::HumanoidV5 => {
                     // Follows the torso from the side, at Gymnasium's distance and elevation.

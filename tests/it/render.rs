@@ -166,3 +166,93 @@ fn bad_render_requests_are_refused() {
     let e = r.render(&bad, &mut Vec::new()).unwrap_err();
     assert!(e.to_string().contains("3 qpos"), "{e}");
 }
+
+#[test]
+fn the_task_camera_shows_pushers_puck_and_goal_larger_and_always_in_frame() {
+    let index: Vec<EnvFx> =
+        serde_json::from_str(&std::fs::read_to_string(dir().join("frames.json")).unwrap()).unwrap();
+    let p = index.iter().find(|e| e.env_id == EnvId::PusherV5).unwrap();
+    let start = PhysicsState {
+        qpos: p.frames[0].qpos.clone(),
+        qvel: p.frames[0].qvel.clone(),
+    };
+    // qpos 7, 8: the puck's y and x offsets (reset draws y in [-0.3, 0], x in [-0.2, 0.2]);
+    // 9, 10: the goal's.
+    let with = |k: usize, v: f64| {
+        let mut s = start.clone();
+        s.qpos[k] = v;
+        s
+    };
+    let changed = |a: &[u8], b: &[u8]| -> usize {
+        a.chunks(3)
+            .zip(b.chunks(3))
+            .filter(|(x, y)| x.iter().zip(*y).any(|(u, v)| u.abs_diff(*v) > 40))
+            .count()
+    };
+    // Pixels that show the puck (or the goal) at `at`: the picture with it there against the
+    // picture with it 20 m away.
+    let visible = |camera: Camera, at: &PhysicsState, away: &PhysicsState| -> usize {
+        let opts = RenderOptions {
+            camera,
+            preset: Preset::Fast,
+            ..RenderOptions::gymnasium()
+        };
+        let mut r = Renderer::new(EnvId::PusherV5, opts).unwrap();
+        let (mut a, mut b, mut c) = (Vec::new(), Vec::new(), Vec::new());
+        // The gymnasium camera is placed from the first frame: the start.
+        r.render(&start, &mut c).unwrap();
+        r.render(at, &mut a).unwrap();
+        r.render(away, &mut b).unwrap();
+        changed(&a, &b)
+    };
+    let mut puck = start.clone();
+    puck.qpos[8] += 20.0;
+    let goal_away = with(10, 20.0);
+    let (task, gym) = (
+        visible(Camera::Task, &start, &puck),
+        visible(Camera::Gymnasium, &start, &puck),
+    );
+    let (task_goal, gym_goal) = (
+        visible(Camera::Task, &start, &goal_away),
+        visible(Camera::Gymnasium, &start, &goal_away),
+    );
+    // At this start the arm hides the puck from Gymnasium's camera altogether.
+    eprintln!(
+        "pixels at the start: puck task {task}, gymnasium {gym}; goal task {task_goal}, gymnasium {gym_goal}"
+    );
+    assert!(task > 400, "the puck at the start: {task} pixels");
+    assert!(
+        task_goal > 3 * gym_goal,
+        "goal: task {task_goal} vs gymnasium {gym_goal}"
+    );
+    // PAIRLAB_RENDER_SHOTS=DIR: DIR/pusher-cameras.png, the start in the task view (fast preset,
+    // as labelers see it) beside Gymnasium's own (docs/quickstart.md shows it).
+    if let Some(dir) = std::env::var_os("PAIRLAB_RENDER_SHOTS") {
+        let mut both = image::RgbImage::new(2 * 480 + 8, 480);
+        for (k, opts) in [
+            RenderOptions::for_labeling(EnvId::PusherV5),
+            RenderOptions::gymnasium(),
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            let mut r = Renderer::new(EnvId::PusherV5, opts).unwrap();
+            let mut rgb = Vec::new();
+            r.render(&start, &mut rgb).unwrap();
+            let img = image::RgbImage::from_raw(480, 480, rgb).unwrap();
+            image::imageops::replace(&mut both, &img, k as i64 * (480 + 8), 0);
+        }
+        let path = std::path::Path::new(&dir).join("pusher-cameras.png");
+        pairlab::render::video::write_image(&path, &both).unwrap();
+    }
+    // Every corner of the puck's start range is in the task view.
+    for (y, x) in [(-0.3, -0.2), (-0.3, 0.2), (0.0, -0.2), (0.0, 0.2)] {
+        let mut at = with(7, y);
+        at.qpos[8] = x;
+        let mut away = at.clone();
+        away.qpos[8] += 20.0;
+        let n = visible(Camera::Task, &at, &away);
+        eprintln!("puck at offsets ({x}, {y}): {n} pixels");
+        assert!(n > 400, "puck at offsets ({x}, {y}): {n} pixels");
+    }
+}

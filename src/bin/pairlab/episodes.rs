@@ -145,7 +145,8 @@ pub struct Render {
     trajectories: PathBuf,
     #[arg(long)]
     out: PathBuf,
-    /// gymnasium (Gymnasium's fixed view) or track (follows the torso; Humanoid's default).
+    /// task (framed for labeling; the default), gymnasium (Gymnasium's fixed view, the parity
+    /// reference) or track (follows the torso).
     #[arg(long)]
     camera: Option<Camera>,
     /// gymnasium (Gymnasium's exact look) or fast (no shadows, reflections or MSAA; default).
