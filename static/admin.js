@@ -174,6 +174,14 @@
         $("preview-caption").textContent = `artifact ${t.dataset.show}: ${t.dataset.what}`;
         $("preview-box").hidden = false;
       }
+      if (t.dataset.table) {
+        e.preventDefault();
+        const blob = await api(`/api/v1/results/table?format=${t.dataset.table}`);
+        const a = document.createElement("a");
+        a.href = URL.createObjectURL(blob);
+        a.download = t.dataset.table === "csv" ? "results.csv" : "results.md";
+        a.click();
+      }
       if (t.dataset.artifact) {
         e.preventDefault();
         const blob = await api(`/api/v1/artifacts/${t.dataset.artifact}/files/${t.dataset.file}`);

@@ -7,3 +7,4 @@ pub mod dataset;
 pub mod ingest;
 pub mod migrate;
 pub mod quality;
+pub mod table;

@@ -34,6 +34,7 @@ pub fn router() -> OpenApiRouter<AppState> {
         .routes(routes!(list_artifacts))
         .routes(routes!(artifact_file))
         .routes(routes!(results))
+        .routes(routes!(results_table))
 }
 
 #[derive(Template)]
@@ -350,4 +351,57 @@ async fn results(State(state): State<AppState>, _: ApiReader) -> Result<Json<Res
         counts,
         labelers: q.labelers,
     }))
+}
+
+#[derive(Deserialize, IntoParams)]
+#[serde(deny_unknown_fields)]
+#[into_params(parameter_in = Query)]
+struct TableQuery {
+    /// `csv` or `markdown` (also `md`).
+    #[serde(default = "default_table_format")]
+    #[param(default = "markdown")]
+    format: String,
+}
+
+fn default_table_format() -> String {
+    "markdown".into()
+}
+
+/// The results table as the paper's Table 1, by env: mean return ± 95% CI, change against the
+/// base, the paired difference on the same seeds (marked "within noise" where its CI includes
+/// zero); as CSV or Markdown, to download.
+#[utoipa::path(
+    get,
+    path = "/api/v1/results/table",
+    tag = "jobs",
+    security(("bearer" = [])),
+    params(TableQuery),
+    responses(
+        (status = 200, description = "the table", content(
+            (String = "text/markdown"),
+            (String = "text/csv")
+        )),
+        (status = "4XX", description = "refused: the error names the problem", body = ErrorBody),
+        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+    )
+)]
+async fn results_table(
+    State(state): State<AppState>,
+    _: ApiReader,
+    Params(q): Params<TableQuery>,
+) -> Result<Response, ApiError> {
+    let format: crate::project::table::TableFormat =
+        q.format.parse().map_err(ApiError::bad_request)?;
+    let rows = db::results(&state.store.read).await?;
+    Ok((
+        [
+            (header::CONTENT_TYPE, format.content_type().to_string()),
+            (
+                header::CONTENT_DISPOSITION,
+                format!("attachment; filename=\"{}\"", format.file_name()),
+            ),
+        ],
+        format.write(&rows),
+    )
+        .into_response())
 }

@@ -278,6 +278,34 @@ async fn dpo_from_stored_preferences_is_trained_evaluated_and_tabled() {
             .iter()
             .any(|e| e["job_id"] == id && e["change"].is_f64())
     );
+    // The same table as Markdown and CSV: the search's final evaluation with its base.
+    let table = |format: &'static str| async move {
+        let r = client()
+            .get(format!("{b}/api/v1/results/table?format={format}"))
+            .bearer_auth(ADMIN)
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 200);
+        r.text().await.unwrap()
+    };
+    let md = table("markdown").await;
+    let rows: Vec<&str> = md
+        .lines()
+        .filter(|l| l.starts_with("| Pusher-v5 |"))
+        .collect();
+    assert_eq!(
+        rows.len(),
+        res["evaluations"].as_array().unwrap().len(),
+        "{md}"
+    );
+    assert!(
+        rows.iter()
+            .any(|l| l.contains(" ± ") && l.contains("%, n=")),
+        "a row with its paired difference: {md}"
+    );
+    let csv = table("csv").await;
+    assert_eq!(csv.lines().count(), rows.len() + 1, "{csv}");
 
     // The active-learning sweep: sizes x strategies (random, largest gap, the base's uncertainty).
     let id = launch(

@@ -610,6 +610,33 @@ async fn real_responses_fit_their_schemas() {
     assert_eq!(s, 404);
     let (s, _) = check!("get", "/api/v1/results", "/api/v1/results", None);
     assert_eq!(s, 200);
+    let (s, v) = check!(
+        "get",
+        "/api/v1/results/table",
+        "/api/v1/results/table?format=csv",
+        None
+    );
+    assert_eq!(s, 200, "{v}");
+    assert!(
+        v.as_str().unwrap().starts_with("env,policy,checkpoint,"),
+        "{v}"
+    );
+    let (s, v) = check!(
+        "get",
+        "/api/v1/results/table",
+        "/api/v1/results/table",
+        None
+    );
+    assert_eq!(s, 200, "{v}");
+    assert!(v.as_str().unwrap().starts_with("| env | policy |"), "{v}");
+    let (s, v) = check!(
+        "get",
+        "/api/v1/results/table",
+        "/api/v1/results/table?format=xlsx",
+        None
+    );
+    assert_eq!(s, 400, "{v}");
+    assert!(v.to_string().contains("xlsx"), "{v}");
     let (s, _) = check!("get", "/api/v1/openapi.json", "/api/v1/openapi.json", None);
     assert_eq!(s, 200);
 
