@@ -15,7 +15,10 @@
     if (!r.ok) throw new Error((body.error && body.error.message) || r.statusText);
     return body;
   }
-  const say = (m, err) => { $("status").textContent = m || ""; $("status").className = err ? "error" : ""; };
+  // The header's status line. After a launch it follows that job's state in the jobs table
+  // (queued, running, succeeded...) until the job ends or something else is said.
+  let watching = null;
+  const say = (m, err, keep) => { $("status").textContent = m || ""; $("status").className = err ? "error" : ""; if (!keep) watching = null; };
   const esc = (s) => String(s ?? "").replace(/[&<>"]/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;" }[c]));
   const num = (v, d = 3) => (v === null || v === undefined ? "–" : Number(v).toFixed(d));
 
@@ -57,7 +60,8 @@
     }
     try {
       const job = await api("/api/v1/jobs", { method: "POST", body: JSON.stringify({ kind: $("kind").value, params }) });
-      say(`job ${job.id} queued`);
+      say(`job ${job.id} ${job.state}`);
+      watching = job.id;
       select(job.id);
       await refresh();
     } catch (err) { say(err.message, true); }
@@ -131,6 +135,11 @@
     $("jobs").tBodies[0].innerHTML = jobs.map((j) => `<tr class="state-${j.state}" data-id="${j.id}"><td>${j.id}</td><td>${esc(j.kind)}</td><td class="state">${esc(j.state)}${j.error ? ": " + esc(j.error) : ""}</td>` +
       `<td><progress max="1" value="${j.progress}"></progress> ${Math.round(j.progress * 100)}%</td><td>${esc(j.stage)}</td><td>${j.state === "running" && j.eta_s ? Math.round(j.eta_s) + " s" : ""}</td>` +
       `<td><button data-view="${j.id}">view</button>${j.state === "queued" || j.state === "running" ? ` <button data-cancel="${j.id}">cancel</button>` : ""}</td></tr>`).join("");
+    const w = watching !== null && jobs.find((j) => j.id === watching);
+    if (w) {
+      say(`job ${w.id} ${w.state}${w.error ? ": " + w.error : ""}`, w.state === "failed", true);
+      if (w.state !== "queued" && w.state !== "running") watching = null;
+    }
     $("results").tBodies[0].innerHTML = results.evaluations.map((e) => `<tr><td>${esc(e.name)}</td><td>${esc(e.env_id)}</td><td>${e.episodes}</td><td>${num(e.mean_return)}</td><td>± ${num(e.ci95)}</td>` +
       `<td>${e.base_mean_return === null ? "" : num(e.base_mean_return) + " ± " + num(e.base_ci95)}</td><td>${e.change === null ? "" : (e.change >= 0 ? "+" : "") + num(e.change)}</td><td class="paired">${paired(e.paired)}</td></tr>`).join("");
     const a = results.human_vs_synthetic;

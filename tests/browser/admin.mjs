@@ -2,8 +2,9 @@
 //   node tests/browser/admin.mjs BASE_URL ADMIN_TOKEN BASE_POLICY [SCREENSHOT.png]
 // Signs in with the token, launches a PPO job from the form, watches its progress bar move
 // without reloading, cancels it; then launches an iterative active-learning job from the form
-// (list fields included), opens it when it is done and reads its curve; prints what it saw as
-// JSON.
+// (list fields included), opens it when it is done and reads its curve, and downloads the
+// results table as Markdown and CSV; prints what it saw as JSON.
+import { readFileSync } from "node:fs";
 import { launch } from "./chromium.mjs";
 
 const [base, token, policy, shot] = process.argv.slice(2);
@@ -27,9 +28,14 @@ try {
   const first = await read();
   await page.waitForFunction((v) => Number(document.querySelector("#jobs tbody tr progress").getAttribute("value")) > v, first, { timeout: 30000 });
   const second = await read();
+  // The header's status line says what the table says.
+  await page.locator("#status", { hasText: /^job \d+ running$/ }).waitFor({ timeout: 10000 });
+  const status = { running: await page.locator("#status").textContent() };
   if (shot) { await row.locator("button[data-view]").click(); await page.waitForTimeout(1500); await page.screenshot({ path: shot, fullPage: true }); }
   await row.locator("button[data-cancel]").click();
   await row.locator("td.state", { hasText: "cancelled" }).waitFor({ timeout: 30000 });
+  await page.locator("#status", { hasText: /^job \d+ cancelled/ }).waitFor({ timeout: 10000 });
+  status.cancelled = await page.locator("#status").textContent();
   // An iterative active-learning job from the form, and its curve with CI bars.
   await page.selectOption("#kind", "active_learning");
   const fill = async (name, value) => page.fill(`#fields input[name="${name}"]`, value);
@@ -49,6 +55,12 @@ try {
   const legend = await curve.locator("text").allTextContents();
   const hover = await curve.locator("circle title").first().textContent();
   if (shot) await page.screenshot({ path: shot.replace(/\.png$/, "-curve.png"), fullPage: true });
+  // The results table (the job's evaluations), downloaded as Markdown and CSV from its links.
+  const download = async (id) => {
+    const [d] = await Promise.all([page.waitForEvent("download"), page.click(`#${id}`)]);
+    return { name: d.suggestedFilename(), text: readFileSync(await d.path(), "utf8") };
+  };
+  const table = { md: await download("table-md"), csv: await download("table-csv") };
   // A rendered batch from the form; its contact sheet opens from the artifacts table.
   await page.selectOption("#kind", "generate_pairs");
   await fill("policy", "random");
@@ -71,7 +83,7 @@ try {
   const invite = (await page.locator("#invite").textContent()).includes(`${base}/join/`);
   await page.locator('button[data-disable="zed"]').click();
   await page.locator("#people tr", { hasText: "disabled" }).waitFor({ timeout: 10000 });
-  console.log(JSON.stringify({ first, second, errors, curve: { points, bars, legend, hover }, sheet, access: { invite } }));
+  console.log(JSON.stringify({ first, second, status, errors, curve: { points, bars, legend, hover }, table, sheet, access: { invite } }));
 } finally {
   await browser.close();
 }

@@ -173,6 +173,29 @@ async fn the_admin_page_launches_a_job_and_its_progress_bar_moves() {
     let report = node("admin.mjs", args).await;
     assert_eq!(report["errors"], serde_json::json!([]), "{report}");
     assert!(report["second"].as_f64().unwrap() > report["first"].as_f64().unwrap());
+    // The header follows the launched job: running, then cancelled, as its table row.
+    let status = &report["status"];
+    assert!(
+        status["running"].as_str().unwrap().ends_with(" running")
+            && status["cancelled"]
+                .as_str()
+                .unwrap()
+                .ends_with(" cancelled"),
+        "{status}"
+    );
+    // The results table downloads: the active-learning job's evaluations, by env.
+    let table = &report["table"];
+    assert_eq!(table["md"]["name"], "results.md", "{table}");
+    assert_eq!(table["csv"]["name"], "results.csv", "{table}");
+    let md = table["md"]["text"].as_str().unwrap();
+    let md_rows = md
+        .lines()
+        .filter(|l| l.starts_with("| Pusher-v5 |"))
+        .count();
+    assert!(md_rows >= 2 && md.contains(" ± "), "{md}");
+    let csv = table["csv"]["text"].as_str().unwrap();
+    assert!(csv.starts_with("env,policy,checkpoint,"), "{csv}");
+    assert_eq!(csv.lines().count(), md_rows + 1, "{csv}");
     // The active-learning curve: 2 strategies x (seed pairs + 1 round) points, each with its
     // CI bar, a legend naming both strategies, values on hover.
     let curve = &report["curve"];
