@@ -88,6 +88,12 @@
     $("left").replaceWith(els.left);
     $("right").replaceWith(els.right);
     current = { a, left: els.left, right: els.right, readyAt: null, shownAt: performance.now() };
+    // A segment pair: both clips show the same steps of their episodes.
+    const seg = $("segment");
+    seg.hidden = !a.segment;
+    seg.textContent = a.segment
+      ? `Clips of steps ${a.segment[0]}–${a.segment[1]} of both episodes (a clip ends early where its episode did).`
+      : "";
     both((v) => { v.playbackRate = rate; v.loop = false; });
     watchFrames(els.left);
     const ready = () => {

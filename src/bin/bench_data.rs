@@ -61,6 +61,7 @@ fn items(ids: &[String]) -> Vec<ExportItem> {
                 key: None,
                 decision_ms: None,
             },
+            segment: None,
         })
         .collect()
 }

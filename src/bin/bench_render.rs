@@ -117,6 +117,7 @@ fn together_fps(t: &Trajectory, opts: RenderOptions, dir: &std::path::Path) -> f
     let n = pairlab::render::job::render_trajectory(
         &mut r,
         t,
+        None,
         &dir.join("together.mp4"),
         &dir.join("together.png"),
     )
@@ -201,7 +202,7 @@ fn main() {
                 height: None,
             };
             let vids =
-                render_all(&pair, &dir.path().join("pair"), "p", choice, cores, &|_| {}).unwrap();
+                render_all(&pair, None, &dir.path().join("pair"), "p", choice, cores, &|_| {}).unwrap();
             let pair_s = t0.elapsed().as_secs_f64();
             assert!(vids.iter().all(|v| v.frames == len + 1));
             println!(

@@ -214,6 +214,7 @@ async fn make_project(dir: &Path, a: &Args) -> (Vec<(String, String)>, String) {
             repeat_fraction: 0.0,
             seed: 0,
             score: Default::default(),
+            segment: None,
         },
         &|_| {},
     )

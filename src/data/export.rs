@@ -43,6 +43,8 @@ pub struct ExportItem {
     /// Human labels: whether `first` was the one shown on the left.
     pub first_on_left: Option<bool>,
     pub provenance: Provenance,
+    /// A segment pair's shown steps `[start, end)` (`data::segment`).
+    pub segment: Option<[usize; 2]>,
 }
 
 fn source_str(s: LabelSource) -> &'static str {
@@ -52,10 +54,44 @@ fn source_str(s: LabelSource) -> &'static str {
     }
 }
 
-fn actions_json(a: &Actions) -> Value {
+fn actions_json(a: &Actions, steps: std::ops::Range<usize>) -> Value {
     match a {
-        Actions::Box(v) => json!(v),
-        Actions::Discrete(v) => json!(v),
+        Actions::Box(v) => json!(v[steps]),
+        Actions::Discrete(v) => json!(v[steps]),
+    }
+}
+
+/// The part of `t` a record of the array formats holds: the shown steps of a segment pair
+/// (their T' actions and rewards, the T'+1 observations from the first shown state), else all.
+/// A clip that stops before its episode's end is `truncated` and not `terminated`.
+struct Shown<'a> {
+    t: &'a Trajectory,
+    steps: std::ops::Range<usize>,
+}
+
+impl<'a> Shown<'a> {
+    fn new(t: &'a Trajectory, segment: Option<[usize; 2]>) -> Self {
+        let len = t.rewards.len();
+        let steps = segment.map_or(0..len, |w| crate::data::segment::shown(w, len));
+        Shown { t, steps }
+    }
+    fn observations(&self) -> &'a [Vec<f64>] {
+        &self.t.observations[self.steps.start..=self.steps.end]
+    }
+    fn actions(&self) -> Value {
+        actions_json(&self.t.actions, self.steps.clone())
+    }
+    fn rewards(&self) -> &'a [f64] {
+        &self.t.rewards[self.steps.clone()]
+    }
+    fn at_end(&self) -> bool {
+        self.steps.end == self.t.rewards.len()
+    }
+    fn terminated(&self) -> bool {
+        self.at_end() && self.t.terminated
+    }
+    fn truncated(&self) -> bool {
+        !self.at_end() || self.t.truncated
     }
 }
 
@@ -71,7 +107,7 @@ pub fn record(
         Outcome::Second => (second, first, false),
     };
     let chosen_on_left = item.first_on_left.map(|f| f == chosen_is_first);
-    let v = match format {
+    let mut v = match format {
         // Serialized as it is (not through a `Value`), so float32 actions keep their shortest
         // float32 spelling, as in trajectory files and the trajectory API.
         ExportFormat::Pairlab => {
@@ -89,6 +125,7 @@ pub fn record(
                 shown_left: chosen_on_left
                     .map(|c| if c { "chosen" } else { "rejected" }.to_string()),
                 provenance: Some(item.provenance.clone()),
+                segment: item.segment,
             })
             .map(Some);
         }
@@ -99,8 +136,10 @@ pub fn record(
                 return Ok(None);
             }
             let side = |t: &Trajectory| {
-                json!({"observations": t.observations, "actions": actions_json(&t.actions),
-                       "rewards": t.rewards, "terminated": t.terminated, "truncated": t.truncated})
+                let s = Shown::new(t, item.segment);
+                json!({"observations": s.observations(), "actions": s.actions(),
+                       "rewards": s.rewards(), "terminated": s.terminated(),
+                       "truncated": s.truncated()})
             };
             json!({
                 "pair_id": item.pair_id.to_string(),
@@ -116,8 +155,9 @@ pub fn record(
         }
         ExportFormat::Soft => {
             let frag = |t: &Trajectory| {
-                json!({"obs": t.observations, "acts": actions_json(&t.actions), "rews": t.rewards,
-                       "terminal": t.terminated})
+                let s = Shown::new(t, item.segment);
+                json!({"obs": s.observations(), "acts": s.actions(), "rews": s.rewards(),
+                       "terminal": s.terminated()})
             };
             let p = match item.outcome {
                 Outcome::First => 1.0,
@@ -136,6 +176,9 @@ pub fn record(
             })
         }
     };
+    if let (Some(w), Value::Object(m)) = (item.segment, &mut v) {
+        m.insert("segment".into(), json!(w));
+    }
     serde_json::to_string(&v).map(Some)
 }
 
@@ -161,6 +204,8 @@ pub fn preferences_schema() -> arrow_schema::SchemaRef {
         ),
         Field::new("key", DataType::Utf8, true),
         Field::new("decision_ms", DataType::Int64, true),
+        Field::new("segment_start", DataType::Int64, true),
+        Field::new("segment_end", DataType::Int64, true),
     ];
     let meta = std::collections::HashMap::from([
         ("pairlab.format".to_string(), PREFERENCES_FORMAT.to_string()),
@@ -234,6 +279,18 @@ pub fn preferences_batch(items: &[ExportItem]) -> Result<arrow_array::RecordBatc
             items
                 .iter()
                 .map(|i| i.provenance.decision_ms)
+                .collect::<Vec<_>>(),
+        )),
+        Arc::new(Int64Array::from(
+            items
+                .iter()
+                .map(|i| i.segment.map(|w| w[0] as i64))
+                .collect::<Vec<_>>(),
+        )),
+        Arc::new(Int64Array::from(
+            items
+                .iter()
+                .map(|i| i.segment.map(|w| w[1] as i64))
                 .collect::<Vec<_>>(),
         )),
     ];

@@ -1,6 +1,6 @@
 //! Data formats: trajectories (Parquet and JSON lines), the Minari (HDF5) import, the data dir's
-//! content-addressed objects, the preference-dataset export views, and evaluation records with
-//! their statistics.
+//! content-addressed objects, the preference-dataset export views, segments (the steps a pair
+//! shows), and evaluation records with their statistics.
 
 pub mod columnar;
 pub mod evaluation;
@@ -8,4 +8,5 @@ pub mod export;
 pub mod minari;
 pub mod objects;
 pub mod prefs;
+pub mod segment;
 pub mod trajectory;

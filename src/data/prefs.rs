@@ -49,6 +49,10 @@ pub struct Preference {
     /// Where the record came from in a server's database (its export sets these).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub provenance: Option<Provenance>,
+    /// A segment pair: the steps `[start, end)` the labeler was shown of both trajectories
+    /// (`data::segment`); absent: the whole episodes. DPO counts only these steps.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub segment: Option<[usize; 2]>,
 }
 
 /// A server-exported label's origin: which label row, when, and how it was given.
@@ -73,6 +77,8 @@ pub struct LoadedPair {
     pub tie: bool,
     pub chosen: Trajectory,
     pub rejected: Trajectory,
+    /// The steps shown, in a segment pair (checked against both trajectories).
+    pub segment: Option<[usize; 2]>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -195,9 +201,14 @@ pub fn load_pairs(path: &Path) -> Result<Vec<LoadedPair>, PrefsError> {
                 "the two trajectories do not start from the same state".into(),
             ));
         }
+        if let Some(w) = p.segment {
+            crate::data::segment::check_window(w, chosen.len(), rejected.len())
+                .map_err(pair_err)?;
+        }
         out.push(LoadedPair {
             pair_id: p.pair_id,
             tie: p.tie,
+            segment: p.segment,
             chosen,
             rejected,
         });
@@ -343,6 +354,7 @@ pub fn label_synthetic(trajectories: &Path, out: &Path, score: Score) -> Result<
             },
             shown_left: None,
             provenance: None,
+            segment: None,
         };
         w.write_value(&p)?;
     }
@@ -396,6 +408,7 @@ mod tests {
             rejected,
             shown_left: None,
             provenance: None,
+            segment: None,
         };
         serde_json::to_string(&p).unwrap() + "\n"
     }

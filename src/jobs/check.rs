@@ -7,6 +7,7 @@ use std::path::Path;
 use super::limits;
 use super::spec::{ActiveMode, JobSpec};
 use crate::rollout::PolicyChoice;
+use crate::data::prefs::Score;
 use crate::sim::EnvSpec;
 
 impl JobSpec {
@@ -156,6 +157,24 @@ impl JobSpec {
                 }
                 if !(g.temperature > 0.0 && g.temperature.is_finite()) {
                     return Err(format!("temperature must be > 0, got {}", g.temperature));
+                }
+                if g.segment.is_none() && g.segment_start.is_some() {
+                    return Err("segment_start needs segment (the clip's steps)".into());
+                }
+                if let Some(s) = g.segment {
+                    let max = EnvSpec::new(g.env)
+                        .build()
+                        .map_err(|e| e.to_string())?
+                        .max_episode_steps();
+                    if s == 0 || s > max {
+                        return Err(format!(
+                            "segment {s}: a segment is 1 to {max} steps ({})",
+                            g.env
+                        ));
+                    }
+                    if g.score == Score::Task {
+                        return Err("segment: a segment pair's synthetic label compares the shown steps' rewards; score task needs whole episodes".into());
+                    }
                 }
                 if let PolicyChoice::Checkpoint(p) = &g.policy {
                     exists("policy checkpoint", &p.display().to_string())?;

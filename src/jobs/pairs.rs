@@ -52,6 +52,7 @@ pub(super) fn generate_pairs(ctx: &Ctx, g: &GeneratePairs) -> Result<(), JobEnd>
         repeat_fraction: g.repeat_fraction,
         seed: g.seed,
         score: g.score,
+        segment: g.segment_spec(),
     };
     let batch = prepare(&ctx.objects, &add, &|n| {
         let _ = ctx.progress(0.3 + 0.65 * n as f64 / episodes as f64, "render");
@@ -154,12 +155,19 @@ pub(super) fn render_pairs(ctx: &Ctx, r: &RenderPairs) -> Result<(), JobEnd> {
         ctx.log("no pair is waiting for videos");
         return Ok(());
     }
-    // Each trajectory once (repeats share them).
+    // Each trajectory once (repeats share them, and their pair's segment), with the steps its
+    // pair shows (all of them: `[0, MAX)`).
     let mut ids: Vec<(i64, String)> = Vec::new();
+    let mut windows: Vec<[usize; 2]> = Vec::new();
     for u in &todo {
+        let window = match (u.segment_start, u.segment_end) {
+            (Some(s), Some(e)) => [s as usize, e as usize],
+            _ => [0, usize::MAX],
+        };
         for (t, o) in [(u.traj_a, &u.object_a), (u.traj_b, &u.object_b)] {
             if !ids.iter().any(|(x, _)| *x == t) {
                 ids.push((t, o.clone()));
+                windows.push(window);
             }
         }
     }
@@ -171,6 +179,7 @@ pub(super) fn render_pairs(ctx: &Ctx, r: &RenderPairs) -> Result<(), JobEnd> {
     let n = trajs.len();
     let rendered = crate::render::job::render_all(
         &trajs,
+        Some(&windows),
         tmp.path(),
         "t",
         RenderChoice::default(),

@@ -79,6 +79,21 @@ pub struct GeneratePairs {
     /// What the synthetic labels compare: `return` (the paper's) or `task` (the return without
     /// the noise's own control cost, `label synthetic --score task`).
     pub score: Score,
+    /// Segment labeling: each pair shown as clips of this many steps (`pairs add --segment`);
+    /// absent: whole episodes.
+    pub segment: Option<usize>,
+    /// The segment's first step; absent: drawn per pair (`pairs add --segment-start`).
+    pub segment_start: Option<usize>,
+}
+
+impl GeneratePairs {
+    /// The segment spec these parameters ask for.
+    pub fn segment_spec(&self) -> Option<crate::data::segment::SegmentSpec> {
+        self.segment.map(|steps| crate::data::segment::SegmentSpec {
+            steps,
+            start: self.segment_start,
+        })
+    }
 }
 
 impl Default for GeneratePairs {
@@ -95,6 +110,8 @@ impl Default for GeneratePairs {
             repeat_fraction: 0.05,
             branch: None,
             score: Score::Return,
+            segment: None,
+            segment_start: None,
         }
     }
 }

@@ -28,6 +28,8 @@
 //!   `−(T_w − T_l) Σ log σ`, which shrinking σ lowers by itself;
 //! - in a branch pair (`noise_window` set), only the window's steps count: outside it both
 //!   trajectories are the base's own mean actions, whose likelihood says nothing of the label;
+//! - in a segment pair (`data::segment`), only the shown steps count: the labeler judged those
+//!   (a GRU's hidden state still runs from reset through the steps before them);
 //! - the KL anchor is on the margin's scale: `λ · β · KL_traj`, `KL_traj` weighted over the
 //!   trajectory's states so that its total weight is the log-likelihood's (the window's length
 //!   summed, 1 length-normalised), averaged over the batch's trajectories;
@@ -226,7 +228,14 @@ struct Rows {
     kl_w: f32,
 }
 
-fn rows(t: &Trajectory, pair: &str, c: &DpoConfig) -> Result<Rows, DpoError> {
+/// `segment`: a segment pair's shown steps, the only ones counted (intersected with the noise
+/// window where that counts too).
+fn rows(
+    t: &Trajectory,
+    segment: Option<[usize; 2]>,
+    pair: &str,
+    c: &DpoConfig,
+) -> Result<Rows, DpoError> {
     let Actions::Box(actions) = &t.actions else {
         return Err(DpoError::Pair {
             pair: pair.into(),
@@ -237,6 +246,10 @@ fn rows(t: &Trajectory, pair: &str, c: &DpoConfig) -> Result<Rows, DpoError> {
     let [start, end] = match (c.window_only, t.noise_window) {
         (true, Some(w)) => w,
         _ => [0, len],
+    };
+    let [start, end] = match segment {
+        Some([s, e]) => [start.max(s), end.min(e).max(start.max(s))],
+        None => [start, end],
     };
     let counted = end.saturating_sub(start);
     let w = if c.length_norm {
@@ -286,7 +299,7 @@ pub fn trajectory_log_prob(policy: &Policy, t: &Trajectory) -> Result<f64, DpoEr
         length_norm: false,
         ..DpoConfig::default()
     };
-    let r = rows(t, "selection", &whole)?;
+    let r = rows(t, None, "selection", &whole)?;
     if r.len == 0 {
         return Ok(0.0);
     }
@@ -640,8 +653,8 @@ pub fn train_dpo(
             });
         }
         let (cw, cl) = (
-            rows(&p.chosen, &p.pair_id, c)?,
-            rows(&p.rejected, &p.pair_id, c)?,
+            rows(&p.chosen, p.segment, &p.pair_id, c)?,
+            rows(&p.rejected, p.segment, &p.pair_id, c)?,
         );
         let mut ref_logp = [0f32; 2];
         let mut ref_mean = Vec::new();
@@ -843,7 +856,7 @@ mod tests {
     }
 
     fn traj_logp(net: &GaussianMlp, t: &Trajectory) -> f64 {
-        let r = rows(t, "x", &summed()).unwrap();
+        let r = rows(t, None, "x", &summed()).unwrap();
         let o = Tensor::from_vec(r.obs, (r.len, 23), &Device::Cpu).unwrap();
         let a = Tensor::from_vec(r.act, (r.len, 7), &Device::Cpu).unwrap();
         net.log_prob(&o, &a)
@@ -875,8 +888,8 @@ mod tests {
             .enumerate()
             .map(|(k, (w, l, tie))| {
                 let (cw, cl) = (
-                    rows(w, "p", &summed()).unwrap(),
-                    rows(l, "p", &summed()).unwrap(),
+                    rows(w, None, "p", &summed()).unwrap(),
+                    rows(l, None, "p", &summed()).unwrap(),
                 );
                 let mut ref_mean = Vec::new();
                 for r in [&cw, &cl] {
@@ -942,7 +955,7 @@ mod tests {
                 let mut kl = 0.0;
                 for (w, lo, _) in &pairs {
                     for t in [w, lo] {
-                        let r = rows(t, "x", &summed()).unwrap();
+                        let r = rows(t, None, "x", &summed()).unwrap();
                         let o = Tensor::from_vec(r.obs, (r.len, 23), &Device::Cpu).unwrap();
                         let mb: Vec<Vec<f32>> = base.mean(&o).unwrap().to_vec2().unwrap();
                         let mn: Vec<Vec<f32>> = net.mean(&o).unwrap().to_vec2().unwrap();
@@ -1029,8 +1042,8 @@ mod tests {
             .enumerate()
             .map(|(k, (w, l, tie))| {
                 let (cw, cl) = (
-                    rows(w, "p", &summed()).unwrap(),
-                    rows(l, "p", &summed()).unwrap(),
+                    rows(w, None, "p", &summed()).unwrap(),
+                    rows(l, None, "p", &summed()).unwrap(),
                 );
                 let (lw, mw) = reference(&base, &cw, 23, 7, &Device::Cpu).unwrap();
                 let (ll, ml) = reference(&base, &cl, 23, 7, &Device::Cpu).unwrap();
@@ -1125,7 +1138,7 @@ mod tests {
         let (mut kl, mut n) = (0.0, 0usize);
         for p in pairs {
             for t in [&p.chosen, &p.rejected] {
-                let r = rows(t, "x", &summed()).unwrap();
+                let r = rows(t, None, "x", &summed()).unwrap();
                 let o = Tensor::from_vec(r.obs, (r.len, 23), &Device::Cpu).unwrap();
                 let mb: Vec<Vec<f32>> = base.mean(&o).unwrap().to_vec2().unwrap();
                 let mn: Vec<Vec<f32>> = net.mean(&o).unwrap().to_vec2().unwrap();
@@ -1154,6 +1167,7 @@ mod tests {
                 tie: false,
                 chosen: traj_of(100 + k, 1.0, 20),
                 rejected: traj_of(200 + k, 1.0, 20),
+                segment: None,
             })
             .collect();
         let run = |lambda: f64, train_log_std: bool| {
@@ -1198,18 +1212,43 @@ mod tests {
     fn a_branch_window_and_length_norm_set_the_step_weights() {
         let mut t = traj_of(9, 1.0, 4);
         t.noise_window = Some([1, 3]);
-        let r = rows(&t, "w", &DpoConfig::default()).unwrap();
+        let r = rows(&t, None, "w", &DpoConfig::default()).unwrap();
         // Per step: each counted step 1/2, and the KL's total weight 1 spread over 4 states.
         assert_eq!(r.lp_w, vec![0.0, 0.5, 0.5, 0.0]);
         assert_eq!(r.kl_w, 0.25);
-        let r = rows(&t, "w", &summed()).unwrap();
+        let r = rows(&t, None, "w", &summed()).unwrap();
         assert_eq!(r.lp_w, vec![0.0, 1.0, 1.0, 0.0]);
         assert_eq!(r.kl_w, 0.5);
         let all = DpoConfig {
             window_only: false,
             ..summed()
         };
-        let r = rows(&t, "w", &all).unwrap();
+        let r = rows(&t, None, "w", &all).unwrap();
         assert_eq!((r.lp_w, r.kl_w), (vec![1.0; 4], 1.0));
+    }
+
+    #[test]
+    fn a_segment_counts_only_its_shown_steps() {
+        let mut t = traj_of(9, 1.0, 6);
+        let all = DpoConfig {
+            window_only: false,
+            ..summed()
+        };
+        // Steps [2, 5) shown: only they count, summed or length-normalised.
+        let r = rows(&t, Some([2, 5]), "s", &all).unwrap();
+        assert_eq!(r.lp_w, vec![0.0, 0.0, 1.0, 1.0, 1.0, 0.0]);
+        assert_eq!(r.kl_w, 0.5);
+        let r = rows(&t, Some([2, 5]), "s", &DpoConfig::default()).unwrap();
+        let third = 1.0 / 3.0;
+        assert_eq!(r.lp_w, vec![0.0, 0.0, third, third, third, 0.0]);
+        // A window past a shorter trajectory's end counts what it has.
+        let r = rows(&t, Some([4, 10]), "s", &all).unwrap();
+        assert_eq!(r.lp_w, vec![0.0, 0.0, 0.0, 0.0, 1.0, 1.0]);
+        // With a noise window too: the steps both hold; none when they do not meet.
+        t.noise_window = Some([1, 3]);
+        let r = rows(&t, Some([2, 5]), "s", &summed()).unwrap();
+        assert_eq!(r.lp_w, vec![0.0, 0.0, 1.0, 0.0, 0.0, 0.0]);
+        let r = rows(&t, Some([4, 6]), "s", &summed()).unwrap();
+        assert_eq!((r.lp_w, r.kl_w), (vec![0.0; 6], 0.0));
     }
 }

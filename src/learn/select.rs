@@ -135,6 +135,7 @@ pub fn candidate_pairs(
             tie: sa == sb,
             chosen,
             rejected,
+            segment: None,
         });
         k += 1;
     }
@@ -175,6 +176,7 @@ mod tests {
             tie: false,
             chosen: traj(chosen_r, 0.0),
             rejected: traj(rejected_r, 0.5),
+            segment: None,
         }
     }
 

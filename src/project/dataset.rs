@@ -55,6 +55,7 @@ fn human_item(l: &HumanLabel) -> Option<ExportItem> {
             key: Some(l.key.clone()),
             decision_ms: Some(l.decision_ms),
         },
+        segment: l.segment(),
     })
 }
 
@@ -91,6 +92,7 @@ pub async fn items(
     // Synthetic labels have no labeler: a labeler filter leaves them out.
     if matches!(sel.sources, Sources::Synthetic | Sources::Both) && sel.filter.labeler.is_none() {
         for s in stats::synthetic_labels(pool, &sel.filter).await? {
+            let segment = s.segment();
             items.push(ExportItem {
                 pair_id: s.pair_id,
                 source: LabelSource::Synthetic,
@@ -109,6 +111,7 @@ pub async fn items(
                     key: None,
                     decision_ms: None,
                 },
+                segment,
             });
         }
     }
@@ -225,6 +228,7 @@ pub fn write_refs(objects: &Objects, items: &[ExportItem], path: &Path) -> std::
                     .to_string()
                 }),
                 provenance: Some(item.provenance.clone()),
+                segment: item.segment,
             };
             serde_json::to_writer(&mut w, &p)?;
             w.write_all(b"\n")?;

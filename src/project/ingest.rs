@@ -2,7 +2,9 @@
 //! from the same state) becomes content-addressed trajectories (and, unless asked not to,
 //! rendered videos) in the data dir, then one database transaction records the batch, its
 //! pairs, their synthetic labels, gold pairs and repeats. The files are written first, so a
-//! crash leaves at most unreferenced objects, never a row pointing at nothing.
+//! crash leaves at most unreferenced objects, never a row pointing at nothing. With a segment
+//! spec each pair is shown as clips of one window of steps (`data::segment`): the window is
+//! drawn per pair, only its steps are rendered, and the synthetic label compares its rewards.
 
 use std::path::{Path, PathBuf};
 
@@ -11,6 +13,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::data::objects::Objects;
 use crate::data::prefs::Score;
+use crate::data::segment::{SegmentSpec, shown_return};
 use crate::data::trajectory::read_file;
 use crate::render::job::{RenderChoice, render_all};
 use crate::store::catalog::{NewBatch, NewPair, NewTrajectory};
@@ -33,6 +36,8 @@ pub struct AddPairs {
     /// What the stored synthetic labels compare (the return, or the return without the
     /// injected noise's own control cost).
     pub score: Score,
+    /// Label clips of a window of steps, not whole episodes.
+    pub segment: Option<SegmentSpec>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -71,6 +76,16 @@ pub fn prepare(
             )));
         }
     }
+    if let Some(s) = &cfg.segment {
+        s.check().map_err(input)?;
+        if cfg.score == Score::Task {
+            return Err(input(
+                "a segment pair's synthetic label compares the rewards of the shown steps; \
+                 --score task needs whole episodes"
+                    .into(),
+            ));
+        }
+    }
     let trajs = read_file(path)?;
     if trajs.len() < 2 || trajs.len() % 2 != 0 {
         return Err(input(format!(
@@ -106,11 +121,29 @@ pub fn prepare(
             )));
         }
     }
+    // Each pair's window (drawn on its own stream, so the repeat draws stay as without
+    // segments), and each trajectory's.
+    let windows: Option<Vec<[usize; 2]>> = cfg.segment.map(|s| {
+        let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
+        rng.set_stream(1);
+        trajs
+            .chunks(2)
+            .map(|p| s.window(p[0].len(), p[1].len(), |n| rng.random_range(0..n)))
+            .collect()
+    });
+    let traj_windows: Option<Vec<[usize; 2]>> = windows
+        .as_ref()
+        .map(|w| w.iter().flat_map(|&w| [w, w]).collect());
+    let score = |i: usize| match &traj_windows {
+        Some(w) => shown_return(&trajs[i], w[i]),
+        None => cfg.score.of(&trajs[i]),
+    };
     let videos = if cfg.render {
         let dir = tempfile::tempdir_in(objects.root().join("tmp"))
             .map_err(|e| input(format!("a temporary render folder in the data dir: {e}")))?;
         let rendered = render_all(
             &trajs,
+            traj_windows.as_deref(),
             dir.path(),
             "t",
             cfg.render_choice,
@@ -129,7 +162,7 @@ pub fn prepare(
         vec![None; trajs.len()]
     };
     let mut out = Vec::with_capacity(trajs.len());
-    for (t, video) in trajs.iter().zip(videos) {
+    for (i, (t, video)) in trajs.iter().zip(videos).enumerate() {
         out.push(NewTrajectory {
             object: objects.put_trajectory(t)?,
             seed: t.seed,
@@ -137,16 +170,19 @@ pub fn prepare(
             temperature: t.temperature,
             steps: t.len(),
             episode_return: t.episode_return(),
-            label_score: cfg.score.of(t),
+            label_score: score(i),
             terminated: t.terminated,
             truncated: t.truncated,
             video,
         });
     }
     let n_pairs = trajs.len() / 2;
-    let gaps: Vec<f64> = trajs
-        .chunks(2)
-        .map(|p| (p[0].episode_return() - p[1].episode_return()).abs())
+    // Gold by the gap the synthetic label sees in a segment pair, else the return gap.
+    let gaps: Vec<f64> = (0..n_pairs)
+        .map(|k| match &windows {
+            Some(_) => (score(2 * k) - score(2 * k + 1)).abs(),
+            None => (trajs[2 * k].episode_return() - trajs[2 * k + 1].episode_return()).abs(),
+        })
         .collect();
     let gold = gold_pairs(&gaps, cfg.gold_fraction);
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
@@ -157,6 +193,7 @@ pub fn prepare(
             seed: trajs[2 * k].seed,
             gold: gold[k],
             repeat: rng.random::<f64>() < cfg.repeat_fraction,
+            segment: windows.as_ref().map(|w| w[k]),
         })
         .collect();
     Ok(NewBatch {

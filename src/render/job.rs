@@ -51,10 +51,12 @@ impl RenderChoice {
     }
 }
 
-/// Renders one trajectory (all T+1 states) into `video` and its first frame into `poster`.
+/// Renders one trajectory (all T+1 states; or a segment pair's window of steps `[s, e)`: the
+/// states `s..=min(e, T)`) into `video` and its first frame into `poster`.
 pub fn render_trajectory(
     renderer: &mut Renderer,
     traj: &Trajectory,
+    window: Option<[usize; 2]>,
     video: &Path,
     poster: &Path,
 ) -> Result<usize, RenderError> {
@@ -68,13 +70,22 @@ pub fn render_trajectory(
     let mut enc = VideoEncoder::start(video, o.width, o.height, fps)?;
     renderer.start_sequence();
     let mut rgb = Vec::new();
-    for (t, (qpos, qvel)) in traj.qpos.iter().zip(&traj.qvel).enumerate() {
+    let steps = traj.qpos.len().saturating_sub(1);
+    let states = match window {
+        Some(w) => {
+            let s = crate::data::segment::shown(w, steps);
+            s.start..s.end + 1
+        }
+        None => 0..traj.qpos.len(),
+    };
+    let (first, n) = (states.start, states.len());
+    for (t, (qpos, qvel)) in traj.qpos.iter().zip(&traj.qvel).enumerate().skip(first).take(n) {
         let state = PhysicsState {
             qpos: qpos.clone(),
             qvel: qvel.clone(),
         };
         renderer.render(&state, &mut rgb)?;
-        if t == 0 {
+        if t == first {
             write_png(poster, o.width, o.height, &rgb)?;
         }
         enc.push(&rgb)?;
@@ -84,9 +95,11 @@ pub fn render_trajectory(
 
 /// Renders every trajectory on `threads` threads (each with its own GL context), naming the
 /// files `{prefix}{index:04}.mp4` / `.png` in `out_dir`; `progress` is called after each video.
-/// Returns the videos in trajectory order.
+/// `windows` (one per trajectory) renders only a segment's steps. Returns the videos in
+/// trajectory order.
 pub fn render_all(
     trajs: &[Trajectory],
+    windows: Option<&[[usize; 2]]>,
     out_dir: &Path,
     prefix: &str,
     choice: RenderChoice,
@@ -101,6 +114,10 @@ pub fn render_all(
     if let Some(t) = trajs.iter().find(|t| t.env_id == EnvId::CartPoleV1) {
         return Err(RenderError::NotRenderable { env: t.env_id });
     }
+    assert!(
+        windows.is_none_or(|w| w.len() == trajs.len()),
+        "one window per trajectory"
+    );
     let next = AtomicUsize::new(0);
     let done = AtomicUsize::new(0);
     let results: Mutex<Vec<Option<Result<RenderedVideo, RenderError>>>> =
@@ -126,7 +143,8 @@ pub fn render_all(
                         };
                         let video = out_dir.join(format!("{prefix}{i:04}.mp4"));
                         let poster = out_dir.join(format!("{prefix}{i:04}.png"));
-                        let frames = render_trajectory(renderer, t, &video, &poster)?;
+                        let window = windows.map(|w| w[i]);
+                        let frames = render_trajectory(renderer, t, window, &video, &poster)?;
                         let fps = Fps::for_dt(
                             EnvSpec::new(t.env_id)
                                 .build()

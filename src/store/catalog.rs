@@ -31,6 +31,8 @@ pub struct NewPair {
     pub gold: bool,
     /// Also add a copy with `a` and `b` swapped, for self-consistency checks.
     pub repeat: bool,
+    /// A segment pair's shown steps `[start, end)` (a repeat shows the same).
+    pub segment: Option<[usize; 2]>,
 }
 
 #[derive(Clone, Debug)]
@@ -114,8 +116,8 @@ pub async fn add_batch(pool: &SqlitePool, b: &NewBatch) -> Result<AddedBatch, St
         let insert = |a: usize, b2: usize, repeat_of: Option<i64>| {
             sqlx::query_scalar::<_, i64>(
                 "INSERT INTO pairs (batch_id, traj_a, traj_b, seed, temperature, wanted, gold, \
-                 repeat_of, ready, created_at) VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10) \
-                 RETURNING id",
+                 repeat_of, ready, created_at, segment_start, segment_end) \
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12) RETURNING id",
             )
             .bind(batch)
             .bind(traj_ids[a])
@@ -127,6 +129,8 @@ pub async fn add_batch(pool: &SqlitePool, b: &NewBatch) -> Result<AddedBatch, St
             .bind(repeat_of)
             .bind(ready)
             .bind(now)
+            .bind(p.segment.map(|w| w[0] as i64))
+            .bind(p.segment.map(|w| w[1] as i64))
         };
         let id = insert(p.a, p.b, None).fetch_one(&mut *tx).await?;
         let (ra, rb) = (ta.episode_return, tb.episode_return);
@@ -233,12 +237,16 @@ pub struct PairRow {
     pub return_b: Option<f64>,
     pub synthetic_chosen: Option<i64>,
     pub created_at: i64,
+    /// A segment pair's shown steps `[segment_start, segment_end)`; absent: whole episodes.
+    pub segment_start: Option<i64>,
+    pub segment_end: Option<i64>,
 }
 
 const PAIR_SELECT: &str = "SELECT p.id, p.batch_id, p.traj_a, p.traj_b, p.seed, p.temperature, \
     p.wanted, p.taken, p.gold, p.repeat_of, p.ready, \
     (SELECT COUNT(*) FROM labels l WHERE l.pair_id = p.id AND l.undone_at IS NULL) AS labels, \
-    s.return_a, s.return_b, s.chosen_traj AS synthetic_chosen, p.created_at \
+    s.return_a, s.return_b, s.chosen_traj AS synthetic_chosen, p.created_at, \
+    p.segment_start, p.segment_end \
     FROM pairs p LEFT JOIN synthetic_labels s ON s.pair_id = p.id";
 
 pub async fn pair(pool: &SqlitePool, id: i64) -> Result<Option<PairRow>, StoreError> {
@@ -301,13 +309,16 @@ pub struct Unrendered {
     pub object_a: String,
     pub traj_b: i64,
     pub object_b: String,
+    /// A segment pair's shown steps.
+    pub segment_start: Option<i64>,
+    pub segment_end: Option<i64>,
 }
 
 /// Pairs that want human labels but have no videos yet, oldest first.
 pub async fn unrendered(pool: &SqlitePool, limit: i64) -> Result<Vec<Unrendered>, StoreError> {
     Ok(sqlx::query_as(
         "SELECT p.id AS pair, ta.id AS traj_a, ta.object AS object_a, tb.id AS traj_b, \
-         tb.object AS object_b FROM pairs p \
+         tb.object AS object_b, p.segment_start, p.segment_end FROM pairs p \
          JOIN trajectories ta ON ta.id = p.traj_a JOIN trajectories tb ON tb.id = p.traj_b \
          WHERE p.ready = 0 AND p.wanted > 0 ORDER BY p.id LIMIT ?1",
     )

@@ -765,6 +765,7 @@ mod tests {
                 seed: 0,
                 gold: false,
                 repeat: false,
+                segment: None,
             }],
         };
         crate::store::catalog::add_batch(&pool, &b).await.unwrap();

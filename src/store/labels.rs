@@ -103,6 +103,23 @@ pub struct Submission {
 pub struct AssignmentView {
     pub id: String,
     pub lease_until: i64,
+    /// A segment pair's shown steps `[segment_start, segment_end)` (the same on both sides).
+    pub segment_start: Option<i64>,
+    pub segment_end: Option<i64>,
+}
+
+/// The shown steps of the pair of assignment `public_id`.
+async fn segment_of(
+    conn: &mut SqliteConnection,
+    public_id: &str,
+) -> Result<(Option<i64>, Option<i64>), LabelError> {
+    Ok(sqlx::query_as(
+        "SELECT p.segment_start, p.segment_end FROM assignments a JOIN pairs p \
+         ON p.id = a.pair_id WHERE a.public_id = ?1",
+    )
+    .bind(public_id)
+    .fetch_one(&mut *conn)
+    .await?)
 }
 
 #[derive(Clone, Debug, Serialize, PartialEq)]
@@ -191,8 +208,9 @@ pub async fn lease(
     gap: RepeatGap,
 ) -> Result<Vec<AssignmentView>, LabelError> {
     let mut held: Vec<AssignmentView> = sqlx::query_as(
-        "SELECT public_id AS id, lease_until FROM assignments WHERE labeler_id = ?1 \
-         AND state = 'open' AND lease_until >= ?2 ORDER BY leased_at, assignments.id",
+        "SELECT a.public_id AS id, a.lease_until, p.segment_start, p.segment_end \
+         FROM assignments a JOIN pairs p ON p.id = a.pair_id WHERE a.labeler_id = ?1 \
+         AND a.state = 'open' AND a.lease_until >= ?2 ORDER BY a.leased_at, a.id",
     )
     .bind(labeler)
     .bind(now)
@@ -240,9 +258,12 @@ pub async fn lease(
         if claimed == 0 {
             break;
         }
+        let (segment_start, segment_end) = segment_of(&mut *conn, &id).await?;
         held.push(AssignmentView {
             id,
             lease_until: now + lease_ms,
+            segment_start,
+            segment_end,
         });
     }
     Ok(held)
@@ -382,9 +403,12 @@ pub async fn undo(
     .bind(last.assignment_id)
     .execute(&mut *conn)
     .await?;
+    let (segment_start, segment_end) = segment_of(&mut *conn, &last.public_id).await?;
     Ok(AssignmentView {
         id: last.public_id,
         lease_until: now + lease_ms,
+        segment_start,
+        segment_end,
     })
 }
 
@@ -453,6 +477,7 @@ pub(crate) mod tests {
                     seed: i as u64,
                     gold: false,
                     repeat: repeats,
+                    segment: None,
                 })
                 .collect(),
         };
@@ -729,7 +754,9 @@ pub(crate) mod tests {
             reopened,
             AssignmentView {
                 id: id.clone(),
-                lease_until: T0 + 100 + LEASE
+                lease_until: T0 + 100 + LEASE,
+                segment_start: None,
+                segment_end: None,
             }
         );
         assert_eq!(

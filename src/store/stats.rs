@@ -39,6 +39,20 @@ pub struct HumanLabel {
     pub synthetic_chosen: Option<i64>,
     pub return_a: f64,
     pub return_b: f64,
+    /// A segment pair's shown steps `[segment_start, segment_end)`.
+    pub segment_start: Option<i64>,
+    pub segment_end: Option<i64>,
+}
+
+/// `[start, end)` from a row's two nullable columns.
+fn segment_of(start: Option<i64>, end: Option<i64>) -> Option<[usize; 2]> {
+    Some([start? as usize, end? as usize])
+}
+
+impl HumanLabel {
+    pub fn segment(&self) -> Option<[usize; 2]> {
+        segment_of(self.segment_start, self.segment_end)
+    }
 }
 
 pub async fn human_labels(
@@ -59,7 +73,7 @@ pub async fn human_labels_page(
         "SELECT l.id, l.pair_id, lb.name AS labeler, l.choice, l.left_is, l.chosen_traj, l.key, \
          l.decision_ms, l.created_at, p.traj_a, p.traj_b, ta.object AS object_a, \
          tb.object AS object_b, p.gold, p.repeat_of, s.chosen_traj AS synthetic_chosen, \
-         s.return_a, s.return_b \
+         s.return_a, s.return_b, p.segment_start, p.segment_end \
          FROM labels l JOIN labelers lb ON lb.id = l.labeler_id JOIN pairs p ON p.id = l.pair_id \
          JOIN trajectories ta ON ta.id = p.traj_a JOIN trajectories tb ON tb.id = p.traj_b \
          JOIN synthetic_labels s ON s.pair_id = p.id WHERE l.undone_at IS NULL",
@@ -95,6 +109,14 @@ pub struct SyntheticLabel {
     pub return_a: f64,
     pub return_b: f64,
     pub created_at: i64,
+    pub segment_start: Option<i64>,
+    pub segment_end: Option<i64>,
+}
+
+impl SyntheticLabel {
+    pub fn segment(&self) -> Option<[usize; 2]> {
+        segment_of(self.segment_start, self.segment_end)
+    }
 }
 
 /// Synthetic labels of original pairs (repeats would only duplicate them).
@@ -104,7 +126,8 @@ pub async fn synthetic_labels(
 ) -> Result<Vec<SyntheticLabel>, StoreError> {
     let mut q: QueryBuilder<Sqlite> = QueryBuilder::new(
         "SELECT s.pair_id, p.traj_a, p.traj_b, ta.object AS object_a, tb.object AS object_b, \
-         s.chosen_traj, s.return_a, s.return_b, s.created_at FROM synthetic_labels s JOIN pairs p ON p.id = s.pair_id \
+         s.chosen_traj, s.return_a, s.return_b, s.created_at, p.segment_start, p.segment_end \
+         FROM synthetic_labels s JOIN pairs p ON p.id = s.pair_id \
          JOIN trajectories ta ON ta.id = p.traj_a JOIN trajectories tb ON tb.id = p.traj_b \
          WHERE p.repeat_of IS NULL",
     );

@@ -180,6 +180,10 @@ struct Shown {
     lease_until: i64,
     left: Media,
     right: Media,
+    /// A segment pair: the steps `[start, end)` of both episodes the clips show (each clip
+    /// ends early where its episode did); absent: whole episodes.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    segment: Option<[i64; 2]>,
 }
 
 impl From<AssignmentView> for Shown {
@@ -191,6 +195,7 @@ impl From<AssignmentView> for Shown {
         Shown {
             left: m("left"),
             right: m("right"),
+            segment: a.segment_start.zip(a.segment_end).map(|(s, e)| [s, e]),
             id: a.id,
             lease_until: a.lease_until,
         }

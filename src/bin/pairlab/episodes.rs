@@ -190,7 +190,7 @@ impl Render {
             .file_stem()
             .map_or_else(|| "traj".into(), |s| s.to_string_lossy().into_owned())
             + "-";
-        let videos = render_all(&trajs, &out, &prefix, choice, threads, &|n| {
+        let videos = render_all(&trajs, None, &out, &prefix, choice, threads, &|n| {
             bar.set_position(n as u64)
         })
         .with_context(|| format!("rendering {}", trajectories.display()))?;

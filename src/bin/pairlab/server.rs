@@ -48,6 +48,15 @@ pub enum PairsCmd {
         /// without the injected noise's own control cost).
         #[arg(long, default_value = "return")]
         score: Score,
+        /// Segment labeling: show each pair as clips of this many steps, one window of the
+        /// same steps from both trajectories (the synthetic label compares those steps' rewards;
+        /// DPO counts only those steps). Default: whole episodes.
+        #[arg(long, value_name = "STEPS")]
+        segment: Option<usize>,
+        /// The segment's first step (moved back where the window would not fit the shorter
+        /// trajectory). Default: drawn per pair, seeded by --seed.
+        #[arg(long, value_name = "STEP", requires = "segment")]
+        segment_start: Option<usize>,
         /// Video size in pixels (default: the preset's, 480x480).
         #[arg(long)]
         width: Option<u32>,
@@ -230,6 +239,8 @@ pub fn pairs(cmd: PairsCmd) -> anyhow::Result<()> {
         camera,
         preset,
         score,
+        segment,
+        segment_start,
         width,
         height,
         threads,
@@ -257,6 +268,10 @@ pub fn pairs(cmd: PairsCmd) -> anyhow::Result<()> {
         repeat_fraction,
         seed,
         score,
+        segment: segment.map(|steps| pairlab::data::segment::SegmentSpec {
+            steps,
+            start: segment_start,
+        }),
     };
     let t0 = std::time::Instant::now();
     let batch = prepare(&objects, &cfg, &|n| {
