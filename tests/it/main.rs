@@ -15,5 +15,6 @@ mod render;
 mod rollout_cli;
 mod router;
 mod sac;
+mod segments;
 mod server;
 mod video;

@@ -1,0 +1,222 @@
+//! Segment labeling with the real binary and server: `pairs add --segment` cuts one window of
+//! steps per pair, renders only those steps, the labeler is shown clips of them (and told
+//! which steps), the synthetic label compares their rewards, every export view says which
+//! steps were shown (the array views hold only those), a DPO job trains on the labels, and a
+//! `generate_pairs` job cuts segments too. Bad segment requests are refused by name.
+
+use std::path::Path;
+use std::process::Command;
+
+use serde_json::{Value, json};
+
+use crate::common::*;
+use crate::jobs::{launch, small_base};
+
+const STEPS: usize = 20;
+
+fn frames(video: &Path) -> usize {
+    let o = Command::new("ffprobe")
+        .args(["-v", "error", "-count_frames", "-select_streams", "v:0"])
+        .args(["-show_entries", "stream=nb_read_frames", "-of", "csv=p=0"])
+        .arg(video)
+        .output()
+        .expect("ffprobe (make setup installs ffmpeg)");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    String::from_utf8_lossy(&o.stdout).trim().parse().unwrap()
+}
+
+/// The rewards of the rollout file's line `i`.
+fn rewards(lines: &[Value], i: usize) -> Vec<f64> {
+    lines[i]["rewards"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r.as_f64().unwrap())
+        .collect()
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn a_segment_project_is_labeled_on_clips_of_the_shown_steps_exported_and_trained() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    let rollouts = template_rollouts();
+    let add = |extra: &[&str]| {
+        let mut args = vec![
+            "pairs",
+            "add",
+            "--data",
+            data.to_str().unwrap(),
+            "--trajectories",
+            rollouts.to_str().unwrap(),
+            "--repeat-fraction",
+            "0",
+        ];
+        args.extend_from_slice(extra);
+        pairlab(&args)
+    };
+    // Refused, by name, with nothing recorded.
+    for (extra, says) in [
+        (&["--segment", "0"][..], "at least 1 step"),
+        (&["--segment", "5", "--score", "task"][..], "whole episodes"),
+        (&["--segment-start", "3"][..], "--segment"),
+    ] {
+        let o = add(extra);
+        assert!(!o.status.success(), "{extra:?}");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(err.contains(says), "{extra:?}: {err}");
+    }
+    ok(add(&["--segment", &STEPS.to_string(), "--seed", "3"]));
+
+    let server = start(&data, &[]);
+    let b = &server.base;
+    let (_, pairs) = api_get(b, "/api/v1/pairs").await;
+    let pairs = pairs["items"].as_array().unwrap().clone();
+    assert_eq!(pairs.len(), PAIRS);
+    let lines: Vec<Value> = std::fs::read_to_string(&rollouts)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let mut starts = std::collections::BTreeSet::new();
+    for (k, p) in pairs.iter().enumerate() {
+        let (s, e) = (
+            p["segment_start"].as_u64().unwrap() as usize,
+            p["segment_end"].as_u64().unwrap() as usize,
+        );
+        assert_eq!(e - s, STEPS, "{p}");
+        assert!(e <= 100, "Pusher episodes have 100 steps: {p}");
+        starts.insert(s);
+        // The synthetic label compares the rewards of the shown steps.
+        let (ra, rb) = (
+            rewards(&lines, 2 * k)[s..e].iter().sum::<f64>(),
+            rewards(&lines, 2 * k + 1)[s..e].iter().sum::<f64>(),
+        );
+        let want = if ra > rb { &p["traj_a"] } else { &p["traj_b"] };
+        assert_eq!(&p["synthetic_chosen"], want, "pair {k}: {ra} vs {rb}");
+    }
+    assert!(starts.len() > 1, "windows are drawn per pair: {starts:?}");
+
+    // The labeler sees clips of the window's states and is told which steps they are.
+    let lab = Labeler::join(b, &new_labeler(b, "ann").await).await;
+    let mut answered = 0;
+    loop {
+        let held = lab.queue().await;
+        let Some(a) = held.first() else { break };
+        let seg = a["segment"].as_array().expect("the shown steps").clone();
+        let (s, e) = (seg[0].as_u64().unwrap(), seg[1].as_u64().unwrap());
+        assert!(
+            pairs
+                .iter()
+                .any(|p| p["segment_start"] == s && p["segment_end"] == e),
+            "{a}"
+        );
+        for side in ["left", "right"] {
+            let bytes = lab
+                .client
+                .get(format!("{b}{}", a[side]["video"].as_str().unwrap()))
+                .header("cookie", &lab.cookie)
+                .send()
+                .await
+                .unwrap()
+                .bytes()
+                .await
+                .unwrap();
+            let f = dir.path().join(format!("clip-{answered}-{side}.mp4"));
+            std::fs::write(&f, &bytes).unwrap();
+            assert_eq!(frames(&f), STEPS + 1, "states s..=e of a full window");
+        }
+        let (st, v) = lab.answer(a["id"].as_str().unwrap(), "left").await;
+        assert_eq!(st, 200, "{v}");
+        answered += 1;
+    }
+    assert_eq!(answered, PAIRS);
+
+    // Every view says which steps were shown; the array views hold only those.
+    let window_of = |pair_id: &Value| {
+        let id: i64 = pair_id.as_str().unwrap().parse().unwrap();
+        let p = pairs.iter().find(|p| p["id"] == id).unwrap();
+        json!([p["segment_start"], p["segment_end"]])
+    };
+    let own = export(b, "format=pairlab&source=both").await;
+    assert_eq!(own.len(), 2 * PAIRS, "human and synthetic records");
+    for r in &own {
+        assert_eq!(r["segment"], window_of(&r["pair_id"]), "{}", r["pair_id"]);
+        // The whole trajectories travel (a GRU needs the steps before the window).
+        assert_eq!(
+            r["chosen"]["trajectory"]["actions"].as_array().unwrap().len(),
+            100
+        );
+    }
+    for r in export(b, "format=chosen-rejected&source=human").await {
+        assert_eq!(r["segment"], window_of(&r["pair_id"]));
+        for side in ["chosen", "rejected"] {
+            assert_eq!(r[side]["actions"].as_array().unwrap().len(), STEPS);
+            assert_eq!(r[side]["observations"].as_array().unwrap().len(), STEPS + 1);
+            assert_eq!(r[side]["rewards"].as_array().unwrap().len(), STEPS);
+        }
+    }
+    for r in export(b, "format=soft&source=human").await {
+        assert_eq!(r["segment"], window_of(&r["pair_id"]));
+        assert_eq!(r["fragment1"]["acts"].as_array().unwrap().len(), STEPS);
+    }
+
+    // DPO on the human labels of the clips.
+    let base = small_base(dir.path());
+    let id = launch(
+        b,
+        "train_dpo",
+        json!({"base": base, "labels": "human", "epochs": 2, "lr": 1e-3, "eval_episodes": 2, "final_eval_episodes": 2}),
+    )
+    .await;
+    let v = wait_job(b, id, 180).await;
+    assert_eq!(v["job"]["state"], "succeeded", "{v}");
+    let loss: Vec<f64> = v["job"]["metrics"]["series"]["train_loss"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x[1].as_f64().unwrap())
+        .collect();
+    assert!(loss[2] < loss[0], "DPO learns from the clips' labels: {loss:?}");
+    // What the job trained on names the shown steps.
+    let prefs = std::fs::read_to_string(data.join(format!("jobs/{id}/preferences.jsonl"))).unwrap();
+    let records: Vec<Value> = prefs.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(records.len(), PAIRS);
+    for r in &records {
+        assert_eq!(r["segment"], window_of(&r["pair_id"]));
+    }
+
+    // A generate-pairs job cuts segments as asked, and refuses what it cannot cut.
+    for (params, says) in [
+        (json!({"segment": 0}), "segment 0"),
+        (json!({"segment_start": 4}), "segment_start needs segment"),
+        (json!({"segment": 101}), "1 to 100 steps"),
+    ] {
+        let (s, v) = api_post(
+            b,
+            "/api/v1/jobs",
+            json!({"kind": "generate_pairs", "params": params}),
+        )
+        .await;
+        assert_eq!(s, 422, "{params}: {v}");
+        assert!(
+            v["error"]["message"].as_str().unwrap().contains(says),
+            "{params}: {v}"
+        );
+    }
+    let id = launch(
+        b,
+        "generate_pairs",
+        json!({"pairs": 2, "segment": 10, "segment_start": 95, "repeat_fraction": 0.0}),
+    )
+    .await;
+    let v = wait_job(b, id, 120).await;
+    assert_eq!(v["job"]["state"], "succeeded", "{v}");
+    let (_, all) = api_get(b, "/api/v1/pairs").await;
+    let new: Vec<&Value> = all["items"].as_array().unwrap()[PAIRS..].iter().collect();
+    assert_eq!(new.len(), 2);
+    for p in new {
+        // A start past where the window fits is moved back: [90, 100).
+        assert_eq!((&p["segment_start"], &p["segment_end"]), (&json!(90), &json!(100)));
+        assert_eq!(p["ready"], true);
+    }
+}
