@@ -201,8 +201,16 @@ fn main() {
                 width: None,
                 height: None,
             };
-            let vids =
-                render_all(&pair, None, &dir.path().join("pair"), "p", choice, cores, &|_| {}).unwrap();
+            let vids = render_all(
+                &pair,
+                None,
+                &dir.path().join("pair"),
+                "p",
+                choice,
+                cores,
+                &|_| {},
+            )
+            .unwrap();
             let pair_s = t0.elapsed().as_secs_f64();
             assert!(vids.iter().all(|v| v.frames == len + 1));
             println!(

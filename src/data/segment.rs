@@ -35,7 +35,12 @@ impl SegmentSpec {
 
     /// The window `[start, end)` of a pair whose trajectories have `len_a` and `len_b` steps;
     /// `draw(n)` returns a uniform integer in `0..n` (the caller's seeded generator).
-    pub fn window(&self, len_a: usize, len_b: usize, draw: impl FnOnce(usize) -> usize) -> [usize; 2] {
+    pub fn window(
+        &self,
+        len_a: usize,
+        len_b: usize,
+        draw: impl FnOnce(usize) -> usize,
+    ) -> [usize; 2] {
         let shorter = len_a.min(len_b);
         let longer = len_a.max(len_b);
         let room = shorter.saturating_sub(self.steps);

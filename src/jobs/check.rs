@@ -6,8 +6,8 @@ use std::path::Path;
 
 use super::limits;
 use super::spec::{ActiveMode, JobSpec};
-use crate::rollout::PolicyChoice;
 use crate::data::prefs::Score;
+use crate::rollout::PolicyChoice;
 use crate::sim::EnvSpec;
 
 impl JobSpec {

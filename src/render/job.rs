@@ -79,7 +79,14 @@ pub fn render_trajectory(
         None => 0..traj.qpos.len(),
     };
     let (first, n) = (states.start, states.len());
-    for (t, (qpos, qvel)) in traj.qpos.iter().zip(&traj.qvel).enumerate().skip(first).take(n) {
+    for (t, (qpos, qvel)) in traj
+        .qpos
+        .iter()
+        .zip(&traj.qvel)
+        .enumerate()
+        .skip(first)
+        .take(n)
+    {
         let state = PhysicsState {
             qpos: qpos.clone(),
             qvel: qvel.clone(),

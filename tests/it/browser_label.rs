@@ -235,3 +235,76 @@ async fn the_admin_page_launches_a_job_and_its_progress_bar_moves() {
     assert_eq!(jobs[0]["kind"], "generate_pairs");
     assert_eq!(jobs[0]["params"]["pairs"], 2);
 }
+
+#[tokio::test(flavor = "multi_thread")]
+async fn a_segment_project_is_labeled_in_chromium_and_trained() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    ok(pairlab(&[
+        "pairs",
+        "add",
+        "--data",
+        data.to_str().unwrap(),
+        "--trajectories",
+        template_rollouts().to_str().unwrap(),
+        "--repeat-fraction",
+        "0",
+        "--segment",
+        "10",
+    ]));
+    let server = start(&data, &[]);
+    let base = server.base.clone();
+    let invite = new_labeler(&base, "cy").await;
+    let mut args = vec![base, invite];
+    args.extend(screenshot("label-segment.png"));
+    let r = node("label_segment.mjs", args).await;
+    assert_eq!(r["errors"], serde_json::json!([]), "{r}");
+    let shown = r["shown"].as_array().unwrap();
+    assert_eq!(shown.len(), PAIRS, "{r}");
+    // ("to go" comes from counts up to 2 s old.)
+    assert!(
+        r["progress"]
+            .as_str()
+            .unwrap()
+            .starts_with(&format!("{PAIRS} done")),
+        "{r}"
+    );
+    let b = &server.base;
+    let exported = export(b, "format=pairlab").await;
+    assert_eq!(exported.len(), PAIRS);
+    for (s, rec) in shown.iter().zip(&exported) {
+        // The page says which steps the clips show, and they are 11 states (10 steps) at 20 fps.
+        let w = &rec["segment"];
+        let (from, to) = (w[0].as_u64().unwrap(), w[1].as_u64().unwrap());
+        assert_eq!(to - from, 10, "{rec}");
+        assert_eq!(s["hidden"], false, "{s}");
+        let text = s["text"].as_str().unwrap();
+        assert!(
+            text.contains(&format!("steps {from}–{to}")),
+            "{text} for {w}"
+        );
+        for d in s["durations"].as_array().unwrap() {
+            assert!((d.as_f64().unwrap() - 0.55).abs() < 0.03, "{s}");
+        }
+        // What was pressed is what was stored.
+        let chosen_left = rec["shown_left"] == "chosen";
+        assert_eq!(chosen_left, s["key"] == "1", "{s} {}", rec["shown_left"]);
+    }
+    let base_policy = crate::jobs::small_base(dir.path());
+    let id = crate::jobs::launch(
+        b,
+        "train_dpo",
+        serde_json::json!({"base": base_policy, "epochs": 1, "eval_episodes": 2, "final_eval_episodes": 2}),
+    )
+    .await;
+    let v = wait_job(b, id, 180).await;
+    assert_eq!(v["job"]["state"], "succeeded", "{v}");
+    assert!(
+        v["logs"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|l| l["line"].as_str().unwrap().contains("4 preference records")),
+        "{v}"
+    );
+}

@@ -143,7 +143,10 @@ async fn a_segment_project_is_labeled_on_clips_of_the_shown_steps_exported_and_t
         assert_eq!(r["segment"], window_of(&r["pair_id"]), "{}", r["pair_id"]);
         // The whole trajectories travel (a GRU needs the steps before the window).
         assert_eq!(
-            r["chosen"]["trajectory"]["actions"].as_array().unwrap().len(),
+            r["chosen"]["trajectory"]["actions"]
+                .as_array()
+                .unwrap()
+                .len(),
             100
         );
     }
@@ -176,10 +179,16 @@ async fn a_segment_project_is_labeled_on_clips_of_the_shown_steps_exported_and_t
         .iter()
         .map(|x| x[1].as_f64().unwrap())
         .collect();
-    assert!(loss[2] < loss[0], "DPO learns from the clips' labels: {loss:?}");
+    assert!(
+        loss[2] < loss[0],
+        "DPO learns from the clips' labels: {loss:?}"
+    );
     // What the job trained on names the shown steps.
     let prefs = std::fs::read_to_string(data.join(format!("jobs/{id}/preferences.jsonl"))).unwrap();
-    let records: Vec<Value> = prefs.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let records: Vec<Value> = prefs
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
     assert_eq!(records.len(), PAIRS);
     for r in &records {
         assert_eq!(r["segment"], window_of(&r["pair_id"]));
@@ -216,7 +225,10 @@ async fn a_segment_project_is_labeled_on_clips_of_the_shown_steps_exported_and_t
     assert_eq!(new.len(), 2);
     for p in new {
         // A start past where the window fits is moved back: [90, 100).
-        assert_eq!((&p["segment_start"], &p["segment_end"]), (&json!(90), &json!(100)));
+        assert_eq!(
+            (&p["segment_start"], &p["segment_end"]),
+            (&json!(90), &json!(100))
+        );
         assert_eq!(p["ready"], true);
     }
 }
