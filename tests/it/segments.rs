@@ -231,4 +231,29 @@ async fn a_segment_project_is_labeled_on_clips_of_the_shown_steps_exported_and_t
         );
         assert_eq!(p["ready"], true);
     }
+
+    // Pairs rendered later (by a render_pairs job) get clips of their window too.
+    let id = launch(
+        b,
+        "generate_pairs",
+        json!({"pairs": 1, "segment": 7, "render": false, "seed": 9, "repeat_fraction": 0.0}),
+    )
+    .await;
+    assert_eq!(wait_job(b, id, 120).await["job"]["state"], "succeeded");
+    let id = launch(b, "render_pairs", json!({})).await;
+    assert_eq!(wait_job(b, id, 120).await["job"]["state"], "succeeded");
+    let (_, all) = api_get(b, "/api/v1/pairs").await;
+    let p = all["items"].as_array().unwrap().last().unwrap().clone();
+    assert_eq!(p["ready"], true, "{p}");
+    let (s, e) = (
+        p["segment_start"].as_u64().unwrap(),
+        p["segment_end"].as_u64().unwrap(),
+    );
+    assert_eq!(e - s, 7);
+    for t in [&p["traj_a"], &p["traj_b"]] {
+        let (_, t) = api_get(b, &format!("/api/v1/trajectories/{t}")).await;
+        let video = t["video"].as_str().unwrap();
+        let file = data.join(format!("objects/{}/{video}.mp4", &video[..2]));
+        assert_eq!(frames(&file), 8, "{}", file.display());
+    }
 }
