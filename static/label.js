@@ -235,8 +235,11 @@
   document.addEventListener("keydown", (ev) => {
     if (ev.ctrlKey || ev.metaKey || ev.altKey || ev.repeat) return;
     const k = ev.key;
-    // While the shortcut overlay is open, keys do not answer (Esc closes it, as does `?`).
+    // While the shortcut overlay or the instructions are open, keys do not answer (Esc closes
+    // them, as do `?` and `i`).
     if ($("help").open) { if (k === "?") { ev.preventDefault(); toggleHelp(); } return; }
+    if (instructions && instructions.open) { if (k === "i") { ev.preventDefault(); toggleInstructions(); } return; }
+    if (k === "i" && instructions) { ev.preventDefault(); toggleInstructions(); return; }
     if (keys[k]) { ev.preventDefault(); answer(keys[k][0], keys[k][1]); }
     else if (k === "u" || k === "Backspace") { ev.preventDefault(); undo(); }
     else if (k === " ") { ev.preventDefault(); playing() ? pause() : play(); }
@@ -255,6 +258,24 @@
     if (d.open) d.close(); else { d.showModal(); $("help-close").focus(); }
   }
   $("help-button").onclick = () => toggleHelp();
+
+  // The project's instructions and example clips: shown on a labeler's first visit (per
+  // project, remembered in this browser) and on `i`.
+  const instructions = $("instructions");
+  function toggleInstructions() {
+    if (instructions.open) { instructions.close(); return; }
+    instructions.showModal();
+    instructions.querySelectorAll("video").forEach((v) => { v.play().catch(() => {}); });
+    $("instructions-close").focus();
+  }
+  if (instructions) {
+    $("instructions-button").onclick = () => toggleInstructions();
+    instructions.addEventListener("close", () => instructions.querySelectorAll("video").forEach((v) => v.pause()));
+    const seen = `pairlab.instructions-seen.${document.querySelector('meta[name="project"]').content}`;
+    let first = true;
+    try { first = !localStorage.getItem(seen); localStorage.setItem(seen, "1"); } catch (e) { /* storage off: show each visit */ }
+    if (first) toggleInstructions();
+  }
   $("step-back").onclick = () => step(-1);
   $("step-forward").onclick = () => step(1);
 

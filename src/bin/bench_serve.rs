@@ -215,6 +215,8 @@ async fn make_project(dir: &Path, a: &Args) -> (Vec<(String, String)>, String) {
             seed: 0,
             score: Default::default(),
             segment: None,
+            project_id: 1,
+            project_env: None,
         },
         &|_| {},
     )
@@ -238,7 +240,7 @@ async fn make_project(dir: &Path, a: &Args) -> (Vec<(String, String)>, String) {
     let mut sessions = Vec::new();
     for i in 0..a.labelers {
         let made =
-            auth::create_labeler(&store.write, &format!("bench-{i:03}"), auth::INVITE_TTL_MS)
+            auth::create_labeler(&store.write, &format!("bench-{i:03}"), auth::INVITE_TTL_MS, 1)
                 .await
                 .unwrap();
         let (secret, s) = auth::open_session(&store.write, &made.invite, 3_600_000)

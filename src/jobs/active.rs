@@ -85,7 +85,7 @@ pub(super) fn active_learning(ctx: &Ctx, a: &ActiveLearning) -> Result<(), JobEn
     let stored = if a.mode == ActiveMode::Iterative && a.on_policy {
         Vec::new()
     } else {
-        preferences(ctx, a.labels, None, None)?
+        preferences(ctx, a.labels, None, None, None)?
     };
     // The base on the final seeds, once: every point is paired with it.
     let base_eval = evaluate(

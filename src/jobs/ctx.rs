@@ -269,13 +269,19 @@ pub(super) fn preferences(
     labels: Sources,
     labeler: Option<String>,
     min_agreement: Option<f64>,
+    project: Option<&str>,
 ) -> Result<Vec<crate::data::prefs::LoadedPair>, JobEnd> {
+    let project = match project {
+        Some(name) => Some(ctx.db(crate::store::projects::named(&ctx.store.read, name))?),
+        None => None,
+    };
     let sel = Selection {
         sources: labels,
         filter: LabelFilter {
             labeler,
             since: None,
             until: None,
+            project: project.as_ref().map(|p| p.id),
         },
         min_agreement,
     };
@@ -294,8 +300,20 @@ pub(super) fn preferences(
         None,
         &format!("{n} preference records"),
     )?;
-    ctx.log(format!("{n} preference records (labels: {which})"));
-    Ok(load_pairs(&prefs)?)
+    let of = project.map_or(String::new(), |p| format!(" of project {:?}", p.name));
+    ctx.log(format!("{n} preference records{of} (labels: {which})"));
+    let pairs = load_pairs(&prefs)?;
+    // One env: a base policy cannot train on another env's trajectories.
+    let mut envs: Vec<String> = pairs.iter().map(|p| p.chosen.env_id.to_string()).collect();
+    envs.sort();
+    envs.dedup();
+    if envs.len() > 1 {
+        return Err(JobEnd::Failed(format!(
+            "the labels{of} hold pairs of several envs ({}); name a project of one env",
+            envs.join(", ")
+        )));
+    }
+    Ok(pairs)
 }
 
 /// Evaluates a fine-tuned checkpoint and its base (deterministic, the same seeds `seed..`) for

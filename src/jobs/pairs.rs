@@ -15,6 +15,18 @@ use crate::store::catalog;
 
 pub(super) fn generate_pairs(ctx: &Ctx, g: &GeneratePairs) -> Result<(), JobEnd> {
     let env = g.env;
+    let project = ctx.db(crate::store::projects::named(
+        &ctx.store.read,
+        g.project
+            .as_deref()
+            .unwrap_or(crate::store::projects::DEFAULT),
+    ))?;
+    if let Some(e) = project.env_id.as_deref().filter(|e| *e != env.as_str()) {
+        return Err(JobEnd::Failed(format!(
+            "project {:?} is for {e}, not {env}",
+            project.name
+        )));
+    }
     let episodes = 2 * g.pairs;
     let file = ctx.dir.join("pairs.parquet");
     let config = RolloutConfig {
@@ -53,6 +65,8 @@ pub(super) fn generate_pairs(ctx: &Ctx, g: &GeneratePairs) -> Result<(), JobEnd>
         seed: g.seed,
         score: g.score,
         segment: g.segment_spec(),
+        project_id: project.id,
+        project_env: project.env_id.clone(),
     };
     let batch = prepare(&ctx.objects, &add, &|n| {
         let _ = ctx.progress(0.3 + 0.65 * n as f64 / episodes as f64, "render");

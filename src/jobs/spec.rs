@@ -84,6 +84,8 @@ pub struct GeneratePairs {
     pub segment: Option<usize>,
     /// The segment's first step; absent: drawn per pair (`pairs add --segment-start`).
     pub segment_start: Option<usize>,
+    /// The project the pairs join (`pairs add --project`); absent: `default`.
+    pub project: Option<String>,
 }
 
 impl GeneratePairs {
@@ -112,6 +114,7 @@ impl Default for GeneratePairs {
             score: Score::Return,
             segment: None,
             segment_start: None,
+            project: None,
         }
     }
 }
@@ -130,6 +133,8 @@ pub struct TrainDpo {
     pub min_agreement: Option<f64>,
     /// Only this labeler's labels.
     pub labeler: Option<String>,
+    /// Only this project's labels; absent: every project's (which must then be of one env).
+    pub project: Option<String>,
     #[serde(flatten)]
     pub final_eval: FinalEval,
 }
@@ -229,6 +234,8 @@ pub struct DpoSearch {
     pub variant: Variant,
     pub labels: Sources,
     pub min_agreement: Option<f64>,
+    /// Only this project's labels.
+    pub project: Option<String>,
     #[serde(flatten)]
     pub space: SearchSpace,
     /// Epochs per trial (the paper's 10); every epoch, 0 included, is a candidate, so the
@@ -251,6 +258,7 @@ impl Default for DpoSearch {
             variant: d.variant,
             labels: Sources::Human,
             min_agreement: None,
+            project: None,
             space: SearchSpace::default(),
             epochs: d.epochs,
             loss: d.loss,

@@ -19,7 +19,13 @@ use crate::learn::search::search;
 use crate::sim::EnvSpec;
 
 pub(super) fn dpo(ctx: &Ctx, t: &TrainDpo) -> Result<(), JobEnd> {
-    let pairs = preferences(ctx, t.labels, t.labeler.clone(), t.min_agreement)?;
+    let pairs = preferences(
+        ctx,
+        t.labels,
+        t.labeler.clone(),
+        t.min_agreement,
+        t.project.as_deref(),
+    )?;
     let config = &t.dpo;
     let base = canonical(&t.base);
     let r = train_dpo(Path::new(&base), &pairs, config, None, |e| {
@@ -71,7 +77,7 @@ pub(super) fn dpo(ctx: &Ctx, t: &TrainDpo) -> Result<(), JobEnd> {
 }
 
 pub(super) fn dpo_search(ctx: &Ctx, s: &DpoSearch) -> Result<(), JobEnd> {
-    let pairs = preferences(ctx, s.labels, None, s.min_agreement)?;
+    let pairs = preferences(ctx, s.labels, None, s.min_agreement, s.project.as_deref())?;
     let base = canonical(&s.base);
     let total = s.space.total();
     let epochs = s.epochs;

@@ -38,6 +38,11 @@ pub struct AddPairs {
     pub score: Score,
     /// Label clips of a window of steps, not whole episodes.
     pub segment: Option<SegmentSpec>,
+    /// The project the batch joins (`store::projects`).
+    pub project_id: i64,
+    /// That project's env, where it has one: a file of another env is refused before any
+    /// rendering.
+    pub project_env: Option<String>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -94,6 +99,12 @@ pub fn prepare(
         )));
     }
     let first = &trajs[0];
+    if let Some(env) = cfg.project_env.as_deref().filter(|e| *e != first.env_id.as_str()) {
+        return Err(input(format!(
+            "holds {} pairs; the project is for {env}",
+            first.env_id
+        )));
+    }
     for (k, pair) in trajs.chunks(2).enumerate() {
         let (a, b) = (&pair[0], &pair[1]);
         if a.spec() != first.spec() || b.spec() != first.spec() {
@@ -197,6 +208,7 @@ pub fn prepare(
         })
         .collect();
     Ok(NewBatch {
+        project_id: cfg.project_id,
         env_id: first.env_id.to_string(),
         policy: first.policy.clone(),
         policy_config: policy_config(&first.policy),
@@ -206,6 +218,48 @@ pub fn prepare(
         trajectories: out,
         pairs,
     })
+}
+
+/// Renders line `index` of the trajectory file `path` as a project's example clip (the
+/// labeling camera and preset) and stores video and poster; returns their object ids. `env`:
+/// the project's env, which the trajectory must be of.
+pub fn prepare_example(
+    objects: &Objects,
+    path: &Path,
+    index: usize,
+    env: Option<&str>,
+) -> Result<(String, String), IngestError> {
+    let input = |problem: String| IngestError::Input {
+        path: path.to_path_buf(),
+        problem,
+    };
+    let mut trajs = read_file(path)?;
+    let n = trajs.len();
+    if index >= n {
+        return Err(input(format!("holds {n} trajectories, no index {index}")));
+    }
+    let t = trajs.swap_remove(index);
+    if let Some(env) = env.filter(|e| *e != t.env_id.as_str()) {
+        return Err(input(format!(
+            "trajectory {index} is of {}; the project is for {env}",
+            t.env_id
+        )));
+    }
+    let dir = tempfile::tempdir_in(objects.root().join("tmp"))
+        .map_err(|e| input(format!("a temporary render folder in the data dir: {e}")))?;
+    let r = render_all(
+        std::slice::from_ref(&t),
+        None,
+        dir.path(),
+        "example",
+        RenderChoice::default(),
+        1,
+        &|_| {},
+    )?;
+    Ok((
+        objects.put_file(&r[0].video, "mp4")?,
+        objects.put_file(&r[0].poster, "png")?,
+    ))
 }
 
 /// The `ceil(fraction * n)` pairs with the largest (non-zero) return gaps.

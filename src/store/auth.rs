@@ -191,6 +191,8 @@ pub struct Labeler {
     pub name: String,
     pub created_at: i64,
     pub disabled: bool,
+    /// The project whose pairs they label.
+    pub project_id: i64,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -231,22 +233,25 @@ pub const INVITE_TTL_MS: i64 = 7 * 24 * 3600 * 1000;
 /// Sessions a labeler keeps at most (a new one pushes out the oldest).
 pub const SESSIONS_PER_LABELER: i64 = 10;
 
+/// Creates a labeler of project `project` (who is given only its pairs).
 pub async fn create_labeler(
     pool: &SqlitePool,
     name: &str,
     invite_ttl_ms: i64,
+    project: i64,
 ) -> Result<NewLabeler, StoreError> {
     let name = checked_name("a labeler's name", name)?;
     let invite = new_secret();
     let now = now_ms();
     let id: Result<i64, sqlx::Error> = sqlx::query_scalar(
-        "INSERT INTO labelers (name, invite_hash, created_at, invite_expires_at) \
-         VALUES (?1, ?2, ?3, ?4) RETURNING id",
+        "INSERT INTO labelers (name, invite_hash, created_at, invite_expires_at, project_id) \
+         VALUES (?1, ?2, ?3, ?4, ?5) RETURNING id",
     )
     .bind(name)
     .bind(token_hash(&invite))
     .bind(now)
     .bind(now + invite_ttl_ms)
+    .bind(project)
     .fetch_one(pool)
     .await;
     let id = match id {
@@ -263,6 +268,7 @@ pub async fn create_labeler(
             name: name.to_string(),
             created_at: now,
             disabled: false,
+            project_id: project,
         },
         invite,
     })
@@ -270,8 +276,8 @@ pub async fn create_labeler(
 
 pub async fn labelers(pool: &SqlitePool) -> Result<Vec<Labeler>, StoreError> {
     Ok(sqlx::query_as(
-        "SELECT id, name, created_at, disabled_at IS NOT NULL AS disabled FROM labelers \
-         ORDER BY id",
+        "SELECT id, name, created_at, disabled_at IS NOT NULL AS disabled, project_id \
+         FROM labelers ORDER BY id",
     )
     .fetch_all(pool)
     .await?)
@@ -282,6 +288,8 @@ pub async fn labelers(pool: &SqlitePool) -> Result<Vec<Labeler>, StoreError> {
 pub struct Session {
     pub labeler: i64,
     pub name: String,
+    /// The labeler's project.
+    pub project: i64,
     pub csrf: String,
     /// When it expires (ms since the epoch).
     pub expires_at: i64,
@@ -293,6 +301,7 @@ struct Invited {
     id: i64,
     name: String,
     invite_hash: Vec<u8>,
+    project_id: i64,
 }
 
 /// Opens a session for the invite's labeler; returns the cookie secret and the session.
@@ -303,7 +312,8 @@ pub async fn open_session(
 ) -> Result<Option<(String, Session)>, StoreError> {
     let hash = token_hash(invite);
     let row: Option<Invited> = sqlx::query_as(
-        "SELECT id, name, invite_hash FROM labelers WHERE invite_hash = ?1 AND disabled_at IS NULL \
+        "SELECT id, name, invite_hash, project_id FROM labelers WHERE invite_hash = ?1 \
+         AND disabled_at IS NULL \
          AND (invite_expires_at IS NULL OR invite_expires_at > ?2)",
     )
     .bind(&hash)
@@ -346,6 +356,7 @@ pub async fn open_session(
         Session {
             labeler: r.id,
             name: r.name,
+            project: r.project_id,
             csrf,
             expires_at: now + ttl_ms,
         },
@@ -400,6 +411,7 @@ pub async fn new_invite(
 struct SessionHit {
     labeler_id: i64,
     name: String,
+    project_id: i64,
     csrf: String,
     token_hash: Vec<u8>,
     expires_at: i64,
@@ -409,7 +421,8 @@ struct SessionHit {
 pub async fn session(pool: &SqlitePool, secret: &str) -> Result<Option<Session>, StoreError> {
     let hash = token_hash(secret);
     let row: Option<SessionHit> = sqlx::query_as(
-        "SELECT s.labeler_id, l.name, s.csrf, s.token_hash, s.expires_at FROM sessions s \
+        "SELECT s.labeler_id, l.name, l.project_id, s.csrf, s.token_hash, s.expires_at \
+         FROM sessions s \
          JOIN labelers l ON l.id = s.labeler_id \
          WHERE s.token_hash = ?1 AND s.expires_at > ?2 AND l.disabled_at IS NULL",
     )
@@ -421,6 +434,7 @@ pub async fn session(pool: &SqlitePool, secret: &str) -> Result<Option<Session>,
         bool::from(r.token_hash.ct_eq(&hash)).then_some(Session {
             labeler: r.labeler_id,
             name: r.name,
+            project: r.project_id,
             csrf: r.csrf,
             expires_at: r.expires_at,
         })

@@ -37,6 +37,8 @@ pub struct NewPair {
 
 #[derive(Clone, Debug)]
 pub struct NewBatch {
+    /// The project it joins (its env must be the project's, where the project has one).
+    pub project_id: i64,
     pub env_id: String,
     pub policy: String,
     pub policy_config: Option<String>,
@@ -61,6 +63,23 @@ pub struct AddedBatch {
 pub async fn add_batch(pool: &SqlitePool, b: &NewBatch) -> Result<AddedBatch, StoreError> {
     let now = now_ms();
     let mut tx = pool.begin_with("BEGIN IMMEDIATE").await?;
+    let project: Option<(String, Option<String>)> =
+        sqlx::query_as("SELECT name, env_id FROM projects WHERE id = ?1")
+            .bind(b.project_id)
+            .fetch_optional(&mut *tx)
+            .await?;
+    match project {
+        None => {
+            return Err(StoreError::Invalid(format!("no project {}", b.project_id)));
+        }
+        Some((name, Some(env))) if env != b.env_id => {
+            return Err(StoreError::Invalid(format!(
+                "project {name:?} is for {env}; these pairs are of {}",
+                b.env_id
+            )));
+        }
+        Some(_) => {}
+    }
     let policy_id: i64 = sqlx::query_scalar(
         "INSERT INTO policies (name, env_id, config_json, created_at) VALUES (?1, ?2, ?3, ?4) \
          RETURNING id",
@@ -72,8 +91,8 @@ pub async fn add_batch(pool: &SqlitePool, b: &NewBatch) -> Result<AddedBatch, St
     .fetch_one(&mut *tx)
     .await?;
     let batch: i64 = sqlx::query_scalar(
-        "INSERT INTO batches (env_id, policy_id, policy, temperature, source, created_at) \
-         VALUES (?1, ?2, ?3, ?4, ?5, ?6) RETURNING id",
+        "INSERT INTO batches (env_id, policy_id, policy, temperature, source, created_at, \
+         project_id) VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7) RETURNING id",
     )
     .bind(&b.env_id)
     .bind(policy_id)
@@ -81,6 +100,7 @@ pub async fn add_batch(pool: &SqlitePool, b: &NewBatch) -> Result<AddedBatch, St
     .bind(b.temperature)
     .bind(&b.source)
     .bind(now)
+    .bind(b.project_id)
     .fetch_one(&mut *tx)
     .await?;
     let mut traj_ids = Vec::with_capacity(b.trajectories.len());
@@ -355,13 +375,15 @@ pub async fn set_videos(
     Ok(n)
 }
 
-/// Ready pairs that still want labels (all labelers together).
-pub async fn open_pairs(pool: &SqlitePool) -> Result<i64, StoreError> {
-    Ok(
-        sqlx::query_scalar("SELECT COUNT(*) FROM pairs WHERE ready = 1 AND taken < wanted")
-            .fetch_one(pool)
-            .await?,
+/// Ready pairs of a project that still want labels (all its labelers together).
+pub async fn open_pairs(pool: &SqlitePool, project: i64) -> Result<i64, StoreError> {
+    Ok(sqlx::query_scalar(
+        "SELECT COUNT(*) FROM pairs WHERE ready = 1 AND taken < wanted \
+         AND batch_id IN (SELECT id FROM batches WHERE project_id = ?1)",
     )
+    .bind(project)
+    .fetch_one(pool)
+    .await?)
 }
 
 /// A labeler's answered pairs (live labels) and the pairs they hold now.

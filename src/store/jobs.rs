@@ -739,6 +739,7 @@ mod tests {
         // Nothing waits for videos: nothing to render.
         assert_eq!(render_ahead(&pool, 10, 20).await.unwrap(), None);
         let b = crate::store::catalog::NewBatch {
+            project_id: 1,
             env_id: "Pusher-v5".into(),
             policy: "p".into(),
             policy_config: None,

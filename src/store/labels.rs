@@ -236,6 +236,8 @@ pub async fn lease(
              lease_until, created_at) \
              SELECT ?1, p.id, ?2, ?3, 'open', ?4, ?5, ?4 FROM pairs p \
              WHERE p.ready = 1 AND p.taken < p.wanted \
+             AND p.batch_id IN (SELECT b.id FROM batches b WHERE b.project_id = \
+                                (SELECT project_id FROM labelers WHERE id = ?2)) \
              AND NOT EXISTS (SELECT 1 FROM assignments a WHERE a.pair_id = p.id \
                              AND a.labeler_id = ?2 AND a.state <> 'expired') \
              AND COALESCE(p.repeat_of, p.id) NOT IN \
@@ -438,12 +440,12 @@ pub(crate) mod tests {
 
     pub(crate) async fn fixture(pairs: usize, wanted: u32, repeats: bool) -> Fixture {
         let pool = memory_pool().await;
-        let ann = auth::create_labeler(&pool, "ann", auth::INVITE_TTL_MS)
+        let ann = auth::create_labeler(&pool, "ann", auth::INVITE_TTL_MS, 1)
             .await
             .unwrap()
             .labeler
             .id;
-        let bob = auth::create_labeler(&pool, "bob", auth::INVITE_TTL_MS)
+        let bob = auth::create_labeler(&pool, "bob", auth::INVITE_TTL_MS, 1)
             .await
             .unwrap()
             .labeler
@@ -463,6 +465,7 @@ pub(crate) mod tests {
             })
             .collect();
         let batch = NewBatch {
+            project_id: 1,
             env_id: "Pusher-v5".into(),
             policy: "test".into(),
             policy_config: None,

@@ -10,6 +10,7 @@ pub mod auth;
 pub mod catalog;
 pub mod jobs;
 pub mod labels;
+pub mod projects;
 pub mod stats;
 pub mod writer;
 

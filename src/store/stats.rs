@@ -15,6 +15,8 @@ pub struct LabelFilter {
     pub since: Option<i64>,
     /// Labels made before this time (Unix ms).
     pub until: Option<i64>,
+    /// Labels of this project's pairs.
+    pub project: Option<i64>,
 }
 
 /// One live human label with what it refers to.
@@ -87,6 +89,11 @@ pub async fn human_labels_page(
     if let Some(t) = f.until {
         q.push(" AND l.created_at < ").push_bind(t);
     }
+    if let Some(p) = f.project {
+        q.push(" AND p.batch_id IN (SELECT id FROM batches WHERE project_id = ")
+            .push_bind(p)
+            .push(")");
+    }
     if let Some((after, _)) = page {
         q.push(" AND l.id > ").push_bind(after);
     }
@@ -136,6 +143,11 @@ pub async fn synthetic_labels(
     }
     if let Some(t) = f.until {
         q.push(" AND s.created_at < ").push_bind(t);
+    }
+    if let Some(p) = f.project {
+        q.push(" AND p.batch_id IN (SELECT id FROM batches WHERE project_id = ")
+            .push_bind(p)
+            .push(")");
     }
     q.push(" ORDER BY s.pair_id");
     Ok(q.build_query_as().fetch_all(pool).await?)

@@ -34,6 +34,7 @@ pub fn router() -> OpenApiRouter<AppState> {
         .routes(routes!(get_pair))
         .routes(routes!(list_labels))
         .routes(routes!(list_labelers, create_labeler))
+        .routes(routes!(list_projects, create_project))
         .routes(routes!(disable_labeler))
         .routes(routes!(new_invite))
         .routes(routes!(list_tokens, create_token))
@@ -222,7 +223,8 @@ async fn get_pair(
         .ok_or_else(|| ApiError::not_found(format!("no pair {id}")))
 }
 
-/// Which human labels: by labeler name, created in `[since, until)` (ms since the epoch).
+/// Which human labels: by labeler name, created in `[since, until)` (ms since the epoch), of
+/// one project's pairs.
 #[derive(Deserialize, IntoParams)]
 #[serde(deny_unknown_fields)]
 #[into_params(parameter_in = Query)]
@@ -230,15 +232,30 @@ struct FilterQuery {
     labeler: Option<String>,
     since: Option<i64>,
     until: Option<i64>,
+    /// A project's name: only its labels.
+    project: Option<String>,
+}
+
+/// The id of the project named `name` (an unknown name is refused, naming the projects).
+async fn project_id(state: &AppState, name: &Option<String>) -> Result<Option<i64>, ApiError> {
+    Ok(match name {
+        Some(n) => Some(
+            crate::store::projects::named(&state.store.read, n)
+                .await?
+                .id,
+        ),
+        None => None,
+    })
 }
 
 impl FilterQuery {
-    fn filter(&self) -> LabelFilter {
-        LabelFilter {
+    async fn filter(&self, state: &AppState) -> Result<LabelFilter, ApiError> {
+        Ok(LabelFilter {
             labeler: self.labeler.clone(),
             since: self.since,
             until: self.until,
-        }
+            project: project_id(state, &self.project).await?,
+        })
     }
 }
 
@@ -263,6 +280,8 @@ struct LabelsQuery {
     labeler: Option<String>,
     since: Option<i64>,
     until: Option<i64>,
+    /// A project's name: only its labels.
+    project: Option<String>,
     #[serde(default)]
     after: i64,
     #[serde(default = "default_limit")]
@@ -297,8 +316,10 @@ async fn list_labels(
         labeler: q.labeler,
         since: q.since,
         until: q.until,
+        project: q.project,
     }
-    .filter();
+    .filter(&state)
+    .await?;
     let labels =
         stats::human_labels_page(&state.store.read, &filter, Some((q.after, limit))).await?;
     let items: Vec<LabelOut> = labels
@@ -336,6 +357,71 @@ async fn list_labelers(
     Ok(Json(auth::labelers(&state.store.read).await?))
 }
 
+#[utoipa::path(
+    get,
+    path = "/api/v1/projects",
+    tag = "api",
+    security(("bearer" = [])),
+    responses(
+        (status = 200, description = "every project with its counts", body = Vec<crate::store::projects::ProjectSummary>),
+        (status = "4XX", description = "refused: the error names the problem", body = ErrorBody),
+        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+    )
+)]
+async fn list_projects(
+    State(state): State<AppState>,
+    _: ApiReader,
+) -> Result<Json<Vec<crate::store::projects::ProjectSummary>>, ApiError> {
+    Ok(Json(crate::store::projects::list(&state.store.read).await?))
+}
+
+#[derive(Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+struct NewProjectBody {
+    /// Unique, 1 to 100 printable characters.
+    name: String,
+    /// The env of every batch of the project (`Pusher-v5`, `Humanoid-v5`, ...).
+    env: String,
+    /// What the labeling page asks (default: "Which robot does the task better? Watch both.").
+    #[serde(default)]
+    question: Option<String>,
+    /// Longer instructions (plain text; blank lines split paragraphs), shown on a labeler's
+    /// first visit and on the `i` key.
+    #[serde(default)]
+    instructions: String,
+}
+
+#[utoipa::path(
+    post,
+    path = "/api/v1/projects",
+    tag = "api",
+    security(("bearer" = [])),
+    request_body = NewProjectBody,
+    responses(
+        (status = 201, description = "the project", body = crate::store::projects::Project),
+        (status = "4XX", description = "refused (a taken name, an unknown env, a question too long): the error names the problem", body = ErrorBody),
+        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+    )
+)]
+async fn create_project(
+    State(state): State<AppState>,
+    _: ApiAdmin,
+    JsonBody(body): JsonBody<NewProjectBody>,
+) -> Result<(axum::http::StatusCode, Json<crate::store::projects::Project>), ApiError> {
+    let env: crate::sim::EnvId = body.env.parse().map_err(|e: crate::sim::SimError| ApiError::bad_request(e.to_string()))?;
+    let p = crate::store::projects::create(
+        &state.store.write,
+        &crate::store::projects::NewProject {
+            name: body.name,
+            env_id: Some(env.to_string()),
+            question: body.question,
+            instructions: body.instructions,
+        },
+    )
+    .await?;
+    Ok((axum::http::StatusCode::CREATED, Json(p)))
+}
+
 #[derive(Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 struct NewLabelerBody {
@@ -343,6 +429,9 @@ struct NewLabelerBody {
     /// Hours the invite link works (default 168, a week; at most 8760, a year).
     #[serde(default)]
     invite_hours: Option<u64>,
+    /// The project whose pairs they label (default `default`).
+    #[serde(default)]
+    project: Option<String>,
 }
 
 /// An invite's lifetime in ms from `hours` (default a week, 1 to 8760 hours).
@@ -382,7 +471,12 @@ async fn create_labeler(
     JsonBody(body): JsonBody<NewLabelerBody>,
 ) -> Result<(axum::http::StatusCode, Json<CreatedLabeler>), ApiError> {
     let ttl = invite_ttl(body.invite_hours)?;
-    let made = auth::create_labeler(&state.store.write, &body.name, ttl).await?;
+    let project = crate::store::projects::named(
+        &state.store.read,
+        body.project.as_deref().unwrap_or(crate::store::projects::DEFAULT),
+    )
+    .await?;
+    let made = auth::create_labeler(&state.store.write, &body.name, ttl, project.id).await?;
     Ok((
         axum::http::StatusCode::CREATED,
         Json(CreatedLabeler {
@@ -625,7 +719,7 @@ async fn get_stats(
     Params(q): Params<FilterQuery>,
 ) -> Result<Json<Stats>, ApiError> {
     let counts = stats::counts(&state.store.read).await?;
-    let labels = stats::human_labels(&state.store.read, &q.filter()).await?;
+    let labels = stats::human_labels(&state.store.read, &q.filter(&state).await?).await?;
     let q = tokio::task::spawn_blocking(move || quality(&labels))
         .await
         .map_err(ApiError::internal)?;
@@ -653,6 +747,8 @@ struct ExportQuery {
     until: Option<i64>,
     /// Human labels only on pairs whose labels agree at least this much (0..1, majority share).
     min_agreement: Option<f64>,
+    /// A project's name: only its labels.
+    project: Option<String>,
 }
 
 fn default_format() -> String {
@@ -668,6 +764,7 @@ fn selection(
     since: Option<i64>,
     until: Option<i64>,
     min_agreement: Option<f64>,
+    project: Option<i64>,
 ) -> Result<Selection, ApiError> {
     let sources: Sources = source.parse().map_err(ApiError::bad_request)?;
     if let Some(a) = min_agreement
@@ -683,6 +780,7 @@ fn selection(
             labeler: labeler.clone(),
             since,
             until,
+            project,
         },
         min_agreement,
     })
@@ -701,6 +799,8 @@ struct TrajectoriesQuery {
     since: Option<i64>,
     until: Option<i64>,
     min_agreement: Option<f64>,
+    /// A project's name: only its labels.
+    project: Option<String>,
 }
 
 /// The trajectories the selected labels name, each once, as one Parquet file (column `id` is
@@ -722,7 +822,14 @@ async fn export_trajectories(
     _: ApiReader,
     Params(q): Params<TrajectoriesQuery>,
 ) -> Result<Response, ApiError> {
-    let sel = selection(&q.source, &q.labeler, q.since, q.until, q.min_agreement)?;
+    let sel = selection(
+        &q.source,
+        &q.labeler,
+        q.since,
+        q.until,
+        q.min_agreement,
+        project_id(&state, &q.project).await?,
+    )?;
     let items = dataset::items(&state.store.read, &sel).await?;
     parquet_file(state.objects.clone(), items, true).await
 }
@@ -806,7 +913,14 @@ async fn export(
     Params(q): Params<ExportQuery>,
 ) -> Result<Response, ApiError> {
     let format: ExportFormat = q.format.parse().map_err(ApiError::bad_request)?;
-    let sel = selection(&q.source, &q.labeler, q.since, q.until, q.min_agreement)?;
+    let sel = selection(
+        &q.source,
+        &q.labeler,
+        q.since,
+        q.until,
+        q.min_agreement,
+        project_id(&state, &q.project).await?,
+    )?;
     let items = dataset::items(&state.store.read, &sel).await?;
     if format == ExportFormat::Parquet {
         return parquet_file(state.objects.clone(), items, false).await;

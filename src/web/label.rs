@@ -22,6 +22,7 @@ use super::auth::{LabelerPost, LabelerSession, SESSION_COOKIE};
 use super::error::{ApiError, ErrorBody, JsonBody};
 use super::openapi::Binary;
 use crate::store::labels::{AssignmentView, Choice, Submission};
+use crate::store::projects;
 use crate::store::{auth, catalog};
 
 /// The labeling routes, each served and described by one `routes!`.
@@ -34,6 +35,7 @@ pub fn router() -> OpenApiRouter<AppState> {
         .routes(routes!(answer))
         .routes(routes!(undo))
         .routes(routes!(media))
+        .routes(routes!(example_media))
         .routes(routes!(label_js))
         .routes(routes!(style_css))
         .routes(routes!(favicon))
@@ -120,6 +122,20 @@ struct LabelPage<'a> {
     name: &'a str,
     csrf: &'a str,
     undo_s: u64,
+    project_id: i64,
+    project_name: &'a str,
+    question: &'a str,
+    has_instructions: bool,
+    /// The instructions' paragraphs (split at blank lines).
+    paragraphs: Vec<&'a str>,
+    examples: Vec<ExampleView>,
+}
+
+/// An example clip as the page lists it.
+struct ExampleView {
+    id: i64,
+    kind: &'static str,
+    caption: String,
 }
 
 /// The labeling page (its CSRF token in `<meta name="csrf-token">`).
@@ -146,10 +162,41 @@ async fn page(
             "Open the invite link you were given to start labeling.",
         );
     };
+    let project = match projects::by_id(&state.store.read, s.project).await {
+        Ok(Some(p)) => p,
+        Ok(None) => return ApiError::internal_message(format!("no project {}", s.project)).into_response(),
+        Err(e) => return ApiError::from(e).into_response(),
+    };
+    let examples = match projects::examples(&state.store.read, project.id).await {
+        Ok(e) => e,
+        Err(e) => return ApiError::from(e).into_response(),
+    };
+    let paragraphs: Vec<&str> = project
+        .instructions
+        .split("\n\n")
+        .map(str::trim)
+        .filter(|p| !p.is_empty())
+        .collect();
     let page = LabelPage {
         name: &s.name,
         csrf: &s.csrf,
         undo_s: state.config.writer.undo_window.as_secs(),
+        project_id: project.id,
+        project_name: &project.name,
+        question: &project.question,
+        has_instructions: !paragraphs.is_empty() || !examples.is_empty(),
+        paragraphs,
+        examples: examples
+            .into_iter()
+            .map(|e| ExampleView {
+                id: e.id,
+                kind: match e.kind {
+                    projects::ExampleKind::Good => "good",
+                    projects::ExampleKind::Bad => "bad",
+                },
+                caption: e.caption,
+            })
+            .collect(),
     };
     match page.render() {
         Ok(html) => {
@@ -221,8 +268,8 @@ struct QueueAnswer {
 /// Done is exact; to go is the open pairs the labeler has not touched plus what they hold,
 /// from counts at most a second or two old (exact counting on every answer would read the
 /// labeler's whole history each time).
-async fn progress(state: &AppState, labeler: i64) -> Result<Progress, ApiError> {
-    let open = state.open_pairs().await?;
+async fn progress(state: &AppState, labeler: i64, project: i64) -> Result<Progress, ApiError> {
+    let open = state.open_pairs(project).await?;
     let touched = state.touched_open(labeler).await?;
     let catalog::DoneAndHeld { done, held } =
         catalog::done_and_held(&state.store.read, labeler).await?;
@@ -255,7 +302,7 @@ async fn queue(
     let held = state.store.writer.lease(s.labeler, QUEUE).await?;
     Ok(Json(QueueAnswer {
         assignments: held.into_iter().map(Shown::from).collect(),
-        progress: progress(&state, s.labeler).await?,
+        progress: progress(&state, s.labeler, s.project).await?,
     }))
 }
 
@@ -351,7 +398,7 @@ async fn answer(
         choice: receipt.choice,
         replayed: receipt.replayed,
         assignments: held.into_iter().map(Shown::from).collect(),
-        progress: progress(&state, s.labeler).await?,
+        progress: progress(&state, s.labeler, s.project).await?,
     }))
 }
 
@@ -383,7 +430,7 @@ async fn undo(
     let a = state.store.writer.undo(s.labeler).await?;
     Ok(Json(UndoReply {
         assignment: a.into(),
-        progress: progress(&state, s.labeler).await?,
+        progress: progress(&state, s.labeler, s.project).await?,
     }))
 }
 
@@ -443,6 +490,50 @@ async fn media(
         "image/png"
     };
     Ok(super::media::respond(body, mime, req.headers()))
+}
+
+/// An example clip of the labeler's project (shown with its instructions).
+#[utoipa::path(
+    get,
+    path = "/examples/{id}/{file}",
+    tag = "media",
+    security(("pairlab_session" = [])),
+    params(
+        ("id" = i64, Path, description = "an example of the labeler's project"),
+        ("file" = String, Path, description = "`video.mp4` or `poster.png`")
+    ),
+    responses(
+        (status = 200, description = "the file", content(
+            (inline(Binary) = "video/mp4"),
+            (inline(Binary) = "image/png")
+        )),
+        (status = 206, description = "the requested range of the file", content(
+            (inline(Binary) = "video/mp4"),
+            (inline(Binary) = "image/png")
+        ), headers(("Content-Range" = String, description = "`bytes <first>-<last>/<length>`"))),
+        (status = 416, description = "the range is outside the file", headers(("Content-Range" = String, description = "`bytes */<length>`"))),
+        (status = "4XX", description = "refused (no session, not an example of the labeler's project, no such file): the error names the problem", body = ErrorBody),
+        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+    )
+)]
+async fn example_media(
+    State(state): State<AppState>,
+    LabelerSession(s): LabelerSession,
+    Path((id, file)): Path<(i64, String)>,
+    req: Request,
+) -> Result<Response, ApiError> {
+    let e = projects::example(&state.store.read, id)
+        .await?
+        .filter(|e| e.project_id == s.project)
+        .ok_or_else(|| ApiError::not_found(format!("no example {id} in your project")))?;
+    let (object, kind, mime) = match file.as_str() {
+        "video.mp4" => (e.video, "mp4", "video/mp4"),
+        "poster.png" => (e.poster, "png", "image/png"),
+        _ => return Err(ApiError::not_found(format!("no media {file:?}"))),
+    };
+    let path = state.objects.path(&object, kind)?;
+    let bytes = tokio::fs::read(&path).await.map_err(ApiError::internal)?;
+    Ok(super::media::respond(bytes, mime, req.headers()))
 }
 
 /// The labeling page's script.

@@ -76,9 +76,9 @@ pub struct AppState {
     pub store: Store,
     pub objects: Objects,
     pub config: Arc<ServerConfig>,
-    /// (when, value) of the last count of open pairs: every progress bar needs it, and
-    /// counting on every answer would cost a scan per label.
-    open_pairs: Arc<std::sync::Mutex<(i64, i64)>>,
+    /// Per project: (when, value) of the last count of its open pairs: every progress bar
+    /// needs it, and counting on every answer would cost a scan per label.
+    open_pairs: Arc<std::sync::Mutex<HashMap<i64, (i64, i64)>>>,
     /// Per labeler: (when, open pairs they touched), refreshed every two seconds.
     touched: Arc<std::sync::Mutex<HashMap<i64, (i64, i64)>>>,
     /// Sessions looked up in the last few seconds, by cookie secret, valid for one
@@ -90,17 +90,22 @@ pub struct AppState {
 }
 
 impl AppState {
-    /// The number of open pairs, at most a second old.
-    pub async fn open_pairs(&self) -> Result<i64, crate::store::StoreError> {
+    /// The number of open pairs of `project`, at most a second old.
+    pub async fn open_pairs(&self, project: i64) -> Result<i64, crate::store::StoreError> {
         let now = crate::store::now_ms();
         {
             let c = self.open_pairs.lock().expect("open-pairs cache");
-            if now - c.0 < 1000 {
-                return Ok(c.1);
+            if let Some(&(at, n)) = c.get(&project)
+                && now - at < 1000
+            {
+                return Ok(n);
             }
         }
-        let n = crate::store::catalog::open_pairs(&self.store.read).await?;
-        *self.open_pairs.lock().expect("open-pairs cache") = (now, n);
+        let n = crate::store::catalog::open_pairs(&self.store.read, project).await?;
+        self.open_pairs
+            .lock()
+            .expect("open-pairs cache")
+            .insert(project, (now, n));
         Ok(n)
     }
 
@@ -270,7 +275,7 @@ pub async fn prepare(config: ServerConfig) -> anyhow::Result<Prepared> {
             media_key: media::secret(&config.data)
                 .with_context(|| format!("the media key in {}", config.data.display()))?,
             config: Arc::new(config),
-            open_pairs: Arc::new(std::sync::Mutex::new((i64::MIN / 2, 0))),
+            open_pairs: Arc::new(std::sync::Mutex::new(HashMap::new())),
             touched: Arc::default(),
         },
         listener,

@@ -53,6 +53,11 @@ enum Command {
     Envs(episodes::Envs),
     /// Run the labeling server (pages, videos, REST API).
     Serve(pairlab::web::config::ServeArgs),
+    /// Manage projects (labeling campaigns: env, question, instructions, examples).
+    Project {
+        #[command(subcommand)]
+        how: server::ProjectCmd,
+    },
     /// Add pairs to a project.
     Pairs {
         #[command(subcommand)]
@@ -151,6 +156,7 @@ fn run(cli: Cli, matches: &clap::ArgMatches) -> anyhow::Result<()> {
         Command::Eval(a) => a.run(),
         Command::Envs(a) => a.run(),
         Command::Serve(a) => server::serve(a),
+        Command::Project { how } => server::project(how),
         Command::Pairs { how } => server::pairs(how),
         Command::Labeler { how } => server::labeler(how),
         Command::Token { how } => server::token(how),

@@ -1,4 +1,4 @@
-//! The server's subcommands: `serve`, `worker`, `pairs add`, `labeler`, `token`. Their flags
+//! The server's subcommands: `serve`, `worker`, `project`, `pairs add`, `labeler`, `token`. Their flags
 //! are layered into typed config by [`pairlab::web::config`]; each calls into `web`, `jobs`,
 //! `project` or `store`.
 
@@ -13,6 +13,7 @@ use pairlab::project::ingest::{AddPairs, prepare};
 use pairlab::render::job::RenderChoice;
 use pairlab::render::{Camera, Preset};
 use pairlab::store::auth::{self, Role};
+use pairlab::store::projects;
 use pairlab::store::writer::WriterConfig;
 use pairlab::store::{Store, catalog};
 use pairlab::web;
@@ -57,6 +58,9 @@ pub enum PairsCmd {
         /// trajectory). Default: drawn per pair, seeded by --seed.
         #[arg(long, value_name = "STEP", requires = "segment")]
         segment_start: Option<usize>,
+        /// The project the pairs join (`pairlab project add`); its env must be theirs.
+        #[arg(long = "project", value_name = "NAME", default_value = projects::DEFAULT)]
+        in_project: String,
         /// Video size in pixels (default: the preset's, 480x480).
         #[arg(long)]
         width: Option<u32>,
@@ -78,6 +82,9 @@ pub enum LabelerCmd {
         name: String,
         #[command(flatten)]
         invite: InviteArgs,
+        /// The project whose pairs they label.
+        #[arg(long = "project", value_name = "NAME", default_value = projects::DEFAULT)]
+        in_project: String,
     },
     /// Disable a labeler: their sessions end, their next request fails, their invite stops
     /// working (until `labeler invite` makes a new one).
@@ -116,6 +123,128 @@ impl InviteArgs {
     fn link(&self, invite: &str) -> String {
         format!("{}/join/{invite}", self.base_url.trim_end_matches('/'))
     }
+}
+
+#[derive(Subcommand, Debug)]
+pub enum ProjectCmd {
+    /// Create a project (a labeling campaign): its env, the question its labelers see and
+    /// longer instructions shown on their first visit and on the `i` key.
+    Add {
+        #[command(flatten)]
+        project: Project,
+        name: String,
+        /// The env every batch of the project holds (`pairlab envs`).
+        #[arg(long)]
+        env: pairlab::sim::EnvId,
+        /// What the labeling page asks (default: "Which robot does the task better? Watch
+        /// both.").
+        #[arg(long)]
+        question: Option<String>,
+        /// A text file of instructions (plain text; blank lines split paragraphs).
+        #[arg(long)]
+        instructions: Option<PathBuf>,
+    },
+    /// Add an example clip of good or bad behaviour to a project's instructions: line INDEX of
+    /// a trajectory file, rendered as labeling clips are.
+    Example {
+        #[command(flatten)]
+        project: Project,
+        name: String,
+        #[arg(long)]
+        kind: projects::ExampleKind,
+        #[arg(long)]
+        trajectories: PathBuf,
+        #[arg(long, default_value_t = 0)]
+        index: usize,
+        /// What the clip shows.
+        #[arg(long, default_value = "")]
+        caption: String,
+    },
+    /// List the projects with their counts.
+    List {
+        #[command(flatten)]
+        project: Project,
+    },
+}
+
+pub fn project(cmd: ProjectCmd) -> anyhow::Result<()> {
+    runtime()?.block_on(async {
+        match cmd {
+            ProjectCmd::Add {
+                project,
+                name,
+                env,
+                question,
+                instructions,
+            } => {
+                let instructions = match instructions {
+                    Some(f) => std::fs::read_to_string(&f)
+                        .with_context(|| format!("instructions {}", f.display()))?,
+                    None => String::new(),
+                };
+                // A new data dir is made here (as `pairs add` makes one).
+                let (data, _) = project.resolve(&project.file()?);
+                Objects::open(&data).with_context(|| format!("data dir {}", data.display()))?;
+                let store = open_store(&project).await?;
+                let p = projects::create(
+                    &store.write,
+                    &projects::NewProject {
+                        name,
+                        env_id: Some(env.to_string()),
+                        question,
+                        instructions,
+                    },
+                )
+                .await?;
+                println!("project {} ({}): {}", p.id, p.name, p.env_id.unwrap_or_default());
+            }
+            ProjectCmd::Example {
+                project,
+                name,
+                kind,
+                trajectories,
+                index,
+                caption,
+            } => {
+                let (data, _) = project.resolve(&project.file()?);
+                let objects = Objects::open(&data)
+                    .with_context(|| format!("data dir {}", data.display()))?;
+                let store = open_store(&project).await?;
+                let p = projects::named(&store.read, &name).await?;
+                let env = p.env_id.clone();
+                let (video, poster) = tokio::task::spawn_blocking(move || {
+                    pairlab::project::ingest::prepare_example(
+                        &objects,
+                        &trajectories,
+                        index,
+                        env.as_deref(),
+                    )
+                })
+                .await??;
+                let id =
+                    projects::add_example(&store.write, p.id, kind, &caption, &video, &poster)
+                        .await?;
+                println!("example {id} ({kind}) of project {}", p.name);
+            }
+            ProjectCmd::List { project } => {
+                let store = open_store(&project).await?;
+                for p in projects::list(&store.read).await? {
+                    println!(
+                        "{}\t{}\t{}\t{} batches\t{} pairs\t{} labelers\t{} labels\t{} examples",
+                        p.project.id,
+                        p.project.name,
+                        p.project.env_id.as_deref().unwrap_or("any env"),
+                        p.batches,
+                        p.pairs,
+                        p.labelers,
+                        p.labels,
+                        p.examples
+                    );
+                }
+            }
+        }
+        anyhow::Ok(())
+    })
 }
 
 #[derive(Subcommand, Debug)]
@@ -241,6 +370,7 @@ pub fn pairs(cmd: PairsCmd) -> anyhow::Result<()> {
         score,
         segment,
         segment_start,
+        in_project,
         width,
         height,
         threads,
@@ -249,6 +379,12 @@ pub fn pairs(cmd: PairsCmd) -> anyhow::Result<()> {
     let file = project.file()?;
     let (data, database) = project.resolve(&file);
     let objects = Objects::open(&data).with_context(|| format!("data dir {}", data.display()))?;
+    let rt = runtime()?;
+    let (store, joins) = rt.block_on(async {
+        let store = Store::open(&database, WriterConfig::default()).await?;
+        let p = projects::named(&store.read, &in_project).await?;
+        anyhow::Ok((store, p))
+    })?;
     let cfg = AddPairs {
         trajectories: trajectories.clone(),
         labels_per_pair,
@@ -272,6 +408,8 @@ pub fn pairs(cmd: PairsCmd) -> anyhow::Result<()> {
             steps,
             start: segment_start,
         }),
+        project_id: joins.id,
+        project_env: joins.env_id.clone(),
     };
     let t0 = std::time::Instant::now();
     let batch = prepare(&objects, &cfg, &|n| {
@@ -280,11 +418,7 @@ pub fn pairs(cmd: PairsCmd) -> anyhow::Result<()> {
         }
     })
     .with_context(|| format!("adding pairs from {}", trajectories.display()))?;
-    let rt = runtime()?;
-    let added = rt.block_on(async {
-        let store = Store::open(&database, WriterConfig::default()).await?;
-        anyhow::Ok(catalog::add_batch(&store.write, &batch).await?)
-    })?;
+    let added = rt.block_on(async { anyhow::Ok(catalog::add_batch(&store.write, &batch).await?) })?;
     println!(
         "batch {}: {} pairs ({} repeats, {} gold) from {} trajectories{} in {:.1} s",
         added.batch,
@@ -327,9 +461,12 @@ pub fn labeler(cmd: LabelerCmd) -> anyhow::Result<()> {
                 project,
                 name,
                 invite,
+                in_project,
             } => {
                 let store = open_store(&project).await?;
-                let made = auth::create_labeler(&store.write, &name, invite.ttl_ms()?).await?;
+                let p = projects::named(&store.read, &in_project).await?;
+                let made =
+                    auth::create_labeler(&store.write, &name, invite.ttl_ms()?, p.id).await?;
                 println!(
                     "labeler {} ({}): {}",
                     made.labeler.id,
@@ -432,6 +569,9 @@ pub struct ExportArgs {
     /// Only this labeler's labels.
     #[arg(long)]
     labeler: Option<String>,
+    /// Only this project's labels (`pairlab project list`).
+    #[arg(long = "project", value_name = "NAME")]
+    in_project: Option<String>,
     /// Human labels only on pairs whose labels agree at least this much (0 to 1).
     #[arg(long)]
     min_agreement: Option<f64>,
@@ -489,17 +629,22 @@ pub fn export(a: ExportArgs) -> anyhow::Result<()> {
     let file = a.project.file()?;
     let (data, database) = a.project.resolve(&file);
     let objects = Objects::open(&data).with_context(|| format!("data dir {}", data.display()))?;
-    let sel = Selection {
-        sources: a.source,
-        filter: LabelFilter {
-            labeler: a.labeler.clone(),
-            since: None,
-            until: None,
-        },
-        min_agreement: a.min_agreement,
-    };
     let items = runtime()?.block_on(async {
         let store = Store::open(&database, WriterConfig::default()).await?;
+        let project = match &a.in_project {
+            Some(n) => Some(projects::named(&store.read, n).await?.id),
+            None => None,
+        };
+        let sel = Selection {
+            sources: a.source,
+            filter: LabelFilter {
+                labeler: a.labeler.clone(),
+                since: None,
+                until: None,
+                project,
+            },
+            min_agreement: a.min_agreement,
+        };
         anyhow::Ok(dataset::items(&store.read, &sel).await?)
     })?;
     let format = match format {
