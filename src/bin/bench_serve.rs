@@ -239,10 +239,14 @@ async fn make_project(dir: &Path, a: &Args) -> (Vec<(String, String)>, String) {
     catalog::add_batch(&store.write, &batch).await.unwrap();
     let mut sessions = Vec::new();
     for i in 0..a.labelers {
-        let made =
-            auth::create_labeler(&store.write, &format!("bench-{i:03}"), auth::INVITE_TTL_MS, 1)
-                .await
-                .unwrap();
+        let made = auth::create_labeler(
+            &store.write,
+            &format!("bench-{i:03}"),
+            auth::INVITE_TTL_MS,
+            1,
+        )
+        .await
+        .unwrap();
         let (secret, s) = auth::open_session(&store.write, &made.invite, 3_600_000)
             .await
             .unwrap()

@@ -99,7 +99,11 @@ pub fn prepare(
         )));
     }
     let first = &trajs[0];
-    if let Some(env) = cfg.project_env.as_deref().filter(|e| *e != first.env_id.as_str()) {
+    if let Some(env) = cfg
+        .project_env
+        .as_deref()
+        .filter(|e| *e != first.env_id.as_str())
+    {
         return Err(input(format!(
             "holds {} pairs; the project is for {env}",
             first.env_id

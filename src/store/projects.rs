@@ -254,7 +254,10 @@ mod tests {
         .unwrap_err();
         assert!(long.to_string().contains("question"), "{long}");
         let missing = named(&pool, "nope").await.unwrap_err().to_string();
-        assert!(missing.contains("\"nope\"") && missing.contains("default, reach"), "{missing}");
+        assert!(
+            missing.contains("\"nope\"") && missing.contains("default, reach"),
+            "{missing}"
+        );
         add_example(&pool, p.id, ExampleKind::Bad, "drops it", "v1", "p1")
             .await
             .unwrap();

@@ -407,8 +407,17 @@ async fn create_project(
     State(state): State<AppState>,
     _: ApiAdmin,
     JsonBody(body): JsonBody<NewProjectBody>,
-) -> Result<(axum::http::StatusCode, Json<crate::store::projects::Project>), ApiError> {
-    let env: crate::sim::EnvId = body.env.parse().map_err(|e: crate::sim::SimError| ApiError::bad_request(e.to_string()))?;
+) -> Result<
+    (
+        axum::http::StatusCode,
+        Json<crate::store::projects::Project>,
+    ),
+    ApiError,
+> {
+    let env: crate::sim::EnvId = body
+        .env
+        .parse()
+        .map_err(|e: crate::sim::SimError| ApiError::bad_request(e.to_string()))?;
     let p = crate::store::projects::create(
         &state.store.write,
         &crate::store::projects::NewProject {
@@ -473,7 +482,9 @@ async fn create_labeler(
     let ttl = invite_ttl(body.invite_hours)?;
     let project = crate::store::projects::named(
         &state.store.read,
-        body.project.as_deref().unwrap_or(crate::store::projects::DEFAULT),
+        body.project
+            .as_deref()
+            .unwrap_or(crate::store::projects::DEFAULT),
     )
     .await?;
     let made = auth::create_labeler(&state.store.write, &body.name, ttl, project.id).await?;

@@ -164,7 +164,9 @@ async fn page(
     };
     let project = match projects::by_id(&state.store.read, s.project).await {
         Ok(Some(p)) => p,
-        Ok(None) => return ApiError::internal_message(format!("no project {}", s.project)).into_response(),
+        Ok(None) => {
+            return ApiError::internal_message(format!("no project {}", s.project)).into_response();
+        }
         Err(e) => return ApiError::from(e).into_response(),
     };
     let examples = match projects::examples(&state.store.read, project.id).await {

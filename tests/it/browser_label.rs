@@ -308,3 +308,92 @@ async fn a_segment_project_is_labeled_in_chromium_and_trained() {
         "{v}"
     );
 }
+
+#[tokio::test(flavor = "multi_thread")]
+async fn a_projects_instructions_and_example_open_on_the_first_visit_and_on_i() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    let d = data.to_str().unwrap();
+    let r = template_rollouts();
+    let text = dir.path().join("reach.txt");
+    std::fs::write(
+        &text,
+        "Push the white puck onto the red goal.\n\nIgnore how the arm moves.",
+    )
+    .unwrap();
+    ok(pairlab(&[
+        "project",
+        "add",
+        "--data",
+        d,
+        "reach",
+        "--env",
+        "Pusher-v5",
+        "--question",
+        "Which arm gets the puck closer to the goal?",
+        "--instructions",
+        text.to_str().unwrap(),
+    ]));
+    ok(pairlab(&[
+        "project",
+        "example",
+        "--data",
+        d,
+        "reach",
+        "--kind",
+        "bad",
+        "--trajectories",
+        r.to_str().unwrap(),
+        "--caption",
+        "never touches the puck",
+    ]));
+    ok(pairlab(&[
+        "pairs",
+        "add",
+        "--data",
+        d,
+        "--trajectories",
+        r.to_str().unwrap(),
+        "--project",
+        "reach",
+    ]));
+    let server = start(&data, &[]);
+    let base = server.base.clone();
+    let (s, v) = api_post(
+        &base,
+        "/api/v1/labelers",
+        serde_json::json!({"name": "dee", "project": "reach"}),
+    )
+    .await;
+    assert_eq!(s, 201, "{v}");
+    let mut args = vec![base, v["invite_path"].as_str().unwrap().to_string()];
+    args.extend(screenshot("label-instructions.png"));
+    let r = node("label_project.mjs", args).await;
+    assert_eq!(r["errors"], serde_json::json!([]), "{r}");
+    assert_eq!(
+        r["first"], true,
+        "open by themselves on the first visit: {r}"
+    );
+    assert_eq!(r["question"], "Which arm gets the puck closer to the goal?");
+    let text = r["dialog"]["text"].as_str().unwrap();
+    for want in [
+        "Instructions: reach",
+        "Push the white puck onto the red goal.",
+        "Ignore how the arm moves.",
+        "Bad: never touches the puck",
+    ] {
+        assert!(text.contains(want), "{want:?} missing from {text:?}");
+    }
+    assert_eq!(r["dialog"]["focusInside"], true, "{r}");
+    assert_eq!(r["dialog"]["examples"], serde_json::json!(["example bad"]));
+    assert_eq!(
+        r["answeredWhileOpen"], 0,
+        "keys do not answer behind the dialog"
+    );
+    assert_eq!(r["closedByI"], true);
+    assert_eq!(r["reopened"], true);
+    assert_eq!(r["closedByEsc"], true);
+    assert_eq!(r["openOnSecondVisit"], false, "{r}");
+    let (_, labels) = api_get(&server.base, "/api/v1/labels?project=reach").await;
+    assert_eq!(labels["items"].as_array().unwrap().len(), 1);
+}

@@ -11,6 +11,7 @@ mod jobs;
 mod learn;
 mod minari;
 mod parity;
+mod projects;
 mod render;
 mod rollout_cli;
 mod router;

@@ -196,7 +196,12 @@ pub fn project(cmd: ProjectCmd) -> anyhow::Result<()> {
                     },
                 )
                 .await?;
-                println!("project {} ({}): {}", p.id, p.name, p.env_id.unwrap_or_default());
+                println!(
+                    "project {} ({}): {}",
+                    p.id,
+                    p.name,
+                    p.env_id.unwrap_or_default()
+                );
             }
             ProjectCmd::Example {
                 project,
@@ -207,8 +212,8 @@ pub fn project(cmd: ProjectCmd) -> anyhow::Result<()> {
                 caption,
             } => {
                 let (data, _) = project.resolve(&project.file()?);
-                let objects = Objects::open(&data)
-                    .with_context(|| format!("data dir {}", data.display()))?;
+                let objects =
+                    Objects::open(&data).with_context(|| format!("data dir {}", data.display()))?;
                 let store = open_store(&project).await?;
                 let p = projects::named(&store.read, &name).await?;
                 let env = p.env_id.clone();
@@ -221,9 +226,8 @@ pub fn project(cmd: ProjectCmd) -> anyhow::Result<()> {
                     )
                 })
                 .await??;
-                let id =
-                    projects::add_example(&store.write, p.id, kind, &caption, &video, &poster)
-                        .await?;
+                let id = projects::add_example(&store.write, p.id, kind, &caption, &video, &poster)
+                    .await?;
                 println!("example {id} ({kind}) of project {}", p.name);
             }
             ProjectCmd::List { project } => {
@@ -418,7 +422,8 @@ pub fn pairs(cmd: PairsCmd) -> anyhow::Result<()> {
         }
     })
     .with_context(|| format!("adding pairs from {}", trajectories.display()))?;
-    let added = rt.block_on(async { anyhow::Ok(catalog::add_batch(&store.write, &batch).await?) })?;
+    let added =
+        rt.block_on(async { anyhow::Ok(catalog::add_batch(&store.write, &batch).await?) })?;
     println!(
         "batch {}: {} pairs ({} repeats, {} gold) from {} trajectories{} in {:.1} s",
         added.batch,

@@ -1,0 +1,302 @@
+//! Several projects on one server, with the real binary: `project add` with instructions and an
+//! example clip, pairs added to a project of their env only, labelers who are given only their
+//! project's pairs, export / stats / labels filtered by project, the API's project list and
+//! create, a DPO job on one project's labels, and a job over labels of two envs refused by name.
+
+use serde_json::{Value, json};
+
+use crate::common::*;
+use crate::jobs::{launch, small_base};
+
+#[tokio::test(flavor = "multi_thread")]
+async fn each_project_has_its_env_labelers_labels_and_jobs() {
+    let dir = tempfile::tempdir().unwrap();
+    // The template project: PAIRS Pusher pairs in `default`.
+    let data = project(dir.path());
+    let d = data.to_str().unwrap();
+    let rollouts = template_rollouts();
+    let r = rollouts.to_str().unwrap();
+    let instructions = dir.path().join("reach.txt");
+    std::fs::write(
+        &instructions,
+        "Push the white puck onto the red goal.\n\nA clumsy arm that gets the puck there is better than a tidy one that does not.",
+    )
+    .unwrap();
+    ok(pairlab(&[
+        "project",
+        "add",
+        "--data",
+        d,
+        "reach",
+        "--env",
+        "Pusher-v5",
+        "--question",
+        "Which arm gets the puck closer to the goal?",
+        "--instructions",
+        instructions.to_str().unwrap(),
+    ]));
+    ok(pairlab(&[
+        "project",
+        "example",
+        "--data",
+        d,
+        "reach",
+        "--kind",
+        "good",
+        "--trajectories",
+        r,
+        "--index",
+        "1",
+        "--caption",
+        "ends near the goal",
+    ]));
+    ok(pairlab(&[
+        "project",
+        "add",
+        "--data",
+        d,
+        "walk",
+        "--env",
+        "Humanoid-v5",
+    ]));
+    // Refused by name: a taken name, pairs of another env, an unknown project.
+    for (args, says) in [
+        (
+            vec!["project", "add", "--data", d, "reach", "--env", "Pusher-v5"],
+            "already exists",
+        ),
+        (
+            vec![
+                "pairs",
+                "add",
+                "--data",
+                d,
+                "--trajectories",
+                r,
+                "--project",
+                "walk",
+            ],
+            "the project is for Humanoid-v5",
+        ),
+        (
+            vec!["labeler", "add", "--data", d, "cy", "--project", "nope"],
+            "no project named \"nope\" (there are: default, reach, walk)",
+        ),
+    ] {
+        let o = pairlab(&args);
+        assert!(!o.status.success(), "{args:?}");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(err.contains(says), "{args:?}: {err}");
+    }
+    ok(pairlab(&[
+        "pairs",
+        "add",
+        "--data",
+        d,
+        "--trajectories",
+        r,
+        "--project",
+        "reach",
+        "--repeat-fraction",
+        "0",
+    ]));
+
+    let server = start(&data, &[]);
+    let b = &server.base;
+    let (_, list) = api_get(b, "/api/v1/projects").await;
+    let by_name = |n: &str| {
+        list.as_array()
+            .unwrap()
+            .iter()
+            .find(|p| p["name"] == n)
+            .unwrap()
+            .clone()
+    };
+    assert_eq!(by_name("default")["pairs"], PAIRS);
+    assert_eq!(by_name("reach")["pairs"], PAIRS);
+    assert_eq!(by_name("reach")["examples"], 1);
+    assert_eq!(by_name("walk")["env_id"], "Humanoid-v5");
+    // The API makes projects too, and refuses what the CLI refuses.
+    let (s, v) = api_post(
+        b,
+        "/api/v1/projects",
+        json!({"name": "lift", "env": "Pusher-v5", "instructions": "Lift it."}),
+    )
+    .await;
+    assert_eq!(s, 201, "{v}");
+    assert_eq!(
+        v["question"],
+        "Which robot does the task better? Watch both."
+    );
+    for (body, says) in [
+        (
+            json!({"name": "lift", "env": "Pusher-v5"}),
+            "already exists",
+        ),
+        (json!({"name": "x", "env": "Walker-v9"}), "Walker-v9"),
+    ] {
+        let (s, v) = api_post(b, "/api/v1/projects", body.clone()).await;
+        assert_eq!(s, 400, "{body}: {v}");
+        assert!(
+            v["error"]["message"].as_str().unwrap().contains(says),
+            "{v}"
+        );
+    }
+
+    // Each labeler is given only their project's pairs.
+    let (_, pairs) = api_get(b, "/api/v1/pairs").await;
+    let batch_of = |id: &Value| {
+        pairs["items"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|p| &p["id"] == id)
+            .unwrap()["batch_id"]
+            .clone()
+    };
+    let (s, v) = api_post(
+        b,
+        "/api/v1/labelers",
+        json!({"name": "ann", "project": "reach"}),
+    )
+    .await;
+    assert_eq!(s, 201, "{v}");
+    let ann = Labeler::join(b, v["invite_path"].as_str().unwrap()).await;
+    let bob = Labeler::join(b, &new_labeler(b, "bob").await).await;
+    let (s, v) = api_post(
+        b,
+        "/api/v1/labelers",
+        json!({"name": "cy", "project": "nope"}),
+    )
+    .await;
+    assert_eq!(s, 400, "{v}");
+    for (who, n) in [(&ann, 3), (&bob, 2)] {
+        for _ in 0..n {
+            let a = who.queue().await;
+            let (s, v) = who.answer(a[0]["id"].as_str().unwrap(), "left").await;
+            assert_eq!(s, 200, "{v}");
+        }
+    }
+    let (_, labels) = api_get(b, "/api/v1/labels").await;
+    for l in labels["items"].as_array().unwrap() {
+        let batch = batch_of(&l["pair_id"]);
+        let want = if l["labeler"] == "ann" { 2 } else { 1 };
+        assert_eq!(batch, want, "{l}");
+    }
+    // The labeling page asks the project's question.
+    let page = ann
+        .client
+        .get(format!("{b}/label"))
+        .header("cookie", &ann.cookie)
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    assert!(page.contains("Which arm gets the puck closer to the goal?"));
+    assert!(page.contains("A clumsy arm that gets the puck there"));
+    let example = page
+        .split("src=\"/examples/")
+        .nth(1)
+        .and_then(|s| s.split('"').next())
+        .expect("the example clip");
+    let r = ann
+        .client
+        .get(format!("{b}/examples/{example}"))
+        .header("cookie", &ann.cookie)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 200);
+    assert_eq!(r.headers()["content-type"], "video/mp4");
+    // Another project's labeler cannot fetch it.
+    let r = bob
+        .client
+        .get(format!("{b}/examples/{example}"))
+        .header("cookie", &bob.cookie)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 404);
+
+    // Export, labels and stats by project.
+    assert_eq!(export(b, "format=pairlab&project=reach").await.len(), 3);
+    assert_eq!(export(b, "format=pairlab&project=default").await.len(), 2);
+    assert_eq!(export(b, "format=pairlab").await.len(), 5);
+    let (_, l) = api_get(b, "/api/v1/labels?project=reach").await;
+    assert_eq!(l["items"].as_array().unwrap().len(), 3);
+    let (_, st) = api_get(b, "/api/v1/stats?project=default").await;
+    assert_eq!(st["quality"]["overall"]["labels"], 2, "{st}");
+    let (s, v) = api_get(b, "/api/v1/export?project=nope").await;
+    assert_eq!(s, 400, "{v}");
+    assert!(v["error"]["message"].as_str().unwrap().contains("nope"));
+
+    // DPO on one project's labels.
+    let base = small_base(dir.path());
+    let id = launch(
+        b,
+        "train_dpo",
+        json!({"base": base, "project": "reach", "epochs": 1, "eval_episodes": 2, "final_eval_episodes": 2}),
+    )
+    .await;
+    let v = wait_job(b, id, 180).await;
+    assert_eq!(v["job"]["state"], "succeeded", "{v}");
+    assert!(
+        v["logs"].as_array().unwrap().iter().any(|l| l["line"]
+            .as_str()
+            .unwrap()
+            .contains("3 preference records of project \"reach\"")),
+        "{v}"
+    );
+    // A Humanoid batch in `walk` (synthetic labels only): labels of all projects now span two
+    // envs, which a job refuses, naming them; one project's are fine.
+    let hum = dir.path().join("hum.jsonl");
+    ok(pairlab(&[
+        "rollout",
+        "--env",
+        "Humanoid-v5",
+        "--episodes",
+        "2",
+        "--group",
+        "2",
+        "--out",
+        hum.to_str().unwrap(),
+    ]));
+    ok(pairlab(&[
+        "pairs",
+        "add",
+        "--data",
+        d,
+        "--trajectories",
+        hum.to_str().unwrap(),
+        "--project",
+        "walk",
+        "--labels-per-pair",
+        "0",
+        "--no-render",
+    ]));
+    let id = launch(
+        b,
+        "train_dpo",
+        json!({"base": base, "labels": "synthetic", "epochs": 1}),
+    )
+    .await;
+    let v = wait_job(b, id, 120).await;
+    assert_eq!(v["job"]["state"], "failed", "{v}");
+    let err = v["job"]["error"].as_str().unwrap();
+    assert!(
+        err.contains("several envs (Humanoid-v5, Pusher-v5)") && err.contains("project"),
+        "{err}"
+    );
+    let id = launch(b, "generate_pairs", json!({"pairs": 1, "project": "walk"})).await;
+    let v = wait_job(b, id, 60).await;
+    assert_eq!(v["job"]["state"], "failed", "{v}");
+    assert!(
+        v["job"]["error"]
+            .as_str()
+            .unwrap()
+            .contains("project \"walk\" is for Humanoid-v5, not Pusher-v5"),
+        "{v}"
+    );
+}
