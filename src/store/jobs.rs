@@ -475,7 +475,11 @@ struct ResultRecord {
     base_returns: Option<String>,
 }
 
-pub async fn results(pool: &SqlitePool) -> Result<Vec<ResultRow>, StoreError> {
+/// Every evaluation (or those of the jobs whose `project` parameter is `project`).
+pub async fn results(
+    pool: &SqlitePool,
+    project: Option<&str>,
+) -> Result<Vec<ResultRow>, StoreError> {
     let rows: Vec<ResultRecord> = sqlx::query_as(
         "SELECT e.id, e.job_id, e.name, e.checkpoint, e.env_id, e.episodes, e.seed, \
          e.deterministic, e.mean_return, e.std_return, e.ci95, e.mean_length, \
@@ -484,8 +488,11 @@ pub async fn results(pool: &SqlitePool) -> Result<Vec<ResultRow>, StoreError> {
          FROM evaluations e LEFT JOIN evaluations b ON b.id = (SELECT id FROM evaluations x \
            WHERE x.checkpoint = e.base_checkpoint AND x.episodes = e.episodes \
            AND x.seed = e.seed AND x.deterministic = e.deterministic ORDER BY x.id DESC LIMIT 1) \
+         WHERE ?1 IS NULL OR e.job_id IN \
+           (SELECT id FROM jobs WHERE json_extract(params_json, '$.project') = ?1) \
          ORDER BY e.id",
     )
+    .bind(project)
     .fetch_all(pool)
     .await?;
     Ok(rows
@@ -720,7 +727,7 @@ mod tests {
         add_evaluation(&pool, None, "other", Some("base"), &other)
             .await
             .unwrap();
-        let rows = results(&pool).await.unwrap();
+        let rows = results(&pool, None).await.unwrap();
         assert_eq!(rows.len(), 3);
         assert!(rows[0].base_mean_return.is_none() && rows[0].paired.is_none());
         let r = &rows[1];

@@ -332,16 +332,26 @@ struct Results {
     path = "/api/v1/results",
     tag = "jobs",
     security(("bearer" = [])),
+    params(ResultsQuery),
     responses(
         (status = 200, description = "the results table", body = Results),
         (status = "4XX", description = "refused: the error names the problem", body = ErrorBody),
         (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
     )
 )]
-async fn results(State(state): State<AppState>, _: ApiReader) -> Result<Json<Results>, ApiError> {
-    let rows = db::results(&state.store.read).await?;
+async fn results(
+    State(state): State<AppState>,
+    _: ApiReader,
+    Params(q): Params<ResultsQuery>,
+) -> Result<Json<Results>, ApiError> {
+    let project = project_id(&state, q.project.as_deref()).await?;
+    let rows = db::results(&state.store.read, q.project.as_deref()).await?;
     let counts = stats::counts(&state.store.read).await?;
-    let labels = stats::human_labels(&state.store.read, &Default::default()).await?;
+    let filter = stats::LabelFilter {
+        project,
+        ..Default::default()
+    };
+    let labels = stats::human_labels(&state.store.read, &filter).await?;
     let q = tokio::task::spawn_blocking(move || crate::project::quality::quality(&labels))
         .await
         .map_err(ApiError::internal)?;
@@ -353,6 +363,28 @@ async fn results(State(state): State<AppState>, _: ApiReader) -> Result<Json<Res
     }))
 }
 
+/// Which results: every evaluation, or one project's.
+#[derive(Deserialize, IntoParams)]
+#[serde(deny_unknown_fields)]
+#[into_params(parameter_in = Query)]
+struct ResultsQuery {
+    /// A project's name: only the evaluations of jobs run with `project` set to it (and its
+    /// labels' quality).
+    project: Option<String>,
+}
+
+/// The id of the project named `name`, checked (an unknown one is a 400 naming the others).
+async fn project_id(state: &AppState, name: Option<&str>) -> Result<Option<i64>, ApiError> {
+    Ok(match name {
+        Some(n) => Some(
+            crate::store::projects::named(&state.store.read, n)
+                .await?
+                .id,
+        ),
+        None => None,
+    })
+}
+
 #[derive(Deserialize, IntoParams)]
 #[serde(deny_unknown_fields)]
 #[into_params(parameter_in = Query)]
@@ -361,6 +393,8 @@ struct TableQuery {
     #[serde(default = "default_table_format")]
     #[param(default = "markdown")]
     format: String,
+    /// A project's name: only the evaluations of its jobs.
+    project: Option<String>,
 }
 
 fn default_table_format() -> String {
@@ -392,7 +426,8 @@ async fn results_table(
 ) -> Result<Response, ApiError> {
     let format: crate::project::table::TableFormat =
         q.format.parse().map_err(ApiError::bad_request)?;
-    let rows = db::results(&state.store.read).await?;
+    project_id(&state, q.project.as_deref()).await?;
+    let rows = db::results(&state.store.read, q.project.as_deref()).await?;
     Ok((
         [
             (header::CONTENT_TYPE, format.content_type().to_string()),

@@ -249,6 +249,15 @@ async fn each_project_has_its_env_labelers_labels_and_jobs() {
             .contains("3 preference records of project \"reach\"")),
         "{v}"
     );
+    // The results by project: the reach job's evaluations (the tuned policy and its base).
+    let (_, res) = api_get(b, "/api/v1/results?project=reach").await;
+    let evals = res["evaluations"].as_array().unwrap();
+    assert_eq!(evals.len(), 2, "{res}");
+    assert!(evals.iter().all(|e| e["job_id"] == id), "{res}");
+    let (_, res) = api_get(b, "/api/v1/results?project=walk").await;
+    assert_eq!(res["evaluations"], json!([]));
+    let (s, _) = api_get(b, "/api/v1/results/table?project=nope").await;
+    assert_eq!(s, 400);
     // A Humanoid batch in `walk` (synthetic labels only): labels of all projects now span two
     // envs, which a job refuses, naming them; one project's are fine.
     let hum = dir.path().join("hum.jsonl");

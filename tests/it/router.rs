@@ -18,6 +18,8 @@ use crate::common::{ADMIN, validates};
 /// The server's router on a fresh project, with an admin token.
 struct TestApp {
     router: Router,
+    /// The data dir.
+    data: std::path::PathBuf,
     _dir: tempfile::TempDir,
 }
 
@@ -39,7 +41,7 @@ impl TestApp {
         let config = ServerConfig {
             bind: "127.0.0.1:0".parse().unwrap(),
             database: data.join("pairlab.sqlite").display().to_string(),
-            data,
+            data: data.clone(),
             writer: Default::default(),
             session_ttl: Duration::from_secs(3600),
             max_body: 64 * 1024,
@@ -52,6 +54,7 @@ impl TestApp {
         let p = web::prepare(config).await.unwrap();
         TestApp {
             router: web::app(p.state),
+            data,
             _dir: dir,
         }
     }
@@ -463,6 +466,22 @@ async fn real_responses_fit_their_schemas() {
     assert_eq!(s, 201, "{v}");
     let (s, _) = check!("get", "/api/v1/labelers", "/api/v1/labelers", None);
     assert_eq!(s, 200);
+    let (s, v) = check!(
+        "post",
+        "/api/v1/projects",
+        "/api/v1/projects",
+        Some(json!({"name": "reach", "env": "Pusher-v5", "instructions": "Push it."}))
+    );
+    assert_eq!(s, 201, "{v}");
+    let (s, v) = check!(
+        "post",
+        "/api/v1/projects",
+        "/api/v1/projects",
+        Some(json!({"name": "reach", "env": "Pusher-v5"}))
+    );
+    assert_eq!(s, 400, "{v}");
+    let (s, v) = check!("get", "/api/v1/projects", "/api/v1/projects", None);
+    assert_eq!((s, v.as_array().unwrap().len()), (200, 2), "{v}");
     let (s, _) = check!(
         "post",
         "/api/v1/labelers/invite",
@@ -736,6 +755,45 @@ async fn real_responses_fit_their_schemas() {
         "get",
         "/media/{assignment}/{file}",
         get(&uri, Some(&cookie))
+    );
+    assert_eq!(s, 404);
+    // An example clip of the labeler's project (made by the real binary).
+    crate::common::ok(crate::common::pairlab(&[
+        "project",
+        "example",
+        "--data",
+        app.data.to_str().unwrap(),
+        "default",
+        "--kind",
+        "good",
+        "--trajectories",
+        crate::common::template_rollouts().to_str().unwrap(),
+    ]));
+    let (s, _, page) = checked!("get", "/label", get("/label", Some(&cookie)));
+    assert_eq!(s, 200);
+    assert!(page.as_str().unwrap().contains("/examples/1/video.mp4"));
+    for (file, want) in [("video.mp4", 200), ("poster.png", 200), ("audio.mp3", 404)] {
+        let (s, _, _) = checked!(
+            "get",
+            "/examples/{id}/{file}",
+            get(&format!("/examples/1/{file}"), Some(&cookie))
+        );
+        assert_eq!(s, want, "{file}");
+    }
+    let mut req = get("/examples/1/video.mp4", Some(&cookie));
+    req.headers_mut()
+        .insert(header::RANGE, "bytes=0-9".parse().unwrap());
+    let (s, _, _) = checked!("get", "/examples/{id}/{file}", req);
+    assert_eq!(s, 206);
+    let mut req = get("/examples/1/video.mp4", Some(&cookie));
+    req.headers_mut()
+        .insert(header::RANGE, "bytes=999999999-".parse().unwrap());
+    let (s, _, _) = checked!("get", "/examples/{id}/{file}", req);
+    assert_eq!(s, 416);
+    let (s, _, _) = checked!(
+        "get",
+        "/examples/{id}/{file}",
+        get("/examples/7/video.mp4", Some(&cookie))
     );
     assert_eq!(s, 404);
     let answer = json!({"assignment": a, "choice": "left", "key": "1", "decision_ms": 1234});
