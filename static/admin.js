@@ -124,10 +124,72 @@
     return `${sign}${num(p.mean_diff)} ± ${num(p.ci95)} (${sign}${p.change_pct.toFixed(1)}%), wins ${(100 * p.win_rate).toFixed(0)}%: ${verdict}`;
   }
 
+  // Projects: the table, and the project choices of the forms (rebuilt only when they change,
+  // so a choice is not reset by the refresh).
+  let projectNames = "";
+  function renderProjects(projects) {
+    $("projects").tBodies[0].innerHTML = projects.map((p) => `<tr><td>${esc(p.name)}</td><td>${esc(p.env_id ?? "any")}</td><td>${esc(p.question)}</td>` +
+      `<td>${p.pairs}</td><td>${p.labelers}</td><td>${p.labels}</td><td>${p.examples}</td></tr>`).join("");
+    const names = projects.map((p) => p.name);
+    if (names.join("\n") === projectNames) return;
+    projectNames = names.join("\n");
+    for (const [id, any] of [["pair-project", true], ["labeler-project", false]]) {
+      const s = $(id), keep = s.value;
+      s.innerHTML = (any ? `<option value="">all</option>` : "") + names.map((n) => `<option value="${esc(n)}">${esc(n)}</option>`).join("");
+      if ([...s.options].some((o) => o.value === keep)) s.value = keep;
+    }
+  }
+
+  // The pair browser: pairs by project, labeled or not, gold; a pair's two clips (storage
+  // order a, b) and its labels.
+  async function loadPairs() {
+    const q = new URLSearchParams({ limit: "200" });
+    if ($("pair-project").value) q.set("project", $("pair-project").value);
+    if ($("pair-labeled").value) q.set("labeled", $("pair-labeled").value);
+    if ($("pair-gold").checked) q.set("gold", "true");
+    const r = await api(`/api/v1/pairs?${q}`);
+    const pick = (p) => (p.synthetic_chosen === null ? "tie" : p.synthetic_chosen === p.traj_a ? "a" : "b");
+    $("pairs").tBodies[0].innerHTML = r.items.map((p) => `<tr><td>${p.id}${p.repeat_of ? ` (repeat of ${p.repeat_of})` : ""}</td><td>${p.batch_id}</td>` +
+      `<td>${p.segment_start === null || p.segment_start === undefined ? "all" : `${p.segment_start}–${p.segment_end}`}</td><td>${num(p.return_a, 1)} / ${num(p.return_b, 1)}</td>` +
+      `<td>${pick(p)}${p.gold ? " (gold)" : ""}</td><td>${p.labels} of ${p.wanted}</td><td>${p.agreement === null ? "–" : (100 * p.agreement).toFixed(0) + "%"}</td>` +
+      `<td>${p.ready ? `<button data-pair="${p.id}">preview</button>` : "not rendered"}</td></tr>`).join("");
+  }
+  async function showPair(id) {
+    const [p, labels] = await Promise.all([api(`/api/v1/pairs/${id}`), api(`/api/v1/labels?pair=${id}&limit=1000`)]);
+    for (const [side, t, ret] of [["a", p.traj_a, p.return_a], ["b", p.traj_b, p.return_b]]) {
+      const v = $(`pair-${side}`);
+      if (v.src) URL.revokeObjectURL(v.src);
+      v.src = URL.createObjectURL(await api(`/api/v1/trajectories/${t}/video.mp4`));
+      $(`pair-${side}-cap`).textContent = `${side}: trajectory ${t}, return ${num(ret, 2)}${p.synthetic_chosen === t ? " (the synthetic pick)" : ""}`;
+      v.play().catch(() => {});
+    }
+    const side = (t) => (t === p.traj_a ? "a" : t === p.traj_b ? "b" : "");
+    $("pair-labels").tBodies[0].innerHTML = labels.items.map((l) => `<tr><td>${esc(l.labeler)}</td><td>${l.chosen_traj === null ? esc(l.choice) : side(l.chosen_traj)}</td>` +
+      `<td>${esc(l.left_is)}</td><td>${esc(l.key)}</td><td>${(l.decision_ms / 1000).toFixed(1)} s</td></tr>`).join("") || `<tr><td colspan="5">no labels yet</td></tr>`;
+    $("pair-id").textContent = `${id}${p.agreement === null ? "" : `: ${(100 * p.agreement).toFixed(0)}% agree`}`;
+    $("pair-view").hidden = false;
+  }
+  $("pair-filter").onsubmit = (e) => { e.preventDefault(); loadPairs().catch((err) => say(err.message, true)); };
+  for (const id of ["pair-project", "pair-labeled", "pair-gold"]) $(id).onchange = () => loadPairs().catch((err) => say(err.message, true));
+
+  $("new-project").onsubmit = async (e) => {
+    e.preventDefault();
+    const body = { name: $("project-name").value, env: $("project-env").value, instructions: $("project-instructions").value };
+    if ($("project-question").value.trim()) body.question = $("project-question").value;
+    try {
+      const p = await api("/api/v1/projects", { method: "POST", body: JSON.stringify(body) });
+      say(`project ${p.name} created`);
+      $("project-name").value = ""; $("project-question").value = ""; $("project-instructions").value = "";
+      await refresh();
+    } catch (err) { say(err.message, true); }
+  };
+
   async function refresh() {
-    const [jobs, results, artifacts, people, tokens] = await Promise.all([api("/api/v1/jobs"), api("/api/v1/results"), api("/api/v1/artifacts"), api("/api/v1/labelers"), api("/api/v1/tokens")]);
+    const [jobs, results, artifacts, people, tokens, projects] = await Promise.all([api("/api/v1/jobs"), api("/api/v1/results"), api("/api/v1/artifacts"), api("/api/v1/labelers"), api("/api/v1/tokens"), api("/api/v1/projects")]);
+    renderProjects(projects);
     const when = (ms) => (ms ? new Date(ms).toLocaleString() : "");
-    $("people").tBodies[0].innerHTML = people.map((p) => `<tr><td>${esc(p.name)}</td><td>${p.disabled ? "disabled" : "active"}</td>` +
+    const projectName = (id) => (projects.find((x) => x.id === id) || {}).name ?? id;
+    $("people").tBodies[0].innerHTML = people.map((p) => `<tr><td>${esc(p.name)}</td><td>${esc(projectName(p.project_id))}</td><td>${p.disabled ? "disabled" : "active"}</td>` +
       `<td>${p.disabled ? "" : `<button data-disable="${esc(p.name)}">disable</button> `}<button data-invite="${esc(p.name)}">new invite link</button></td></tr>`).join("");
     $("tokens").tBodies[0].innerHTML = tokens.map((t) => `<tr><td>${esc(t.name)}</td><td>${esc(t.role)}</td><td>${when(t.expires_at)}</td>` +
       `<td>${t.revoked_at ? "revoked " + when(t.revoked_at) : t.expires_at && t.expires_at < Date.now() ? "expired" : "live"}</td>` +
@@ -159,6 +221,7 @@
     const t = e.target;
     try {
       if (t.dataset.view) { select(Number(t.dataset.view)); await refreshDetail(); }
+      if (t.dataset.pair) await showPair(Number(t.dataset.pair));
       if (t.dataset.cancel) { await api(`/api/v1/jobs/${t.dataset.cancel}/cancel`, { method: "POST" }); await refresh(); }
       if (t.dataset.disable && confirm(`Disable ${t.dataset.disable}? Their sessions end now.`)) {
         await api("/api/v1/labelers/disable", { method: "POST", body: JSON.stringify({ name: t.dataset.disable }) });
@@ -205,7 +268,7 @@
   $("new-labeler").onsubmit = async (e) => {
     e.preventDefault();
     try {
-      const r = await api("/api/v1/labelers", { method: "POST", body: JSON.stringify({ name: $("labeler-name").value, invite_hours: Number($("invite-hours").value) }) });
+      const r = await api("/api/v1/labelers", { method: "POST", body: JSON.stringify({ name: $("labeler-name").value, invite_hours: Number($("invite-hours").value), project: $("labeler-project").value }) });
       $("invite").textContent = `Invite link for ${r.labeler.name} (shown once): ${location.origin}${r.invite_path}`;
       $("labeler-name").value = "";
       await refresh();
@@ -246,6 +309,7 @@
     $("login").hidden = true;
     $("app").hidden = false;
     await refresh();
+    await loadPairs();
     setInterval(() => refresh().catch((err) => say(err.message, true)), 1000);
   }
 

@@ -282,6 +282,7 @@ pub(super) fn preferences(
             since: None,
             until: None,
             project: project.as_ref().map(|p| p.id),
+            pair: None,
         },
         min_agreement,
     };

@@ -260,13 +260,31 @@ pub struct PairRow {
     /// A segment pair's shown steps `[segment_start, segment_end)`; absent: whole episodes.
     pub segment_start: Option<i64>,
     pub segment_end: Option<i64>,
+    /// The project of its batch.
+    pub project_id: i64,
+    /// The share of its usable live labels ("can't tell" left out) that agree with their
+    /// majority (left, right or equal, on the stored trajectories); absent without labels.
+    pub agreement: Option<f64>,
+}
+
+/// Which pairs a listing holds.
+#[derive(Clone, Debug, Default)]
+pub struct PairFilter {
+    pub project: Option<i64>,
+    /// With at least one live label (true) or none (false).
+    pub labeled: Option<bool>,
+    pub gold: Option<bool>,
 }
 
 const PAIR_SELECT: &str = "SELECT p.id, p.batch_id, p.traj_a, p.traj_b, p.seed, p.temperature, \
     p.wanted, p.taken, p.gold, p.repeat_of, p.ready, \
     (SELECT COUNT(*) FROM labels l WHERE l.pair_id = p.id AND l.undone_at IS NULL) AS labels, \
     s.return_a, s.return_b, s.chosen_traj AS synthetic_chosen, p.created_at, \
-    p.segment_start, p.segment_end \
+    p.segment_start, p.segment_end, \
+    (SELECT project_id FROM batches b WHERE b.id = p.batch_id) AS project_id, \
+    (SELECT MAX(c) * 1.0 / SUM(c) FROM (SELECT COUNT(*) AS c FROM labels l \
+      WHERE l.pair_id = p.id AND l.undone_at IS NULL AND l.choice <> 'cant_tell' \
+      GROUP BY COALESCE(l.chosen_traj, 0))) AS agreement \
     FROM pairs p LEFT JOIN synthetic_labels s ON s.pair_id = p.id";
 
 pub async fn pair(pool: &SqlitePool, id: i64) -> Result<Option<PairRow>, StoreError> {
@@ -274,13 +292,42 @@ pub async fn pair(pool: &SqlitePool, id: i64) -> Result<Option<PairRow>, StoreEr
     Ok(sqlx::query_as(&q).bind(id).fetch_optional(pool).await?)
 }
 
-pub async fn pairs(pool: &SqlitePool, after: i64, limit: i64) -> Result<Vec<PairRow>, StoreError> {
-    let q = format!("{PAIR_SELECT} WHERE p.id > ?1 ORDER BY p.id LIMIT ?2");
+/// Pairs with id > `after` that `f` keeps, in id order (keyset pagination).
+pub async fn pairs(
+    pool: &SqlitePool,
+    f: &PairFilter,
+    after: i64,
+    limit: i64,
+) -> Result<Vec<PairRow>, StoreError> {
+    let q = format!(
+        "{PAIR_SELECT} WHERE p.id > ?1 \
+         AND (?3 IS NULL OR p.batch_id IN (SELECT id FROM batches WHERE project_id = ?3)) \
+         AND (?4 IS NULL OR ?4 = EXISTS (SELECT 1 FROM labels l WHERE l.pair_id = p.id \
+                                         AND l.undone_at IS NULL)) \
+         AND (?5 IS NULL OR p.gold = ?5) \
+         ORDER BY p.id LIMIT ?2"
+    );
     Ok(sqlx::query_as(&q)
         .bind(after)
         .bind(limit)
+        .bind(f.project)
+        .bind(f.labeled)
+        .bind(f.gold)
         .fetch_all(pool)
         .await?)
+}
+
+/// A rendered trajectory's (video, poster) objects.
+pub async fn trajectory_media(
+    pool: &SqlitePool,
+    id: i64,
+) -> Result<Option<(String, String)>, StoreError> {
+    let row: Option<(Option<String>, Option<String>)> =
+        sqlx::query_as("SELECT video, poster FROM trajectories WHERE id = ?1")
+            .bind(id)
+            .fetch_optional(pool)
+            .await?;
+    Ok(row.and_then(|(v, p)| v.zip(p)))
 }
 
 /// Both sides' media of an assignment, as [`assignment_media`] reads them.

@@ -108,18 +108,17 @@ pub struct AssignmentView {
     pub segment_end: Option<i64>,
 }
 
-/// The shown steps of the pair of assignment `public_id`.
+/// The shown steps of assignment `public_id` (copied from its pair when leased).
 async fn segment_of(
     conn: &mut SqliteConnection,
     public_id: &str,
 ) -> Result<(Option<i64>, Option<i64>), LabelError> {
-    Ok(sqlx::query_as(
-        "SELECT p.segment_start, p.segment_end FROM assignments a JOIN pairs p \
-         ON p.id = a.pair_id WHERE a.public_id = ?1",
+    Ok(
+        sqlx::query_as("SELECT segment_start, segment_end FROM assignments WHERE public_id = ?1")
+            .bind(public_id)
+            .fetch_one(&mut *conn)
+            .await?,
     )
-    .bind(public_id)
-    .fetch_one(&mut *conn)
-    .await?)
 }
 
 #[derive(Clone, Debug, Serialize, PartialEq)]
@@ -208,9 +207,9 @@ pub async fn lease(
     gap: RepeatGap,
 ) -> Result<Vec<AssignmentView>, LabelError> {
     let mut held: Vec<AssignmentView> = sqlx::query_as(
-        "SELECT a.public_id AS id, a.lease_until, p.segment_start, p.segment_end \
-         FROM assignments a JOIN pairs p ON p.id = a.pair_id WHERE a.labeler_id = ?1 \
-         AND a.state = 'open' AND a.lease_until >= ?2 ORDER BY a.leased_at, a.id",
+        "SELECT public_id AS id, lease_until, segment_start, segment_end FROM assignments \
+         WHERE labeler_id = ?1 AND state = 'open' AND lease_until >= ?2 \
+         ORDER BY leased_at, assignments.id",
     )
     .bind(labeler)
     .bind(now)
@@ -230,11 +229,13 @@ pub async fn lease(
         // Claim the first open pair this labeler has not touched and whose repeat group
         // (COALESCE(repeat_of, id)) is not among the labeler's recent pairs (the last
         // `gap.pairs` assignments that are also younger than `gap.ms`), in one statement; the
-        // recent groups are an uncorrelated subquery, evaluated once.
-        let claimed = sqlx::query(
+        // recent groups are an uncorrelated subquery, evaluated once, as is the labeler's
+        // project's batches. The pair's segment is copied in and returned by the same statement.
+        let claimed: Option<(Option<i64>, Option<i64>)> = sqlx::query_as(
             "INSERT INTO assignments (public_id, pair_id, labeler_id, left_is, state, leased_at, \
-             lease_until, created_at) \
-             SELECT ?1, p.id, ?2, ?3, 'open', ?4, ?5, ?4 FROM pairs p \
+             lease_until, created_at, segment_start, segment_end) \
+             SELECT ?1, p.id, ?2, ?3, 'open', ?4, ?5, ?4, p.segment_start, p.segment_end \
+             FROM pairs p \
              WHERE p.ready = 1 AND p.taken < p.wanted \
              AND p.batch_id IN (SELECT b.id FROM batches b WHERE b.project_id = \
                                 (SELECT project_id FROM labelers WHERE id = ?2)) \
@@ -245,7 +246,8 @@ pub async fn lease(
                   (SELECT pair_id, leased_at FROM assignments WHERE labeler_id = ?2 \
                    ORDER BY id DESC LIMIT ?6) r JOIN pairs q ON q.id = r.pair_id \
                   WHERE r.leased_at > ?7) \
-             ORDER BY p.batch_id, p.queue_key LIMIT 1",
+             ORDER BY p.batch_id, p.queue_key LIMIT 1 \
+             RETURNING segment_start, segment_end",
         )
         .bind(&id)
         .bind(labeler)
@@ -254,13 +256,11 @@ pub async fn lease(
         .bind(now + lease_ms)
         .bind(gap.pairs)
         .bind(now - gap.ms)
-        .execute(&mut *conn)
-        .await?
-        .rows_affected();
-        if claimed == 0 {
+        .fetch_optional(&mut *conn)
+        .await?;
+        let Some((segment_start, segment_end)) = claimed else {
             break;
-        }
-        let (segment_start, segment_end) = segment_of(&mut *conn, &id).await?;
+        };
         held.push(AssignmentView {
             id,
             lease_until: now + lease_ms,

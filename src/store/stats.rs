@@ -17,6 +17,8 @@ pub struct LabelFilter {
     pub until: Option<i64>,
     /// Labels of this project's pairs.
     pub project: Option<i64>,
+    /// Labels of this pair.
+    pub pair: Option<i64>,
 }
 
 /// One live human label with what it refers to.
@@ -94,6 +96,9 @@ pub async fn human_labels_page(
             .push_bind(p)
             .push(")");
     }
+    if let Some(p) = f.pair {
+        q.push(" AND l.pair_id = ").push_bind(p);
+    }
     if let Some((after, _)) = page {
         q.push(" AND l.id > ").push_bind(after);
     }
@@ -148,6 +153,9 @@ pub async fn synthetic_labels(
         q.push(" AND p.batch_id IN (SELECT id FROM batches WHERE project_id = ")
             .push_bind(p)
             .push(")");
+    }
+    if let Some(p) = f.pair {
+        q.push(" AND s.pair_id = ").push_bind(p);
     }
     q.push(" ORDER BY s.pair_id");
     Ok(q.build_query_as().fetch_all(pool).await?)

@@ -30,6 +30,7 @@ pub fn router() -> OpenApiRouter<AppState> {
         .routes(routes!(super::openapi::openapi))
         .routes(routes!(list_trajectories))
         .routes(routes!(get_trajectory))
+        .routes(routes!(trajectory_media))
         .routes(routes!(list_pairs))
         .routes(routes!(get_pair))
         .routes(routes!(list_labels))
@@ -178,12 +179,30 @@ async fn get_trajectory(
     Ok(Json(TrajectoryDetail { row, trajectory }))
 }
 
+/// A page of pairs (as every listing), filtered.
+#[derive(Deserialize, IntoParams)]
+#[serde(deny_unknown_fields)]
+#[into_params(parameter_in = Query)]
+struct PairsQuery {
+    #[serde(default)]
+    after: i64,
+    #[serde(default = "default_limit")]
+    #[param(default = 100, minimum = 1, maximum = 1000)]
+    limit: i64,
+    /// A project's name: only its pairs.
+    project: Option<String>,
+    /// true: pairs with at least one live label; false: pairs without.
+    labeled: Option<bool>,
+    /// true: gold pairs only; false: the others.
+    gold: Option<bool>,
+}
+
 #[utoipa::path(
     get,
     path = "/api/v1/pairs",
     tag = "api",
     security(("bearer" = [])),
-    params(Page),
+    params(PairsQuery),
     responses(
         (status = 200, description = "pairs with their label counts and synthetic labels, by id", body = Listing<catalog::PairRow>),
         (status = "4XX", description = "refused: the error names the problem", body = ErrorBody),
@@ -193,11 +212,63 @@ async fn get_trajectory(
 async fn list_pairs(
     State(state): State<AppState>,
     _: ApiReader,
-    Params(page): Params<Page>,
+    Params(q): Params<PairsQuery>,
 ) -> Result<Json<Listing<catalog::PairRow>>, ApiError> {
-    let limit = page.checked()?;
-    let items = catalog::pairs(&state.store.read, page.after, limit).await?;
+    let limit = Page {
+        after: q.after,
+        limit: q.limit,
+    }
+    .checked()?;
+    let f = catalog::PairFilter {
+        project: project_id(&state, &q.project).await?,
+        labeled: q.labeled,
+        gold: q.gold,
+    };
+    let items = catalog::pairs(&state.store.read, &f, q.after, limit).await?;
     Ok(Json(listing(items, limit, |p| p.id)))
+}
+
+/// A trajectory's rendered video or poster, for the admin page's pair browser.
+#[utoipa::path(
+    get,
+    path = "/api/v1/trajectories/{id}/{file}",
+    tag = "api",
+    security(("bearer" = [])),
+    params(
+        ("id" = i64, Path, description = "trajectory id"),
+        ("file" = String, Path, description = "`video.mp4` or `poster.png`")
+    ),
+    responses(
+        (status = 200, description = "the file", content(
+            (inline(super::openapi::Binary) = "video/mp4"),
+            (inline(super::openapi::Binary) = "image/png")
+        )),
+        (status = 206, description = "the requested range of the file", content(
+            (inline(super::openapi::Binary) = "video/mp4"),
+            (inline(super::openapi::Binary) = "image/png")
+        ), headers(("Content-Range" = String, description = "`bytes <first>-<last>/<length>`"))),
+        (status = 416, description = "the range is outside the file", headers(("Content-Range" = String, description = "`bytes */<length>`"))),
+        (status = "4XX", description = "refused (no such trajectory, not rendered, no such file): the error names the problem", body = ErrorBody),
+        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+    )
+)]
+async fn trajectory_media(
+    State(state): State<AppState>,
+    _: ApiReader,
+    Path((id, file)): Path<(i64, String)>,
+    req: axum::extract::Request,
+) -> Result<axum::response::Response, ApiError> {
+    let (video, poster) = catalog::trajectory_media(&state.store.read, id)
+        .await?
+        .ok_or_else(|| ApiError::not_found(format!("no rendered trajectory {id}")))?;
+    let (object, kind, mime) = match file.as_str() {
+        "video.mp4" => (video, "mp4", "video/mp4"),
+        "poster.png" => (poster, "png", "image/png"),
+        _ => return Err(ApiError::not_found(format!("no media {file:?}"))),
+    };
+    let path = state.objects.path(&object, kind)?;
+    let bytes = tokio::fs::read(&path).await.map_err(ApiError::internal)?;
+    Ok(super::media::respond(bytes, mime, req.headers()))
 }
 
 #[utoipa::path(
@@ -255,6 +326,7 @@ impl FilterQuery {
             since: self.since,
             until: self.until,
             project: project_id(state, &self.project).await?,
+            pair: None,
         })
     }
 }
@@ -282,6 +354,8 @@ struct LabelsQuery {
     until: Option<i64>,
     /// A project's name: only its labels.
     project: Option<String>,
+    /// Only this pair's labels.
+    pair: Option<i64>,
     #[serde(default)]
     after: i64,
     #[serde(default = "default_limit")]
@@ -312,7 +386,7 @@ async fn list_labels(
         limit: q.limit,
     }
     .checked()?;
-    let filter = FilterQuery {
+    let mut filter = FilterQuery {
         labeler: q.labeler,
         since: q.since,
         until: q.until,
@@ -320,6 +394,7 @@ async fn list_labels(
     }
     .filter(&state)
     .await?;
+    filter.pair = q.pair;
     let labels =
         stats::human_labels_page(&state.store.read, &filter, Some((q.after, limit))).await?;
     let items: Vec<LabelOut> = labels
@@ -792,6 +867,7 @@ fn selection(
             since,
             until,
             project,
+            pair: None,
         },
         min_agreement,
     })

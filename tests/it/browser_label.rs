@@ -397,3 +397,46 @@ async fn a_projects_instructions_and_example_open_on_the_first_visit_and_on_i() 
     let (_, labels) = api_get(&server.base, "/api/v1/labels?project=reach").await;
     assert_eq!(labels["items"].as_array().unwrap().len(), 1);
 }
+
+#[tokio::test(flavor = "multi_thread")]
+async fn the_admin_page_makes_projects_and_browses_pairs_with_their_clips_and_labels() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = start(&project(dir.path()), &[]);
+    let b = &server.base;
+    // One pair labeled by ann (through the labeling calls).
+    let ann = Labeler::join(b, &new_labeler(b, "ann").await).await;
+    let a = ann.queue().await;
+    let (s, v) = ann.answer(a[0]["id"].as_str().unwrap(), "right").await;
+    assert_eq!(s, 200, "{v}");
+    let mut args = vec![b.clone(), ADMIN.to_string()];
+    args.extend(screenshot("admin-pairs.png"));
+    let r = node("admin_pairs.mjs", args).await;
+    assert_eq!(r["errors"], serde_json::json!([]), "{r}");
+    let projects = r["projects"].as_array().unwrap();
+    assert!(
+        projects.iter().any(|p| p
+            .as_str()
+            .unwrap()
+            .contains("Which arm gets the puck closer?")),
+        "{r}"
+    );
+    assert!(r["eve"].as_str().unwrap().contains("reach"), "{r}");
+    let (_, labelers) = api_get(b, "/api/v1/labelers").await;
+    let eve = labelers
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|l| l["name"] == "eve")
+        .unwrap();
+    assert_eq!(eve["project_id"], 2, "{labelers}");
+    assert_eq!(r["all"], PAIRS, "{r}");
+    assert!(r["labeledRow"].as_str().unwrap().contains("1 of 2"), "{r}");
+    let view = &r["view"];
+    assert!(
+        view["title"].as_str().unwrap().contains("100% agree"),
+        "{r}"
+    );
+    let labels = view["labels"].as_array().unwrap();
+    assert_eq!(labels.len(), 1, "{r}");
+    assert!(labels[0].as_str().unwrap().starts_with("ann"), "{r}");
+}

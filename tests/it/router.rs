@@ -458,6 +458,33 @@ async fn real_responses_fit_their_schemas() {
     let (s, _) = check!("get", "/api/v1/pairs", "/api/v1/pairs?limit=0", None);
     assert_eq!(s, 400);
     let (s, v) = check!(
+        "get",
+        "/api/v1/pairs",
+        "/api/v1/pairs?project=default&labeled=false&gold=false",
+        None
+    );
+    assert_eq!(s, 200, "{v}");
+    let traj = v["items"][0]["traj_a"].as_i64().unwrap();
+    for (file, range, want) in [
+        ("video.mp4", None, 200),
+        ("poster.png", None, 200),
+        ("video.mp4", Some("bytes=0-9"), 206),
+        ("video.mp4", Some("bytes=999999999-"), 416),
+        ("audio.mp3", None, 404),
+    ] {
+        let mut b = Request::get(format!("/api/v1/trajectories/{traj}/{file}"))
+            .header(header::AUTHORIZATION, format!("Bearer {ADMIN}"));
+        if let Some(r) = range {
+            b = b.header(header::RANGE, r);
+        }
+        let (s, _, _) = checked!(
+            "get",
+            "/api/v1/trajectories/{id}/{file}",
+            b.body(Body::empty()).unwrap()
+        );
+        assert_eq!(s, want, "{file} {range:?}");
+    }
+    let (s, v) = check!(
         "post",
         "/api/v1/labelers",
         "/api/v1/labelers",

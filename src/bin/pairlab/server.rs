@@ -647,6 +647,7 @@ pub fn export(a: ExportArgs) -> anyhow::Result<()> {
                 since: None,
                 until: None,
                 project,
+                pair: None,
             },
             min_agreement: a.min_agreement,
         };
