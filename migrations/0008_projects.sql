@@ -10,6 +10,8 @@ CREATE TABLE projects (
     -- Longer instructions (plain text, paragraphs split by blank lines), shown on a labeler's
     -- first visit and on the `i` key.
     instructions TEXT NOT NULL DEFAULT '',
+    -- Human labels wanted per pair of its batches unless a batch says otherwise.
+    labels_per_pair INTEGER NOT NULL DEFAULT 1,
     created_at   INTEGER NOT NULL
 );
 INSERT INTO projects (id, name, env_id, question, instructions, created_at)

@@ -102,7 +102,7 @@
     });
     return svg + "</svg>";
   }
-  const plot = (name, points) => chart(name, { [name]: points }, "epoch / step");
+  const plot = (name, points) => chart(name, { [name]: points }, "epoch / step", name.replace(/_/g, " "));
 
   function select(id) { selected = id; logsAfter = 0; $("logs").textContent = ""; $("detail").hidden = false; $("detail-id").textContent = id; }
 

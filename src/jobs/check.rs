@@ -32,7 +32,9 @@ impl JobSpec {
         match self {
             JobSpec::GeneratePairs(g) => {
                 range("pairs", g.pairs, 1, MAX_PAIRS)?;
-                range("labels_per_pair", g.labels_per_pair as usize, 0, 1_000)?;
+                if let Some(k) = g.labels_per_pair {
+                    range("labels_per_pair", k as usize, 0, 100)?;
+                }
                 Estimate::pairs(g.env, g.pairs, g.render)
                     .fits(&format!("generate_pairs of {} {} pairs", g.pairs, g.env), m)?;
             }

@@ -56,7 +56,7 @@ pub(super) fn generate_pairs(ctx: &Ctx, g: &GeneratePairs) -> Result<(), JobEnd>
     }
     let add = AddPairs {
         trajectories: file.clone(),
-        labels_per_pair: g.labels_per_pair,
+        labels_per_pair: g.labels_per_pair.unwrap_or(project.labels_per_pair as u32),
         render: g.render,
         render_choice: RenderChoice::default(),
         threads: std::thread::available_parallelism().map_or(1, |n| n.get()),

@@ -67,8 +67,9 @@ pub struct GeneratePairs {
     /// Render the videos now; otherwise the server renders ahead of the labelers (a
     /// `render_pairs` job whenever fewer than a few pairs are ready).
     pub render: bool,
-    /// Human labels wanted per pair; 0: synthetic labels only (never rendered or shown).
-    pub labels_per_pair: u32,
+    /// Human labels wanted per pair; 0: synthetic labels only (never rendered or shown);
+    /// absent: the project's (`project add --labels-per-pair`, 1 unless set).
+    pub labels_per_pair: Option<u32>,
     /// Share of pairs whose synthetic label is the gold answer labelers are checked against.
     pub gold_fraction: f64,
     /// Share of pairs shown twice to the same labeler (self-agreement).
@@ -107,7 +108,7 @@ impl Default for GeneratePairs {
             temperature: 1.25,
             seed: 0,
             render: true,
-            labels_per_pair: 1,
+            labels_per_pair: None,
             gold_fraction: 0.1,
             repeat_fraction: 0.05,
             branch: None,

@@ -30,6 +30,8 @@ pub struct Project {
     /// Longer instructions shown on a labeler's first visit and on the `i` key (plain text;
     /// blank lines split paragraphs).
     pub instructions: String,
+    /// Human labels wanted per pair of its batches, unless a batch says otherwise.
+    pub labels_per_pair: i64,
     pub created_at: i64,
 }
 
@@ -54,9 +56,11 @@ pub struct NewProject {
     /// `None`: [`DEFAULT_QUESTION`].
     pub question: Option<String>,
     pub instructions: String,
+    /// `None`: 1.
+    pub labels_per_pair: Option<u32>,
 }
 
-const COLS: &str = "id, name, env_id, question, instructions, created_at";
+const COLS: &str = "id, name, env_id, question, instructions, labels_per_pair, created_at";
 
 pub async fn create(pool: &SqlitePool, p: &NewProject) -> Result<Project, StoreError> {
     let name = checked_name("a project's name", &p.name)?;
@@ -72,16 +76,23 @@ pub async fn create(pool: &SqlitePool, p: &NewProject) -> Result<Project, StoreE
             p.instructions.chars().count()
         )));
     }
+    let k = p.labels_per_pair.unwrap_or(1);
+    if k > 100 {
+        return Err(StoreError::Invalid(format!(
+            "labels per pair must be 0 (synthetic labels only) to 100, got {k}"
+        )));
+    }
     let now = now_ms();
     let r: Result<Project, sqlx::Error> = sqlx::query_as(&format!(
-        "INSERT INTO projects (name, env_id, question, instructions, created_at) \
-         VALUES (?1, ?2, ?3, ?4, ?5) RETURNING {COLS}"
+        "INSERT INTO projects (name, env_id, question, instructions, created_at, labels_per_pair) \
+         VALUES (?1, ?2, ?3, ?4, ?5, ?6) RETURNING {COLS}"
     ))
     .bind(name)
     .bind(&p.env_id)
     .bind(question)
     .bind(p.instructions.trim())
     .bind(now)
+    .bind(k as i64)
     .fetch_one(pool)
     .await;
     match r {
@@ -126,7 +137,8 @@ pub async fn by_id(pool: &SqlitePool, id: i64) -> Result<Option<Project>, StoreE
 
 pub async fn list(pool: &SqlitePool) -> Result<Vec<ProjectSummary>, StoreError> {
     Ok(sqlx::query_as(
-        "SELECT p.id, p.name, p.env_id, p.question, p.instructions, p.created_at, \
+        "SELECT p.id, p.name, p.env_id, p.question, p.instructions, p.labels_per_pair, \
+         p.created_at, \
          (SELECT COUNT(*) FROM batches b WHERE b.project_id = p.id) AS batches, \
          (SELECT COUNT(*) FROM pairs q JOIN batches b ON b.id = q.batch_id \
           WHERE b.project_id = p.id) AS pairs, \
@@ -226,11 +238,12 @@ mod tests {
                 env_id: Some("Pusher-v5".into()),
                 question: None,
                 instructions: "Push the puck.\n\nIgnore the arm's colour.".into(),
+                labels_per_pair: Some(3),
             },
         )
         .await
         .unwrap();
-        assert_eq!(p.name, "reach");
+        assert_eq!((p.name.as_str(), p.labels_per_pair), ("reach", 3));
         assert_eq!(p.question, DEFAULT_QUESTION);
         let again = create(
             &pool,

@@ -464,6 +464,9 @@ struct NewProjectBody {
     /// first visit and on the `i` key.
     #[serde(default)]
     instructions: String,
+    /// Human labels wanted per pair of its batches (0 to 100; default 1).
+    #[serde(default)]
+    labels_per_pair: Option<u32>,
 }
 
 #[utoipa::path(
@@ -500,6 +503,7 @@ async fn create_project(
             env_id: Some(env.to_string()),
             question: body.question,
             instructions: body.instructions,
+            labels_per_pair: body.labels_per_pair,
         },
     )
     .await?;

@@ -34,6 +34,8 @@ async fn each_project_has_its_env_labelers_labels_and_jobs() {
         "Which arm gets the puck closer to the goal?",
         "--instructions",
         instructions.to_str().unwrap(),
+        "--labels-per-pair",
+        "3",
     ]));
     ok(pairlab(&[
         "project",
@@ -116,6 +118,7 @@ async fn each_project_has_its_env_labelers_labels_and_jobs() {
     assert_eq!(by_name("reach")["pairs"], PAIRS);
     assert_eq!(by_name("reach")["examples"], 1);
     assert_eq!(by_name("walk")["env_id"], "Humanoid-v5");
+    assert_eq!(by_name("reach")["labels_per_pair"], 3);
     // The API makes projects too, and refuses what the CLI refuses.
     let (s, v) = api_post(
         b,
@@ -154,6 +157,15 @@ async fn each_project_has_its_env_labelers_labels_and_jobs() {
             .unwrap()["batch_id"]
             .clone()
     };
+    // The batch added to `reach` without --labels-per-pair wants the project's 3.
+    for p in pairs["items"].as_array().unwrap() {
+        assert_eq!(p["wanted"], if p["batch_id"] == 2 { 3 } else { 2 }, "{p}");
+        assert_eq!(
+            p["project_id"],
+            if p["batch_id"] == 2 { 2 } else { 1 },
+            "{p}"
+        );
+    }
     let (s, v) = api_post(
         b,
         "/api/v1/labelers",

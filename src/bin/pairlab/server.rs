@@ -29,9 +29,9 @@ pub enum PairsCmd {
         /// The trajectory file (lines 2k, 2k+1 are a pair from one start state).
         #[arg(long)]
         trajectories: PathBuf,
-        /// Human labels wanted per pair (redundancy).
-        #[arg(long, default_value_t = 1)]
-        labels_per_pair: u32,
+        /// Human labels wanted per pair (redundancy; default: the project's, 1 unless set).
+        #[arg(long)]
+        labels_per_pair: Option<u32>,
         /// Share of pairs, by the largest return gap, marked gold (labeler checks).
         #[arg(long, default_value_t = 0.1)]
         gold_fraction: f64,
@@ -143,6 +143,9 @@ pub enum ProjectCmd {
         /// A text file of instructions (plain text; blank lines split paragraphs).
         #[arg(long)]
         instructions: Option<PathBuf>,
+        /// Human labels wanted per pair of its batches (0 to 100), unless `pairs add` says.
+        #[arg(long, default_value_t = 1)]
+        labels_per_pair: u32,
     },
     /// Add an example clip of good or bad behaviour to a project's instructions: line INDEX of
     /// a trajectory file, rendered as labeling clips are.
@@ -176,6 +179,7 @@ pub fn project(cmd: ProjectCmd) -> anyhow::Result<()> {
                 env,
                 question,
                 instructions,
+                labels_per_pair,
             } => {
                 let instructions = match instructions {
                     Some(f) => std::fs::read_to_string(&f)
@@ -193,6 +197,7 @@ pub fn project(cmd: ProjectCmd) -> anyhow::Result<()> {
                         env_id: Some(env.to_string()),
                         question,
                         instructions,
+                        labels_per_pair: Some(labels_per_pair),
                     },
                 )
                 .await?;
@@ -391,7 +396,7 @@ pub fn pairs(cmd: PairsCmd) -> anyhow::Result<()> {
     })?;
     let cfg = AddPairs {
         trajectories: trajectories.clone(),
-        labels_per_pair,
+        labels_per_pair: labels_per_pair.unwrap_or(joins.labels_per_pair as u32),
         render: !no_render,
         render_choice: RenderChoice {
             camera,
