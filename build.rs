@@ -13,6 +13,7 @@ fn main() {
         lib.join("libmujoco.so.3.17.0"),
         assets.join("pusher_v5.xml"),
         assets.join("humanoid.xml"),
+        assets.join("walker2d_v5.xml"),
     ] {
         if !needed.is_file() {
             panic!(

@@ -8,7 +8,7 @@
 #     libhdf5-dev (HDF5 1.10 for the Minari import, linked by the hdf5-metno crate)
 #   - playwright-core from npm (drives Debian's Chromium; no browser download), tests/browser
 #   - MuJoCo 3.17.0's shared library and headers, taken from the PyPI wheel mujoco==3.17.0
-#   - Gymnasium 1.4.0's model files (pusher_v5.xml, humanoid.xml), taken from the PyPI wheel
+#   - Gymnasium 1.4.0's model files (pusher_v5.xml, humanoid.xml and the other v5 models), from the PyPI wheel
 #   - a Python venv with gymnasium 1.4.0 + mujoco 3.17.0, the peer that the parity tests replay
 #     pairlab's trajectories through, plus pyarrow, pandas and datasets (the tests load the
 #     Parquet exports with them, as users do), and openapi-python-client (the tests generate a
@@ -92,7 +92,7 @@ fi
 
 # --- Gymnasium model files ----------------------------------------------------------------------
 assets="$deps/gymnasium-assets"
-stamp="$assets/.from-$GYM_SHA256"
+stamp="$assets/.from-$GYM_SHA256-all-v5"  # -all-v5: every v5 model, for `models list`
 if [ ! -f "$stamp" ]; then
   say "unpacking Gymnasium 1.4.0 model files into .deps/gymnasium-assets"
   rm -rf "$assets"
@@ -103,7 +103,10 @@ wheel, out = sys.argv[1], sys.argv[2]
 prefix = "gymnasium/envs/mujoco/assets/"
 with zipfile.ZipFile(wheel) as z:
     names = set(z.namelist())
-    todo = ["pusher_v5.xml", "humanoid.xml"]
+    # the native envs' models, and the v5 models pairlab offers as registered models
+    todo = ["pusher_v5.xml", "humanoid.xml", "ant.xml", "half_cheetah.xml", "hopper.xml",
+            "humanoidstandup.xml", "inverted_double_pendulum.xml", "inverted_pendulum.xml",
+            "reacher.xml", "swimmer.xml", "walker2d_v5.xml"]
     done = set()
     while todo:
         f = todo.pop()

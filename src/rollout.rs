@@ -91,6 +91,16 @@ pub enum RolloutError {
         policy: EnvId,
         env: EnvId,
     },
+    #[error(
+        "policy {path:?} takes {obs} observation entries and gives {act} actions; this model's rollouts have {env_obs} (qpos, qvel) and {env_act} actuators"
+    )]
+    PolicySizes {
+        path: PathBuf,
+        obs: usize,
+        act: usize,
+        env_obs: usize,
+        env_act: usize,
+    },
     #[error("--temperature must be a finite number >= 0, got {0}")]
     Temperature(f32),
     #[error("--group must be at least 1")]
@@ -268,12 +278,13 @@ fn run_episode(
     let mut qpos = vec![s0.qpos.clone()];
     let mut qvel = vec![s0.qvel.clone()];
     let mut rewards = Vec::new();
+    let mut steps = 0;
     let mut terms: Vec<Vec<f64>> = vec![Vec::new(); env.reward_terms().len()];
     let mut box_actions = Vec::new();
     let mut discrete_actions = Vec::new();
     loop {
         let obs = observations.last().expect("at least the reset observation");
-        let step = match actor.act(&space, obs, rewards.len())? {
+        let step = match actor.act(&space, obs, steps)? {
             OwnedAction::Box(a) => {
                 let step = env.step(Action::Box(&a))?;
                 box_actions.push(a);
@@ -289,7 +300,10 @@ fn run_episode(
         qpos.push(s.qpos);
         qvel.push(s.qvel);
         observations.push(step.obs);
-        rewards.push(step.reward);
+        steps += 1;
+        if env.has_reward() {
+            rewards.push(step.reward);
+        }
         for (column, v) in terms.iter_mut().zip(step.terms) {
             column.push(v);
         }
@@ -298,7 +312,6 @@ fn run_episode(
                 ActionSpace::Box { .. } => Actions::Box(box_actions),
                 ActionSpace::Discrete(_) => Actions::Discrete(discrete_actions),
             };
-            let steps = rewards.len();
             let clamp = |w: &[usize; 2]| [w[0].min(steps), w[1].min(steps)];
             let (noise_window, noise_cost) = match &actor {
                 Actor::Net {
@@ -395,10 +408,17 @@ impl RolloutSummary {
         self.steps += t.len();
         self.terminated += t.terminated as usize;
         self.truncated += t.truncated as usize;
-        returns.push(t.episode_return());
+        // A registered model's trajectories have no return: the summary's are then NaN.
+        returns.extend(t.episode_return());
     }
 
     fn finish(mut self, returns: &[f64]) -> Self {
+        if returns.is_empty() {
+            self.mean_length = self.steps as f64 / self.episodes.max(1) as f64;
+            (self.mean_return, self.std_return) = (f64::NAN, f64::NAN);
+            (self.min_return, self.max_return) = (f64::NAN, f64::NAN);
+            return self;
+        }
         let n = returns.len().max(1) as f64;
         self.mean_return = returns.iter().sum::<f64>() / n;
         self.std_return = (returns
@@ -429,6 +449,21 @@ pub fn rollout(
                     policy: net.config().env_id,
                     env: config.spec.id,
                 });
+            }
+            // A registered model's policy is sized by its data: it must take this env's
+            // observations (qpos then qvel) and give its actions.
+            if config.spec.id.model().is_some() {
+                let env = config.spec.build()?;
+                let (obs, act) = (net.config().obs_dim, net.config().act_dim);
+                if (obs, act) != (env.obs_dim(), env.action_space().dim()) {
+                    return Err(RolloutError::PolicySizes {
+                        path: p.clone(),
+                        obs,
+                        act,
+                        env_obs: env.obs_dim(),
+                        env_act: env.action_space().dim(),
+                    });
+                }
             }
             Some(net)
         }

@@ -89,7 +89,7 @@ impl RawRunner {
         let xml = match id {
             EnvId::PusherV5 => include_str!(concat!(env!("PAIRLAB_ASSETS"), "/pusher_v5.xml")),
             EnvId::HumanoidV5 => include_str!(concat!(env!("PAIRLAB_ASSETS"), "/humanoid.xml")),
-            EnvId::CartPoleV1 => unreachable!("CartPole has no MuJoCo model"),
+            EnvId::CartPoleV1 | EnvId::Model(_) => unreachable!("the native MuJoCo envs only"),
         };
         let model = Arc::new(MjModel::from_xml_string(xml).expect("model loads"));
         let range = model.actuator_ctrlrange().to_vec();

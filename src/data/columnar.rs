@@ -62,7 +62,10 @@ fn list(dt: DataType) -> DataType {
 impl Layout {
     /// The layout of a (validated) trajectory.
     pub fn of(t: &Trajectory) -> Layout {
-        let dims = t.spec().dims();
+        // A native env's sizes, or a registered model's trajectory's own: neither can fail.
+        let dims = t
+            .dims()
+            .expect("a trajectory's sizes are its env's or its own");
         Layout {
             env_id: t.env_id,
             obs_layout: t.obs_layout,

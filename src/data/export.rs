@@ -71,7 +71,7 @@ struct Shown<'a> {
 
 impl<'a> Shown<'a> {
     fn new(t: &'a Trajectory, segment: Option<[usize; 2]>) -> Self {
-        let len = t.rewards.len();
+        let len = t.len();
         let steps = segment.map_or(0..len, |w| crate::data::segment::shown(w, len));
         Shown { t, steps }
     }
@@ -81,11 +81,14 @@ impl<'a> Shown<'a> {
     fn actions(&self) -> Value {
         actions_json(&self.t.actions, self.steps.clone())
     }
-    fn rewards(&self) -> &'a [f64] {
-        &self.t.rewards[self.steps.clone()]
+    /// The shown steps' rewards; `None` (null) for a trajectory without rewards.
+    fn rewards(&self) -> Option<&'a [f64]> {
+        self.t
+            .has_rewards()
+            .then(|| &self.t.rewards[self.steps.clone()])
     }
     fn at_end(&self) -> bool {
-        self.steps.end == self.t.rewards.len()
+        self.steps.end == self.t.len()
     }
     fn terminated(&self) -> bool {
         self.at_end() && self.t.terminated

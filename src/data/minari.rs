@@ -197,6 +197,12 @@ fn visit(
             "CartPole-v1: discrete-action datasets are not supported by the import".into(),
         ));
     }
+    if let Some(m) = id.model() {
+        return Err(bad_meta(format!(
+            "env_spec: {m:?} is not an env pairlab implements (Pusher-v5, Humanoid-v5): its \
+             observations cannot be checked against it"
+        )));
+    }
     // pairlab's envs are Gymnasium's with default arguments; other kwargs change the dynamics,
     // rewards or observations.
     if !gym.kwargs.is_empty() {
@@ -220,7 +226,7 @@ fn visit(
             env.max_episode_steps()
         )));
     }
-    let dims = spec.dims();
+    let dims = spec.dims().map_err(|e| bad_meta(e.to_string()))?;
     let act_dim = dims.action.expect("Box envs only, checked above");
     check_space(
         &meta.observation_space,
@@ -487,7 +493,10 @@ impl EpisodeReader<'_> {
     fn episode(&mut self, ep: usize) -> Result<Trajectory, MinariError> {
         let name = format!("episode_{ep}");
         let group = self.file.group(&name).map_err(self.hdf5(name.clone()))?;
-        let dims = self.spec.dims();
+        let dims = self
+            .spec
+            .dims()
+            .expect("a native env, checked when the file was opened");
         let obs = self.floats(
             ep,
             &group,

@@ -287,12 +287,14 @@ pub enum Score {
 crate::serde_names!(Score, "score");
 
 impl Score {
-    /// A trajectory's score (`Task` on a trajectory without `noise_cost`: its return).
-    pub fn of(self, t: &Trajectory) -> f64 {
-        match self {
-            Score::Return => t.episode_return(),
-            Score::Task => t.episode_return() + t.noise_cost.unwrap_or(0.0),
-        }
+    /// A trajectory's score (`Task` on a trajectory without `noise_cost`: its return); absent
+    /// for a trajectory without rewards (a registered model's).
+    pub fn of(self, t: &Trajectory) -> Option<f64> {
+        let r = t.episode_return()?;
+        Some(match self {
+            Score::Return => r,
+            Score::Task => r + t.noise_cost.unwrap_or(0.0),
+        })
     }
 }
 
@@ -327,7 +329,15 @@ pub fn label_synthetic(trajectories: &Path, out: &Path, score: Score) -> Result<
                 2 * k + 2
             )));
         }
-        let (ra, rb) = (score.of(a), score.of(b));
+        let (Some(ra), Some(rb)) = (score.of(a), score.of(b)) else {
+            return Err(file_err(format!(
+                "lines {} and {} have no rewards ({} is a registered model): synthetic labels \
+                 need a reward; label the pairs with people",
+                2 * k + 1,
+                2 * k + 2,
+                a.env_id
+            )));
+        };
         let (chosen, rejected) = if rb > ra {
             (2 * k + 1, 2 * k)
         } else {

@@ -73,9 +73,11 @@ pub fn check_window(window: [usize; 2], len_a: usize, len_b: usize) -> Result<()
     Ok(())
 }
 
-/// The sum of the rewards of the shown steps (what a segment pair's synthetic label compares).
-pub fn shown_return(t: &Trajectory, window: [usize; 2]) -> f64 {
-    t.rewards[shown(window, t.rewards.len())].iter().sum()
+/// The sum of the rewards of the shown steps (what a segment pair's synthetic label compares);
+/// absent for a trajectory without rewards.
+pub fn shown_return(t: &Trajectory, window: [usize; 2]) -> Option<f64> {
+    t.has_rewards()
+        .then(|| t.rewards[shown(window, t.len())].iter().sum())
 }
 
 #[cfg(test)]

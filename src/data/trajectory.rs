@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::sim::{EnvId, EnvSpec, HumanoidObs};
+use crate::sim::{Dims, EnvId, EnvSpec, HumanoidObs, SimError};
 
 /// One episode, with everything needed to replay it (seed, initial state, actions), to learn
 /// from it (observations, rewards) and to render it (per-step physics state).
@@ -36,7 +36,9 @@ pub struct Trajectory {
     pub observations: Vec<Vec<f64>>,
     /// T rows, exactly as given to `step`.
     pub actions: Actions,
-    /// T rewards.
+    /// T rewards; empty where the env gives none (a registered model's rollout, or a user's
+    /// trajectories without a reward): its return is then absent, not zero.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub rewards: Vec<f64>,
     /// T values per reward term, under Gymnasium's info names.
     pub reward_terms: BTreeMap<String, Vec<f64>>,
@@ -82,15 +84,41 @@ impl Actions {
 impl Trajectory {
     /// Number of steps.
     pub fn len(&self) -> usize {
-        self.rewards.len()
+        self.actions.len()
     }
 
     pub fn is_empty(&self) -> bool {
-        self.rewards.is_empty()
+        self.actions.is_empty()
     }
 
-    pub fn episode_return(&self) -> f64 {
-        self.rewards.iter().sum()
+    /// Whether every step has a reward (native envs' trajectories do; a registered model's
+    /// rollouts do not).
+    pub fn has_rewards(&self) -> bool {
+        self.rewards.len() == self.len()
+    }
+
+    /// The sum of the rewards; `None` for a trajectory without rewards.
+    pub fn episode_return(&self) -> Option<f64> {
+        self.has_rewards().then(|| self.rewards.iter().sum())
+    }
+
+    /// The sizes this trajectory's arrays have: a native env's are fixed by the env, a
+    /// registered model's by the model (qpos, qvel, actions) and the data (observations: any
+    /// width, the same on every row).
+    pub fn dims(&self) -> Result<Dims, TrajectoryError> {
+        match self.env_id {
+            EnvId::Model(_) => Ok(Dims {
+                obs: self.observations.first().map_or(0, Vec::len),
+                obs_f32: false,
+                action: match &self.actions {
+                    Actions::Box(a) => Some(a.first().map_or(0, Vec::len)),
+                    Actions::Discrete(_) => None,
+                },
+                nq: self.qpos0.len(),
+                nv: self.qvel0.len(),
+            }),
+            _ => Ok(self.spec().dims()?),
+        }
     }
 
     /// The env spec this trajectory was recorded with.
@@ -116,7 +144,7 @@ impl Trajectory {
 
     /// [`Trajectory::validate`] for a trajectory loaded with `columns`.
     pub fn check(&self, columns: Columns) -> Result<(), TrajectoryError> {
-        let t = self.rewards.len();
+        let t = self.actions.len();
         let rows = |what: &'static str, got: usize, want: usize| {
             if got == want {
                 Ok(())
@@ -125,7 +153,10 @@ impl Trajectory {
             }
         };
         rows("observations", self.observations.len(), t + 1)?;
-        rows("actions", self.actions.len(), t)?;
+        if !(self.rewards.is_empty() && self.env_id.model().is_some()) {
+            // Rewards may be absent only where the env has none to give.
+            rows("rewards", self.rewards.len(), t)?;
+        }
         if columns == Columns::All {
             rows("qpos", self.qpos.len(), t + 1)?;
             rows("qvel", self.qvel.len(), t + 1)?;
@@ -136,7 +167,22 @@ impl Trajectory {
                 want: 0,
             });
         }
-        let dims = self.spec().dims();
+        let dims = self.dims()?;
+        if let Some(m) = self.env_id.model() {
+            // A registered model's state sizes are the model's, where it is registered here.
+            if let Ok(d) = self.spec().dims()
+                && (d.nq, d.nv, d.action) != (dims.nq, dims.nv, dims.action)
+            {
+                return Err(TrajectoryError::ModelSizes {
+                    model: m.as_str().to_string(),
+                    got: format!(
+                        "qpos {} / qvel {} / action {:?}",
+                        dims.nq, dims.nv, dims.action
+                    ),
+                    want: format!("qpos {} / qvel {} / action {:?}", d.nq, d.nv, d.action),
+                });
+            }
+        }
         let widths =
             |what: &'static str, rows: &mut dyn Iterator<Item = usize>, want: usize| match rows
                 .enumerate()
@@ -231,6 +277,14 @@ impl Trajectory {
 
 #[derive(Debug, thiserror::Error)]
 pub enum TrajectoryError {
+    #[error(transparent)]
+    Sim(#[from] SimError),
+    #[error("trajectory of model {model} has {got}, the registered model has {want}")]
+    ModelSizes {
+        model: String,
+        got: String,
+        want: String,
+    },
     #[error("cannot read or write {path}")]
     Io {
         path: PathBuf,
@@ -1163,7 +1217,7 @@ mod tests {
         else {
             panic!("{e}")
         };
-        assert_eq!(source.to_string(), "observations has 2 rows, expected 3");
+        assert_eq!(source.to_string(), "rewards has 2 rows, expected 1");
 
         let mut t = tiny();
         t.observations[1].push(0.0);
@@ -1195,10 +1249,11 @@ mod tests {
             .unwrap()
             .replace("Pusher-v5", "Pusher-v9");
         std::fs::write(&path, text).unwrap();
-        let e = read_jsonl(&path).unwrap_err();
-        let TrajectoryError::Parse { source, .. } = &e else {
-            panic!("{e}")
-        };
-        assert!(source.to_string().contains("Pusher-v9"), "{source}");
+        // Another name is a model's: the file reads (DPO needs only its arrays), and what
+        // needs the model (rendering, rollouts) names it and the known ones.
+        let back = read_jsonl(&path).unwrap();
+        assert_eq!(back[0].env_id.as_str(), "Pusher-v9");
+        let e = back[0].spec().dims().unwrap_err().to_string();
+        assert!(e.contains("Pusher-v9") && e.contains("Pusher-v5"), "{e}");
     }
 }

@@ -101,6 +101,10 @@ pub fn json_bytes_per_step(env: EnvId) -> u64 {
         EnvId::PusherV5 => 1_000,
         EnvId::HumanoidV5 => 7_000,
         EnvId::CartPoleV1 => 200,
+        // About 20 bytes per number of a step's observation, state and action.
+        EnvId::Model(_) => crate::sim::EnvSpec::new(env).dims().map_or(7_000, |d| {
+            20 * (d.obs + d.nq + d.nv + d.action.unwrap_or(1)) as u64 + 200
+        }),
     }
 }
 

@@ -491,6 +491,15 @@ impl JobSpec {
                     .join(", ")
             ));
         }
+        // Training from scratch needs an env's reward: a registered model has none.
+        let from_scratch = match &spec {
+            JobSpec::TrainPpo(p) => Some((p.env, "PPO")),
+            JobSpec::TrainSac(s) => Some((s.env, "SAC")),
+            _ => None,
+        };
+        if let Some((env, what)) = from_scratch {
+            env.native(what).map_err(|e| e.to_string())?;
+        }
         Ok(spec)
     }
 }

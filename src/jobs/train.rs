@@ -26,7 +26,22 @@ pub(super) fn dpo(ctx: &Ctx, t: &TrainDpo) -> Result<(), JobEnd> {
         t.min_agreement,
         t.project.as_deref(),
     )?;
-    let config = &t.dpo;
+    // A registered model has no reward to evaluate with: the last epoch is kept, and the job
+    // says that it was not evaluated.
+    let model = pairs[0].chosen.env_id.model();
+    let no_eval = crate::learn::dpo::DpoConfig {
+        eval_episodes: 0,
+        ..t.dpo.clone()
+    };
+    let config = if let Some(m) = model {
+        ctx.log(format!(
+            "{} is a registered model without a reward: no evaluation, the last epoch is kept",
+            m.as_str()
+        ));
+        &no_eval
+    } else {
+        &t.dpo
+    };
     let base = canonical(&t.base);
     let r = train_dpo(Path::new(&base), &pairs, config, None, |e| {
         let x = e.epoch as f64;
@@ -67,6 +82,9 @@ pub(super) fn dpo(ctx: &Ctx, t: &TrainDpo) -> Result<(), JobEnd> {
         ),
     )?;
     ctx.log(format!("checkpoint {} (best epoch {best})", out.display()));
+    if model.is_some() {
+        return Ok(());
+    }
     evaluate_against_base(
         ctx,
         &out,

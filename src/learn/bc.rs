@@ -271,15 +271,21 @@ pub fn train_bc(
     let (val, train) = order.split_at(n_val);
     let (train, val) = (steps(train), steps(val));
 
+    // The sizes of the data: a registered model's observations are whatever its trajectories
+    // hold (a native env's are checked against the env when the trajectories are read).
+    let d = first.dims().map_err(|e| BcError::Setting(e.to_string()))?;
+    let sizes = (d.obs, d.action.unwrap_or(1));
     let mut net = match config.arch {
-        BcArch::Mlp => Policy::Mlp(GaussianMlp::new(
+        BcArch::Mlp => Policy::Mlp(GaussianMlp::new_sized(
             spec,
+            sizes,
             &config.hidden,
             config.log_std_init,
             config.seed,
         )?),
-        BcArch::Gru => Policy::Gru(GaussianGru::new(
+        BcArch::Gru => Policy::Gru(GaussianGru::new_sized(
             spec,
+            sizes,
             config.gru_hidden,
             config.log_std_init,
             config.seed,

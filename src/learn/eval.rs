@@ -78,6 +78,8 @@ pub fn evaluate_net<'a>(
         threads,
     } = c.clone();
     let checkpoint = name;
+    // A registered model has no reward to evaluate with.
+    net.spec().id.native("evaluation")?;
     let config = RolloutConfig {
         spec: net.spec(),
         policy: PolicyChoice::Checkpoint(checkpoint.to_path_buf()),
@@ -93,7 +95,10 @@ pub fn evaluate_net<'a>(
     let mut lengths = 0usize;
     let mut at_limit = 0usize;
     rollout_with(&config, Some(net), |t| {
-        returns.push(t.episode_return());
+        returns.push(
+            t.episode_return()
+                .expect("a native env's trajectories have rewards (checked above)"),
+        );
         lengths += t.len();
         at_limit += t.truncated as usize;
         Ok(())

@@ -9,7 +9,7 @@ use crate::data::prefs::{LoadedPair, Score};
 use crate::data::trajectory::Trajectory;
 use crate::policy::Policy;
 use crate::rollout::{DEFAULT_BRANCH_WINDOW, PolicyChoice, RolloutConfig, rollout_with};
-use crate::sim::EnvId;
+use crate::sim::{EnvId, SimError};
 
 /// How the next pairs are chosen from a pool.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -53,8 +53,12 @@ pub fn rank(
     match strategy {
         Strategy::Random => {}
         Strategy::Gap => {
+            // Without rewards (a registered model's pairs) there is no gap: the order stays.
             let gap =
-                |p: &LoadedPair| (p.chosen.episode_return() - p.rejected.episode_return()).abs();
+                |p: &LoadedPair| match (p.chosen.episode_return(), p.rejected.episode_return()) {
+                    (Some(a), Some(b)) => (a - b).abs(),
+                    _ => 0.0,
+                };
             order.sort_by(|&i, &j| gap(&pairs[j]).total_cmp(&gap(&pairs[i])));
         }
         Strategy::Uncertainty => {
@@ -128,7 +132,13 @@ pub fn candidate_pairs(
     let mut it = trajs.into_iter();
     let mut k = 0;
     while let (Some(a), Some(b)) = (it.next(), it.next()) {
-        let (sa, sb) = (c.score.of(&a), c.score.of(&b));
+        let (Some(sa), Some(sb)) = (c.score.of(&a), c.score.of(&b)) else {
+            return Err(SimError::NoNativeEnv {
+                model: a.env_id.to_string(),
+                what: "simulated labels".into(),
+            }
+            .into());
+        };
         let (chosen, rejected) = if sb > sa { (b, a) } else { (a, b) };
         out.push(LoadedPair {
             pair_id: format!("onpolicy-{}-{k}", c.seed),

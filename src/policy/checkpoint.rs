@@ -195,7 +195,18 @@ pub fn read_config(dir: &Path) -> Result<PolicyConfig, PolicyError> {
             "{ARCH_CATEGORICAL_MLP} needs format_version 2, the config says {version}"
         )));
     }
-    let dims = config.spec().dims();
+    if config.env_id.model().is_some() {
+        // A registered model's policy: its sizes are its data's (checked against trajectories
+        // and envs where it meets them), so only their sanity is checked here.
+        if categorical || config.obs_dim == 0 || config.act_dim == 0 {
+            return Err(bad(format!(
+                "a policy for model {} needs a Gaussian head and non-zero sizes (obs {}, action {})",
+                config.env_id, config.obs_dim, config.act_dim
+            )));
+        }
+        return Ok(config);
+    }
+    let dims = config.spec().dims().map_err(|e| bad(e.to_string()))?;
     // A categorical head has one logit per discrete action; a Gaussian one a mean per Box
     // component.
     let actions = match (categorical, dims.action) {

@@ -40,14 +40,24 @@ impl GaussianGru {
         log_std_init: f32,
         seed: u64,
     ) -> Result<Self, PolicyError> {
-        let dims = spec.dims();
-        let act_dim = dims.action.ok_or(PolicyError::Discrete { env: spec.id })?;
+        let sizes = super::mlp::env_sizes(spec)?;
+        Self::new_sized(spec, sizes, hidden, log_std_init, seed)
+    }
+
+    /// [`GaussianGru::new`] with the observation and action sizes given (a registered model's).
+    pub fn new_sized(
+        spec: EnvSpec,
+        (obs_dim, act_dim): (usize, usize),
+        hidden: usize,
+        log_std_init: f32,
+        seed: u64,
+    ) -> Result<Self, PolicyError> {
         let config = PolicyConfig {
             format_version: None,
             arch: "gaussian_gru".into(),
             env_id: spec.id,
             obs_layout: spec.humanoid_obs,
-            obs_dim: dims.obs,
+            obs_dim,
             act_dim,
             hidden: vec![hidden],
             activation: Activation::Tanh,

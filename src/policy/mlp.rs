@@ -93,6 +93,13 @@ pub struct GaussianMlp {
     device: Device,
 }
 
+/// The observation and action sizes of a Gaussian policy for `spec`.
+pub(crate) fn env_sizes(spec: EnvSpec) -> Result<(usize, usize), PolicyError> {
+    let dims = spec.dims().map_err(|e| PolicyError::Env(e.to_string()))?;
+    let act_dim = dims.action.ok_or(PolicyError::Discrete { env: spec.id })?;
+    Ok((dims.obs, act_dim))
+}
+
 impl GaussianMlp {
     /// A fresh network for `spec` with `hidden` layers, weights drawn from `seed`.
     pub fn new(
@@ -101,7 +108,21 @@ impl GaussianMlp {
         log_std_init: f32,
         seed: u64,
     ) -> Result<Self, PolicyError> {
-        let config = Self::fresh_config(spec, hidden, Activation::Relu, seed)?;
+        let sizes = env_sizes(spec)?;
+        Self::new_sized(spec, sizes, hidden, log_std_init, seed)
+    }
+
+    /// [`GaussianMlp::new`] with the observation and action sizes given: a registered model's
+    /// observations are whatever its trajectories hold (BC takes the sizes from them).
+    pub fn new_sized(
+        spec: EnvSpec,
+        (obs_dim, act_dim): (usize, usize),
+        hidden: &[usize],
+        log_std_init: f32,
+        seed: u64,
+    ) -> Result<Self, PolicyError> {
+        let mut config = Self::fresh_config(spec, hidden, Activation::Relu, seed)?;
+        (config.obs_dim, config.act_dim) = (obs_dim, act_dim);
         let device = Device::Cpu;
         let mut rng = NpRandom::from_seed(seed);
         let mut init = Vec::new();
@@ -143,14 +164,17 @@ impl GaussianMlp {
         activation: Activation,
         seed: u64,
     ) -> Result<PolicyConfig, PolicyError> {
-        let dims = spec.dims();
-        let act_dim = dims.action.ok_or(PolicyError::Discrete { env: spec.id })?;
+        let (obs_dim, act_dim) = match spec.id {
+            // Sized by the caller (new_sized) where the registry does not know the model.
+            crate::sim::EnvId::Model(_) => env_sizes(spec).unwrap_or((0, 0)),
+            _ => env_sizes(spec)?,
+        };
         Ok(PolicyConfig {
             format_version: None,
             arch: "gaussian_mlp".into(),
             env_id: spec.id,
             obs_layout: spec.humanoid_obs,
-            obs_dim: dims.obs,
+            obs_dim,
             act_dim,
             hidden: hidden.to_vec(),
             activation,

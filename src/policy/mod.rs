@@ -62,6 +62,8 @@ pub enum PolicyError {
     },
     #[error("{env} has a discrete action space; a Gaussian policy needs a Box space")]
     Discrete { env: EnvId },
+    #[error("{0}")]
+    Env(String),
     #[error("{env} has a Box action space; a categorical policy needs a discrete one")]
     NotDiscrete { env: EnvId },
     #[error(

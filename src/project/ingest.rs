@@ -14,7 +14,7 @@ use rand_chacha::ChaCha8Rng;
 use crate::data::objects::Objects;
 use crate::data::prefs::Score;
 use crate::data::segment::{SegmentSpec, shown_return};
-use crate::data::trajectory::read_file;
+use crate::data::trajectory::{Trajectory, read_file};
 use crate::render::job::{RenderChoice, render_all};
 use crate::store::catalog::{NewBatch, NewPair, NewTrajectory};
 
@@ -192,14 +192,27 @@ pub fn prepare(
         });
     }
     let n_pairs = trajs.len() / 2;
+    let gap = |a: Option<f64>, b: Option<f64>| match (a, b) {
+        (Some(a), Some(b)) => (a - b).abs(),
+        _ => 0.0,
+    };
     // Gold by the gap the synthetic label sees in a segment pair, else the return gap.
     let gaps: Vec<f64> = (0..n_pairs)
         .map(|k| match &windows {
-            Some(_) => (score(2 * k) - score(2 * k + 1)).abs(),
-            None => (trajs[2 * k].episode_return() - trajs[2 * k + 1].episode_return()).abs(),
+            Some(_) => gap(score(2 * k), score(2 * k + 1)),
+            None => gap(
+                trajs[2 * k].episode_return(),
+                trajs[2 * k + 1].episode_return(),
+            ),
         })
         .collect();
-    let gold = gold_pairs(&gaps, cfg.gold_fraction);
+    // Gold pairs are those whose answer the rewards make plain: none without rewards.
+    let gold_fraction = if trajs.iter().all(Trajectory::has_rewards) {
+        cfg.gold_fraction
+    } else {
+        0.0
+    };
+    let gold = gold_pairs(&gaps, gold_fraction);
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
     let pairs = (0..n_pairs)
         .map(|k| NewPair {

@@ -121,6 +121,22 @@ pub fn render_all(
     if let Some(t) = trajs.iter().find(|t| t.env_id == EnvId::CartPoleV1) {
         return Err(RenderError::NotRenderable { env: t.env_id });
     }
+    // A model must be known here (Gymnasium's, or the data dir's), with the trajectories' sizes.
+    for t in trajs {
+        if t.env_id.model().is_some() {
+            let m = crate::sim::model(t.env_id).map_err(RenderError::Sim)?;
+            let (nq, nv) = (m.ffi().nq as usize, m.ffi().nv as usize);
+            if (t.qpos0.len(), t.qvel0.len()) != (nq, nv) {
+                return Err(RenderError::StateSize {
+                    env: t.env_id,
+                    qpos: t.qpos0.len(),
+                    qvel: t.qvel0.len(),
+                    nq,
+                    nv,
+                });
+            }
+        }
+    }
     assert!(
         windows.is_none_or(|w| w.len() == trajs.len()),
         "one window per trajectory"

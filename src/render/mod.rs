@@ -30,7 +30,8 @@ pub enum Camera {
     Track,
     /// Framed for labeling, per env, so the task fills the picture: for Pusher a closer view
     /// of the arm, the puck and the goal (Gymnasium's camera shows them small in a mostly
-    /// black frame); for Humanoid the `track` view.
+    /// black frame); for Humanoid the `track` view; for a registered model the whole model
+    /// from above and in front (MuJoCo's centre and extent of it).
     Task,
 }
 

@@ -116,7 +116,8 @@ impl Renderer {
                         cam.lookat = [0.0, 0.0, 2.0];
                         cam.elevation = -20.0;
                     }
-                    EnvId::CartPoleV1 => {}
+                    // A model has no DEFAULT_CAMERA_CONFIG: MuJoCo's free camera as above.
+                    EnvId::CartPoleV1 | EnvId::Model(_) => {}
                 }
             }
             Camera::Task => match self.env {
@@ -129,6 +130,18 @@ impl Renderer {
                     cam.distance = v.distance;
                     cam.azimuth = v.azimuth;
                     cam.elevation = v.elevation;
+                }
+                EnvId::Model(_) => {
+                    // The whole model from above and in front: MuJoCo's own centre and extent
+                    // of the model (what its viewer frames), closer than the free camera.
+                    let stat = &self.data.model().ffi().stat;
+                    cam.type_ = MjtCamera::mjCAMERA_FREE as i32;
+                    cam.fixedcamid = -1;
+                    cam.trackbodyid = -1;
+                    cam.lookat = stat.center;
+                    cam.distance = 1.5 * stat.extent;
+                    cam.azimuth = 90.0;
+                    cam.elevation = -45.0;
                 }
                 _ => {
                     self.options.camera = Camera::Track;

@@ -8,6 +8,8 @@
 
 mod cartpole;
 mod humanoid;
+mod model_env;
+pub mod models;
 mod mujoco;
 pub(crate) use mujoco::model;
 mod numpy;
@@ -19,20 +21,24 @@ use std::str::FromStr;
 
 pub use cartpole::CartPole;
 pub use humanoid::{Humanoid, HumanoidObs};
+pub use model_env::ModelEnv;
+pub use models::ModelName;
 pub use pusher::Pusher;
 
-/// The environments pairlab knows, by their Gymnasium ids.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+/// The environments pairlab knows, by their Gymnasium ids, and the MuJoCo models it can render,
+/// label and train on without a native env ([`models`]: Gymnasium's other models, and those a
+/// data dir registers).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum EnvId {
-    #[serde(rename = "Pusher-v5")]
     PusherV5,
-    #[serde(rename = "Humanoid-v5")]
     HumanoidV5,
-    #[serde(rename = "CartPole-v1")]
     CartPoleV1,
+    /// A registered model: rendered, labeled and trained on; rolled out without a reward.
+    Model(ModelName),
 }
 
 impl EnvId {
+    /// The native envs (Gymnasium-exact, with rewards).
     pub const ALL: [EnvId; 3] = [EnvId::PusherV5, EnvId::HumanoidV5, EnvId::CartPoleV1];
 
     pub fn as_str(self) -> &'static str {
@@ -40,6 +46,27 @@ impl EnvId {
             EnvId::PusherV5 => "Pusher-v5",
             EnvId::HumanoidV5 => "Humanoid-v5",
             EnvId::CartPoleV1 => "CartPole-v1",
+            EnvId::Model(m) => m.as_str(),
+        }
+    }
+
+    /// The model, where this is a registered model rather than a native env.
+    pub fn model(self) -> Option<ModelName> {
+        match self {
+            EnvId::Model(m) => Some(m),
+            _ => None,
+        }
+    }
+
+    /// A native env, or an error saying that `what` needs one (a registered model has no
+    /// reward and no end condition).
+    pub fn native(self, what: &str) -> Result<EnvId, SimError> {
+        match self {
+            EnvId::Model(m) => Err(SimError::NoNativeEnv {
+                model: m.as_str().to_string(),
+                what: what.to_string(),
+            }),
+            e => Ok(e),
         }
     }
 }
@@ -52,11 +79,26 @@ impl fmt::Display for EnvId {
 
 impl FromStr for EnvId {
     type Err = SimError;
+    /// A native env's id, or a model name (whether it is registered is checked where the model
+    /// is used: its registry is the data dir's).
     fn from_str(s: &str) -> Result<Self, SimError> {
-        EnvId::ALL
-            .into_iter()
-            .find(|id| id.as_str() == s)
-            .ok_or_else(|| SimError::UnknownEnv(s.to_string()))
+        match EnvId::ALL.into_iter().find(|id| id.as_str() == s) {
+            Some(id) => Ok(id),
+            None => ModelName::parse(s).map(EnvId::Model),
+        }
+    }
+}
+
+impl serde::Serialize for EnvId {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(self.as_str())
+    }
+}
+
+impl<'de> serde::Deserialize<'de> for EnvId {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let s = String::deserialize(d)?;
+        s.parse().map_err(serde::de::Error::custom)
     }
 }
 
@@ -78,8 +120,10 @@ impl EnvSpec {
     }
 
     /// Array sizes of this env, known without building it (checked against the models by a test).
-    pub fn dims(&self) -> Dims {
-        match self.id {
+    /// A registered model's come from its registry entry (an error where it is not registered);
+    /// its observation size is that of pairlab's own rollouts (qpos then qvel).
+    pub fn dims(&self) -> Result<Dims, SimError> {
+        Ok(match self.id {
             EnvId::PusherV5 => Dims {
                 obs: pusher::OBS_DIM,
                 obs_f32: false,
@@ -101,7 +145,17 @@ impl EnvSpec {
                 nq: 2,
                 nv: 2,
             },
-        }
+            EnvId::Model(m) => {
+                let i = models::info(m)?;
+                Dims {
+                    obs: i.obs,
+                    obs_f32: false,
+                    action: Some(i.nu),
+                    nq: i.nq,
+                    nv: i.nv,
+                }
+            }
+        })
     }
 
     pub fn build(&self) -> Result<Box<dyn Env>, SimError> {
@@ -109,6 +163,7 @@ impl EnvSpec {
             EnvId::PusherV5 => Box::new(Pusher::new()?),
             EnvId::HumanoidV5 => Box::new(Humanoid::new(self.humanoid_obs)?),
             EnvId::CartPoleV1 => Box::new(CartPole::new()),
+            EnvId::Model(m) => Box::new(ModelEnv::new(m)?),
         })
     }
 }
@@ -171,8 +226,25 @@ pub struct Step {
 
 #[derive(Clone, Debug, thiserror::Error, PartialEq)]
 pub enum SimError {
-    #[error("unknown env id {0:?}; known ids: Pusher-v5, Humanoid-v5, CartPole-v1")]
+    #[error(
+        "{0:?} is neither an env id (Pusher-v5, Humanoid-v5, CartPole-v1) nor a model name \
+         ([A-Za-z0-9._-], up to 64 characters)"
+    )]
     UnknownEnv(String),
+    #[error(
+        "no env or model named {name:?}; known: {known} (register one with `pairlab models add`)"
+    )]
+    UnknownModel { name: String, known: String },
+    #[error(
+        "{model} is a registered model without an env (no reward, no end condition): {what} needs one of Pusher-v5, Humanoid-v5, CartPole-v1"
+    )]
+    NoNativeEnv { model: String, what: String },
+    #[error("model file {path}: {reason}")]
+    ModelFile { path: String, reason: String },
+    #[error("{0}")]
+    ModelExists(String),
+    #[error("{0}")]
+    BadModelOptions(String),
     #[error("{env}: action has {got} components, the action space has {want}")]
     ActionLength { env: EnvId, got: usize, want: usize },
     #[error("{env}: action component {index} is {value}, which is not a finite number")]
@@ -224,6 +296,10 @@ pub trait Env: Send {
     /// injected action noise costs by itself, `w |a - mean|^2`, is measured with it.
     fn ctrl_cost_weight(&self) -> f64 {
         0.0
+    }
+    /// Whether steps earn a reward (a registered model's do not: its trajectories have none).
+    fn has_reward(&self) -> bool {
+        true
     }
     /// Reseeds the env's RNG from `seed` and starts an episode; returns the first observation.
     fn reset(&mut self, seed: u64) -> Vec<f64>;
@@ -335,9 +411,17 @@ mod tests {
         for id in EnvId::ALL {
             assert_eq!(id.as_str().parse::<EnvId>().unwrap(), id);
         }
-        let e = "Hopper-v5".parse::<EnvId>().unwrap_err();
-        assert_eq!(e, SimError::UnknownEnv("Hopper-v5".into()));
-        assert!(e.to_string().contains("\"Hopper-v5\"") && e.to_string().contains("Pusher-v5"));
+        // Any other name is a model's, found (or not) in the registry where it is used.
+        let hopper = "Hopper-v5".parse::<EnvId>().unwrap();
+        assert_eq!(hopper.model().map(|m| m.as_str()), Some("Hopper-v5"));
+        let e = "a b".parse::<EnvId>().unwrap_err();
+        assert_eq!(e, SimError::UnknownEnv("a b".into()));
+        assert!(e.to_string().contains("\"a b\"") && e.to_string().contains("Pusher-v5"));
+        let e = EnvSpec::new("Pusher-v6".parse().unwrap())
+            .build()
+            .err()
+            .unwrap();
+        assert!(e.to_string().contains("Pusher-v6") && e.to_string().contains("Pusher-v5"));
     }
 
     #[test]
@@ -376,7 +460,7 @@ mod tests {
                     humanoid_obs: layout,
                 };
                 let mut env = spec.build().unwrap();
-                let d = spec.dims();
+                let d = spec.dims().unwrap();
                 assert_eq!(env.reset(0).len(), d.obs, "{id}");
                 let s = env.state();
                 assert_eq!((s.qpos.len(), s.qvel.len()), (d.nq, d.nv), "{id}");

@@ -18,6 +18,7 @@ pub(crate) fn model(env: EnvId) -> Result<Arc<MjModel>, SimError> {
     static PUSHER: OnceLock<Result<Arc<MjModel>, String>> = OnceLock::new();
     static HUMANOID: OnceLock<Result<Arc<MjModel>, String>> = OnceLock::new();
     let (cell, xml) = match env {
+        EnvId::Model(m) => return super::models::model(m),
         EnvId::PusherV5 => (&PUSHER, PUSHER_XML),
         EnvId::HumanoidV5 => (&HUMANOID, HUMANOID_XML),
         EnvId::CartPoleV1 => {

@@ -14,9 +14,11 @@ pub struct NewTrajectory {
     pub policy_seed: Option<u64>,
     pub temperature: Option<f32>,
     pub steps: usize,
-    pub episode_return: f64,
-    /// What the synthetic label compares (the return unless the batch says otherwise).
-    pub label_score: f64,
+    /// Absent for a trajectory without rewards (a registered model's).
+    pub episode_return: Option<f64>,
+    /// What the synthetic label compares (the return unless the batch says otherwise); absent
+    /// without rewards, and then the pair has no synthetic label.
+    pub label_score: Option<f64>,
     pub terminated: bool,
     pub truncated: bool,
     pub video: Option<(String, String)>,
@@ -108,8 +110,9 @@ pub async fn add_batch(pool: &SqlitePool, b: &NewBatch) -> Result<AddedBatch, St
         let (video, poster) = t.video.clone().unzip();
         let id: i64 = sqlx::query_scalar(
             "INSERT INTO trajectories (batch_id, env_id, object, seed, policy_seed, temperature, \
-             steps, episode_return, terminated, truncated, video, poster, created_at) \
-             VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13) RETURNING id",
+             steps, episode_return, terminated, truncated, video, poster, created_at, \
+             has_reward) \
+             VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14) RETURNING id",
         )
         .bind(batch)
         .bind(&b.env_id)
@@ -118,12 +121,13 @@ pub async fn add_batch(pool: &SqlitePool, b: &NewBatch) -> Result<AddedBatch, St
         .bind(t.policy_seed.map(|s| s as i64))
         .bind(t.temperature)
         .bind(t.steps as i64)
-        .bind(t.episode_return)
+        .bind(t.episode_return.unwrap_or(0.0))
         .bind(t.terminated)
         .bind(t.truncated)
         .bind(video)
         .bind(poster)
         .bind(now)
+        .bind(t.episode_return.is_some())
         .fetch_one(&mut *tx)
         .await?;
         traj_ids.push(id);
@@ -153,10 +157,22 @@ pub async fn add_batch(pool: &SqlitePool, b: &NewBatch) -> Result<AddedBatch, St
             .bind(p.segment.map(|w| w[1] as i64))
         };
         let id = insert(p.a, p.b, None).fetch_one(&mut *tx).await?;
-        let (ra, rb) = (ta.episode_return, tb.episode_return);
-        let chosen = if ta.label_score > tb.label_score {
+        let (Some(ra), Some(rb), Some(sa), Some(sb)) = (
+            ta.episode_return,
+            tb.episode_return,
+            ta.label_score,
+            tb.label_score,
+        ) else {
+            // No reward, no synthetic label (the pair is for humans only).
+            pairs.push(id);
+            if p.repeat {
+                repeats.push(insert(p.b, p.a, Some(id)).fetch_one(&mut *tx).await?);
+            }
+            continue;
+        };
+        let chosen = if sa > sb {
             Some(traj_ids[p.a])
-        } else if tb.label_score > ta.label_score {
+        } else if sb > sa {
             Some(traj_ids[p.b])
         } else {
             None
@@ -209,7 +225,8 @@ pub struct TrajectoryRow {
     pub policy_seed: Option<i64>,
     pub temperature: Option<f64>,
     pub steps: i64,
-    pub episode_return: f64,
+    /// Absent for a trajectory without rewards (a registered model's).
+    pub episode_return: Option<f64>,
     pub terminated: bool,
     pub truncated: bool,
     /// The video's object id, once rendered.
@@ -218,7 +235,8 @@ pub struct TrajectoryRow {
 }
 
 const TRAJ_COLS: &str = "id, batch_id, env_id, object, seed, policy_seed, temperature, steps, \
-    episode_return, terminated, truncated, video, created_at";
+    CASE WHEN has_reward = 1 THEN episode_return END AS episode_return, terminated, truncated, \
+    video, created_at";
 
 pub async fn trajectory(pool: &SqlitePool, id: i64) -> Result<Option<TrajectoryRow>, StoreError> {
     let q = format!("SELECT {TRAJ_COLS} FROM trajectories WHERE id = ?1");

@@ -173,16 +173,23 @@ pub struct Counts {
     pub open_assignments: i64,
 }
 
-pub async fn counts(pool: &SqlitePool) -> Result<Counts, StoreError> {
-    Ok(sqlx::query_as(
-        "SELECT (SELECT COUNT(*) FROM trajectories) AS trajectories, \
-         (SELECT COUNT(*) FROM pairs) AS pairs, \
-         (SELECT COUNT(*) FROM pairs WHERE ready = 1) AS pairs_ready, \
-         (SELECT COUNT(*) FROM labels WHERE undone_at IS NULL) AS labels, \
-         (SELECT COUNT(*) FROM labels WHERE undone_at IS NOT NULL) AS labels_undone, \
-         (SELECT COUNT(*) FROM labelers) AS labelers, \
-         (SELECT COUNT(*) FROM assignments WHERE state = 'open') AS open_assignments",
-    )
+/// The table sizes, of the whole server or (`project`) of one project's batches and labelers.
+pub async fn counts(pool: &SqlitePool, project: Option<i64>) -> Result<Counts, StoreError> {
+    // `?1 IS NULL OR ...`: every row, or those of the project's batches.
+    const BATCH: &str =
+        "(?1 IS NULL OR batch_id IN (SELECT id FROM batches WHERE project_id = ?1))";
+    const PAIR: &str = "(?1 IS NULL OR pair_id IN (SELECT p.id FROM pairs p JOIN batches b \
+        ON b.id = p.batch_id WHERE b.project_id = ?1))";
+    Ok(sqlx::query_as(&format!(
+        "SELECT (SELECT COUNT(*) FROM trajectories WHERE {BATCH}) AS trajectories, \
+         (SELECT COUNT(*) FROM pairs WHERE {BATCH}) AS pairs, \
+         (SELECT COUNT(*) FROM pairs WHERE ready = 1 AND {BATCH}) AS pairs_ready, \
+         (SELECT COUNT(*) FROM labels WHERE undone_at IS NULL AND {PAIR}) AS labels, \
+         (SELECT COUNT(*) FROM labels WHERE undone_at IS NOT NULL AND {PAIR}) AS labels_undone, \
+         (SELECT COUNT(*) FROM labelers WHERE ?1 IS NULL OR project_id = ?1) AS labelers, \
+         (SELECT COUNT(*) FROM assignments WHERE state = 'open' AND {PAIR}) AS open_assignments"
+    ))
+    .bind(project)
     .fetch_one(pool)
     .await?)
 }
@@ -277,7 +284,7 @@ mod tests {
             vec![all[1].id]
         );
 
-        let c = counts(&f.pool).await.unwrap();
+        let c = counts(&f.pool, None).await.unwrap();
         assert_eq!(
             (
                 c.trajectories,

@@ -344,9 +344,9 @@ async fn results(
     _: ApiReader,
     Params(q): Params<ResultsQuery>,
 ) -> Result<Json<Results>, ApiError> {
-    let project = project_id(&state, q.project.as_deref()).await?;
+    let project = super::api::project_id(&state, q.project.as_deref()).await?;
     let rows = db::results(&state.store.read, q.project.as_deref()).await?;
-    let counts = stats::counts(&state.store.read).await?;
+    let counts = stats::counts(&state.store.read, project).await?;
     let filter = stats::LabelFilter {
         project,
         ..Default::default()
@@ -371,18 +371,6 @@ struct ResultsQuery {
     /// A project's name: only the evaluations of jobs run with `project` set to it (and its
     /// labels' quality).
     project: Option<String>,
-}
-
-/// The id of the project named `name`, checked (an unknown one is a 400 naming the others).
-async fn project_id(state: &AppState, name: Option<&str>) -> Result<Option<i64>, ApiError> {
-    Ok(match name {
-        Some(n) => Some(
-            crate::store::projects::named(&state.store.read, n)
-                .await?
-                .id,
-        ),
-        None => None,
-    })
 }
 
 #[derive(Deserialize, IntoParams)]
@@ -426,7 +414,7 @@ async fn results_table(
 ) -> Result<Response, ApiError> {
     let format: crate::project::table::TableFormat =
         q.format.parse().map_err(ApiError::bad_request)?;
-    project_id(&state, q.project.as_deref()).await?;
+    super::api::project_id(&state, q.project.as_deref()).await?;
     let rows = db::results(&state.store.read, q.project.as_deref()).await?;
     Ok((
         [

@@ -220,7 +220,7 @@ async fn list_pairs(
     }
     .checked()?;
     let f = catalog::PairFilter {
-        project: project_id(&state, &q.project).await?,
+        project: project_id(&state, q.project.as_deref()).await?,
         labeled: q.labeled,
         gold: q.gold,
     };
@@ -308,7 +308,10 @@ struct FilterQuery {
 }
 
 /// The id of the project named `name` (an unknown name is refused, naming the projects).
-async fn project_id(state: &AppState, name: &Option<String>) -> Result<Option<i64>, ApiError> {
+pub(super) async fn project_id(
+    state: &AppState,
+    name: Option<&str>,
+) -> Result<Option<i64>, ApiError> {
     Ok(match name {
         Some(n) => Some(
             crate::store::projects::named(&state.store.read, n)
@@ -325,7 +328,7 @@ impl FilterQuery {
             labeler: self.labeler.clone(),
             since: self.since,
             until: self.until,
-            project: project_id(state, &self.project).await?,
+            project: project_id(state, self.project.as_deref()).await?,
             pair: None,
         })
     }
@@ -496,6 +499,11 @@ async fn create_project(
         .env
         .parse()
         .map_err(|e: crate::sim::SimError| ApiError::bad_request(e.to_string()))?;
+    // A native env, or a model known here (Gymnasium's, or the data dir's).
+    tokio::task::spawn_blocking(move || crate::sim::EnvSpec::new(env).dims())
+        .await
+        .map_err(ApiError::internal)?
+        .map_err(|e| ApiError::bad_request(e.to_string()))?;
     let p = crate::store::projects::create(
         &state.store.write,
         &crate::store::projects::NewProject {
@@ -808,8 +816,9 @@ async fn get_stats(
     _: ApiReader,
     Params(q): Params<FilterQuery>,
 ) -> Result<Json<Stats>, ApiError> {
-    let counts = stats::counts(&state.store.read).await?;
-    let labels = stats::human_labels(&state.store.read, &q.filter(&state).await?).await?;
+    let filter = q.filter(&state).await?;
+    let counts = stats::counts(&state.store.read, filter.project).await?;
+    let labels = stats::human_labels(&state.store.read, &filter).await?;
     let q = tokio::task::spawn_blocking(move || quality(&labels))
         .await
         .map_err(ApiError::internal)?;
@@ -919,7 +928,7 @@ async fn export_trajectories(
         q.since,
         q.until,
         q.min_agreement,
-        project_id(&state, &q.project).await?,
+        project_id(&state, q.project.as_deref()).await?,
     )?;
     let items = dataset::items(&state.store.read, &sel).await?;
     parquet_file(state.objects.clone(), items, true).await
@@ -1010,7 +1019,7 @@ async fn export(
         q.since,
         q.until,
         q.min_agreement,
-        project_id(&state, &q.project).await?,
+        project_id(&state, q.project.as_deref()).await?,
     )?;
     let items = dataset::items(&state.store.read, &sel).await?;
     if format == ExportFormat::Parquet {

@@ -56,6 +56,8 @@ impl Project {
         toml::from_str(&text).with_context(|| format!("config file {}", p.display()))
     }
 
+    /// The data dir and database; the data dir's registered models become usable in this
+    /// process (`sim::models`), so every command that opens a data dir sees them.
     pub fn resolve(&self, file: &FileConfig) -> (PathBuf, String) {
         let data = self
             .data
@@ -67,6 +69,7 @@ impl Project {
             .clone()
             .or_else(|| file.database.clone())
             .unwrap_or_else(|| data.join("pairlab.sqlite").display().to_string());
+        crate::sim::models::use_data_dir(&data);
         (data, database)
     }
 }

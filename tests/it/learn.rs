@@ -952,7 +952,7 @@ fn a_cartpole_ppo_checkpoint_is_evaluated_rolled_out_and_refused_by_dpo() {
     let returns: Vec<f64> = read_jsonl(&det)
         .unwrap()
         .iter()
-        .map(|t| t.episode_return())
+        .map(|t| t.episode_return().unwrap())
         .collect();
     assert_eq!(json!(returns), trained["eval_returns"]);
     // Another env: refused by name.

@@ -10,6 +10,7 @@ mod job_limits;
 mod jobs;
 mod learn;
 mod minari;
+mod models;
 mod parity;
 mod projects;
 mod render;

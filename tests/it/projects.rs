@@ -240,6 +240,23 @@ async fn each_project_has_its_env_labelers_labels_and_jobs() {
     assert_eq!(l["items"].as_array().unwrap().len(), 3);
     let (_, st) = api_get(b, "/api/v1/stats?project=default").await;
     assert_eq!(st["quality"]["overall"]["labels"], 2, "{st}");
+    // The counts too: the project's pairs, trajectories, labels and labelers.
+    let c = &st["counts"];
+    assert_eq!(
+        (
+            &c["pairs"],
+            &c["trajectories"],
+            &c["labels"],
+            &c["labelers"]
+        ),
+        (&json!(PAIRS), &json!(2 * PAIRS), &json!(2), &json!(1)),
+        "{st}"
+    );
+    let (_, st) = api_get(b, "/api/v1/stats").await;
+    assert_eq!(st["counts"]["pairs"], 2 * PAIRS, "{st}");
+    assert_eq!(st["counts"]["labels"], 5, "{st}");
+    let (_, res) = api_get(b, "/api/v1/results?project=reach").await;
+    assert_eq!(res["counts"]["labels"], 3, "{res}");
     let (s, v) = api_get(b, "/api/v1/export?project=nope").await;
     assert_eq!(s, 400, "{v}");
     assert!(v["error"]["message"].as_str().unwrap().contains("nope"));

@@ -19,9 +19,13 @@ use crate::{progress_bar, say};
 
 #[derive(Args)]
 pub struct Rollout {
-    /// Pusher-v5, Humanoid-v5 or CartPole-v1.
+    /// Pusher-v5, Humanoid-v5 or CartPole-v1, or a model (`pairlab models list`): Gymnasium's
+    /// or one registered in --data; a model's trajectories have no rewards.
     #[arg(long)]
     env: EnvId,
+    /// A data dir whose registered models --env may name.
+    #[arg(long, env = "PAIRLAB_DATA")]
+    data: Option<PathBuf>,
     /// random, zero, or a policy checkpoint.
     #[arg(long, default_value = "random")]
     policy: PolicyChoice,
@@ -61,6 +65,7 @@ impl Rollout {
     pub fn run(self) -> anyhow::Result<()> {
         let Rollout {
             env,
+            data,
             policy,
             episodes,
             seed,
@@ -73,6 +78,9 @@ impl Rollout {
             branch,
             whole_episode,
         } = self;
+        if let Some(d) = &data {
+            pairlab::sim::models::use_data_dir(d);
+        }
         let id = env;
         let branch = match (branch, whole_episode) {
             (Some(w), _) => Some(w),
@@ -110,6 +118,14 @@ impl Rollout {
             s.steps,
             s.steps as f64 / secs
         );
+        if s.mean_return.is_nan() {
+            say!(
+                "no rewards ({id} is a registered model); mean length {:.1}; truncated {}",
+                s.mean_length,
+                s.truncated
+            );
+            return Ok(());
+        }
         say!(
             "return mean {:.3} ± {:.3} (min {:.3}, max {:.3}); mean length {:.1}; terminated {}, truncated {}",
             s.mean_return,

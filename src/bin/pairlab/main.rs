@@ -53,6 +53,11 @@ enum Command {
     Envs(episodes::Envs),
     /// Run the labeling server (pages, videos, REST API).
     Serve(pairlab::web::config::ServeArgs),
+    /// Register and list MuJoCo models (bring your own robot: render, label and train on it).
+    Models {
+        #[command(subcommand)]
+        how: server::ModelsCmd,
+    },
     /// Manage projects (labeling campaigns: env, question, instructions, examples).
     Project {
         #[command(subcommand)]
@@ -156,6 +161,7 @@ fn run(cli: Cli, matches: &clap::ArgMatches) -> anyhow::Result<()> {
         Command::Eval(a) => a.run(),
         Command::Envs(a) => a.run(),
         Command::Serve(a) => server::serve(a),
+        Command::Models { how } => server::models(how),
         Command::Project { how } => server::project(how),
         Command::Pairs { how } => server::pairs(how),
         Command::Labeler { how } => server::labeler(how),

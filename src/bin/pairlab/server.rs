@@ -170,6 +170,107 @@ pub enum ProjectCmd {
     },
 }
 
+#[derive(Subcommand)]
+pub enum ModelsCmd {
+    /// Register a MuJoCo model (MJCF) in the data dir: its trajectories can then be rendered,
+    /// labeled, exported and trained on, and `rollout --data DIR --env NAME` rolls it out.
+    Add {
+        #[command(flatten)]
+        project: Project,
+        /// The name trajectories give as their `env_id`.
+        name: String,
+        /// The MJCF file; meshes and textures it references are compiled into the stored model.
+        file: PathBuf,
+        #[command(flatten)]
+        options: ModelOptions,
+    },
+    /// List the models: Gymnasium's (built in) and the data dir's.
+    List {
+        #[command(flatten)]
+        project: Project,
+        /// One JSON object per line.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+/// How pairlab's own rollouts of a registered model run.
+#[derive(clap::Args)]
+pub struct ModelOptions {
+    /// MuJoCo steps per env step.
+    #[arg(long, default_value_t = pairlab::sim::models::ModelMeta::default().frame_skip)]
+    frame_skip: usize,
+    /// Env steps per episode (the time limit; a model has no end condition of its own).
+    #[arg(long, default_value_t = pairlab::sim::models::ModelMeta::default().max_steps)]
+    max_steps: usize,
+    /// Reset noise s: qpos0 + U(-s, s), velocities U(-s, s).
+    #[arg(long, default_value_t = pairlab::sim::models::ModelMeta::default().reset_noise)]
+    reset_noise: f64,
+}
+
+impl ModelOptions {
+    fn meta(&self) -> pairlab::sim::models::ModelMeta {
+        pairlab::sim::models::ModelMeta {
+            frame_skip: self.frame_skip,
+            max_steps: self.max_steps,
+            reset_noise: self.reset_noise,
+            ..Default::default()
+        }
+    }
+}
+
+pub fn models(cmd: ModelsCmd) -> anyhow::Result<()> {
+    use pairlab::sim::models;
+    match cmd {
+        ModelsCmd::Add {
+            project,
+            name,
+            file,
+            options,
+        } => {
+            let (data, _) = project.resolve(&project.file()?);
+            Objects::open(&data).with_context(|| format!("data dir {}", data.display()))?;
+            let i = models::add(
+                &data,
+                &name,
+                models::ModelSource::File(&file),
+                options.meta(),
+            )?;
+            crate::say!(
+                "model {}: nq {}, nv {}, {} actuators, observation {} (qpos, qvel), {} steps of {} s",
+                i.name,
+                i.nq,
+                i.nv,
+                i.nu,
+                i.obs,
+                i.max_steps,
+                i.dt
+            );
+        }
+        ModelsCmd::List { project, json } => {
+            project.resolve(&project.file()?);
+            for i in models::list()? {
+                if json {
+                    crate::say!("{}", serde_json::to_string(&i)?);
+                } else {
+                    crate::say!(
+                        "{:<28} {:<10} nq {:>3}  nv {:>3}  actions {:>2}  obs {:>3}  {} steps of {} s",
+                        i.name,
+                        i.source,
+                        i.nq,
+                        i.nv,
+                        i.nu,
+                        i.obs,
+                        i.max_steps,
+                        i.dt
+                    );
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
 pub fn project(cmd: ProjectCmd) -> anyhow::Result<()> {
     runtime()?.block_on(async {
         match cmd {
@@ -189,6 +290,8 @@ pub fn project(cmd: ProjectCmd) -> anyhow::Result<()> {
                 // A new data dir is made here (as `pairs add` makes one).
                 let (data, _) = project.resolve(&project.file()?);
                 Objects::open(&data).with_context(|| format!("data dir {}", data.display()))?;
+                // A native env, or a model known here (Gymnasium's, or the data dir's).
+                pairlab::sim::EnvSpec::new(env).dims()?;
                 let store = open_store(&project).await?;
                 let p = projects::create(
                     &store.write,

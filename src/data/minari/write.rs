@@ -92,6 +92,14 @@ fn env_spec_json(id: EnvId) -> Result<String, MinariWriteError> {
                 reason: "discrete-action datasets are not supported (as in the import)".into(),
             });
         }
+        EnvId::Model(_) => {
+            return Err(MinariWriteError::Env {
+                id,
+                reason: "a registered model has no Gymnasium env to name in a Minari dataset \
+                         (export it as Parquet or JSON lines)"
+                    .into(),
+            });
+        }
     };
     let steps = EnvSpec::new(id)
         .build()
@@ -326,7 +334,7 @@ impl MinariWriter {
     }
 
     fn act_dim(&self) -> usize {
-        self.spec.dims().action.unwrap_or(1)
+        self.spec.dims().map_or(1, |d| d.action.unwrap_or(1))
     }
 
     /// Writes `metadata.json` and moves the dataset to `<root>/<dataset_id>`.
@@ -360,7 +368,10 @@ impl MinariWriter {
             id: spec.id,
             reason: e.to_string(),
         })?;
-        let dims = spec.dims();
+        let dims = spec.dims().map_err(|e| MinariWriteError::Env {
+            id: spec.id,
+            reason: e.to_string(),
+        })?;
         let inf = vec![f64::INFINITY; dims.obs];
         let neg: Vec<f64> = inf.iter().map(|x| -x).collect();
         let (low, high) = match env.action_space() {
@@ -490,7 +501,7 @@ mod tests {
                 m["action_space"].as_str().unwrap(),
                 box_space("float32", &wide(low), &wide(high))
             );
-            let n = EnvSpec::new(id).dims().obs;
+            let n = EnvSpec::new(id).dims().unwrap().obs;
             assert_eq!(
                 m["observation_space"].as_str().unwrap(),
                 box_space(
