@@ -301,6 +301,27 @@
     } catch (err) { say(err.message, true); }
   };
 
+  $("upload-model").onsubmit = async (e) => {
+    e.preventDefault();
+    const f = $("model-file").files[0];
+    if (!f) return say("choose an MJCF file first", true);
+    const q = new URLSearchParams({ name: $("model-name").value, frame_skip: $("model-frame-skip").value, max_steps: $("model-max-steps").value });
+    try {
+      const m = await api(`/api/v1/models?${q}`, { method: "POST", body: await f.text(), headers: { "Content-Type": "application/xml" } });
+      say(`registered model ${m.name}: nq ${m.nq}, nv ${m.nv}, ${m.nu} actuators`);
+      await loadModels();
+    } catch (err) { say(err.message, true); }
+  };
+  // The models a project can be for: the native envs and Gymnasium's and the data dir's models.
+  async function loadModels() {
+    const models = await api("/api/v1/models");
+    $("models").querySelector("tbody").innerHTML = models.map((m) =>
+      `<tr><td>${esc(m.name)}</td><td>${esc(m.source)}</td><td>${m.nq}</td><td>${m.nv}</td><td>${m.nu}</td><td>${m.max_steps}</td></tr>`).join("");
+    const keep = $("project-env").value;
+    $("project-env").innerHTML = ["Pusher-v5", "Humanoid-v5", ...models.map((m) => m.name)]
+      .map((n) => `<option${n === keep ? " selected" : ""}>${esc(n)}</option>`).join("");
+  }
+
   async function start() {
     defaults = await api("/api/v1/jobs/defaults");
     $("kind").innerHTML = Object.keys(defaults).map((k) => `<option>${k}</option>`).join("");
@@ -310,6 +331,7 @@
     $("app").hidden = false;
     await refresh();
     await loadPairs();
+    await loadModels();
     setInterval(() => refresh().catch((err) => say(err.message, true)), 1000);
   }
 

@@ -303,7 +303,11 @@ pub fn batch(layout: &Layout, ts: &[&Trajectory]) -> Result<RecordBatch, String>
         fixed64(&|t| &t.qvel0, layout.nv),
         rows_column(obs, layout.obs, &states),
         actions,
-        f64_list(&|t| &t.rewards),
+        // One per step, or none (a trajectory without rewards: an empty list).
+        values_column(
+            Arc::new(Float64Array::from(flat64(ts.iter().map(|t| &t.rewards)))),
+            &ts.iter().map(|t| t.rewards.len()).collect::<Vec<_>>(),
+        ),
     ];
     if !layout.terms.is_empty() {
         let parts: Vec<ArrayRef> = layout

@@ -999,11 +999,18 @@ mod tests {
         );
     }
 
+    /// Every native env, and a registered model (Gymnasium's Reacher: no rewards).
+    fn envs() -> Vec<EnvId> {
+        let mut e = EnvId::ALL.to_vec();
+        e.push("Reacher-v5".parse().unwrap());
+        e
+    }
+
     /// Real episodes of every env, with the optional fields set on some.
     fn real() -> Vec<Trajectory> {
         use crate::rollout::{PolicyChoice, RolloutConfig, rollout};
         let mut out = Vec::new();
-        for env in EnvId::ALL {
+        for env in envs() {
             let config = RolloutConfig {
                 spec: EnvSpec::new(env),
                 policy: PolicyChoice::Random,
@@ -1031,7 +1038,7 @@ mod tests {
     }
 
     fn by_env(ts: &[Trajectory]) -> Vec<Vec<Trajectory>> {
-        EnvId::ALL
+        envs()
             .iter()
             .map(|e| ts.iter().filter(|t| t.env_id == *e).cloned().collect())
             .collect()

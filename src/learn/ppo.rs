@@ -349,6 +349,8 @@ pub fn train_ppo(
     c: &PpoConfig,
     mut on_update: impl FnMut(&PpoUpdate) -> ControlFlow<()>,
 ) -> Result<PpoResult, PpoError> {
+    // It learns from the env's reward: a registered model has none.
+    spec.id.native("PPO")?;
     if c.n_envs == 0 || c.n_steps == 0 || c.batch == 0 || c.epochs == 0 || c.steps == 0 {
         return Err(PpoError::Setting(
             "steps, envs, batch and epochs must be at least 1".into(),

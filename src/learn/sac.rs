@@ -1232,6 +1232,8 @@ pub fn train_sac(
     resume: bool,
     mut on_log: impl FnMut(&SacLog) -> ControlFlow<()>,
 ) -> Result<SacResult, SacError> {
+    // It learns from the env's reward: a registered model has none.
+    spec.id.native("SAC")?;
     if c.log_every == 0 || c.total_steps == 0 {
         return Err(SacError::Setting(
             "steps and log_every must be at least 1".into(),

@@ -132,16 +132,37 @@ impl Renderer {
                     cam.elevation = v.elevation;
                 }
                 EnvId::Model(_) => {
-                    // The whole model from above and in front: MuJoCo's own centre and extent
-                    // of the model (what its viewer frames), closer than the free camera.
-                    let stat = &self.data.model().ffi().stat;
-                    cam.type_ = MjtCamera::mjCAMERA_FREE as i32;
+                    // The robot, not the floor: the box around every geom that is not the
+                    // world's own (floors and scenery are), from the side and above, following
+                    // the first body (it stays put for a fixed-base arm, walks with a walker).
+                    let m = self.data.model();
+                    let (xpos, body, rbound) =
+                        (self.data.geom_xpos(), m.geom_bodyid(), m.geom_rbound());
+                    let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+                    for g in (0..xpos.len()).filter(|&g| body[g] != 0) {
+                        for a in 0..3 {
+                            lo[a] = lo[a].min(xpos[g][a] - rbound[g]);
+                            hi[a] = hi[a].max(xpos[g][a] + rbound[g]);
+                        }
+                    }
+                    let stat = &m.ffi().stat;
+                    let (center, size) = if lo[0].is_finite() {
+                        let size = (0..3).map(|a| hi[a] - lo[a]).fold(0.0, f64::max);
+                        ([0, 1, 2].map(|a| (lo[a] + hi[a]) / 2.0), size)
+                    } else {
+                        (stat.center, stat.extent)
+                    };
+                    cam.type_ = if m.ffi().nbody > 1 {
+                        MjtCamera::mjCAMERA_TRACKING as i32
+                    } else {
+                        MjtCamera::mjCAMERA_FREE as i32
+                    };
+                    cam.trackbodyid = if m.ffi().nbody > 1 { 1 } else { -1 };
                     cam.fixedcamid = -1;
-                    cam.trackbodyid = -1;
-                    cam.lookat = stat.center;
-                    cam.distance = 1.5 * stat.extent;
+                    cam.lookat = center;
+                    cam.distance = 2.2 * size.max(0.2);
                     cam.azimuth = 90.0;
-                    cam.elevation = -45.0;
+                    cam.elevation = -30.0;
                 }
                 _ => {
                     self.options.camera = Camera::Track;

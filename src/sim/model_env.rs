@@ -43,7 +43,7 @@ impl Env for ModelEnv {
     fn action_space(&self) -> ActionSpace {
         let (mut low, mut high) = self.sim.ctrl_range();
         for (l, h) in low.iter_mut().zip(high.iter_mut()) {
-            if !(*l < *h) {
+            if *l >= *h {
                 (*l, *h) = (-1.0, 1.0);
             }
         }

@@ -39,10 +39,11 @@ pub struct HumanLabel {
     pub object_b: String,
     pub gold: bool,
     pub repeat_of: Option<i64>,
-    /// The synthetic label's winner (None: equal returns).
+    /// The synthetic label's winner (None: equal returns, or no rewards to compare).
     pub synthetic_chosen: Option<i64>,
-    pub return_a: f64,
-    pub return_b: f64,
+    /// Absent where the pair has no synthetic label (a registered model's: no rewards).
+    pub return_a: Option<f64>,
+    pub return_b: Option<f64>,
     /// A segment pair's shown steps `[segment_start, segment_end)`.
     pub segment_start: Option<i64>,
     pub segment_end: Option<i64>,
@@ -80,7 +81,7 @@ pub async fn human_labels_page(
          s.return_a, s.return_b, p.segment_start, p.segment_end \
          FROM labels l JOIN labelers lb ON lb.id = l.labeler_id JOIN pairs p ON p.id = l.pair_id \
          JOIN trajectories ta ON ta.id = p.traj_a JOIN trajectories tb ON tb.id = p.traj_b \
-         JOIN synthetic_labels s ON s.pair_id = p.id WHERE l.undone_at IS NULL",
+         LEFT JOIN synthetic_labels s ON s.pair_id = p.id WHERE l.undone_at IS NULL",
     );
     if let Some(name) = &f.labeler {
         q.push(" AND lb.name = ").push_bind(name.clone());
@@ -253,7 +254,7 @@ mod tests {
             assert_eq!(l.synthetic_chosen, Some(l.traj_b));
             assert_eq!(
                 (l.return_a, l.return_b),
-                ((2 * i) as f64, (2 * i + 1) as f64)
+                (Some((2 * i) as f64), Some((2 * i + 1) as f64))
             );
             assert_eq!((l.key.as_str(), l.decision_ms), ("1", 1234));
             assert!(!l.gold && l.repeat_of.is_none());

@@ -1,7 +1,8 @@
 // The admin page's projects and pair browser in Debian's headless Chromium:
 //   node tests/browser/admin_pairs.mjs BASE_URL ADMIN_TOKEN [SCREENSHOT.png]
 // Creates a project from the form and a labeler in it, filters the pairs to the labeled ones,
-// previews one (both clips play) with its labels; prints what it saw as JSON.
+// previews one (both clips play) with its labels; registers a MuJoCo model from the upload form
+// and makes a project for it; prints what it saw as JSON.
 import { launch } from "./chromium.mjs";
 
 const [base, token, shot] = process.argv.slice(2);
@@ -15,6 +16,22 @@ try {
   await page.fill("#token", token);
   await page.click("#login button");
   await page.waitForSelector("#app:not([hidden])");
+  // A model from the upload form (a self-contained MJCF), then a project for it.
+  const swing = `<mujoco><worldbody><body><joint name="j" type="hinge" axis="0 1 0"/>
+    <geom type="capsule" fromto="0 0 0 0 0 -1" size=".05"/></body></worldbody>
+    <actuator><motor joint="j" ctrlrange="-1 1" ctrllimited="true"/></actuator></mujoco>`;
+  await page.setInputFiles("#model-file", { name: "swing.xml", mimeType: "application/xml", buffer: Buffer.from(swing) });
+  await page.fill("#model-name", "swing");
+  await page.fill("#model-max-steps", "40");
+  await page.click("#upload-model button");
+  await page.locator("#models tbody tr", { hasText: "swing" }).waitFor({ timeout: 10000 });
+  const modelRow = await page.locator("#models tbody tr", { hasText: "swing" }).textContent();
+  await page.waitForFunction(() => [...document.querySelectorAll("#project-env option")].some((o) => o.value === "swing"), null, { timeout: 10000 });
+  await page.fill("#project-name", "swinging");
+  await page.selectOption("#project-env", "swing");
+  await page.click("#new-project button");
+  await page.locator("#projects tbody tr", { hasText: "swinging" }).waitFor({ timeout: 10000 });
+  const modelProject = await page.locator("#projects tbody tr", { hasText: "swinging" }).textContent();
   // A project from the form, then a labeler in it.
   await page.fill("#project-name", "reach");
   await page.selectOption("#project-env", "Pusher-v5");
@@ -48,7 +65,7 @@ try {
     labels: [...document.querySelectorAll("#pair-labels tbody tr")].map((r) => r.textContent),
   }));
   if (shot) { await page.locator("#pair-view").scrollIntoViewIfNeeded(); await page.screenshot({ path: shot }); }
-  console.log(JSON.stringify({ projects, eve, all, labeledRow, view, errors }));
+  console.log(JSON.stringify({ projects, eve, all, labeledRow, view, modelRow, modelProject, errors }));
 } finally {
   await browser.close();
 }

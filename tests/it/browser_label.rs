@@ -421,6 +421,14 @@ async fn the_admin_page_makes_projects_and_browses_pairs_with_their_clips_and_la
         "{r}"
     );
     assert!(r["eve"].as_str().unwrap().contains("reach"), "{r}");
+    // The model from the upload form: listed, stored in the data dir, a project's env.
+    let row = r["modelRow"].as_str().unwrap();
+    assert!(
+        row.contains("swing") && row.contains("registered") && row.contains("40"),
+        "{r}"
+    );
+    assert!(r["modelProject"].as_str().unwrap().contains("swing"), "{r}");
+    assert!(server.data.join("models/swing/model.mjb").is_file());
     let (_, labelers) = api_get(b, "/api/v1/labelers").await;
     let eve = labelers
         .as_array()
@@ -428,7 +436,14 @@ async fn the_admin_page_makes_projects_and_browses_pairs_with_their_clips_and_la
         .iter()
         .find(|l| l["name"] == "eve")
         .unwrap();
-    assert_eq!(eve["project_id"], 2, "{labelers}");
+    let (_, projects) = api_get(b, "/api/v1/projects").await;
+    let reach = projects
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|p| p["name"] == "reach")
+        .unwrap();
+    assert_eq!(eve["project_id"], reach["id"], "{labelers} {projects}");
     assert_eq!(r["all"], PAIRS, "{r}");
     assert!(r["labeledRow"].as_str().unwrap().contains("1 of 2"), "{r}");
     let view = &r["view"];
@@ -439,4 +454,28 @@ async fn the_admin_page_makes_projects_and_browses_pairs_with_their_clips_and_la
     let labels = view["labels"].as_array().unwrap();
     assert_eq!(labels.len(), 1, "{r}");
     assert!(labels[0].as_str().unwrap().starts_with("ann"), "{r}");
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn a_users_own_model_is_labeled_in_chromium_as_a_built_in_env_is() {
+    let dir = tempfile::tempdir().unwrap();
+    let arm = crate::models::arm_project(dir.path(), None);
+    let server = start(&arm.data, &[]);
+    let base = server.base.clone();
+    let invite = new_labeler(&base, "dee").await;
+    let mut args = vec![base, invite];
+    args.extend(screenshot("label-model.png"));
+    let report = node("label.mjs", args).await;
+    assert_eq!(report["errors"], serde_json::json!([]), "{report}");
+    let shown = report["shown"].as_array().unwrap();
+    assert_eq!(shown.len(), 3, "{report}");
+    // What was pressed is what was stored, for the model's trajectories.
+    let b = &server.base;
+    let exported = export(b, "format=pairlab").await;
+    assert_eq!(exported.len(), 3);
+    for (s, rec) in shown.iter().zip(&exported) {
+        assert_eq!(rec["chosen"]["trajectory"]["env_id"], "arm", "{rec}");
+        let chosen_left = rec["shown_left"] == "chosen";
+        assert_eq!(chosen_left, s["key"] == "1", "{s} {}", rec["shown_left"]);
+    }
 }

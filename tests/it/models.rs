@@ -13,7 +13,7 @@ use crate::common::*;
 use crate::jobs::launch;
 
 /// Steps per episode of the arm (short: the tests render every state).
-pub const ARM_STEPS: usize = 30;
+pub const ARM_STEPS: usize = 50;
 
 fn fixture() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/models/arm")
@@ -432,7 +432,7 @@ async fn a_users_own_model_is_rendered_labeled_exported_and_trained_with_dpo() {
         .map(|x| x[1].as_f64().unwrap())
         .collect();
     assert!(loss[3] < loss[0], "DPO learns from the labels: {loss:?}");
-    let log = v["job"]["log"].to_string();
+    let log = v["logs"].to_string();
     assert!(log.contains("without a reward"), "{log}");
     let tuned = data_checkpoint(&arm.data, id);
     let cfg: Value =

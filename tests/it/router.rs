@@ -644,6 +644,35 @@ async fn real_responses_fit_their_schemas() {
         .unwrap();
     let (s, _, v) = checked!("post", "/api/v1/uploads/trajectories", req);
     assert_eq!(s, 201, "{v}");
+    // Models: registered from an MJCF body, listed beside Gymnasium's; a broken one refused.
+    let arm =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/models/arm/arm.xml");
+    let xml = std::fs::read_to_string(arm)
+        .unwrap()
+        .replace(r#"<mesh name="paddle" file="paddle.obj"/>"#, "")
+        .replace(
+            r#"type="mesh" mesh="paddle""#,
+            r#"type="box" size=".03 .02 .01""#,
+        );
+    for (name, body, want) in [
+        ("arm", xml.as_str(), 201),
+        ("arm", xml.as_str(), 409),
+        ("broken", "<mujoco><worldbody>", 422),
+    ] {
+        let req = Request::post(format!("/api/v1/models?name={name}&max_steps=20"))
+            .header(header::AUTHORIZATION, format!("Bearer {ADMIN}"))
+            .header(header::CONTENT_TYPE, "application/xml")
+            .body(Body::from(body.to_string()))
+            .unwrap();
+        let (s, _, v) = checked!("post", "/api/v1/models", req);
+        assert_eq!(s, want, "{name}: {v}");
+    }
+    let (s, v) = check!("get", "/api/v1/models", "/api/v1/models", None);
+    assert_eq!(s, 200);
+    assert!(
+        v.as_array().unwrap().iter().any(|m| m["name"] == "arm"),
+        "{v}"
+    );
     let (s, v) = check!("get", "/api/v1/artifacts", "/api/v1/artifacts", None);
     assert_eq!(s, 200);
     let art = v[0]["id"].as_i64().unwrap();

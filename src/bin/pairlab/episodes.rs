@@ -175,11 +175,18 @@ pub struct Render {
     /// Render threads (default: all cores), each with its own OSMesa context.
     #[arg(long)]
     threads: Option<usize>,
+    /// A data dir whose registered models the trajectories may be of.
+    #[arg(long, env = "PAIRLAB_DATA")]
+    data: Option<PathBuf>,
 }
 
 impl Render {
     pub fn run(self) -> anyhow::Result<()> {
+        if let Some(d) = &self.data {
+            pairlab::sim::models::use_data_dir(d);
+        }
         let Render {
+            data: _,
             trajectories,
             out,
             camera,
