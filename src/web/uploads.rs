@@ -232,7 +232,7 @@ struct ModelParams {
     tag = "uploads",
     security(("bearer" = [])),
     params(ModelParams),
-    request_body(content = String, content_type = "application/xml", description = "an MJCF document"),
+    request_body(content = inline(super::openapi::Binary), content_type = "application/octet-stream", description = "an MJCF document (UTF-8 text, whatever the Content-Type)"),
     responses(
         (status = 201, description = "compiled, stored in the data dir and usable at once", body = crate::sim::models::ModelInfo),
         (status = "4XX", description = "refused (a taken or built-in name, MuJoCo's compile error, no actuators, a bad option): the error names the problem", body = ErrorBody),

@@ -805,7 +805,19 @@ fn old_checkpoints_act_as_recorded_and_save_back_byte_identically() {
         for (k, (o, a)) in recorded.observations.iter().zip(actions).enumerate() {
             let before = h.clone();
             let now = policy.act(o, &mut h, 1.0, true, &mut rng).unwrap();
-            assert_eq!(&now, a, "{}: step {k}", ckpt.display());
+            // As recorded up to float rounding: candle's matmul (gemm) picks its blocking by
+            // the CPU's caches, so another machine may round the last bit differently (seen:
+            // 0.42718792 here for 0.4271879 recorded elsewhere).
+            let off = now
+                .iter()
+                .zip(a)
+                .map(|(x, y)| (x - y).abs())
+                .fold(0.0f32, f32::max);
+            assert!(
+                now.len() == a.len() && off < 1e-5,
+                "{}: step {k}: {now:?} against {a:?}",
+                ckpt.display()
+            );
             // (The hidden state advances with the observation alone, sampled or not.)
             let seed = k as u64;
             assert_eq!(

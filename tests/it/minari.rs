@@ -340,7 +340,10 @@ fn damaged_datasets_are_refused_naming_file_episode_and_problem() {
     let (_d, ds) = damaged(name, |ds| {
         edit_env_spec(ds, |s| s["id"] = "Hopper-v5".into())
     });
-    assert_refused(&ds, &[meta, "unknown env id \"Hopper-v5\""]);
+    assert_refused(
+        &ds,
+        &[meta, "\"Hopper-v5\" is not an env pairlab implements"],
+    );
 
     let (_d, ds) = damaged(name, |ds| {
         edit_env_spec(ds, |s| {

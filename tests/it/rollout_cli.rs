@@ -116,8 +116,9 @@ fn bad_requests_fail_with_a_clear_message_and_write_nothing() {
     let out_s = out.to_str().unwrap();
     let cases: [(&[&str], &str); 5] = [
         (
-            &["rollout", "--env", "Hopper-v5", "--out", out_s],
-            "unknown env id \"Hopper-v5\"",
+            // Not a native env nor a model known here (Gymnasium's, or --data's).
+            &["rollout", "--env", "Pusher-v6", "--out", out_s],
+            "no env or model named \"Pusher-v6\"",
         ),
         (
             &[

@@ -127,6 +127,11 @@ fn main() -> ExitCode {
         // SAFETY: the process is still single-threaded here.
         unsafe { std::env::set_var("RAYON_NUM_THREADS", "1") };
     }
+    // MuJoCo's warnings (a deprecated attribute in a model, ...) go to stderr: by default MuJoCo
+    // prints them on stdout, where they would break `--json` output, and writes MUJOCO_LOG.TXT
+    // into the working directory.
+    // SAFETY: the process is still single-threaded here, and the handler only prints.
+    unsafe { mujoco_rs::logging::set_log_handler(mujoco_message) };
     // The matches are kept: `train dpo --paper` needs to know which flags were given.
     let matches = Cli::command().get_matches();
     let cli = match Cli::from_arg_matches(&matches) {
@@ -141,6 +146,18 @@ fn main() -> ExitCode {
             ExitCode::FAILURE
         }
     }
+}
+
+/// MuJoCo's warnings and errors, on stderr (its info and debug messages, such as compile times,
+/// are dropped).
+fn mujoco_message(m: &mujoco_rs::prelude::MjLogMessage) {
+    use mujoco_rs::prelude::MjtLogLevel;
+    let level = match m.level() {
+        MjtLogLevel::mjLOG_WARNING => "warning",
+        MjtLogLevel::mjLOG_ERROR => "error",
+        _ => return,
+    };
+    eprintln!("mujoco {level}: {}", m.subject());
 }
 
 fn run(cli: Cli, matches: &clap::ArgMatches) -> anyhow::Result<()> {
