@@ -133,7 +133,7 @@
     const names = projects.map((p) => p.name);
     if (names.join("\n") === projectNames) return;
     projectNames = names.join("\n");
-    for (const [id, any] of [["pair-project", true], ["labeler-project", false]]) {
+    for (const [id, any] of [["pair-project", true], ["labeler-project", false], ["edit-project-name", false]]) {
       const s = $(id), keep = s.value;
       s.innerHTML = (any ? `<option value="">all</option>` : "") + names.map((n) => `<option value="${esc(n)}">${esc(n)}</option>`).join("");
       if ([...s.options].some((o) => o.value === keep)) s.value = keep;
@@ -180,6 +180,23 @@
       const p = await api("/api/v1/projects", { method: "POST", body: JSON.stringify(body) });
       say(`project ${p.name} created`);
       $("project-name").value = ""; $("project-question").value = ""; $("project-instructions").value = "";
+      await refresh();
+    } catch (err) { say(err.message, true); }
+  };
+
+  // Only the fields filled in change; a project's env does not (its batches hold it).
+  $("edit-project").onsubmit = async (e) => {
+    e.preventDefault();
+    const body = {};
+    if ($("edit-question").value.trim()) body.question = $("edit-question").value;
+    if ($("edit-instructions").value.trim()) body.instructions = $("edit-instructions").value;
+    if ($("edit-labels").value !== "") body.labels_per_pair = Number($("edit-labels").value);
+    if (!Object.keys(body).length) return say("nothing to change: fill in a field", true);
+    const name = $("edit-project-name").value;
+    try {
+      const p = await api(`/api/v1/projects/${encodeURIComponent(name)}`, { method: "PATCH", body: JSON.stringify(body) });
+      say(`project ${p.name} saved`);
+      $("edit-question").value = ""; $("edit-instructions").value = ""; $("edit-labels").value = "";
       await refresh();
     } catch (err) { say(err.message, true); }
   };

@@ -62,26 +62,40 @@ pub struct NewProject {
 
 const COLS: &str = "id, name, env_id, question, instructions, labels_per_pair, created_at";
 
-pub async fn create(pool: &SqlitePool, p: &NewProject) -> Result<Project, StoreError> {
-    let name = checked_name("a project's name", &p.name)?;
-    let question = p.question.as_deref().unwrap_or(DEFAULT_QUESTION).trim();
-    if question.is_empty() || question.chars().count() > MAX_QUESTION {
+fn checked_question(q: &str) -> Result<&str, StoreError> {
+    let q = q.trim();
+    if q.is_empty() || q.chars().count() > MAX_QUESTION {
         return Err(StoreError::Invalid(format!(
             "a project's question must be 1 to {MAX_QUESTION} characters"
         )));
     }
-    if p.instructions.chars().count() > MAX_INSTRUCTIONS {
+    Ok(q)
+}
+
+fn checked_instructions(i: &str) -> Result<&str, StoreError> {
+    if i.chars().count() > MAX_INSTRUCTIONS {
         return Err(StoreError::Invalid(format!(
             "a project's instructions must be at most {MAX_INSTRUCTIONS} characters, got {}",
-            p.instructions.chars().count()
+            i.chars().count()
         )));
     }
-    let k = p.labels_per_pair.unwrap_or(1);
+    Ok(i.trim())
+}
+
+fn checked_labels_per_pair(k: u32) -> Result<u32, StoreError> {
     if k > 100 {
         return Err(StoreError::Invalid(format!(
             "labels per pair must be 0 (synthetic labels only) to 100, got {k}"
         )));
     }
+    Ok(k)
+}
+
+pub async fn create(pool: &SqlitePool, p: &NewProject) -> Result<Project, StoreError> {
+    let name = checked_name("a project's name", &p.name)?;
+    let question = checked_question(p.question.as_deref().unwrap_or(DEFAULT_QUESTION))?;
+    let instructions = checked_instructions(&p.instructions)?;
+    let k = checked_labels_per_pair(p.labels_per_pair.unwrap_or(1))?;
     let now = now_ms();
     let r: Result<Project, sqlx::Error> = sqlx::query_as(&format!(
         "INSERT INTO projects (name, env_id, question, instructions, created_at, labels_per_pair) \
@@ -90,7 +104,7 @@ pub async fn create(pool: &SqlitePool, p: &NewProject) -> Result<Project, StoreE
     .bind(name)
     .bind(&p.env_id)
     .bind(question)
-    .bind(p.instructions.trim())
+    .bind(instructions)
     .bind(now)
     .bind(k as i64)
     .fetch_one(pool)
@@ -101,6 +115,39 @@ pub async fn create(pool: &SqlitePool, p: &NewProject) -> Result<Project, StoreE
         )),
         r => Ok(r?),
     }
+}
+
+/// What an edit changes (`None`: left as it is). A project's env is not editable: its batches
+/// hold that env.
+#[derive(Clone, Debug, Default)]
+pub struct ProjectEdit {
+    pub question: Option<String>,
+    pub instructions: Option<String>,
+    /// For batches added from now on (a batch keeps the redundancy it was made with).
+    pub labels_per_pair: Option<u32>,
+}
+
+/// Changes project `name` (checked as [`create`] checks); gives it back as it is now.
+pub async fn update(pool: &SqlitePool, name: &str, e: &ProjectEdit) -> Result<Project, StoreError> {
+    let p = named(pool, name).await?;
+    let question = e.question.as_deref().map(checked_question).transpose()?;
+    let instructions = e
+        .instructions
+        .as_deref()
+        .map(checked_instructions)
+        .transpose()?;
+    let k = e.labels_per_pair.map(checked_labels_per_pair).transpose()?;
+    Ok(sqlx::query_as(&format!(
+        "UPDATE projects SET question = COALESCE(?2, question), \
+         instructions = COALESCE(?3, instructions), \
+         labels_per_pair = COALESCE(?4, labels_per_pair) WHERE id = ?1 RETURNING {COLS}"
+    ))
+    .bind(p.id)
+    .bind(question)
+    .bind(instructions)
+    .bind(k.map(|k| k as i64))
+    .fetch_one(pool)
+    .await?)
 }
 
 pub async fn by_name(pool: &SqlitePool, name: &str) -> Result<Option<Project>, StoreError> {

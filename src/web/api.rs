@@ -36,6 +36,7 @@ pub fn router() -> OpenApiRouter<AppState> {
         .routes(routes!(list_labels))
         .routes(routes!(list_labelers, create_labeler))
         .routes(routes!(list_projects, create_project))
+        .routes(routes!(update_project))
         .routes(routes!(disable_labeler))
         .routes(routes!(new_invite))
         .routes(routes!(list_tokens, create_token))
@@ -516,6 +517,60 @@ async fn create_project(
     )
     .await?;
     Ok((axum::http::StatusCode::CREATED, Json(p)))
+}
+
+#[derive(Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+struct EditProjectBody {
+    /// What the labeling page asks (1 to 500 characters).
+    #[serde(default)]
+    question: Option<String>,
+    /// Longer instructions (plain text, up to 20,000 characters).
+    #[serde(default)]
+    instructions: Option<String>,
+    /// Human labels wanted per pair of the batches added from now on (0 to 100).
+    #[serde(default)]
+    labels_per_pair: Option<u32>,
+    /// Not editable (the project's batches hold its env): given, the edit is refused.
+    #[serde(default)]
+    env: Option<String>,
+}
+
+#[utoipa::path(
+    patch,
+    path = "/api/v1/projects/{name}",
+    tag = "api",
+    security(("bearer" = [])),
+    params(("name" = String, Path, description = "the project's name")),
+    request_body = EditProjectBody,
+    responses(
+        (status = 200, description = "the project as it is now", body = crate::store::projects::Project),
+        (status = "4XX", description = "refused (an unknown project, an env change, a question too long): the error names the problem", body = ErrorBody),
+        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+    )
+)]
+async fn update_project(
+    State(state): State<AppState>,
+    _: ApiAdmin,
+    axum::extract::Path(name): axum::extract::Path<String>,
+    JsonBody(body): JsonBody<EditProjectBody>,
+) -> Result<Json<crate::store::projects::Project>, ApiError> {
+    if body.env.is_some() {
+        return Err(ApiError::bad_request(
+            "a project's env cannot change (its batches hold that env); make a new project",
+        ));
+    }
+    let p = crate::store::projects::update(
+        &state.store.write,
+        &name,
+        &crate::store::projects::ProjectEdit {
+            question: body.question,
+            instructions: body.instructions,
+            labels_per_pair: body.labels_per_pair,
+        },
+    )
+    .await?;
+    Ok(Json(p))
 }
 
 #[derive(Deserialize, ToSchema)]

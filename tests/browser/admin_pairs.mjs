@@ -35,10 +35,16 @@ try {
   // A project from the form, then a labeler in it.
   await page.fill("#project-name", "reach");
   await page.selectOption("#project-env", "Pusher-v5");
-  await page.fill("#project-question", "Which arm gets the puck closer?");
+  await page.fill("#project-question", "Which arm gets the puck near?");
   await page.fill("#project-instructions", "Push the puck onto the goal.");
   await page.click("#new-project button");
   await page.locator("#projects tbody tr", { hasText: "reach" }).waitFor({ timeout: 10000 });
+  // Edited from the form: a new question.
+  await page.locator('#edit-project-name option[value="reach"]').waitFor({ state: "attached", timeout: 10000 });
+  await page.selectOption("#edit-project-name", "reach");
+  await page.fill("#edit-question", "Which arm gets the puck closer?");
+  await page.click("#edit-project button");
+  await page.locator("#projects tbody tr", { hasText: "Which arm gets the puck closer?" }).waitFor({ timeout: 10000 });
   const projects = await page.locator("#projects tbody tr").allTextContents();
   await page.locator('#labeler-project option[value="reach"]').waitFor({ state: "attached", timeout: 10000 });
   await page.fill("#labeler-name", "eve");

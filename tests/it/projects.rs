@@ -338,3 +338,111 @@ async fn each_project_has_its_env_labelers_labels_and_jobs() {
         "{v}"
     );
 }
+
+#[tokio::test(flavor = "multi_thread")]
+async fn a_project_is_edited_by_the_cli_and_the_api_and_the_label_page_asks_the_new_question() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = project(dir.path());
+    let d = data.to_str().unwrap();
+    ok(pairlab(&[
+        "project",
+        "add",
+        "--data",
+        d,
+        "reach",
+        "--env",
+        "Pusher-v5",
+    ]));
+    let text = dir.path().join("i.txt");
+    std::fs::write(&text, "Closer to the goal is better.").unwrap();
+    let said = ok(pairlab(&[
+        "project",
+        "edit",
+        "--data",
+        d,
+        "reach",
+        "--question",
+        "Which arm gets the puck closer?",
+        "--instructions",
+        text.to_str().unwrap(),
+    ]));
+    assert!(said.contains("Which arm gets the puck closer?"), "{said}");
+    let o = pairlab(&["project", "edit", "--data", d, "nope", "--question", "x"]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("no project named \"nope\""));
+
+    let server = start(&data, &[]);
+    let b = &server.base;
+    let patch = |path: &str, body: Value| {
+        let (b, path) = (b.clone(), path.to_string());
+        async move {
+            json(
+                client()
+                    .patch(format!("{b}{path}"))
+                    .bearer_auth(ADMIN)
+                    .json(&body)
+                    .send()
+                    .await
+                    .unwrap(),
+            )
+            .await
+        }
+    };
+    let (s, p) = patch("/api/v1/projects/reach", json!({"labels_per_pair": 2})).await;
+    assert_eq!(s, 200, "{p}");
+    // Only what was given changed.
+    assert_eq!(
+        (&p["question"], &p["instructions"], &p["labels_per_pair"]),
+        (
+            &json!("Which arm gets the puck closer?"),
+            &json!("Closer to the goal is better."),
+            &json!(2)
+        ),
+        "{p}"
+    );
+    for (body, status, says) in [
+        (json!({"env": "Humanoid-v5"}), 400, "env cannot change"),
+        (json!({"question": ""}), 400, "1 to 500"),
+        (
+            json!({"labels_per_pair": 101}),
+            400,
+            "0 (synthetic labels only) to 100",
+        ),
+        (json!({"colour": "red"}), 422, "colour"),
+    ] {
+        let (s, v) = patch("/api/v1/projects/reach", body.clone()).await;
+        assert_eq!(s, status, "{body}: {v}");
+        assert!(
+            v["error"]["message"].as_str().unwrap().contains(says),
+            "{body}: {v}"
+        );
+    }
+    let (s, v) = patch("/api/v1/projects/nope", json!({"question": "x"})).await;
+    assert!(s == 400 || s == 404, "{v}");
+    // The project's labeler is asked the new question.
+    let (s, v) = api_post(
+        b,
+        "/api/v1/labelers",
+        json!({"name": "ann", "project": "reach"}),
+    )
+    .await;
+    assert_eq!(s, 201, "{v}");
+    let lab = Labeler::join(b, v["invite_path"].as_str().unwrap()).await;
+    let (_, p) = patch(
+        "/api/v1/projects/reach",
+        json!({"question": "Which arm is gentler?"}),
+    )
+    .await;
+    assert_eq!(p["question"], "Which arm is gentler?");
+    let page = lab
+        .client
+        .get(format!("{b}/label"))
+        .header("cookie", &lab.cookie)
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    assert!(page.contains("Which arm is gentler?"), "{page}");
+}

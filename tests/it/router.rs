@@ -509,6 +509,24 @@ async fn real_responses_fit_their_schemas() {
     assert_eq!(s, 400, "{v}");
     let (s, v) = check!("get", "/api/v1/projects", "/api/v1/projects", None);
     assert_eq!((s, v.as_array().unwrap().len()), (200, 2), "{v}");
+    let (s, v) = check!(
+        "patch",
+        "/api/v1/projects/{name}",
+        "/api/v1/projects/reach",
+        Some(json!({"question": "Which arm pushes better?"}))
+    );
+    assert_eq!(
+        (s, v["question"].as_str()),
+        (200, Some("Which arm pushes better?")),
+        "{v}"
+    );
+    let (s, v) = check!(
+        "patch",
+        "/api/v1/projects/{name}",
+        "/api/v1/projects/reach",
+        Some(json!({"env": "Humanoid-v5"}))
+    );
+    assert_eq!(s, 400, "{v}");
     let (s, _) = check!(
         "post",
         "/api/v1/labelers/invite",

@@ -163,6 +163,20 @@ pub enum ProjectCmd {
         #[arg(long, default_value = "")]
         caption: String,
     },
+    /// Change a project's question, instructions or labels per pair (its env stays: its
+    /// batches hold it). Labels per pair applies to the batches added from now on.
+    Edit {
+        #[command(flatten)]
+        project: Project,
+        name: String,
+        #[arg(long)]
+        question: Option<String>,
+        /// A text file of instructions (plain text; blank lines split paragraphs).
+        #[arg(long)]
+        instructions: Option<PathBuf>,
+        #[arg(long)]
+        labels_per_pair: Option<u32>,
+    },
     /// List the projects with their counts.
     List {
         #[command(flatten)]
@@ -309,6 +323,36 @@ pub fn project(cmd: ProjectCmd) -> anyhow::Result<()> {
                     p.id,
                     p.name,
                     p.env_id.unwrap_or_default()
+                );
+            }
+            ProjectCmd::Edit {
+                project,
+                name,
+                question,
+                instructions,
+                labels_per_pair,
+            } => {
+                let instructions = match instructions {
+                    Some(f) => Some(
+                        std::fs::read_to_string(&f)
+                            .with_context(|| format!("instructions {}", f.display()))?,
+                    ),
+                    None => None,
+                };
+                let store = open_store(&project).await?;
+                let p = projects::update(
+                    &store.write,
+                    &name,
+                    &projects::ProjectEdit {
+                        question,
+                        instructions,
+                        labels_per_pair,
+                    },
+                )
+                .await?;
+                println!(
+                    "project {} ({}): {:?}, {} labels per pair",
+                    p.id, p.name, p.question, p.labels_per_pair
                 );
             }
             ProjectCmd::Example {
