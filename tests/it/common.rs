@@ -180,16 +180,15 @@ pub async fn wait_job(base: &str, id: i64, secs: u64) -> Value {
 }
 
 pub async fn api_post(base: &str, path: &str, body: Value) -> (u16, Value) {
-    json(
-        client()
-            .post(format!("{base}{path}"))
-            .bearer_auth(ADMIN)
-            .json(&body)
-            .send()
-            .await
-            .unwrap(),
-    )
-    .await
+    api_send(client().post(format!("{base}{path}")), body).await
+}
+
+pub async fn api_patch(base: &str, path: &str, body: Value) -> (u16, Value) {
+    api_send(client().patch(format!("{base}{path}")), body).await
+}
+
+async fn api_send(r: reqwest::RequestBuilder, body: Value) -> (u16, Value) {
+    json(r.bearer_auth(ADMIN).json(&body).send().await.unwrap()).await
 }
 
 /// Creates a labeler through the API; returns the invite path.
@@ -342,4 +341,16 @@ pub async fn export(base: &str, query: &str) -> Vec<Value> {
     text.lines()
         .map(|l| serde_json::from_str(l).unwrap())
         .collect()
+}
+
+/// The number of frames in a video, counted by ffprobe.
+pub fn video_frames(video: &Path) -> usize {
+    let o = Command::new("ffprobe")
+        .args(["-v", "error", "-count_frames", "-select_streams", "v:0"])
+        .args(["-show_entries", "stream=nb_read_frames", "-of", "csv=p=0"])
+        .arg(video)
+        .output()
+        .expect("ffprobe (make setup installs ffmpeg)");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    String::from_utf8_lossy(&o.stdout).trim().parse().unwrap()
 }

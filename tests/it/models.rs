@@ -5,7 +5,6 @@
 //! names are refused by name, with nothing left behind.
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 use serde_json::{Value, json};
 
@@ -141,17 +140,6 @@ pub fn arm_project(dir: &Path, project: Option<&str>) -> Arm {
     }
     ok(pairlab(&add));
     Arm { data, base }
-}
-
-fn ffprobe_frames(video: &Path) -> usize {
-    let o = Command::new("ffprobe")
-        .args(["-v", "error", "-count_frames", "-select_streams", "v:0"])
-        .args(["-show_entries", "stream=nb_read_frames", "-of", "csv=p=0"])
-        .arg(video)
-        .output()
-        .expect("ffprobe (make setup installs ffmpeg)");
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    String::from_utf8_lossy(&o.stdout).trim().parse().unwrap()
 }
 
 #[test]
@@ -354,7 +342,7 @@ async fn a_users_own_model_is_rendered_labeled_exported_and_trained_with_dpo() {
             let video = get(a[side]["video"].as_str().unwrap().to_string()).await;
             let f = dir.path().join(format!("arm-{answered}-{side}.mp4"));
             std::fs::write(&f, &video).unwrap();
-            assert_eq!(ffprobe_frames(&f), ARM_STEPS + 1);
+            assert_eq!(video_frames(&f), ARM_STEPS + 1);
             let poster = get(a[side]["poster"].as_str().unwrap().to_string()).await;
             let img = image::load_from_memory(&poster).unwrap().to_rgb8();
             let lit = img.pixels().filter(|p| p.0.iter().any(|&c| c > 40)).count();

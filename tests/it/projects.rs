@@ -373,22 +373,7 @@ async fn a_project_is_edited_by_the_cli_and_the_api_and_the_label_page_asks_the_
 
     let server = start(&data, &[]);
     let b = &server.base;
-    let patch = |path: &str, body: Value| {
-        let (b, path) = (b.clone(), path.to_string());
-        async move {
-            json(
-                client()
-                    .patch(format!("{b}{path}"))
-                    .bearer_auth(ADMIN)
-                    .json(&body)
-                    .send()
-                    .await
-                    .unwrap(),
-            )
-            .await
-        }
-    };
-    let (s, p) = patch("/api/v1/projects/reach", json!({"labels_per_pair": 2})).await;
+    let (s, p) = api_patch(b, "/api/v1/projects/reach", json!({"labels_per_pair": 2})).await;
     assert_eq!(s, 200, "{p}");
     // Only what was given changed.
     assert_eq!(
@@ -410,14 +395,14 @@ async fn a_project_is_edited_by_the_cli_and_the_api_and_the_label_page_asks_the_
         ),
         (json!({"colour": "red"}), 422, "colour"),
     ] {
-        let (s, v) = patch("/api/v1/projects/reach", body.clone()).await;
+        let (s, v) = api_patch(b, "/api/v1/projects/reach", body.clone()).await;
         assert_eq!(s, status, "{body}: {v}");
         assert!(
             v["error"]["message"].as_str().unwrap().contains(says),
             "{body}: {v}"
         );
     }
-    let (s, v) = patch("/api/v1/projects/nope", json!({"question": "x"})).await;
+    let (s, v) = api_patch(b, "/api/v1/projects/nope", json!({"question": "x"})).await;
     assert!(s == 400 || s == 404, "{v}");
     // The project's labeler is asked the new question.
     let (s, v) = api_post(
@@ -428,7 +413,8 @@ async fn a_project_is_edited_by_the_cli_and_the_api_and_the_label_page_asks_the_
     .await;
     assert_eq!(s, 201, "{v}");
     let lab = Labeler::join(b, v["invite_path"].as_str().unwrap()).await;
-    let (_, p) = patch(
+    let (_, p) = api_patch(
+        b,
         "/api/v1/projects/reach",
         json!({"question": "Which arm is gentler?"}),
     )

@@ -4,26 +4,12 @@
 //! steps were shown (the array views hold only those), a DPO job trains on the labels, and a
 //! `generate_pairs` job cuts segments too. Bad segment requests are refused by name.
 
-use std::path::Path;
-use std::process::Command;
-
 use serde_json::{Value, json};
 
 use crate::common::*;
 use crate::jobs::{launch, small_base};
 
 const STEPS: usize = 20;
-
-fn frames(video: &Path) -> usize {
-    let o = Command::new("ffprobe")
-        .args(["-v", "error", "-count_frames", "-select_streams", "v:0"])
-        .args(["-show_entries", "stream=nb_read_frames", "-of", "csv=p=0"])
-        .arg(video)
-        .output()
-        .expect("ffprobe (make setup installs ffmpeg)");
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    String::from_utf8_lossy(&o.stdout).trim().parse().unwrap()
-}
 
 /// The rewards of the rollout file's line `i`.
 fn rewards(lines: &[Value], i: usize) -> Vec<f64> {
@@ -123,7 +109,7 @@ async fn a_segment_project_is_labeled_on_clips_of_the_shown_steps_exported_and_t
                 .unwrap();
             let f = dir.path().join(format!("clip-{answered}-{side}.mp4"));
             std::fs::write(&f, &bytes).unwrap();
-            assert_eq!(frames(&f), STEPS + 1, "states s..=e of a full window");
+            assert_eq!(video_frames(&f), STEPS + 1, "states s..=e of a full window");
         }
         let (st, v) = lab.answer(a["id"].as_str().unwrap(), "left").await;
         assert_eq!(st, 200, "{v}");
@@ -254,6 +240,6 @@ async fn a_segment_project_is_labeled_on_clips_of_the_shown_steps_exported_and_t
         let (_, t) = api_get(b, &format!("/api/v1/trajectories/{t}")).await;
         let video = t["video"].as_str().unwrap();
         let file = data.join(format!("objects/{}/{video}.mp4", &video[..2]));
-        assert_eq!(frames(&file), 8, "{}", file.display());
+        assert_eq!(video_frames(&file), 8, "{}", file.display());
     }
 }
