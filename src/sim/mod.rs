@@ -236,7 +236,7 @@ pub enum SimError {
     )]
     UnknownModel { name: String, known: String },
     #[error(
-        "{model} is a registered model without an env (no reward, no end condition): {what} needs one of Pusher-v5, Humanoid-v5, CartPole-v1"
+        "{model} is not a native env: {what} needs one of Pusher-v5, Humanoid-v5, CartPole-v1 (a registered model, or any other name, has no reward)"
     )]
     NoNativeEnv { model: String, what: String },
     #[error("model file {path}: {reason}")]
