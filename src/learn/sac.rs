@@ -94,6 +94,10 @@ pub struct SacConfig {
     /// A progress record every this many steps.
     #[arg(long, default_value_t = SacConfig::default().log_every)]
     pub log_every: usize,
+    /// Threads a gradient step uses: with 2, the two critics' passes run side by side. The
+    /// result does not depend on it.
+    #[arg(long, default_value_t = SacConfig::default().threads)]
+    pub threads: usize,
 }
 
 impl Default for SacConfig {
@@ -116,17 +120,20 @@ impl Default for SacConfig {
             seed: 0,
             checkpoint_every: 50_000,
             log_every: 5_000,
+            threads: 2,
         }
     }
 }
 
 impl SacConfig {
-    /// The settings a resumed run may change: how long it goes on, how often it saves and logs.
+    /// The settings a resumed run may change: how long it goes on, how often it saves and logs,
+    /// how many threads it uses.
     fn what_matters(&self) -> SacConfig {
         SacConfig {
             total_steps: 0,
             checkpoint_every: 0,
             log_every: 0,
+            threads: 0,
             ..self.clone()
         }
     }
@@ -264,10 +271,7 @@ fn mlp_forward(layers: &[(Tensor, Tensor)], x: &Tensor) -> Result<Tensor, SacErr
     let mut x = x.clone();
     let last = layers.len() - 1;
     for (i, (w, b)) in layers.iter().enumerate() {
-        x = x.matmul(&w.t()?)?.broadcast_add(b)?;
-        if i < last {
-            x = x.relu()?;
-        }
+        x = crate::policy::fused::linear(&x, w, b, i < last)?;
     }
     Ok(x)
 }
@@ -331,6 +335,69 @@ fn td_target(
 fn q_value(layers: &[(Tensor, Tensor)], obs: &Tensor, a: &Tensor) -> Result<Tensor, SacError> {
     let x = Tensor::cat(&[obs, a], 1)?;
     Ok(mlp_forward(layers, &x)?.squeeze(1)?)
+}
+
+/// The actor's loss `mean(α log π - min(Q1, Q2)(obs, π))` and its gradients, for samples `pi`
+/// and their `logp` taken with the actor's graph, against critics given as detached layers.
+/// The critics' forward and backward passes for `∂ min(Q1, Q2) / ∂π` run side by side from a
+/// leaf copy of π (ties split in half, as candle's `minimum` does); the actor's own backward
+/// pass then takes that gradient as a constant.
+fn actor_loss_grads(
+    pi: &Tensor,
+    logp: &Tensor,
+    obs: &Tensor,
+    critics: &[Vec<(Tensor, Tensor)>; 2],
+    alpha: f64,
+    threads: usize,
+) -> Result<(Tensor, GradStore), SacError> {
+    let n = pi.dim(0)?;
+    let pi_leaf = Var::from_tensor(&pi.detach())?;
+    let q = |k: usize| q_value(&critics[k], obs, pi_leaf.as_tensor());
+    let (qp1, qp2) = side_by_side(threads, || q(0), || q(1));
+    let (qp1, qp2) = (qp1?, qp2?);
+    let (d1, d2) = (qp1.detach(), qp2.detach());
+    let qmin = d1.minimum(&d2)?;
+    let (m1, m2) = (
+        qmin.eq(&d1)?.to_dtype(DType::F32)?,
+        qmin.eq(&d2)?.to_dtype(DType::F32)?,
+    );
+    // ∂(-mean min(Q1, Q2)) / ∂Q_i.
+    let g = -1.0 / n as f64;
+    let c1 = (m1.affine(g, 0.0)? / m2.affine(1.0, 1.0)?)?;
+    let c2 = (m2.affine(g, 0.0)? / m1.affine(1.0, 1.0)?)?;
+    let dpi = |qp: &Tensor, c: &Tensor| -> Result<Tensor, SacError> {
+        let grads = (qp * c)?.sum_all()?.backward()?;
+        match grads.get(pi_leaf.as_tensor()) {
+            Some(g) => Ok(g.clone()),
+            None => Ok(pi_leaf.as_tensor().zeros_like()?),
+        }
+    };
+    let (dpi1, dpi2) = side_by_side(threads, || dpi(&qp1, &c1), || dpi(&qp2, &c2));
+    let dpi = (dpi1? + dpi2?)?.detach();
+    let entropy_term = logp.affine(alpha, 0.0)?.mean_all()?;
+    let surrogate = (&entropy_term + (pi * &dpi)?.sum_all()?)?;
+    let loss = (entropy_term.detach() - qmin.mean_all()?)?;
+    Ok((loss, surrogate.backward()?))
+}
+
+/// `(a(), b())`, on two threads when `threads` is 2 or more (the calling thread runs `a`), else
+/// one after the other. Each closure's work is the same either way, so the results are too.
+fn side_by_side<A: Send, B: Send>(
+    threads: usize,
+    a: impl FnOnce() -> A + Send,
+    b: impl FnOnce() -> B + Send,
+) -> (A, B) {
+    if threads < 2 {
+        return (a(), b());
+    }
+    std::thread::scope(|s| {
+        let hb = s.spawn(b);
+        let ra = a();
+        (
+            ra,
+            hb.join().unwrap_or_else(|e| std::panic::resume_unwind(e)),
+        )
+    })
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -843,8 +910,17 @@ impl Sac {
         let eps_next = self.normals(n * self.act_dim);
         let eps_next = Tensor::from_vec(eps_next, (n, self.act_dim), &self.dev)?;
 
+        // The actor's samples for this batch (with its graph, for the actor's loss) and for the
+        // next observations (for the TD target), side by side.
+        let actor = &self.actor;
+        let (now, next) = side_by_side(
+            self.c.threads,
+            || actor.sample(&obs, &eps, true),
+            || actor.sample(&next_obs, &eps_next, false),
+        );
+        let ((pi, logp), (next_a, next_logp)) = (now?, next?);
+
         // The entropy coefficient of this step, then its own update.
-        let (pi, logp) = self.actor.sample(&obs, &eps, true)?;
         let alpha = self.log_alpha.exp() as f64;
         let logp_v: Vec<f32> = logp.to_vec1()?;
         let mean_logp = logp_v.iter().map(|&x| x as f64).sum::<f64>() / n as f64;
@@ -856,31 +932,46 @@ impl Sac {
             self.log_alpha = p[0];
         }
 
-        // Critics.
-        let (next_a, next_logp) = self.actor.sample(&next_obs, &eps_next, false)?;
-        let q1t = q_value(&self.q_target[0], &next_obs, &next_a)?;
-        let q2t = q_value(&self.q_target[1], &next_obs, &next_a)?;
+        // Critics. Each critic's target forward, and then its loss and backward pass, run on a
+        // thread of their own (`side_by_side`): they share nothing but the detached TD target,
+        // and the gradients are those of the summed loss.
+        let (t1, t2) = (&self.q_target[0], &self.q_target[1]);
+        let (q1t, q2t) = side_by_side(
+            self.c.threads,
+            || q_value(t1, &next_obs, &next_a),
+            || q_value(t2, &next_obs, &next_a),
+        );
         let y = td_target(
             &rew,
             &term,
-            &q1t.minimum(&q2t)?,
+            &q1t?.minimum(&q2t?)?,
             &next_logp,
             alpha,
             self.c.gamma,
         )?;
-        let q1 = q_value(&self.q[0].tensors_tracked(), &obs, &act)?;
-        let q2 = q_value(&self.q[1].tensors_tracked(), &obs, &act)?;
-        let q_loss =
-            ((&q1 - &y)?.sqr()?.mean_all()? + (&q2 - &y)?.sqr()?.mean_all()?)?.affine(0.5, 0.0)?;
+        let critic = |q: &Mlp| -> Result<(Tensor, Tensor, GradStore), SacError> {
+            let qv = q_value(&q.tensors_tracked(), &obs, &act)?;
+            let loss = (&qv - &y)?.sqr()?.mean_all()?.affine(0.5, 0.0)?;
+            let grads = loss.backward()?;
+            Ok((qv, loss, grads))
+        };
+        let (c1, c2) = side_by_side(self.c.threads, || critic(&self.q[0]), || critic(&self.q[1]));
+        let ((q1, l1, mut grads), (q2, l2, mut g2)) = (c1?, c2?);
+        for v in self.q[1].vars() {
+            if let Some(g) = g2.remove(v.as_tensor()) {
+                grads.insert(v.as_tensor(), g);
+            }
+        }
+        let q_loss = (l1 + l2)?;
         let critic_vars: Vec<Var> = self.q.iter().flat_map(|m| m.vars()).collect();
-        self.critic_opt.step(&critic_vars, &q_loss.backward()?)?;
+        self.critic_opt.step(&critic_vars, &grads)?;
 
         // Actor, against the updated critics (their weights detached).
-        let qp1 = q_value(&self.q[0].tensors(), &obs, &pi)?;
-        let qp2 = q_value(&self.q[1].tensors(), &obs, &pi)?;
-        let actor_loss = (logp.affine(alpha, 0.0)? - qp1.minimum(&qp2)?)?.mean_all()?;
+        let critics = [self.q[0].tensors(), self.q[1].tensors()];
+        let (actor_loss, grads) =
+            actor_loss_grads(&pi, &logp, &obs, &critics, alpha, self.c.threads)?;
         let actor_vars = self.actor.net.vars();
-        self.actor_opt.step(&actor_vars, &actor_loss.backward()?)?;
+        self.actor_opt.step(&actor_vars, &grads)?;
 
         // Polyak averaging of the targets.
         let tau = self.c.tau;
@@ -1204,6 +1295,26 @@ impl Mlp {
     }
 }
 
+/// Keeps the policy of a periodic checkpoint as `out/snapshots/STEPS/` (an ordinary policy
+/// checkpoint, a few hundred KB), so that a later evaluation can pick the best of the run and not
+/// only its last; written to a temporary directory first and renamed, so a snapshot is whole.
+fn snapshot(s: &Sac, out: &Path) -> Result<(), SacError> {
+    let dir = out.join("snapshots");
+    let (tmp, dst) = (
+        dir.join(format!(".tmp-{}", s.steps)),
+        dir.join(format!("{:08}", s.steps)),
+    );
+    for d in [&tmp, &dst] {
+        if d.exists() {
+            std::fs::remove_dir_all(d).map_err(io_err(d))?;
+        }
+    }
+    std::fs::create_dir_all(&tmp).map_err(io_err(&tmp))?;
+    s.policy()?.save(&tmp)?;
+    std::fs::rename(&tmp, &dst).map_err(io_err(&dst))?;
+    Ok(())
+}
+
 /// Where `out`'s resume state is, if it has one (`resume/`, or `resume.old/` when a save was cut
 /// between its two renames).
 pub fn resume_dir(out: &Path) -> Option<PathBuf> {
@@ -1261,6 +1372,7 @@ pub fn train_sac(
     s.c.total_steps = c.total_steps;
     s.c.checkpoint_every = c.checkpoint_every;
     s.c.log_every = c.log_every;
+    s.c.threads = c.threads;
     std::fs::create_dir_all(out).map_err(io_err(out))?;
     let resumed_from = s.steps;
     let t0 = std::time::Instant::now();
@@ -1299,6 +1411,7 @@ pub fn train_sac(
         }
         if end || (c.checkpoint_every > 0 && s.steps.is_multiple_of(c.checkpoint_every)) {
             save(&s)?;
+            snapshot(&s, out)?;
         }
     }
     if s.steps == resumed_from {
@@ -1406,6 +1519,75 @@ mod tests {
             match id {
                 EnvId::PusherV5 => assert_eq!((truncations, terminations), (3, 0)),
                 _ => assert!(terminations >= 2, "{terminations}"),
+            }
+        }
+    }
+
+    /// The actor's gradients from the critics run side by side equal those of the one graph
+    /// `mean(α log π - min(Q1, Q2))` (to float rounding), ties included, on one thread or two.
+    #[test]
+    fn the_actor_gradient_side_by_side_is_the_one_graphs() {
+        let dev = Device::Cpu;
+        let mut rng = NpRandom::from_seed(7);
+        let (obs_dim, act_dim, n) = (5, 3, 16);
+        let actor = Actor {
+            net: Mlp::new(&[obs_dim, 8, 2 * act_dim], &mut rng, &dev).unwrap(),
+            act_dim,
+            log_std_min: -20.0,
+            log_std_max: 2.0,
+        };
+        let q1 = Mlp::new(&[obs_dim + act_dim, 8, 1], &mut rng, &dev).unwrap();
+        let q2 = Mlp::new(&[obs_dim + act_dim, 8, 1], &mut rng, &dev).unwrap();
+        let draw = |rng: &mut NpRandom, k: usize| -> Vec<f32> {
+            (0..k).map(|_| rng.uniform(-1.0, 1.0) as f32).collect()
+        };
+        let obs = t(&draw(&mut rng, n * obs_dim), (n, obs_dim));
+        let eps = t(&draw(&mut rng, n * act_dim), (n, act_dim));
+        for tie in [false, true] {
+            // With `tie`, both critics are one network: every row is a tie.
+            let critics = [q1.tensors(), if tie { q1.tensors() } else { q2.tensors() }];
+            let (pi, logp) = actor.sample(&obs, &eps, true).unwrap();
+            let alpha = 0.3;
+            let qa = q_value(&critics[0], &obs, &pi).unwrap();
+            let qb = q_value(&critics[1], &obs, &pi).unwrap();
+            let one = (logp.affine(alpha, 0.0).unwrap() - qa.minimum(&qb).unwrap())
+                .unwrap()
+                .mean_all()
+                .unwrap();
+            let want = one.backward().unwrap();
+            for threads in [1, 2] {
+                let (loss, got) =
+                    actor_loss_grads(&pi, &logp, &obs, &critics, alpha, threads).unwrap();
+                let (l0, l1) = (
+                    one.to_scalar::<f32>().unwrap(),
+                    loss.to_scalar::<f32>().unwrap(),
+                );
+                assert!((l0 - l1).abs() < 1e-6, "loss {l0} vs {l1}");
+                for v in actor.net.vars() {
+                    let a: Vec<f32> = want
+                        .get(v.as_tensor())
+                        .unwrap()
+                        .flatten_all()
+                        .unwrap()
+                        .to_vec1()
+                        .unwrap();
+                    let b: Vec<f32> = got
+                        .get(v.as_tensor())
+                        .unwrap()
+                        .flatten_all()
+                        .unwrap()
+                        .to_vec1()
+                        .unwrap();
+                    for (x, y) in a.iter().zip(&b) {
+                        assert!(
+                            (x - y).abs() <= 1e-6 * (1.0 + x.abs()),
+                            "{x} vs {y} (tie {tie})"
+                        );
+                    }
+                }
+                for c in critics.iter().flatten() {
+                    assert!(got.get(&c.0).is_none(), "a critic got a gradient");
+                }
             }
         }
     }

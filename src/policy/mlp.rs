@@ -68,12 +68,14 @@ impl Module for Mlp {
         let mut x = x.clone();
         let last = self.layers.len() - 1;
         for (i, layer) in self.layers.iter().enumerate() {
-            x = layer.forward(&x)?;
-            if i < last {
-                x = match self.activation {
-                    Activation::Relu => x.relu()?,
-                    Activation::Tanh => x.tanh()?,
-                };
+            let relu = i < last && matches!(self.activation, Activation::Relu);
+            x = match layer.bias() {
+                Some(b) => super::fused::linear(&x, layer.weight(), b, relu)?,
+                None if relu => layer.forward(&x)?.relu()?,
+                None => layer.forward(&x)?,
+            };
+            if i < last && matches!(self.activation, Activation::Tanh) {
+                x = x.tanh()?;
             }
         }
         Ok(x)

@@ -21,6 +21,7 @@
 
 pub mod categorical;
 pub mod checkpoint;
+pub mod fused;
 pub mod gaussian;
 pub mod gru;
 pub mod mlp;

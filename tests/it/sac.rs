@@ -89,8 +89,9 @@ fn a_resumed_run_is_bit_identical_to_an_uninterrupted_one() {
         serde_json::from_str(&ok(sac(&whole, total, &[]).output().unwrap())).unwrap();
     assert_eq!(summary["steps"], total);
 
-    // Stopped at its end mid-episode (episodes are 100 steps), then resumed with more steps.
-    ok(sac(&parts, 1750, &[]).output().unwrap());
+    // Stopped at its end mid-episode (episodes are 100 steps), then resumed with more steps,
+    // on one thread where the rest ran on two: the thread count changes nothing.
+    ok(sac(&parts, 1750, &["--threads", "1"]).output().unwrap());
     let s: serde_json::Value =
         serde_json::from_slice(&bytes(&parts.join("resume/state.json"))).unwrap();
     assert_eq!(s["steps"], 1750);
