@@ -241,6 +241,222 @@ impl CustomOp3 for Linear {
     }
 }
 
+/// A GRU layer over whole sequences from a zero hidden state, PyTorch's equations:
+/// `r = σ(gi_r + gh_r)`, `z = σ(gi_z + gh_z)`, `n = tanh(gi_n + r ⊙ gh_n)`,
+/// `h' = (1 - z) ⊙ n + z ⊙ h`, with `gh = h W_hhᵀ + b_hh`, for input projections `gi`
+/// `[B, T, 3H]` (`x W_ihᵀ + b_ih` of every step, gates in the order r, z, n), `w_hh` `[3H, H]`,
+/// `b_hh` `[3H]`. Returns every step's hidden state `[B, T, H]`.
+///
+/// One autograd node: its backward pass runs backpropagation through time itself, one step at a
+/// time with gemm for `∂h` and `∂W_hh`, from the gates the forward pass kept (the node's output
+/// is `[h | r | z | n | gh_n]` per step, of which the hidden states are returned), so the
+/// gradient of `gi` is made once, not padded back to `[B, T, 3H]` for every step as a per-step
+/// slice's would be.
+pub fn gru_sequence(gi: &Tensor, w_hh: &Tensor, b_hh: &Tensor) -> candle_core::Result<Tensor> {
+    let h = w_hh.dim(1)?;
+    gi.contiguous()?
+        .apply_op3(&w_hh.contiguous()?, &b_hh.contiguous()?, GruSequence)?
+        .narrow(2, 0, h)
+}
+
+struct GruSequence;
+
+/// Values kept per step and unit: h, r, z, n, gh_n.
+const KEPT: usize = 5;
+
+fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+/// `dst [m, n] += lhs [m, k] · rhs [k, n]` where either side may have any row stride.
+fn matmul_strided(dst: &mut [f32], m: usize, n: usize, k: usize, a: View, b: View) {
+    assert_eq!(dst.len(), m * n);
+    let need = |v: &View, rows: usize, cols: usize| {
+        (rows.max(1) - 1) * v.rs as usize + (cols.max(1) - 1) * v.cs as usize + 1
+    };
+    assert!(a.data.len() >= need(&a, m, k) && b.data.len() >= need(&b, k, n));
+    if m == 0 || n == 0 || k == 0 {
+        return;
+    }
+    // SAFETY: the largest index each view reaches was checked against its slice above.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            n as isize,
+            true,
+            a.data.as_ptr(),
+            a.cs,
+            a.rs,
+            b.data.as_ptr(),
+            b.cs,
+            b.rs,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            parallelism(),
+        )
+    }
+}
+
+/// The hidden states of step `t` in the kept values `[B, T, KEPT·H]`: `B` rows of `H`.
+fn states_at(kept: &[f32], t: usize, t_len: usize, h: usize) -> View<'_> {
+    View {
+        data: &kept[t * KEPT * h..],
+        rs: (t_len * KEPT * h) as isize,
+        cs: 1,
+    }
+}
+
+impl CustomOp3 for GruSequence {
+    fn name(&self) -> &'static str {
+        "gru-sequence"
+    }
+
+    fn cpu_fwd(
+        &self,
+        sg: &CpuStorage,
+        lg: &Layout,
+        sw: &CpuStorage,
+        lw: &Layout,
+        sb: &CpuStorage,
+        lb: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (&[b, t_len, g3], &[w3, h], &[b3]) = (lg.dims(), lw.dims(), lb.dims()) else {
+            candle_core::bail!(
+                "gru: shapes {:?} {:?} {:?} are not [B, T, 3H], [3H, H], [3H]",
+                lg.dims(),
+                lw.dims(),
+                lb.dims()
+            )
+        };
+        if g3 != 3 * h || w3 != 3 * h || b3 != 3 * h {
+            candle_core::bail!(
+                "gru: input {:?}, weight {:?} and bias {:?} do not fit",
+                lg.dims(),
+                lw.dims(),
+                lb.dims()
+            );
+        }
+        let (gi, w, bias) = (
+            slice(sg, lg, "the input projection")?,
+            slice(sw, lw, "the weight")?,
+            slice(sb, lb, "the bias")?,
+        );
+        let mut kept = vec![0f32; b * t_len * KEPT * h];
+        let mut gh = vec![0f32; b * 3 * h];
+        for t in 0..t_len {
+            for row in gh.chunks_exact_mut(3 * h) {
+                row.copy_from_slice(bias);
+            }
+            if t > 0 {
+                let prev = states_at(&kept, t - 1, t_len, h);
+                matmul_strided(&mut gh, b, 3 * h, h, prev, View::transposed(w, h));
+            }
+            for row in 0..b {
+                let at = (row * t_len + t) * KEPT * h;
+                let gir = &gi[(row * t_len + t) * 3 * h..][..3 * h];
+                let ghr = &gh[row * 3 * h..][..3 * h];
+                for j in 0..h {
+                    let prev = if t > 0 { kept[at - KEPT * h + j] } else { 0.0 };
+                    let r = sigmoid(gir[j] + ghr[j]);
+                    let z = sigmoid(gir[h + j] + ghr[h + j]);
+                    let n = (gir[2 * h + j] + r * ghr[2 * h + j]).tanh();
+                    kept[at + j] = n + z * (prev - n);
+                    kept[at + h + j] = r;
+                    kept[at + 2 * h + j] = z;
+                    kept[at + 3 * h + j] = n;
+                    kept[at + 4 * h + j] = ghr[2 * h + j];
+                }
+            }
+        }
+        Ok((CpuStorage::F32(kept), Shape::from((b, t_len, KEPT * h))))
+    }
+
+    fn bwd(
+        &self,
+        gi_t: &Tensor,
+        w_t: &Tensor,
+        b_t: &Tensor,
+        kept_t: &Tensor,
+        g_t: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (b, t_len, g3) = gi_t.dims3()?;
+        let h = g3 / 3;
+        let dev = gi_t.device();
+        let (w, kept, g) = (owned(w_t)?, owned(kept_t)?, owned(g_t)?);
+        let mut dgi = vec![0f32; b * t_len * 3 * h];
+        let mut dw = vec![0f32; 3 * h * h];
+        let mut db = vec![0f32; 3 * h];
+        let mut dh = vec![0f32; b * h]; // ∂loss/∂h_t from the steps after t
+        let mut dgh = vec![0f32; b * 3 * h];
+        for t in (0..t_len).rev() {
+            for row in 0..b {
+                let at = (row * t_len + t) * KEPT * h;
+                let dgir = &mut dgi[(row * t_len + t) * 3 * h..][..3 * h];
+                let dghr = &mut dgh[row * 3 * h..][..3 * h];
+                for j in 0..h {
+                    let prev = if t > 0 { kept[at - KEPT * h + j] } else { 0.0 };
+                    let (r, z, n, ghn) = (
+                        kept[at + h + j],
+                        kept[at + 2 * h + j],
+                        kept[at + 3 * h + j],
+                        kept[at + 4 * h + j],
+                    );
+                    // Only the hidden states are returned: the gradient of the rest is zero.
+                    let gj = g[at + j] + dh[row * h + j];
+                    let dan = gj * (1.0 - z) * (1.0 - n * n);
+                    let daz = gj * (prev - n) * z * (1.0 - z);
+                    let dar = dan * ghn * r * (1.0 - r);
+                    dgir[j] = dar;
+                    dgir[h + j] = daz;
+                    dgir[2 * h + j] = dan;
+                    dghr[j] = dar;
+                    dghr[h + j] = daz;
+                    dghr[2 * h + j] = dan * r;
+                    dh[row * h + j] = gj * z;
+                }
+            }
+            for row in dgh.chunks_exact(3 * h) {
+                for (d, v) in db.iter_mut().zip(row) {
+                    *d += v;
+                }
+            }
+            if t > 0 {
+                // ∂h_{t-1} += ∂gh W_hh, ∂W_hh += ∂ghᵀ h_{t-1}.
+                matmul_strided(
+                    &mut dh,
+                    b,
+                    h,
+                    3 * h,
+                    View::rows(&dgh, 3 * h),
+                    View::rows(&w, h),
+                );
+                let prev = states_at(&kept, t - 1, t_len, h);
+                matmul_strided(&mut dw, 3 * h, h, b, View::transposed(&dgh, 3 * h), prev);
+            }
+        }
+        let dgi = gi_t
+            .track_op()
+            .then(|| Tensor::from_vec(dgi, (b, t_len, 3 * h), dev))
+            .transpose()?;
+        let dw = w_t
+            .track_op()
+            .then(|| Tensor::from_vec(dw, (3 * h, h), dev))
+            .transpose()?;
+        let db = b_t
+            .track_op()
+            .then(|| Tensor::from_vec(db, 3 * h, dev))
+            .transpose()?;
+        Ok((dgi, dw, db))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use candle_core::{Device, Var};
@@ -308,6 +524,55 @@ mod tests {
         let g = y.sum_all().unwrap().backward().unwrap();
         assert!(g.get(&x).is_none() && g.get(&w).is_none());
         assert_eq!(g.get(&b).unwrap().dims(), &[4]);
+    }
+
+    /// The GRU sequence op against the same equations in candle's stock ops, step by step:
+    /// hidden states and the gradients of the projections, W_hh and b_hh.
+    #[test]
+    fn the_gru_sequence_matches_the_stepwise_cell() {
+        let mut rng = NpRandom::from_seed(5);
+        let (b, t, h) = (3, 6, 4);
+        let gi = Var::from_tensor(&rand(&mut rng, &[b, t, 3 * h])).unwrap();
+        let w = Var::from_tensor(&rand(&mut rng, &[3 * h, h])).unwrap();
+        let bias = Var::from_tensor(&rand(&mut rng, &[3 * h])).unwrap();
+        let up = rand(&mut rng, &[b, t, h]);
+        let ours = gru_sequence(&gi, &w, &bias).unwrap();
+        let mut hprev = Tensor::zeros((b, h), DType::F32, &Device::Cpu).unwrap();
+        let mut hs = Vec::new();
+        for k in 0..t {
+            let g = gi.narrow(1, k, 1).unwrap().squeeze(1).unwrap();
+            let gh = hprev
+                .matmul(&w.t().unwrap())
+                .unwrap()
+                .broadcast_add(&bias)
+                .unwrap();
+            let part = |x: &Tensor, i: usize| x.narrow(1, i * h, h).unwrap();
+            let r = candle_nn::ops::sigmoid(&(part(&g, 0) + part(&gh, 0)).unwrap()).unwrap();
+            let z = candle_nn::ops::sigmoid(&(part(&g, 1) + part(&gh, 1)).unwrap()).unwrap();
+            let n = (part(&g, 2) + (r * part(&gh, 2)).unwrap())
+                .unwrap()
+                .tanh()
+                .unwrap();
+            hprev = (&n + (z * (&hprev - &n).unwrap()).unwrap()).unwrap();
+            hs.push(hprev.clone());
+        }
+        let theirs = Tensor::stack(&hs, 1).unwrap();
+        close(&ours, &theirs);
+        let go = (&ours * &up)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        let gt = (&theirs * &up)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        for v in [&gi, &w, &bias] {
+            close(go.get(v).unwrap(), gt.get(v).unwrap());
+        }
     }
 
     #[test]

@@ -14,9 +14,21 @@ use candle_nn::{Linear, VarBuilder, VarMap};
 
 use super::checkpoint::{Layout, read_config, read_varmap, varmap_of};
 use super::gaussian::{Normaliser, gaussian_log_prob, normalise, obs_row, perturb, uniform};
-use super::{Activation, GaussianPolicy, ObsNorm, PolicyConfig, PolicyError};
+use super::{Activation, GaussianPolicy, ObsNorm, PolicyConfig, PolicyError, fused};
 use crate::sim::EnvSpec;
 use crate::sim::rng::NpRandom;
+
+/// `x Wᵀ + b` of a layer, as one fused node.
+fn linear_of(l: &Linear, x: &Tensor) -> Result<Tensor, PolicyError> {
+    let b = l.bias().ok_or_else(no_bias)?;
+    Ok(fused::linear(x, l.weight(), b, false)?)
+}
+
+fn no_bias() -> PolicyError {
+    PolicyError::Candle(candle_core::Error::Msg(
+        "a GRU layer without its bias".into(),
+    ))
+}
 
 pub struct GaussianGru {
     pub config: PolicyConfig,
@@ -154,58 +166,26 @@ impl GaussianGru {
     }
 
     /// Means for windows `obs` `[B, T, obs_dim]`, each starting from a zero hidden state:
-    /// `[B, T, act_dim]`.
+    /// `[B, T, act_dim]`. The input projection of every step at once, then the recurrence as
+    /// one node ([`fused::gru_sequence`], backpropagation through time in its own backward
+    /// pass), then the head.
     pub fn means(&self, obs: &Tensor) -> Result<Tensor, PolicyError> {
         let (b, t, d) = obs.dims3()?;
+        let hd = self.hidden();
         let x = normalise(&self.norm, &obs.reshape((b * t, d))?)?;
-        // The input projection of every step at once.
-        let gi = self.ih.forward(&x)?;
-        let gi = gi.reshape((b, t, 3 * self.hidden()))?;
-        let steps = (0..t)
-            .map(|k| Ok(gi.narrow(1, k, 1)?.squeeze(1)?))
-            .collect::<Result<Vec<_>, PolicyError>>()?;
-        self.run(&steps, b)
+        let gi = linear_of(&self.ih, &x)?.reshape((b, t, 3 * hd))?;
+        let hh_bias = self.hh.bias().ok_or_else(no_bias)?;
+        let hs = fused::gru_sequence(&gi, self.hh.weight(), hh_bias)?;
+        let m = linear_of(&self.head, &hs.reshape((b * t, hd))?)?;
+        Ok(m.reshape((b, t, self.config.act_dim))?)
     }
 
     /// Means for whole episodes `obs` `[B, T, obs_dim]` (the hidden state carried from a zero
-    /// state at reset through all T steps): `[B, T, act_dim]`, equal to [`Self::means`].
-    ///
-    /// The input projection is made block by block (32 steps each) from the constant input, not
-    /// once for all T steps: the backward pass of each step's slice pads it back to the size of
-    /// the tensor it was cut from, which for a 1000-step episode cut from one `[B, T, 3H]`
-    /// projection costs T times the whole projection (Humanoid, H = 256, one pair: forward and
-    /// backward 3.7 s with one projection, see docs/perf.md).
+    /// state at reset through all T steps): `[B, T, act_dim]`, the same as [`Self::means`],
+    /// whose recurrence makes the input projection's gradient once for all T steps (a per-step
+    /// slice of it would be padded back to `[B, T, 3H]` in the backward pass: T² work).
     pub fn episode_means(&self, obs: &Tensor) -> Result<Tensor, PolicyError> {
-        const BLOCK: usize = 32;
-        let (b, t, d) = obs.dims3()?;
-        let x = normalise(&self.norm, &obs.reshape((b * t, d))?)?.reshape((b, t, d))?;
-        let mut steps = Vec::with_capacity(t);
-        for start in (0..t).step_by(BLOCK) {
-            let len = BLOCK.min(t - start);
-            let gi = self
-                .ih
-                .forward(&x.narrow(1, start, len)?.reshape((b * len, d))?)?
-                .reshape((b, len, 3 * self.hidden()))?;
-            for k in 0..len {
-                steps.push(gi.narrow(1, k, 1)?.squeeze(1)?);
-            }
-        }
-        self.run(&steps, b)
-    }
-
-    /// The recurrence over per-step input projections `[B, 3H]` from a zero hidden state, then
-    /// the mean head: `[B, T, act_dim]`.
-    fn run(&self, steps: &[Tensor], b: usize) -> Result<Tensor, PolicyError> {
-        let t = steps.len();
-        let mut h = Tensor::zeros((b, self.hidden()), DType::F32, &self.device)?;
-        let mut hs = Vec::with_capacity(t);
-        for gi in steps {
-            h = self.cell(gi, &h)?;
-            hs.push(h.clone());
-        }
-        let hs = Tensor::stack(&hs, 1)?; // [B, T, H]
-        let m = self.head.forward(&hs.reshape((b * t, self.hidden()))?)?;
-        Ok(m.reshape((b, t, self.config.act_dim))?)
+        self.means(obs)
     }
 
     /// Gaussian log-densities `[B, T]` of `actions` `[B, T, act_dim]` given windows `obs`.
