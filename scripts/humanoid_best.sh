@@ -2,8 +2,8 @@
 # Picks the Humanoid expert out of a SAC run: evaluates every snapshot the run kept
 # (RUN/snapshots/STEPS, one per checkpoint) that has no evaluation yet, deterministically over
 # EPISODES episodes from seed SELECT_SEED (the selection seeds), writes each result beside the
-# snapshot as eval.json, prints the table, and when the best snapshot beats what ASSET holds
-# (by the same evaluation) copies it there with its evaluation. A second evaluation on REPORT_SEED
+# snapshot as eval-EPISODES-from-SEED.json, prints the table, and when the best snapshot beats what ASSET holds
+# (by the same evaluation: ASSET/eval.json) copies it there with its evaluation. A second evaluation on REPORT_SEED
 # (held out from the selection) is what docs/results.md reports: ASSET/eval-report.json.
 # usage: bash scripts/humanoid_best.sh RUN [ASSET]      (ASSET default: assets/humanoid-expert)
 #   EPISODES=100  SELECT_SEED=0  REPORT_SEED=2000000  MIN_STEPS=100000  THREADS=2
@@ -24,14 +24,23 @@ evaluate() { # DIR SEED OUT
   "$P" eval --checkpoint "$1" --episodes "$n" --seed "$2" --threads "$threads" --json >"$3.tmp"
   mv "$3.tmp" "$3"
 }
+row() {
+  python3 - "$1" <<'EOF'
+import json, sys
+e = json.load(open(sys.argv[1]))
+print("%9.1f ± %6.1f  length %6.1f  at the limit %5.1f%%"
+      % (e["mean_return"], e["ci95"], e["mean_length"], 100 * e["time_limit_share"]))
+EOF
+}
 mean() { python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["mean_return"])' "$1"; }
 best="" best_mean=""
 for d in "$run"/snapshots/[0-9]*; do
   steps=$((10#$(basename "$d")))
   [ "$steps" -ge "$min" ] || continue
-  [ -f "$d/eval.json" ] || evaluate "$d" "$sel" "$d/eval.json"
-  m=$(mean "$d/eval.json")
-  printf '%9d  %s\n' "$steps" "$(python3 -c 'import json,sys; e=json.load(open(sys.argv[1])); print(f"{e[\"mean_return\"]:9.1f} ± {e[\"ci95\"]:6.1f}  length {e[\"mean_length\"]:6.1f}  at the limit {100*e[\"time_limit_share\"]:5.1f}%")' "$d/eval.json")"
+  f="$d/eval-${n}-from-${sel}.json" # cached per episode count and seed
+  [ -f "$f" ] || evaluate "$d" "$sel" "$f"
+  m=$(mean "$f")
+  printf '%9d  %s\n' "$steps" "$(row "$f")"
   if [ -z "$best" ] || python3 -c 'import sys; sys.exit(0 if float(sys.argv[1]) > float(sys.argv[2]) else 1)' "$m" "$best_mean"; then
     best=$d best_mean=$m
   fi
@@ -47,7 +56,8 @@ if [ -f "$asset/eval.json" ]; then
 fi
 tmp="$asset.tmp"
 rm -rf "$tmp" && mkdir -p "$tmp"
-cp "$best/config.json" "$best/model.safetensors" "$best/eval.json" "$tmp/"
+cp "$best/config.json" "$best/model.safetensors" "$tmp/"
+cp "$best/eval-${n}-from-${sel}.json" "$tmp/eval.json"
 evaluate "$tmp" "$rep" "$tmp/eval-report.json"
 python3 - "$best" "$tmp/source.json" <<'EOF'
 import json, sys, os
