@@ -10,7 +10,7 @@
 #   SEED=0
 #   NICE=15                  niceness (the machine is shared)
 #   PAIRLAB=path/to/pairlab  the binary (default ./target/release/pairlab)
-# In the background: nohup bash scripts/humanoid_expert.sh /work/humanoid-sac >/dev/null 2>&1 &
+# In the background: nohup setsid bash scripts/humanoid_expert.sh /work/humanoid-sac >/dev/null 2>&1 &
 # Afterwards: pairlab eval --checkpoint OUT_DIR --episodes 100 --json
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -21,6 +21,12 @@ resume=()
 if [ -f "$out/resume/state.json" ] || [ -f "$out/resume.old/state.json" ]; then
   resume=(--resume)
   echo "resuming $out" >&2
+fi
+# With the kernel's autogroups (sched_autogroup_enabled), niceness only ranks processes within
+# one session: a run in a session of its own (setsid) would still take half the machine from a
+# build. So a run that leads its own session sets its session's autogroup niceness too.
+if [ -w /proc/self/autogroup ] && [ "$(ps -o sid= -p $$ | tr -d ' ')" = "$$" ]; then
+  echo "${NICE:-15}" >/proc/self/autogroup 2>/dev/null || true
 fi
 exec nice -n "${NICE:-15}" "$P" train sac --env Humanoid-v5 --out "$out" \
   --steps "${STEPS:-3000000}" --checkpoint-every "${CHECKPOINT_EVERY:-25000}" \
