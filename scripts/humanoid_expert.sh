@@ -10,6 +10,10 @@
 #   SEED=0
 #   NICE=15                  niceness (the machine is shared)
 #   PAIRLAB=path/to/pairlab  the binary (default ./target/release/pairlab)
+#   CARRY=assets/humanoid-sac-carry   where an OUT_DIR without a resume state starts from, if it
+#                            exists: the run carried over from an earlier machine
+#                            (scripts/humanoid_carry.sh), without its buffer
+#   REFILL=50000             steps the carried policy acts to refill the buffer first
 # In the background: nohup setsid bash scripts/humanoid_expert.sh /work/humanoid-sac >/dev/null 2>&1 &
 # Afterwards: pairlab eval --checkpoint OUT_DIR --episodes 100 --json
 set -euo pipefail
@@ -18,9 +22,16 @@ out=${1:?usage: bash scripts/humanoid_expert.sh OUT_DIR}
 P=${PAIRLAB:-./target/release/pairlab}
 [ -x "$P" ] || cargo build --release --bin pairlab
 resume=()
+carry=${CARRY:-assets/humanoid-sac-carry}
 if [ -f "$out/resume/state.json" ] || [ -f "$out/resume.old/state.json" ]; then
   resume=(--resume)
   echo "resuming $out" >&2
+elif [ -f "$carry/state.json" ]; then
+  mkdir -p "$out/resume.tmp"
+  cp "$carry/state.json" "$carry/nets.safetensors" "$out/resume.tmp/"
+  mv "$out/resume.tmp" "$out/resume"
+  resume=(--resume --refill "${REFILL:-50000}")
+  echo "going on from the carried state in $carry (the buffer refilled first)" >&2
 fi
 # With the kernel's autogroups (sched_autogroup_enabled), niceness only ranks processes within
 # one session: a run in a session of its own (setsid) would still take half the machine from a

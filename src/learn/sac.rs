@@ -98,6 +98,11 @@ pub struct SacConfig {
     /// result does not depend on it.
     #[arg(long, default_value_t = SacConfig::default().threads)]
     pub threads: usize,
+    /// Resuming from a carried state (a resume state without `buffer.bin`, as
+    /// `scripts/humanoid_carry.sh` keeps in the repository): the steps the current policy acts
+    /// to refill the empty replay buffer before gradient steps go on. Unused otherwise.
+    #[arg(long, default_value_t = SacConfig::default().refill)]
+    pub refill: usize,
 }
 
 impl Default for SacConfig {
@@ -121,6 +126,7 @@ impl Default for SacConfig {
             checkpoint_every: 50_000,
             log_every: 5_000,
             threads: 2,
+            refill: 50_000,
         }
     }
 }
@@ -134,6 +140,7 @@ impl SacConfig {
             checkpoint_every: 0,
             log_every: 0,
             threads: 0,
+            refill: 0,
             ..self.clone()
         }
     }
@@ -699,6 +706,10 @@ struct State {
     adam_t: [u64; 3],
     buffer_pos: usize,
     buffer_len: usize,
+    /// Gradient steps wait until this step: a run resumed from a carried state refills its
+    /// replay buffer first (0 for a run that never lost its buffer).
+    #[serde(default)]
+    refill_until: usize,
     seconds: f64,
     history: Vec<SacLog>,
 }
@@ -736,6 +747,8 @@ struct Sac {
     /// The record of an unfinished interval shown at the end of a sitting (not in the state).
     tail: Option<SacLog>,
     seconds_before: f64,
+    /// See [`State::refill_until`].
+    refill_until: usize,
 }
 
 fn sizes(vars: &[Var]) -> Vec<usize> {
@@ -835,6 +848,7 @@ impl Sac {
             history: Vec::new(),
             tail: None,
             seconds_before: 0.0,
+            refill_until: 0,
         };
         s.start_episode();
         Ok(s)
@@ -1133,6 +1147,7 @@ impl Sac {
             adam_t: [self.actor_opt.t, self.critic_opt.t, self.alpha_opt.t],
             buffer_pos: self.buf.pos,
             buffer_len: self.buf.len,
+            refill_until: self.refill_until,
             seconds,
             history: self.history.clone(),
         };
@@ -1249,9 +1264,24 @@ impl Sac {
             .load("alpha", st.adam_t[2], &mut t)
             .map_err(bad)?;
         s.log_alpha = la.to_vec1::<f32>()?[0];
-        s.buf
-            .read(&dir.join("buffer.bin"), st.buffer_pos, st.buffer_len)
-            .map_err(bad)?;
+        let buffer = dir.join("buffer.bin");
+        if buffer.exists() {
+            s.buf
+                .read(&buffer, st.buffer_pos, st.buffer_len)
+                .map_err(bad)?;
+            s.refill_until = st.refill_until;
+        } else {
+            // A carried state: the networks, the optimizers and the counters without the
+            // transitions. The buffer starts empty and the current policy refills it.
+            if c.refill < c.batch {
+                return Err(bad(format!(
+                    "there is no buffer.bin (a carried state), and --refill {} is below the \
+                     batch {}: the buffer needs at least a batch before a gradient step",
+                    c.refill, c.batch
+                )));
+            }
+            s.refill_until = st.steps + c.refill;
+        }
         s.rng = NpRandom::from_words(st.rng);
         s.steps = st.steps;
         s.updates = st.updates;
@@ -1385,7 +1415,7 @@ pub fn train_sac(
     };
     while s.steps < c.total_steps {
         s.env_step()?;
-        if s.steps > c.learning_starts {
+        if s.steps > c.learning_starts && s.steps > s.refill_until {
             for _ in 0..c.utd {
                 s.update()?;
             }

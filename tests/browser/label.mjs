@@ -42,13 +42,24 @@ try {
   const shown = [];
   let id = await waitReady(null);
 
-  // Both play, locked together.
+  // Both play, locked together. Sampled every 50 ms for 1.2 s: a short clip (a 2 s model clip)
+  // may loop back to the start in that time, so the playback is the sum of the forward steps,
+  // and the drift is the median over the samples (not the one taken as a loop restarts).
   const play = await page.evaluate(async () => {
     const l = document.getElementById("left"), r = document.getElementById("right");
-    const t0 = [l.currentTime, r.currentTime];
-    await new Promise((ok) => setTimeout(ok, 1200));
-    return { advanced: [l.currentTime - t0[0], r.currentTime - t0[1]], drift: window.pairlab.drift(),
-             paused: [l.paused, r.paused] };
+    const advanced = [0, 0], drifts = [];
+    let prev = [l.currentTime, r.currentTime];
+    const t0 = performance.now();
+    while (performance.now() - t0 < 1200) {
+      await new Promise((ok) => setTimeout(ok, 50));
+      const now = [l.currentTime, r.currentTime];
+      for (const i of [0, 1]) if (now[i] > prev[i]) advanced[i] += now[i] - prev[i];
+      drifts.push(window.pairlab.drift());
+      prev = now;
+    }
+    drifts.sort((a, b) => a - b);
+    return { advanced, drift: drifts[Math.floor(drifts.length / 2)], paused: [l.paused, r.paused],
+             duration: l.duration };
   });
   if (!(play.advanced[0] > 0.3 && play.advanced[1] > 0.3)) fail(`videos did not both play: ${JSON.stringify(play)}`);
   if (!(play.drift < 0.1)) fail(`clips drifted apart: ${JSON.stringify(play)}`);

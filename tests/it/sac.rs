@@ -149,3 +149,63 @@ fn a_resumed_run_is_bit_identical_to_an_uninterrupted_one() {
     assert_eq!(e["episodes"], 2);
     assert!(e["mean_return"].as_f64().unwrap().is_finite());
 }
+
+/// The last record of `dir`'s metrics.
+fn last_record(dir: &Path) -> serde_json::Value {
+    untimed(dir).pop().expect("a record")
+}
+
+#[test]
+fn a_carried_state_without_its_buffer_refills_it_with_the_policy_and_goes_on() {
+    let dir = tempfile::tempdir().unwrap();
+    let (run, carried) = (dir.path().join("run"), dir.path().join("carried"));
+    ok(sac(&run, 1500, &[]).output().unwrap());
+    let state: serde_json::Value =
+        serde_json::from_slice(&bytes(&run.join("resume/state.json"))).unwrap();
+    // Updates from step 501 on: 1000 by step 1500.
+    assert_eq!(last_record(&run)["updates"], 1000);
+
+    // What scripts/humanoid_carry.sh keeps: the state and the networks, not buffer.bin.
+    std::fs::create_dir_all(carried.join("resume")).unwrap();
+    for f in ["state.json", "nets.safetensors"] {
+        std::fs::copy(run.join("resume").join(f), carried.join("resume").join(f)).unwrap();
+    }
+    refused(
+        sac(&carried, 2500, &["--resume", "--refill", "10"])
+            .output()
+            .unwrap(),
+        "below the batch 64",
+    );
+    let out = ok(sac(&carried, 2500, &["--resume", "--refill", "300"])
+        .output()
+        .unwrap());
+    let summary: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(summary["resumed_from"], 1500);
+    assert_eq!(summary["steps"], 2500);
+    // Steps 1501..=1800 refill the buffer without a gradient step; 1801..=2500 train.
+    assert_eq!(last_record(&carried)["updates"], 1000 + 700);
+    let after: serde_json::Value =
+        serde_json::from_slice(&bytes(&carried.join("resume/state.json"))).unwrap();
+    assert_eq!(after["buffer_len"], 1000);
+    assert_eq!(after["refill_until"], 1800);
+    assert_eq!(after["episodes"].as_u64().unwrap(), 25, "{after}");
+    // The history before the carry is kept as it was.
+    let before = untimed(&run);
+    assert_eq!(untimed(&carried)[..before.len()], before[..]);
+    assert_eq!(state["history"].as_array().unwrap().len(), before.len());
+
+    // The state it writes is whole again: it resumes bit for bit.
+    let copy = dir.path().join("copy");
+    std::fs::create_dir_all(copy.join("resume")).unwrap();
+    for f in ["state.json", "nets.safetensors", "buffer.bin"] {
+        std::fs::copy(carried.join("resume").join(f), copy.join("resume").join(f)).unwrap();
+    }
+    ok(sac(&carried, 3000, &["--resume"]).output().unwrap());
+    ok(sac(&copy, 3000, &["--resume"]).output().unwrap());
+    for f in ["resume/nets.safetensors", "resume/buffer.bin"] {
+        assert!(
+            bytes(&carried.join(f)) == bytes(&copy.join(f)),
+            "{f} differs"
+        );
+    }
+}
