@@ -1265,7 +1265,8 @@ impl Sac {
             .map_err(bad)?;
         s.log_alpha = la.to_vec1::<f32>()?[0];
         let buffer = dir.join("buffer.bin");
-        if buffer.exists() {
+        let carried = !buffer.exists();
+        if !carried {
             s.buf
                 .read(&buffer, st.buffer_pos, st.buffer_len)
                 .map_err(bad)?;
@@ -1290,6 +1291,13 @@ impl Sac {
         s.interval = st.interval;
         s.history = st.history;
         s.seconds_before = st.seconds;
+        if carried {
+            // A carried state may be resumed on another machine, whose MuJoCo and gemm need not
+            // round as the first one did; a warm restart does not need the episode in progress
+            // back, so a new one starts (its steps stay counted, its return is not recorded).
+            s.start_episode();
+            return Ok(s);
+        }
         // The episode in progress, replayed from its seed: the same MuJoCo data as before.
         let ep = st.episode;
         if ep.actions.len() != ep.len * s.act_dim {

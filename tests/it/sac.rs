@@ -159,11 +159,12 @@ fn last_record(dir: &Path) -> serde_json::Value {
 fn a_carried_state_without_its_buffer_refills_it_with_the_policy_and_goes_on() {
     let dir = tempfile::tempdir().unwrap();
     let (run, carried) = (dir.path().join("run"), dir.path().join("carried"));
-    ok(sac(&run, 1500, &[]).output().unwrap());
+    // Stopped mid-episode (episodes are 100 steps).
+    ok(sac(&run, 1550, &[]).output().unwrap());
     let state: serde_json::Value =
         serde_json::from_slice(&bytes(&run.join("resume/state.json"))).unwrap();
-    // Updates from step 501 on: 1000 by step 1500.
-    assert_eq!(last_record(&run)["updates"], 1000);
+    // Updates from step 501 on: 1050 by step 1550.
+    assert_eq!(last_record(&run)["updates"], 1050);
 
     // What scripts/humanoid_carry.sh keeps: the state and the networks, not buffer.bin.
     std::fs::create_dir_all(carried.join("resume")).unwrap();
@@ -180,19 +181,23 @@ fn a_carried_state_without_its_buffer_refills_it_with_the_policy_and_goes_on() {
         .output()
         .unwrap());
     let summary: serde_json::Value = serde_json::from_str(&out).unwrap();
-    assert_eq!(summary["resumed_from"], 1500);
+    assert_eq!(summary["resumed_from"], 1550);
     assert_eq!(summary["steps"], 2500);
-    // Steps 1501..=1800 refill the buffer without a gradient step; 1801..=2500 train.
-    assert_eq!(last_record(&carried)["updates"], 1000 + 700);
+    // Steps 1551..=1850 refill the buffer without a gradient step; 1851..=2500 train.
+    assert_eq!(last_record(&carried)["updates"], 1050 + 650);
     let after: serde_json::Value =
         serde_json::from_slice(&bytes(&carried.join("resume/state.json"))).unwrap();
-    assert_eq!(after["buffer_len"], 1000);
-    assert_eq!(after["refill_until"], 1800);
-    assert_eq!(after["episodes"].as_u64().unwrap(), 25, "{after}");
+    assert_eq!(after["buffer_len"], 950);
+    assert_eq!(after["refill_until"], 1850);
+    // The episode in progress is not replayed (another machine may round otherwise): a new
+    // one starts at 1550, and nine end by 2500 (at 1650, ..., 2450) after the first run's
+    // fifteen.
+    assert_eq!(after["episodes"], 24, "{after}");
+    assert_eq!(after["episode"]["len"], 50, "{after}");
     // The history before the carry is kept as it was.
-    let before = untimed(&run);
-    assert_eq!(untimed(&carried)[..before.len()], before[..]);
-    assert_eq!(state["history"].as_array().unwrap().len(), before.len());
+    let before: Vec<serde_json::Value> = untimed(&run)[..3].to_vec();
+    assert_eq!(state["history"].as_array().unwrap().len(), 3);
+    assert_eq!(untimed(&carried)[..3], before[..]);
 
     // The state it writes is whole again: it resumes bit for bit.
     let copy = dir.path().join("copy");
