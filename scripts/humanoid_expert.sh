@@ -12,8 +12,9 @@
 #   PAIRLAB=path/to/pairlab  the binary (default ./target/release/pairlab)
 #   CARRY=assets/humanoid-sac-carry   where an OUT_DIR without a resume state starts from, if it
 #                            exists: the run carried over from an earlier machine
-#                            (scripts/humanoid_carry.sh), without its buffer
-#   REFILL=50000             steps the carried policy acts to refill the buffer first
+#                            (scripts/humanoid_carry.sh), its buffer as the actions that
+#                            rebuild it (an older carry without them refills the buffer first)
+#   REFILL=50000             steps the carried policy acts to refill a carry without its buffer
 # In the background: nohup setsid bash scripts/humanoid_expert.sh /work/humanoid-sac >/dev/null 2>&1 &
 # Afterwards: pairlab eval --checkpoint OUT_DIR --episodes 100 --json
 set -euo pipefail
@@ -27,11 +28,18 @@ if [ -f "$out/resume/state.json" ] || [ -f "$out/resume.old/state.json" ]; then
   resume=(--resume)
   echo "resuming $out" >&2
 elif [ -f "$carry/state.json" ]; then
-  mkdir -p "$out/resume.tmp"
-  cp "$carry/state.json" "$carry/nets.safetensors" "$out/resume.tmp/"
+  rm -rf "$out/resume.tmp" && mkdir -p "$out/resume.tmp"
+  for f in state.json nets.safetensors replay.json replay.bin head.bin; do
+    [ ! -f "$carry/$f" ] || cp "$carry/$f" "$out/resume.tmp/"
+  done
   mv "$out/resume.tmp" "$out/resume"
-  resume=(--resume --refill "${REFILL:-50000}")
-  echo "going on from the carried state in $carry (the buffer refilled first)" >&2
+  if [ -f "$carry/replay.json" ]; then
+    resume=(--resume)
+    echo "going on from the carried state in $carry (its buffer rebuilt from its actions)" >&2
+  else
+    resume=(--resume --refill "${REFILL:-50000}")
+    echo "going on from the carried state in $carry (without its buffer: refilled first)" >&2
+  fi
 fi
 # With the kernel's autogroups (sched_autogroup_enabled), niceness only ranks processes within
 # one session: a run in a session of its own (setsid) would still take half the machine from a

@@ -254,6 +254,9 @@ pub(super) fn sac(ctx: &Ctx, t: &TrainSac) -> Result<(), JobEnd> {
     let result = stop(r, ctx.cancelled())?;
     ctx.summary("steps", json!(result.steps));
     ctx.summary("resumed_from", json!(result.resumed_from));
+    if let Some(r) = &result.rebuilt {
+        ctx.summary("rebuilt", json!(r));
+    }
     ctx.artifact(
         "checkpoint",
         &out,

@@ -216,6 +216,8 @@ pub struct SacResult {
     pub seconds: f64,
     /// The step this process started from (0 unless resumed).
     pub resumed_from: usize,
+    /// What a resume from a carried state ([`carry`]) rebuilt of the replay buffer.
+    pub rebuilt: Option<Rebuilt>,
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -563,7 +565,22 @@ impl Replay {
     }
 
     fn add(&mut self, obs: &[f64], act: &[f32], rew: f64, terminated: bool, next_obs: &[f64]) {
-        let (i, o, a) = (self.pos, self.obs_dim, self.act_dim);
+        self.put(self.pos, obs, act, rew, terminated, next_obs);
+        self.pos = (self.pos + 1) % self.cap;
+        self.len = (self.len + 1).min(self.cap);
+    }
+
+    /// Writes slot `i` (the counters are the caller's).
+    fn put(
+        &mut self,
+        i: usize,
+        obs: &[f64],
+        act: &[f32],
+        rew: f64,
+        terminated: bool,
+        next_obs: &[f64],
+    ) {
+        let (o, a) = (self.obs_dim, self.act_dim);
         for (d, s) in self.obs[i * o..(i + 1) * o].iter_mut().zip(obs) {
             *d = *s as f32;
         }
@@ -573,8 +590,31 @@ impl Replay {
         self.act[i * a..(i + 1) * a].copy_from_slice(act);
         self.rew[i] = rew as f32;
         self.term[i] = if terminated { 1.0 } else { 0.0 };
-        self.pos = (self.pos + 1) % self.cap;
-        self.len = (self.len + 1).min(self.cap);
+    }
+
+    /// The slot of the `k`-th oldest transition.
+    fn slot(&self, k: usize) -> usize {
+        if self.len < self.cap {
+            k
+        } else {
+            (self.pos + k) % self.cap
+        }
+    }
+
+    /// Slot `i` folded into an FNV-1a hash, bit by bit as stored.
+    fn hash_slot(&self, i: usize, mut h: u64) -> u64 {
+        let (o, a) = (self.obs_dim, self.act_dim);
+        let words = self.obs[i * o..(i + 1) * o]
+            .iter()
+            .chain(&self.act[i * a..(i + 1) * a])
+            .chain([&self.rew[i], &self.term[i]])
+            .chain(&self.next_obs[i * o..(i + 1) * o]);
+        for x in words {
+            for b in x.to_bits().to_le_bytes() {
+                h = (h ^ b as u64).wrapping_mul(0x100_0000_01b3);
+            }
+        }
+        h
     }
 
     /// `(obs, act, rew, term, next_obs)` of slots `idx`, as tensors.
@@ -749,6 +789,8 @@ struct Sac {
     seconds_before: f64,
     /// See [`State::refill_until`].
     refill_until: usize,
+    /// What a resume from a carried state rebuilt (`None` otherwise).
+    rebuilt: Option<Rebuilt>,
 }
 
 fn sizes(vars: &[Var]) -> Vec<usize> {
@@ -849,17 +891,19 @@ impl Sac {
             tail: None,
             seconds_before: 0.0,
             refill_until: 0,
+            rebuilt: None,
         };
         s.start_episode();
         Ok(s)
     }
 
+    /// The reset seed of the run's `index`-th episode.
+    fn episode_seed(&self, index: u64) -> u64 {
+        self.c.seed.wrapping_mul(1 << 32).wrapping_add(index)
+    }
+
     fn start_episode(&mut self) {
-        let seed = self
-            .c
-            .seed
-            .wrapping_mul(1 << 32)
-            .wrapping_add(self.next_episode);
+        let seed = self.episode_seed(self.next_episode);
         self.next_episode += 1;
         self.obs = self.env.reset(seed);
         self.episode = Episode {
@@ -1181,16 +1225,7 @@ impl Sac {
             path: dir.to_path_buf(),
             problem,
         };
-        let path = dir.join("state.json");
-        let text = std::fs::read(&path).map_err(io_err(&path))?;
-        let st: State =
-            serde_json::from_slice(&text).map_err(|e| bad(format!("state.json: {e}")))?;
-        if st.format != FORMAT {
-            return Err(bad(format!(
-                "format {}, this pairlab reads {FORMAT}",
-                st.format
-            )));
-        }
+        let st = read_state(dir)?;
         if st.spec != spec {
             return Err(bad(format!(
                 "the run is on {:?}, asked for {:?}",
@@ -1265,12 +1300,23 @@ impl Sac {
             .map_err(bad)?;
         s.log_alpha = la.to_vec1::<f32>()?[0];
         let buffer = dir.join("buffer.bin");
-        let carried = !buffer.exists();
+        let mut carried = !buffer.exists();
         if !carried {
             s.buf
                 .read(&buffer, st.buffer_pos, st.buffer_len)
                 .map_err(bad)?;
             s.refill_until = st.refill_until;
+        } else if dir.join(CARRIED).exists() {
+            // Carried with its buffer as actions: the buffer is rebuilt by replaying them.
+            let r = s.rebuild(dir, &st).map_err(|e| match e {
+                SacError::Setting(p) => bad(p),
+                e => e,
+            })?;
+            s.refill_until = st.refill_until;
+            // Where every episode replayed as it was, the episode in progress is replayed
+            // too (below) and the run goes on bit for bit; elsewhere a new one starts.
+            carried = r.identical < r.episodes;
+            s.rebuilt = Some(r);
         } else {
             // A carried state: the networks, the optimizers and the counters without the
             // transitions. The buffer starts empty and the current policy refills it.
@@ -1362,6 +1408,381 @@ pub fn resume_dir(out: &Path) -> Option<PathBuf> {
         .find(|d| d.join("state.json").is_file())
 }
 
+// ---------------------------------------------------------------------------------------------
+// Carrying a run to another machine
+
+/// `replay.json` of a carried state ([`carry`]): the replay buffer as the actions that rebuild it.
+const CARRIED: &str = "replay.json";
+
+/// FNV-1a's offset basis.
+const FNV: u64 = 0xcbf2_9ce4_8422_2325;
+
+#[derive(Debug, serde::Serialize, serde::Deserialize)]
+struct Carried {
+    format: u32,
+    /// The oldest transitions, of an episode whose start the ring buffer had overwritten (so its
+    /// reset cannot be replayed): kept whole in `head.bin`, laid out as `buffer.bin`.
+    head: usize,
+    /// `(episode index, transitions)` after the head, oldest first; `replay.bin` holds their
+    /// actions (in [-1, 1], f32 little-endian) in that order.
+    episodes: Vec<(u64, usize)>,
+    /// Each episode's transitions as the buffer held them, hashed ([`Replay::hash_slot`]): a
+    /// rebuild tells from them whether this machine replays them bit for bit.
+    hashes: Vec<u64>,
+}
+
+/// What a resume from a carried state rebuilt: written to `<out>/rebuilt.json` as well.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Rebuilt {
+    /// Transitions in the rebuilt buffer (the head's included).
+    pub transitions: usize,
+    pub episodes: usize,
+    /// Episodes whose replay gave the very transitions the buffer held. All of them: the run
+    /// goes on bit for bit, as from the state it was carried from. Fewer: this machine rounds
+    /// otherwise; the rebuilt transitions are the env's own, but the run is a new one from here.
+    pub identical: usize,
+}
+
+/// What [`carry`] wrote.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct CarrySummary {
+    pub steps: usize,
+    pub transitions: usize,
+    pub episodes: usize,
+    pub head: usize,
+    /// Bytes of the carried state on disk.
+    pub bytes: u64,
+}
+
+fn read_state(dir: &Path) -> Result<State, SacError> {
+    let bad = |problem: String| SacError::Resume {
+        path: dir.to_path_buf(),
+        problem,
+    };
+    let path = dir.join("state.json");
+    let text = std::fs::read(&path).map_err(io_err(&path))?;
+    let st: State = serde_json::from_slice(&text).map_err(|e| bad(format!("state.json: {e}")))?;
+    if st.format != FORMAT {
+        return Err(bad(format!(
+            "format {}, this pairlab reads {FORMAT}",
+            st.format
+        )));
+    }
+    Ok(st)
+}
+
+/// Replays the episode reset from `seed` with `actions` (in [-1, 1], `mid.len()` each, scaled
+/// as [`Sac::env_step`] does), handing each transition to `each` as (obs, action, reward,
+/// terminated, next obs); it ends early where the env ends the episode or `each` breaks.
+fn replay(
+    env: &mut dyn Env,
+    (mid, half): (&[f32], &[f32]),
+    seed: u64,
+    actions: &[f32],
+    mut each: impl FnMut(&[f64], &[f32], f64, bool, &[f64]) -> ControlFlow<()>,
+) -> Result<(), SacError> {
+    let mut obs = env.reset(seed);
+    for a in actions.chunks(mid.len()) {
+        let env_a: Vec<f32> = a
+            .iter()
+            .zip(mid.iter().zip(half))
+            .map(|(x, (m, h))| m + h * x)
+            .collect();
+        let step = env.step(Action::Box(&env_a))?;
+        let flow = each(&obs, a, step.reward, step.terminated, &step.obs);
+        if flow.is_break() || step.terminated || step.truncated {
+            break;
+        }
+        obs = step.obs;
+    }
+    Ok(())
+}
+
+fn read_f32s(path: &Path, n: usize) -> Result<Vec<f32>, String> {
+    let bytes = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    if bytes.len() != n * 4 {
+        return Err(format!(
+            "{} has {} bytes, expected {}",
+            path.display(),
+            bytes.len(),
+            n * 4
+        ));
+    }
+    Ok(bytes
+        .chunks_exact(4)
+        .map(|q| f32::from_le_bytes([q[0], q[1], q[2], q[3]]))
+        .collect())
+}
+
+impl Replay {
+    /// Appends slot `j` of `src` as it is.
+    fn push_row(&mut self, src: &Replay, j: usize) {
+        let (i, o, a) = (self.pos, self.obs_dim, self.act_dim);
+        self.obs[i * o..(i + 1) * o].copy_from_slice(&src.obs[j * o..(j + 1) * o]);
+        self.next_obs[i * o..(i + 1) * o].copy_from_slice(&src.next_obs[j * o..(j + 1) * o]);
+        self.act[i * a..(i + 1) * a].copy_from_slice(&src.act[j * a..(j + 1) * a]);
+        self.rew[i] = src.rew[j];
+        self.term[i] = src.term[j];
+        self.pos = (self.pos + 1) % self.cap;
+        self.len = (self.len + 1).min(self.cap);
+    }
+
+    /// Turns a full buffer written from slot 0 into one whose oldest transition is at `pos`.
+    fn rotate_to(&mut self, pos: usize) {
+        let (o, a) = (self.obs_dim, self.act_dim);
+        self.obs.rotate_right(pos * o);
+        self.next_obs.rotate_right(pos * o);
+        self.act.rotate_right(pos * a);
+        self.rew.rotate_right(pos);
+        self.term.rotate_right(pos);
+        self.pos = pos;
+    }
+}
+
+impl Sac {
+    /// Fills the empty buffer from a carried state's `replay.json`, `replay.bin` and `head.bin`.
+    /// Errors are [`SacError::Setting`] problems with the files (the caller names the dir).
+    fn rebuild(&mut self, dir: &Path, st: &State) -> Result<Rebuilt, SacError> {
+        let bad = SacError::Setting;
+        let path = dir.join(CARRIED);
+        let text = std::fs::read(&path).map_err(io_err(&path))?;
+        let carried: Carried =
+            serde_json::from_slice(&text).map_err(|e| bad(format!("{CARRIED}: {e}")))?;
+        if carried.format != FORMAT || carried.hashes.len() != carried.episodes.len() {
+            return Err(bad(format!(
+                "{CARRIED}: format {} with {} hashes for {} episodes (this pairlab reads format \
+                 {FORMAT}, a hash per episode)",
+                carried.format,
+                carried.hashes.len(),
+                carried.episodes.len()
+            )));
+        }
+        let steps: usize = carried.episodes.iter().map(|e| e.1).sum();
+        let total = carried.head + steps;
+        if total != st.buffer_len || total > self.buf.cap {
+            return Err(bad(format!(
+                "{CARRIED} holds {total} transitions, the state's buffer {} (capacity {})",
+                st.buffer_len, self.buf.cap
+            )));
+        }
+        let actions = read_f32s(&dir.join("replay.bin"), steps * self.act_dim).map_err(bad)?;
+        if carried.head > 0 {
+            let mut head = Replay::new(carried.head, self.obs_dim, self.act_dim);
+            head.read(&dir.join("head.bin"), 0, carried.head)
+                .map_err(|e| bad(format!("head.bin: {e}")))?;
+            for j in 0..carried.head {
+                self.buf.push_row(&head, j);
+            }
+        }
+        let (mid, half) = (self.mid.clone(), self.half.clone());
+        let mut identical = 0;
+        let mut at = 0;
+        for (&(index, len), &hash) in carried.episodes.iter().zip(&carried.hashes) {
+            let acts = &actions[at * self.act_dim..(at + len) * self.act_dim];
+            at += len;
+            let first = self.buf.len;
+            let buf = &mut self.buf;
+            replay(
+                &mut *self.env,
+                (&mid, &half),
+                self.c.seed.wrapping_mul(1 << 32).wrapping_add(index),
+                acts,
+                |obs, a, rew, term, next| {
+                    buf.add(obs, a, rew, term, next);
+                    ControlFlow::Continue(())
+                },
+            )?;
+            let got = (first..self.buf.len).fold(FNV, |h, i| self.buf.hash_slot(i, h));
+            if self.buf.len - first == len && got == hash {
+                identical += 1;
+            }
+        }
+        let n = carried.episodes.len();
+        if identical == n {
+            if self.buf.len == self.buf.cap {
+                self.buf.rotate_to(st.buffer_pos);
+            }
+        } else {
+            // Replayed otherwise: what the env gave is kept, compact from slot 0 (a replay that
+            // ended early leaves the buffer short of full).
+            self.buf.pos = self.buf.len % self.buf.cap;
+        }
+        Ok(Rebuilt {
+            transitions: self.buf.len,
+            episodes: n,
+            identical,
+        })
+    }
+}
+
+/// Carries the SAC run in `run` to another machine: its newest resume state into `to` with the
+/// replay buffer not as its transitions (`buffer.bin`, up to 2.9 GB for Humanoid) but as the
+/// actions that rebuild them from each episode's reset seed (`replay.bin`, 68 bytes per
+/// Humanoid transition, and `replay.json`), beside `state.json` and `nets.safetensors`. Every
+/// episode is replayed here first and must give back the transitions the buffer holds, bit for
+/// bit; the oldest transitions, when the ring buffer had overwritten their episode's start, are
+/// kept as they are (`head.bin`). Written to `to.tmp` and renamed: `to` is whole or untouched.
+/// `train sac --resume` from a copy of it rebuilds the buffer ([`Rebuilt`]) and, where this
+/// machine replays the episodes bit for bit, goes on exactly as the run would have.
+pub fn carry(run: &Path, to: &Path) -> Result<CarrySummary, SacError> {
+    let dir = resume_dir(run).ok_or_else(|| SacError::Resume {
+        path: run.to_path_buf(),
+        problem: "there is no resume state (resume/state.json)".into(),
+    })?;
+    let bad = |problem: String| SacError::Resume {
+        path: dir.clone(),
+        problem,
+    };
+    let st = read_state(&dir)?;
+    let buffer = dir.join("buffer.bin");
+    if !buffer.is_file() {
+        return Err(bad(
+            "there is no buffer.bin: the state was carried already (copy it as it is)".into(),
+        ));
+    }
+    let mut s = Sac::new(st.spec, &st.config)?;
+    s.buf
+        .read(&buffer, st.buffer_pos, st.buffer_len)
+        .map_err(&bad)?;
+    let (o, len) = (s.obs_dim, st.buffer_len);
+    // Runs of transitions that follow each other: an episode ends where one terminates or the
+    // next does not start from its next observation.
+    let mut runs: Vec<(usize, usize)> = Vec::new();
+    let mut start = 0;
+    for k in 0..len {
+        let i = s.buf.slot(k);
+        let ends = k + 1 == len || s.buf.term[i] == 1.0 || {
+            let j = s.buf.slot(k + 1);
+            s.buf.next_obs[i * o..(i + 1) * o]
+                .iter()
+                .zip(&s.buf.obs[j * o..(j + 1) * o])
+                .any(|(a, b)| a.to_bits() != b.to_bits())
+        };
+        if ends {
+            runs.push((start, k + 1 - start));
+            start = k + 1;
+        }
+    }
+    if st.episode.len > 0 && runs.last().map(|r| r.1) != Some(st.episode.len) {
+        return Err(bad(format!(
+            "the buffer's newest episode has {} transitions, the episode in progress {}",
+            runs.last().map_or(0, |r| r.1),
+            st.episode.len
+        )));
+    }
+    // The newest run is the episode in progress, or the last one to end.
+    let newest = st.next_episode as i128 - if st.episode.len > 0 { 1 } else { 2 };
+    let mut head = 0;
+    let mut episodes = Vec::new();
+    let mut hashes = Vec::new();
+    let mut actions: Vec<u8> = Vec::new();
+    let (mid, half) = (s.mid.clone(), s.half.clone());
+    let a = s.act_dim;
+    for (n, &(k0, count)) in runs.iter().enumerate() {
+        let index = newest - (runs.len() - 1 - n) as i128;
+        let slots: Vec<usize> = (k0..k0 + count).map(|k| s.buf.slot(k)).collect();
+        let mut acts = Vec::with_capacity(count * a);
+        for &i in &slots {
+            acts.extend_from_slice(&s.buf.act[i * a..(i + 1) * a]);
+        }
+        // Replayed into a scratch buffer and compared slot by slot.
+        let mut scratch = Replay::new(count, o, a);
+        if index >= 0 {
+            let seed = s.episode_seed(index as u64);
+            replay(
+                &mut *s.env,
+                (&mid, &half),
+                seed,
+                &acts,
+                |obs, act, rew, term, next| {
+                    scratch.add(obs, act, rew, term, next);
+                    ControlFlow::Continue(())
+                },
+            )?;
+        }
+        let hash = |b: &Replay, slots: &mut dyn Iterator<Item = usize>| {
+            slots.fold(FNV, |h, i| b.hash_slot(i, h))
+        };
+        let same = scratch.len == count
+            && hash(&scratch, &mut (0..count)) == hash(&s.buf, &mut slots.iter().copied());
+        if same {
+            episodes.push((index as u64, count));
+            hashes.push(hash(&s.buf, &mut slots.iter().copied()));
+            for x in &acts {
+                actions.extend_from_slice(&x.to_le_bytes());
+            }
+        } else if n == 0 && len == s.buf.cap && runs.len() > 1 {
+            head = count;
+        } else {
+            return Err(bad(format!(
+                "episode {index} ({count} transitions in the buffer) does not replay from its \
+                 reset seed as the buffer holds it: carry a run on the machine that wrote it"
+            )));
+        }
+    }
+    let beside = |ext: &str| {
+        let mut p = to.as_os_str().to_owned();
+        p.push(ext);
+        PathBuf::from(p)
+    };
+    let tmp = beside(".tmp");
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp).map_err(io_err(&tmp))?;
+    }
+    std::fs::create_dir_all(&tmp).map_err(io_err(&tmp))?;
+    for f in ["state.json", "nets.safetensors"] {
+        std::fs::copy(dir.join(f), tmp.join(f)).map_err(io_err(&dir.join(f)))?;
+    }
+    let write = |name: &str, bytes: &[u8]| -> Result<(), SacError> {
+        let path = tmp.join(name);
+        let mut f = std::fs::File::create(&path).map_err(io_err(&path))?;
+        f.write_all(bytes).map_err(io_err(&path))?;
+        f.sync_all().map_err(io_err(&path))
+    };
+    write("replay.bin", &actions)?;
+    if head > 0 {
+        let mut h = Replay::new(head, o, a);
+        for k in 0..head {
+            h.push_row(&s.buf, s.buf.slot(k));
+        }
+        h.write(&tmp.join("head.bin"))?;
+    }
+    let transitions: usize = episodes.iter().map(|e: &(u64, usize)| e.1).sum::<usize>() + head;
+    let summary = CarrySummary {
+        steps: st.steps,
+        transitions,
+        episodes: episodes.len(),
+        head,
+        bytes: 0,
+    };
+    let carried = Carried {
+        format: FORMAT,
+        head,
+        episodes,
+        hashes,
+    };
+    write(
+        CARRIED,
+        &serde_json::to_vec(&carried).expect("the carry serialises"),
+    )?;
+    let old = beside(".old");
+    if old.exists() {
+        std::fs::remove_dir_all(&old).map_err(io_err(&old))?;
+    }
+    if to.exists() {
+        std::fs::rename(to, &old).map_err(io_err(to))?;
+    }
+    std::fs::rename(&tmp, to).map_err(io_err(to))?;
+    if old.exists() {
+        std::fs::remove_dir_all(&old).map_err(io_err(&old))?;
+    }
+    let mut bytes = 0;
+    for e in std::fs::read_dir(to).map_err(io_err(to))? {
+        bytes += e.map_err(io_err(to))?.metadata().map_err(io_err(to))?.len();
+    }
+    Ok(CarrySummary { bytes, ..summary })
+}
+
 fn write_json_atomic(path: &Path, value: &impl serde::Serialize) -> Result<(), SacError> {
     let tmp = path.with_extension("json.partial");
     std::fs::write(&tmp, serde_json::to_vec_pretty(value).expect("serialises"))
@@ -1412,6 +1833,9 @@ pub fn train_sac(
     s.c.log_every = c.log_every;
     s.c.threads = c.threads;
     std::fs::create_dir_all(out).map_err(io_err(out))?;
+    if let Some(r) = &s.rebuilt {
+        write_json_atomic(&out.join("rebuilt.json"), r)?;
+    }
     let resumed_from = s.steps;
     let t0 = std::time::Instant::now();
     let (mut t_mark, mut s_mark) = (t0, s.steps);
@@ -1462,6 +1886,7 @@ pub fn train_sac(
         steps: s.steps,
         seconds: s.seconds_before + t0.elapsed().as_secs_f64(),
         resumed_from,
+        rebuilt: s.rebuilt.clone(),
     })
 }
 

@@ -214,3 +214,103 @@ fn a_carried_state_without_its_buffer_refills_it_with_the_policy_and_goes_on() {
         );
     }
 }
+
+fn carry(run: &Path, to: &Path) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_pairlab"))
+        .args(["train", "sac-carry", "--run"])
+        .arg(run)
+        .arg("--out")
+        .arg(to)
+        .output()
+        .unwrap()
+}
+
+/// `train sac-carry`'s files, as scripts/humanoid_expert.sh puts them in a new run's resume/.
+fn place(carried: &Path, run: &Path) {
+    std::fs::create_dir_all(run.join("resume")).unwrap();
+    for e in std::fs::read_dir(carried).unwrap() {
+        let e = e.unwrap();
+        std::fs::copy(e.path(), run.join("resume").join(e.file_name())).unwrap();
+    }
+}
+
+#[test]
+fn a_run_carried_with_its_buffer_as_actions_goes_on_bit_for_bit() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |n: &str| dir.path().join(n);
+    let (full, run, carried, there) = (p("full"), p("run"), p("carried"), p("there"));
+    ok(sac(&full, 3000, &[]).output().unwrap());
+    // Stopped mid-episode (episodes are 100 steps) after the 2,000-slot ring buffer wrapped, also
+    // mid-episode: its oldest 50 transitions (steps 551..600) lost their episode's start.
+    ok(sac(&run, 2550, &[]).output().unwrap());
+    let out = ok(carry(&run, &carried));
+    let s: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(s["steps"], 2550, "{s}");
+    assert_eq!(s["head"], 50, "{s}");
+    // Steps 601..=2500 in 19 episodes, and the one in progress.
+    assert_eq!(s["episodes"], 20, "{s}");
+    assert_eq!(s["transitions"], 2000, "{s}");
+    assert!(!carried.join("buffer.bin").exists());
+    // Pusher's 7 actions, f32, for the 1,950 replayable transitions.
+    assert_eq!(bytes(&carried.join("replay.bin")).len(), 1950 * 7 * 4);
+    let size = |f: &Path| std::fs::metadata(f).unwrap().len();
+    let buffer = size(&run.join("resume/buffer.bin"));
+    let kept: u64 = ["replay.bin", "replay.json", "head.bin"]
+        .iter()
+        .map(|f| size(&carried.join(f)))
+        .sum();
+    // Pusher's 23 observations per side; Humanoid's 376 make the ratio some 20x larger.
+    assert!(kept < buffer / 4, "{kept} bytes against {buffer}");
+
+    // Resumed elsewhere from nothing but the carried files: the very run that never stopped.
+    place(&carried, &there);
+    let out = ok(sac(&there, 3000, &["--resume"]).output().unwrap());
+    let summary: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let rebuilt = serde_json::json!({"transitions": 2000, "episodes": 20, "identical": 20});
+    assert_eq!(summary["rebuilt"], rebuilt, "{summary}");
+    let written: serde_json::Value =
+        serde_json::from_slice(&bytes(&there.join("rebuilt.json"))).unwrap();
+    assert_eq!(written, rebuilt);
+    same_run(&full, &there);
+
+    // A state without its buffer has nothing to carry; a damaged carry is refused by name.
+    refused(carry(&there.join("nowhere"), &p("x")), "no resume state");
+    let bare = p("bare");
+    std::fs::create_dir_all(bare.join("resume")).unwrap();
+    for f in ["state.json", "nets.safetensors"] {
+        std::fs::copy(carried.join(f), bare.join("resume").join(f)).unwrap();
+    }
+    refused(carry(&bare, &p("x")), "there is no buffer.bin");
+    let damaged = p("damaged");
+    place(&carried, &damaged);
+    let actions = bytes(&carried.join("replay.bin"));
+    std::fs::write(
+        damaged.join("resume/replay.bin"),
+        &actions[..actions.len() - 4],
+    )
+    .unwrap();
+    refused(
+        sac(&damaged, 3000, &["--resume"]).output().unwrap(),
+        "replay.bin has",
+    );
+
+    // A machine that replays an episode otherwise (here: a hash that no replay gives) keeps
+    // the env's transitions, says how many matched, and goes on from a new episode.
+    let other = p("other");
+    place(&carried, &other);
+    let mut c: serde_json::Value =
+        serde_json::from_slice(&bytes(&carried.join("replay.json"))).unwrap();
+    let h = c["hashes"][5].as_u64().unwrap();
+    c["hashes"][5] = (h ^ 1).into();
+    std::fs::write(other.join("resume/replay.json"), c.to_string()).unwrap();
+    let out = ok(sac(&other, 3000, &["--resume"]).output().unwrap());
+    let summary: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(summary["rebuilt"]["identical"], 19, "{summary}");
+    assert_eq!(summary["rebuilt"]["transitions"], 2000, "{summary}");
+    let after: serde_json::Value =
+        serde_json::from_slice(&bytes(&other.join("resume/state.json"))).unwrap();
+    // No refill: gradient steps go on at once (2550 - 500 + 450 by step 3000).
+    assert_eq!(last_record(&other)["updates"], 2500);
+    // A new episode at 2550 ends at 2650, ..., 2950: 25 before, 4 more.
+    assert_eq!(after["episodes"], 29, "{after}");
+}

@@ -24,6 +24,9 @@ pub enum Train {
     Ppo(Ppo),
     /// Soft Actor-Critic from scratch with SB3's MuJoCo defaults, resumable bit for bit.
     Sac(Sac),
+    /// Carry a SAC run to another machine: its newest resume state with the replay buffer as
+    /// the actions that rebuild it (tens of MB instead of GB), for `train sac --resume` there.
+    SacCarry(SacCarry),
     /// DPO fine-tuning of a policy checkpoint on preference pairs.
     Dpo(Dpo),
     /// Behaviour cloning of a Gaussian MLP or GRU on demonstrations (pairlab trajectory files).
@@ -36,6 +39,7 @@ impl Train {
         match self {
             Train::Ppo(a) => a.run(),
             Train::Sac(a) => a.run(),
+            Train::SacCarry(a) => a.run(),
             Train::Dpo(a) => a.run(given),
             Train::Bc(a) => a.run(),
         }
@@ -265,6 +269,31 @@ impl Ppo {
 }
 
 #[derive(Args)]
+pub struct SacCarry {
+    /// The run (a `train sac --out` directory with a resume state and its buffer).
+    #[arg(long)]
+    run: PathBuf,
+    /// The carried state to write (replaced whole): copy it into another run's `resume/` and
+    /// pass `--resume` there.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+impl SacCarry {
+    fn run(self) -> anyhow::Result<()> {
+        let s = pairlab::learn::sac::carry(&self.run, &self.out).with_context(|| {
+            format!(
+                "carrying {} into {}",
+                self.run.display(),
+                self.out.display()
+            )
+        })?;
+        say!("{}", serde_json::to_string(&s)?);
+        Ok(())
+    }
+}
+
+#[derive(Args)]
 pub struct Sac {
     #[arg(long)]
     env: EnvId,
@@ -332,6 +361,7 @@ impl Sac {
                 "env_id": spec.id,
                 "steps": result.steps,
                 "resumed_from": result.resumed_from,
+                "rebuilt": result.rebuilt,
                 "seconds": result.seconds,
                 "steps_per_second": last.map(|l| l.steps_per_second),
                 "last_mean_episode_return": last.and_then(|l| l.mean_episode_return),
