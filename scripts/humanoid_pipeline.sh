@@ -10,7 +10,8 @@
 #   BC_EPOCHS=5      (the paper: 5, lr 1e-3, batch 64, windows of 32)
 #   PAIRS=4500       preference pairs (the paper: 4,500)
 #   PAIR_FLAGS=      extra rollout flags for the pairs (e.g. --whole-episode, the paper's)
-#   DPO_FLAGS=       extra train dpo flags; EVAL_EPISODES=100 (seeds 2000000..)
+#   DPO_FLAGS=       extra train dpo flags; EVAL_EPISODES=500 (seeds 2000000..: a Humanoid
+#                    return spreads so that 100 paired episodes give a CI of about ±320)
 #   VARIANTS="ref-free ref regularized"
 #   PAIRLAB=path/to/pairlab (default ./target/release/pairlab)
 # Trajectories are Parquet (about 2.3 KB per Humanoid step; JSON lines would take 7 KB).
@@ -22,7 +23,7 @@ P=${PAIRLAB:-./target/release/pairlab}
 expert=${EXPERT:-assets/humanoid-expert}
 demos=${DEMOS:-1200}
 pairs=${PAIRS:-4500}
-episodes=${EVAL_EPISODES:-100}
+episodes=${EVAL_EPISODES:-500}
 [ -x "$P" ] || cargo build --release --bin pairlab
 [ -f "$expert/config.json" ] || { echo "$expert: no expert checkpoint (see scripts/humanoid_expert.sh)" >&2; exit 1; }
 mkdir -p "$out"
