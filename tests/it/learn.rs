@@ -1026,3 +1026,41 @@ fn a_cartpole_ppo_checkpoint_is_evaluated_rolled_out_and_refused_by_dpo() {
     );
     assert!(!p("dpo").exists());
 }
+
+#[test]
+fn the_shipped_humanoid_policies_load_and_act_as_their_reports_say() {
+    for (asset, arch) in [("assets/humanoid-expert", "mlp"), ("assets/humanoid-bc", "gru")] {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join(asset);
+        let report: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(dir.join("eval-report.json")).unwrap())
+                .unwrap();
+        assert_eq!(report["env_id"], "Humanoid-v5", "{asset}");
+        let config: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(dir.join("config.json")).unwrap()).unwrap();
+        assert!(
+            config.to_string().to_lowercase().contains(arch),
+            "{asset} is not a {arch}"
+        );
+        // Its first held-out episode, as the report has it (the same binary and MuJoCo give
+        // the same bits; another machine's rounding may move a long episode a little).
+        let out = ok(pairlab(&[
+            "eval",
+            "--checkpoint",
+            dir.to_str().unwrap(),
+            "--episodes",
+            "1",
+            "--seed",
+            "2000000",
+            "--json",
+        ]));
+        let e: serde_json::Value = serde_json::from_str(&out).unwrap();
+        let (got, want) = (
+            e["returns"][0].as_f64().unwrap(),
+            report["returns"][0].as_f64().unwrap(),
+        );
+        assert!(
+            (got - want).abs() < 0.05 * want.abs(),
+            "{asset}: {got} against the report's {want}"
+        );
+    }
+}
