@@ -1029,11 +1029,13 @@ fn a_cartpole_ppo_checkpoint_is_evaluated_rolled_out_and_refused_by_dpo() {
 
 #[test]
 fn the_shipped_humanoid_policies_load_and_act_as_their_reports_say() {
-    for (asset, arch) in [("assets/humanoid-expert", "mlp"), ("assets/humanoid-bc", "gru")] {
+    for (asset, arch) in [
+        ("assets/humanoid-expert", "mlp"),
+        ("assets/humanoid-bc", "gru"),
+    ] {
         let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join(asset);
         let report: serde_json::Value =
-            serde_json::from_slice(&std::fs::read(dir.join("eval-report.json")).unwrap())
-                .unwrap();
+            serde_json::from_slice(&std::fs::read(dir.join("eval-report.json")).unwrap()).unwrap();
         assert_eq!(report["env_id"], "Humanoid-v5", "{asset}");
         let config: serde_json::Value =
             serde_json::from_slice(&std::fs::read(dir.join("config.json")).unwrap()).unwrap();
