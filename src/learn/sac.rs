@@ -932,11 +932,7 @@ impl Sac {
             let (a, _) = self.actor.sample(&o, &eps, false)?;
             a.flatten_all()?.to_vec1()?
         };
-        let env_a: Vec<f32> = a
-            .iter()
-            .zip(self.mid.iter().zip(&self.half))
-            .map(|(x, (m, h))| m + h * x)
-            .collect();
+        let env_a = scale(&a, (&self.mid, &self.half));
         let step = self.env.step(Action::Box(&env_a))?;
         self.buf
             .add(&self.obs, &a, step.reward, step.terminated, &step.obs);
@@ -1471,6 +1467,14 @@ fn read_state(dir: &Path) -> Result<State, SacError> {
     Ok(st)
 }
 
+/// An action in [-1, 1] scaled to the env's Box bounds, `mid + half * a`.
+fn scale(a: &[f32], (mid, half): (&[f32], &[f32])) -> Vec<f32> {
+    a.iter()
+        .zip(mid.iter().zip(half))
+        .map(|(x, (m, h))| m + h * x)
+        .collect()
+}
+
 /// Replays the episode reset from `seed` with `actions` (in [-1, 1], `mid.len()` each, scaled
 /// as [`Sac::env_step`] does), handing each transition to `each` as (obs, action, reward,
 /// terminated, next obs); it ends early where the env ends the episode or `each` breaks.
@@ -1483,11 +1487,7 @@ fn replay(
 ) -> Result<(), SacError> {
     let mut obs = env.reset(seed);
     for a in actions.chunks(mid.len()) {
-        let env_a: Vec<f32> = a
-            .iter()
-            .zip(mid.iter().zip(half))
-            .map(|(x, (m, h))| m + h * x)
-            .collect();
+        let env_a = scale(a, (mid, half));
         let step = env.step(Action::Box(&env_a))?;
         let flow = each(&obs, a, step.reward, step.terminated, &step.obs);
         if flow.is_break() || step.terminated || step.truncated {
@@ -1581,11 +1581,12 @@ impl Sac {
             let acts = &actions[at * self.act_dim..(at + len) * self.act_dim];
             at += len;
             let first = self.buf.len;
+            let seed = self.episode_seed(index);
             let buf = &mut self.buf;
             replay(
                 &mut *self.env,
                 (&mid, &half),
-                self.c.seed.wrapping_mul(1 << 32).wrapping_add(index),
+                seed,
                 acts,
                 |obs, a, rew, term, next| {
                     buf.add(obs, a, rew, term, next);
