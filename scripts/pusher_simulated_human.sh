@@ -1,12 +1,16 @@
 #!/usr/bin/env bash
-# DPO on simulated human labels for Pusher-v5, through the real labeling server:
+# DPO on simulated human labels for Pusher-v5 (another env with ENV_ID and BASE_POLICY: see
+# scripts/humanoid_simulated_human.sh), through the real labeling server:
 #   PAIRS pairs from assets/pusher-bc (`rollout --group 2`'s defaults: one-step branch pairs at
 #   T = 1.25, seed 20000; PAIR_ARGS=--whole-episode for the paper's) -> a fresh project (rendered) ->
 #   `pairlab serve` on a free loopback port -> LABELERS simulated labelers
 #   (scripts/simulate_labelers.py: invite, /label, /label/queue, /label/answer) -> the export
 #   (OUT/human-sim-prefs.jsonl) -> a train_dpo job on the human labels (job API) -> its result.
 # usage: bash scripts/pusher_simulated_human.sh OUT [PAIRS]     (PAIRS default 200)
-# env: PAIRLAB (binary), LABELERS (3), SIM_SEED (0), AGREEMENT (0.95), LAPSE (0.05),
+# env: ENV_ID (Pusher-v5), BASE_POLICY (assets/pusher-bc), TEMPERATURE (1.25), PAIR_SEED (20000),
+#      PAIRS_FORMAT (jsonl; parquet for Humanoid's long episodes), SEGMENT (steps per clip;
+#      empty: whole episodes; a branch pair's clip starts at its branch), SIZE (160),
+#      PAIRLAB (binary), LABELERS (3), SIM_SEED (0), AGREEMENT (0.95), LAPSE (0.05),
 #      LEFT_BIAS (0.6), SERVE_SEED (0: the server's side draws), DPO_EPOCHS (10),
 #      EVAL_EPISODES (200), FINAL_EVAL_EPISODES (1000), JOB_TIMEOUT (s, 7200)
 # Docs: docs/results.md, "Simulated human labelers (how the row is made)".
@@ -18,7 +22,9 @@ P=${PAIRLAB:-./target/release/pairlab}
 LABELERS=${LABELERS:-3}
 HERE=$(cd "$(dirname "$0")" && pwd)
 ROOT=$(cd "$HERE/.." && pwd)
-BASE_POLICY="$ROOT/assets/pusher-bc"
+BASE_POLICY=$(cd "$ROOT" && realpath "${BASE_POLICY:-assets/pusher-bc}")
+ENV_ID=${ENV_ID:-Pusher-v5}
+PAIRS_FILE="$OUT/pairs.${PAIRS_FORMAT:-jsonl}"
 
 [ -x "$P" ] || { echo "error: $P not found (make build first, or set PAIRLAB)" >&2; exit 1; }
 # REUSE=1 keeps a project whose pairs were already added (pairs add is one transaction, so a
@@ -34,17 +40,18 @@ say() { echo "[$(( $(date +%s) - t0 )) s] $*"; }
 if [ -n "${REUSE:-}" ] && [ -e "$OUT/data" ]; then
   say "reusing the project in $OUT/data"
 else
-say "rollout: $PAIRS pairs from $BASE_POLICY"
-"$P" rollout --env Pusher-v5 --policy "$BASE_POLICY" --group 2 --episodes $((2 * PAIRS)) \
-  --temperature 1.25 --seed 20000 ${PAIR_ARGS:-} --out "$OUT/pairs.jsonl"
+say "rollout: $PAIRS pairs of $ENV_ID from $BASE_POLICY"
+"$P" rollout --env "$ENV_ID" --policy "$BASE_POLICY" --group 2 --episodes $((2 * PAIRS)) \
+  --temperature "${TEMPERATURE:-1.25}" --seed "${PAIR_SEED:-20000}" ${PAIR_ARGS:-} --out "$PAIRS_FILE"
 
 # A small render if this pairlab's `pairs add` can do it (rendering is most of the set-up time).
 size=()
 if "$P" pairs add --help | grep -q -- '--width'; then
-  size=(--width 160 --height 160)
+  size=(--width "${SIZE:-160}" --height "${SIZE:-160}")
 fi
+[ -z "${SEGMENT:-}" ] || size+=(--segment "$SEGMENT")
 say "pairs add ${size[*]:-(default size)} --threads 1"
-"$P" pairs add --data "$OUT/data" --trajectories "$OUT/pairs.jsonl" --threads 1 "${size[@]}"
+"$P" pairs add --data "$OUT/data" --trajectories "$PAIRS_FILE" --threads 1 "${size[@]}"
 fi
 
 # An admin token for this run only; curl reads it from a private config file, not argv.

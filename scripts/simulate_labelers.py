@@ -11,7 +11,8 @@ the URLs in each assignment, answers with `POST /label/answer` (choice `left` or
 Which trajectory is on which side is drawn by the server per assignment; the simulator learns
 it only from the bytes a browser gets: the SHA-256 of each side's MP4 is matched against the
 trajectories' `video` object ids (the SHA-256 of their MP4) that `GET /api/v1/trajectories`
-lists, and the matched trajectory's `episode_return` is the oracle's view of the clip.
+lists, and the matched trajectory's `episode_return` is the oracle's view of the clip (in a
+segment pair, the sum of the shown steps' rewards, the pair's `return_a`/`return_b`).
 
 Noise model (docs/results.md, "Simulated human labelers"): with probability `lapse` a labeler
 ignores the clips and presses left with probability `left_bias`, else right; otherwise it
@@ -339,6 +340,15 @@ def main():
         if t.get("video"):
             by_video.setdefault(t["video"], []).append((t["id"], t["episode_return"]))
     pairs = api.listing("/api/v1/pairs")
+    # A segment pair's clips show only its window: the oracle sees the rewards of those steps,
+    # which the pair's synthetic label compares (`return_a`, `return_b`), not the episodes'.
+    clip_return = {}
+    for p in pairs:
+        if p.get("segment_start") is not None:
+            clip_return[p["traj_a"]] = p["return_a"]
+            clip_return[p["traj_b"]] = p["return_b"]
+    for entries in by_video.values():
+        entries[:] = [(tid, clip_return.get(tid, ret)) for tid, ret in entries]
     shown = [p for p in pairs if p["wanted"] > 0 and p["ready"]]
     if not shown:
         raise SimError("no ready pair wants human labels (render them first)")

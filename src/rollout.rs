@@ -9,7 +9,9 @@
 //! (the paper's pairs), or, in a branch pair (`branch: Some(W)`), acts with its mean except for
 //! `W` consecutive steps at a start drawn per group: both episodes of a pair then share the
 //! prefix, differ only through their noise in the window, and continue deterministically, so
-//! the return difference is caused by the window's actions alone. A categorical checkpoint
+//! the return difference is caused by the window's actions alone. The start is uniform over the
+//! steps the deterministic episode reaches (drawn again where a first draw fell past its end),
+//! so no pair is two copies of one episode. A categorical checkpoint
 //! (discrete actions) samples from its softmax at the temperature, one uniform draw per step,
 //! and acts with its most likely action where a Gaussian one would act with its mean.
 
@@ -220,21 +222,47 @@ pub fn policy_seed(episode_seed: u64) -> u64 {
 }
 
 /// Runs one episode from `reset(seed)` until it terminates or is truncated.
+///
+/// A branch episode whose start was drawn past the end of the deterministic episode (a
+/// Humanoid that falls first) would be that episode, its twin too: such a pair is a tie that
+/// says nothing. So the start is then drawn again over the steps the deterministic episode has
+/// (`branch_window` with its length), and the episode run again. The prefix is deterministic,
+/// so both episodes of a group end there alike and redraw the same window, and an env that never
+/// ends early (Pusher) keeps its first draw.
 fn run_episode(
     env: &mut dyn Env,
     config: &RolloutConfig,
     net: Option<PolicyRef<'_>>,
     index: usize,
 ) -> Result<Trajectory, RolloutError> {
-    let (spec, policy) = (&config.spec, &config.policy);
-    // Episodes of one group share the start state; every episode has its own policy noise.
     let seed = config.seed.wrapping_add((index / config.group) as u64);
-    let s = policy_seed(config.seed.wrapping_add(index as u64));
     let window = match (config.deterministic, config.branch) {
         (true, _) => [0, 0],
         (false, None) => [0, usize::MAX],
         (false, Some(w)) => branch_window(seed, w, env.max_episode_steps()),
     };
+    let t = run_episode_in(env, config, net, index, window)?;
+    match config.branch {
+        Some(w) if !config.deterministic && t.len() <= window[0] && t.noise_window.is_some() => {
+            run_episode_in(env, config, net, index, branch_window(seed, w, t.len()))
+        }
+        _ => Ok(t),
+    }
+}
+
+/// One episode with the given noise window (`[0, 0]`: deterministic; `[0, MAX]`: every step
+/// samples).
+fn run_episode_in(
+    env: &mut dyn Env,
+    config: &RolloutConfig,
+    net: Option<PolicyRef<'_>>,
+    index: usize,
+    window: [usize; 2],
+) -> Result<Trajectory, RolloutError> {
+    let (spec, policy) = (&config.spec, &config.policy);
+    // Episodes of one group share the start state; every episode has its own policy noise.
+    let seed = config.seed.wrapping_add((index / config.group) as u64);
+    let s = policy_seed(config.seed.wrapping_add(index as u64));
     let (mut actor, pseed, temperature) = match (policy, net) {
         (PolicyChoice::Random, _) => (Actor::Random(NpRandom::from_seed(s)), Some(s), None),
         (PolicyChoice::Zero, _) => (Actor::Zero, None, None),
@@ -380,8 +408,9 @@ pub struct RolloutConfig {
 pub const DEFAULT_BRANCH_WINDOW: usize = 1;
 
 /// The noise window of a branch group: `w` steps from a start uniform in `0..=max_steps - w`,
-/// drawn from the group's reset seed (so both episodes of a pair share it).
-fn branch_window(reset_seed: u64, w: usize, max_steps: usize) -> [usize; 2] {
+/// drawn from the group's reset seed (so both episodes of a pair share it). `run_episode`
+/// draws again with the deterministic episode's length where that one ended before the start.
+pub fn branch_window(reset_seed: u64, w: usize, max_steps: usize) -> [usize; 2] {
     let mut rng = NpRandom::from_seed(policy_seed(reset_seed ^ 0x6272_616e_6368)); // "branch"
     let last = max_steps.saturating_sub(w);
     let start = ((rng.next_f64() * (last + 1) as f64) as usize).min(last);

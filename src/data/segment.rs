@@ -35,18 +35,24 @@ impl SegmentSpec {
 
     /// The window `[start, end)` of a pair whose trajectories have `len_a` and `len_b` steps;
     /// `draw(n)` returns a uniform integer in `0..n` (the caller's seeded generator).
+    /// `branch`: a branch pair's first sampled step (`noise_window[0]`). Without a fixed start
+    /// the clip then starts there (moved back where the window would not fit), since before
+    /// it both trajectories are one and the same episode: a clip drawn there would show two
+    /// identical films and count no step of the pair's difference.
     pub fn window(
         &self,
         len_a: usize,
         len_b: usize,
+        branch: Option<usize>,
         draw: impl FnOnce(usize) -> usize,
     ) -> [usize; 2] {
         let shorter = len_a.min(len_b);
         let longer = len_a.max(len_b);
         let room = shorter.saturating_sub(self.steps);
-        let start = match self.start {
-            Some(s) => s.min(room),
-            None => draw(room + 1),
+        let start = match (self.start, branch) {
+            (Some(s), _) => s.min(room),
+            (None, Some(b)) => b.min(room),
+            (None, None) => draw(room + 1),
         };
         [start, (start + self.steps).min(longer)]
     }
@@ -92,26 +98,40 @@ mod tests {
         };
         // room = 80 - 25: the draw sees 56 choices and its answer is the start.
         let mut asked = 0;
-        let w = random.window(100, 80, |n| {
+        let w = random.window(100, 80, None, |n| {
             asked = n;
             n - 1
         });
         assert_eq!((asked, w), (56, [55, 80]));
-        assert_eq!(random.window(100, 80, |_| 0), [0, 25]);
+        assert_eq!(random.window(100, 80, None, |_| 0), [0, 25]);
         // Shorter than the window: from 0, as far as the longer one goes.
-        assert_eq!(random.window(10, 40, |n| n - 1), [0, 25]);
-        assert_eq!(random.window(10, 12, |_| 0), [0, 12]);
+        assert_eq!(random.window(10, 40, None, |n| n - 1), [0, 25]);
+        assert_eq!(random.window(10, 12, None, |_| 0), [0, 12]);
         let fixed = SegmentSpec {
             steps: 25,
             start: Some(70),
         };
-        assert_eq!(fixed.window(100, 100, |_| unreachable!()), [70, 95]);
-        assert_eq!(fixed.window(100, 80, |_| unreachable!()), [55, 80]);
+        assert_eq!(fixed.window(100, 100, None, |_| unreachable!()), [70, 95]);
+        assert_eq!(fixed.window(100, 80, None, |_| unreachable!()), [55, 80]);
+        // A branch pair's clip starts at its branch, moved back where it would not fit; a
+        // fixed start still wins.
+        assert_eq!(
+            random.window(100, 80, Some(30), |_| unreachable!()),
+            [30, 55]
+        );
+        assert_eq!(
+            random.window(100, 80, Some(70), |_| unreachable!()),
+            [55, 80]
+        );
+        assert_eq!(
+            fixed.window(100, 100, Some(3), |_| unreachable!()),
+            [70, 95]
+        );
         assert_eq!(shown([0, 25], 10), 0..10);
         assert_eq!(shown([55, 80], 100), 55..80);
         for (a, b) in [(100, 80), (10, 40), (10, 12), (1, 1)] {
             for d in [0, usize::MAX] {
-                let w = random.window(a, b, |n| d.min(n - 1));
+                let w = random.window(a, b, None, |n| d.min(n - 1));
                 check_window(w, a, b).unwrap();
             }
         }

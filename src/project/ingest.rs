@@ -4,7 +4,7 @@
 //! pairs, their synthetic labels, gold pairs and repeats. The files are written first, so a
 //! crash leaves at most unreferenced objects, never a row pointing at nothing. With a segment
 //! spec each pair is shown as clips of one window of steps (`data::segment`): the window is
-//! drawn per pair, only its steps are rendered, and the synthetic label compares its rewards.
+//! drawn per pair (a branch pair's starts at its branch), only its steps are rendered, and the synthetic label compares its rewards.
 
 use std::path::{Path, PathBuf};
 
@@ -143,7 +143,14 @@ pub fn prepare(
         rng.set_stream(1);
         trajs
             .chunks(2)
-            .map(|p| s.window(p[0].len(), p[1].len(), |n| rng.random_range(0..n)))
+            .map(|p| {
+                // A branch pair's clip starts at its branch (`SegmentSpec::window`).
+                let drawn = |n| rng.random_range(0..n);
+                let branch = p[0]
+                    .noise_window
+                    .filter(|_| p[0].noise_window == p[1].noise_window);
+                s.window(p[0].len(), p[1].len(), branch.map(|w| w[0]), drawn)
+            })
             .collect()
     });
     let traj_windows: Option<Vec<[usize; 2]>> = windows

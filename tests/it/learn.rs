@@ -631,6 +631,80 @@ fn branch_pairs_share_their_prefix_and_differ_only_from_the_noise_window() {
 }
 
 #[test]
+fn a_branch_drawn_past_a_fall_is_drawn_again_within_the_episode() {
+    // An untrained Humanoid falls within a few dozen steps, so most first draws of the start
+    // (uniform over 0..=999) land past the end of the deterministic episode.
+    let dir = tempfile::tempdir().unwrap();
+    let net_dir = dir.path().join("net");
+    GaussianMlp::new(EnvSpec::new(EnvId::HumanoidV5), &[16], -1.0, 3)
+        .unwrap()
+        .save(&net_dir)
+        .unwrap();
+    let (pairs, det) = (dir.path().join("b.jsonl"), dir.path().join("d.jsonl"));
+    let run = |out: &Path, episodes: &str, extra: &[&str]| {
+        let mut args = vec![
+            "rollout",
+            "--env",
+            "Humanoid-v5",
+            "--policy",
+            net_dir.to_str().unwrap(),
+            "--episodes",
+            episodes,
+            "--seed",
+            "40",
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        args.extend(extra);
+        ok(pairlab(&args));
+    };
+    run(&pairs, "12", &["--group", "2", "--temperature", "1.0"]);
+    run(&det, "6", &["--deterministic"]);
+    let (b, d) = (read_jsonl(&pairs).unwrap(), read_jsonl(&det).unwrap());
+    let acts = |t: &pairlab::data::trajectory::Trajectory| match &t.actions {
+        pairlab::data::trajectory::Actions::Box(a) => a.clone(),
+        _ => panic!("Humanoid has Box actions"),
+    };
+    let mut redrawn = 0;
+    for (k, pair) in b.chunks(2).enumerate() {
+        let m = acts(&d[k]);
+        let len = m.len();
+        let [s, e] = pair[0]
+            .noise_window
+            .expect("a branch pair records its window");
+        assert_eq!(pair[1].noise_window, Some([s, e]), "one window per pair");
+        let first = pairlab::rollout::branch_window(40 + k as u64, 1, 1000);
+        if first[0] < len {
+            assert_eq!(
+                [s, e],
+                first,
+                "pair {k}: a start the episode reaches is kept"
+            );
+        } else {
+            redrawn += 1;
+            assert_eq!(
+                [s, e],
+                pairlab::rollout::branch_window(40 + k as u64, 1, len)
+            );
+        }
+        // Every pair samples inside its episode: the two differ from the window on, and share
+        // the deterministic prefix before it.
+        assert!(
+            s < len,
+            "pair {k}: start {s}, deterministic episode of {len} steps"
+        );
+        let (x, y) = (acts(&pair[0]), acts(&pair[1]));
+        assert_eq!(x[..s], m[..s]);
+        assert_eq!(y[..s], m[..s]);
+        assert_ne!(x[s], y[s], "pair {k}");
+    }
+    assert!(
+        redrawn > 0,
+        "no first draw fell past a fall: the test checks nothing"
+    );
+}
+
+#[test]
 fn eval_against_a_base_reports_the_paired_difference_on_the_same_seeds() {
     let base = shipped_base();
     let b = base.to_str().unwrap();

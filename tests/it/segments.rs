@@ -243,3 +243,56 @@ async fn a_segment_project_is_labeled_on_clips_of_the_shown_steps_exported_and_t
         assert_eq!(video_frames(&file), 8, "{}", file.display());
     }
 }
+
+#[tokio::test(flavor = "multi_thread")]
+async fn a_branch_pairs_clip_starts_at_its_branch() {
+    let dir = tempfile::tempdir().unwrap();
+    let (rollouts, data) = (dir.path().join("b.jsonl"), dir.path().join("data"));
+    let base = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/pusher-bc");
+    ok(pairlab(&[
+        "rollout",
+        "--env",
+        "Pusher-v5",
+        "--policy",
+        base.to_str().unwrap(),
+        "--group",
+        "2",
+        "--episodes",
+        "8",
+        "--temperature",
+        "1.25",
+        "--seed",
+        "5",
+        "--out",
+        rollouts.to_str().unwrap(),
+    ]));
+    let lines: Vec<Value> = std::fs::read_to_string(&rollouts)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    ok(pairlab(&[
+        "pairs",
+        "add",
+        "--data",
+        data.to_str().unwrap(),
+        "--trajectories",
+        rollouts.to_str().unwrap(),
+        "--segment",
+        "10",
+        "--no-render",
+        "--repeat-fraction",
+        "0",
+    ]));
+    let server = start(&data, &[]);
+    let (_, pairs) = api_get(&server.base, "/api/v1/pairs").await;
+    let pairs = pairs["items"].as_array().unwrap();
+    assert_eq!(pairs.len(), 4);
+    for (k, p) in pairs.iter().enumerate() {
+        let branch = lines[2 * k]["noise_window"][0].as_u64().unwrap();
+        // Moved back only where ten steps would not fit in the 100-step episode.
+        let want = branch.min(90);
+        assert_eq!(p["segment_start"], json!(want), "pair {k}: {p}");
+        assert_eq!(p["segment_end"], json!(want + 10), "pair {k}");
+    }
+}

@@ -55,7 +55,7 @@ pub enum PairsCmd {
         #[arg(long, value_name = "STEPS")]
         segment: Option<usize>,
         /// The segment's first step (moved back where the window would not fit the shorter
-        /// trajectory). Default: drawn per pair, seeded by --seed.
+        /// trajectory). Default: drawn per pair, seeded by --seed (a branch pair's: its branch step).
         #[arg(long, value_name = "STEP", requires = "segment")]
         segment_start: Option<usize>,
         /// The project the pairs join (`pairlab project add`); its env must be theirs.
