@@ -10,7 +10,8 @@
 # env: ENV_ID (Pusher-v5), BASE_POLICY (assets/pusher-bc), TEMPERATURE (1.25), PAIR_SEED (20000),
 #      PAIRS_FORMAT (jsonl; parquet for Humanoid's long episodes), SEGMENT (steps per clip;
 #      empty: whole episodes; a branch pair's clip starts at its branch), SIZE (160),
-#      PAIRLAB (binary), LABELERS (3), SIM_SEED (0), AGREEMENT (0.95), LAPSE (0.05),
+#      PAIRLAB (binary), LABELERS (3), SIM_FIRST (1: the first is sim-1; a REUSE run after
+#      labelers were made needs new names), SIM_SEED (0), AGREEMENT (0.95), LAPSE (0.05),
 #      LEFT_BIAS (0.6), SERVE_SEED (0: the server's side draws), DPO_EPOCHS (10),
 #      EVAL_EPISODES (200), FINAL_EVAL_EPISODES (1000), JOB_TIMEOUT (s, 7200)
 # Docs: docs/results.md, "Simulated human labelers (how the row is made)".
@@ -89,7 +90,7 @@ say "server at $BASE"
 
 say "simulated labelers: $LABELERS"
 python3 "$HERE/simulate_labelers.py" --base "$BASE" --token-file "$OUT/admin-token" \
-  --labelers "$LABELERS" --seed "${SIM_SEED:-0}" --agreement "${AGREEMENT:-0.95}" \
+  --labelers "$LABELERS" --first "${SIM_FIRST:-1}" --seed "${SIM_SEED:-0}" --agreement "${AGREEMENT:-0.95}" \
   --lapse "${LAPSE:-0.05}" --left-bias "${LEFT_BIAS:-0.6}" --summary "$OUT/sim-summary.json" \
   > /dev/null
 python3 - "$OUT/sim-summary.json" <<'EOF'

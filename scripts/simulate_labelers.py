@@ -10,7 +10,8 @@ the URLs in each assignment, answers with `POST /label/answer` (choice `left` or
 
 Which trajectory is on which side is drawn by the server per assignment; the simulator learns
 it only from the bytes a browser gets: the SHA-256 of each side's MP4 is matched against the
-trajectories' `video` object ids (the SHA-256 of their MP4) that `GET /api/v1/trajectories`
+trajectories' `video` object ids (the SHA-256 of their MP4, without the padding box the server
+appends per assignment) that `GET /api/v1/trajectories`
 lists, and the matched trajectory's `episode_return` is the oracle's view of the clip (in a
 segment pair, the sum of the shown steps' rewards, the pair's `return_a`/`return_b`).
 
@@ -236,6 +237,26 @@ class Labeler:
         return True
 
 
+def unpadded(mp4):
+    """The stored MP4 inside the bytes the server sent: the server appends a `free` box of a
+    per-assignment length (src/web/media.rs), which players skip; the object id is the SHA-256
+    of the file without it. Walks the top-level boxes and drops a trailing `free` one."""
+    at, last = 0, None
+    while at + 8 <= len(mp4):
+        size = int.from_bytes(mp4[at:at + 4], "big")
+        if size == 1 and at + 16 <= len(mp4):
+            size = int.from_bytes(mp4[at + 8:at + 16], "big")
+        elif size == 0:
+            size = len(mp4) - at
+        if size < 8 or at + size > len(mp4):
+            return mp4
+        last = at
+        at += size
+    if last is not None and at == len(mp4) and mp4[last + 4:last + 8] == b"free":
+        return mp4[:last]
+    return mp4
+
+
 def oracle_side(by_video, digest, name, url):
     hits = by_video.get(digest)
     if not hits:
@@ -397,7 +418,10 @@ def main():
             sides = {}
             for side in ("left", "right"):
                 url = asg[side]["video"]
-                digest = hashlib.sha256(lab.media(url, "video/mp4")).hexdigest()
+                body = lab.media(url, "video/mp4")
+                digest = hashlib.sha256(body).hexdigest()
+                if digest not in by_video:
+                    digest = hashlib.sha256(unpadded(body)).hexdigest()
                 sides[side] = oracle_side(by_video, digest, lab.name, url)
             (tl, rl), (tr, rr) = sides["left"], sides["right"]
             choice, ms, lapsed = decide(lab.rng, rl, rr, tau, a.lapse, a.left_bias)
