@@ -19,4 +19,5 @@ mod router;
 mod sac;
 mod segments;
 mod server;
+mod simulated_labelers;
 mod video;
