@@ -13,7 +13,7 @@ it only from the bytes a browser gets: the SHA-256 of each side's MP4 is matched
 trajectories' `video` object ids (the SHA-256 of their MP4, without the padding box the server
 appends per assignment) that `GET /api/v1/trajectories`
 lists, and the matched trajectory's `episode_return` is the oracle's view of the clip (in a
-segment pair, the sum of the shown steps' rewards, the pair's `return_a`/`return_b`).
+segment pair, the sum of the shown steps' rewards, from `GET /api/v1/trajectories/{id}?arrays=true`).
 
 Noise model (docs/results.md, "Simulated human labelers"): with probability `lapse` a labeler
 ignores the clips and presses left with probability `left_bias`, else right; otherwise it
@@ -361,16 +361,25 @@ def main():
         if t.get("video"):
             by_video.setdefault(t["video"], []).append((t["id"], t["episode_return"]))
     pairs = api.listing("/api/v1/pairs")
-    # A segment pair's clips show only its window: the oracle sees the rewards of those steps,
-    # which the pair's synthetic label compares (`return_a`, `return_b`), not the episodes'.
+    # A segment pair's clips show only its window: the oracle sees the sum of those steps'
+    # rewards (what the pair's synthetic label compares; `return_a`/`return_b` stay the
+    # episodes' returns), read from each trajectory's record.
     clip_return = {}
     for p in pairs:
-        if p.get("segment_start") is not None:
-            clip_return[p["traj_a"]] = p["return_a"]
-            clip_return[p["traj_b"]] = p["return_b"]
+        if p.get("segment_start") is None or not (p["wanted"] > 0 and p["ready"]):
+            continue
+        start, end = p["segment_start"], p["segment_end"]
+        for tid in (p["traj_a"], p["traj_b"]):
+            if tid not in clip_return:
+                rewards = api.get(f"/api/v1/trajectories/{tid}?arrays=true")["trajectory"]["rewards"]
+                n = len(rewards)
+                clip_return[tid] = sum(rewards[min(start, n):min(end, n)])
     for entries in by_video.values():
         entries[:] = [(tid, clip_return.get(tid, ret)) for tid, ret in entries]
     shown = [p for p in pairs if p["wanted"] > 0 and p["ready"]]
+    for p in shown:
+        if p["traj_a"] in clip_return:
+            p["return_a"], p["return_b"] = clip_return[p["traj_a"]], clip_return[p["traj_b"]]
     if not shown:
         raise SimError("no ready pair wants human labels (render them first)")
     not_ready = sum(1 for p in pairs if p["wanted"] > 0 and not p["ready"])
