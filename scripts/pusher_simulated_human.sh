@@ -41,9 +41,13 @@ say() { echo "[$(( $(date +%s) - t0 )) s] $*"; }
 if [ -n "${REUSE:-}" ] && [ -e "$OUT/data" ]; then
   say "reusing the project in $OUT/data"
 else
+if [ -e "$PAIRS_FILE" ]; then
+  say "reusing the pairs in $PAIRS_FILE (written whole by an earlier run)"
+else
 say "rollout: $PAIRS pairs of $ENV_ID from $BASE_POLICY"
 "$P" rollout --env "$ENV_ID" --policy "$BASE_POLICY" --group 2 --episodes $((2 * PAIRS)) \
   --temperature "${TEMPERATURE:-1.25}" --seed "${PAIR_SEED:-20000}" ${PAIR_ARGS:-} --out "$PAIRS_FILE"
+fi
 
 # A small render if this pairlab's `pairs add` can do it (rendering is most of the set-up time).
 size=()
