@@ -9,7 +9,9 @@
 #   DEMO_FLAGS=--deterministic      how the expert acts in its demonstrations
 #   BC_EPOCHS=5      (the paper: 5, lr 1e-3, batch 64, windows of 32)
 #   PAIRS=4500       preference pairs (the paper: 4,500)
-#   PAIR_FLAGS=      extra rollout flags for the pairs (e.g. --whole-episode, the paper's)
+#   PAIR_FLAGS=      extra rollout flags for the pairs (e.g. --whole-episode, the paper's);
+#                    the default one-step branch pairs branch inside the deterministic episode
+#                    (a start past a fall is drawn again), so none is a tie of two copies
 #   DPO_FLAGS=       extra train dpo flags; EVAL_EPISODES=500 (seeds 2000000..: a Humanoid
 #                    return spreads so that 100 paired episodes give a CI of about ±320)
 #   VARIANTS="ref-free ref regularized"
