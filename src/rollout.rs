@@ -226,7 +226,7 @@ pub fn policy_seed(episode_seed: u64) -> u64 {
 /// A branch episode whose start was drawn past the end of the deterministic episode (a
 /// Humanoid that falls first) would be that episode, its twin too: such a pair is a tie that
 /// says nothing. So the start is then drawn again over the steps the deterministic episode has
-/// (`branch_window` with its length), and the episode run again. The prefix is deterministic,
+/// (`branch_redraw` with its length), and the episode run again. The prefix is deterministic,
 /// so both episodes of a group end there alike and redraw the same window, and an env that never
 /// ends early (Pusher) keeps its first draw.
 fn run_episode(
@@ -244,7 +244,7 @@ fn run_episode(
     let t = run_episode_in(env, config, net, index, window)?;
     match config.branch {
         Some(w) if !config.deterministic && t.len() <= window[0] && t.noise_window.is_some() => {
-            run_episode_in(env, config, net, index, branch_window(seed, w, t.len()))
+            run_episode_in(env, config, net, index, branch_redraw(seed, w, t.len()))
         }
         _ => Ok(t),
     }
@@ -411,9 +411,27 @@ pub const DEFAULT_BRANCH_WINDOW: usize = 1;
 /// drawn from the group's reset seed (so both episodes of a pair share it). `run_episode`
 /// draws again with the deterministic episode's length where that one ended before the start.
 pub fn branch_window(reset_seed: u64, w: usize, max_steps: usize) -> [usize; 2] {
-    let mut rng = NpRandom::from_seed(policy_seed(reset_seed ^ 0x6272_616e_6368)); // "branch"
+    window_from(branch_rng(reset_seed).next_f64(), w, max_steps)
+}
+
+/// The window drawn again over the `len` steps of a deterministic episode that ended before
+/// the first draw's start: from the generator's second value, independent of the first (which,
+/// reused, would put every redrawn start in the episode's later part), so the start is uniform
+/// over the steps the episode reaches.
+pub fn branch_redraw(reset_seed: u64, w: usize, len: usize) -> [usize; 2] {
+    let mut rng = branch_rng(reset_seed);
+    rng.next_f64();
+    window_from(rng.next_f64(), w, len)
+}
+
+fn branch_rng(reset_seed: u64) -> NpRandom {
+    NpRandom::from_seed(policy_seed(reset_seed ^ 0x6272_616e_6368)) // "branch"
+}
+
+/// `w` steps from `floor(u * (max_steps - w + 1))`, `u` uniform in [0, 1).
+fn window_from(u: f64, w: usize, max_steps: usize) -> [usize; 2] {
     let last = max_steps.saturating_sub(w);
-    let start = ((rng.next_f64() * (last + 1) as f64) as usize).min(last);
+    let start = ((u * (last + 1) as f64) as usize).min(last);
     [start, start + w]
 }
 
@@ -598,4 +616,28 @@ pub fn rollout_to_file(
     })?;
     writer.finish()?;
     Ok(summary)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_redrawn_branch_start_is_uniform_over_the_episode() {
+        // The groups whose first draw fell past a 300-step episode: their redrawn starts must
+        // spread over 0..300 (mean ~150), not over its later part as a reused draw would (~200).
+        let starts: Vec<usize> = (0..20_000u64)
+            .filter(|&s| branch_window(s, 1, 1000)[0] >= 300)
+            .map(|s| branch_redraw(s, 1, 300)[0])
+            .collect();
+        assert!(starts.len() > 10_000, "{}", starts.len());
+        assert!(starts.iter().all(|&s| s < 300));
+        let mean = starts.iter().sum::<usize>() as f64 / starts.len() as f64;
+        assert!((mean - 149.5).abs() < 5.0, "mean redrawn start {mean}");
+        let early = starts.iter().filter(|&&s| s < 150).count() as f64 / starts.len() as f64;
+        assert!(
+            (early - 0.5).abs() < 0.03,
+            "share in the first half {early}"
+        );
+    }
 }

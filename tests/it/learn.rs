@@ -684,7 +684,7 @@ fn a_branch_drawn_past_a_fall_is_drawn_again_within_the_episode() {
             redrawn += 1;
             assert_eq!(
                 [s, e],
-                pairlab::rollout::branch_window(40 + k as u64, 1, len)
+                pairlab::rollout::branch_redraw(40 + k as u64, 1, len)
             );
         }
         // Every pair samples inside its episode: the two differ from the window on, and share
