@@ -113,6 +113,10 @@ pub enum RolloutError {
         "--branch {window}: a branch window needs a sampling checkpoint policy (not --deterministic) and 1..={max_steps} steps"
     )]
     Branch { window: usize, max_steps: usize },
+    #[error(
+        "--branch-before-end places a branch pair's window: it needs branch pairs (not --whole-episode)"
+    )]
+    BeforeEnd,
     #[error("cannot start {0} worker threads: {1}")]
     Threads(usize, String),
 }
@@ -239,7 +243,17 @@ fn run_episode(
     let window = match (config.deterministic, config.branch) {
         (true, _) => [0, 0],
         (false, None) => [0, usize::MAX],
-        (false, Some(w)) => branch_window(seed, w, env.max_episode_steps()),
+        (false, Some(w)) => match config.branch_before_end {
+            Some(k) => {
+                let det = run_episode_in(env, config, net, index, [0, 0])?;
+                if det.terminated {
+                    branch_before_end(seed, w, k, det.len())
+                } else {
+                    branch_window(seed, w, env.max_episode_steps())
+                }
+            }
+            None => branch_window(seed, w, env.max_episode_steps()),
+        },
     };
     let t = run_episode_in(env, config, net, index, window)?;
     match config.branch {
@@ -401,6 +415,12 @@ pub struct RolloutConfig {
     /// (its start drawn per group, the same for the group's episodes) and acts with its mean
     /// elsewhere. `None`: every step samples.
     pub branch: Option<usize>,
+    /// Branch pairs at the base's failures: where the deterministic episode from the group's
+    /// start ends early (terminates: a Humanoid falls), the window's start is drawn from its
+    /// last `K` steps, so the pair shows what the noise there does to the fall; an episode that
+    /// runs to the time limit draws over the whole episode as without it. Costs one
+    /// deterministic episode more per episode. `None`: the start is uniform.
+    pub branch_before_end: Option<usize>,
 }
 
 /// The branch window `rollout --group 2` uses unless told otherwise: one sampled step, the
@@ -422,6 +442,16 @@ pub fn branch_redraw(reset_seed: u64, w: usize, len: usize) -> [usize; 2] {
     let mut rng = branch_rng(reset_seed);
     rng.next_f64();
     window_from(rng.next_f64(), w, len)
+}
+
+/// The window of a branch group whose deterministic episode ended early after `len` steps:
+/// `w` steps, ending within its last `k` steps (`k` at least `w`; the whole episode where it
+/// is shorter than `k`), from the group's first draw.
+pub fn branch_before_end(reset_seed: u64, w: usize, k: usize, len: usize) -> [usize; 2] {
+    let span = k.max(w).min(len);
+    let [s, e] = window_from(branch_rng(reset_seed).next_f64(), w, span);
+    let off = len - span;
+    [s + off, e + off]
 }
 
 fn branch_rng(reset_seed: u64) -> NpRandom {
@@ -538,6 +568,9 @@ pub fn rollout_with(
     if !(config.temperature.is_finite() && config.temperature >= 0.0) {
         return Err(RolloutError::Temperature(config.temperature));
     }
+    if config.branch_before_end.is_some() && config.branch.is_none() {
+        return Err(RolloutError::BeforeEnd);
+    }
     if let Some(w) = config.branch {
         let max = config.spec.build()?.max_episode_steps();
         if w == 0 || w > max || config.deterministic || net.is_none() {
@@ -639,5 +672,27 @@ mod tests {
             (early - 0.5).abs() < 0.03,
             "share in the first half {early}"
         );
+    }
+
+    #[test]
+    fn a_window_before_the_end_ends_within_the_last_k_steps_and_spreads_over_them() {
+        let (w, k, len) = (20, 60, 400);
+        let windows: Vec<[usize; 2]> = (0..5_000u64)
+            .map(|s| branch_before_end(s, w, k, len))
+            .collect();
+        for &[s, e] in &windows {
+            assert_eq!(e - s, w);
+            assert!(s >= len - k && e <= len, "[{s}, {e}) of {len}");
+        }
+        let starts: Vec<usize> = windows.iter().map(|w| w[0]).collect();
+        assert_eq!(starts.iter().min(), Some(&(len - k)));
+        assert_eq!(starts.iter().max(), Some(&(len - w)));
+        let mean = starts.iter().sum::<usize>() as f64 / starts.len() as f64;
+        assert!((mean - 360.0).abs() < 1.0, "mean start {mean}");
+        // Shorter than K: the whole episode; shorter than the window: from its start.
+        assert!((0..200u64).all(|s| branch_before_end(s, 20, 60, 45)[1] <= 45));
+        assert_eq!(branch_before_end(7, 20, 60, 10), [0, 20]);
+        // K below the window counts as the window.
+        assert_eq!(branch_before_end(7, 20, 5, 400), [380, 400]);
     }
 }

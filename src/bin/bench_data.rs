@@ -88,6 +88,7 @@ fn bench(env: EnvId, pairs: usize, policy: PolicyChoice, dir: &Path) -> anyhow::
         deterministic: false,
         group: 2,
         branch: None,
+        branch_before_end: None,
     };
     let mut ts: Vec<Trajectory> = Vec::with_capacity(2 * pairs);
     let (_, roll_s) = secs(|| {
@@ -252,6 +253,7 @@ fn main() -> anyhow::Result<()> {
             deterministic: false,
             group: 2,
             branch: Some(pairlab::rollout::DEFAULT_BRANCH_WINDOW),
+            branch_before_end: None,
         };
         let data = dir.path().join("dpo");
         let objects = Objects::open(&data)?;

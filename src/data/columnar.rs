@@ -675,6 +675,7 @@ mod tests {
             deterministic: false,
             group: 1,
             branch: None,
+            branch_before_end: None,
         };
         let mut t = None;
         rollout(&config, |x| {

@@ -391,6 +391,7 @@ mod tests {
             deterministic: false,
             group: 2,
             branch: None,
+            branch_before_end: None,
         };
         let mut ts = Vec::new();
         rollout(&config, |t| {

@@ -1021,6 +1021,7 @@ mod tests {
                 deterministic: false,
                 group: 1,
                 branch: None,
+                branch_before_end: None,
             };
             let mut ts = Vec::new();
             rollout(&config, |t| {

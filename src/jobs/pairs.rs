@@ -39,6 +39,7 @@ pub(super) fn generate_pairs(ctx: &Ctx, g: &GeneratePairs) -> Result<(), JobEnd>
         deterministic: false,
         group: 2,
         branch: g.branch,
+        branch_before_end: None,
     };
     ctx.log(format!(
         "rolling out {} pairs of {env} from {}",

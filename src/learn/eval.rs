@@ -90,6 +90,7 @@ pub fn evaluate_net<'a>(
         deterministic,
         group: 1,
         branch: None,
+        branch_before_end: None,
     };
     let mut returns = Vec::with_capacity(episodes);
     let mut lengths = 0usize;

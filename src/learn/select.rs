@@ -122,6 +122,7 @@ pub fn candidate_pairs(
         deterministic: false,
         group: 2,
         branch: c.branch,
+        branch_before_end: None,
     };
     let mut trajs: Vec<Trajectory> = Vec::with_capacity(2 * c.pairs);
     rollout_with(&config, Some(policy.into()), |t| {

@@ -705,6 +705,90 @@ fn a_branch_drawn_past_a_fall_is_drawn_again_within_the_episode() {
 }
 
 #[test]
+fn branch_before_end_puts_every_window_in_the_last_steps_before_the_fall() {
+    // An untrained Humanoid falls within a few dozen steps from every start, so every pair's
+    // window must end within the last K steps of its deterministic episode.
+    let dir = tempfile::tempdir().unwrap();
+    let net_dir = dir.path().join("net");
+    GaussianMlp::new(EnvSpec::new(EnvId::HumanoidV5), &[16], -1.0, 3)
+        .unwrap()
+        .save(&net_dir)
+        .unwrap();
+    let (pairs, det) = (dir.path().join("b.jsonl"), dir.path().join("d.jsonl"));
+    let net = net_dir.to_str().unwrap();
+    let base = [
+        "rollout",
+        "--env",
+        "Humanoid-v5",
+        "--policy",
+        net,
+        "--seed",
+        "70",
+    ];
+    fn join<'a>(a: &[&'a str], b: &[&'a str]) -> Vec<&'a str> {
+        [a, b].concat()
+    }
+    let with = |extra: &[&str]| pairlab(&join(&base, extra));
+    ok(with(&[
+        "--episodes",
+        "12",
+        "--group",
+        "2",
+        "--temperature",
+        "1.0",
+        "--branch",
+        "3",
+        "--branch-before-end",
+        "10",
+        "--out",
+        pairs.to_str().unwrap(),
+    ]));
+    ok(with(&[
+        "--episodes",
+        "6",
+        "--deterministic",
+        "--out",
+        det.to_str().unwrap(),
+    ]));
+    let (b, d) = (read_jsonl(&pairs).unwrap(), read_jsonl(&det).unwrap());
+    for (k, pair) in b.chunks(2).enumerate() {
+        assert!(
+            d[k].terminated,
+            "pair {k}: the untrained policy did not fall"
+        );
+        let len = d[k].len();
+        let w = pair[0]
+            .noise_window
+            .expect("a branch pair records its window");
+        assert_eq!(pair[1].noise_window, Some(w));
+        assert_eq!(
+            w,
+            pairlab::rollout::branch_before_end(70 + k as u64, 3, 10, len)
+        );
+        assert!(
+            w[1] <= len && w[0] + 10 >= len,
+            "pair {k}: window {w:?}, fall after {len} steps"
+        );
+        assert_ne!(
+            pair[0].observations, pair[1].observations,
+            "pair {k}: the noise made no difference"
+        );
+    }
+    // It places a branch window, so it needs one.
+    let out = with(&[
+        "--episodes",
+        "2",
+        "--branch-before-end",
+        "10",
+        "--out",
+        pairs.to_str().unwrap(),
+    ]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("--branch-before-end"), "{err}");
+}
+
+#[test]
 fn eval_against_a_base_reports_the_paired_difference_on_the_same_seeds() {
     let base = shipped_base();
     let b = base.to_str().unwrap();

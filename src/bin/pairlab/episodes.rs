@@ -59,6 +59,12 @@ pub struct Rollout {
     /// Sample every step of every episode (the paper's pairs) instead of branch pairs.
     #[arg(long, conflicts_with = "branch")]
     whole_episode: bool,
+    /// Branch pairs at the base's failures: where the deterministic episode from a pair's start
+    /// ends early (a fall), its window is drawn among that episode's last K steps; episodes
+    /// that reach the time limit draw over the whole episode. Costs one deterministic episode
+    /// more per episode.
+    #[arg(long, value_name = "K", conflicts_with = "whole_episode")]
+    branch_before_end: Option<usize>,
 }
 
 impl Rollout {
@@ -77,6 +83,7 @@ impl Rollout {
             group,
             branch,
             whole_episode,
+            branch_before_end,
         } = self;
         if let Some(d) = &data {
             pairlab::sim::models::use_data_dir(d);
@@ -105,6 +112,7 @@ impl Rollout {
             deterministic,
             group,
             branch,
+            branch_before_end,
         };
         let t0 = Instant::now();
         let bar = progress_bar(episodes, "episodes");
@@ -138,8 +146,12 @@ impl Rollout {
         );
         if let Some(w) = branch {
             say!(
-                "branch pairs: the policy's mean except {w} sampled step{} per episode at T={temperature} (--whole-episode: the paper's pairs)",
-                if w == 1 { "" } else { "s" }
+                "branch pairs: the policy's mean except {w} sampled step{} per episode at T={temperature}{} (--whole-episode: the paper's pairs)",
+                if w == 1 { "" } else { "s" },
+                match branch_before_end {
+                    Some(k) => format!(", within the last {k} steps where the mean policy falls"),
+                    None => String::new(),
+                }
             );
         }
         say!("wrote {}", out.display());
