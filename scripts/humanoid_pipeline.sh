@@ -9,9 +9,11 @@
 #   DEMO_FLAGS=--deterministic      how the expert acts in its demonstrations
 #   BC_EPOCHS=5      (the paper: 5, lr 1e-3, batch 64, windows of 32)
 #   PAIRS=4500       preference pairs (the paper: 4,500)
-#   PAIR_FLAGS=      extra rollout flags for the pairs (e.g. --whole-episode, the paper's);
+#   PAIR_FLAGS=      extra rollout flags for the pairs (e.g. --whole-episode, the paper's;
+#                    --branch 20 --branch-before-end 60: windows just before the base falls);
 #                    the default one-step branch pairs branch inside the deterministic episode
 #                    (a start past a fall is drawn again), so none is a tie of two copies
+#   TEMPERATURE=0.33 the pairs' action-noise scale (the paper's for Humanoid)
 #   DPO_FLAGS=       extra train dpo flags; EVAL_EPISODES=500 (seeds 2000000..: a Humanoid
 #                    return spreads so that 100 paired episodes give a CI of about ±320)
 #   VARIANTS="ref-free ref regularized"
@@ -50,7 +52,7 @@ stage bc "$out/bc/config.json" \
   $P train bc --data "$out/demos.parquet" --out "$out/bc" --arch gru --epochs "${BC_EPOCHS:-5}" \
   --lr 1e-3 --batch 64 --window 32 --burn-in 32 --seed 0
 stage pairs "$out/pairs.parquet" \
-  $P rollout --env Humanoid-v5 --policy "$out/bc" --temperature 0.33 --group 2 \
+  $P rollout --env Humanoid-v5 --policy "$out/bc" --temperature "${TEMPERATURE:-0.33}" --group 2 \
   --episodes $((2 * pairs)) --seed 100000 ${PAIR_FLAGS:-} --out "$out/pairs.parquet"
 stage labels "$out/prefs.jsonl" \
   $P label synthetic --trajectories "$out/pairs.parquet" --out "$out/prefs.jsonl"

@@ -199,6 +199,11 @@ impl JobSpec {
                 if !(0.0..1.0).contains(&c.val_frac) {
                     return Err(format!("val_frac must be in [0, 1), got {}", c.val_frac));
                 }
+                if let Some(m) = c.max_grad_norm
+                    && !(m > 0.0 && m.is_finite())
+                {
+                    return Err(format!("max_grad_norm must be > 0, got {m}"));
+                }
                 if let Some(a) = d.min_agreement
                     && !(0.0..=1.0).contains(&a)
                 {

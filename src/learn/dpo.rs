@@ -114,6 +114,11 @@ pub struct DpoConfig {
     /// step).
     #[arg(long = "all-steps", action = clap::ArgAction::SetFalse)]
     pub window_only: bool,
+    /// Scale each step's gradient down to this global norm where it is larger (none by
+    /// default). A GRU base backpropagates through whole ~1,000-step Humanoid episodes, where
+    /// a larger learning rate without it diverged (docs/results.md).
+    #[arg(long)]
+    pub max_grad_norm: Option<f64>,
     /// Share of pairs held out for validation loss and accuracy.
     #[arg(long, default_value_t = DpoConfig::default().val_frac)]
     pub val_frac: f64,
@@ -147,6 +152,7 @@ impl Default for DpoConfig {
             length_norm: true,
             train_log_std: false,
             window_only: true,
+            max_grad_norm: None,
             val_frac: 0.1,
             eval_episodes: 200,
             eval_seed: 1_000_000,
@@ -185,6 +191,30 @@ impl DpoConfig {
             ..DpoConfig::default()
         }
     }
+}
+
+/// `grads` of `vars` scaled by `max / norm` where their global L2 norm is above `max`.
+fn clip_grad_norm(
+    mut grads: candle_core::backprop::GradStore,
+    vars: &[candle_core::Var],
+    max: f64,
+) -> Result<candle_core::backprop::GradStore, DpoError> {
+    let mut sq = 0f64;
+    for v in vars {
+        if let Some(g) = grads.get(v.as_tensor()) {
+            sq += g.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
+        }
+    }
+    let norm = sq.sqrt();
+    if norm > max {
+        let scale = max / (norm + 1e-6);
+        for v in vars {
+            if let Some(g) = grads.remove(v.as_tensor()) {
+                grads.insert(v.as_tensor(), g.affine(scale, 0.0)?);
+            }
+        }
+    }
+    Ok(grads)
 }
 
 #[derive(Clone, Debug, serde::Serialize)]
@@ -633,6 +663,13 @@ pub fn train_dpo(
             c.val_frac
         )));
     }
+    if let Some(m) = c.max_grad_norm
+        && !(m > 0.0 && m.is_finite())
+    {
+        return Err(DpoError::Setting(format!(
+            "max_grad_norm must be > 0, got {m}"
+        )));
+    }
     let base = Policy::load(base_path)?;
     // The trained network, a second copy of the base.
     let mut net = Policy::load(base_path)?;
@@ -689,7 +726,7 @@ pub fn train_dpo(
         .filter(|v| c.train_log_std || v.as_tensor().id() != log_std_id)
         .collect();
     let mut opt = AdamW::new(
-        trained,
+        trained.clone(),
         ParamsAdamW {
             lr: c.lr,
             weight_decay: 0.0,
@@ -708,7 +745,13 @@ pub fn train_dpo(
                 let ps: Vec<&PreparedPair> = chunk.iter().map(|&i| &prepared[i]).collect();
                 let b = batch(&ps, obs_dim, act_dim, recurrent, &dev)?;
                 let (_, l) = loss(&net, &base_log_std, &b, c)?;
-                opt.backward_step(&l)?;
+                match c.max_grad_norm {
+                    None => opt.backward_step(&l)?,
+                    Some(max) => {
+                        let grads = clip_grad_norm(l.backward()?, &trained, max)?;
+                        opt.step(&grads)?
+                    }
+                }
                 sum += l.to_scalar::<f32>()? as f64 * ps.len() as f64;
                 n += ps.len();
             }
@@ -781,6 +824,34 @@ mod tests {
     use crate::policy::gru::GaussianGru;
     use crate::policy::{GaussianMlp, GaussianPolicy};
     use crate::sim::{EnvId, EnvSpec};
+
+    #[test]
+    fn clipping_scales_a_large_gradient_to_the_norm_and_leaves_a_small_one() {
+        let dev = Device::Cpu;
+        let a = candle_core::Var::from_slice(&[3f32, 0.0], 2, &dev).unwrap();
+        let b = candle_core::Var::from_slice(&[0f32, 4.0], 2, &dev).unwrap();
+        let vars = [a.clone(), b.clone()];
+        // d/dx of sum(x^2 / 2) is x: the gradients are (3, 0) and (0, 4), global norm 5.
+        let grads = || {
+            let l = ((a.as_tensor().sqr().unwrap().sum_all().unwrap()
+                + b.as_tensor().sqr().unwrap().sum_all().unwrap())
+            .unwrap()
+                * 0.5)
+                .unwrap();
+            l.backward().unwrap()
+        };
+        let get = |g: &candle_core::backprop::GradStore, v: &candle_core::Var| {
+            g.get(v.as_tensor()).unwrap().to_vec1::<f32>().unwrap()
+        };
+        let g = clip_grad_norm(grads(), &vars, 1.0).unwrap();
+        let (ga, gb) = (get(&g, &a), get(&g, &b));
+        assert!(
+            (ga[0] - 0.6).abs() < 1e-5 && (gb[1] - 0.8).abs() < 1e-5,
+            "{ga:?} {gb:?}"
+        );
+        let g = clip_grad_norm(grads(), &vars, 10.0).unwrap();
+        assert_eq!((get(&g, &a), get(&g, &b)), (vec![3.0, 0.0], vec![0.0, 4.0]));
+    }
 
     /// The defaults with summed log-likelihoods: the hand computations below sum.
     fn summed() -> DpoConfig {
