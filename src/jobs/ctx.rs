@@ -325,17 +325,26 @@ pub(super) fn evaluate_against_base(
     base: &str,
     final_eval: &FinalEval,
     name: &str,
+    kept_base: bool,
 ) -> Result<(), JobEnd> {
     let (episodes, seed) = (final_eval.episodes, final_eval.seed);
     if episodes < 2 {
         return Ok(());
     }
-    if ctx.progress(0.85, "evaluate").is_break() {
+    if ctx.progress(0.85, "evaluate base").is_break() {
         return Err(JobEnd::Cancelled);
     }
-    let tuned = evaluate(out, &EvalConfig::greedy(episodes, seed))?;
-    let _ = ctx.progress(0.93, "evaluate base");
     let base_eval = evaluate(Path::new(base), &EvalConfig::greedy(episodes, seed))?;
+    // Kept epoch 0: the checkpoint holds the base's weights, and greedy episodes are
+    // deterministic, so the base's evaluation is the checkpoint's (half the cost; on Humanoid
+    // that is minutes).
+    let tuned = if kept_base {
+        ctx.log("the kept epoch is 0 (the base's weights): its evaluation is the base's");
+        base_eval.clone()
+    } else {
+        let _ = ctx.progress(0.93, "evaluate");
+        evaluate(out, &EvalConfig::greedy(episodes, seed))?
+    };
     ctx.evaluation(&format!("base {base}"), None, &base_eval)?;
     ctx.evaluation(
         name,

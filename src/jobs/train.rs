@@ -91,6 +91,7 @@ pub(super) fn dpo(ctx: &Ctx, t: &TrainDpo) -> Result<(), JobEnd> {
         &base,
         &t.final_eval,
         &format!("DPO {} job {}", config.variant, ctx.id),
+        best == 0,
     )
 }
 
@@ -153,6 +154,7 @@ pub(super) fn dpo_search(ctx: &Ctx, s: &DpoSearch) -> Result<(), JobEnd> {
             "DPO {} search job {} (lr {lr:.2e}, beta {beta:.2})",
             s.variant, ctx.id
         ),
+        best.epoch == 0,
     )
 }
 
