@@ -233,27 +233,20 @@ pub fn policy_seed(episode_seed: u64) -> u64 {
 /// (`branch_redraw` with its length), and the episode run again. The prefix is deterministic,
 /// so both episodes of a group end there alike and redraw the same window, and an env that never
 /// ends early (Pusher) keeps its first draw.
+/// `placed`: the group's window where `branch_before_end` placed it (`group_window`).
 fn run_episode(
     env: &mut dyn Env,
     config: &RolloutConfig,
     net: Option<PolicyRef<'_>>,
     index: usize,
+    placed: Option<[usize; 2]>,
 ) -> Result<Trajectory, RolloutError> {
     let seed = config.seed.wrapping_add((index / config.group) as u64);
-    let window = match (config.deterministic, config.branch) {
-        (true, _) => [0, 0],
-        (false, None) => [0, usize::MAX],
-        (false, Some(w)) => match config.branch_before_end {
-            Some(k) => {
-                let det = run_episode_in(env, config, net, index, [0, 0])?;
-                if det.terminated {
-                    branch_before_end(seed, w, k, det.len())
-                } else {
-                    branch_window(seed, w, env.max_episode_steps())
-                }
-            }
-            None => branch_window(seed, w, env.max_episode_steps()),
-        },
+    let window = match (config.deterministic, config.branch, placed) {
+        (true, _, _) => [0, 0],
+        (false, None, _) => [0, usize::MAX],
+        (false, Some(_), Some(p)) => p,
+        (false, Some(w), None) => branch_window(seed, w, env.max_episode_steps()),
     };
     let t = run_episode_in(env, config, net, index, window)?;
     match config.branch {
@@ -262,6 +255,26 @@ fn run_episode(
         }
         _ => Ok(t),
     }
+}
+
+/// Group `g`'s branch window under `branch_before_end` (`k`), from its deterministic episode:
+/// among that episode's last `k` steps where it ends early, as without `k` where it does not.
+/// Run once per group, not per episode.
+fn group_window(
+    env: &mut dyn Env,
+    config: &RolloutConfig,
+    net: Option<PolicyRef<'_>>,
+    g: usize,
+    w: usize,
+    k: usize,
+) -> Result<[usize; 2], RolloutError> {
+    let seed = config.seed.wrapping_add(g as u64);
+    let det = run_episode_in(env, config, net, g * config.group, [0, 0])?;
+    Ok(if det.terminated {
+        branch_before_end(seed, w, k, det.len())
+    } else {
+        branch_window(seed, w, env.max_episode_steps())
+    })
 }
 
 /// One episode with the given noise window (`[0, 0]`: deterministic; `[0, MAX]`: every step
@@ -419,7 +432,7 @@ pub struct RolloutConfig {
     /// start ends early (terminates: a Humanoid falls), the window's start is drawn from its
     /// last `K` steps, so the pair shows what the noise there does to the fall; an episode that
     /// runs to the time limit draws over the whole episode as without it. Costs one
-    /// deterministic episode more per episode. `None`: the start is uniform.
+    /// deterministic episode more per group. `None`: the start is uniform.
     pub branch_before_end: Option<usize>,
 }
 
@@ -590,15 +603,40 @@ pub fn rollout_with(
         .map_err(|e| RolloutError::Threads(threads, e.to_string()))?;
     let chunk = (threads * 8).max(1);
     let n = config.episodes;
+    let g = config.group;
     let run_chunk = |start: usize, end: usize| -> Vec<Result<Trajectory, RolloutError>> {
         pool.install(|| {
+            // Windows placed before the end: one deterministic episode per group first.
+            let placed: BTreeMap<usize, [usize; 2]> = match (
+                config.branch,
+                config.branch_before_end,
+                config.deterministic,
+            ) {
+                (Some(w), Some(k), false) => {
+                    let r: Result<BTreeMap<_, _>, RolloutError> = (start / g..=(end - 1) / g)
+                        .into_par_iter()
+                        .map_init(
+                            || config.spec.build(),
+                            |env, grp| {
+                                let env = env.as_mut().map_err(|e| RolloutError::Sim(e.clone()))?;
+                                Ok((grp, group_window(env.as_mut(), config, net, grp, w, k)?))
+                            },
+                        )
+                        .collect();
+                    match r {
+                        Ok(m) => m,
+                        Err(e) => return vec![Err(e)],
+                    }
+                }
+                _ => BTreeMap::new(),
+            };
             (start..end)
                 .into_par_iter()
                 .map_init(
                     || config.spec.build(),
                     |env, i| {
                         let env = env.as_mut().map_err(|e| RolloutError::Sim(e.clone()))?;
-                        run_episode(env.as_mut(), config, net, i)
+                        run_episode(env.as_mut(), config, net, i, placed.get(&(i / g)).copied())
                     },
                 )
                 .collect()

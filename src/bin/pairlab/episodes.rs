@@ -62,7 +62,7 @@ pub struct Rollout {
     /// Branch pairs at the base's failures: where the deterministic episode from a pair's start
     /// ends early (a fall), its window is drawn among that episode's last K steps; episodes
     /// that reach the time limit draw over the whole episode. Costs one deterministic episode
-    /// more per episode.
+    /// more per pair.
     #[arg(long, value_name = "K", conflicts_with = "whole_episode")]
     branch_before_end: Option<usize>,
 }
