@@ -16,20 +16,8 @@ base=${BASE:-assets/humanoid-bc}
 py=.deps/venv/bin/python
 [ -x "$P" ] || cargo build --release --bin pairlab
 mkdir -p "$out"
-stage() { # NAME OUTPUT COMMAND...: runs COMMAND unless OUTPUT exists; times it into OUT/times.txt
-  local name=$1 target=$2
-  shift 2
-  if [ -e "$target" ]; then echo "$name: $target exists, skipped" >&2; return; fi
-  echo "$name ..." >&2
-  local t0=$SECONDS
-  "$@"
-  echo "$name $((SECONDS - t0)) s" >>"$out/times.txt"
-}
-write() { # FILE COMMAND...: stdout of COMMAND into FILE, whole or not at all
-  local f=$1
-  shift
-  "$@" >"$f.tmp" && mv "$f.tmp" "$f"
-}
+# shellcheck source=scripts/stages.sh
+. scripts/stages.sh
 stage pairs "$out/pairs.parquet" \
   $P rollout --env Humanoid-v5 --policy "$base" --temperature "${TEMPERATURE:-1.0}" --group 2 \
   --episodes $((2 * ${PAIRS:-1200})) --seed "${SEED:-3000000}" --branch 20 --branch-before-end 60 \

@@ -31,20 +31,8 @@ episodes=${EVAL_EPISODES:-500}
 [ -x "$P" ] || cargo build --release --bin pairlab
 [ -f "$expert/config.json" ] || { echo "$expert: no expert checkpoint (see scripts/humanoid_expert.sh)" >&2; exit 1; }
 mkdir -p "$out"
-stage() { # NAME OUTPUT COMMAND...: runs COMMAND unless OUTPUT exists; times it into OUT/times.txt
-  local name=$1 target=$2
-  shift 2
-  if [ -e "$target" ]; then echo "$name: $target exists, skipped" >&2; return; fi
-  echo "$name ..." >&2
-  local t0=$SECONDS
-  "$@"
-  echo "$name $((SECONDS - t0)) s" >>"$out/times.txt"
-}
-write() { # FILE COMMAND...: stdout of COMMAND into FILE, whole or not at all
-  local f=$1
-  shift
-  "$@" >"$f.tmp" && mv "$f.tmp" "$f"
-}
+# shellcheck source=scripts/stages.sh
+. scripts/stages.sh
 stage demos "$out/demos.parquet" \
   $P rollout --env Humanoid-v5 --policy "$expert" ${DEMO_FLAGS---deterministic} \
   --episodes "$demos" --seed 10000 --out "$out/demos.parquet"
