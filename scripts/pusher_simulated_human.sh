@@ -13,7 +13,10 @@
 #      PAIRLAB (binary), LABELERS (3), SIM_FIRST (1: the first is sim-1; a REUSE run after
 #      labelers were made needs new names), SIM_SEED (0), AGREEMENT (0.95), LAPSE (0.05),
 #      LEFT_BIAS (0.6), SERVE_SEED (0: the server's side draws), DPO_EPOCHS (10),
-#      EVAL_EPISODES (200), FINAL_EVAL_EPISODES (1000), JOB_TIMEOUT (s, 7200)
+#      EVAL_EPISODES (200), FINAL_EVAL_EPISODES (1000), JOB_TIMEOUT (s, 7200),
+#      ADD_ARGS (more `pairs add` flags, e.g. "--only-terminated --max-pairs 300"),
+#      DPO_PARAMS (a JSON object of more train_dpo parameters, e.g. '{"variant": "ref"}';
+#      they win over the ones above)
 # Docs: docs/results.md, "Simulated human labelers (how the row is made)".
 set -euo pipefail
 [ $# -ge 1 ] || { echo "usage: $0 OUT [PAIRS]" >&2; exit 2; }
@@ -55,6 +58,8 @@ if "$P" pairs add --help | grep -q -- '--width'; then
   size=(--width "${SIZE:-160}" --height "${SIZE:-160}")
 fi
 [ -z "${SEGMENT:-}" ] || size+=(--segment "$SEGMENT")
+# shellcheck disable=SC2206
+size+=(${ADD_ARGS:-})
 say "pairs add ${size[*]:-(default size)} --threads 1"
 "$P" pairs add --data "$OUT/data" --trajectories "$PAIRS_FILE" --threads 1 "${size[@]}"
 fi
@@ -112,11 +117,17 @@ say "exported $(wc -l < "$OUT/human-sim-prefs.jsonl") human (simulated) preferen
 # base on the table's held-out seeds.
 params=$(python3 -c '
 import json, sys
-print(json.dumps({"kind": "train_dpo", "params": {
+params = {
     "base": sys.argv[1], "labels": "human", "epochs": int(sys.argv[2]),
     "eval_episodes": int(sys.argv[3]), "final_eval_episodes": int(sys.argv[4]),
-    "final_eval_seed": 2000000, "seed": 0}}))
-' "$BASE_POLICY" "${DPO_EPOCHS:-10}" "${EVAL_EPISODES:-200}" "${FINAL_EVAL_EPISODES:-1000}")
+    "final_eval_seed": 2000000, "seed": 0}
+more = json.loads(sys.argv[5])
+if not isinstance(more, dict):
+    sys.exit("DPO_PARAMS must be a JSON object, got " + sys.argv[5])
+params.update(more)
+print(json.dumps({"kind": "train_dpo", "params": params}))
+' "$BASE_POLICY" "${DPO_EPOCHS:-10}" "${EVAL_EPISODES:-200}" "${FINAL_EVAL_EPISODES:-1000}" \
+  "${DPO_PARAMS:-"{}"}")
 JOB=$(api -H 'Content-Type: application/json' -d "$params" "$BASE/api/v1/jobs" |
   python3 -c 'import json, sys; print(json.load(sys.stdin)["id"])')
 say "train_dpo job $JOB launched"

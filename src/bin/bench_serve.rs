@@ -217,6 +217,7 @@ async fn make_project(dir: &Path, a: &Args) -> (Vec<(String, String)>, String) {
             segment: None,
             project_id: 1,
             project_env: None,
+            filter: Default::default(),
         },
         &|_| {},
     )

@@ -157,6 +157,9 @@ impl JobSpec {
                         ));
                     }
                 }
+                if g.branch_before_end.is_some() && g.branch.is_none() {
+                    return Err("branch_before_end places a branch pair's window: it needs branch (the window's steps)".into());
+                }
                 if !(g.temperature > 0.0 && g.temperature.is_finite()) {
                     return Err(format!("temperature must be > 0, got {}", g.temperature));
                 }

@@ -7,7 +7,7 @@ use serde_json::json;
 
 use super::ctx::{Ctx, JobEnd};
 use super::spec::{GeneratePairs, ImportMinari, RenderPairs};
-use crate::project::ingest::{AddPairs, prepare};
+use crate::project::ingest::{AddPairs, PairFilter, prepare};
 use crate::render::job::RenderChoice;
 use crate::rollout::{RolloutConfig, rollout_to_file};
 use crate::sim::EnvSpec;
@@ -39,7 +39,7 @@ pub(super) fn generate_pairs(ctx: &Ctx, g: &GeneratePairs) -> Result<(), JobEnd>
         deterministic: false,
         group: 2,
         branch: g.branch,
-        branch_before_end: None,
+        branch_before_end: g.branch_before_end,
     };
     ctx.log(format!(
         "rolling out {} pairs of {env} from {}",
@@ -68,6 +68,10 @@ pub(super) fn generate_pairs(ctx: &Ctx, g: &GeneratePairs) -> Result<(), JobEnd>
         segment: g.segment_spec(),
         project_id: project.id,
         project_env: project.env_id.clone(),
+        filter: PairFilter {
+            only_terminated: g.only_terminated,
+            max_pairs: None,
+        },
     };
     let batch = prepare(&ctx.objects, &add, &|n| {
         let _ = ctx.progress(0.3 + 0.65 * n as f64 / episodes as f64, "render");
@@ -101,12 +105,23 @@ pub(super) fn generate_pairs(ctx: &Ctx, g: &GeneratePairs) -> Result<(), JobEnd>
     ctx.summary("batch", json!(added.batch));
     ctx.summary("pairs", json!(added.pairs.len()));
     ctx.summary("repeats", json!(added.repeats.len()));
+    if g.only_terminated {
+        ctx.summary("not_added", json!(batch.not_added));
+    }
     ctx.summary("mean_return", json!(s.mean_return));
     ctx.log(format!(
-        "batch {}: {} pairs ({} repeats){}",
+        "batch {}: {} pairs ({} repeats{}){}",
         added.batch,
         added.pairs.len(),
         added.repeats.len(),
+        if g.only_terminated {
+            format!(
+                "; {} of {} rolled out not added: no trajectory terminated",
+                batch.not_added, g.pairs
+            )
+        } else {
+            String::new()
+        },
         if g.render {
             ", rendered"
         } else {

@@ -77,6 +77,13 @@ pub struct GeneratePairs {
     /// Branch pairs: the noise only in a window of this many steps, the mean elsewhere
     /// (`rollout --branch`). Absent: the paper's whole-episode sampling.
     pub branch: Option<usize>,
+    /// Branch pairs at the base's failures (`rollout --branch-before-end`): where the
+    /// deterministic episode from a pair's start ends early, the window is drawn among its
+    /// last this-many steps. Needs `branch`.
+    pub branch_before_end: Option<usize>,
+    /// Add only the pairs in which a trajectory terminated before the time limit (`pairs add
+    /// --only-terminated`); `pairs` is how many are rolled out.
+    pub only_terminated: bool,
     /// What the synthetic labels compare: `return` (the paper's) or `task` (the return without
     /// the noise's own control cost, `label synthetic --score task`).
     pub score: Score,
@@ -112,6 +119,8 @@ impl Default for GeneratePairs {
             gold_fraction: 0.1,
             repeat_fraction: 0.05,
             branch: None,
+            branch_before_end: None,
+            only_terminated: false,
             score: Score::Return,
             segment: None,
             segment_start: None,

@@ -43,6 +43,50 @@ pub struct AddPairs {
     /// That project's env, where it has one: a file of another env is refused before any
     /// rendering.
     pub project_env: Option<String>,
+    /// Which of the file's pairs join (all of them by default).
+    pub filter: PairFilter,
+}
+
+/// Which of a file's pairs are added, in file order: those that pass `only_terminated`, up to
+/// `max_pairs` of them. The others are not stored, rendered or shown.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct PairFilter {
+    /// Only the pairs in which a trajectory terminated before the time limit (a Humanoid
+    /// that fell): with `rollout --branch-before-end`, the pairs at the base's failures, the
+    /// ones whose label says which twin put the fall off (docs/results.md).
+    pub only_terminated: bool,
+    /// At most this many pairs (the first that pass), e.g. a labeling budget.
+    pub max_pairs: Option<usize>,
+}
+
+impl PairFilter {
+    /// The pairs (consecutive trajectories 2k, 2k+1) that pass, in order; an error names why
+    /// none did.
+    pub fn apply(self, trajs: Vec<Trajectory>) -> Result<Vec<Trajectory>, String> {
+        if self.max_pairs == Some(0) {
+            return Err("the most pairs to add must be at least 1, got 0".into());
+        }
+        let total = trajs.len() / 2;
+        let mut kept = Vec::with_capacity(trajs.len());
+        let mut it = trajs.into_iter();
+        while let (Some(a), Some(b)) = (it.next(), it.next()) {
+            if self.max_pairs.is_some_and(|m| kept.len() / 2 >= m) {
+                break;
+            }
+            if self.only_terminated && !(a.terminated || b.terminated) {
+                continue;
+            }
+            kept.push(a);
+            kept.push(b);
+        }
+        if kept.is_empty() {
+            return Err(format!(
+                "none of its {total} pairs has a trajectory that terminated before the time \
+                 limit (only such pairs were asked for: --only-terminated)"
+            ));
+        }
+        Ok(kept)
+    }
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -136,6 +180,9 @@ pub fn prepare(
             )));
         }
     }
+    let in_file = trajs.len() / 2;
+    let trajs = cfg.filter.apply(trajs).map_err(input)?;
+    let first = &trajs[0];
     // Each pair's window (drawn on its own stream, so the repeat draws stay as without
     // segments), and each trajectory's.
     let windows: Option<Vec<[usize; 2]>> = cfg.segment.map(|s| {
@@ -241,6 +288,7 @@ pub fn prepare(
         wanted: cfg.labels_per_pair,
         trajectories: out,
         pairs,
+        not_added: in_file - n_pairs,
     })
 }
 
@@ -306,7 +354,89 @@ fn policy_config(policy: &str) -> Option<String> {
 
 #[cfg(test)]
 mod tests {
-    use super::gold_pairs;
+    use super::{PairFilter, gold_pairs};
+    use crate::data::trajectory::Trajectory;
+    use crate::sim::EnvId;
+
+    /// Pair k's two trajectories (seed k), the first terminated where `fell[k]`.
+    fn pairs(fell: &[bool]) -> Vec<Trajectory> {
+        let t = |seed: u64, terminated: bool| Trajectory {
+            env_id: EnvId::CartPoleV1,
+            obs_layout: None,
+            seed,
+            policy: "zero".into(),
+            policy_seed: None,
+            temperature: None,
+            qpos0: vec![0.0; 2],
+            qvel0: vec![0.0; 2],
+            observations: vec![vec![0.0; 4]; 2],
+            actions: crate::data::trajectory::Actions::Discrete(vec![1]),
+            rewards: vec![1.0],
+            reward_terms: Default::default(),
+            terminated,
+            truncated: !terminated,
+            noise_window: None,
+            noise_cost: None,
+            qpos: vec![vec![0.0; 2]; 2],
+            qvel: vec![vec![0.0; 2]; 2],
+        };
+        (0..fell.len() as u64)
+            .flat_map(|k| [t(k, fell[k as usize]), t(k, false)])
+            .collect()
+    }
+
+    fn seeds(t: &[Trajectory]) -> Vec<u64> {
+        t.iter().map(|t| t.seed).collect()
+    }
+
+    #[test]
+    fn the_filter_keeps_whole_pairs_in_order_up_to_the_most_asked_for() {
+        let all = pairs(&[false, true, false, true, true]);
+        assert_eq!(
+            seeds(&PairFilter::default().apply(all.clone()).unwrap()),
+            vec![0, 0, 1, 1, 2, 2, 3, 3, 4, 4]
+        );
+        let only = PairFilter {
+            only_terminated: true,
+            max_pairs: None,
+        };
+        assert_eq!(
+            seeds(&only.apply(all.clone()).unwrap()),
+            vec![1, 1, 3, 3, 4, 4]
+        );
+        let two = PairFilter {
+            only_terminated: true,
+            max_pairs: Some(2),
+        };
+        assert_eq!(seeds(&two.apply(all.clone()).unwrap()), vec![1, 1, 3, 3]);
+        let first = PairFilter {
+            only_terminated: false,
+            max_pairs: Some(1),
+        };
+        assert_eq!(seeds(&first.apply(all).unwrap()), vec![0, 0]);
+    }
+
+    #[test]
+    fn a_filter_that_keeps_nothing_says_why() {
+        let only = PairFilter {
+            only_terminated: true,
+            max_pairs: None,
+        };
+        let e = only.apply(pairs(&[false, false])).unwrap_err();
+        assert!(
+            e.contains("none of its 2 pairs") && e.contains("--only-terminated"),
+            "{e}"
+        );
+        let zero = PairFilter {
+            only_terminated: false,
+            max_pairs: Some(0),
+        };
+        assert!(
+            zero.apply(pairs(&[true]))
+                .unwrap_err()
+                .contains("at least 1")
+        );
+    }
 
     #[test]
     fn gold_takes_the_largest_gaps() {

@@ -50,6 +50,8 @@ pub struct NewBatch {
     pub wanted: u32,
     pub trajectories: Vec<NewTrajectory>,
     pub pairs: Vec<NewPair>,
+    /// The source file's pairs left out by the ingest's filter (`PairFilter`; not stored).
+    pub not_added: usize,
 }
 
 #[derive(Clone, Debug, Serialize)]

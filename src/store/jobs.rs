@@ -775,6 +775,7 @@ mod tests {
                 repeat: false,
                 segment: None,
             }],
+            not_added: 0,
         };
         crate::store::catalog::add_batch(&pool, &b).await.unwrap();
         let id = render_ahead(&pool, 10, 20).await.unwrap().unwrap();

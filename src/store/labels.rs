@@ -483,6 +483,7 @@ pub(crate) mod tests {
                     segment: None,
                 })
                 .collect(),
+            not_added: 0,
         };
         let added = catalog::add_batch(&pool, &batch).await.unwrap();
         Fixture {

@@ -85,6 +85,22 @@ fn copy_dir(from: &Path, to: &Path) {
 }
 
 /// The rollout file the template project was made from (PAIRS pairs, lines 2k and 2k+1).
+/// An untrained Humanoid policy (a 16-unit MLP, seed 3), saved in `dir/net`: it falls within a
+/// few dozen steps from every start.
+pub fn untrained_humanoid(dir: &Path) -> PathBuf {
+    let net = dir.join("net");
+    pairlab::policy::GaussianMlp::new(
+        pairlab::sim::EnvSpec::new(pairlab::sim::EnvId::HumanoidV5),
+        &[16],
+        -1.0,
+        3,
+    )
+    .unwrap()
+    .save(&net)
+    .unwrap();
+    net
+}
+
 pub fn template_rollouts() -> PathBuf {
     template().parent().unwrap().join("pairs.jsonl")
 }

@@ -97,6 +97,11 @@ async fn dpo_from_stored_preferences_is_trained_evaluated_and_tabled() {
             json!({"policy": "random", "branch": 1}),
             "checkpoint policy",
         ),
+        (
+            "generate_pairs",
+            json!({"policy": base, "branch_before_end": 10}),
+            "needs branch",
+        ),
         ("train_dpo", json!({"base": base, "lambda": -1.0}), "lambda"),
         ("train_dpo", json!({"base": base, "loss": "hinge"}), "hinge"),
     ] {
@@ -147,6 +152,26 @@ async fn dpo_from_stored_preferences_is_trained_evaluated_and_tabled() {
             .all(|p| p["ready"] == true)
     );
     check_contact_sheet(b, id, 2).await;
+    // Pusher never ends before its time limit: a job that asks only for pairs where a
+    // trajectory did fails, says why, and adds nothing.
+    let id = launch(
+        b,
+        "generate_pairs",
+        json!({"policy": base, "pairs": 2, "seed": 6, "branch": 5, "branch_before_end": 20,
+            "only_terminated": true, "render": false}),
+    )
+    .await;
+    let v = wait_job(b, id, 120).await;
+    assert_eq!(v["job"]["state"], "failed", "{v}");
+    assert!(
+        v["job"]["error"]
+            .as_str()
+            .unwrap()
+            .contains("terminated before the time limit"),
+        "{v}"
+    );
+    let (_, pairs) = api_get(b, "/api/v1/pairs").await;
+    assert_eq!(pairs["items"].as_array().unwrap().len(), PAIRS + 2);
 
     // DPO on the synthetic labels.
     let id = launch(

@@ -635,11 +635,7 @@ fn a_branch_drawn_past_a_fall_is_drawn_again_within_the_episode() {
     // An untrained Humanoid falls within a few dozen steps, so most first draws of the start
     // (uniform over 0..=999) land past the end of the deterministic episode.
     let dir = tempfile::tempdir().unwrap();
-    let net_dir = dir.path().join("net");
-    GaussianMlp::new(EnvSpec::new(EnvId::HumanoidV5), &[16], -1.0, 3)
-        .unwrap()
-        .save(&net_dir)
-        .unwrap();
+    let net_dir = crate::common::untrained_humanoid(dir.path());
     let (pairs, det) = (dir.path().join("b.jsonl"), dir.path().join("d.jsonl"));
     let run = |out: &Path, episodes: &str, extra: &[&str]| {
         let mut args = vec![
@@ -709,11 +705,7 @@ fn branch_before_end_puts_every_window_in_the_last_steps_before_the_fall() {
     // An untrained Humanoid falls within a few dozen steps from every start, so every pair's
     // window must end within the last K steps of its deterministic episode.
     let dir = tempfile::tempdir().unwrap();
-    let net_dir = dir.path().join("net");
-    GaussianMlp::new(EnvSpec::new(EnvId::HumanoidV5), &[16], -1.0, 3)
-        .unwrap()
-        .save(&net_dir)
-        .unwrap();
+    let net_dir = crate::common::untrained_humanoid(dir.path());
     let (pairs, det) = (dir.path().join("b.jsonl"), dir.path().join("d.jsonl"));
     let net = net_dir.to_str().unwrap();
     let base = [

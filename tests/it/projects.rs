@@ -432,3 +432,154 @@ async fn a_project_is_edited_by_the_cli_and_the_api_and_the_label_page_asks_the_
         .unwrap();
     assert!(page.contains("Which arm is gentler?"), "{page}");
 }
+
+#[tokio::test(flavor = "multi_thread")]
+async fn only_the_pairs_where_a_trajectory_fell_join_by_the_cli_and_by_a_generate_pairs_job() {
+    let dir = tempfile::tempdir().unwrap();
+    let net = untrained_humanoid(dir.path());
+    let net = net.to_str().unwrap();
+    let file = dir.path().join("pairs.jsonl");
+    let file = file.to_str().unwrap();
+    // Branch pairs at the base's failures, as `generate_pairs` below asks for them.
+    ok(pairlab(&[
+        "rollout",
+        "--env",
+        "Humanoid-v5",
+        "--policy",
+        net,
+        "--episodes",
+        "8",
+        "--group",
+        "2",
+        "--temperature",
+        "1.0",
+        "--branch",
+        "3",
+        "--branch-before-end",
+        "10",
+        "--seed",
+        "70",
+        "--out",
+        file,
+    ]));
+    let data = dir.path().join("data");
+    let d = data.to_str().unwrap();
+    ok(pairlab(&[
+        "project",
+        "add",
+        "--data",
+        d,
+        "stand",
+        "--env",
+        "Humanoid-v5",
+    ]));
+    let add = |extra: &[&str]| {
+        let mut a = vec![
+            "pairs",
+            "add",
+            "--data",
+            d,
+            "--no-render",
+            "--repeat-fraction",
+            "0",
+        ];
+        a.extend_from_slice(extra);
+        pairlab(&a)
+    };
+    // Pusher never ends before its time limit: refused by name, and nothing joins.
+    let rollouts = template_rollouts();
+    let o = add(&[
+        "--trajectories",
+        rollouts.to_str().unwrap(),
+        "--only-terminated",
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success()
+            && err.contains("terminated before the time limit")
+            && err.contains("--only-terminated"),
+        "{err}"
+    );
+    let o = add(&[
+        "--trajectories",
+        file,
+        "--project",
+        "stand",
+        "--max-pairs",
+        "0",
+    ]);
+    assert!(!o.status.success());
+    // The untrained policy falls in every pair; the most asked for join, the first in the file.
+    let out = ok(add(&[
+        "--trajectories",
+        file,
+        "--project",
+        "stand",
+        "--only-terminated",
+        "--max-pairs",
+        "3",
+    ]));
+    assert!(
+        out.contains(": 3 pairs") && out.contains("1 of the file's pairs not added"),
+        "{out}"
+    );
+    let server = start(&data, &[]);
+    let b = &server.base;
+    let (_, pairs) = api_get(b, "/api/v1/pairs").await;
+    let pairs = pairs["items"].as_array().unwrap().clone();
+    let mut seeds: Vec<i64> = pairs.iter().map(|p| p["seed"].as_i64().unwrap()).collect();
+    seeds.sort_unstable();
+    assert_eq!(seeds, vec![70, 71, 72], "{pairs:?}");
+    let stored = pairlab::data::trajectory::read_file(std::path::Path::new(file)).unwrap();
+    assert_eq!(stored.len(), 8);
+
+    // The job's pairs are the CLI's, windows placed before each fall, the same filter.
+    let (s, v) = api_post(
+        b,
+        "/api/v1/jobs",
+        json!({"kind": "generate_pairs", "params": {"policy": net, "env": "Humanoid-v5",
+            "branch_before_end": 10}}),
+    )
+    .await;
+    assert_eq!(s, 422, "{v}");
+    assert!(
+        v["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("needs branch"),
+        "{v}"
+    );
+    let id = launch(
+        b,
+        "generate_pairs",
+        json!({"policy": net, "env": "Humanoid-v5", "project": "stand", "pairs": 4,
+            "temperature": 1.0, "seed": 70, "branch": 3, "branch_before_end": 10,
+            "only_terminated": true, "render": false, "labels_per_pair": 0,
+            "repeat_fraction": 0.0}),
+    )
+    .await;
+    let v = wait_job(b, id, 300).await;
+    assert_eq!(v["job"]["state"], "succeeded", "{v}");
+    let summary = &v["job"]["metrics"]["summary"];
+    assert_eq!(
+        (summary["pairs"].as_i64(), summary["not_added"].as_i64()),
+        (Some(4), Some(0)),
+        "{v}"
+    );
+    let (_, arts) = api_get(b, "/api/v1/artifacts").await;
+    let art = arts
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|a| a["job_id"] == id && a["kind"] == "trajectories")
+        .unwrap_or_else(|| panic!("{arts}"))
+        .clone();
+    let made =
+        pairlab::data::trajectory::read_file(std::path::Path::new(art["path"].as_str().unwrap()))
+            .unwrap();
+    let windows = |t: &[pairlab::data::trajectory::Trajectory]| {
+        t.iter().map(|t| t.noise_window).collect::<Vec<_>>()
+    };
+    assert_eq!(windows(&made), windows(&stored));
+    assert!(made.iter().all(|t| t.terminated));
+}

@@ -9,7 +9,7 @@ use clap::{Args, Subcommand};
 
 use pairlab::data::objects::Objects;
 use pairlab::data::prefs::Score;
-use pairlab::project::ingest::{AddPairs, prepare};
+use pairlab::project::ingest::{AddPairs, PairFilter, prepare};
 use pairlab::render::job::RenderChoice;
 use pairlab::render::{Camera, Preset};
 use pairlab::store::auth::{self, Role};
@@ -58,6 +58,14 @@ pub enum PairsCmd {
         /// trajectory). Default: drawn per pair, seeded by --seed (a branch pair's: its branch step).
         #[arg(long, value_name = "STEP", requires = "segment")]
         segment_start: Option<usize>,
+        /// Add only the pairs in which a trajectory terminated before the time limit (a
+        /// Humanoid that fell); with `rollout --branch-before-end`, the pairs at the base's
+        /// failures. The others are not stored or rendered.
+        #[arg(long)]
+        only_terminated: bool,
+        /// Add at most this many pairs: the file's first that pass --only-terminated.
+        #[arg(long, value_name = "N")]
+        max_pairs: Option<usize>,
         /// The project the pairs join (`pairlab project add`); its env must be theirs.
         #[arg(long = "project", value_name = "NAME", default_value = projects::DEFAULT)]
         in_project: String,
@@ -526,6 +534,8 @@ pub fn pairs(cmd: PairsCmd) -> anyhow::Result<()> {
         score,
         segment,
         segment_start,
+        only_terminated,
+        max_pairs,
         in_project,
         width,
         height,
@@ -566,6 +576,10 @@ pub fn pairs(cmd: PairsCmd) -> anyhow::Result<()> {
         }),
         project_id: joins.id,
         project_env: joins.env_id.clone(),
+        filter: PairFilter {
+            only_terminated,
+            max_pairs,
+        },
     };
     let t0 = std::time::Instant::now();
     let batch = prepare(&objects, &cfg, &|n| {
@@ -577,7 +591,7 @@ pub fn pairs(cmd: PairsCmd) -> anyhow::Result<()> {
     let added =
         rt.block_on(async { anyhow::Ok(catalog::add_batch(&store.write, &batch).await?) })?;
     println!(
-        "batch {}: {} pairs ({} repeats, {} gold) from {} trajectories{} in {:.1} s",
+        "batch {}: {} pairs ({} repeats, {} gold) from {} trajectories{}{} in {:.1} s",
         added.batch,
         added.pairs.len(),
         added.repeats.len(),
@@ -587,6 +601,11 @@ pub fn pairs(cmd: PairsCmd) -> anyhow::Result<()> {
             ", rendered"
         } else {
             ", not rendered"
+        },
+        if batch.not_added > 0 {
+            format!("; {} of the file's pairs not added", batch.not_added)
+        } else {
+            String::new()
         },
         t0.elapsed().as_secs_f64()
     );
