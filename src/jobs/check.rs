@@ -87,6 +87,7 @@ impl JobSpec {
             JobSpec::DpoSearch(s) => {
                 range("trials", s.space.trials, 1, 200)?;
                 range("epochs", s.epochs, 1, MAX_EPOCHS)?;
+                range("batch", s.batch, 1, MAX_BATCH)?;
                 range("eval_episodes", s.eval_episodes, 0, MAX_EPISODES)?;
                 range(
                     "final_eval_episodes",
@@ -104,6 +105,7 @@ impl JobSpec {
                 range("batch", a.batch, 1, MAX_PAIRS)?;
                 range("pool", a.pool, 1, MAX_PAIRS)?;
                 range("epochs", a.epochs, 1, MAX_EPOCHS)?;
+                range("dpo_batch", a.dpo_batch, 1, MAX_BATCH)?;
                 range("eval_episodes", a.eval_episodes, 0, MAX_EPISODES)?;
                 range(
                     "final_eval_episodes",
@@ -140,6 +142,12 @@ impl JobSpec {
                 "{what} {p:?} is a categorical policy for {} (discrete actions); DPO fine-tunes Gaussian policies (Box actions) only",
                 c.env_id
             )),
+            _ => Ok(()),
+        };
+        let grad_norm = |m: Option<f64>| match m {
+            Some(m) if !(m > 0.0 && m.is_finite()) => {
+                Err(format!("max_grad_norm must be > 0, got {m}"))
+            }
             _ => Ok(()),
         };
         match self {
@@ -202,11 +210,7 @@ impl JobSpec {
                 if !(0.0..1.0).contains(&c.val_frac) {
                     return Err(format!("val_frac must be in [0, 1), got {}", c.val_frac));
                 }
-                if let Some(m) = c.max_grad_norm
-                    && !(m > 0.0 && m.is_finite())
-                {
-                    return Err(format!("max_grad_norm must be > 0, got {m}"));
-                }
+                grad_norm(c.max_grad_norm)?;
                 if let Some(a) = d.min_agreement
                     && !(0.0..=1.0).contains(&a)
                 {
@@ -243,6 +247,7 @@ impl JobSpec {
             JobSpec::ActiveLearning(a) => {
                 exists("base checkpoint", &a.base)?;
                 gaussian("base checkpoint", &a.base)?;
+                grad_norm(a.max_grad_norm)?;
                 if a.strategies.is_empty() {
                     return Err(
                         "strategies must name at least one of random, gap, uncertainty".into(),
@@ -284,6 +289,7 @@ impl JobSpec {
             JobSpec::DpoSearch(s) => {
                 exists("base checkpoint", &s.base)?;
                 gaussian("base checkpoint", &s.base)?;
+                grad_norm(s.max_grad_norm)?;
                 s.space.check()
             }
             JobSpec::RenderPairs(_) => Ok(()),

@@ -253,6 +253,10 @@ pub struct DpoSearch {
     pub epochs: usize,
     pub loss: DpoLoss,
     pub length_norm: bool,
+    /// Pairs per optimizer step, as `train_dpo`'s.
+    pub batch: usize,
+    /// As `train_dpo`'s: the gradient's global norm clipped to this (none by default).
+    pub max_grad_norm: Option<f64>,
     /// Per-epoch evaluation episodes on the selection seeds.
     pub eval_episodes: usize,
     #[serde(flatten)]
@@ -273,6 +277,8 @@ impl Default for DpoSearch {
             epochs: d.epochs,
             loss: d.loss,
             length_norm: d.length_norm,
+            batch: d.batch,
+            max_grad_norm: d.max_grad_norm,
             eval_episodes: d.eval_episodes,
             final_eval: FinalEval::default(),
             seed: 0,
@@ -288,6 +294,8 @@ impl DpoSearch {
             loss: self.loss,
             length_norm: self.length_norm,
             epochs: self.epochs,
+            batch: self.batch,
+            max_grad_norm: self.max_grad_norm,
             eval_episodes: self.eval_episodes,
             seed: self.seed,
             ..DpoConfig::default()
@@ -350,6 +358,12 @@ pub struct ActiveLearning {
     pub beta: f64,
     pub lr: f64,
     pub epochs: usize,
+    /// Pairs per DPO optimizer step (`train_dpo`'s `batch`; `batch` here is the pairs added
+    /// per round).
+    pub dpo_batch: usize,
+    /// `train_dpo`'s `max_grad_norm`: the gradient's global norm clipped to this (none by
+    /// default).
+    pub max_grad_norm: Option<f64>,
     /// Per-epoch evaluation episodes (picks each run's kept epoch, on the selection seeds);
     /// fewer than a single DPO job's, as a job makes many runs.
     pub eval_episodes: usize,
@@ -380,6 +394,8 @@ impl Default for ActiveLearning {
             beta: d.beta,
             lr: d.lr,
             epochs: d.epochs,
+            dpo_batch: d.batch,
+            max_grad_norm: d.max_grad_norm,
             eval_episodes: 100,
             final_eval_episodes: 200,
             final_eval_seed: FinalEval::default().seed,
@@ -396,6 +412,8 @@ impl ActiveLearning {
             beta: self.beta,
             lr: self.lr,
             epochs: self.epochs,
+            batch: self.dpo_batch,
+            max_grad_norm: self.max_grad_norm,
             eval_episodes: self.eval_episodes,
             seed: self.seed,
             ..DpoConfig::default()
@@ -540,6 +558,25 @@ mod tests {
             defaults()["train_bc"]["window"],
             json!(BcConfig::default().window)
         );
+        // An active-learning job's runs train with its DPO settings, the rest train_dpo's.
+        let JobSpec::ActiveLearning(a) = JobSpec::parse(json!({"kind": "active_learning",
+            "params": {"base": "b", "dpo_batch": 8, "max_grad_norm": 1.0, "lr": 5e-5}}))
+        .unwrap() else {
+            panic!("not active_learning")
+        };
+        let c = a.dpo();
+        assert_eq!(
+            (c.batch, c.max_grad_norm, c.lr, c.beta),
+            (8, Some(1.0), 5e-5, d.beta)
+        );
+        assert_eq!(defaults()["active_learning"]["dpo_batch"], json!(d.batch));
+        let JobSpec::DpoSearch(s) = JobSpec::parse(json!({"kind": "dpo_search",
+            "params": {"base": "b", "batch": 8, "max_grad_norm": 1.0}}))
+        .unwrap() else {
+            panic!("not dpo_search")
+        };
+        let c = s.dpo();
+        assert_eq!((c.batch, c.max_grad_norm, c.lr), (8, Some(1.0), d.lr));
     }
 
     #[test]

@@ -104,6 +104,12 @@ async fn dpo_from_stored_preferences_is_trained_evaluated_and_tabled() {
         ),
         ("train_dpo", json!({"base": base, "lambda": -1.0}), "lambda"),
         ("train_dpo", json!({"base": base, "loss": "hinge"}), "hinge"),
+        (
+            "dpo_search",
+            json!({"base": base, "max_grad_norm": 0.0}),
+            "max_grad_norm",
+        ),
+        ("dpo_search", json!({"base": base, "batch": 0}), "batch"),
     ] {
         let (s, v) = api_post(b, "/api/v1/jobs", json!({"kind": kind, "params": params})).await;
         assert_eq!(s, 422, "{kind} {params}: {v}");
@@ -436,6 +442,11 @@ async fn dpo_from_stored_preferences_is_trained_evaluated_and_tabled() {
         ),
         (json!({"base": base, "strategies": ["largest"]}), "largest"),
         (json!({"base": base, "strategies": []}), "strategies"),
+        (json!({"base": base, "dpo_batch": 0}), "dpo_batch"),
+        (
+            json!({"base": base, "max_grad_norm": -1.0}),
+            "max_grad_norm",
+        ),
     ] {
         let (s, v) = api_post(
             b,
