@@ -264,10 +264,9 @@ def oracle_side(by_video, digest, name, url):
             f"{name}: the video at {url} (sha256 {digest}) matches no trajectory's video in "
             "/api/v1/trajectories"
         )
-    returns = {r for _, r in hits}
-    if len(returns) > 1:
-        raise SimError(f"{name}: video {digest} belongs to trajectories with different returns: {hits}")
-    # Identical videos with identical returns (never seen): any of them tells the same.
+    # One video of several trajectories: the same film (repeats, or a pair's two clips that
+    # render the same pixels). The labeler sees only the film, so any of them stands for it;
+    # where both sides show it the answer is a tie (`identical` in the log).
     return hits[0]
 
 
@@ -433,12 +432,16 @@ def main():
                     digest = hashlib.sha256(unpadded(body)).hexdigest()
                 sides[side] = oracle_side(by_video, digest, lab.name, url)
             (tl, rl), (tr, rr) = sides["left"], sides["right"]
+            # Two byte-identical videos (two clips that render the same): the labeler sees one
+            # film twice, a tie whichever trajectory is which, and the oracle cannot tell the
+            # sides apart either.
+            identical = tl == tr
             choice, ms, lapsed = decide(lab.rng, rl, rr, tau, a.lapse, a.left_bias)
             if lab.answer(asg["id"], choice, ms):
                 lab.log.append({
                     "assignment": asg["id"], "traj_left": tl, "traj_right": tr,
                     "ret_left": rl, "ret_right": rr, "choice": choice,
-                    "decision_ms": ms, "lapsed": lapsed,
+                    "decision_ms": ms, "lapsed": lapsed, "identical": identical,
                 })
 
     # The server's view of the same labels: per labeler, in label-id order = answer order.
@@ -458,7 +461,8 @@ def main():
         for s, e in zip(stored, lab.log):
             oracle_n += 1
             want = e["traj_left"] if e["choice"] == "left" else e["traj_right"]
-            if s["choice"] == e["choice"] and s["chosen_traj"] == want and s["decision_ms"] == e["decision_ms"]:
+            same_traj = s["chosen_traj"] == want or e["identical"]
+            if s["choice"] == e["choice"] and same_traj and s["decision_ms"] == e["decision_ms"]:
                 oracle_ok += 1
             elif len(mismatches) < 5:
                 mismatches.append(f"{lab.name}: stored {s}, simulated {e}")
@@ -493,7 +497,8 @@ def main():
         "calibration_pairs": len(gaps),
         "ready_pairs": len(shown),
         "lease_expired": sum(l.lease_expired for l in labelers),
-        "oracle_check": {"labels": oracle_n, "stored_as_simulated": oracle_ok, "problems": mismatches},
+        "oracle_check": {"labels": oracle_n, "stored_as_simulated": oracle_ok, "problems": mismatches,
+                         "identical_videos": sum(e["identical"] for l in labelers for e in l.log)},
         "server_stats": {
             "overall_synthetic_agreement": stats["quality"]["overall"]["synthetic_agreement"],
             "overall_left_rate": stats["quality"]["overall"]["left_rate"],

@@ -8,7 +8,9 @@
 //! Both trajectories of a pair start from the same state, so the window is the same stretch of
 //! time in both. It is drawn inside the shorter trajectory, so both clips have the window's
 //! length; where the shorter one has fewer steps than the window, the window starts at 0 and
-//! the shorter clip ends where its episode did (a fall is part of what is shown).
+//! the shorter clip ends where its episode did (a fall is part of what is shown). A branch
+//! pair's window starts at its branch and needs to fit only the longer trajectory: where a
+//! twin falls within it, its clip ends with the fall while the other's goes on.
 
 use serde::{Deserialize, Serialize};
 
@@ -36,9 +38,10 @@ impl SegmentSpec {
     /// The window `[start, end)` of a pair whose trajectories have `len_a` and `len_b` steps;
     /// `draw(n)` returns a uniform integer in `0..n` (the caller's seeded generator).
     /// `branch`: a branch pair's first sampled step (`noise_window[0]`). Without a fixed start
-    /// the clip then starts there (moved back where the window would not fit), since before
-    /// it both trajectories are one and the same episode: a clip drawn there would show two
-    /// identical films and count no step of the pair's difference.
+    /// the clip then starts there (moved back where the window would not fit the longer
+    /// trajectory; the shorter one's clip ends where its episode did), since before it both
+    /// trajectories are one and the same episode: a clip drawn there would show two identical
+    /// films and count no step of the pair's difference.
     pub fn window(
         &self,
         len_a: usize,
@@ -51,7 +54,13 @@ impl SegmentSpec {
         let room = shorter.saturating_sub(self.steps);
         let start = match (self.start, branch) {
             (Some(s), _) => s.min(room),
-            (None, Some(b)) => b.min(room),
+            // Moved back only as far as the longer trajectory needs: where a twin ends before
+            // the clip would, its clip ends with its episode, so the clips show the one
+            // falling and the other going on (a window kept inside the shorter one would end
+            // both at the fall and show mostly the steps they share).
+            (None, Some(b)) => b
+                .min(longer.saturating_sub(self.steps))
+                .min(shorter.saturating_sub(1)),
             (None, None) => draw(room + 1),
         };
         [start, (start + self.steps).min(longer)]
@@ -119,10 +128,27 @@ mod tests {
             random.window(100, 80, Some(30), |_| unreachable!()),
             [30, 55]
         );
+        // The branch's clip needs to fit only the longer trajectory: the shorter clip ends
+        // where its episode did (steps 70..80), the longer shows the window (70..95).
         assert_eq!(
             random.window(100, 80, Some(70), |_| unreachable!()),
-            [55, 80]
+            [70, 95]
         );
+        assert_eq!(shown([70, 95], 80), 70..80);
+        assert_eq!(
+            random.window(100, 80, Some(90), |_| unreachable!()),
+            [75, 100]
+        );
+        assert_eq!(
+            random.window(100, 100, Some(90), |_| unreachable!()),
+            [75, 100]
+        );
+        // A branch past the shorter one's end (not a real branch pair) still starts inside it.
+        assert_eq!(
+            random.window(100, 40, Some(60), |_| unreachable!()),
+            [39, 64]
+        );
+        check_window([39, 64], 100, 40).unwrap();
         assert_eq!(
             fixed.window(100, 100, Some(3), |_| unreachable!()),
             [70, 95]

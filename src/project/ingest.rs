@@ -193,10 +193,14 @@ pub fn prepare(
             .map(|p| {
                 // A branch pair's clip starts at its branch (`SegmentSpec::window`).
                 let drawn = |n| rng.random_range(0..n);
+                // A branch pair's twins share the window's start; its end is cut short in a
+                // twin that ended inside it.
                 let branch = p[0]
                     .noise_window
-                    .filter(|_| p[0].noise_window == p[1].noise_window);
-                s.window(p[0].len(), p[1].len(), branch.map(|w| w[0]), drawn)
+                    .zip(p[1].noise_window)
+                    .filter(|(a, b)| a[0] == b[0])
+                    .map(|(a, _)| a[0]);
+                s.window(p[0].len(), p[1].len(), branch, drawn)
             })
             .collect()
     });

@@ -296,3 +296,68 @@ async fn a_branch_pairs_clip_starts_at_its_branch() {
         assert_eq!(p["segment_end"], json!(want + 10), "pair {k}");
     }
 }
+
+#[tokio::test(flavor = "multi_thread")]
+async fn a_branch_pair_where_a_twin_falls_shows_the_fall_and_the_other_going_on() {
+    // A failure pair from the shipped Humanoid base (start 5,000,167, found by a search over
+    // starts): one twin falls inside the noise window, so its recorded window is cut short
+    // ([641, 659) against [641, 661)), and before a 30-step clip from the branch would end;
+    // the other stays up 16 steps longer.
+    let dir = tempfile::tempdir().unwrap();
+    let (rollouts, data) = (dir.path().join("h.jsonl"), dir.path().join("data"));
+    let base = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/humanoid-bc");
+    ok(pairlab(&[
+        "rollout",
+        "--env",
+        "Humanoid-v5",
+        "--policy",
+        base.to_str().unwrap(),
+        "--group",
+        "2",
+        "--episodes",
+        "2",
+        "--temperature",
+        "1.0",
+        "--branch",
+        "20",
+        "--branch-before-end",
+        "60",
+        "--seed",
+        "5000167",
+        "--out",
+        rollouts.to_str().unwrap(),
+    ]));
+    let t = pairlab::data::trajectory::read_jsonl(&rollouts).unwrap();
+    assert_eq!(
+        (t[0].noise_window, t[1].noise_window, t[0].len(), t[1].len()),
+        (Some([641, 661]), Some([641, 659]), 675, 659),
+        "not the pair this test is about"
+    );
+    ok(pairlab(&[
+        "pairs",
+        "add",
+        "--data",
+        data.to_str().unwrap(),
+        "--trajectories",
+        rollouts.to_str().unwrap(),
+        "--segment",
+        "30",
+        "--no-render",
+        "--repeat-fraction",
+        "0",
+    ]));
+    let server = start(&data, &[]);
+    let (_, pairs) = api_get(&server.base, "/api/v1/pairs").await;
+    let p = &pairs["items"][0];
+    // Both clips start at the branch: the fallen twin's ends with its fall at 659, the other's
+    // shows it going on to 671. (A window kept inside the shorter twin, [629, 659), would end
+    // both at the fall; one drawn anywhere because the recorded windows differ would mostly
+    // show the steps they share.)
+    assert_eq!(
+        (p["segment_start"].as_u64(), p["segment_end"].as_u64()),
+        (Some(641), Some(671)),
+        "{p}"
+    );
+    // The synthetic label compares the shown steps: the twin that stayed up wins.
+    assert_eq!(p["synthetic_chosen"], p["traj_a"], "{p}");
+}
