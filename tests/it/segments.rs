@@ -244,6 +244,32 @@ async fn a_segment_project_is_labeled_on_clips_of_the_shown_steps_exported_and_t
     }
 }
 
+/// The pairs of `rollouts` added to `data` as unrendered clips of `steps` steps, as the
+/// server lists them (the server stays up while the result lives).
+async fn segment_pairs(
+    data: &std::path::Path,
+    rollouts: &std::path::Path,
+    steps: usize,
+) -> (Server, Vec<Value>) {
+    ok(pairlab(&[
+        "pairs",
+        "add",
+        "--data",
+        data.to_str().unwrap(),
+        "--trajectories",
+        rollouts.to_str().unwrap(),
+        "--segment",
+        &steps.to_string(),
+        "--no-render",
+        "--repeat-fraction",
+        "0",
+    ]));
+    let server = start(data, &[]);
+    let (_, pairs) = api_get(&server.base, "/api/v1/pairs").await;
+    let pairs = pairs["items"].as_array().unwrap().clone();
+    (server, pairs)
+}
+
 #[tokio::test(flavor = "multi_thread")]
 async fn a_branch_pairs_clip_starts_at_its_branch() {
     let dir = tempfile::tempdir().unwrap();
@@ -271,22 +297,7 @@ async fn a_branch_pairs_clip_starts_at_its_branch() {
         .lines()
         .map(|l| serde_json::from_str(l).unwrap())
         .collect();
-    ok(pairlab(&[
-        "pairs",
-        "add",
-        "--data",
-        data.to_str().unwrap(),
-        "--trajectories",
-        rollouts.to_str().unwrap(),
-        "--segment",
-        "10",
-        "--no-render",
-        "--repeat-fraction",
-        "0",
-    ]));
-    let server = start(&data, &[]);
-    let (_, pairs) = api_get(&server.base, "/api/v1/pairs").await;
-    let pairs = pairs["items"].as_array().unwrap();
+    let (_server, pairs) = segment_pairs(&data, &rollouts, 10).await;
     assert_eq!(pairs.len(), 4);
     for (k, p) in pairs.iter().enumerate() {
         let branch = lines[2 * k]["noise_window"][0].as_u64().unwrap();
@@ -333,22 +344,8 @@ async fn a_branch_pair_where_a_twin_falls_shows_the_fall_and_the_other_going_on(
         (Some([641, 661]), Some([641, 659]), 675, 659),
         "not the pair this test is about"
     );
-    ok(pairlab(&[
-        "pairs",
-        "add",
-        "--data",
-        data.to_str().unwrap(),
-        "--trajectories",
-        rollouts.to_str().unwrap(),
-        "--segment",
-        "30",
-        "--no-render",
-        "--repeat-fraction",
-        "0",
-    ]));
-    let server = start(&data, &[]);
-    let (_, pairs) = api_get(&server.base, "/api/v1/pairs").await;
-    let p = &pairs["items"][0];
+    let (_server, pairs) = segment_pairs(&data, &rollouts, 30).await;
+    let p = &pairs[0];
     // Both clips start at the branch: the fallen twin's ends with its fall at 659, the other's
     // shows it going on to 671. (A window kept inside the shorter twin, [629, 659), would end
     // both at the fall; one drawn anywhere because the recorded windows differ would mostly
