@@ -1,6 +1,8 @@
 //! The checks a job passes before it is queued and again before it runs: every count in its
 //! range ([`limits`]), the memory and disk it plans against what the machine has free,
-//! settings that could only fail later, files that must exist.
+//! settings that could only fail later, files that must exist — and be regular files: a job
+//! that opens a FIFO or a device blocks in its read forever (and the server, when the check
+//! itself reads it), so every file a job reads is looked at (never opened) first.
 
 use std::path::Path;
 
@@ -15,8 +17,42 @@ impl JobSpec {
     /// its range ([`limits`]), the memory and disk a job plans against what `m` has free,
     /// settings that could only fail later, files that must exist.
     pub fn check(&self, m: &limits::Machine) -> Result<(), String> {
+        // First: the other checks read some of these files (a checkpoint's config).
+        self.inputs()?;
         self.bounds(m)?;
         self.settings()
+    }
+
+    /// Every input path that exists is what the job will read: a regular file where a file is
+    /// read, a directory whose files are regular where a directory is (a checkpoint, a Minari
+    /// dataset). Paths that do not exist are left to [`JobSpec::settings`], which names them.
+    fn inputs(&self) -> Result<(), String> {
+        match self {
+            JobSpec::GeneratePairs(g) => match &g.policy {
+                PolicyChoice::Checkpoint(p) => checkpoint_dir("policy checkpoint", p),
+                _ => Ok(()),
+            },
+            JobSpec::TrainDpo(d) => checkpoint_dir("base checkpoint", Path::new(&d.base)),
+            JobSpec::DpoSearch(s) => checkpoint_dir("base checkpoint", Path::new(&s.base)),
+            JobSpec::ActiveLearning(a) => checkpoint_dir("base checkpoint", Path::new(&a.base)),
+            JobSpec::TrainBc(b) => regular_file("demonstrations", Path::new(&b.data)),
+            JobSpec::Evaluate(e) => {
+                checkpoint_dir("checkpoint", Path::new(&e.checkpoint))?;
+                match &e.base {
+                    Some(b) => checkpoint_dir("base checkpoint", Path::new(b)),
+                    None => Ok(()),
+                }
+            }
+            JobSpec::ImportMinari(m) => {
+                let dir = Path::new(&m.dataset);
+                within_dir(
+                    "dataset",
+                    dir,
+                    &["data/metadata.json", "data/main_data.hdf5"],
+                )
+            }
+            JobSpec::TrainPpo(_) | JobSpec::TrainSac(_) | JobSpec::RenderPairs(_) => Ok(()),
+        }
     }
 
     /// Ranges and resource estimates ([`limits`]).
@@ -52,6 +88,7 @@ impl JobSpec {
             JobSpec::TrainBc(b) => {
                 range("epochs", b.bc.epochs, 1, MAX_EPOCHS)?;
                 range("batch", b.bc.batch, 1, MAX_BATCH)?;
+                limits::bc_network(&b.bc, m)?;
             }
             JobSpec::TrainPpo(p) => {
                 range("steps", p.ppo.steps, 1, MAX_STEPS)?;
@@ -60,6 +97,10 @@ impl JobSpec {
                 if let Ok(e) = EnvSpec::new(p.env).build() {
                     Estimate::ppo(p.ppo.n_envs, e.obs_dim(), e.action_space().dim())
                         .fits(&format!("train_ppo with {} envs", p.ppo.n_envs), m)?;
+                    let (obs, act) = (e.obs_dim(), e.action_space().dim());
+                    limits::ppo_networks(&p.ppo.hidden, obs, act, p.ppo.batch, m)?;
+                } else {
+                    limits::ppo_networks(&p.ppo.hidden, 1, 1, p.ppo.batch, m)?;
                 }
             }
             JobSpec::TrainSac(t) => {
@@ -79,6 +120,10 @@ impl JobSpec {
                         &format!("train_sac with a {}-transition buffer", t.sac.buffer_size),
                         m,
                     )?;
+                    let (obs, act) = (e.obs_dim(), e.action_space().dim());
+                    limits::sac_networks(&t.sac.hidden, obs, act, t.sac.batch, m)?;
+                } else {
+                    limits::sac_networks(&t.sac.hidden, 1, 1, t.sac.batch, m)?;
                 }
             }
             JobSpec::Evaluate(e) => range("episodes", e.episodes, 2, MAX_EPISODES)?,
@@ -294,5 +339,108 @@ impl JobSpec {
             }
             JobSpec::RenderPairs(_) => Ok(()),
         }
+    }
+}
+
+/// What `m` is, in words, when it is not a regular file or a directory.
+fn kind_of(m: &std::fs::Metadata) -> &'static str {
+    use std::os::unix::fs::FileTypeExt;
+    let t = m.file_type();
+    if t.is_fifo() {
+        "a FIFO (named pipe)"
+    } else if t.is_socket() {
+        "a socket"
+    } else if t.is_char_device() {
+        "a character device"
+    } else if t.is_block_device() {
+        "a block device"
+    } else if t.is_dir() {
+        "a directory"
+    } else if t.is_file() {
+        "a regular file"
+    } else {
+        "not a regular file"
+    }
+}
+
+/// `p`, if it exists, is a regular file (links followed): anything else — a FIFO, a device, a
+/// socket, a directory — is refused by name, without opening it (opening a FIFO blocks).
+fn regular_file(what: &str, p: &Path) -> Result<(), String> {
+    match std::fs::metadata(p) {
+        Ok(m) if !m.is_file() => Err(format!(
+            "{what} {p:?} is {}, not a regular file: a job reads only regular files",
+            kind_of(&m)
+        )),
+        _ => Ok(()),
+    }
+}
+
+/// `dir`, if it exists, is a directory, and each of `files` in it that exists is a regular file.
+fn within_dir(what: &str, dir: &Path, files: &[&str]) -> Result<(), String> {
+    match std::fs::metadata(dir) {
+        Ok(m) if !m.is_dir() => {
+            return Err(format!(
+                "{what} {dir:?} is {}, not a directory",
+                kind_of(&m)
+            ));
+        }
+        Ok(_) => {}
+        Err(_) => return Ok(()),
+    }
+    for f in files {
+        regular_file(&format!("{what}'s {f}"), &dir.join(f))?;
+    }
+    Ok(())
+}
+
+/// A policy checkpoint: a directory whose `config.json` and `model.safetensors` are regular
+/// files (where they exist; a missing one is the loader's to name).
+fn checkpoint_dir(what: &str, dir: &Path) -> Result<(), String> {
+    within_dir(what, dir, &["config.json", "model.safetensors"])
+}
+
+#[cfg(test)]
+mod input_tests {
+    use super::*;
+
+    /// A FIFO at `p` (mkfifo(1)).
+    fn fifo(p: &Path) {
+        let ok = std::process::Command::new("mkfifo")
+            .arg(p)
+            .status()
+            .expect("mkfifo")
+            .success();
+        assert!(ok, "mkfifo {p:?}");
+    }
+
+    #[test]
+    fn inputs_that_are_not_regular_files_are_refused_by_name_without_blocking() {
+        let dir = tempfile::tempdir().unwrap();
+        let pipe = dir.path().join("demos.jsonl");
+        fifo(&pipe);
+        let e = regular_file("demonstrations", &pipe).unwrap_err();
+        assert!(
+            e.contains("demos.jsonl") && e.contains("FIFO") && e.contains("not a regular file"),
+            "{e}"
+        );
+        let e = regular_file("demonstrations", dir.path()).unwrap_err();
+        assert!(e.contains("a directory, not a regular file"), "{e}");
+        let e = regular_file("demonstrations", Path::new("/dev/zero")).unwrap_err();
+        assert!(e.contains("character device"), "{e}");
+        assert!(regular_file("demonstrations", &dir.path().join("absent")).is_ok());
+
+        // A checkpoint whose config is a FIFO: refused before anything reads it.
+        let ck = dir.path().join("ck");
+        std::fs::create_dir(&ck).unwrap();
+        std::fs::write(ck.join("model.safetensors"), b"x").unwrap();
+        assert!(checkpoint_dir("base checkpoint", &ck).is_ok());
+        fifo(&ck.join("config.json"));
+        let e = checkpoint_dir("base checkpoint", &ck).unwrap_err();
+        assert!(
+            e.contains("base checkpoint's config.json") && e.contains("FIFO"),
+            "{e}"
+        );
+        let e = checkpoint_dir("checkpoint", &pipe).unwrap_err();
+        assert!(e.contains("not a directory"), "{e}");
     }
 }

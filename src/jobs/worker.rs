@@ -1,6 +1,9 @@
 //! The worker pool: `n` loops that claim queued jobs and run each in a supervised child
 //! process (or, with `--jobs-in-process`, on a blocking thread), in the server (`pairlab serve
 //! --workers N`) or as separate processes (`pairlab worker`) against the same database. Every few seconds a sweep marks running jobs whose worker is gone as failed.
+//! A supervisor ends a child that hangs: a stale heartbeat ([`HEARTBEAT_STALE`]) gets it killed
+//! and the job failed; a cancel it does not follow escalates to SIGTERM, then SIGKILL
+//! ([`CANCEL_GRACE`]).
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -136,8 +139,72 @@ async fn worker_loop(store: Store, objects: Objects, worker: String, runner: Run
     }
 }
 
-/// Runs claimed job `id` in a child process and waits for it; if the child ends without
-/// finishing the job, the job fails with how the child ended.
+/// A job's process whose heartbeat (it beats every 2 s while it runs, see [`execute`]) is older
+/// than this is hung — stopped (SIGSTOP), or its runtime wedged — and is killed (SIGKILL); the
+/// job fails with a message naming the stale heartbeat. `PAIRLAB_JOB_STALE_SECS` (seconds, in
+/// the environment of the process that supervises: the server or `pairlab worker`) overrides
+/// it.
+pub const HEARTBEAT_STALE: Duration = Duration::from_secs(30);
+
+/// After a cancel of a running job, the time its process has to stop by itself (it reads the
+/// cancel within 2 s), then again after SIGTERM before SIGKILL: a cancelled job always ends,
+/// recorded `cancelled`, within about twice this. `PAIRLAB_JOB_CANCEL_GRACE_SECS` overrides it.
+pub const CANCEL_GRACE: Duration = Duration::from_secs(10);
+
+/// How often a supervisor reads its job's row (state, cancel, heartbeat).
+const WATCH_EVERY: Duration = Duration::from_millis(500);
+
+/// `var` in seconds (a positive number), else `default`.
+fn env_secs(var: &str, default: Duration) -> Duration {
+    std::env::var(var)
+        .ok()
+        .and_then(|v| v.trim().parse::<f64>().ok())
+        .filter(|s| s.is_finite() && *s > 0.0)
+        .map(Duration::from_secs_f64)
+        .unwrap_or(default)
+}
+
+/// Sends `sig` to the job's process `pid`. The pid is still ours: the child is reaped only by
+/// the `wait` that ends the supervision, so it cannot have been reused.
+fn signal(pid: u32, sig: libc::c_int) {
+    // SAFETY: kill(2) takes plain integers and touches no memory of ours.
+    let r = unsafe { libc::kill(pid as libc::pid_t, sig) };
+    if r != 0 {
+        tracing::warn!(
+            pid,
+            sig,
+            "signalling a job's process: {}",
+            std::io::Error::last_os_error()
+        );
+    }
+}
+
+/// Why a supervisor ended its job's process.
+#[derive(Clone, Copy, Debug)]
+enum Ended {
+    /// Its heartbeat was `age_ms` old.
+    Stale { age_ms: i64 },
+    /// A cancel (or an end already recorded) that the process did not follow by itself:
+    /// SIGTERM, then SIGKILL.
+    Stopped,
+}
+
+/// Where a cancel's escalation is.
+#[derive(Default)]
+struct Escalation {
+    /// When the supervisor first saw the cancel (or the recorded end).
+    asked: Option<std::time::Instant>,
+    /// When it sent SIGTERM.
+    termed: Option<std::time::Instant>,
+    /// Whether what it follows is a cancel (not an end already recorded).
+    cancel: bool,
+}
+
+/// Runs claimed job `id` in a child process and waits for it, watching the job's row: a stale
+/// heartbeat ([`HEARTBEAT_STALE`]) kills the process and fails the job; a cancel the process
+/// does not follow within [`CANCEL_GRACE`] gets SIGTERM, then SIGKILL after another grace (a
+/// stopped process takes SIGKILL, not SIGTERM), and the job is recorded cancelled. If the child
+/// ends without finishing the job, the job fails with how the child ended.
 async fn supervise(
     store: &Store,
     id: i64,
@@ -145,6 +212,8 @@ async fn supervise(
     data: &std::path::Path,
     database: &str,
 ) {
+    let stale = env_secs("PAIRLAB_JOB_STALE_SECS", HEARTBEAT_STALE);
+    let grace = env_secs("PAIRLAB_JOB_CANCEL_GRACE_SECS", CANCEL_GRACE);
     let child = tokio::process::Command::new(exe)
         .arg("worker")
         .arg("--data")
@@ -157,10 +226,36 @@ async fn supervise(
         .stdout(std::process::Stdio::null())
         .kill_on_drop(true)
         .spawn();
+    let mut ended_by: Option<Ended> = None;
+    let mut escalation = Escalation::default();
     let ended = match child {
         Ok(mut c) => {
-            tracing::info!(job = id, pid = c.id(), "job process started");
-            match c.wait().await {
+            let pid = c.id().unwrap_or(0);
+            tracing::info!(job = id, pid, "job process started");
+            let mut watch = tokio::time::interval(WATCH_EVERY);
+            watch.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+            let status = loop {
+                tokio::select! {
+                    s = c.wait() => break s,
+                    _ = watch.tick() => {
+                        if pid == 0 || ended_by.is_some() {
+                            continue;
+                        }
+                        match db::liveness(&store.read, id).await {
+                            Ok(Some(l)) => {
+                                ended_by =
+                                    watch_once(store, id, pid, &l, stale, grace, &mut escalation)
+                                        .await;
+                            }
+                            Ok(None) => {}
+                            Err(e) => {
+                                tracing::warn!(job = id, "reading the job's heartbeat: {e}")
+                            }
+                        }
+                    }
+                }
+            };
+            match status {
                 Ok(s) if s.success() => None,
                 Ok(s) => Some(describe_exit(s)),
                 Err(e) => Some(format!("waiting for the job's process: {e}")),
@@ -171,21 +266,114 @@ async fn supervise(
             exe.display()
         )),
     };
-    let Some(reason) = ended else { return };
-    // The child may have recorded its end before it died; only a job still running fails.
+    let Some(exit) = ended else { return };
+    let (state, reason) = match ended_by {
+        Some(Ended::Stale { age_ms }) => (
+            JobState::Failed,
+            format!(
+                "the job's heartbeat was stale: none for {:.1} s (the limit is {:.1} s), so its process was stopped or hung; it was killed (SIGKILL)",
+                age_ms as f64 / 1000.0,
+                stale.as_secs_f64()
+            ),
+        ),
+        // A cancel that took SIGTERM (or then SIGKILL) to end.
+        _ if escalation.cancel && escalation.termed.is_some() => {
+            (JobState::Cancelled, "cancelled".to_string())
+        }
+        _ => (JobState::Failed, exit.clone()),
+    };
+    // The child may have recorded its end before it died; only a job still running ends here.
     match db::get(&store.read, id).await {
         Ok(Some(j)) if j.state == JobState::Running => {
-            tracing::warn!(job = id, "{reason}");
-            let _ = db::log(&store.write, id, &format!("failed: {reason}")).await;
+            if reason == exit {
+                tracing::warn!(job = id, "{reason}");
+            } else {
+                tracing::warn!(job = id, "{reason} ({exit})");
+            }
+            let line = if state == JobState::Cancelled {
+                format!(
+                    "cancelled: its process did not stop by itself within {:.1} s ({exit})",
+                    grace.as_secs_f64()
+                )
+            } else {
+                format!("failed: {reason}")
+            };
+            let _ = db::log(&store.write, id, &line).await;
             let metrics = j.metrics.clone().unwrap_or_else(|| json!({}));
-            if let Err(e) =
-                db::finish(&store.write, id, JobState::Failed, Some(&reason), &metrics).await
-            {
+            if let Err(e) = db::finish(&store.write, id, state, Some(&reason), &metrics).await {
                 tracing::error!(job = id, "recording the end of the job: {e}");
             }
         }
         Ok(_) => {}
         Err(e) => tracing::error!(job = id, "reading the job after its process ended: {e}"),
+    }
+}
+
+/// One look at the job's row `l` while its process `pid` runs: escalates a cancel (or an end
+/// already recorded that the process does not follow), or kills a process whose heartbeat is
+/// stale. Returns what it ended the process for, once it sent SIGKILL.
+async fn watch_once(
+    store: &Store,
+    id: i64,
+    pid: u32,
+    l: &db::Liveness,
+    stale: Duration,
+    grace: Duration,
+    esc: &mut Escalation,
+) -> Option<Ended> {
+    let stopping = l.cancel_requested || l.state != JobState::Running;
+    if stopping {
+        let Some(asked) = esc.asked else {
+            esc.asked = Some(std::time::Instant::now());
+            esc.cancel = l.cancel_requested && l.state == JobState::Running;
+            return None;
+        };
+        match esc.termed {
+            None if asked.elapsed() >= grace => {
+                tracing::warn!(
+                    job = id,
+                    pid,
+                    "the job's process did not stop within {grace:?}: SIGTERM"
+                );
+                let _ = db::log(
+                    &store.write,
+                    id,
+                    &format!(
+                        "its process did not stop within {:.1} s: SIGTERM",
+                        grace.as_secs_f64()
+                    ),
+                )
+                .await;
+                signal(pid, libc::SIGTERM);
+                esc.termed = Some(std::time::Instant::now());
+                None
+            }
+            Some(termed) if termed.elapsed() >= grace => {
+                tracing::warn!(
+                    job = id,
+                    pid,
+                    "the job's process did not end within {grace:?} of SIGTERM: SIGKILL"
+                );
+                signal(pid, libc::SIGKILL);
+                Some(Ended::Stopped)
+            }
+            _ => None,
+        }
+    } else {
+        // The claim set the first heartbeat; the process beats every 2 s from its start.
+        let age_ms = now_ms() - l.heartbeat_at.unwrap_or(0);
+        if age_ms > stale.as_millis() as i64 {
+            tracing::warn!(
+                job = id,
+                pid,
+                age_ms,
+                "the job's heartbeat is stale: SIGKILL"
+            );
+            signal(pid, libc::SIGKILL);
+            Some(Ended::Stale { age_ms })
+        } else {
+            None
+        }
     }
 }
 

@@ -1,11 +1,16 @@
 //! API tokens, labelers (invite links) and labeler sessions. Secrets are stored as SHA-256
 //! hashes only; a looked-up hash is compared again in constant time.
+//!
+//! Every write here is either one statement or a transaction begun `IMMEDIATE` (the write lock
+//! taken before the first read), and runs through [`retry_busy`]: taking access back must land
+//! while labelers keep the database busy, also from a second process (`pairlab labeler
+//! disable` beside the server).
 
 use serde::Serialize;
 use sqlx::SqlitePool;
 use subtle::ConstantTimeEq;
 
-use super::{StoreError, new_secret, now_ms, token_hash};
+use super::{StoreError, new_secret, now_ms, retry_busy, token_hash};
 
 /// What a token may do (`api_tokens.role`, TEXT with the serde spellings).
 #[derive(
@@ -53,19 +58,24 @@ async fn insert_token(
     token: &str,
     expires_at: Option<i64>,
 ) -> Result<(), StoreError> {
-    sqlx::query(
-        "INSERT INTO api_tokens (name, role, token_hash, created_at, expires_at) \
-         VALUES (?1, ?2, ?3, ?4, ?5) \
-         ON CONFLICT (token_hash) DO UPDATE SET revoked_at = NULL WHERE api_tokens.name = 'from config'",
-    )
-    .bind(name)
-    .bind(role)
-    .bind(token_hash(token))
-    .bind(now_ms())
-    .bind(expires_at)
-    .execute(pool)
-    .await?;
-    Ok(())
+    let hash = token_hash(token);
+    let hash = &hash;
+    retry_busy("recording a token", move || async move {
+        sqlx::query(
+            "INSERT INTO api_tokens (name, role, token_hash, created_at, expires_at) \
+             VALUES (?1, ?2, ?3, ?4, ?5) \
+             ON CONFLICT (token_hash) DO UPDATE SET revoked_at = NULL WHERE api_tokens.name = 'from config'",
+        )
+        .bind(name)
+        .bind(role)
+        .bind(hash)
+        .bind(now_ms())
+        .bind(expires_at)
+        .execute(pool)
+        .await?;
+        Ok(())
+    })
+    .await
 }
 
 /// `<data>/auth.epoch`: touched after every change that takes access back (a disabled
@@ -76,9 +86,22 @@ pub fn epoch_path(data: &std::path::Path) -> std::path::PathBuf {
     data.join("auth.epoch")
 }
 
-/// Marks an access change (see [`epoch_path`]): rewrites the file, which moves its mtime.
+/// Marks an access change (see [`epoch_path`]): rewrites the file, which moves its mtime —
+/// strictly: a filesystem stamps mtimes from a coarse clock (a few ms), so a change within
+/// the same tick as the one before (a labeler joining, then `labeler disable`) would leave the
+/// mtime as it was and a server's cache unaware; the mtime is then set past the old one.
 pub fn touch_epoch(data: &std::path::Path) -> std::io::Result<()> {
-    std::fs::write(epoch_path(data), now_ms().to_string())
+    let path = epoch_path(data);
+    let before = std::fs::metadata(&path).and_then(|m| m.modified()).ok();
+    std::fs::write(&path, now_ms().to_string())?;
+    let file = std::fs::File::options().write(true).open(&path)?;
+    let after = file.metadata()?.modified()?;
+    if let Some(before) = before
+        && after <= before
+    {
+        file.set_modified(before + std::time::Duration::from_micros(1))?;
+    }
+    Ok(())
 }
 
 /// The name of the token the server's `--admin-token` registers.
@@ -91,28 +114,36 @@ pub async fn retire_config_tokens(
     current: Option<&str>,
 ) -> Result<u64, StoreError> {
     let keep = current.map(token_hash).unwrap_or_default();
-    Ok(sqlx::query(
-        "UPDATE api_tokens SET revoked_at = ?1 \
-         WHERE name = ?2 AND revoked_at IS NULL AND token_hash != ?3",
-    )
-    .bind(now_ms())
-    .bind(CONFIG_TOKEN)
-    .bind(keep)
-    .execute(pool)
-    .await?
-    .rows_affected())
+    let keep = &keep;
+    retry_busy("retiring --admin-token tokens", move || async move {
+        Ok(sqlx::query(
+            "UPDATE api_tokens SET revoked_at = ?1 \
+             WHERE name = ?2 AND revoked_at IS NULL AND token_hash != ?3",
+        )
+        .bind(now_ms())
+        .bind(CONFIG_TOKEN)
+        .bind(keep)
+        .execute(pool)
+        .await?
+        .rows_affected())
+    })
+    .await
 }
 
 /// Revokes the live tokens named `name`; returns how many (0: none by that name).
+/// One statement: nothing read first.
 pub async fn revoke_token(pool: &SqlitePool, name: &str) -> Result<u64, StoreError> {
-    Ok(
-        sqlx::query("UPDATE api_tokens SET revoked_at = ?1 WHERE name = ?2 AND revoked_at IS NULL")
-            .bind(now_ms())
-            .bind(name)
-            .execute(pool)
-            .await?
-            .rows_affected(),
-    )
+    retry_busy(&format!("revoking token {name:?}"), move || async move {
+        Ok(sqlx::query(
+            "UPDATE api_tokens SET revoked_at = ?1 WHERE name = ?2 AND revoked_at IS NULL",
+        )
+        .bind(now_ms())
+        .bind(name)
+        .execute(pool)
+        .await?
+        .rows_affected())
+    })
+    .await
 }
 
 /// A token as listed (never its secret).
@@ -243,25 +274,29 @@ pub async fn create_labeler(
     let name = checked_name("a labeler's name", name)?;
     let invite = new_secret();
     let now = now_ms();
-    let id: Result<i64, sqlx::Error> = sqlx::query_scalar(
-        "INSERT INTO labelers (name, invite_hash, created_at, invite_expires_at, project_id) \
-         VALUES (?1, ?2, ?3, ?4, ?5) RETURNING id",
-    )
-    .bind(name)
-    .bind(token_hash(&invite))
-    .bind(now)
-    .bind(now + invite_ttl_ms)
-    .bind(project)
-    .fetch_one(pool)
-    .await;
-    let id = match id {
-        Err(sqlx::Error::Database(e)) if e.is_unique_violation() => {
-            return Err(StoreError::Invalid(format!(
-                "a labeler named {name:?} already exists"
-            )));
+    let hash = token_hash(&invite);
+    let hash = &hash;
+    // One statement: the unique name is the database's check, not a read before the write.
+    let id = retry_busy(&format!("creating labeler {name:?}"), move || async move {
+        let id: Result<i64, sqlx::Error> = sqlx::query_scalar(
+            "INSERT INTO labelers (name, invite_hash, created_at, invite_expires_at, project_id) \
+             VALUES (?1, ?2, ?3, ?4, ?5) RETURNING id",
+        )
+        .bind(name)
+        .bind(hash)
+        .bind(now)
+        .bind(now + invite_ttl_ms)
+        .bind(project)
+        .fetch_one(pool)
+        .await;
+        match id {
+            Err(sqlx::Error::Database(e)) if e.is_unique_violation() => Err(StoreError::Invalid(
+                format!("a labeler named {name:?} already exists"),
+            )),
+            r => Ok(r?),
         }
-        r => r?,
-    };
+    })
+    .await?;
     Ok(NewLabeler {
         labeler: Labeler {
             id,
@@ -310,7 +345,22 @@ pub async fn open_session(
     invite: &str,
     ttl_ms: i64,
 ) -> Result<Option<(String, Session)>, StoreError> {
+    retry_busy("opening a session", || {
+        open_session_once(pool, invite, ttl_ms)
+    })
+    .await
+}
+
+/// [`open_session`], one attempt: the labeler read and the session written in one
+/// `IMMEDIATE` transaction, so a labeler disabled meanwhile (by another process) never gets a
+/// session after the disable committed.
+async fn open_session_once(
+    pool: &SqlitePool,
+    invite: &str,
+    ttl_ms: i64,
+) -> Result<Option<(String, Session)>, StoreError> {
     let hash = token_hash(invite);
+    let mut tx = pool.begin_with("BEGIN IMMEDIATE").await?;
     let row: Option<Invited> = sqlx::query_as(
         "SELECT id, name, invite_hash, project_id FROM labelers WHERE invite_hash = ?1 \
          AND disabled_at IS NULL \
@@ -318,7 +368,7 @@ pub async fn open_session(
     )
     .bind(&hash)
     .bind(now_ms())
-    .fetch_optional(pool)
+    .fetch_optional(&mut *tx)
     .await?;
     let Some(r) = row else { return Ok(None) };
     if !bool::from(r.invite_hash.ct_eq(&hash)) {
@@ -334,13 +384,13 @@ pub async fn open_session(
     .bind(&csrf)
     .bind(now)
     .bind(now + ttl_ms)
-    .execute(pool)
+    .execute(&mut *tx)
     .await?;
     // Expired sessions go, and a labeler keeps only their newest few: following an invite
     // link over and over cannot grow the table.
     sqlx::query("DELETE FROM sessions WHERE expires_at <= ?1")
         .bind(now)
-        .execute(pool)
+        .execute(&mut *tx)
         .await?;
     sqlx::query(
         "DELETE FROM sessions WHERE labeler_id = ?1 AND token_hash NOT IN \
@@ -349,8 +399,9 @@ pub async fn open_session(
     )
     .bind(r.id)
     .bind(SESSIONS_PER_LABELER)
-    .execute(pool)
+    .execute(&mut *tx)
     .await?;
+    tx.commit().await?;
     Ok(Some((
         secret,
         Session {
@@ -365,8 +416,19 @@ pub async fn open_session(
 
 /// Disables the labeler named `name` and ends their sessions: their next request fails.
 /// Returns whether there was such a labeler (a disabled one is left as it is).
+///
+/// One `IMMEDIATE` transaction (the write lock before the read: a deferred one failed with
+/// `SQLITE_BUSY_SNAPSHOT` whenever a label was committed between its read and its write),
+/// retried while the database is busy ([`retry_busy`]).
 pub async fn disable_labeler(pool: &SqlitePool, name: &str) -> Result<bool, StoreError> {
-    let mut tx = pool.begin().await?;
+    retry_busy(&format!("disabling labeler {name:?}"), || {
+        disable_labeler_once(pool, name)
+    })
+    .await
+}
+
+async fn disable_labeler_once(pool: &SqlitePool, name: &str) -> Result<bool, StoreError> {
+    let mut tx = pool.begin_with("BEGIN IMMEDIATE").await?;
     let id: Option<i64> = sqlx::query_scalar("SELECT id FROM labelers WHERE name = ?1")
         .bind(name)
         .fetch_optional(&mut *tx)
@@ -393,16 +455,25 @@ pub async fn new_invite(
     ttl_ms: i64,
 ) -> Result<Option<String>, StoreError> {
     let invite = new_secret();
-    let n = sqlx::query(
-        "UPDATE labelers SET invite_hash = ?1, invite_expires_at = ?2, disabled_at = NULL \
-         WHERE name = ?3",
+    let hash = token_hash(&invite);
+    let hash = &hash;
+    // One statement: nothing read first.
+    let n = retry_busy(
+        &format!("a new invite for labeler {name:?}"),
+        move || async move {
+            Ok(sqlx::query(
+                "UPDATE labelers SET invite_hash = ?1, invite_expires_at = ?2, disabled_at = NULL \
+             WHERE name = ?3",
+            )
+            .bind(hash)
+            .bind(now_ms() + ttl_ms)
+            .bind(name)
+            .execute(pool)
+            .await?
+            .rows_affected())
+        },
     )
-    .bind(token_hash(&invite))
-    .bind(now_ms() + ttl_ms)
-    .bind(name)
-    .execute(pool)
-    .await?
-    .rows_affected();
+    .await?;
     Ok((n > 0).then_some(invite))
 }
 

@@ -192,6 +192,24 @@ pub async fn heartbeat(
     Ok(cancel.unwrap_or(true))
 }
 
+/// What a job's supervisor watches while its process runs: the state, whether a cancel was
+/// asked, and the last heartbeat (ms since the epoch; the claim counts as the first).
+#[derive(Clone, Copy, Debug, sqlx::FromRow)]
+pub struct Liveness {
+    pub state: JobState,
+    pub cancel_requested: bool,
+    pub heartbeat_at: Option<i64>,
+}
+
+pub async fn liveness(pool: &SqlitePool, id: i64) -> Result<Option<Liveness>, StoreError> {
+    Ok(
+        sqlx::query_as("SELECT state, cancel_requested, heartbeat_at FROM jobs WHERE id = ?1")
+            .bind(id)
+            .fetch_optional(pool)
+            .await?,
+    )
+}
+
 /// A running job's worker is alive.
 pub async fn beat(pool: &SqlitePool, id: i64) -> Result<(), StoreError> {
     sqlx::query("UPDATE jobs SET heartbeat_at = ?1 WHERE id = ?2 AND state = 'running'")

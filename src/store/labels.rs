@@ -147,10 +147,17 @@ pub enum LabelError {
     NothingToUndo { window_s: u64 },
     #[error("internal error: {0}")]
     Internal(String),
+    /// The database stayed locked by another process's writes (its `busy_timeout` ran out):
+    /// contention, answered 503 with `Retry-After`, not a failure of the server.
+    #[error("the database is busy with other writes ({0}); nothing was changed, try again")]
+    Busy(String),
 }
 
 impl From<sqlx::Error> for LabelError {
     fn from(e: sqlx::Error) -> Self {
+        if super::is_busy(&e) {
+            return LabelError::Busy(e.to_string());
+        }
         LabelError::Internal(e.to_string())
     }
 }

@@ -38,6 +38,10 @@ pub enum StoreError {
     Sql(#[from] sqlx::Error),
     #[error("the database writer has stopped")]
     WriterGone,
+    /// The database stayed locked by other writers through every retry ([`retry_busy`]):
+    /// contention, not a fault; the web layer answers 503 with `Retry-After`.
+    #[error("{0}")]
+    Busy(String),
     #[error("{0}")]
     Invalid(String),
 }
@@ -129,6 +133,69 @@ async fn checkpoints(pool: SqlitePool) {
             tracing::warn!("WAL checkpoint: {e}");
         }
     }
+}
+
+/// Whether `e` is SQLite's contention: `SQLITE_BUSY` (and `SQLITE_BUSY_SNAPSHOT`, a deferred
+/// transaction whose snapshot another writer moved past) or `SQLITE_LOCKED`, by the primary
+/// result code of the extended one sqlx reports.
+pub fn is_busy(e: &sqlx::Error) -> bool {
+    const SQLITE_BUSY: i64 = 5;
+    const SQLITE_LOCKED: i64 = 6;
+    match e {
+        sqlx::Error::Database(d) => d
+            .code()
+            .and_then(|c| c.parse::<i64>().ok())
+            .is_some_and(|c| matches!(c & 0xff, SQLITE_BUSY | SQLITE_LOCKED)),
+        _ => false,
+    }
+}
+
+impl StoreError {
+    /// Contention ([`StoreError::Busy`], or a busy error not yet retried).
+    pub fn is_busy(&self) -> bool {
+        match self {
+            StoreError::Busy(_) => true,
+            StoreError::Sql(e) => is_busy(e),
+            _ => false,
+        }
+    }
+}
+
+/// Attempts [`retry_busy`] makes in all.
+pub const BUSY_ATTEMPTS: u32 = 4;
+
+/// Runs `attempt` (one whole transaction, started with `BEGIN IMMEDIATE` when it reads before
+/// it writes) again while it fails with contention ([`is_busy`]), [`BUSY_ATTEMPTS`] times in
+/// all with a growing pause; then gives up with [`StoreError::Busy`] naming `what`.
+///
+/// Why both: each attempt already waits out a held lock (the connection's `busy_timeout`), but
+/// a deferred transaction that read first gets `SQLITE_BUSY_SNAPSHOT` at its first write with
+/// no wait at all, and a lock held past the timeout is still only contention. Every write
+/// that reads first therefore begins `IMMEDIATE` (it takes the write lock before reading, so
+/// its snapshot cannot go stale) and runs through here.
+pub async fn retry_busy<T, F, Fut>(what: &str, mut attempt: F) -> Result<T, StoreError>
+where
+    F: FnMut() -> Fut,
+    Fut: std::future::Future<Output = Result<T, StoreError>>,
+{
+    let mut pause = Duration::from_millis(50);
+    for n in 1..=BUSY_ATTEMPTS {
+        match attempt().await {
+            Err(e) if e.is_busy() => {
+                tracing::warn!(
+                    "{what}: the database is busy (attempt {n} of {BUSY_ATTEMPTS}): {e}"
+                );
+                if n < BUSY_ATTEMPTS {
+                    tokio::time::sleep(pause).await;
+                    pause *= 4;
+                }
+            }
+            r => return r,
+        }
+    }
+    Err(StoreError::Busy(format!(
+        "{what}: the database stayed busy with other writes through {BUSY_ATTEMPTS} attempts; nothing was changed, try again"
+    )))
 }
 
 /// Now, in Unix milliseconds.

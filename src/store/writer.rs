@@ -92,7 +92,10 @@ impl Done {
 
 impl LabelError {
     fn clone_msg(&self) -> LabelError {
-        LabelError::Internal(self.to_string())
+        match self {
+            LabelError::Busy(m) => LabelError::Busy(m.clone()),
+            e => LabelError::Internal(e.to_string()),
+        }
     }
 }
 
@@ -201,7 +204,12 @@ async fn run(
         let mut done = Vec::with_capacity(batch.len());
         let begun = sqlx::query("BEGIN IMMEDIATE").execute(&mut conn).await;
         if let Err(e) = begun {
-            let e = LabelError::Internal(format!("begin: {e}"));
+            // Another process holding the write lock past the busy timeout is contention.
+            let e = if super::is_busy(&e) {
+                LabelError::Busy(format!("begin: {e}"))
+            } else {
+                LabelError::Internal(format!("begin: {e}"))
+            };
             for cmd in batch.drain(..) {
                 placeholder(cmd).fail(&e).send();
             }
@@ -251,9 +259,11 @@ async fn run(
             };
             // A database error (not a refusal) poisons the batch: roll it all back.
             let internal = match &d {
-                Done::Lease(_, Err(e @ LabelError::Internal(_)))
-                | Done::Submit(_, Err(e @ LabelError::Internal(_)))
-                | Done::Undo(_, Err(e @ LabelError::Internal(_))) => Some(e.clone_msg()),
+                Done::Lease(_, Err(e @ (LabelError::Internal(_) | LabelError::Busy(_))))
+                | Done::Submit(_, Err(e @ (LabelError::Internal(_) | LabelError::Busy(_))))
+                | Done::Undo(_, Err(e @ (LabelError::Internal(_) | LabelError::Busy(_)))) => {
+                    Some(e.clone_msg())
+                }
                 _ => None,
             };
             if internal.is_some() {
@@ -268,7 +278,11 @@ async fn run(
         if let Some(e) = end {
             tracing::error!("writer commit/rollback failed: {e}");
             let _ = sqlx::query("ROLLBACK").execute(&mut conn).await;
-            failed = Some(LabelError::Internal(format!("commit: {e}")));
+            failed = Some(if super::is_busy(&e) {
+                LabelError::Busy(format!("commit: {e}"))
+            } else {
+                LabelError::Internal(format!("commit: {e}"))
+            });
         }
         tracing::debug!(
             requests = requests,

@@ -5,6 +5,9 @@
 //! (database paths, SQL, file names) is for the operator, not for whoever sent the request. The
 //! full cause chain goes to the log under a short random reference, and the client gets only
 //! `internal error (ref 3f9a01c2); the server log has the details`, which is enough to find it.
+//!
+//! Contention is not a failure: a database that stayed busy with other writes through the
+//! store's retries answers 503 `busy` with `Retry-After`, never 500.
 
 use axum::Json;
 use axum::extract::FromRequest;
@@ -105,9 +108,18 @@ impl IntoResponse for ApiError {
                 message: self.message,
             },
         };
-        (self.status, Json(body)).into_response()
+        let mut r = (self.status, Json(body)).into_response();
+        if self.status == StatusCode::SERVICE_UNAVAILABLE {
+            r.headers_mut()
+                .entry(axum::http::header::RETRY_AFTER)
+                .or_insert(axum::http::HeaderValue::from_static(RETRY_AFTER_SECS));
+        }
+        r
     }
 }
+
+/// What a 503 tells the client to wait before trying again, in seconds.
+pub const RETRY_AFTER_SECS: &str = "1";
 
 impl From<LabelError> for ApiError {
     fn from(e: LabelError) -> Self {
@@ -118,6 +130,7 @@ impl From<LabelError> for ApiError {
             LabelError::AlreadyAnswered { .. } => (StatusCode::CONFLICT, "already_answered"),
             LabelError::NothingToUndo { .. } => (StatusCode::CONFLICT, "nothing_to_undo"),
             LabelError::Internal(_) => return ApiError::internal(e),
+            LabelError::Busy(_) => (StatusCode::SERVICE_UNAVAILABLE, "busy"),
         };
         ApiError::new(status, code, e.to_string())
     }
@@ -127,6 +140,15 @@ impl From<StoreError> for ApiError {
     fn from(e: StoreError) -> Self {
         match e {
             StoreError::Invalid(m) => ApiError::bad_request(m),
+            e if e.is_busy() => {
+                tracing::warn!("answered 503: {e}");
+                let message = match e {
+                    StoreError::Busy(m) => m,
+                    _ => "the database is busy with other writes; nothing was changed, try again"
+                        .to_string(),
+                };
+                ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "busy", message)
+            }
             e => ApiError::internal(e),
         }
     }
@@ -178,6 +200,22 @@ mod tests {
         assert!(reference.len() == 8 && reference.chars().all(|c| c.is_ascii_hexdigit()));
         let again = ApiError::internal_message("x");
         assert_ne!(again.message, e.message, "a fresh reference each time");
+    }
+
+    #[test]
+    fn contention_is_a_503_with_retry_after() {
+        let e = ApiError::from(StoreError::Busy("disabling labeler \"ann\": busy".into()));
+        assert_eq!(
+            (e.status, e.code),
+            (StatusCode::SERVICE_UNAVAILABLE, "busy")
+        );
+        assert!(e.message.contains("disabling labeler"), "{}", e.message);
+        let r = e.into_response();
+        assert_eq!(r.status(), StatusCode::SERVICE_UNAVAILABLE);
+        assert_eq!(r.headers()["retry-after"], RETRY_AFTER_SECS);
+        // Any other store failure stays a 500 with only a reference.
+        let e = ApiError::from(StoreError::WriterGone);
+        assert_eq!(e.status, StatusCode::INTERNAL_SERVER_ERROR);
     }
 
     #[test]
