@@ -8,6 +8,7 @@
 
 mod cartpole;
 mod humanoid;
+pub mod mjcf;
 mod model_env;
 pub mod models;
 mod mujoco;
@@ -243,6 +244,10 @@ pub enum SimError {
     ModelFile { path: String, reason: String },
     #[error("{0}")]
     ModelExists(String),
+    /// A model refused before or while compiling: a file reference it may not make, a size
+    /// over a limit, a compile over its memory or time.
+    #[error("{0}")]
+    ModelRefused(String),
     #[error("{0}")]
     BadModelOptions(String),
     #[error("{env}: action has {got} components, the action space has {want}")]

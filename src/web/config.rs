@@ -174,6 +174,7 @@ impl ServeArgs {
             admin_token: a.admin_token.clone(),
             workers: a.workers.unwrap_or(1),
             jobs_in_process: a.jobs_in_process,
+            exe: std::env::current_exe().context("finding this binary (the model compiler)")?,
             secure_cookies: a.secure_cookies || file.secure_cookies.unwrap_or(false),
             conn: {
                 let d = ConnLimits::default();

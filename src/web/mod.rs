@@ -8,6 +8,7 @@ pub mod config;
 pub mod error;
 pub mod label;
 pub mod media;
+pub mod models;
 pub mod net;
 pub mod openapi;
 pub mod uploads;
@@ -53,6 +54,9 @@ pub struct ServerConfig {
     /// Session cookies carry `Secure` (set when the server is reached over TLS, e.g. behind
     /// a TLS-terminating proxy).
     pub secure_cookies: bool,
+    /// The `pairlab` binary: uploaded models are compiled in child processes of it
+    /// (`models compile-child`).
+    pub exe: PathBuf,
 }
 
 impl ServerConfig {
@@ -193,6 +197,7 @@ pub fn routes(limit: usize) -> OpenApiRouter<AppState> {
         .layer(RequestBodyLimitLayer::new(limit))
         // Added after the layers above: uploads have their own, larger limit.
         .merge(uploads::router())
+        .merge(models::router())
 }
 
 /// The application: every route, with the body-size limit.

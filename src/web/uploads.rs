@@ -27,7 +27,6 @@ pub fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new()
         .routes(routes!(trajectories))
         .routes(routes!(checkpoint))
-        .routes(routes!(list_models, model))
         .layer(DefaultBodyLimit::max(MAX_UPLOAD))
         .layer(RequestBodyLimitLayer::new(MAX_UPLOAD))
 }
@@ -203,96 +202,4 @@ async fn checkpoint(
             env_id: Some(env),
         }),
     ))
-}
-
-/// A model's name and how pairlab's own rollouts of it run (defaults as `pairlab models add`).
-#[derive(Deserialize, IntoParams)]
-#[serde(deny_unknown_fields)]
-#[into_params(parameter_in = Query)]
-struct ModelParams {
-    /// The name its trajectories give as `env_id`: 1 to 64 of A-Z a-z 0-9 . _ - (starting
-    /// with a letter or digit; not a built-in env's or Gymnasium model's name).
-    name: String,
-    /// MuJoCo steps per env step (default 5).
-    #[serde(default)]
-    frame_skip: Option<usize>,
-    /// Env steps per episode (default 200).
-    #[serde(default)]
-    max_steps: Option<usize>,
-    /// Reset noise s: qpos0 + U(-s, s), velocities U(-s, s) (default 0.01).
-    #[serde(default)]
-    reset_noise: Option<f64>,
-}
-
-/// Register a MuJoCo model from a self-contained MJCF document (the raw body; a model with
-/// mesh or texture files is registered with `pairlab models add`, which compiles them in).
-#[utoipa::path(
-    post,
-    path = "/api/v1/models",
-    tag = "uploads",
-    security(("bearer" = [])),
-    params(ModelParams),
-    request_body(content = inline(super::openapi::Binary), content_type = "application/octet-stream", description = "an MJCF document (UTF-8 text, whatever the Content-Type)"),
-    responses(
-        (status = 201, description = "compiled, stored in the data dir and usable at once", body = crate::sim::models::ModelInfo),
-        (status = "4XX", description = "refused (a taken or built-in name, MuJoCo's compile error, no actuators, a bad option): the error names the problem", body = ErrorBody),
-        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
-    )
-)]
-async fn model(
-    State(state): State<AppState>,
-    _: ApiAdmin,
-    Params(q): Params<ModelParams>,
-    body: axum::body::Bytes,
-) -> Result<(StatusCode, Json<crate::sim::models::ModelInfo>), ApiError> {
-    use crate::sim::{SimError, models};
-    let xml = String::from_utf8(body.to_vec())
-        .map_err(|_| bad("the MJCF document is not UTF-8 text".into()))?;
-    let d = models::ModelMeta::default();
-    let meta = models::ModelMeta {
-        frame_skip: q.frame_skip.unwrap_or(d.frame_skip),
-        max_steps: q.max_steps.unwrap_or(d.max_steps),
-        reset_noise: q.reset_noise.unwrap_or(d.reset_noise),
-        ..d
-    };
-    let data = state.config.data.clone();
-    let info = tokio::task::spawn_blocking(move || {
-        models::add(&data, &q.name, models::ModelSource::Xml(&xml), meta)
-    })
-    .await
-    .map_err(ApiError::internal)?
-    .map_err(|e| match e {
-        SimError::ModelExists(m) => ApiError::new(StatusCode::CONFLICT, "exists", m),
-        SimError::ModelFile { .. } | SimError::BadModelOptions(_) => bad(e.to_string()),
-        e => ApiError::internal(e),
-    })?;
-    Ok((StatusCode::CREATED, Json(info)))
-}
-
-/// The models trajectories may name besides the native envs: Gymnasium's (built in) and the
-/// data dir's.
-#[utoipa::path(
-    get,
-    path = "/api/v1/models",
-    tag = "uploads",
-    security(("bearer" = [])),
-    responses(
-        (status = 200, description = "every model", body = Vec<crate::sim::models::ModelInfo>),
-        (status = "4XX", description = "refused: the error names the problem", body = ErrorBody),
-        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
-    )
-)]
-async fn list_models(
-    State(state): State<AppState>,
-    _: super::auth::ApiReader,
-) -> Result<Json<Vec<crate::sim::models::ModelInfo>>, ApiError> {
-    let data = state.config.data.clone();
-    let list = tokio::task::spawn_blocking(move || {
-        crate::sim::models::use_data_dir(&data);
-        crate::sim::models::list()
-    })
-    .await
-    .map_err(ApiError::internal)?
-    .map_err(ApiError::internal)?;
-    Ok(Json(list))
 }

@@ -6,6 +6,7 @@ mod browser_label;
 mod common;
 mod data_files;
 mod hardening;
+mod hostile_models;
 mod hung_jobs;
 mod job_limits;
 mod jobs;

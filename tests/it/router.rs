@@ -50,6 +50,7 @@ impl TestApp {
             jobs_in_process: true,
             conn: Default::default(),
             secure_cookies: false,
+            exe: env!("CARGO_BIN_EXE_pairlab").into(),
         };
         let p = web::prepare(config).await.unwrap();
         TestApp {

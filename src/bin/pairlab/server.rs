@@ -206,6 +206,17 @@ pub enum ModelsCmd {
         #[command(flatten)]
         options: ModelOptions,
     },
+    /// Compile a staged model under the limits its parent set (run by `models add` and the
+    /// server, never by hand).
+    #[command(hide = true)]
+    CompileChild {
+        /// The staging directory: `source.xml` in, `model.mjb` out.
+        #[arg(long)]
+        dir: PathBuf,
+        /// The MJCF file of a command-line model (compiled where it lies).
+        #[arg(long)]
+        file: Option<PathBuf>,
+    },
     /// List the models: Gymnasium's (built in) and the data dir's.
     List {
         #[command(flatten)]
@@ -252,11 +263,14 @@ pub fn models(cmd: ModelsCmd) -> anyhow::Result<()> {
         } => {
             let (data, _) = project.resolve(&project.file()?);
             Objects::open(&data).with_context(|| format!("data dir {}", data.display()))?;
+            let exe =
+                std::env::current_exe().context("finding this binary (the model compiler)")?;
             let i = models::add(
                 &data,
                 &name,
                 models::ModelSource::File(&file),
                 options.meta(),
+                models::Compiler::Child(&exe),
             )?;
             crate::say!(
                 "model {}: nq {}, nv {}, {} actuators, observation {} (qpos, qvel), {} steps of {} s",
@@ -268,6 +282,23 @@ pub fn models(cmd: ModelsCmd) -> anyhow::Result<()> {
                 i.max_steps,
                 i.dt
             );
+        }
+        ModelsCmd::CompileChild { dir, file } => {
+            let limits = pairlab::sim::mjcf::Limits::from_env()?;
+            if let Err(e) = models::compile_child(&dir, file.as_deref(), &limits) {
+                let (code, msg) = match e {
+                    pairlab::sim::SimError::ModelFile { reason, .. } => {
+                        (models::CHILD_COMPILE_ERROR, reason)
+                    }
+                    e => (models::CHILD_REFUSED, e.to_string()),
+                };
+                // The message goes to the staging directory (stderr also carries MuJoCo's
+                // warnings); the exit status says which kind it is.
+                if std::fs::write(dir.join(models::CHILD_ERROR_FILE), &msg).is_err() {
+                    eprint!("{msg}");
+                }
+                std::process::exit(code);
+            }
         }
         ModelsCmd::List { project, json } => {
             project.resolve(&project.file()?);
