@@ -640,7 +640,7 @@ impl EpisodeReader<'_> {
             noise_window: None,
             noise_cost: None,
         };
-        traj.validate()
+        traj.admit()
             .map_err(|e| self.err(ep, format!("not a valid trajectory: {e}")))?;
         Ok(traj)
     }

@@ -242,8 +242,15 @@ impl Trajectory {
         {
             return Err(TrajectoryError::NoiseCost(c));
         }
+        if let Some(t) = self.temperature
+            && !(t.is_finite() && t >= 0.0)
+        {
+            return Err(TrajectoryError::Temperature(t));
+        }
         // Every number finite: a NaN or an infinity would poison training and statistics.
-        finite("observations", self.observations.iter().map(Vec::as_slice))?;
+        // Observations are read as f32 by every network (and rewards summed over any window of
+        // steps), so they must be finite as f32 too: 1e39 is a finite f64 but an f32 infinity.
+        finite_f32("observations", self.observations.iter().map(Vec::as_slice))?;
         finite("qpos0", [self.qpos0.as_slice()])?;
         finite("qvel0", [self.qvel0.as_slice()])?;
         finite("qpos", self.qpos.iter().map(Vec::as_slice))?;
@@ -271,7 +278,39 @@ impl Trajectory {
                 });
             }
         }
+        // The return (what synthetic labels, the catalog and the results compare), then every
+        // reward within f32's range, which keeps the sum over any window of steps (a segment's)
+        // finite as well.
+        let sum = |what: String, values: &[f64]| {
+            let s: f64 = values.iter().sum();
+            if s.is_finite() {
+                Ok(())
+            } else {
+                Err(TrajectoryError::NotFiniteSum { what, sum: s })
+            }
+        };
+        sum("rewards".into(), &self.rewards)?;
+        for (name, values) in &self.reward_terms {
+            sum(format!("reward_terms.{name}"), values)?;
+        }
+        finite_f32("rewards", self.rewards.chunks(1))?;
+        for (name, values) in &self.reward_terms {
+            finite_f32(&format!("reward_terms.{name}"), values.chunks(1))?;
+        }
         Ok(())
+    }
+
+    /// The check at every entry of trajectories into pairlab (an upload, `pairs add`, a job's
+    /// data, a Minari import): [`Trajectory::validate`], and an env this process knows: a
+    /// native env, one of Gymnasium's models or a model registered in a data dir in use
+    /// ([`crate::sim::models::use_data_dir`]). Reading a file (`validate` alone) accepts any
+    /// model name, so that what needs only the arrays can read a model's trajectories
+    /// anywhere; what enters a project must name a model it can render and roll out.
+    pub fn admit(&self) -> Result<(), TrajectoryError> {
+        if self.env_id.model().is_some() {
+            self.spec().dims()?;
+        }
+        self.validate()
     }
 }
 
@@ -356,6 +395,19 @@ pub enum TrajectoryError {
         col: usize,
         value: f64,
     },
+    #[error(
+        "{what}[{row}][{col}] is {value:e}, beyond float32's range (±3.4e38): training reads it as f32"
+    )]
+    BeyondF32 {
+        what: String,
+        row: usize,
+        col: usize,
+        value: f64,
+    },
+    #[error("{what} sum to {sum}: a return must be a finite number")]
+    NotFiniteSum { what: String, sum: f64 },
+    #[error("temperature must be a finite number >= 0, got {0}")]
+    Temperature(f32),
 }
 
 /// The first non-finite value of `rows`, as an error naming where it is.
@@ -374,6 +426,38 @@ fn finite<'a, T: Copy + Into<f64> + 'a>(
                 row,
                 col,
                 value: (*v).into(),
+            });
+        }
+    }
+    Ok(())
+}
+
+/// The first value of `rows` that is not finite as f32 (NaN, infinite, or beyond ±3.4e38).
+fn finite_f32<'a>(
+    what: &str,
+    rows: impl IntoIterator<Item = &'a [f64]>,
+) -> Result<(), TrajectoryError> {
+    for (row, r) in rows.into_iter().enumerate() {
+        if let Some((col, &value)) = r
+            .iter()
+            .enumerate()
+            .find(|(_, v)| !(**v as f32).is_finite())
+        {
+            let (what, value) = (what.to_string(), value);
+            return Err(if value.is_finite() {
+                TrajectoryError::BeyondF32 {
+                    what,
+                    row,
+                    col,
+                    value,
+                }
+            } else {
+                TrajectoryError::NotFinite {
+                    what,
+                    row,
+                    col,
+                    value,
+                }
             });
         }
     }
@@ -980,12 +1064,75 @@ mod tests {
         }
     }
 
+    /// Issue 31: numbers the code cannot use (beyond f32 where networks read f32, a return that
+    /// overflows) and unknown envs are refused, each naming where it is.
+    #[test]
+    fn values_beyond_f32_returns_that_overflow_and_unknown_envs_are_refused() {
+        let refused = |t: &Trajectory| t.validate().unwrap_err().to_string();
+        let mut t = tiny();
+        t.observations[1][2] = 1e39;
+        assert_eq!(
+            refused(&t),
+            "observations[1][2] is 1e39, beyond float32's range (±3.4e38): training reads it as f32"
+        );
+        t.observations[1][2] = 1e300;
+        assert!(refused(&t).starts_with("observations[1][2] is 1e300, beyond"));
+        t.observations[1][2] = f32::MAX as f64;
+        t.validate().unwrap();
+
+        let mut t = tiny();
+        t.actions = Actions::Discrete(vec![1, 0]);
+        t.observations.push(vec![0.0; 4]);
+        t.qpos.push(vec![0.0; 2]);
+        t.qvel.push(vec![0.0; 2]);
+        t.rewards = vec![1.7e308, 1.7e308];
+        assert_eq!(
+            refused(&t),
+            "rewards sum to inf: a return must be a finite number"
+        );
+        t.rewards = vec![1e300, -1e300];
+        assert!(refused(&t).starts_with("rewards[0][0] is 1e300, beyond float32's range"));
+        t.rewards = vec![1.0, 1.0];
+        t.reward_terms
+            .insert("reward_ctrl".into(), vec![-1.7e308, -1.7e308]);
+        assert_eq!(
+            refused(&t),
+            "reward_terms.reward_ctrl sum to -inf: a return must be a finite number"
+        );
+        t.reward_terms.clear();
+        t.temperature = Some(f32::NAN);
+        assert!(refused(&t).starts_with("temperature must be"));
+        t.temperature = None;
+        t.admit().unwrap();
+
+        // An env nobody registered: read from a file it is a model's name (the arrays are
+        // usable), at an entry it is refused, naming the known ones.
+        let mut t = tiny();
+        t.env_id = "No-such-env-v0".parse().unwrap();
+        t.actions = Actions::Box(vec![vec![0.0]]);
+        t.rewards.clear();
+        t.validate().unwrap();
+        let e = t.admit().unwrap_err().to_string();
+        assert!(
+            e.contains("no env or model named \"No-such-env-v0\"") && e.contains("Pusher-v5"),
+            "{e}"
+        );
+        // One of Gymnasium's models is known everywhere.
+        let mut r = tiny();
+        r.env_id = "Reacher-v5".parse().unwrap();
+        assert!(!matches!(
+            r.admit(),
+            Err(TrajectoryError::Sim(SimError::UnknownModel { .. }))
+        ));
+    }
+
     #[test]
     fn write_then_read_round_trips_exactly() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("t.jsonl");
         let mut t = tiny();
-        t.observations[1] = vec![0.1 + 0.2, -1e-300, 1.0 / 3.0, f64::MAX];
+        t.observations[1] = vec![0.1 + 0.2, -1e-300, 1.0 / 3.0, f32::MAX as f64];
+        t.qpos[1] = vec![f64::MAX, -f64::MAX];
         let mut w = JsonlWriter::create(&path).unwrap();
         w.write(&t).unwrap();
         w.write(&tiny()).unwrap();

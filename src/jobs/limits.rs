@@ -10,8 +10,11 @@ use crate::sim::EnvId;
 /// What this machine has, read when a job is queued or starts.
 #[derive(Clone, Copy, Debug)]
 pub struct Machine {
-    /// `MemAvailable` of /proc/meminfo.
+    /// `MemAvailable` of /proc/meminfo, or what the process's memory cgroup still allows where
+    /// that is less ([`cgroup_available`]).
     pub mem_available: u64,
+    /// `mem_available` is the memory cgroup's figure (not the host's).
+    pub mem_cgroup: bool,
     /// Free bytes on the data dir's file system (for unprivileged users).
     pub disk_free: u64,
     pub cores: usize,
@@ -30,6 +33,12 @@ impl Machine {
                     .and_then(|kb| kb.parse::<u64>().ok())
             })
             .map(|kb| kb * 1024);
+        let cgroup = std::fs::read_to_string("/proc/self/cgroup")
+            .ok()
+            .zip(std::fs::read_to_string("/proc/self/mountinfo").ok())
+            .and_then(|(c, m)| cgroup_available(&c, &m));
+        let mem_cgroup = cgroup.is_some_and(|c| mem_available.is_none_or(|m| c < m));
+        let mem_available = if mem_cgroup { cgroup } else { mem_available };
         let disk_free = disk_free(data);
         if mem_available.is_none() || disk_free.is_none() {
             tracing::warn!(
@@ -38,6 +47,7 @@ impl Machine {
         }
         Machine {
             mem_available: mem_available.unwrap_or(u64::MAX),
+            mem_cgroup,
             disk_free: disk_free.unwrap_or(u64::MAX),
             cores: std::thread::available_parallelism().map_or(1, |n| n.get()),
         }
@@ -47,10 +57,101 @@ impl Machine {
     pub fn unlimited() -> Machine {
         Machine {
             mem_available: u64::MAX,
+            mem_cgroup: false,
             disk_free: u64::MAX,
             cores: 1,
         }
     }
+}
+
+/// What the memory cgroups this process lives in still allow it: the least `limit - working
+/// set` over its cgroup and every ancestor that has a limit (cgroup v2: `memory.max` and
+/// `memory.current`; v1: `memory.limit_in_bytes` and `memory.usage_in_bytes`), the working set
+/// being the usage less the inactive page cache the kernel reclaims first (`inactive_file` of
+/// `memory.stat`, as the kubelet counts it). `None` where no cgroup has a limit. `cgroups` is
+/// /proc/self/cgroup, `mountinfo` /proc/self/mountinfo (where the hierarchies are mounted).
+pub fn cgroup_available(cgroups: &str, mountinfo: &str) -> Option<u64> {
+    let mut least: Option<u64> = None;
+    for line in cgroups.lines() {
+        let mut parts = line.splitn(3, ':');
+        let (Some(_), Some(controllers), Some(path)) = (parts.next(), parts.next(), parts.next())
+        else {
+            continue;
+        };
+        let v2 = controllers.is_empty();
+        if !v2 && !controllers.split(',').any(|c| c == "memory") {
+            continue;
+        }
+        let Some((root, mount)) = cgroup_mount(mountinfo, v2) else {
+            continue;
+        };
+        // The cgroup's path is from the hierarchy's root; the mount may show a part of it.
+        let rel = path
+            .strip_prefix(root)
+            .unwrap_or(if root == "/" { path } else { "" });
+        let mount = Path::new(mount);
+        let mut dir = mount.join(rel.trim_start_matches('/'));
+        loop {
+            if let Some(free) = cgroup_free(&dir, v2) {
+                least = Some(least.map_or(free, |l| l.min(free)));
+            }
+            if dir == mount || !dir.pop() || !dir.starts_with(mount) {
+                break;
+            }
+        }
+    }
+    least
+}
+
+/// The root and mount point of the cgroup v2 hierarchy (`v2`) or v1's memory hierarchy.
+fn cgroup_mount(mountinfo: &str, v2: bool) -> Option<(&str, &str)> {
+    mountinfo.lines().find_map(|l| {
+        let (mount, fs) = l.split_once(" - ")?;
+        let mut f = fs.split_whitespace();
+        let (fstype, _source, options) = (f.next()?, f.next()?, f.next().unwrap_or(""));
+        let ours = if v2 {
+            fstype == "cgroup2"
+        } else {
+            fstype == "cgroup" && options.split(',').any(|o| o == "memory")
+        };
+        let mut m = mount.split_whitespace();
+        let (root, point) = (m.nth(3)?, m.next()?);
+        ours.then_some((root, point))
+    })
+}
+
+/// `limit - working set` of one cgroup directory; `None` without a limit there.
+fn cgroup_free(dir: &Path, v2: bool) -> Option<u64> {
+    let read = |f: &str| std::fs::read_to_string(dir.join(f)).ok();
+    let number = |f: &str| read(f)?.trim().parse::<u64>().ok();
+    let (limit, usage, inactive) = if v2 {
+        (
+            number("memory.max")?,
+            number("memory.current")?,
+            "inactive_file",
+        )
+    } else {
+        (
+            number("memory.limit_in_bytes")?,
+            number("memory.usage_in_bytes")?,
+            "total_inactive_file",
+        )
+    };
+    // v1 says "no limit" with a huge page-aligned number (2^63 - 4096).
+    if limit >= 1 << 62 {
+        return None;
+    }
+    let cache = read("memory.stat")
+        .and_then(|s| {
+            s.lines().find_map(|l| {
+                let (k, v) = l.split_once(' ')?;
+                (k == inactive)
+                    .then(|| v.trim().parse::<u64>().ok())
+                    .flatten()
+            })
+        })
+        .unwrap_or(0);
+    Some(limit.saturating_sub(usage.saturating_sub(cache)))
 }
 
 fn disk_free(path: &Path) -> Option<u64> {
@@ -84,6 +185,123 @@ pub const MAX_STEPS: usize = 1_000_000_000;
 pub const MAX_PAIRS: usize = 1_000_000;
 /// Rounds of an iterative active-learning job.
 pub const MAX_ROUNDS: usize = 1_000;
+/// Units of one hidden layer (a GRU's state included): 65,536 square is already 4.3 billion
+/// weights (69 GB with gradients and Adam's moments); the memory estimate below then holds
+/// every network to what the machine has.
+pub const MAX_HIDDEN: usize = 65_536;
+
+/// Weights and biases of a fully connected network through `layers` (input, hidden layers,
+/// output).
+pub fn mlp_params(layers: &[usize]) -> u64 {
+    layers.windows(2).fold(0u64, |n, w| {
+        n.saturating_add((w[0] as u64).saturating_mul(w[1] as u64 + 1))
+    })
+}
+
+/// Weights and biases of a GRU of `hidden` units over `input` inputs (three gates, each with
+/// input and recurrent weights and two biases).
+pub fn gru_params(input: usize, hidden: usize) -> u64 {
+    let (i, h) = (input as u64, hidden as u64);
+    i.saturating_add(h)
+        .saturating_add(2)
+        .saturating_mul(h)
+        .saturating_mul(3)
+}
+
+/// Every width of `hidden` in `1..=MAX_HIDDEN`, or the refusal naming `name`.
+pub fn hidden(name: &str, hidden: &[usize]) -> Result<(), String> {
+    if hidden.is_empty() {
+        return Err(format!("{name} needs at least one layer"));
+    }
+    for &h in hidden {
+        range(name, h, 1, MAX_HIDDEN)?;
+    }
+    Ok(())
+}
+
+/// The network of a `train_bc` job: its sizes in range, and what training it holds against
+/// `m`. The data's observation and action widths are not known before the job reads its file;
+/// the hidden layers, which dominate, are.
+pub fn bc_network(c: &crate::learn::bc::BcConfig, m: &Machine) -> Result<(), String> {
+    use crate::learn::bc::BcArch;
+    let (params, units, rows, sizes) = match c.arch {
+        BcArch::Mlp => {
+            hidden("hidden", &c.hidden)?;
+            let layers: Vec<usize> = [1].iter().chain(&c.hidden).chain(&[1]).copied().collect();
+            let units = c.hidden.iter().map(|&h| h as u64).sum::<u64>();
+            let rows = c.batch.saturating_mul(c.window) as u64;
+            (
+                mlp_params(&layers),
+                units,
+                rows,
+                format!("hidden {:?}", c.hidden),
+            )
+        }
+        BcArch::Gru => {
+            hidden("gru_hidden", &[c.gru_hidden])?;
+            let rows = c.batch.saturating_mul(c.window.saturating_add(c.burn_in)) as u64;
+            let params = gru_params(1, c.gru_hidden).saturating_add(mlp_params(&[c.gru_hidden, 1]));
+            (
+                params,
+                4 * c.gru_hidden as u64,
+                rows,
+                format!("gru_hidden {}", c.gru_hidden),
+            )
+        }
+    };
+    Estimate::networks(params, rows, units).fits(&format!("train_bc's network ({sizes})"), m)
+}
+
+/// PPO's actor and critic through `hidden` over `obs` observations and `act` actions.
+pub fn ppo_networks(
+    hidden_sizes: &[usize],
+    obs: usize,
+    act: usize,
+    batch: usize,
+    m: &Machine,
+) -> Result<(), String> {
+    hidden("hidden", hidden_sizes)?;
+    let net = |out: usize| {
+        let layers: Vec<usize> = [obs]
+            .iter()
+            .chain(hidden_sizes)
+            .chain(&[out])
+            .copied()
+            .collect();
+        mlp_params(&layers)
+    };
+    let units = 2 * hidden_sizes.iter().map(|&h| h as u64).sum::<u64>();
+    Estimate::networks(net(act).saturating_add(net(1)), batch as u64, units).fits(
+        &format!("train_ppo's networks (hidden {hidden_sizes:?})"),
+        m,
+    )
+}
+
+/// SAC's actor, two critics and their two targets through `hidden`.
+pub fn sac_networks(
+    hidden_sizes: &[usize],
+    obs: usize,
+    act: usize,
+    batch: usize,
+    m: &Machine,
+) -> Result<(), String> {
+    hidden("hidden", hidden_sizes)?;
+    let net = |input: usize, out: usize| {
+        let layers: Vec<usize> = [input]
+            .iter()
+            .chain(hidden_sizes)
+            .chain(&[out])
+            .copied()
+            .collect();
+        mlp_params(&layers)
+    };
+    let params = net(obs, 2 * act).saturating_add(net(obs + act, 1).saturating_mul(4));
+    let units = 5 * hidden_sizes.iter().map(|&h| h as u64).sum::<u64>();
+    Estimate::networks(params, batch as u64, units).fits(
+        &format!("train_sac's networks (hidden {hidden_sizes:?})"),
+        m,
+    )
+}
 
 /// A parameter in `lo..=hi`, or the refusal naming it and its range.
 pub fn range(name: &str, v: usize, lo: usize, hi: usize) -> Result<(), String> {
@@ -164,14 +382,32 @@ impl Estimate {
         }
     }
 
+    /// Training networks of `params` f32 parameters in all: each with its gradient and Adam's
+    /// two moments (16 bytes a parameter), the activations of `rows` rows through `units`
+    /// units of every layer (kept for the backward pass, with their gradients: 3 x 4 bytes),
+    /// and the checkpoint written (twice while one replaces the other).
+    pub fn networks(params: u64, rows: u64, units: u64) -> Estimate {
+        Estimate {
+            memory: params
+                .saturating_mul(16)
+                .saturating_add(rows.saturating_mul(units).saturating_mul(12)),
+            disk: params.saturating_mul(8),
+        }
+    }
+
     /// Refuses what does not fit in this machine's free memory and disk shares.
     pub fn fits(self, what: &str, m: &Machine) -> Result<(), String> {
         let gb = |b: u64| b as f64 / 1e9;
         let mem = (m.mem_available as f64 * MEMORY_SHARE) as u64;
         if self.memory > mem {
             return Err(format!(
-                "{what} would hold about {:.1} GB in memory; this machine has {:.1} GB free and a job may plan {:.0}% of it",
+                "{what} would hold about {:.1} GB in memory; {} {:.1} GB free and a job may plan {:.0}% of it",
                 gb(self.memory),
+                if m.mem_cgroup {
+                    "the server's memory cgroup has"
+                } else {
+                    "this machine has"
+                },
                 gb(m.mem_available),
                 100.0 * MEMORY_SHARE
             ));
@@ -205,6 +441,7 @@ mod tests {
     fn estimates_against_a_small_machine() {
         let m = Machine {
             mem_available: 24_000_000_000,
+            mem_cgroup: false,
             disk_free: 29_000_000_000,
             cores: 2,
         };
@@ -237,6 +474,80 @@ mod tests {
                 .is_err()
         );
         assert!(Estimate::ppo(8, 348, 17).fits("ppo", &m).is_ok());
+    }
+
+    /// Issue 31: a `hidden [1000000, 1000000]` network is estimated (and refused), not only
+    /// the data a job holds.
+    #[test]
+    fn networks_are_estimated_from_their_sizes() {
+        assert_eq!(mlp_params(&[3, 4, 2]), 3 * 5 + 4 * 3);
+        assert_eq!(gru_params(3, 4), 3 * (3 + 4 + 2) * 4);
+        let m = Machine {
+            mem_available: 24_000_000_000,
+            mem_cgroup: false,
+            disk_free: 29_000_000_000,
+            cores: 2,
+        };
+        let huge = Estimate::networks(mlp_params(&[23, 1_000_000, 1_000_000, 7]), 64, 2_000_000);
+        let e = huge.fits("train_bc's network", &m).unwrap_err();
+        assert!(e.contains("about 16002.0 GB in memory"), "{e}");
+        let usual = Estimate::networks(mlp_params(&[23, 256, 256, 7]), 2048, 512);
+        assert!(usual.fits("train_bc's network", &m).is_ok());
+        assert_eq!(
+            hidden("hidden", &[256, 1_000_000]).unwrap_err(),
+            "hidden must be 1 to 65536, got 1000000"
+        );
+        assert!(hidden("hidden", &[]).is_err());
+    }
+
+    /// A process in a limited cgroup: the least `limit - (usage - inactive cache)` of its
+    /// cgroup and their ancestors, for cgroup v2 and v1's memory hierarchy.
+    #[test]
+    fn cgroup_limits_are_read_for_v2_and_v1() {
+        let root = tempfile::tempdir().unwrap();
+        let write = |rel: &str, text: &str| {
+            let p = root.path().join(rel);
+            std::fs::create_dir_all(p.parent().unwrap()).unwrap();
+            std::fs::write(p, text).unwrap();
+        };
+        let r = root.path().display();
+        // v2: the parent allows 4 GB (3 used), the process's own cgroup 2 GB (0.5 used, 0.1
+        // of it inactive cache): the parent's 1 GB is what is left.
+        write("v2/a/memory.max", "4000000000\n");
+        write("v2/a/memory.current", "3000000000\n");
+        write("v2/a/b/memory.max", "2000000000\n");
+        write("v2/a/b/memory.current", "500000000\n");
+        write("v2/a/b/memory.stat", "anon 1\ninactive_file 100000000\n");
+        write("v2/a/b/c/memory.max", "max\n");
+        write("v2/a/b/c/memory.current", "1\n");
+        let mountinfo = format!(
+            "24 1 0:22 / {r}/v2 rw,nosuid - cgroup2 cgroup2 rw\n30 1 0:23 / {r}/v1 rw - cgroup cgroup rw,memory\n"
+        );
+        assert_eq!(
+            cgroup_available("0::/a/b/c\n", &mountinfo),
+            Some(1_000_000_000)
+        );
+        write("v2/a/memory.max", "max\n");
+        assert_eq!(
+            cgroup_available("0::/a/b/c\n", &mountinfo),
+            Some(1_600_000_000)
+        );
+        // v1: the memory controller's line; "no limit" is v1's huge number.
+        write("v1/x/memory.limit_in_bytes", "805306368\n");
+        write("v1/x/memory.usage_in_bytes", "105306368\n");
+        write("v1/memory.limit_in_bytes", "9223372036854771712\n");
+        write("v1/memory.usage_in_bytes", "5\n");
+        assert_eq!(
+            cgroup_available("4:memory:/x\n2:cpu:/x\n", &mountinfo),
+            Some(700_000_000)
+        );
+        // Both at once: the least; neither limited: none.
+        assert_eq!(
+            cgroup_available("4:memory:/x\n0::/a/b/c\n", &mountinfo),
+            Some(700_000_000)
+        );
+        assert_eq!(cgroup_available("0::/\n", &mountinfo), None);
+        assert_eq!(cgroup_available("", &mountinfo), None);
     }
 
     #[test]

@@ -160,6 +160,11 @@ pub(super) fn dpo_search(ctx: &Ctx, s: &DpoSearch) -> Result<(), JobEnd> {
 
 pub(super) fn bc(ctx: &Ctx, b: &TrainBc) -> Result<(), JobEnd> {
     let demos = crate::data::trajectory::read_file(Path::new(&b.data))?;
+    // The entry check of a job's data (values the network can use, a known env).
+    for (i, t) in demos.iter().enumerate() {
+        t.admit()
+            .map_err(|e| JobEnd::Failed(format!("{}: trajectory {i}: {e}", b.data)))?;
+    }
     let config = &b.bc;
     ctx.log(format!(
         "behaviour cloning on {} demonstrations from {}",

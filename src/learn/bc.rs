@@ -110,6 +110,9 @@ pub enum BcError {
     Discrete(String),
     #[error("bad setting: {0}")]
     Setting(String),
+    /// What the demonstrations make of the network is not a number: nothing is written.
+    #[error("the demonstrations give a non-finite {0}; refusing to train (check the data's range)")]
+    NotFinite(String),
     /// The callback asked to stop (a cancelled job).
     #[error("cancelled")]
     Cancelled,
@@ -315,6 +318,25 @@ pub fn train_bc(
             .collect(),
         clip: 10.0,
     };
+    // The statistics, as the f32 the network holds: a value the data's check let through
+    // must still not become a NaN or infinite weight.
+    for (what, v) in [("mean", &norm.mean), ("std", &norm.std)] {
+        if let Some(i) = v.iter().position(|x| !x.is_finite()) {
+            return Err(BcError::NotFinite(format!(
+                "observation {what} (dimension {i}: {})",
+                v[i]
+            )));
+        }
+    }
+    let finite_loss = |what: &str, epoch: usize, loss: f32| {
+        if loss.is_finite() {
+            Ok(loss)
+        } else {
+            Err(BcError::NotFinite(format!(
+                "{what} ({loss} in epoch {epoch})"
+            )))
+        }
+    };
     let vars = match &mut net {
         Policy::Mlp(p) => {
             p.set_obs_norm(norm)?;
@@ -346,6 +368,7 @@ pub fn train_bc(
             }
         })
     };
+    let weights = vars.clone();
     let mut opt = AdamW::new(
         vars,
         ParamsAdamW {
@@ -362,15 +385,21 @@ pub fn train_bc(
         let (mut sum, mut n) = (0.0, 0usize);
         for chunk in train_windows.chunks(config.batch) {
             let loss = nll(&train, chunk)?;
+            // Checked before the step: a non-finite loss would make every weight NaN.
+            let l = finite_loss("training loss", epoch, loss.to_scalar::<f32>()?)?;
             opt.backward_step(&loss)?;
             let rows: usize = chunk.iter().map(|w| w.len).sum();
-            sum += loss.to_scalar::<f32>()? as f64 * rows as f64;
+            sum += l as f64 * rows as f64;
             n += rows;
         }
         let val_nll = if val_windows.is_empty() {
             None
         } else {
-            Some(nll(&val, &val_windows)?.to_scalar::<f32>()? as f64)
+            Some(finite_loss(
+                "validation loss",
+                epoch,
+                nll(&val, &val_windows)?.to_scalar::<f32>()?,
+            )? as f64)
         };
         let stats = EpochStats {
             epoch,
@@ -381,6 +410,13 @@ pub fn train_bc(
         history.push(stats);
         if go_on.is_break() {
             return Err(BcError::Cancelled);
+        }
+    }
+    // The last step's weights (a finite loss can still give an overflowing gradient).
+    for w in &weights {
+        let v = w.as_tensor().flatten_all()?.to_vec1::<f32>()?;
+        if let Some(x) = v.iter().find(|x| !x.is_finite()) {
+            return Err(BcError::NotFinite(format!("weight ({x} after training)")));
         }
     }
     let provenance = serde_json::json!({
@@ -401,6 +437,53 @@ pub fn train_bc(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Issue 31: demonstrations the network cannot hold (observations beyond f32, here built
+    /// in memory past the file check; actions whose squared error overflows f32) are refused,
+    /// not trained into NaN weights.
+    #[test]
+    fn non_finite_statistics_and_losses_are_refused() {
+        use crate::sim::EnvId;
+        let demo = |obs: f64, act: f32| Trajectory {
+            env_id: EnvId::PusherV5,
+            obs_layout: None,
+            seed: 0,
+            policy: "zero".into(),
+            policy_seed: None,
+            temperature: None,
+            qpos0: vec![0.0; 11],
+            qvel0: vec![0.0; 11],
+            observations: vec![vec![obs; 23]; 3],
+            actions: Actions::Box(vec![vec![act; 7]; 2]),
+            rewards: vec![0.0; 2],
+            reward_terms: Default::default(),
+            terminated: false,
+            truncated: false,
+            qpos: vec![vec![0.0; 11]; 3],
+            qvel: vec![vec![0.0; 11]; 3],
+            noise_window: None,
+            noise_cost: None,
+        };
+        let config = BcConfig {
+            epochs: 2,
+            hidden: vec![8],
+            val_frac: 0.0,
+            ..BcConfig::default()
+        };
+        let train = |demos: &[Trajectory]| {
+            train_bc(demos, &config, |_| ControlFlow::Continue(()))
+                .map(|_| ())
+                .map_err(|e| e.to_string())
+        };
+        train(&[demo(0.5, 0.1), demo(-0.5, -0.1)]).unwrap();
+        let e = train(&[demo(1e39, 0.1), demo(0.0, 0.1)]).unwrap_err();
+        assert!(
+            e.contains("non-finite observation mean (dimension 0: inf)"),
+            "{e}"
+        );
+        let e = train(&[demo(0.0, 3e38), demo(0.0, -3e38)]).unwrap_err();
+        assert!(e.contains("non-finite training loss"), "{e}");
+    }
 
     #[test]
     fn windows_burn_in_only_steps_of_their_own_episode() {

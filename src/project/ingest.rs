@@ -101,6 +101,15 @@ pub enum IngestError {
     Input { path: PathBuf, problem: String },
 }
 
+/// The entry check of every trajectory ([`Trajectory::admit`]: values the code can use, a
+/// known env), before anything is stored.
+fn admit_all(trajs: &[Trajectory]) -> Result<(), String> {
+    for (i, t) in trajs.iter().enumerate() {
+        t.admit().map_err(|e| format!("trajectory {i}: {e}"))?;
+    }
+    Ok(())
+}
+
 /// Stores the files of `cfg.trajectories` and describes the batch to record.
 pub fn prepare(
     objects: &Objects,
@@ -136,6 +145,7 @@ pub fn prepare(
         }
     }
     let trajs = read_file(path)?;
+    admit_all(&trajs).map_err(input)?;
     if trajs.len() < 2 || trajs.len() % 2 != 0 {
         return Err(input(format!(
             "holds {} trajectories; pairs need an even number of at least 2 (lines 2k, 2k+1)",
@@ -310,6 +320,7 @@ pub fn prepare_example(
         problem,
     };
     let mut trajs = read_file(path)?;
+    admit_all(&trajs).map_err(input)?;
     let n = trajs.len();
     if index >= n {
         return Err(input(format!("holds {n} trajectories, no index {index}")));

@@ -327,12 +327,41 @@ struct AnswerBody {
     #[schema(pattern = "^[0-9a-fA-F]{32}$")]
     assignment: String,
     choice: Choice,
-    /// The key or button that gave the answer (1 to 32 characters).
+    /// The key or button that gave the answer: 1 to 32 printable characters (no control,
+    /// bidi or other invisible format characters).
     #[schema(min_length = 1, max_length = 32)]
     key: String,
     /// How long the labeler took, in ms (0 to 86400000).
     #[schema(minimum = 0, maximum = 86_400_000)]
     decision_ms: i64,
+}
+
+/// An answer's `key` is shown to admins (the labels table, exports): printable text only, so
+/// that it can neither hide (a NUL, a zero-width character) nor reorder what is around it (a
+/// bidi control), nor break a line or a terminal (a control character).
+fn checked_key(key: &str) -> Result<(), String> {
+    let n = key.chars().count();
+    if n == 0 || n > 32 {
+        return Err(format!("key must be 1 to 32 characters, got {n}"));
+    }
+    // Unicode's Cc (control) and the Cf (format) characters that are invisible or steer
+    // layout: soft hyphen, Arabic letter mark, zero-width and joiner characters, directional
+    // marks, embeddings, overrides and isolates, invisible operators, the BOM, interlinear
+    // annotation; and the line and paragraph separators.
+    let unprintable = |c: char| {
+        c.is_control()
+            || matches!(c,
+                '\u{ad}' | '\u{61c}' | '\u{180e}' | '\u{200b}'..='\u{200f}' | '\u{2028}'..='\u{202e}'
+                | '\u{2060}'..='\u{206f}' | '\u{feff}' | '\u{fff9}'..='\u{fffb}'
+                | '\u{e0000}'..='\u{e007f}')
+    };
+    match key.chars().find(|&c| unprintable(c)) {
+        Some(c) => Err(format!(
+            "key must be printable text; it holds U+{:04X}, a control or invisible formatting character",
+            c as u32
+        )),
+        None => Ok(()),
+    }
 }
 
 /// The answer as recorded, and what the labeler holds now.
@@ -372,9 +401,7 @@ async fn answer(
             body.assignment
         )));
     }
-    if body.key.is_empty() || body.key.chars().count() > 32 {
-        return Err(ApiError::bad_request("key must be 1 to 32 characters"));
-    }
+    checked_key(&body.key).map_err(ApiError::bad_request)?;
     if !(0..=86_400_000).contains(&body.decision_ms) {
         return Err(ApiError::bad_request(format!(
             "decision_ms must be between 0 and 86400000, got {}",

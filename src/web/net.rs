@@ -1,5 +1,7 @@
 //! Connection hygiene: the accept loop the server runs instead of `axum::serve`, so that slow
-//! or many clients cannot lock labelers out. A client must send a request's headers within
+//! or many clients cannot lock labelers out. It speaks HTTP/1.1 only (see [`run`] for why not
+//! cleartext HTTP/2), so one header timeout holds for every connection. A client must send a
+//! request's headers within
 //! `header_timeout` (which also closes keep-alive connections idle that long); at most
 //! `max_connections` are open at once (one over it is answered 503 and closed); one client has
 //! at most `per_client` requests in flight (more get 429) — a client being its credential (the
@@ -140,16 +142,17 @@ pub async fn run(
     let conns = Arc::new(Semaphore::new(limits.max_connections));
     let in_flight = InFlight::default();
     let graceful = GracefulShutdown::new();
-    let mut builder = auto::Builder::new(TokioExecutor::new());
+    // HTTP/1.1 only: cleartext HTTP/2 (h2c, prior knowledge) is turned off. hyper's HTTP/2
+    // server has no header timeout (only keep-alive pings, which a slow client's HTTP/2 stack
+    // answers by itself), so an h2c connection could hold its descriptor with no request in
+    // it far longer than `header_timeout`; and nothing needs h2c: browsers speak HTTP/2 only
+    // over TLS, and a TLS-terminating proxy talks HTTP/1.1 to its backend. An h2c client's
+    // preface is answered as a malformed HTTP/1 request and the connection closed.
+    let mut builder = auto::Builder::new(TokioExecutor::new()).http1_only();
     builder
         .http1()
         .timer(TokioTimer::new())
         .header_read_timeout(limits.header_timeout);
-    builder
-        .http2()
-        .timer(TokioTimer::new())
-        .keep_alive_interval(limits.header_timeout)
-        .keep_alive_timeout(limits.header_timeout);
     tokio::pin!(shutdown);
     loop {
         let (stream, peer): (tokio::net::TcpStream, SocketAddr) = tokio::select! {
@@ -206,7 +209,7 @@ pub async fn run(
             }
         });
         let conn = builder
-            .serve_connection_with_upgrades(TokioIo::new(stream), svc)
+            .serve_connection(TokioIo::new(stream), svc)
             .into_owned();
         let conn = graceful.watch(conn);
         tokio::spawn(async move {

@@ -23,4 +23,6 @@ mod sac;
 mod segments;
 mod server;
 mod simulated_labelers;
+mod upload_memory;
+mod validation;
 mod video;
