@@ -2,7 +2,8 @@
 //! MJCF document. The document is checked for file references and sizes before MuJoCo sees it
 //! (`sim::mjcf`), then compiled in a child process under memory and time limits: a hostile
 //! model is refused with a 422 naming the limit, and the server never compiles in-process.
-//! The child is killed when the request goes away (the client left).
+//! The child is killed when the request goes away (the client left), and one compile runs at
+//! a time.
 
 use axum::Json;
 use axum::extract::State;
@@ -96,6 +97,10 @@ async fn model(
         ..d
     };
     let limits = crate::sim::mjcf::Limits::from_env().map_err(ApiError::internal)?;
+    // One compile at a time: each may use its whole memory limit, and the labelers' server
+    // keeps the rest. Others wait their turn (a client that leaves leaves the queue).
+    static COMPILES: tokio::sync::Semaphore = tokio::sync::Semaphore::const_new(1);
+    let _turn = COMPILES.acquire().await.map_err(ApiError::internal)?;
     let data = state.config.data.clone();
     let prepared = tokio::task::spawn_blocking(move || {
         models::prepare(

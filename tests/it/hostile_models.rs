@@ -200,20 +200,33 @@ async fn a_compile_over_its_time_is_stopped_and_one_whose_client_left_is_killed(
     // Without the time limit, a client that gives up takes the compile with it.
     let dir = tempfile::tempdir().unwrap();
     let server = serve(dir.path(), &[]);
-    let request = tokio::spawn(
-        client()
-            .post(format!("{}/api/v1/models?name=slow", server.base))
-            .bearer_auth(ADMIN)
-            .body(flex(150))
-            .timeout(Duration::from_secs(4))
-            .send(),
-    );
+    // Two at once: one compiles, the other waits its turn.
+    let requests: Vec<_> = ["slow", "slow2"]
+        .iter()
+        .map(|name| {
+            tokio::spawn(
+                client()
+                    .post(format!("{}/api/v1/models?name={name}", server.base))
+                    .bearer_auth(ADMIN)
+                    .body(flex(150))
+                    .timeout(Duration::from_secs(4))
+                    .send(),
+            )
+        })
+        .collect();
     let t0 = Instant::now();
     while compile_children(&server.data) == 0 && t0.elapsed() < Duration::from_secs(4) {
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
-    assert_eq!(compile_children(&server.data), 1, "the compile is running");
-    assert!(request.await.unwrap().is_err(), "the client gave up first");
+    let mut most = 0;
+    while t0.elapsed() < Duration::from_secs(3) {
+        most = most.max(compile_children(&server.data));
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    assert_eq!(most, 1, "one compile at a time, and it ran");
+    for r in requests {
+        assert!(r.await.unwrap().is_err(), "the client gave up first");
+    }
     let t0 = Instant::now();
     while compile_children(&server.data) > 0 && t0.elapsed() < Duration::from_secs(5) {
         tokio::time::sleep(Duration::from_millis(50)).await;
