@@ -286,6 +286,40 @@ fn run_episode_in(
     index: usize,
     window: [usize; 2],
 ) -> Result<Trajectory, RolloutError> {
+    run_episode_from(env, config, net, index, window, None, None)
+}
+
+/// A point of a group's reference episode to branch from: the env after `step` steps (its
+/// snapshot) and the actor's recurrent state then.
+struct Branch {
+    step: usize,
+    env: Box<dyn Env>,
+    state: Vec<f32>,
+}
+
+/// Steps between the [`Branch`] points kept of a reference episode (a twin re-simulates at
+/// most this many of the prefix steps its window start has).
+const BRANCH_EVERY: usize = 32;
+
+/// Where a reference episode keeps its branch points, and the step it stops at (before
+/// acting there; `usize::MAX`: it runs to its end).
+struct Record<'r> {
+    points: &'r mut Vec<Branch>,
+    stop_at: usize,
+}
+
+/// [`run_episode_in`], from a branch point of `reference` (`env` is then that point's
+/// snapshot: the steps before it are `reference`'s, which the mean actions made alike for
+/// every episode of the group), and keeping branch points (`record`).
+fn run_episode_from(
+    env: &mut dyn Env,
+    config: &RolloutConfig,
+    net: Option<PolicyRef<'_>>,
+    index: usize,
+    window: [usize; 2],
+    from: Option<(&Branch, &Trajectory)>,
+    mut record: Option<Record<'_>>,
+) -> Result<Trajectory, RolloutError> {
     let (spec, policy) = (&config.spec, &config.policy);
     // Episodes of one group share the start state; every episode has its own policy noise.
     let seed = config.seed.wrapping_add((index / config.group) as u64);
@@ -327,17 +361,64 @@ fn run_episode_in(
         }
     };
     let space = env.action_space();
-    let obs0 = env.reset(seed);
-    let s0 = env.state();
-    let mut observations = vec![obs0];
-    let mut qpos = vec![s0.qpos.clone()];
-    let mut qvel = vec![s0.qvel.clone()];
-    let mut rewards = Vec::new();
-    let mut steps = 0;
-    let mut terms: Vec<Vec<f64>> = vec![Vec::new(); env.reward_terms().len()];
-    let mut box_actions = Vec::new();
-    let mut discrete_actions = Vec::new();
-    loop {
+    let (s0, mut observations, mut qpos, mut qvel, mut rewards, mut terms);
+    let (mut box_actions, mut discrete_actions) = (Vec::new(), Vec::new());
+    let mut steps;
+    match from {
+        None => {
+            let obs0 = env.reset(seed);
+            s0 = env.state();
+            observations = vec![obs0];
+            qpos = vec![s0.qpos.clone()];
+            qvel = vec![s0.qvel.clone()];
+            rewards = Vec::new();
+            terms = vec![Vec::new(); env.reward_terms().len()];
+            steps = 0;
+        }
+        Some((point, r)) => {
+            let k = point.step;
+            s0 = crate::sim::PhysicsState {
+                qpos: r.qpos0.clone(),
+                qvel: r.qvel0.clone(),
+            };
+            observations = r.observations[..=k].to_vec();
+            qpos = r.qpos[..=k].to_vec();
+            qvel = r.qvel[..=k].to_vec();
+            rewards = r.rewards[..k.min(r.rewards.len())].to_vec();
+            // In the env's order of its terms, as the steps push them (the record's map is
+            // sorted by name).
+            terms = env
+                .reward_terms()
+                .iter()
+                .map(|n| r.reward_terms[*n][..k].to_vec())
+                .collect();
+            match &r.actions {
+                Actions::Box(a) => box_actions = a[..k].to_vec(),
+                Actions::Discrete(a) => discrete_actions = a[..k].to_vec(),
+            }
+            if let Actor::Net { state, .. } = &mut actor {
+                state.clone_from(&point.state);
+            }
+            steps = k;
+        }
+    }
+    let (terminated, truncated) = loop {
+        if let Some(rec) = record.as_mut()
+            && (steps % BRANCH_EVERY == 0 || steps == rec.stop_at)
+        {
+            rec.points.push(Branch {
+                step: steps,
+                env: env.snapshot(),
+                state: match &actor {
+                    Actor::Net { state, .. } => state.clone(),
+                    _ => Vec::new(),
+                },
+            });
+        }
+        if record.as_ref().is_some_and(|r| steps == r.stop_at) {
+            // A reference stopped at its branch point: neither terminated nor truncated.
+            break (false, false);
+        }
         let obs = observations.last().expect("at least the reset observation");
         let step = match actor.act(&space, obs, steps)? {
             OwnedAction::Box(a) => {
@@ -363,50 +444,121 @@ fn run_episode_in(
             column.push(v);
         }
         if step.terminated || step.truncated {
-            let actions = match space {
-                ActionSpace::Box { .. } => Actions::Box(box_actions),
-                ActionSpace::Discrete(_) => Actions::Discrete(discrete_actions),
-            };
-            let clamp = |w: &[usize; 2]| [w[0].min(steps), w[1].min(steps)];
-            let (noise_window, noise_cost) = match &actor {
-                Actor::Net {
-                    window, noise_cost, ..
-                } if !config.deterministic => {
-                    (config.branch.map(|_| clamp(window)), Some(*noise_cost))
-                }
-                // A discrete action has no control cost, nor has its noise.
-                Actor::Categorical { window, .. } if !config.deterministic => {
-                    (config.branch.map(|_| clamp(window)), Some(0.0))
-                }
-                _ => (None, None),
-            };
-            return Ok(Trajectory {
-                env_id: env.id(),
-                obs_layout: (spec.id == EnvId::HumanoidV5).then_some(spec.humanoid_obs),
-                seed,
-                policy: policy.name(),
-                policy_seed: pseed,
-                temperature,
-                qpos0: s0.qpos,
-                qvel0: s0.qvel,
-                observations,
-                actions,
-                rewards,
-                reward_terms: env
-                    .reward_terms()
-                    .iter()
-                    .map(|n| n.to_string())
-                    .zip(terms)
-                    .collect::<BTreeMap<_, _>>(),
-                terminated: step.terminated,
-                truncated: step.truncated,
-                qpos,
-                qvel,
-                noise_window,
-                noise_cost,
-            });
+            break (step.terminated, step.truncated);
         }
-    }
+    };
+    let actions = match space {
+        ActionSpace::Box { .. } => Actions::Box(box_actions),
+        ActionSpace::Discrete(_) => Actions::Discrete(discrete_actions),
+    };
+    let clamp = |w: &[usize; 2]| [w[0].min(steps), w[1].min(steps)];
+    let (noise_window, noise_cost) = match &actor {
+        Actor::Net {
+            window, noise_cost, ..
+        } if !config.deterministic => (config.branch.map(|_| clamp(window)), Some(*noise_cost)),
+        // A discrete action has no control cost, nor has its noise.
+        Actor::Categorical { window, .. } if !config.deterministic => {
+            (config.branch.map(|_| clamp(window)), Some(0.0))
+        }
+        _ => (None, None),
+    };
+    Ok(Trajectory {
+        env_id: env.id(),
+        obs_layout: (spec.id == EnvId::HumanoidV5).then_some(spec.humanoid_obs),
+        seed,
+        policy: policy.name(),
+        policy_seed: pseed,
+        temperature,
+        qpos0: s0.qpos,
+        qvel0: s0.qvel,
+        observations,
+        actions,
+        rewards,
+        reward_terms: env
+            .reward_terms()
+            .iter()
+            .map(|n| n.to_string())
+            .zip(terms)
+            .collect::<BTreeMap<_, _>>(),
+        terminated,
+        truncated,
+        qpos,
+        qvel,
+        noise_window,
+        noise_cost,
+    })
+}
+
+/// The episodes `first..end` of branch group `g` (window `w` steps): the group's reference
+/// episode (its mean actions, which every episode of the group takes before its window) is
+/// simulated once, keeping a snapshot every [`BRANCH_EVERY`] steps, and each episode goes on
+/// from the last snapshot at or before its window's start instead of re-simulating the prefix
+/// from reset. The output is what [`run_episode`] gives, bit for bit (a snapshot is the whole
+/// `mjData`): the reference stops at the window's start, or, under `branch_before_end`, runs
+/// to its end, which places the window ([`group_window`]); a reference that ended before the
+/// window's start redraws it within its length, as [`run_episode`] does.
+fn run_group_branched(
+    env: &mut dyn Env,
+    config: &RolloutConfig,
+    net: Option<PolicyRef<'_>>,
+    g: usize,
+    w: usize,
+    end: usize,
+) -> Result<Vec<Trajectory>, RolloutError> {
+    let seed = config.seed.wrapping_add(g as u64);
+    let first = g * config.group;
+    let mut points = Vec::new();
+    let (window, reference) = match config.branch_before_end {
+        Some(k) => {
+            let rec = Record {
+                points: &mut points,
+                stop_at: usize::MAX,
+            };
+            let r = run_episode_from(env, config, net, first, [0, 0], None, Some(rec))?;
+            let window = if r.terminated {
+                branch_before_end(seed, w, k, r.len())
+            } else {
+                branch_window(seed, w, env.max_episode_steps())
+            };
+            (window, r)
+        }
+        None => {
+            let drawn = branch_window(seed, w, env.max_episode_steps());
+            let rec = Record {
+                points: &mut points,
+                stop_at: drawn[0],
+            };
+            let r = run_episode_from(env, config, net, first, [0, 0], None, Some(rec))?;
+            let ended = r.terminated || r.truncated;
+            (
+                if ended {
+                    branch_redraw(seed, w, r.len())
+                } else {
+                    drawn
+                },
+                r,
+            )
+        }
+    };
+    let point = points
+        .iter()
+        .rev()
+        .find(|p| p.step <= window[0])
+        .expect("a reference keeps its first state");
+    (first..(first + config.group).min(end))
+        .map(|i| {
+            let mut e = point.env.snapshot();
+            run_episode_from(
+                e.as_mut(),
+                config,
+                net,
+                i,
+                window,
+                Some((point, &reference)),
+                None,
+            )
+        })
+        .collect()
 }
 
 #[derive(Clone, Debug)]
@@ -567,7 +719,27 @@ pub fn rollout(
 pub fn rollout_with(
     config: &RolloutConfig,
     net: Option<PolicyRef<'_>>,
+    sink: impl FnMut(&Trajectory) -> Result<(), RolloutError>,
+) -> Result<RolloutSummary, RolloutError> {
+    rollout_impl(config, net, sink, true)
+}
+
+/// [`rollout_with`] with every episode simulated from its reset, branch pairs included (each
+/// re-simulating the prefix its group shares): the reference the snapshot path is checked
+/// against, bit for bit. Slower; nothing else uses it.
+pub fn rollout_resimulated(
+    config: &RolloutConfig,
+    net: Option<PolicyRef<'_>>,
+    sink: impl FnMut(&Trajectory) -> Result<(), RolloutError>,
+) -> Result<RolloutSummary, RolloutError> {
+    rollout_impl(config, net, sink, false)
+}
+
+fn rollout_impl(
+    config: &RolloutConfig,
+    net: Option<PolicyRef<'_>>,
     mut sink: impl FnMut(&Trajectory) -> Result<(), RolloutError>,
+    snapshots: bool,
 ) -> Result<RolloutSummary, RolloutError> {
     if config.episodes == 0 {
         return Err(RolloutError::NoEpisodes);
@@ -601,11 +773,32 @@ pub fn rollout_with(
         .num_threads(threads)
         .build()
         .map_err(|e| RolloutError::Threads(threads, e.to_string()))?;
-    let chunk = (threads * 8).max(1);
     let n = config.episodes;
     let g = config.group;
+    // Whole groups per chunk (a branch group is simulated together).
+    let chunk = (threads * 8).max(1).div_ceil(g) * g;
     let run_chunk = |start: usize, end: usize| -> Vec<Result<Trajectory, RolloutError>> {
         pool.install(|| {
+            if let (Some(w), false, true) = (config.branch, config.deterministic, snapshots) {
+                let groups: Vec<Result<Vec<Trajectory>, RolloutError>> = (start / g
+                    ..=(end - 1) / g)
+                    .into_par_iter()
+                    .map_init(
+                        || config.spec.build(),
+                        |env, grp| {
+                            let env = env.as_mut().map_err(|e| RolloutError::Sim(e.clone()))?;
+                            run_group_branched(env.as_mut(), config, net, grp, w, end)
+                        },
+                    )
+                    .collect();
+                return groups
+                    .into_iter()
+                    .flat_map(|r| match r {
+                        Ok(ts) => ts.into_iter().map(Ok).collect::<Vec<_>>(),
+                        Err(e) => vec![Err(e)],
+                    })
+                    .collect();
+            }
             // Windows placed before the end: one deterministic episode per group first.
             let placed: BTreeMap<usize, [usize; 2]> = match (
                 config.branch,

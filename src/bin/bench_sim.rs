@@ -11,6 +11,11 @@
 //! both alike); the all-core figures run that on every core at once and add the rates up.
 //!
 //! Run: `make bench` (or `cargo run --release --bin bench_sim -- [--seconds S] [--rounds R] [--no-python]`).
+//!
+//! `--branch`: instead, the cost of branch pairs at the base's failures (`rollout --group 2
+//! --branch 20 --branch-before-end 60` from the shipped Humanoid GRU base, as
+//! `scripts/humanoid_failure_dpo.sh` makes them), from snapshots against re-simulating every
+//! prefix from reset, in alternating rounds on one thread; the outputs are compared too.
 
 use mujoco_rs::prelude::*;
 use pairlab::sim::rng::NpRandom;
@@ -191,8 +196,73 @@ fn python_rates(seconds: f64) -> Option<serde_json::Value> {
     }
 }
 
+/// `--branch`: failure pairs from snapshots against re-simulated prefixes (see the top).
+fn branch_bench(rounds: usize, pairs: usize) {
+    use pairlab::rollout::{PolicyChoice, RolloutConfig, rollout_resimulated, rollout_with};
+    let base = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/humanoid-bc");
+    let net = pairlab::policy::AnyPolicy::load(&base).expect("the shipped Humanoid base loads");
+    let config = RolloutConfig {
+        spec: EnvSpec::new(EnvId::HumanoidV5),
+        policy: PolicyChoice::Checkpoint(base.clone()),
+        episodes: 2 * pairs,
+        seed: 3_000_000,
+        threads: Some(1),
+        temperature: 0.33,
+        deterministic: false,
+        group: 2,
+        branch: Some(20),
+        branch_before_end: Some(60),
+    };
+    println!(
+        "bench_sim --branch: {pairs} Humanoid failure pairs (branch 20, before end 60, T 0.33, assets/humanoid-bc), one thread, {rounds} alternating rounds"
+    );
+    let mut ratios = Vec::new();
+    for round in 0..rounds {
+        let mut a = Vec::new();
+        let mut b = Vec::new();
+        let t0 = Instant::now();
+        let s = rollout_with(&config, Some(net.as_policy_ref()), |t| {
+            a.push(serde_json::to_string(t).expect("serializes"));
+            Ok(())
+        })
+        .expect("rollout");
+        let fast = t0.elapsed().as_secs_f64();
+        let t0 = Instant::now();
+        rollout_resimulated(&config, Some(net.as_policy_ref()), |t| {
+            b.push(serde_json::to_string(t).expect("serializes"));
+            Ok(())
+        })
+        .expect("rollout");
+        let slow = t0.elapsed().as_secs_f64();
+        assert!(a == b, "the two paths differ");
+        ratios.push(slow / fast);
+        println!(
+            "round {round}: snapshots {fast:.2} s, re-simulated {slow:.2} s: {:.2}x faster ({} steps written, identical output)",
+            slow / fast,
+            s.steps
+        );
+    }
+    ratios.sort_by(f64::total_cmp);
+    println!("median: {:.2}x", ratios[ratios.len() / 2]);
+}
+
 fn main() {
     let args: Vec<String> = std::env::args().collect();
+    if args.iter().any(|a| a == "--branch") {
+        let pairs = args
+            .iter()
+            .position(|a| a == "--pairs")
+            .and_then(|i| args.get(i + 1))
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(20);
+        let rounds = args
+            .iter()
+            .position(|a| a == "--rounds")
+            .and_then(|i| args.get(i + 1))
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(3);
+        return branch_bench(rounds, pairs);
+    }
     let seconds: f64 = args
         .iter()
         .position(|a| a == "--seconds")

@@ -147,6 +147,10 @@ impl Env for CartPole {
         Ok(())
     }
 
+    fn snapshot(&self) -> Box<dyn Env> {
+        Box::new(self.clone())
+    }
+
     fn observe(&self) -> Vec<f64> {
         self.state.iter().map(|&s| s as f32 as f64).collect()
     }

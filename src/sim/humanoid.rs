@@ -47,6 +47,7 @@ impl HumanoidObs {
     }
 }
 
+#[derive(Clone)]
 pub struct Humanoid {
     pub(super) sim: MjSim,
     rng: NpRandom,
@@ -174,6 +175,10 @@ impl Env for Humanoid {
 
     fn set_state(&mut self, state: &PhysicsState) -> Result<(), SimError> {
         self.sim.set_state(&state.qpos, &state.qvel)
+    }
+
+    fn snapshot(&self) -> Box<dyn Env> {
+        Box::new(self.clone())
     }
 
     fn observe(&self) -> Vec<f64> {

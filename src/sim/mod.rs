@@ -315,6 +315,10 @@ pub trait Env: Send {
     fn set_state(&mut self, state: &PhysicsState) -> Result<(), SimError>;
     /// The observation of the current state.
     fn observe(&self) -> Vec<f64>;
+    /// A copy of this env as it is now (MuJoCo's whole `mjData`, warm start included, and the
+    /// step count): stepped with the same actions, it gives the same states bit for bit.
+    /// Branch pairs continue from one instead of re-simulating the shared prefix.
+    fn snapshot(&self) -> Box<dyn Env>;
 }
 
 /// Gymnasium's TimeLimit and OrderEnforcing wrappers: counts steps since reset.

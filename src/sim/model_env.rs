@@ -10,6 +10,7 @@ use super::{
     Action, ActionSpace, Env, EnvId, EpisodeClock, PhysicsState, SimError, Step, check_box_action,
 };
 
+#[derive(Clone)]
 pub struct ModelEnv {
     name: ModelName,
     sim: MjSim,
@@ -101,6 +102,10 @@ impl Env for ModelEnv {
 
     fn set_state(&mut self, state: &PhysicsState) -> Result<(), SimError> {
         self.sim.set_state(&state.qpos, &state.qvel)
+    }
+
+    fn snapshot(&self) -> Box<dyn Env> {
+        Box::new(self.clone())
     }
 
     fn observe(&self) -> Vec<f64> {

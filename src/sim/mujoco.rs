@@ -37,7 +37,8 @@ pub(crate) fn model(env: EnvId) -> Result<Arc<MjModel>, SimError> {
     .map_err(|reason| SimError::Model { env, reason })
 }
 
-/// One simulation: model, data and frame skip.
+/// One simulation: model, data and frame skip. A clone copies the data (`mj_copyData`).
+#[derive(Clone)]
 pub(crate) struct MjSim {
     pub(crate) env: EnvId,
     pub(crate) model: Arc<MjModel>,

@@ -16,6 +16,7 @@ const REWARD_CONTROL_WEIGHT: f32 = 0.1;
 pub const OBS_DIM: usize = 23;
 pub const REWARD_TERMS: &[&str] = &["reward_dist", "reward_ctrl", "reward_near"];
 
+#[derive(Clone)]
 pub struct Pusher {
     pub(super) sim: MjSim,
     rng: NpRandom,
@@ -137,6 +138,10 @@ impl Env for Pusher {
 
     fn set_state(&mut self, state: &PhysicsState) -> Result<(), SimError> {
         self.sim.set_state(&state.qpos, &state.qvel)
+    }
+
+    fn snapshot(&self) -> Box<dyn Env> {
+        Box::new(self.clone())
     }
 
     fn observe(&self) -> Vec<f64> {

@@ -2,6 +2,7 @@
 //! the real `pairlab` binary or the real server, as a user would.
 
 mod api_client;
+mod branch_snapshots;
 mod browser_label;
 mod common;
 mod data_files;
