@@ -7,7 +7,7 @@
 //! and a record with its arithmetic belongs at the bottom of it. `learn::eval` re-exports these
 //! names, so its callers are unchanged.
 
-#[derive(Clone, Debug, serde::Serialize)]
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
 pub struct EvalSummary {
     pub env_id: String,
     pub checkpoint: String,

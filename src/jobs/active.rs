@@ -88,7 +88,7 @@ pub(super) fn active_learning(ctx: &Ctx, a: &ActiveLearning) -> Result<(), JobEn
         preferences(ctx, a.labels, None, None, None)?
     };
     // The base on the final seeds, once: every point is paired with it.
-    let base_eval = evaluate(
+    let base_eval = ctx.evaluate(
         Path::new(&base),
         &EvalConfig::greedy(a.final_eval_episodes, a.final_eval_seed),
     )?;

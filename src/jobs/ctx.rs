@@ -13,7 +13,7 @@ use serde_json::{Value, json};
 use super::spec::FinalEval;
 use crate::data::objects::Objects;
 use crate::data::prefs::load_pairs;
-use crate::learn::eval::{EvalConfig, EvalSummary, evaluate, paired};
+use crate::learn::eval::{EvalConfig, EvalSummary, paired};
 use crate::project::dataset::{Selection, Sources};
 use crate::store::stats::LabelFilter;
 use crate::store::{Store, jobs as db};
@@ -102,6 +102,21 @@ impl Ctx {
 
     pub fn cancelled(&self) -> bool {
         self.cancel.load(Ordering::Relaxed)
+    }
+
+    /// A greedy evaluation of `checkpoint`, reused from the data dir's cache where this binary
+    /// made it before on the same weights and seeds ([`super::eval_cache`]); logged either way.
+    pub fn evaluate(&self, checkpoint: &Path, c: &EvalConfig) -> Result<EvalSummary, JobEnd> {
+        let (s, reused) = super::eval_cache::evaluate_cached(self.objects.root(), checkpoint, c)?;
+        if reused {
+            self.log(format!(
+                "the evaluation of {} over {} episodes (seeds {}..) is reused: the same weights, seeds and binary gave it before",
+                checkpoint.display(),
+                c.episodes,
+                c.seed
+            ));
+        }
+        Ok(s)
     }
 
     pub fn log(&self, line: impl Into<String>) {
@@ -334,7 +349,7 @@ pub(super) fn evaluate_against_base(
     if ctx.progress(0.85, "evaluate base").is_break() {
         return Err(JobEnd::Cancelled);
     }
-    let base_eval = evaluate(Path::new(base), &EvalConfig::greedy(episodes, seed))?;
+    let base_eval = ctx.evaluate(Path::new(base), &EvalConfig::greedy(episodes, seed))?;
     // Kept epoch 0: the checkpoint holds the base's weights, and greedy episodes are
     // deterministic, so the base's evaluation is the checkpoint's (half the cost; on Humanoid
     // that is minutes).
@@ -343,7 +358,7 @@ pub(super) fn evaluate_against_base(
         base_eval.clone()
     } else {
         let _ = ctx.progress(0.93, "evaluate");
-        evaluate(out, &EvalConfig::greedy(episodes, seed))?
+        ctx.evaluate(out, &EvalConfig::greedy(episodes, seed))?
     };
     ctx.evaluation(&format!("base {base}"), None, &base_eval)?;
     ctx.evaluation(

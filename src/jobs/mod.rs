@@ -12,6 +12,7 @@
 mod active;
 mod check;
 pub mod ctx;
+pub mod eval_cache;
 pub mod limits;
 mod pairs;
 pub mod spec;

@@ -292,7 +292,7 @@ pub(super) fn sac(ctx: &Ctx, t: &TrainSac) -> Result<(), JobEnd> {
 pub(super) fn eval(ctx: &Ctx, e: &Evaluate) -> Result<(), JobEnd> {
     let _ = ctx.progress(0.0, "evaluate");
     let checkpoint = canonical(&e.checkpoint);
-    let s = evaluate(
+    let s = ctx.evaluate(
         Path::new(&checkpoint),
         &EvalConfig::greedy(e.episodes, e.seed),
     )?;

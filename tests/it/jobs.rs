@@ -754,3 +754,64 @@ async fn a_cartpole_ppo_job_records_its_categorical_checkpoint_which_dpo_jobs_re
         "{v}"
     );
 }
+
+/// A greedy evaluation is deterministic: made once per weights, seeds and binary, then reused
+/// (logged as such) by every job that asks again, with the same returns; other seeds, other
+/// weights or a damaged cache entry are evaluated afresh.
+#[tokio::test]
+async fn a_greedy_evaluation_is_made_once_and_reused() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = start(&project(dir.path()), &[]);
+    let b = &server.base;
+    let base = small_base(dir.path()).display().to_string();
+    let run = |checkpoint: String, seed: u64| async move {
+        let id = launch(
+            b,
+            "evaluate",
+            json!({"checkpoint": checkpoint, "episodes": 4, "seed": seed}),
+        )
+        .await;
+        let v = wait_job(b, id, 120).await;
+        assert_eq!(v["job"]["state"], "succeeded", "{v}");
+        let reused = v["logs"].to_string().contains("is reused");
+        (
+            v["job"]["metrics"]["summary"]["mean_return"].clone(),
+            reused,
+        )
+    };
+    let (first, reused) = run(base.clone(), 7).await;
+    assert!(!reused && first.is_number(), "{first}");
+    let (again, reused) = run(base.clone(), 7).await;
+    assert!(reused, "the same evaluation is reused");
+    assert_eq!(again, first);
+    let (_, reused) = run(base.clone(), 8).await;
+    assert!(!reused, "other seeds are evaluated");
+    // Other weights under the same path: evaluated afresh.
+    let copy = dir.path().join("copy");
+    std::fs::create_dir_all(&copy).unwrap();
+    for f in ["config.json", "model.safetensors"] {
+        std::fs::copy(std::path::Path::new(&base).join(f), copy.join(f)).unwrap();
+    }
+    let copy = copy.display().to_string();
+    let (same, reused) = run(copy.clone(), 7).await;
+    assert!(
+        reused && same == first,
+        "the same weights elsewhere are the same evaluation"
+    );
+    // One weight's lowest byte changed (the file's last byte: the data ends it).
+    let weights = std::path::Path::new(&copy).join("model.safetensors");
+    let mut bytes = std::fs::read(&weights).unwrap();
+    *bytes.last_mut().unwrap() ^= 1;
+    std::fs::write(&weights, bytes).unwrap();
+    let (_, reused) = run(copy.clone(), 7).await;
+    assert!(!reused, "changed weights are evaluated again");
+    // A damaged entry is recomputed and replaced.
+    let cache = server.data.join("cache/evaluations");
+    for e in std::fs::read_dir(&cache).unwrap() {
+        std::fs::write(e.unwrap().path(), b"{").unwrap();
+    }
+    let (fresh, reused) = run(base.clone(), 7).await;
+    assert!(!reused && fresh == first, "{fresh}");
+    let (_, reused) = run(base, 7).await;
+    assert!(reused);
+}
