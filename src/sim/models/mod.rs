@@ -365,6 +365,12 @@ fn load(data: &Path, name: ModelName) -> Result<(), SimError> {
             path: mjb.display().to_string(),
             reason: e.to_string(),
         })?;
+        // A model registered before these checks held (a timestep of 0 made 1,000,000 fps
+        // clips) is refused by name, not rolled out.
+        register::check_compiled(&model, &meta, name).map_err(|e| SimError::ModelFile {
+            path: mjb.display().to_string(),
+            reason: format!("{e}; register it again with a sane timestep"),
+        })?;
         insert(name, model, meta);
     }
     Ok(())
@@ -472,6 +478,25 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("unit-arm-bad/model.mjb"), "{e}");
+        // A model stored before the timestep checks, with a timestep of 0, is refused by name.
+        copy(
+            &d.path().join("models/unit-arm"),
+            &other.path().join("models/unit-arm-ts0"),
+        );
+        let ts0 = MjModel::from_xml_string(&ARM.replace(
+            "<worldbody>",
+            r#"<option timestep="0"/><worldbody>"#,
+        ))
+        .unwrap();
+        ts0.save_to_file(other.path().join("models/unit-arm-ts0/model.mjb"))
+            .unwrap();
+        let e = info(ModelName::parse("unit-arm-ts0").unwrap())
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("unit-arm-ts0/model.mjb") && e.contains("timestep 0"),
+            "{e}"
+        );
         // A built-in name, a bad document, no actuators, a bad option: each named.
         for (name, xml, meta, want) in [
             ("Hopper-v5", ARM, ModelMeta::default(), "built-in"),

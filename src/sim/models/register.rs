@@ -277,7 +277,11 @@ impl Prepared {
 
 /// What a compiled model must be to be rolled out and filmed: actuators, a finite positive
 /// timestep, an env step of [`DT_RANGE`].
-fn check_compiled(model: &MjModel, meta: &ModelMeta, name: ModelName) -> Result<(), SimError> {
+pub(super) fn check_compiled(
+    model: &MjModel,
+    meta: &ModelMeta,
+    name: ModelName,
+) -> Result<(), SimError> {
     let m = model.ffi();
     if m.nu == 0 {
         return Err(SimError::BadModelOptions(format!(
