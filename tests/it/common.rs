@@ -127,7 +127,13 @@ impl Drop for Server {
 }
 
 pub fn start(data: &Path, extra: &[&str]) -> Server {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_pairlab"))
+    start_command(Command::new(env!("CARGO_BIN_EXE_pairlab")), data, extra)
+}
+
+/// [`start`] through `cmd`: the `pairlab` binary (with an environment of its own), or a
+/// command that execs it (into a cgroup, say); `serve` and its flags are appended.
+pub fn start_command(mut cmd: Command, data: &Path, extra: &[&str]) -> Server {
+    let mut child = cmd
         .args(["serve", "--bind", "127.0.0.1:0", "--data"])
         .arg(data)
         .args(["--admin-token", ADMIN])

@@ -5,7 +5,7 @@
 //! reads files only under the model's own directory, and never blocks on a FIFO.
 
 use std::path::Path;
-use std::process::{Command, Stdio};
+use std::process::Command;
 use std::time::{Duration, Instant};
 
 use serde_json::Value;
@@ -14,27 +14,9 @@ use crate::common::*;
 
 /// A server on an empty data dir, with `env` set on its process.
 fn serve(dir: &Path, env: &[(&str, &str)]) -> Server {
-    use std::io::BufRead;
-    let data = dir.join("data");
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_pairlab"));
-    cmd.args(["serve", "--bind", "127.0.0.1:0", "--workers", "0", "--data"])
-        .arg(&data)
-        .args(["--admin-token", ADMIN])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::inherit());
-    for (k, v) in env {
-        cmd.env(k, v);
-    }
-    let mut child = cmd.spawn().unwrap();
-    let mut lines = std::io::BufReader::new(child.stdout.take().unwrap()).lines();
-    let base = loop {
-        let line = lines.next().expect("the server exited").unwrap();
-        if let Some(url) = line.strip_prefix("listening on ") {
-            break url.trim().to_string();
-        }
-    };
-    std::thread::spawn(move || for _ in lines {});
-    Server { child, base, data }
+    cmd.envs(env.iter().copied());
+    start_command(cmd, &dir.join("data"), &["--workers", "0"])
 }
 
 async fn upload(base: &str, name: &str, xml: &str) -> (u16, Value) {

@@ -4,9 +4,8 @@
 //! to SIGTERM then SIGKILL and the job is recorded cancelled; an input that is not a regular
 //! file (a FIFO) is refused by name when the job is queued and again when it starts.
 
-use std::io::{BufRead, BufReader};
 use std::path::Path;
-use std::process::{Command, Stdio};
+use std::process::Command;
 use std::time::{Duration, Instant};
 
 use crate::common::*;
@@ -15,31 +14,9 @@ use serde_json::json;
 
 /// [`start`], with `env` in the server's environment (the supervisor's limits).
 fn start_with(data: &Path, env: &[(&str, &str)]) -> Server {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_pairlab"))
-        .args(["serve", "--bind", "127.0.0.1:0", "--data"])
-        .arg(data)
-        .args(["--admin-token", ADMIN])
-        .envs(env.iter().copied())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .unwrap();
-    let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
-    let base = loop {
-        let line = lines
-            .next()
-            .expect("the server exited before listening")
-            .unwrap();
-        if let Some(url) = line.strip_prefix("listening on ") {
-            break url.trim().to_string();
-        }
-    };
-    std::thread::spawn(move || for _ in lines {});
-    Server {
-        child,
-        base,
-        data: data.to_path_buf(),
-    }
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_pairlab"));
+    cmd.envs(env.iter().copied());
+    start_command(cmd, data, &[])
 }
 
 /// The pids of `pairlab worker --data DATA ... --job ID` processes (job ids repeat across the

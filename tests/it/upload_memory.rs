@@ -5,9 +5,9 @@
 //! upload room is capped server-wide (503 with Retry-After); a refused or timed-out upload
 //! keeps nothing; job limits follow the cgroup's memory, and every network size is estimated.
 
-use std::io::{BufRead, BufReader, Read, Write};
+use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
+use std::process::Command;
 use std::time::{Duration, Instant};
 
 use crate::common::*;
@@ -95,7 +95,7 @@ fn rand_suffix() -> u64 {
 /// The real server, started inside `cgroup` (when given) by a shell that moves itself there and
 /// then execs the binary, so that everything the server allocates is charged to it.
 fn start_in(cgroup: Option<&Cgroup>, data: &Path, extra: &[&str]) -> Server {
-    let mut cmd = match cgroup {
+    let cmd = match cgroup {
         Some(cg) => {
             let mut c = Command::new("sh");
             c.arg("-c")
@@ -106,31 +106,7 @@ fn start_in(cgroup: Option<&Cgroup>, data: &Path, extra: &[&str]) -> Server {
         }
         None => Command::new(env!("CARGO_BIN_EXE_pairlab")),
     };
-    let mut child = cmd
-        .args(["serve", "--bind", "127.0.0.1:0", "--data"])
-        .arg(data)
-        .args(["--admin-token", ADMIN])
-        .args(extra)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .unwrap();
-    let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
-    let base = loop {
-        let line = lines
-            .next()
-            .expect("the server exited before listening")
-            .unwrap();
-        if let Some(url) = line.strip_prefix("listening on ") {
-            break url.trim().to_string();
-        }
-    };
-    std::thread::spawn(move || for _ in lines {});
-    Server {
-        child,
-        base,
-        data: data.to_path_buf(),
-    }
+    start_command(cmd, data, extra)
 }
 
 /// `VmHWM` (peak resident set) of process `pid`, in bytes.
