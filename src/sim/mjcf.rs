@@ -21,11 +21,10 @@ use std::path::{Component, Path, PathBuf};
 
 use super::SimError;
 
-/// The bounds of a model that pairlab compiles (defaults, or `PAIRLAB_MODEL_*`: [`Limits::from_env`]).
-#[derive(Clone, Debug, PartialEq)]
-pub struct Limits {
-    /// Bytes of the MJCF document (and of each file it includes).
-    pub document_bytes: u64,
+/// The sizes of a model: the ones that cost memory or time to build, and the ones a document
+/// can make huge in a few bytes.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Sizes {
     pub bodies: f64,
     pub geoms: f64,
     /// Height-field cells (`nrow * ncol`), over all height fields.
@@ -40,6 +39,33 @@ pub struct Limits {
     pub keys: f64,
     /// Bytes of the simulation arena (`<size memory>`; what each simulation allocates).
     pub arena_bytes: f64,
+}
+
+impl Sizes {
+    /// The first size over its `limit`: (what, size, limit).
+    pub fn over(&self, limit: &Sizes) -> Option<(&'static str, f64, f64)> {
+        [
+            ("bodies", self.bodies, limit.bodies),
+            ("geoms", self.geoms, limit.geoms),
+            ("height-field cells", self.hfield_cells, limit.hfield_cells),
+            ("flex vertices", self.flex_vertices, limit.flex_vertices),
+            ("mesh vertices", self.mesh_vertices, limit.mesh_vertices),
+            ("texture pixels", self.texture_pixels, limit.texture_pixels),
+            ("keyframes", self.keys, limit.keys),
+            ("arena bytes", self.arena_bytes, limit.arena_bytes),
+        ]
+        .into_iter()
+        .find(|(_, got, limit)| got > limit)
+    }
+}
+
+/// The bounds of a model that pairlab compiles (defaults, or `PAIRLAB_MODEL_*`: [`Limits::from_env`]).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Limits {
+    /// Bytes of the MJCF document (and of each file it includes).
+    pub document_bytes: u64,
+    /// The largest model, estimated from the document and then compiled.
+    pub sizes: Sizes,
     /// Address space of the compiling process (RLIMIT_AS).
     pub compile_memory: u64,
     /// Seconds the compile may take (CPU time and wall time).
@@ -50,14 +76,16 @@ impl Default for Limits {
     fn default() -> Self {
         Limits {
             document_bytes: 16 << 20,
-            bodies: 10_000.0,
-            geoms: 50_000.0,
-            hfield_cells: (2048 * 2048) as f64,
-            flex_vertices: 100_000.0,
-            mesh_vertices: 2_000_000.0,
-            texture_pixels: (4096 * 4096) as f64,
-            keys: 10_000.0,
-            arena_bytes: (1u64 << 30) as f64,
+            sizes: Sizes {
+                bodies: 10_000.0,
+                geoms: 50_000.0,
+                hfield_cells: (2048 * 2048) as f64,
+                flex_vertices: 100_000.0,
+                mesh_vertices: 2_000_000.0,
+                texture_pixels: (4096 * 4096) as f64,
+                keys: 10_000.0,
+                arena_bytes: (1u64 << 30) as f64,
+            },
             compile_memory: 2 << 30,
             compile_seconds: 60,
         }
@@ -105,19 +133,6 @@ pub enum Files<'a> {
     Under(&'a Path),
 }
 
-/// What the document would build, as far as the text tells.
-#[derive(Clone, Debug, Default, PartialEq)]
-pub struct Estimate {
-    pub bodies: f64,
-    pub geoms: f64,
-    pub hfield_cells: f64,
-    pub flex_vertices: f64,
-    pub mesh_vertices: f64,
-    pub texture_pixels: f64,
-    pub keys: f64,
-    pub arena_bytes: f64,
-}
-
 /// Elements that pull in code or files by a name rather than an attribute, refused in
 /// uploads: plugins are not loaded for uploaded models.
 const PLUGIN_ELEMENTS: &[&str] = &["extension", "plugin", "instance"];
@@ -136,7 +151,7 @@ pub fn check(
     origin: &str,
     files: Files<'_>,
     limits: &Limits,
-) -> Result<Estimate, SimError> {
+) -> Result<Sizes, SimError> {
     if xml.len() as u64 > limits.document_bytes {
         return Err(refused(format!(
             "{origin} is {} bytes; the limit is {} bytes",
@@ -147,7 +162,7 @@ pub fn check(
     let mut walk = Walk {
         files,
         limits,
-        est: Estimate::default(),
+        est: Sizes::default(),
         dirs: Vec::new(),
     };
     walk.document(xml, origin, 1.0, 0)?;
@@ -158,7 +173,8 @@ pub fn check(
 struct Walk<'a> {
     files: Files<'a>,
     limits: &'a Limits,
-    est: Estimate,
+    /// What the document would build, as far as the text tells.
+    est: Sizes,
     /// `<compiler meshdir|texturedir|assetdir>` values seen (checked relative paths).
     dirs: Vec<PathBuf>,
 }
@@ -364,26 +380,14 @@ impl Walk<'_> {
 
     /// Refuses an estimate over a limit, naming it.
     fn finish(&self) -> Result<(), SimError> {
-        let (e, l) = (&self.est, self.limits);
-        for (what, got, limit) in [
-            ("bodies", e.bodies, l.bodies),
-            ("geoms", e.geoms, l.geoms),
-            ("height-field cells", e.hfield_cells, l.hfield_cells),
-            ("flex vertices", e.flex_vertices, l.flex_vertices),
-            ("mesh vertices", e.mesh_vertices, l.mesh_vertices),
-            ("texture pixels", e.texture_pixels, l.texture_pixels),
-            ("keyframes", e.keys, l.keys),
-            ("arena bytes", e.arena_bytes, l.arena_bytes),
-        ] {
-            if got > limit {
-                return Err(refused(format!(
-                    "the model would have {} {what}; the limit is {}",
-                    fmt_count(got),
-                    fmt_count(limit)
-                )));
-            }
+        match self.est.over(&self.limits.sizes) {
+            Some((what, got, limit)) => Err(refused(format!(
+                "the model would have {} {what}; the limit is {}",
+                fmt_count(got),
+                fmt_count(limit)
+            ))),
+            None => Ok(()),
         }
-        Ok(())
     }
 }
 
@@ -473,7 +477,7 @@ pub fn read_limited(p: &Path, limit: u64) -> Result<String, SimError> {
 mod tests {
     use super::*;
 
-    fn upload(xml: &str) -> Result<Estimate, SimError> {
+    fn upload(xml: &str) -> Result<Sizes, SimError> {
         check(xml, "the upload", Files::None, &Limits::default())
     }
 

@@ -483,10 +483,9 @@ mod tests {
             &d.path().join("models/unit-arm"),
             &other.path().join("models/unit-arm-ts0"),
         );
-        let ts0 = MjModel::from_xml_string(&ARM.replace(
-            "<worldbody>",
-            r#"<option timestep="0"/><worldbody>"#,
-        ))
+        let ts0 = MjModel::from_xml_string(
+            &ARM.replace("<worldbody>", r#"<option timestep="0"/><worldbody>"#),
+        )
         .unwrap();
         ts0.save_to_file(other.path().join("models/unit-arm-ts0/model.mjb"))
             .unwrap();

@@ -357,34 +357,25 @@ pub fn compile_child(
 /// meshes from files, builtin meshes, defaults).
 fn check_sizes(model: &MjModel, limits: &crate::sim::mjcf::Limits) -> Result<(), SimError> {
     let m = model.ffi();
-    for (what, got, limit) in [
+    let sizes = crate::sim::mjcf::Sizes {
         // The world body is not counted.
-        ("bodies", m.nbody as f64 - 1.0, limits.bodies),
-        ("geoms", m.ngeom as f64, limits.geoms),
-        (
-            "height-field cells",
-            m.nhfielddata as f64,
-            limits.hfield_cells,
-        ),
-        ("flex vertices", m.nflexvert as f64, limits.flex_vertices),
-        ("mesh vertices", m.nmeshvert as f64, limits.mesh_vertices),
-        (
-            "texture pixels",
-            m.ntexdata as f64 / 3.0,
-            limits.texture_pixels,
-        ),
-        ("keyframes", m.nkey as f64, limits.keys),
-        ("arena bytes", m.narena as f64, limits.arena_bytes),
-    ] {
-        if got > limit {
-            return Err(SimError::ModelRefused(format!(
-                "the compiled model has {} {what}; the limit is {}",
-                crate::sim::mjcf::fmt_count(got),
-                crate::sim::mjcf::fmt_count(limit)
-            )));
-        }
+        bodies: m.nbody as f64 - 1.0,
+        geoms: m.ngeom as f64,
+        hfield_cells: m.nhfielddata as f64,
+        flex_vertices: m.nflexvert as f64,
+        mesh_vertices: m.nmeshvert as f64,
+        texture_pixels: m.ntexdata as f64 / 3.0,
+        keys: m.nkey as f64,
+        arena_bytes: m.narena as f64,
+    };
+    match sizes.over(&limits.sizes) {
+        Some((what, got, limit)) => Err(SimError::ModelRefused(format!(
+            "the compiled model has {} {what}; the limit is {}",
+            crate::sim::mjcf::fmt_count(got),
+            crate::sim::mjcf::fmt_count(limit)
+        ))),
+        None => Ok(()),
     }
-    Ok(())
 }
 
 /// Registers model `name` in data dir `data`: checks it ([`prepare`]), compiles it with
