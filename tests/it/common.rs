@@ -376,3 +376,31 @@ pub fn video_frames(video: &Path) -> usize {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     String::from_utf8_lossy(&o.stdout).trim().parse().unwrap()
 }
+
+/// The pids of `pairlab worker --data DATA ... --job ID` processes (job ids repeat across the
+/// servers of tests running at once; the data dir does not).
+pub fn job_processes(data: &Path, id: i64) -> Vec<i32> {
+    let data = data.to_string_lossy();
+    let mut pids = Vec::new();
+    for e in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Ok(pid) = e.file_name().to_string_lossy().parse::<i32>() else {
+            continue;
+        };
+        let Ok(cmd) = std::fs::read(e.path().join("cmdline")) else {
+            continue;
+        };
+        let args: Vec<String> = cmd
+            .split(|&b| b == 0)
+            .map(|a| String::from_utf8_lossy(a).into_owned())
+            .collect();
+        if args.iter().any(|a| a == "worker")
+            && args.windows(2).any(|w| w[0] == "--data" && w[1] == data)
+            && args
+                .windows(2)
+                .any(|w| w[0] == "--job" && w[1] == id.to_string())
+        {
+            pids.push(pid);
+        }
+    }
+    pids
+}

@@ -136,31 +136,6 @@ async fn datasets_and_checkpoints_upload_checked_and_become_artifacts() {
     assert_eq!(leftovers, 2, "no temporary files left behind");
 }
 
-/// The pids of `pairlab worker ... --job ID` processes.
-fn job_processes(id: i64) -> Vec<i32> {
-    let mut pids = Vec::new();
-    for e in std::fs::read_dir("/proc").unwrap().flatten() {
-        let Ok(pid) = e.file_name().to_string_lossy().parse::<i32>() else {
-            continue;
-        };
-        let Ok(cmd) = std::fs::read(e.path().join("cmdline")) else {
-            continue;
-        };
-        let args: Vec<String> = cmd
-            .split(|&b| b == 0)
-            .map(|a| String::from_utf8_lossy(a).into_owned())
-            .collect();
-        if args.iter().any(|a| a == "worker")
-            && args
-                .windows(2)
-                .any(|w| w[0] == "--job" && w[1] == id.to_string())
-        {
-            pids.push(pid);
-        }
-    }
-    pids
-}
-
 #[tokio::test(flavor = "multi_thread")]
 async fn no_job_request_can_take_the_server_down() {
     let dir = tempfile::tempdir().unwrap();
@@ -216,7 +191,7 @@ async fn no_job_request_can_take_the_server_down() {
     )
     .await;
     wait_running(b, id).await;
-    let pids = job_processes(id);
+    let pids = job_processes(&data, id);
     assert_eq!(pids.len(), 1, "one process for job {id}: {pids:?}");
     assert_ne!(pids[0] as u32, server.child.id(), "not the server itself");
     assert!(
