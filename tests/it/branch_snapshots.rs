@@ -121,6 +121,23 @@ fn branch_pairs_from_snapshots_are_the_resimulated_ones_bit_for_bit() {
     };
     let (fast, slow, t) = both(&c, &gru);
     same("Pusher GRU, groups of three", &fast, &slow);
+    // A categorical policy (CartPole): its greedy prefix, then sampled windows.
+    let cartpole = dir.path().join("cartpole");
+    pairlab::policy::CategoricalMlp::with_init(
+        EnvSpec::new(EnvId::CartPoleV1),
+        &[16],
+        pairlab::policy::Activation::Tanh,
+        |_, shape| candle_core::Tensor::rand(-1f32, 1.0, shape, &candle_core::Device::Cpu),
+    )
+    .unwrap()
+    .save(&cartpole)
+    .unwrap();
+    let c = RolloutConfig {
+        branch: Some(3),
+        ..config(EnvId::CartPoleV1, &cartpole, 12, 2)
+    };
+    let (fast, slow, _) = both(&c, &cartpole);
+    same("CartPole categorical", &fast, &slow);
     assert!(
         t.iter().any(|t| t.noise_window.unwrap()[0] > 32),
         "a window past the first snapshot"
