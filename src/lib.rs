@@ -3,7 +3,9 @@
 //! See docs/architecture.md for the map. Data flows one way:
 //! `sim` (environments) -> `rollout` (episodes) -> `data` (trajectory files) -> `ingest` ->
 //! `store` (SQLite) -> `web` (labeling pages, API) -> `quality` / `data::export` -> `learn`.
+//! `app` starts the server and the workers on top of them all.
 
+pub mod app;
 pub mod data;
 pub mod jobs;
 pub mod learn;

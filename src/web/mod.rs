@@ -1,9 +1,12 @@
-//! The HTTP server: one small router per area (labeling pages, API), merged here; shared
-//! state; start-up from a config (flags, env vars or a TOML file, see `pairlab serve --help`).
+//! The HTTP server: one small router per area (labeling pages, API), merged here, and the
+//! state the handlers share. Start-up (the database, the object storage, tokens, workers,
+//! the listener) is [`crate::app`]; the config comes from flags, env vars or a TOML file
+//! ([`config`], `pairlab serve --help`).
 
 pub mod admin;
 pub mod api;
 pub mod auth;
+pub mod cache;
 pub mod config;
 pub mod error;
 pub mod label;
@@ -13,10 +16,9 @@ pub mod net;
 pub mod openapi;
 pub mod uploads;
 
-use std::collections::HashMap;
 use std::net::SocketAddr;
 use std::path::PathBuf;
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use axum::Router;
@@ -26,9 +28,10 @@ use utoipa::OpenApi;
 use utoipa_axum::router::OpenApiRouter;
 
 use crate::data::objects::Objects;
-use crate::store::auth::{Role, Session};
+use crate::store::auth::Session;
 use crate::store::writer::WriterConfig;
 use crate::store::{Store, auth as store_auth};
+use cache::TtlCache;
 
 /// Everything the server is started with.
 #[derive(Clone, Debug)]
@@ -65,51 +68,77 @@ impl ServerConfig {
     }
 }
 
-#[derive(Default)]
+/// Looked-up sessions, valid for one modification time of `<data>/auth.epoch`.
 struct SessionCache {
     epoch: Option<std::time::SystemTime>,
-    entries: HashMap<String, (i64, Session)>,
+    entries: TtlCache<String, Session>,
 }
 
 /// How long a looked-up session is trusted without asking the database again (changes that
 /// take access back drop the cache at once; this bounds only edits made behind pairlab's back).
 const SESSION_CACHE_MS: i64 = 5_000;
+/// How old a project's count of open pairs (every progress bar needs it) may be.
+const OPEN_PAIRS_MS: i64 = 1_000;
+/// How old a labeler's count of touched open pairs may be (once it costs a long scan).
+const TOUCHED_MS: i64 = 2_000;
+/// Entries any one cache holds at most.
+const CACHE_ENTRIES: usize = 10_000;
 
 #[derive(Clone)]
 pub struct AppState {
     pub store: Store,
     pub objects: Objects,
     pub config: Arc<ServerConfig>,
-    /// Per project: (when, value) of the last count of its open pairs: every progress bar
-    /// needs it, and counting on every answer would cost a scan per label.
-    open_pairs: Arc<std::sync::Mutex<HashMap<i64, (i64, i64)>>>,
-    /// Per labeler: (when, open pairs they touched), refreshed every two seconds.
-    touched: Arc<std::sync::Mutex<HashMap<i64, (i64, i64)>>>,
-    /// Sessions looked up in the last few seconds, by cookie secret, valid for one
-    /// modification time of `<data>/auth.epoch`.
-    sessions: Arc<std::sync::Mutex<SessionCache>>,
+    /// Per project, the count of its open pairs: counting on every answer would cost a scan
+    /// per label.
+    open_pairs: Arc<Mutex<TtlCache<i64, i64>>>,
+    /// Per labeler, the open pairs they touched.
+    touched: Arc<Mutex<TtlCache<i64, i64>>>,
+    sessions: Arc<Mutex<SessionCache>>,
     epoch_file: std::path::PathBuf,
     /// The secret that fixes each assignment's media padding (`<data>/media.key`).
     pub media_key: [u8; 32],
 }
 
 impl AppState {
+    /// The state of a server on these backends (start-up is [`crate::app::Application`]).
+    pub fn new(
+        store: Store,
+        objects: Objects,
+        config: ServerConfig,
+        media_key: [u8; 32],
+    ) -> AppState {
+        AppState {
+            store,
+            objects,
+            sessions: Arc::new(Mutex::new(SessionCache {
+                epoch: None,
+                entries: TtlCache::new(SESSION_CACHE_MS, CACHE_ENTRIES),
+            })),
+            epoch_file: store_auth::epoch_path(&config.data),
+            media_key,
+            config: Arc::new(config),
+            open_pairs: Arc::new(Mutex::new(TtlCache::new(OPEN_PAIRS_MS, CACHE_ENTRIES))),
+            touched: Arc::new(Mutex::new(TtlCache::new(TOUCHED_MS, CACHE_ENTRIES))),
+        }
+    }
+
     /// The number of open pairs of `project`, at most a second old.
     pub async fn open_pairs(&self, project: i64) -> Result<i64, crate::store::StoreError> {
         let now = crate::store::now_ms();
+        if let Some(n) = self
+            .open_pairs
+            .lock()
+            .expect("open-pairs cache")
+            .get(&project, now)
         {
-            let c = self.open_pairs.lock().expect("open-pairs cache");
-            if let Some(&(at, n)) = c.get(&project)
-                && now - at < 1000
-            {
-                return Ok(n);
-            }
+            return Ok(n);
         }
         let n = crate::store::catalog::open_pairs(&self.store.read, project).await?;
         self.open_pairs
             .lock()
             .expect("open-pairs cache")
-            .insert(project, (now, n));
+            .put(project, n, now);
         Ok(n)
     }
 
@@ -117,8 +146,11 @@ impl AppState {
     /// most two seconds old (a long history costs a scan per answer).
     pub async fn touched_open(&self, labeler: i64) -> Result<i64, crate::store::StoreError> {
         let now = crate::store::now_ms();
-        if let Some(&(at, n)) = self.touched.lock().expect("touched cache").get(&labeler)
-            && now - at < 2000
+        if let Some(n) = self
+            .touched
+            .lock()
+            .expect("touched cache")
+            .get(&labeler, now)
         {
             return Ok(n);
         }
@@ -128,7 +160,7 @@ impl AppState {
             self.touched
                 .lock()
                 .expect("touched cache")
-                .insert(labeler, (now, n));
+                .put(labeler, n, now);
         }
         Ok(n)
     }
@@ -149,11 +181,10 @@ impl AppState {
                 c.entries.clear();
                 c.epoch = epoch;
             }
-            if let Some((at, s)) = c.entries.get(secret)
-                && now - *at < SESSION_CACHE_MS
+            if let Some(s) = c.entries.get(&secret.to_string(), now)
                 && s.expires_at > now
             {
-                return Ok(Some(s.clone()));
+                return Ok(Some(s));
             }
         }
         let s = store_auth::session(&self.store.read, secret).await?;
@@ -162,16 +193,9 @@ impl AppState {
             // Access changed while we read: do not cache what we read before it.
             return Ok(s);
         }
-        if c.entries.len() > 10_000 {
-            c.entries.retain(|_, (at, _)| now - *at < SESSION_CACHE_MS);
-        }
         match &s {
-            Some(s) => {
-                c.entries.insert(secret.to_string(), (now, s.clone()));
-            }
-            None => {
-                c.entries.remove(secret);
-            }
+            Some(s) => c.entries.put(secret.to_string(), s.clone(), now),
+            None => c.entries.remove(&secret.to_string()),
         }
         Ok(s)
     }
@@ -226,103 +250,4 @@ async fn security_headers(mut r: axum::response::Response) -> axum::response::Re
         h.entry(name).or_insert(HeaderValue::from_static(value));
     }
     r
-}
-
-/// A started (not yet serving) server: its state, its bound listener, and the admin token it
-/// made at start-up, if it made one.
-pub struct Prepared {
-    pub state: AppState,
-    pub listener: tokio::net::TcpListener,
-    pub new_admin_token: Option<String>,
-}
-
-/// Opens the database (running migrations), the data dir, registers tokens and binds.
-pub async fn prepare(config: ServerConfig) -> anyhow::Result<Prepared> {
-    use anyhow::Context;
-    let objects = Objects::open(&config.data)
-        .with_context(|| format!("data dir {}", config.data.display()))?;
-    let store = Store::open(&config.database, config.writer.clone()).await?;
-    let json = crate::project::migrate::json_objects_left(&store, &objects).await?;
-    if json > 0 {
-        tracing::warn!(
-            "{json} trajectory objects are still JSON from an older pairlab: they are read as they are; `pairlab migrate --data {}` converts them to Parquet",
-            config.data.display()
-        );
-    }
-    let mut new_admin_token = None;
-    if let Some(t) = &config.admin_token {
-        if t.len() < 16 {
-            anyhow::bail!("the admin token must be at least 16 characters");
-        }
-        store_auth::ensure_token(&store.write, store_auth::CONFIG_TOKEN, Role::Admin, t).await?;
-    }
-    // A token given by flag lives only while it is given.
-    let retired =
-        store_auth::retire_config_tokens(&store.write, config.admin_token.as_deref()).await?;
-    if retired > 0 {
-        tracing::info!("revoked {retired} earlier --admin-token token(s) no longer configured");
-    }
-    if config.admin_token.is_none()
-        && store_auth::count_tokens(&store.read, Role::Admin).await? == 0
-    {
-        new_admin_token =
-            Some(store_auth::create_token(&store.write, "first admin", Role::Admin, None).await?);
-    }
-    let listener = tokio::net::TcpListener::bind(config.bind)
-        .await
-        .with_context(|| format!("binding {}", config.bind))?;
-    Ok(Prepared {
-        state: AppState {
-            store,
-            objects,
-            sessions: Arc::default(),
-            epoch_file: store_auth::epoch_path(&config.data),
-            media_key: media::secret(&config.data)
-                .with_context(|| format!("the media key in {}", config.data.display()))?,
-            config: Arc::new(config),
-            open_pairs: Arc::new(std::sync::Mutex::new(HashMap::new())),
-            touched: Arc::default(),
-        },
-        listener,
-        new_admin_token,
-    })
-}
-
-/// Serves until Ctrl-C or SIGTERM, then finishes the requests in flight.
-pub async fn serve(p: Prepared) -> anyhow::Result<()> {
-    let c = &p.state.config;
-    let runner = if c.jobs_in_process {
-        crate::jobs::worker::Runner::InProcess
-    } else {
-        crate::jobs::worker::Runner::child(&c.data, &c.database)?
-    };
-    crate::jobs::worker::spawn(
-        p.state.store.clone(),
-        p.state.objects.clone(),
-        c.workers,
-        runner,
-    );
-    let limits = p.state.config.conn.clone();
-    let app = app(p.state);
-    net::run(p.listener, app, limits, shutdown()).await?;
-    Ok(())
-}
-
-/// Resolves on Ctrl-C or SIGTERM.
-pub async fn shutdown() {
-    let ctrl_c = async {
-        let _ = tokio::signal::ctrl_c().await;
-    };
-    let term = async {
-        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-            Ok(mut s) => {
-                s.recv().await;
-            }
-            Err(_) => std::future::pending::<()>().await,
-        }
-    };
-    tokio::select! {
-        _ = ctrl_c => {},
-        _ = term => {},
-    }
 }

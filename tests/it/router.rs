@@ -1,4 +1,4 @@
-//! The API's refusals, in process: the real router, database and data dir (`web::prepare`),
+//! The API's refusals, in process: the real router, database and data dir (`app::Application`),
 //! requests sent straight to the router without a socket. What needs the real binary (kill -9,
 //! leases over time, the browser) is in the other modules.
 
@@ -11,7 +11,8 @@ use http_body_util::BodyExt;
 use serde_json::{Value, json};
 use tower::ServiceExt;
 
-use pairlab::web::{self, ServerConfig};
+use pairlab::app::Application;
+use pairlab::web::ServerConfig;
 
 use crate::common::{ADMIN, validates};
 
@@ -52,9 +53,9 @@ impl TestApp {
             secure_cookies: false,
             exe: env!("CARGO_BIN_EXE_pairlab").into(),
         };
-        let p = web::prepare(config).await.unwrap();
+        let app = Application::build(config).await.unwrap();
         TestApp {
-            router: web::app(p.state),
+            router: app.router(),
             data,
             _dir: dir,
         }

@@ -1,5 +1,5 @@
 //! The server's subcommands: `serve`, `worker`, `project`, `pairs add`, `labeler`, `token`. Their flags
-//! are layered into typed config by [`pairlab::web::config`]; each calls into `web`, `jobs`,
+//! are layered into typed config by [`pairlab::web::config`]; each calls into `app`, `jobs`,
 //! `project` or `store`.
 
 use std::path::PathBuf;
@@ -7,6 +7,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::{Args, Subcommand};
 
+use pairlab::app::{self, Application, Backends};
 use pairlab::data::objects::Objects;
 use pairlab::data::prefs::Score;
 use pairlab::project::ingest::{AddPairs, PairFilter, prepare};
@@ -16,7 +17,6 @@ use pairlab::store::auth::{self, Role};
 use pairlab::store::projects;
 use pairlab::store::writer::WriterConfig;
 use pairlab::store::{Store, catalog};
-use pairlab::web;
 use pairlab::web::config::{Project, ServeArgs};
 
 #[derive(Subcommand, Debug)]
@@ -491,11 +491,11 @@ pub fn serve(a: ServeArgs) -> anyhow::Result<()> {
     let config = a.server_config()?;
     init_logging();
     runtime()?.block_on(async {
-        let p = web::prepare(config.clone()).await?;
-        let addr = p.listener.local_addr()?;
+        let app = Application::build(config.clone()).await?;
+        let addr = app.local_addr()?;
         // One line a script can read: the address actually bound.
         println!("listening on http://{addr}");
-        if let Some(t) = &p.new_admin_token {
+        if let Some(t) = app.new_admin_token() {
             println!("admin token (shown once; keep it): {t}");
         }
         println!(
@@ -505,7 +505,8 @@ pub fn serve(a: ServeArgs) -> anyhow::Result<()> {
         );
         use std::io::Write;
         let _ = std::io::stdout().flush();
-        web::serve(p).await
+        app.run_until_stopped(app::shutdown()).await?;
+        anyhow::Ok(())
     })
 }
 
@@ -532,22 +533,19 @@ pub fn worker(a: WorkerArgs) -> anyhow::Result<()> {
     let (data, database) = a.project.resolve(&file);
     init_logging();
     runtime()?.block_on(async {
-        let objects =
-            Objects::open(&data).with_context(|| format!("data dir {}", data.display()))?;
-        let store = Store::open(&database, WriterConfig::default()).await?;
+        let b = Backends::open(&data, &database, WriterConfig::default()).await?;
         if let Some(id) = a.job {
-            return pairlab::jobs::worker::run_one(store, objects, id)
+            return pairlab::jobs::worker::run_one(b.store, b.objects, id)
                 .await
                 .map_err(anyhow::Error::msg);
         }
-        let runner = if a.jobs_in_process {
-            pairlab::jobs::worker::Runner::InProcess
-        } else {
-            pairlab::jobs::worker::Runner::child(&data, &database)?
-        };
-        pairlab::jobs::worker::spawn(store, objects, a.workers, runner);
+        app::run_workers(
+            &b,
+            a.workers,
+            app::runner(a.jobs_in_process, &data, &database)?,
+        );
         println!("worker: {} job slots on {database}", a.workers);
-        web::shutdown().await;
+        app::shutdown().await;
         anyhow::Ok(())
     })
 }
@@ -575,12 +573,11 @@ pub fn pairs(cmd: PairsCmd) -> anyhow::Result<()> {
     } = cmd;
     let file = project.file()?;
     let (data, database) = project.resolve(&file);
-    let objects = Objects::open(&data).with_context(|| format!("data dir {}", data.display()))?;
     let rt = runtime()?;
-    let (store, joins) = rt.block_on(async {
-        let store = Store::open(&database, WriterConfig::default()).await?;
-        let p = projects::named(&store.read, &in_project).await?;
-        anyhow::Ok((store, p))
+    let (Backends { store, objects }, joins) = rt.block_on(async {
+        let b = Backends::open(&data, &database, WriterConfig::default()).await?;
+        let p = projects::named(&b.store.read, &in_project).await?;
+        anyhow::Ok((b, p))
     })?;
     let cfg = AddPairs {
         trajectories: trajectories.clone(),
@@ -745,10 +742,10 @@ pub struct MigrateArgs {
 pub fn migrate(a: MigrateArgs) -> anyhow::Result<()> {
     let file = a.project.file()?;
     let (data, database) = a.project.resolve(&file);
-    let objects = Objects::open(&data).with_context(|| format!("data dir {}", data.display()))?;
     let rt = runtime()?;
     let m = rt.block_on(async {
-        let store = Store::open(&database, WriterConfig::default()).await?;
+        let Backends { store, objects } =
+            Backends::open(&data, &database, WriterConfig::default()).await?;
         anyhow::Ok(
             pairlab::project::migrate::trajectories_to_parquet(&store, &objects, |done, all| {
                 if done % 256 == 0 || done == all {
@@ -835,9 +832,9 @@ pub fn export(a: ExportArgs) -> anyhow::Result<()> {
     }
     let file = a.project.file()?;
     let (data, database) = a.project.resolve(&file);
-    let objects = Objects::open(&data).with_context(|| format!("data dir {}", data.display()))?;
-    let items = runtime()?.block_on(async {
-        let store = Store::open(&database, WriterConfig::default()).await?;
+    let (objects, items) = runtime()?.block_on(async {
+        let Backends { store, objects } =
+            Backends::open(&data, &database, WriterConfig::default()).await?;
         let project = match &a.in_project {
             Some(n) => Some(projects::named(&store.read, n).await?.id),
             None => None,
@@ -853,7 +850,7 @@ pub fn export(a: ExportArgs) -> anyhow::Result<()> {
             },
             min_agreement: a.min_agreement,
         };
-        anyhow::Ok(dataset::items(&store.read, &sel).await?)
+        anyhow::Ok((objects, dataset::items(&store.read, &sel).await?))
     })?;
     let format = match format {
         CliExportFormat::View(f) => f,
