@@ -16,7 +16,7 @@ use utoipa_axum::routes;
 use super::AppState;
 use super::api::Params;
 use super::auth::{ApiAdmin, ApiReader};
-use super::error::{ApiError, ErrorBody, JsonBody};
+use super::error::{ApiError, Errors, JsonBody};
 use super::openapi::{Binary, JobRequest};
 use crate::jobs::{JobSpec, defaults};
 use crate::store::jobs as db;
@@ -49,7 +49,7 @@ struct AdminPage;
     tag = "pages",
     responses(
         (status = 200, description = "the admin page", content_type = "text/html", body = String),
-        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+        Errors
     )
 )]
 async fn page() -> Response {
@@ -80,8 +80,7 @@ async fn admin_js() -> impl IntoResponse {
     security(("bearer" = [])),
     responses(
         (status = 200, description = "every job kind with its parameters' defaults: `{kind: {param: default}}`", body = Object),
-        (status = "4XX", description = "refused: the error names the problem", body = ErrorBody),
-        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+        Errors
     )
 )]
 async fn job_defaults(_: ApiReader) -> Json<Value> {
@@ -98,8 +97,7 @@ async fn job_defaults(_: ApiReader) -> Json<Value> {
     request_body = JobRequest,
     responses(
         (status = 201, description = "the queued job, every default filled in", body = db::JobRow),
-        (status = "4XX", description = "refused: the error names the problem", body = ErrorBody),
-        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+        Errors
     )
 )]
 async fn create_job(
@@ -146,8 +144,7 @@ fn hundred() -> i64 {
     params(ListQuery),
     responses(
         (status = 200, description = "the newest jobs", body = Vec<db::JobRow>),
-        (status = "4XX", description = "refused: the error names the problem", body = ErrorBody),
-        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+        Errors
     )
 )]
 async fn list_jobs(
@@ -185,8 +182,7 @@ struct JobDetail {
     params(("id" = i64, Path, description = "job id"), LogQuery),
     responses(
         (status = 200, description = "the job and its newer log lines (at most 1000)", body = JobDetail),
-        (status = "4XX", description = "refused: the error names the problem", body = ErrorBody),
-        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+        Errors
     )
 )]
 async fn get_job(
@@ -217,8 +213,7 @@ struct CancelReply {
     params(("id" = i64, Path, description = "job id")),
     responses(
         (status = 200, description = "cancel requested", body = CancelReply),
-        (status = "4XX", description = "refused: the error names the problem", body = ErrorBody),
-        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+        Errors
     )
 )]
 async fn cancel_job(
@@ -239,8 +234,7 @@ async fn cancel_job(
     security(("bearer" = [])),
     responses(
         (status = 200, description = "every artifact", body = Vec<db::Artifact>),
-        (status = "4XX", description = "refused: the error names the problem", body = ErrorBody),
-        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+        Errors
     )
 )]
 async fn list_artifacts(
@@ -263,8 +257,7 @@ async fn list_artifacts(
     responses(
         (status = 200, description = "the file", content_type = "application/octet-stream", body = inline(Binary)),
         (status = 206, description = "the requested range of the file", content_type = "application/octet-stream", body = inline(Binary)),
-        (status = "4XX", description = "refused: the error names the problem", body = ErrorBody),
-        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+        Errors
     )
 )]
 async fn artifact_file(
@@ -335,8 +328,7 @@ struct Results {
     params(ResultsQuery),
     responses(
         (status = 200, description = "the results table", body = Results),
-        (status = "4XX", description = "refused: the error names the problem", body = ErrorBody),
-        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+        Errors
     )
 )]
 async fn results(
@@ -403,8 +395,7 @@ fn default_table_format() -> String {
             (String = "text/markdown"),
             (String = "text/csv")
         )),
-        (status = "4XX", description = "refused: the error names the problem", body = ErrorBody),
-        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+        Errors
     )
 )]
 async fn results_table(

@@ -86,6 +86,23 @@ fn cause_chain(e: &dyn std::error::Error) -> String {
     out
 }
 
+/// The error responses every route may give, declared once for the OpenAPI document (each
+/// handler's `responses(..., Errors)`); which refusals a route makes is in its description.
+/// Never built: handlers answer with [`ApiError`], whose body is [`ErrorBody`].
+#[derive(utoipa::IntoResponses)]
+#[allow(
+    dead_code,
+    reason = "a description for the OpenAPI document, never built"
+)]
+pub enum Errors {
+    /// refused: the error names the problem
+    #[response(status = "4XX")]
+    Refused(ErrorBody),
+    /// a server failure (a reference into its log)
+    #[response(status = "5XX")]
+    Failed(ErrorBody),
+}
+
 /// What every error answers (the OpenAPI document's `ErrorBody`).
 #[derive(serde::Serialize, utoipa::ToSchema)]
 pub struct ErrorBody {

@@ -19,7 +19,7 @@ use utoipa_axum::routes;
 
 use super::AppState;
 use super::auth::{LabelerPost, LabelerSession, SESSION_COOKIE};
-use super::error::{ApiError, ErrorBody, JsonBody};
+use super::error::{ApiError, Errors, JsonBody};
 use super::openapi::Binary;
 use crate::store::labels::{AssignmentView, Choice, Submission};
 use crate::store::projects;
@@ -84,7 +84,7 @@ async fn home() -> Response {
             ("Set-Cookie" = String, description = "`pairlab_session=<secret>; Path=/; HttpOnly; SameSite=Strict; Max-Age=<session TTL s>` (`; Secure` when configured)")
         )),
         (status = 404, description = "the invite is unknown, expired, replaced or its labeler disabled (an HTML page)", content_type = "text/html", body = String),
-        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+        Errors
     )
 )]
 async fn join(State(state): State<AppState>, Path(invite): Path<String>) -> Response {
@@ -148,7 +148,7 @@ struct ExampleView {
     responses(
         (status = 200, description = "the labeling page", content_type = "text/html", body = String),
         (status = 401, description = "no live session: an HTML page saying to open the invite link", content_type = "text/html", body = String),
-        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+        Errors
     )
 )]
 async fn page(
@@ -285,6 +285,7 @@ async fn progress(state: &AppState, labeler: i64, project: i64) -> Result<Progre
 const QUEUE: usize = 2;
 
 /// Leases pairs so the labeler holds [`QUEUE`]; returns what they hold, oldest first.
+/// Refused (the error names which): no session, a wrong CSRF token.
 #[utoipa::path(
     post,
     path = "/label/queue",
@@ -293,8 +294,7 @@ const QUEUE: usize = 2;
     params(CsrfHeader),
     responses(
         (status = 200, description = "the assignments the labeler holds (at most 2: the current and the next), oldest first", body = QueueAnswer),
-        (status = "4XX", description = "refused (no session, a wrong CSRF token): the error names the problem", body = ErrorBody),
-        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+        Errors
     )
 )]
 async fn queue(
@@ -377,6 +377,7 @@ struct AnswerReply {
 }
 
 /// Records an answer; replies only once it is on disk.
+/// Refused (the error names which): a bad body, an unknown, foreign, expired or already answered assignment, no session, a wrong CSRF token.
 #[utoipa::path(
     post,
     path = "/label/answer",
@@ -386,8 +387,7 @@ struct AnswerReply {
     request_body = AnswerBody,
     responses(
         (status = 200, description = "the answer is on disk; the labeler's assignments, topped up", body = AnswerReply),
-        (status = "4XX", description = "refused (a bad body, an unknown, foreign, expired or already answered assignment, no session, a wrong CSRF token): the error names the problem", body = ErrorBody),
-        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+        Errors
     )
 )]
 async fn answer(
@@ -440,6 +440,7 @@ struct UndoReply {
 
 /// Takes back the labeler's last answer (within the undo window): its assignment is theirs
 /// again, to answer anew.
+/// Refused (the error names which): nothing to undo, no session, a wrong CSRF token.
 #[utoipa::path(
     post,
     path = "/label/undo",
@@ -448,8 +449,7 @@ struct UndoReply {
     params(CsrfHeader),
     responses(
         (status = 200, description = "the answer is taken back; its assignment", body = UndoReply),
-        (status = "4XX", description = "refused (nothing to undo, no session, a wrong CSRF token): the error names the problem", body = ErrorBody),
-        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+        Errors
     )
 )]
 async fn undo(
@@ -464,6 +464,7 @@ async fn undo(
 }
 
 /// One side's video or poster, with Range support (seeking needs 206 answers).
+/// Refused (the error names which): no session, not the labeler's assignment, no such file.
 #[utoipa::path(
     get,
     path = "/media/{assignment}/{file}",
@@ -483,8 +484,7 @@ async fn undo(
             (inline(Binary) = "image/png")
         ), headers(("Content-Range" = String, description = "`bytes <first>-<last>/<length>`"))),
         (status = 416, description = "the range is outside the file", headers(("Content-Range" = String, description = "`bytes */<length>`"))),
-        (status = "4XX", description = "refused (no session, not the labeler's assignment, no such file): the error names the problem", body = ErrorBody),
-        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+        Errors
     )
 )]
 async fn media(
@@ -522,6 +522,7 @@ async fn media(
 }
 
 /// An example clip of the labeler's project (shown with its instructions).
+/// Refused (the error names which): no session, not an example of the labeler's project, no such file.
 #[utoipa::path(
     get,
     path = "/examples/{id}/{file}",
@@ -541,8 +542,7 @@ async fn media(
             (inline(Binary) = "image/png")
         ), headers(("Content-Range" = String, description = "`bytes <first>-<last>/<length>`"))),
         (status = 416, description = "the range is outside the file", headers(("Content-Range" = String, description = "`bytes */<length>`"))),
-        (status = "4XX", description = "refused (no session, not an example of the labeler's project, no such file): the error names the problem", body = ErrorBody),
-        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+        Errors
     )
 )]
 async fn example_media(

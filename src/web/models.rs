@@ -16,7 +16,7 @@ use utoipa_axum::routes;
 use super::AppState;
 use super::api::Params;
 use super::auth::ApiAdmin;
-use super::error::{ApiError, ErrorBody};
+use super::error::{ApiError, Errors};
 use crate::sim::{SimError, models};
 
 pub fn router() -> OpenApiRouter<AppState> {
@@ -63,6 +63,7 @@ fn refused(e: SimError) -> ApiError {
 
 /// Register a MuJoCo model from a self-contained MJCF document (the raw body; a model with
 /// mesh or texture files is registered with `pairlab models add`, which compiles them in).
+/// Refused (the error names which): a taken or built-in name, a file reference, a size over a limit, a compile over its memory or time, MuJoCo's compile error, no actuators, a bad timestep or option.
 #[utoipa::path(
     post,
     path = "/api/v1/models",
@@ -72,8 +73,7 @@ fn refused(e: SimError) -> ApiError {
     request_body(content = inline(super::openapi::Binary), content_type = "application/octet-stream", description = "an MJCF document (UTF-8 text, whatever the Content-Type), at most 16 MiB, referencing no file"),
     responses(
         (status = 201, description = "compiled, stored in the data dir and usable at once", body = crate::sim::models::ModelInfo),
-        (status = "4XX", description = "refused (a taken or built-in name, a file reference, a size over a limit, a compile over its memory or time, MuJoCo's compile error, no actuators, a bad timestep or option): the error names the problem", body = ErrorBody),
-        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+        Errors
     )
 )]
 async fn model(
@@ -156,8 +156,7 @@ async fn model(
     security(("bearer" = [])),
     responses(
         (status = 200, description = "every model", body = Vec<crate::sim::models::ModelInfo>),
-        (status = "4XX", description = "refused: the error names the problem", body = ErrorBody),
-        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+        Errors
     )
 )]
 async fn list_models(

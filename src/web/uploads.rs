@@ -34,7 +34,7 @@ use utoipa_axum::routes;
 use super::AppState;
 use super::api::Params;
 use super::auth::ApiAdmin;
-use super::error::{ApiError, ErrorBody};
+use super::error::{ApiError, ErrorBody, Errors};
 use crate::store::jobs as db;
 
 /// Uploads may be large (a demonstration set); everything else keeps the small limit.
@@ -272,9 +272,8 @@ async fn keep(
     request_body(content = inline(super::openapi::Binary), content_type = "application/octet-stream", description = "a pairlab trajectory file, JSON lines or Parquet (read by its content, whatever the Content-Type; docs/formats.md), at most 512 MiB"),
     responses(
         (status = 201, description = "stored and recorded as an artifact", body = Uploaded),
-        (status = "4XX", description = "refused: the error names the problem", body = ErrorBody),
         (status = 503, description = "uploads in progress fill the server's upload room: retry after `Retry-After` seconds", body = ErrorBody),
-        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+        Errors
     )
 )]
 async fn trajectories(
@@ -358,9 +357,8 @@ fn is_json(headers: &HeaderMap) -> bool {
     request_body = CheckpointBody,
     responses(
         (status = 201, description = "loaded as a policy, stored and recorded as an artifact", body = Uploaded),
-        (status = "4XX", description = "refused: the error names the problem", body = ErrorBody),
         (status = 503, description = "uploads in progress fill the server's upload room: retry after `Retry-After` seconds", body = ErrorBody),
-        (status = "5XX", description = "a server failure (a reference into its log)", body = ErrorBody)
+        Errors
     )
 )]
 async fn checkpoint(
