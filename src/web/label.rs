@@ -20,6 +20,7 @@ use utoipa_axum::routes;
 use super::AppState;
 use super::auth::{LabelerPost, LabelerSession, SESSION_COOKIE};
 use super::error::{ApiError, Errors, JsonBody};
+use super::media::{self, MediaFile};
 use super::openapi::Binary;
 use crate::store::labels::{AssignmentView, Choice, Submission};
 use crate::store::projects;
@@ -493,32 +494,26 @@ async fn media(
     Path((assignment, file)): Path<(String, String)>,
     req: Request,
 ) -> Result<Response, ApiError> {
-    let (side, kind) = file
-        .split_once('.')
-        .ok_or_else(|| ApiError::not_found(format!("no media {file:?}")))?;
+    let no_media = || ApiError::not_found(format!("no media {file:?}"));
+    let (side, ext) = file.split_once('.').ok_or_else(no_media)?;
     let left = match side {
         "left" => true,
         "right" => false,
-        _ => return Err(ApiError::not_found(format!("no media {file:?}"))),
+        _ => return Err(no_media()),
     };
-    if kind != "mp4" && kind != "png" {
-        return Err(ApiError::not_found(format!("no media {file:?}")));
-    }
-    let (video, poster) =
-        catalog::assignment_media(&state.store.read, &assignment, s.labeler, left)
-            .await?
-            .ok_or_else(|| ApiError::not_found(format!("no assignment {assignment} of yours")))?;
-    let object = if kind == "mp4" { video } else { poster };
-    let path = state.objects.path(&object, kind)?;
-    let bytes = tokio::fs::read(&path).await.map_err(ApiError::internal)?;
-    let n = super::media::pad_len(&state.media_key, &assignment, &file);
-    let body = super::media::padded(bytes, kind, n);
-    let mime = if kind == "mp4" {
-        "video/mp4"
-    } else {
-        "image/png"
-    };
-    Ok(super::media::respond(body, mime, req.headers()))
+    let kind = MediaFile::with_extension(ext).ok_or_else(no_media)?;
+    let objects = catalog::assignment_media(&state.store.read, &assignment, s.labeler, left)
+        .await?
+        .ok_or_else(|| ApiError::not_found(format!("no assignment {assignment} of yours")))?;
+    let n = media::pad_len(&state.media_key, &assignment, &file);
+    media::serve(
+        &state.objects,
+        &kind.of(objects),
+        kind,
+        Some(n),
+        req.headers(),
+    )
+    .await
 }
 
 /// An example clip of the labeler's project (shown with its instructions).
@@ -555,14 +550,9 @@ async fn example_media(
         .await?
         .filter(|e| e.project_id == s.project)
         .ok_or_else(|| ApiError::not_found(format!("no example {id} in your project")))?;
-    let (object, kind, mime) = match file.as_str() {
-        "video.mp4" => (e.video, "mp4", "video/mp4"),
-        "poster.png" => (e.poster, "png", "image/png"),
-        _ => return Err(ApiError::not_found(format!("no media {file:?}"))),
-    };
-    let path = state.objects.path(&object, kind)?;
-    let bytes = tokio::fs::read(&path).await.map_err(ApiError::internal)?;
-    Ok(super::media::respond(bytes, mime, req.headers()))
+    let kind = MediaFile::named(&file)?;
+    let object = kind.of((e.video, e.poster));
+    media::serve(&state.objects, &object, kind, None, req.headers()).await
 }
 
 /// The labeling page's script.

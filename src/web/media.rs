@@ -13,6 +13,9 @@ use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::Response;
 use sha2::{Digest, Sha256};
 
+use super::error::ApiError;
+use crate::data::objects::Objects;
+
 /// The server's padding secret: `<data>/media.key`, 32 random bytes made on first use.
 pub fn secret(data: &Path) -> std::io::Result<[u8; 32]> {
     let path = data.join("media.key");
@@ -131,8 +134,77 @@ fn range(headers: &HeaderMap, len: usize) -> Result<Option<(usize, usize)>, ()> 
     Ok(Some((start, end)))
 }
 
+/// One of a rendered trajectory's two files.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum MediaFile {
+    Video,
+    Poster,
+}
+
+impl MediaFile {
+    /// From a file name, `video.mp4` or `poster.png` (the admin's and the examples' names).
+    pub fn named(file: &str) -> Result<MediaFile, ApiError> {
+        match file {
+            "video.mp4" => Ok(MediaFile::Video),
+            "poster.png" => Ok(MediaFile::Poster),
+            _ => Err(ApiError::not_found(format!("no media {file:?}"))),
+        }
+    }
+
+    /// From a file extension, `mp4` or `png`.
+    pub fn with_extension(ext: &str) -> Option<MediaFile> {
+        match ext {
+            "mp4" => Some(MediaFile::Video),
+            "png" => Some(MediaFile::Poster),
+            _ => None,
+        }
+    }
+
+    /// The object's kind in the store (its extension).
+    pub fn kind(self) -> &'static str {
+        match self {
+            MediaFile::Video => "mp4",
+            MediaFile::Poster => "png",
+        }
+    }
+
+    pub fn mime(self) -> &'static str {
+        match self {
+            MediaFile::Video => "video/mp4",
+            MediaFile::Poster => "image/png",
+        }
+    }
+
+    /// Of a trajectory's (video, poster) objects, this file's.
+    pub fn of(self, (video, poster): (String, String)) -> String {
+        match self {
+            MediaFile::Video => video,
+            MediaFile::Poster => poster,
+        }
+    }
+}
+
+/// Serves stored media `object`: read off the async runtime's threads, with `padding` bytes
+/// of padding when given (a labeler's assignment), a Range request answered, none of the
+/// file's times in the headers. Every media route ends here.
+pub async fn serve(
+    objects: &Objects,
+    object: &str,
+    file: MediaFile,
+    padding: Option<usize>,
+    headers: &HeaderMap,
+) -> Result<Response, ApiError> {
+    let path = objects.path(object, file.kind())?;
+    let bytes = tokio::fs::read(&path).await.map_err(ApiError::internal)?;
+    let body = match padding {
+        Some(n) => padded(bytes, file.kind(), n),
+        None => bytes,
+    };
+    Ok(respond(body, file.mime(), headers))
+}
+
 /// The response for `body` (already padded) of content type `mime`, honouring a Range.
-pub fn respond(body: Vec<u8>, mime: &'static str, headers: &HeaderMap) -> Response {
+fn respond(body: Vec<u8>, mime: &'static str, headers: &HeaderMap) -> Response {
     let len = body.len();
     let mut r = match range(headers, len) {
         Ok(None) => {

@@ -14,6 +14,7 @@ use crate::store::catalog;
 use crate::web::AppState;
 use crate::web::auth::ApiReader;
 use crate::web::error::{ApiError, Errors};
+use crate::web::media::{self, MediaFile};
 
 pub(super) fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new()
@@ -134,12 +135,13 @@ async fn trajectory_media(
     let (video, poster) = catalog::trajectory_media(&state.store.read, id)
         .await?
         .ok_or_else(|| ApiError::not_found(format!("no rendered trajectory {id}")))?;
-    let (object, kind, mime) = match file.as_str() {
-        "video.mp4" => (video, "mp4", "video/mp4"),
-        "poster.png" => (poster, "png", "image/png"),
-        _ => return Err(ApiError::not_found(format!("no media {file:?}"))),
-    };
-    let path = state.objects.path(&object, kind)?;
-    let bytes = tokio::fs::read(&path).await.map_err(ApiError::internal)?;
-    Ok(crate::web::media::respond(bytes, mime, req.headers()))
+    let kind = MediaFile::named(&file)?;
+    media::serve(
+        &state.objects,
+        &kind.of((video, poster)),
+        kind,
+        None,
+        req.headers(),
+    )
+    .await
 }
