@@ -11,25 +11,28 @@ the URLs in each assignment, answers with `POST /label/answer` (choice `left` or
 Which trajectory is on which side is drawn by the server per assignment; the simulator learns
 it only from the bytes a browser gets: the SHA-256 of each side's MP4 is matched against the
 trajectories' `video` object ids (the SHA-256 of their MP4, without the padding box the server
-appends per assignment) that `GET /api/v1/trajectories`
-lists, and the matched trajectory's `episode_return` is the oracle's view of the clip (in a
-segment pair, the sum of the shown steps' rewards, from `GET /api/v1/trajectories/{id}?arrays=true`).
+appends per assignment) that `GET /api/v1/trajectories` lists. What the labeler judges is the
+clip it is shown and only what a viewer can see of it: the "visible return" of the shown steps
+(`visible_steps`: Pusher's distances without the control cost, Humanoid's progress and fall,
+CartPole's time up), computed from the trajectory's arrays (`GET /api/v1/trajectories/{id}?
+arrays=true`) over the pair's window.
 
-Noise model (docs/results.md, "Simulated human labelers"): with probability `lapse` a labeler
-ignores the clips and presses left with probability `left_bias`, else right; otherwise it
-prefers the higher-return clip with probability sigmoid(|d| / tau), d being the two returns'
-difference (equal returns: a coin flip). tau is calibrated before labeling, by bisection, so
-that the expected agreement with the synthetic label (higher return wins) over the pairs to be
-labeled is `--agreement`:
-    E[agree](tau) = (1 - lapse) * mean_i sigmoid(|d_i| / tau) + lapse * 0.5
-(a lapse agrees half the time whatever left_bias is, as the server draws sides 50/50).
+The labelers are B-Pref's teachers (Lee et al. 2021; `Teacher`, presets `--teacher oracle,
+stoch, mistake, skip, equal, myopic`, and pairlab's `person` (the default) and `legacy` (the
+model before them: the true clip return, beta calibrated, lapses)): stochastic Bradley-Terry
+with rationality beta (or beta calibrated so that the expected agreement with the synthetic
+labels is `--agreement`), mistakes, "equal" below a threshold (answered `equal`, the page's 3
+key), "skip" where both clips are poor (answered `cant_tell`, the page's 0 key: stored, left out
+of training sets), myopic weighting gamma, and a position-biased lapse. `--self-test` runs the
+teacher's unit tests; `--measure FILE.jsonl [--clip STEPS]` scores a rollout file's pairs
+offline (the visible and true differences, the share a teacher sees as different).
 
 Labelers take turns, one answer each, in a fixed order, and every random draw comes from a
 generator seeded by (--seed, labeler name), a fixed number of draws per answer; with the
 server's side draws fixed too (`pairlab serve --seed S`) a run repeats exactly.
 
 At the end it prints one JSON summary: labels answered per labeler, realized agreement with the
-synthetic labels, left-choice rate, tau, and the server's own view of the same labels
+synthetic labels, left-choice rate, the teacher's parameters, and the server's own view of the same labels
 (`/api/v1/stats`) plus a check that every stored label's chosen trajectory is the one the
 oracle saw on the pressed side.
 """
