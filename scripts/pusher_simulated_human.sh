@@ -1,8 +1,10 @@
 #!/usr/bin/env bash
 # DPO on simulated human labels for Pusher-v5 (another env with ENV_ID and BASE_POLICY: see
 # scripts/humanoid_simulated_human.sh), through the real labeling server:
-#   PAIRS pairs from assets/pusher-bc (`rollout --group 2`'s defaults: one-step branch pairs at
-#   T = 1.25, seed 20000; PAIR_ARGS=--whole-episode for the paper's) -> a fresh project (rendered) ->
+#   PAIRS pairs from assets/pusher-bc (T = 1.25, seed 20000; PAIR_KIND visible, the default:
+#   `rollout --visible` branch pairs shown with `pairs add --branch-clip`, the window and a tail;
+#   PAIR_KIND=branch: `rollout --group 2`'s one-step branch pairs, shown whole unless SEGMENT;
+#   PAIR_ARGS=--whole-episode with PAIR_KIND=branch for the paper's) -> a fresh project (rendered) ->
 #   `pairlab serve` on a free loopback port -> LABELERS simulated labelers
 #   (scripts/simulate_labelers.py: invite, /label, /label/queue, /label/answer) -> the export
 #   (OUT/human-sim-prefs.jsonl) -> a train_dpo job on the human labels (job API) -> its result.
@@ -11,8 +13,9 @@
 #      PAIRS_FORMAT (jsonl; parquet for Humanoid's long episodes), SEGMENT (steps per clip;
 #      empty: whole episodes; a branch pair's clip starts at its branch), SIZE (160),
 #      PAIRLAB (binary), LABELERS (3), SIM_FIRST (1: the first is sim-1; a REUSE run after
-#      labelers were made needs new names), SIM_SEED (0), AGREEMENT (0.95), LAPSE (0.05),
-#      LEFT_BIAS (0.6), SERVE_SEED (0: the server's side draws), DPO_EPOCHS (10),
+#      labelers were made needs new names), SIM_SEED (0), TEACHER (person: B-Pref's teacher
+#      preset, simulate_labelers.py --teacher), TEACHER_ARGS (more teacher flags, e.g.
+#      "--beta 2 --equal 0"), AGREEMENT, LAPSE, LEFT_BIAS (the preset's unless set), SERVE_SEED (0: the server's side draws), DPO_EPOCHS (10),
 #      EVAL_EPISODES (200), FINAL_EVAL_EPISODES (1000), JOB_TIMEOUT (s, 7200),
 #      ADD_ARGS (more `pairs add` flags, e.g. "--only-terminated --max-pairs 300"),
 #      DPO_PARAMS (a JSON object of more train_dpo parameters, e.g. '{"variant": "ref"}';
@@ -48,8 +51,10 @@ if [ -e "$PAIRS_FILE" ]; then
   say "reusing the pairs in $PAIRS_FILE (written whole by an earlier run)"
 else
 say "rollout: $PAIRS pairs of $ENV_ID from $BASE_POLICY"
+kind=()
+[ "${PAIR_KIND:-visible}" = visible ] && kind=(--visible)
 "$P" rollout --env "$ENV_ID" --policy "$BASE_POLICY" --group 2 --episodes $((2 * PAIRS)) \
-  --temperature "${TEMPERATURE:-1.25}" --seed "${PAIR_SEED:-20000}" ${PAIR_ARGS:-} --out "$PAIRS_FILE"
+  --temperature "${TEMPERATURE:-1.25}" --seed "${PAIR_SEED:-20000}" "${kind[@]}" ${PAIR_ARGS:-} --out "$PAIRS_FILE"
 fi
 
 # A small render if this pairlab's `pairs add` can do it (rendering is most of the set-up time).
@@ -57,7 +62,11 @@ size=()
 if "$P" pairs add --help | grep -q -- '--width'; then
   size=(--width "${SIZE:-160}" --height "${SIZE:-160}")
 fi
-[ -z "${SEGMENT:-}" ] || size+=(--segment "$SEGMENT")
+if [ -n "${SEGMENT:-}" ]; then
+  size+=(--segment "$SEGMENT")
+elif [ "${PAIR_KIND:-visible}" = visible ]; then
+  size+=(--branch-clip)
+fi
 # shellcheck disable=SC2206
 size+=(${ADD_ARGS:-})
 say "pairs add ${size[*]:-(default size)} --threads 1"
@@ -98,15 +107,20 @@ case "$BASE" in http://127.0.0.1:*) ;; *) echo "error: unexpected address $BASE"
 say "server at $BASE"
 
 say "simulated labelers: $LABELERS"
+teacher=(--teacher "${TEACHER:-person}")
+[ -z "${AGREEMENT:-}" ] || teacher+=(--agreement "$AGREEMENT")
+[ -z "${LAPSE:-}" ] || teacher+=(--lapse "$LAPSE")
+[ -z "${LEFT_BIAS:-}" ] || teacher+=(--left-bias "$LEFT_BIAS")
+# shellcheck disable=SC2206
+teacher+=(${TEACHER_ARGS:-})
 python3 "$HERE/simulate_labelers.py" --base "$BASE" --token-file "$OUT/admin-token" \
-  --labelers "$LABELERS" --first "${SIM_FIRST:-1}" --seed "${SIM_SEED:-0}" --agreement "${AGREEMENT:-0.95}" \
-  --lapse "${LAPSE:-0.05}" --left-bias "${LEFT_BIAS:-0.6}" --summary "$OUT/sim-summary.json" \
-  > /dev/null
+  --labelers "$LABELERS" --first "${SIM_FIRST:-1}" --seed "${SIM_SEED:-0}" "${teacher[@]}" \
+  --summary "$OUT/sim-summary.json" > /dev/null
 python3 - "$OUT/sim-summary.json" <<'EOF'
 import json, sys
 s = json.load(open(sys.argv[1]))
 print(json.dumps({k: s[k] for k in ("labels_answered", "realized_agreement", "left_choice_rate",
-                                     "tau", "expected_agreement", "oracle_check")}))
+                                     "teacher", "expected_agreement", "oracle_check")}))
 EOF
 
 api "$BASE/api/v1/export?format=pairlab&source=human" -o "$OUT/human-sim-prefs.jsonl"

@@ -592,6 +592,57 @@ pub struct RolloutConfig {
 /// rest the policy's mean, so a pair's return difference is the effect of one action.
 pub const DEFAULT_BRANCH_WINDOW: usize = 1;
 
+/// The pair kind for people: branch pairs whose difference shows in the video (docs/results.md,
+/// "Pairs a person can judge"). A one-step branch changes one action in a hundred or more,
+/// which nobody watching can see; here the noise lasts long enough for its effect to show, and
+/// the pair is shown as a clip of the window and a tail after it (`pairs add --branch-clip`),
+/// where the effect plays out. Humanoid's window lies before the base's falls, so a clip shows
+/// one twin fall and the other stay up (or fall later). `rollout --visible` rolls them out.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct VisibleBranch {
+    /// Sampled steps (`RolloutConfig::branch`).
+    pub window: usize,
+    /// Steps shown after the window.
+    pub tail: usize,
+    /// `RolloutConfig::branch_before_end`.
+    pub before_end: Option<usize>,
+}
+
+impl VisibleBranch {
+    /// Each env's, chosen by measurement (docs/results.md): Pusher's a tenth of its 100-step
+    /// episode of noise and a second after it; Humanoid's the failure pairs' (20 steps among the
+    /// 60 before a fall, a 100-step clip: 1.5 s); CartPole's 10 of noise and 2 s after.
+    pub fn for_env(env: EnvId) -> VisibleBranch {
+        match env {
+            EnvId::PusherV5 => VisibleBranch {
+                window: 10,
+                tail: 20,
+                before_end: None,
+            },
+            EnvId::HumanoidV5 => VisibleBranch {
+                window: 20,
+                tail: 80,
+                before_end: Some(60),
+            },
+            EnvId::CartPoleV1 => VisibleBranch {
+                window: 10,
+                tail: 100,
+                before_end: Some(60),
+            },
+            EnvId::Model(_) => VisibleBranch {
+                window: 20,
+                tail: 40,
+                before_end: None,
+            },
+        }
+    }
+
+    /// The clip's steps: the window and its tail (`pairs add --segment`'s, from the branch).
+    pub fn clip_steps(self) -> usize {
+        self.window + self.tail
+    }
+}
+
 /// The noise window of a branch group: `w` steps from a start uniform in `0..=max_steps - w`,
 /// drawn from the group's reset seed (so both episodes of a pair share it). `run_episode`
 /// draws again with the deterministic episode's length where that one ended before the start.

@@ -67,6 +67,17 @@ impl SegmentSpec {
     }
 }
 
+/// A branch pair's clip: its noise window (`[start, end)` as recorded) and `tail` steps after
+/// it. A segment starts at its pair's branch, so this is the segment of the window's length
+/// plus the tail; where a twin fell inside its window the recorded window is cut short, so the
+/// longer of the pair's two windows is the one to pass.
+pub fn branch_clip(noise_window: [usize; 2], tail: usize) -> SegmentSpec {
+    SegmentSpec {
+        steps: noise_window[1].saturating_sub(noise_window[0]) + tail,
+        start: None,
+    }
+}
+
 /// The steps of a `len`-step trajectory that a pair's window shows: `[start, min(end, len))`.
 pub fn shown(window: [usize; 2], len: usize) -> std::ops::Range<usize> {
     window[0].min(len)..window[1].min(len)
@@ -169,6 +180,21 @@ mod tests {
             .check()
             .is_err()
         );
+    }
+
+    #[test]
+    fn a_branch_clip_is_its_window_and_the_tail_from_the_branch() {
+        let clip = branch_clip([40, 50], 20);
+        assert_eq!(clip.steps, 30);
+        // The window starts at the branch and shows the noise and the 20 steps after it.
+        assert_eq!(
+            clip.window(100, 100, Some(40), |_| unreachable!()),
+            [40, 70]
+        );
+        // A twin that fell in its window (recorded [40, 45)): its clip ends with the fall.
+        assert_eq!(clip.window(45, 100, Some(40), |_| unreachable!()), [40, 70]);
+        assert_eq!(shown([40, 70], 45), 40..45);
+        assert_eq!(branch_clip([7, 8], 0).steps, 1);
     }
 
     #[test]

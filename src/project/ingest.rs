@@ -13,9 +13,10 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::data::objects::Objects;
 use crate::data::prefs::Score;
-use crate::data::segment::{SegmentSpec, shown_return};
-use crate::data::trajectory::{Trajectory, read_file};
+use crate::data::segment::{SegmentSpec, branch_clip, shown_return};
+use crate::data::trajectory::{Trajectory, TrajectoryReader, read_file};
 use crate::render::job::{RenderChoice, render_all};
+use crate::rollout::VisibleBranch;
 use crate::store::catalog::{NewBatch, NewPair, NewTrajectory};
 
 #[derive(Clone, Debug)]
@@ -99,6 +100,39 @@ pub enum IngestError {
     Render(#[from] crate::render::RenderError),
     #[error("{path}: {problem}")]
     Input { path: PathBuf, problem: String },
+}
+
+/// The segment spec of `pairs add --branch-clip`: each branch pair of the file shown as its
+/// noise window plus `tail` steps (`None`: the env's, [`VisibleBranch`]), read from the
+/// file's first pair (a rollout's windows all have one length; the longer twin's, where one
+/// fell inside it). A file without branch pairs is refused by name.
+pub fn branch_clip_spec(path: &Path, tail: Option<usize>) -> Result<SegmentSpec, IngestError> {
+    let input = |problem: String| IngestError::Input {
+        path: path.to_path_buf(),
+        problem,
+    };
+    let mut reader = TrajectoryReader::open(path)?;
+    let mut first = || -> Result<Trajectory, IngestError> {
+        reader
+            .next()
+            .ok_or_else(|| input("holds no trajectories".into()))?
+            .map_err(IngestError::from)
+    };
+    let (a, b) = (first()?, first()?);
+    let windows = a
+        .noise_window
+        .zip(b.noise_window)
+        .filter(|(x, y)| x[0] == y[0]);
+    let Some((wa, wb)) = windows else {
+        return Err(input(
+            "--branch-clip shows a branch pair's window and the steps after it; these are not \
+             branch pairs (roll out with --branch W or --visible)"
+                .into(),
+        ));
+    };
+    let longer = if wa[1] >= wb[1] { wa } else { wb };
+    let tail = tail.unwrap_or_else(|| VisibleBranch::for_env(a.env_id).tail);
+    Ok(branch_clip(longer, tail))
 }
 
 /// The entry check of every trajectory ([`Trajectory::admit`]: values the code can use, a

@@ -308,6 +308,83 @@ async fn a_branch_pairs_clip_starts_at_its_branch() {
     }
 }
 
+/// The pair kind for people: `rollout --visible` samples Pusher's 10-step window and `pairs add
+/// --branch-clip` shows it and the steps after it (the env's tail, 20, or the one given); a
+/// file without branch pairs is refused by name.
+#[tokio::test(flavor = "multi_thread")]
+async fn visible_pairs_show_their_window_and_a_tail_from_the_branch() {
+    let dir = tempfile::tempdir().unwrap();
+    let rollouts = dir.path().join("v.jsonl");
+    let base = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/pusher-bc");
+    ok(pairlab(&[
+        "rollout",
+        "--env",
+        "Pusher-v5",
+        "--policy",
+        base.to_str().unwrap(),
+        "--group",
+        "2",
+        "--episodes",
+        "8",
+        "--temperature",
+        "1.25",
+        "--seed",
+        "5",
+        "--visible",
+        "--out",
+        rollouts.to_str().unwrap(),
+    ]));
+    let lines: Vec<Value> = std::fs::read_to_string(&rollouts)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    for (tail, extra) in [(20, vec!["--branch-clip"]), (5, vec!["--branch-clip", "5"])] {
+        let data = dir.path().join(format!("data-{tail}"));
+        let mut args = vec![
+            "pairs",
+            "add",
+            "--data",
+            data.to_str().unwrap(),
+            "--trajectories",
+            rollouts.to_str().unwrap(),
+            "--no-render",
+            "--repeat-fraction",
+            "0",
+        ];
+        args.extend(extra);
+        ok(pairlab(&args));
+        let server = start(&data, &[]);
+        let (_, pairs) = api_get(&server.base, "/api/v1/pairs").await;
+        let pairs = pairs["items"].as_array().unwrap().clone();
+        assert_eq!(pairs.len(), 4);
+        for (k, p) in pairs.iter().enumerate() {
+            let w = &lines[2 * k]["noise_window"];
+            let (b, e) = (w[0].as_u64().unwrap(), w[1].as_u64().unwrap());
+            assert_eq!(e - b, 10, "Pusher's visible window: {w}");
+            assert_eq!(lines[2 * k + 1]["noise_window"], *w);
+            let want = b.min(100 - 10 - tail);
+            assert_eq!(p["segment_start"], json!(want), "pair {k}: {p}");
+            assert_eq!(p["segment_end"], json!(want + 10 + tail), "pair {k}: {p}");
+        }
+    }
+    // Not branch pairs: refused by name, nothing recorded.
+    let data = dir.path().join("data-whole");
+    let o = pairlab(&[
+        "pairs",
+        "add",
+        "--data",
+        data.to_str().unwrap(),
+        "--trajectories",
+        template_rollouts().to_str().unwrap(),
+        "--no-render",
+        "--branch-clip",
+    ]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("not branch pairs"), "{err}");
+}
+
 #[tokio::test(flavor = "multi_thread")]
 async fn a_branch_pair_where_a_twin_falls_shows_the_fall_and_the_other_going_on() {
     // A failure pair from the shipped Humanoid base (start 5,000,167, found by a search over

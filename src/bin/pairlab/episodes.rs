@@ -12,7 +12,9 @@ use pairlab::data::prefs::{Score, label_synthetic};
 use pairlab::data::trajectory::read_file;
 use pairlab::render::job::{RenderChoice, render_all};
 use pairlab::render::{Camera, Preset};
-use pairlab::rollout::{DEFAULT_BRANCH_WINDOW, PolicyChoice, RolloutConfig, rollout_to_file};
+use pairlab::rollout::{
+    DEFAULT_BRANCH_WINDOW, PolicyChoice, RolloutConfig, VisibleBranch, rollout_to_file,
+};
 use pairlab::sim::{ActionSpace, EnvId, EnvSpec, HumanoidObs};
 
 use crate::{progress_bar, say};
@@ -65,6 +67,12 @@ pub struct Rollout {
     /// more per pair.
     #[arg(long, value_name = "K", conflicts_with = "whole_episode")]
     branch_before_end: Option<usize>,
+    /// The pair kind for people (docs/results.md, "Pairs a person can judge"): branch pairs
+    /// with the env's window, long enough for its effect to show (Pusher 10 steps; Humanoid 20
+    /// among the last 60 before the base falls); show them with `pairs add --branch-clip`.
+    /// --branch and --branch-before-end override its values.
+    #[arg(long, conflicts_with = "whole_episode")]
+    visible: bool,
 }
 
 impl Rollout {
@@ -84,11 +92,15 @@ impl Rollout {
             branch,
             whole_episode,
             branch_before_end,
+            visible,
         } = self;
         if let Some(d) = &data {
             pairlab::sim::models::use_data_dir(d);
         }
         let id = env;
+        let preset = visible.then(|| VisibleBranch::for_env(id));
+        let branch = branch.or(preset.map(|p| p.window));
+        let branch_before_end = branch_before_end.or(preset.and_then(|p| p.before_end));
         let branch = match (branch, whole_episode) {
             (Some(w), _) => Some(w),
             (None, true) => None,

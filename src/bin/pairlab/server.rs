@@ -58,6 +58,11 @@ pub enum PairsCmd {
         /// trajectory). Default: drawn per pair, seeded by --seed (a branch pair's: its branch step).
         #[arg(long, value_name = "STEP", requires = "segment")]
         segment_start: Option<usize>,
+        /// Show each branch pair as a clip of its noise window and TAIL steps after it (a
+        /// segment of the window's length plus TAIL, from the branch): the pair kind for people,
+        /// with `rollout --visible`. Without TAIL: the env's (Pusher 20, Humanoid 80).
+        #[arg(long, value_name = "TAIL", num_args = 0..=1, conflicts_with = "segment")]
+        branch_clip: Option<Option<usize>>,
         /// Add only the pairs in which a trajectory terminated before the time limit (a
         /// Humanoid that fell); with `rollout --branch-before-end`, the pairs at the base's
         /// failures. The others are not stored or rendered.
@@ -565,6 +570,7 @@ pub fn pairs(cmd: PairsCmd) -> anyhow::Result<()> {
         score,
         segment,
         segment_start,
+        branch_clip,
         only_terminated,
         max_pairs,
         in_project,
@@ -601,10 +607,16 @@ pub fn pairs(cmd: PairsCmd) -> anyhow::Result<()> {
         repeat_fraction,
         seed,
         score,
-        segment: segment.map(|steps| pairlab::data::segment::SegmentSpec {
-            steps,
-            start: segment_start,
-        }),
+        segment: match branch_clip {
+            Some(tail) => Some(
+                pairlab::project::ingest::branch_clip_spec(&trajectories, tail)
+                    .with_context(|| format!("adding pairs from {}", trajectories.display()))?,
+            ),
+            None => segment.map(|steps| pairlab::data::segment::SegmentSpec {
+                steps,
+                start: segment_start,
+            }),
+        },
         project_id: joins.id,
         project_env: joins.env_id.clone(),
         filter: PairFilter {
