@@ -14,10 +14,10 @@ use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
 use super::AppState;
-use super::api::Params;
 use super::auth::{ApiAdmin, ApiReader};
 use super::error::{ApiError, Errors, JsonBody};
 use super::openapi::{Binary, JobRequest};
+use super::query::{Limit, Params};
 use crate::jobs::{JobSpec, defaults};
 use crate::store::jobs as db;
 use crate::store::stats;
@@ -127,13 +127,9 @@ async fn create_job(
 #[into_params(parameter_in = Query)]
 struct ListQuery {
     /// The newest this many jobs (1 to 1000).
-    #[serde(default = "hundred")]
-    #[param(default = 100, minimum = 1, maximum = 1000)]
-    limit: i64,
-}
-
-fn hundred() -> i64 {
-    100
+    #[serde(default)]
+    #[param(value_type = i64, default = 100, minimum = 1, maximum = 1000)]
+    limit: Limit,
 }
 
 #[utoipa::path(
@@ -152,10 +148,7 @@ async fn list_jobs(
     _: ApiReader,
     Params(q): Params<ListQuery>,
 ) -> Result<Json<Vec<db::JobRow>>, ApiError> {
-    if !(1..=1000).contains(&q.limit) {
-        return Err(ApiError::bad_request("limit must be 1 to 1000"));
-    }
-    Ok(Json(db::list(&state.store.read, q.limit).await?))
+    Ok(Json(db::list(&state.store.read, q.limit.get()).await?))
 }
 
 #[derive(Deserialize, IntoParams)]

@@ -14,6 +14,7 @@ pub mod media;
 pub mod models;
 pub mod net;
 pub mod openapi;
+pub mod query;
 pub mod uploads;
 
 use std::net::SocketAddr;

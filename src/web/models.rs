@@ -14,9 +14,9 @@ use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
 use super::AppState;
-use super::api::Params;
 use super::auth::ApiAdmin;
 use super::error::{ApiError, Errors};
+use super::query::Params;
 use crate::sim::{SimError, models};
 
 pub fn router() -> OpenApiRouter<AppState> {

@@ -32,9 +32,9 @@ use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
 use super::AppState;
-use super::api::Params;
 use super::auth::ApiAdmin;
 use super::error::{ApiError, ErrorBody, Errors};
+use super::query::Params;
 use crate::store::jobs as db;
 
 /// Uploads may be large (a demonstration set); everything else keeps the small limit.

@@ -9,13 +9,14 @@ use utoipa::IntoParams;
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
-use super::{Params, project_id};
+use super::project_id;
 use crate::data::export::ExportFormat;
 use crate::project::dataset::{self, Selection, Sources};
 use crate::store::stats::LabelFilter;
 use crate::web::AppState;
 use crate::web::auth::ApiReader;
 use crate::web::error::{ApiError, Errors};
+use crate::web::query::{MinAgreement, Params, parsed};
 
 pub(super) fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new()
@@ -28,43 +29,36 @@ pub(super) fn router() -> OpenApiRouter<AppState> {
 #[into_params(parameter_in = Query)]
 struct ExportQuery {
     /// `pairlab`, `chosen-rejected` (alias `trl`), `soft` or `parquet` (docs/formats.md).
-    #[serde(default = "default_format")]
-    #[param(default = "pairlab")]
-    format: String,
+    #[serde(default = "default_format", deserialize_with = "parsed")]
+    #[param(value_type = String, default = "pairlab")]
+    format: ExportFormat,
     /// `human`, `synthetic` or `both`.
-    #[serde(default = "default_source")]
-    #[param(default = "human")]
-    source: String,
+    #[serde(default, deserialize_with = "parsed")]
+    #[param(value_type = String, default = "human")]
+    source: Sources,
     labeler: Option<String>,
     since: Option<i64>,
     until: Option<i64>,
     /// Human labels only on pairs whose labels agree at least this much (0..1, majority share).
-    min_agreement: Option<f64>,
+    #[param(value_type = Option<f64>, minimum = 0, maximum = 1)]
+    min_agreement: Option<MinAgreement>,
     /// A project's name: only its labels.
     project: Option<String>,
 }
 
-fn default_format() -> String {
-    "pairlab".into()
+fn default_format() -> ExportFormat {
+    ExportFormat::Pairlab
 }
 
 fn selection(
-    source: &str,
+    sources: Sources,
     labeler: &Option<String>,
     since: Option<i64>,
     until: Option<i64>,
-    min_agreement: Option<f64>,
+    min_agreement: Option<MinAgreement>,
     project: Option<i64>,
-) -> Result<Selection, ApiError> {
-    let sources: Sources = source.parse().map_err(ApiError::bad_request)?;
-    if let Some(a) = min_agreement
-        && !(0.0..=1.0).contains(&a)
-    {
-        return Err(ApiError::bad_request(format!(
-            "min_agreement must be between 0 and 1, got {a}"
-        )));
-    }
-    Ok(Selection {
+) -> Selection {
+    Selection {
         sources,
         filter: LabelFilter {
             labeler: labeler.clone(),
@@ -73,8 +67,8 @@ fn selection(
             project,
             pair: None,
         },
-        min_agreement,
-    })
+        min_agreement: min_agreement.map(|a| a.0),
+    }
 }
 
 /// The label selection of `/api/v1/export/trajectories` (the export's, without a format).
@@ -83,13 +77,14 @@ fn selection(
 #[into_params(parameter_in = Query)]
 struct TrajectoriesQuery {
     /// `human`, `synthetic` or `both`.
-    #[serde(default = "default_source")]
-    #[param(default = "human")]
-    source: String,
+    #[serde(default, deserialize_with = "parsed")]
+    #[param(value_type = String, default = "human")]
+    source: Sources,
     labeler: Option<String>,
     since: Option<i64>,
     until: Option<i64>,
-    min_agreement: Option<f64>,
+    #[param(value_type = Option<f64>, minimum = 0, maximum = 1)]
+    min_agreement: Option<MinAgreement>,
     /// A project's name: only its labels.
     project: Option<String>,
 }
@@ -114,13 +109,13 @@ async fn export_trajectories(
     Params(q): Params<TrajectoriesQuery>,
 ) -> Result<Response, ApiError> {
     let sel = selection(
-        &q.source,
+        q.source,
         &q.labeler,
         q.since,
         q.until,
         q.min_agreement,
         project_id(&state, q.project.as_deref()).await?,
-    )?;
+    );
     let items = dataset::items(&state.store.read, &sel).await?;
     parquet_file(state.objects.clone(), items, true).await
 }
@@ -202,15 +197,15 @@ async fn export(
     _: ApiReader,
     Params(q): Params<ExportQuery>,
 ) -> Result<Response, ApiError> {
-    let format: ExportFormat = q.format.parse().map_err(ApiError::bad_request)?;
+    let format = q.format;
     let sel = selection(
-        &q.source,
+        q.source,
         &q.labeler,
         q.since,
         q.until,
         q.min_agreement,
         project_id(&state, q.project.as_deref()).await?,
-    )?;
+    );
     let items = dataset::items(&state.store.read, &sel).await?;
     if format == ExportFormat::Parquet {
         return parquet_file(state.objects.clone(), items, false).await;
@@ -241,8 +236,4 @@ async fn export(
         Body::from_stream(stream),
     )
         .into_response())
-}
-
-fn default_source() -> String {
-    "human".into()
 }

@@ -7,12 +7,13 @@ use utoipa::{IntoParams, ToSchema};
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
-use super::{FilterQuery, Listing, Page, Params, default_limit, listing};
+use super::{FilterQuery, Listing, listing};
 use crate::store::labels::{Choice, LeftIs};
 use crate::store::stats::{self};
 use crate::web::AppState;
 use crate::web::auth::ApiReader;
 use crate::web::error::{ApiError, Errors};
+use crate::web::query::{Limit, Params};
 
 pub(super) fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new().routes(routes!(list_labels))
@@ -45,9 +46,9 @@ struct LabelsQuery {
     pair: Option<i64>,
     #[serde(default)]
     after: i64,
-    #[serde(default = "default_limit")]
-    #[param(default = 100, minimum = 1, maximum = 1000)]
-    limit: i64,
+    #[serde(default)]
+    #[param(value_type = i64, default = 100, minimum = 1, maximum = 1000)]
+    limit: Limit,
 }
 
 /// Live human labels, a page at a time (`after`, `limit` as every listing).
@@ -67,11 +68,7 @@ async fn list_labels(
     _: ApiReader,
     Params(q): Params<LabelsQuery>,
 ) -> Result<Json<Listing<LabelOut>>, ApiError> {
-    let limit = Page {
-        after: q.after,
-        limit: q.limit,
-    }
-    .checked()?;
+    let limit = q.limit;
     let mut filter = FilterQuery {
         labeler: q.labeler,
         since: q.since,
@@ -82,7 +79,7 @@ async fn list_labels(
     .await?;
     filter.pair = q.pair;
     let labels =
-        stats::human_labels_page(&state.store.read, &filter, Some((q.after, limit))).await?;
+        stats::human_labels_page(&state.store.read, &filter, Some((q.after, limit.get()))).await?;
     let items: Vec<LabelOut> = labels
         .into_iter()
         .map(|l| LabelOut {

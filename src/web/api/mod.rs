@@ -11,8 +11,6 @@ mod stats;
 mod tokens;
 mod trajectories;
 
-use axum::extract::rejection::QueryRejection;
-use axum::extract::{FromRequestParts, Query};
 use serde::{Deserialize, Serialize};
 use utoipa::{IntoParams, ToSchema};
 use utoipa_axum::router::OpenApiRouter;
@@ -20,6 +18,7 @@ use utoipa_axum::routes;
 
 use super::AppState;
 use super::error::ApiError;
+use super::query::Limit;
 use crate::store::stats::LabelFilter;
 
 /// The routes, one router per resource, each route served and described by one `routes!`
@@ -37,43 +36,16 @@ pub fn router() -> OpenApiRouter<AppState> {
         .merge(export::router())
 }
 
-/// `Query<T>` whose rejections name the bad parameter.
-#[derive(FromRequestParts)]
-#[from_request(via(Query), rejection(ApiError))]
-pub struct Params<T>(pub T);
-
-impl From<QueryRejection> for ApiError {
-    fn from(r: QueryRejection) -> Self {
-        ApiError::new(r.status(), "bad_query", r.body_text())
-    }
-}
-
-/// A page of a listing: the items after id `after`, at most `limit` (1 to 1000) of them.
+/// A page of a listing: the items after id `after`, at most `limit` of them.
 #[derive(Deserialize, IntoParams)]
 #[serde(deny_unknown_fields)]
 #[into_params(parameter_in = Query)]
 pub(super) struct Page {
     #[serde(default)]
     pub(super) after: i64,
-    #[serde(default = "default_limit")]
-    #[param(default = 100, minimum = 1, maximum = 1000)]
-    pub(super) limit: i64,
-}
-
-pub(super) fn default_limit() -> i64 {
-    100
-}
-
-impl Page {
-    fn checked(&self) -> Result<i64, ApiError> {
-        if !(1..=1000).contains(&self.limit) {
-            return Err(ApiError::bad_request(format!(
-                "limit must be 1 to 1000, got {}",
-                self.limit
-            )));
-        }
-        Ok(self.limit)
-    }
+    #[serde(default)]
+    #[param(value_type = i64, default = 100, minimum = 1, maximum = 1000)]
+    pub(super) limit: Limit,
 }
 
 /// A page of items and the `after` to pass for the next (null at the end).
@@ -83,8 +55,8 @@ pub(super) struct Listing<T> {
     pub(super) next_after: Option<i64>,
 }
 
-pub(super) fn listing<T>(items: Vec<T>, limit: i64, id: impl Fn(&T) -> i64) -> Listing<T> {
-    let next_after = (items.len() as i64 == limit)
+pub(super) fn listing<T>(items: Vec<T>, limit: Limit, id: impl Fn(&T) -> i64) -> Listing<T> {
+    let next_after = (items.len() as i64 == limit.get())
         .then(|| items.last().map(&id))
         .flatten();
     Listing { items, next_after }

@@ -7,11 +7,12 @@ use utoipa::IntoParams;
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
-use super::{Listing, Page, Params, default_limit, listing, project_id};
+use super::{Listing, listing, project_id};
 use crate::store::catalog;
 use crate::web::AppState;
 use crate::web::auth::ApiReader;
 use crate::web::error::{ApiError, Errors};
+use crate::web::query::{Limit, Params};
 
 pub(super) fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new()
@@ -26,9 +27,9 @@ pub(super) fn router() -> OpenApiRouter<AppState> {
 struct PairsQuery {
     #[serde(default)]
     after: i64,
-    #[serde(default = "default_limit")]
-    #[param(default = 100, minimum = 1, maximum = 1000)]
-    limit: i64,
+    #[serde(default)]
+    #[param(value_type = i64, default = 100, minimum = 1, maximum = 1000)]
+    limit: Limit,
     /// A project's name: only its pairs.
     project: Option<String>,
     /// true: pairs with at least one live label; false: pairs without.
@@ -53,17 +54,13 @@ async fn list_pairs(
     _: ApiReader,
     Params(q): Params<PairsQuery>,
 ) -> Result<Json<Listing<catalog::PairRow>>, ApiError> {
-    let limit = Page {
-        after: q.after,
-        limit: q.limit,
-    }
-    .checked()?;
+    let limit = q.limit;
     let f = catalog::PairFilter {
         project: project_id(&state, q.project.as_deref()).await?,
         labeled: q.labeled,
         gold: q.gold,
     };
-    let items = catalog::pairs(&state.store.read, &f, q.after, limit).await?;
+    let items = catalog::pairs(&state.store.read, &f, q.after, limit.get()).await?;
     Ok(Json(listing(items, limit, |p| p.id)))
 }
 

@@ -7,13 +7,14 @@ use utoipa::ToSchema;
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
-use super::{FilterQuery, Params};
+use super::FilterQuery;
 use crate::project::quality::quality;
 use crate::store::now_ms;
 use crate::store::stats::{self};
 use crate::web::AppState;
 use crate::web::auth::ApiReader;
 use crate::web::error::{ApiError, Errors};
+use crate::web::query::Params;
 
 pub(super) fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new().routes(routes!(get_stats))

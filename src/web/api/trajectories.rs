@@ -7,7 +7,7 @@ use utoipa::{IntoParams, ToSchema};
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
-use super::{Listing, Page, Params, listing};
+use super::{Listing, Page, listing};
 use crate::data::objects::Objects;
 use crate::data::trajectory::Trajectory;
 use crate::store::catalog;
@@ -15,6 +15,7 @@ use crate::web::AppState;
 use crate::web::auth::ApiReader;
 use crate::web::error::{ApiError, Errors};
 use crate::web::media::{self, MediaFile};
+use crate::web::query::Params;
 
 pub(super) fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new()
@@ -39,8 +40,8 @@ async fn list_trajectories(
     _: ApiReader,
     Params(page): Params<Page>,
 ) -> Result<Json<Listing<catalog::TrajectoryRow>>, ApiError> {
-    let limit = page.checked()?;
-    let items = catalog::trajectories(&state.store.read, page.after, limit).await?;
+    let limit = page.limit;
+    let items = catalog::trajectories(&state.store.read, page.after, limit.get()).await?;
     Ok(Json(listing(items, limit, |t| t.id)))
 }
 
