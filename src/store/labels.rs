@@ -201,9 +201,11 @@ impl Default for RepeatGap {
 
 /// Tops the labeler's open assignments up to `want` (a current pair and the next ones, so the
 /// page can preload) and returns them, oldest first. A labeler never gets a pair they already
-/// hold or answered. Open pairs are taken by batch (oldest first) and, within a batch, in a
-/// random order fixed when the pair was stored (`queue_key`), skipping pairs whose original or
-/// repeat the labeler saw recently ([`RepeatGap`]).
+/// hold or answered. Open pairs are taken by priority (highest first: what the current policy
+/// would learn most from, set by `pairlab pairs score`; 0 until scored, see [`super::queue`]),
+/// then by batch (oldest first) and, within a batch, in a random order fixed when the pair was
+/// stored (`queue_key`), skipping pairs whose original or repeat the labeler saw recently
+/// ([`RepeatGap`]).
 pub async fn lease(
     conn: &mut SqliteConnection,
     rng: &mut impl Rng,
@@ -253,7 +255,7 @@ pub async fn lease(
                   (SELECT pair_id, leased_at FROM assignments WHERE labeler_id = ?2 \
                    ORDER BY id DESC LIMIT ?6) r JOIN pairs q ON q.id = r.pair_id \
                   WHERE r.leased_at > ?7) \
-             ORDER BY p.batch_id, p.queue_key LIMIT 1 \
+             ORDER BY p.priority DESC, p.batch_id, p.queue_key LIMIT 1 \
              RETURNING segment_start, segment_end",
         )
         .bind(&id)

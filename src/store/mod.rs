@@ -11,6 +11,7 @@ pub mod catalog;
 pub mod jobs;
 pub mod labels;
 pub mod projects;
+pub mod queue;
 pub mod stats;
 pub mod writer;
 

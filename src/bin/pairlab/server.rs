@@ -23,67 +23,91 @@ use pairlab::web::config::{Project, ServeArgs};
 pub enum PairsCmd {
     /// Add the pairs of a `rollout --group 2` file to the project: store the trajectories,
     /// render their videos, record pairs, synthetic labels, gold pairs and repeats.
-    Add {
+    Add(AddPairsArgs),
+    /// Order the project's labeling queue by what a policy would learn most from: every pair
+    /// that still wants labels gets a priority, and labelers are given the highest first
+    /// (pairs added later wait behind them until the next scoring).
+    Score {
         #[command(flatten)]
         project: Project,
-        /// The trajectory file (lines 2k, 2k+1 are a pair from one start state).
+        /// uncertainty (the policy's least sure pairs first; needs --policy), gap (largest
+        /// return gap first) or random.
         #[arg(long)]
-        trajectories: PathBuf,
-        /// Human labels wanted per pair (redundancy; default: the project's, 1 unless set).
+        strategy: pairlab::learn::select::Strategy,
+        /// The policy checkpoint to score with (the project's current policy).
         #[arg(long)]
-        labels_per_pair: Option<u32>,
-        /// Share of pairs, by the largest return gap, marked gold (labeler checks).
-        #[arg(long, default_value_t = 0.1)]
-        gold_fraction: f64,
-        /// Share of pairs also added as a repeat, for self-consistency.
-        #[arg(long, default_value_t = 0.05)]
-        repeat_fraction: f64,
-        /// Do not render (such pairs are not shown to labelers; synthetic labels still work).
-        #[arg(long)]
-        no_render: bool,
-        #[arg(long)]
-        camera: Option<Camera>,
-        #[arg(long)]
-        preset: Option<Preset>,
-        /// What the stored synthetic labels compare: return (the paper's) or task (the return
-        /// without the injected noise's own control cost).
-        #[arg(long, default_value = "return")]
-        score: Score,
-        /// Segment labeling: show each pair as clips of this many steps, one window of the
-        /// same steps from both trajectories (the synthetic label compares those steps' rewards;
-        /// DPO counts only those steps). Default: whole episodes.
-        #[arg(long, value_name = "STEPS")]
-        segment: Option<usize>,
-        /// The segment's first step (moved back where the window would not fit the shorter
-        /// trajectory). Default: drawn per pair, seeded by --seed (a branch pair's: its branch step).
-        #[arg(long, value_name = "STEP", requires = "segment")]
-        segment_start: Option<usize>,
-        /// Show each branch pair as a clip of its noise window and TAIL steps after it (a
-        /// segment of the window's length plus TAIL, from the branch): the pair kind for people,
-        /// with `rollout --visible`. Without TAIL: the env's (Pusher 20, Humanoid 80).
-        #[arg(long, value_name = "TAIL", num_args = 0..=1, conflicts_with = "segment")]
-        branch_clip: Option<Option<usize>>,
-        /// Add only the pairs in which a trajectory terminated before the time limit (a
-        /// Humanoid that fell); with `rollout --branch-before-end`, the pairs at the base's
-        /// failures. The others are not stored or rendered.
-        #[arg(long)]
-        only_terminated: bool,
-        /// Add at most this many pairs: the file's first that pass --only-terminated.
-        #[arg(long, value_name = "N")]
-        max_pairs: Option<usize>,
-        /// The project the pairs join (`pairlab project add`); its env must be theirs.
+        policy: Option<PathBuf>,
+        /// The project whose queue is ordered.
         #[arg(long = "project", value_name = "NAME", default_value = projects::DEFAULT)]
         in_project: String,
-        /// Video size in pixels (default: the preset's, 480x480).
-        #[arg(long)]
-        width: Option<u32>,
-        #[arg(long)]
-        height: Option<u32>,
-        #[arg(long)]
-        threads: Option<usize>,
+        /// Seed of the random order.
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
+}
+
+/// `pairs add`'s flags.
+#[derive(Args, Debug)]
+pub struct AddPairsArgs {
+    #[command(flatten)]
+    project: Project,
+    /// The trajectory file (lines 2k, 2k+1 are a pair from one start state).
+    #[arg(long)]
+    trajectories: PathBuf,
+    /// Human labels wanted per pair (redundancy; default: the project's, 1 unless set).
+    #[arg(long)]
+    labels_per_pair: Option<u32>,
+    /// Share of pairs, by the largest return gap, marked gold (labeler checks).
+    #[arg(long, default_value_t = 0.1)]
+    gold_fraction: f64,
+    /// Share of pairs also added as a repeat, for self-consistency.
+    #[arg(long, default_value_t = 0.05)]
+    repeat_fraction: f64,
+    /// Do not render (such pairs are not shown to labelers; synthetic labels still work).
+    #[arg(long)]
+    no_render: bool,
+    #[arg(long)]
+    camera: Option<Camera>,
+    #[arg(long)]
+    preset: Option<Preset>,
+    /// What the stored synthetic labels compare: return (the paper's) or task (the return
+    /// without the injected noise's own control cost).
+    #[arg(long, default_value = "return")]
+    score: Score,
+    /// Segment labeling: show each pair as clips of this many steps, one window of the
+    /// same steps from both trajectories (the synthetic label compares those steps' rewards;
+    /// DPO counts only those steps). Default: whole episodes.
+    #[arg(long, value_name = "STEPS")]
+    segment: Option<usize>,
+    /// The segment's first step (moved back where the window would not fit the shorter
+    /// trajectory). Default: drawn per pair, seeded by --seed (a branch pair's: its branch step).
+    #[arg(long, value_name = "STEP", requires = "segment")]
+    segment_start: Option<usize>,
+    /// Show each branch pair as a clip of its noise window and TAIL steps after it (a
+    /// segment of the window's length plus TAIL, from the branch): the pair kind for people,
+    /// with `rollout --visible`. Without TAIL: the env's (Pusher 20, Humanoid 80).
+    #[arg(long, value_name = "TAIL", num_args = 0..=1, conflicts_with = "segment")]
+    branch_clip: Option<Option<usize>>,
+    /// Add only the pairs in which a trajectory terminated before the time limit (a
+    /// Humanoid that fell); with `rollout --branch-before-end`, the pairs at the base's
+    /// failures. The others are not stored or rendered.
+    #[arg(long)]
+    only_terminated: bool,
+    /// Add at most this many pairs: the file's first that pass --only-terminated.
+    #[arg(long, value_name = "N")]
+    max_pairs: Option<usize>,
+    /// The project the pairs join (`pairlab project add`); its env must be theirs.
+    #[arg(long = "project", value_name = "NAME", default_value = projects::DEFAULT)]
+    in_project: String,
+    /// Video size in pixels (default: the preset's, 480x480).
+    #[arg(long)]
+    width: Option<u32>,
+    #[arg(long)]
+    height: Option<u32>,
+    #[arg(long)]
+    threads: Option<usize>,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
 }
 
 #[derive(Subcommand, Debug)]
@@ -556,7 +580,56 @@ pub fn worker(a: WorkerArgs) -> anyhow::Result<()> {
 }
 
 pub fn pairs(cmd: PairsCmd) -> anyhow::Result<()> {
-    let PairsCmd::Add {
+    match cmd {
+        PairsCmd::Score {
+            project,
+            strategy,
+            policy,
+            in_project,
+            seed,
+        } => score_pairs(project, strategy, policy, in_project, seed),
+        PairsCmd::Add(a) => add_pairs(a),
+    }
+}
+
+fn score_pairs(
+    project: Project,
+    strategy: pairlab::learn::select::Strategy,
+    policy: Option<PathBuf>,
+    in_project: String,
+    seed: u64,
+) -> anyhow::Result<()> {
+    let file = project.file()?;
+    let (data, database) = project.resolve(&file);
+    runtime()?.block_on(async {
+        let b = Backends::open(&data, &database, WriterConfig::default()).await?;
+        let p = projects::named(&b.store.read, &in_project).await?;
+        let s = pairlab::project::queue::score(
+            &b.store,
+            &b.objects,
+            p.id,
+            strategy,
+            policy.as_deref(),
+            seed,
+        )
+        .await?;
+        println!(
+            "scored {} pairs of project {} by {}{}",
+            s.pairs,
+            p.name,
+            s.strategy,
+            if s.policy.is_empty() {
+                String::new()
+            } else {
+                format!(" under {}", s.policy)
+            }
+        );
+        anyhow::Ok(())
+    })
+}
+
+fn add_pairs(a: AddPairsArgs) -> anyhow::Result<()> {
+    let AddPairsArgs {
         project,
         trajectories,
         labels_per_pair,
@@ -576,7 +649,7 @@ pub fn pairs(cmd: PairsCmd) -> anyhow::Result<()> {
         height,
         threads,
         seed,
-    } = cmd;
+    } = a;
     let file = project.file()?;
     let (data, database) = project.resolve(&file);
     let rt = runtime()?;
