@@ -8,9 +8,9 @@ use std::sync::Mutex;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
+use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
 
-use super::spec::FinalEval;
 use crate::data::objects::Objects;
 use crate::data::prefs::load_pairs;
 use crate::learn::eval::{EvalConfig, EvalSummary, paired};
@@ -332,6 +332,28 @@ pub(super) fn preferences(
     Ok(pairs)
 }
 
+/// The final evaluation of a result and of its base on the same fresh seeds (`seed..`, apart
+/// from the selection seeds 1,000,000.. and from generate_pairs' start states), for the results
+/// table with the paired difference. Fewer than 2 episodes: none. A parameter group of the
+/// jobs that fine-tune a base (`final_eval_episodes`, `final_eval_seed`).
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(default)]
+pub struct FinalEval {
+    #[serde(rename = "final_eval_episodes")]
+    pub episodes: usize,
+    #[serde(rename = "final_eval_seed")]
+    pub seed: u64,
+}
+
+impl Default for FinalEval {
+    fn default() -> Self {
+        FinalEval {
+            episodes: 500,
+            seed: 2_000_000,
+        }
+    }
+}
+
 /// Evaluates a fine-tuned checkpoint and its base (deterministic, the same seeds `seed..`) for
 /// the results table, with the paired difference; nothing with fewer than 2 episodes.
 pub(super) fn evaluate_against_base(
@@ -390,6 +412,39 @@ pub(super) fn evaluate_against_base(
         ));
         ctx.summary("paired", json!(p));
     }
+    Ok(())
+}
+
+/// Writes the contact sheet of `posters` (object ids of each pair's a and b posters) to the
+/// job's folder and lists it as an `image` artifact.
+pub(super) fn contact_sheet(
+    ctx: &Ctx,
+    posters: &[(String, String)],
+    what: &str,
+    env: Option<&str>,
+) -> Result<(), JobEnd> {
+    if posters.is_empty() {
+        return Ok(());
+    }
+    let mut paths = Vec::with_capacity(posters.len());
+    for (a, b) in posters {
+        paths.push((ctx.objects.path(a, "png")?, ctx.objects.path(b, "png")?));
+    }
+    let out = ctx.dir.join("contact-sheet.png");
+    let shown = crate::render::sheet::write_contact_sheet(&paths, &out)?;
+    let more = if shown < posters.len() {
+        format!(" (the first {shown} of {})", posters.len())
+    } else {
+        String::new()
+    };
+    ctx.artifact(
+        "image",
+        &out,
+        env,
+        &format!(
+            "contact sheet of {what}{more}: each pair's first frames, a left (blue), b right (orange)"
+        ),
+    )?;
     Ok(())
 }
 

@@ -5,6 +5,7 @@
 
 use std::path::Path;
 
+use super::JobError;
 use crate::sim::EnvId;
 
 /// What this machine has, read when a job is queued or starts.
@@ -209,9 +210,11 @@ pub fn gru_params(input: usize, hidden: usize) -> u64 {
 }
 
 /// Every width of `hidden` in `1..=MAX_HIDDEN`, or the refusal naming `name`.
-pub fn hidden(name: &str, hidden: &[usize]) -> Result<(), String> {
+pub fn hidden(name: &str, hidden: &[usize]) -> Result<(), JobError> {
     if hidden.is_empty() {
-        return Err(format!("{name} needs at least one layer"));
+        return Err(JobError::refused(format!(
+            "{name} needs at least one layer"
+        )));
     }
     for &h in hidden {
         range(name, h, 1, MAX_HIDDEN)?;
@@ -222,7 +225,7 @@ pub fn hidden(name: &str, hidden: &[usize]) -> Result<(), String> {
 /// The network of a `train_bc` job: its sizes in range, and what training it holds against
 /// `m`. The data's observation and action widths are not known before the job reads its file;
 /// the hidden layers, which dominate, are.
-pub fn bc_network(c: &crate::learn::bc::BcConfig, m: &Machine) -> Result<(), String> {
+pub fn bc_network(c: &crate::learn::bc::BcConfig, m: &Machine) -> Result<(), JobError> {
     use crate::learn::bc::BcArch;
     let (params, units, rows, sizes) = match c.arch {
         BcArch::Mlp => {
@@ -259,7 +262,7 @@ pub fn ppo_networks(
     act: usize,
     batch: usize,
     m: &Machine,
-) -> Result<(), String> {
+) -> Result<(), JobError> {
     hidden("hidden", hidden_sizes)?;
     let net = |out: usize| {
         let layers: Vec<usize> = [obs]
@@ -284,7 +287,7 @@ pub fn sac_networks(
     act: usize,
     batch: usize,
     m: &Machine,
-) -> Result<(), String> {
+) -> Result<(), JobError> {
     hidden("hidden", hidden_sizes)?;
     let net = |input: usize, out: usize| {
         let layers: Vec<usize> = [input]
@@ -304,11 +307,13 @@ pub fn sac_networks(
 }
 
 /// A parameter in `lo..=hi`, or the refusal naming it and its range.
-pub fn range(name: &str, v: usize, lo: usize, hi: usize) -> Result<(), String> {
+pub fn range(name: &str, v: usize, lo: usize, hi: usize) -> Result<(), JobError> {
     if (lo..=hi).contains(&v) {
         Ok(())
     } else {
-        Err(format!("{name} must be {lo} to {hi}, got {v}"))
+        Err(JobError::refused(format!(
+            "{name} must be {lo} to {hi}, got {v}"
+        )))
     }
 }
 
@@ -396,11 +401,11 @@ impl Estimate {
     }
 
     /// Refuses what does not fit in this machine's free memory and disk shares.
-    pub fn fits(self, what: &str, m: &Machine) -> Result<(), String> {
+    pub fn fits(self, what: &str, m: &Machine) -> Result<(), JobError> {
         let gb = |b: u64| b as f64 / 1e9;
         let mem = (m.mem_available as f64 * MEMORY_SHARE) as u64;
         if self.memory > mem {
-            return Err(format!(
+            return Err(JobError::refused(format!(
                 "{what} would hold about {:.1} GB in memory; {} {:.1} GB free and a job may plan {:.0}% of it",
                 gb(self.memory),
                 if m.mem_cgroup {
@@ -410,16 +415,16 @@ impl Estimate {
                 },
                 gb(m.mem_available),
                 100.0 * MEMORY_SHARE
-            ));
+            )));
         }
         let disk = (m.disk_free as f64 * DISK_SHARE) as u64;
         if self.disk > disk {
-            return Err(format!(
+            return Err(JobError::refused(format!(
                 "{what} would write about {:.1} GB; the data dir's disk has {:.1} GB free and a job may plan {:.0}% of it",
                 gb(self.disk),
                 gb(m.disk_free),
                 100.0 * DISK_SHARE
-            ));
+            )));
         }
         Ok(())
     }
@@ -434,7 +439,10 @@ mod tests {
         assert!(range("episodes", 2, 2, 10).is_ok());
         assert!(range("episodes", 10, 2, 10).is_ok());
         let e = range("episodes", 10_000_000_000_000, 2, MAX_EPISODES).unwrap_err();
-        assert_eq!(e, "episodes must be 2 to 1000000, got 10000000000000");
+        assert_eq!(
+            e.to_string(),
+            "episodes must be 2 to 1000000, got 10000000000000"
+        );
     }
 
     #[test]
@@ -448,7 +456,10 @@ mod tests {
         // The 100,000 Pusher pairs: ~20 GB of JSON, ~26 GB in memory.
         let e = Estimate::pairs(EnvId::PusherV5, 100_000, true);
         assert_eq!(e.disk, 20_000_000_000 + 200_000 * 404_000);
-        let err = e.fits("generate_pairs of 100000 pairs", &m).unwrap_err();
+        let err = e
+            .fits("generate_pairs of 100000 pairs", &m)
+            .unwrap_err()
+            .to_string();
         assert!(
             err.contains("26.0 GB in memory") && err.contains("24.0 GB free"),
             "{err}"
@@ -465,7 +476,8 @@ mod tests {
         };
         let err = Estimate::pairs(EnvId::PusherV5, 5_000, true)
             .fits("render", &low_disk)
-            .unwrap_err();
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("write about"), "{err}");
         // 100 billion PPO envs: refused by memory long before they are built.
         assert!(
@@ -489,12 +501,12 @@ mod tests {
             cores: 2,
         };
         let huge = Estimate::networks(mlp_params(&[23, 1_000_000, 1_000_000, 7]), 64, 2_000_000);
-        let e = huge.fits("train_bc's network", &m).unwrap_err();
+        let e = huge.fits("train_bc's network", &m).unwrap_err().to_string();
         assert!(e.contains("about 16002.0 GB in memory"), "{e}");
         let usual = Estimate::networks(mlp_params(&[23, 256, 256, 7]), 2048, 512);
         assert!(usual.fits("train_bc's network", &m).is_ok());
         assert_eq!(
-            hidden("hidden", &[256, 1_000_000]).unwrap_err(),
+            hidden("hidden", &[256, 1_000_000]).unwrap_err().to_string(),
             "hidden must be 1 to 65536, got 1000000"
         );
         assert!(hidden("hidden", &[]).is_err());

@@ -5,36 +5,53 @@
 //! causes) or cancelled. Files a job makes go to `<data>/jobs/<id>/` and are recorded as
 //! artifacts once complete.
 //!
-//! This module is orchestration only: [`spec`] parses what is asked and `check` bounds it, [`ctx`] is what a running
-//! job reports through, and one file per family runs it ([`pairs`], [`train`], [`active`]) by
-//! calling into `learn`, `project`, `render` and `store`.
+//! This module is orchestration only. Each kind is one file under [`kinds`]: its parameters,
+//! its check and its runner, top to bottom, behind the [`Job`] trait, calling into `learn`,
+//! `project`, `render` and `store`; [`JobSpec`] is the enum of them, its dispatch written once
+//! by the list in `kinds/mod.rs`. [`spec`] parses what is asked and keeps the stored form,
+//! `check` and [`limits`] hold the checks the kinds share, [`ctx`] is what a running job
+//! reports through.
+//!
+//! A new kind: a file under `kinds/` with its parameters (`Serialize`, `Deserialize`,
+//! `Default`) and `impl Job`, and one line in the list in `kinds/mod.rs`.
 
-mod active;
 mod check;
 pub mod ctx;
+mod error;
 pub mod eval_cache;
+pub mod kinds;
 pub mod limits;
-mod pairs;
 pub mod spec;
-mod train;
 pub mod worker;
 
 pub use ctx::{Ctx, JobEnd};
-pub use spec::{JobSpec, defaults};
+pub use error::JobError;
+pub use kinds::JobSpec;
+pub use spec::defaults;
+
+/// One kind of job: its parameters are the implementing type.
+pub trait Job: Clone + std::fmt::Debug + Default + serde::Serialize {
+    /// The kind's name, `{"kind": KIND, ...}` in the API and the job row: serde's snake_case
+    /// spelling of its [`JobSpec`] variant (a test holds the two equal).
+    const KIND: &'static str;
+
+    /// What parsing refuses beyond the parameters' types (a `NotAJob`).
+    fn admit(&self) -> Result<(), JobError> {
+        Ok(())
+    }
+
+    /// Checked before queueing and again before running, in this order: the inputs that exist
+    /// are regular files (the other checks read some of them), every count in its range and
+    /// the memory and disk planned against what `m` has free ([`limits`]), then the settings
+    /// that could only fail later and the files that must exist.
+    fn check(&self, m: &limits::Machine) -> Result<(), JobError>;
+
+    /// Runs the job to its end, on a blocking thread, writing under `ctx.dir`.
+    fn run(&self, ctx: &Ctx) -> Result<(), JobEnd>;
+}
 
 /// Runs `spec` to its end. Called on a blocking thread.
 pub fn run(ctx: &Ctx, spec: &JobSpec) -> Result<(), JobEnd> {
     std::fs::create_dir_all(&ctx.dir)?;
-    match spec {
-        JobSpec::GeneratePairs(g) => pairs::generate_pairs(ctx, g),
-        JobSpec::ImportMinari(m) => pairs::minari(ctx, m),
-        JobSpec::RenderPairs(r) => pairs::render_pairs(ctx, r),
-        JobSpec::TrainDpo(t) => train::dpo(ctx, t),
-        JobSpec::DpoSearch(s) => train::dpo_search(ctx, s),
-        JobSpec::TrainBc(b) => train::bc(ctx, b),
-        JobSpec::TrainPpo(p) => train::ppo(ctx, p),
-        JobSpec::TrainSac(t) => train::sac(ctx, t),
-        JobSpec::Evaluate(e) => train::eval(ctx, e),
-        JobSpec::ActiveLearning(a) => active::active_learning(ctx, a),
-    }
+    spec.run(ctx)
 }

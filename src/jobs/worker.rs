@@ -423,8 +423,7 @@ pub async fn run_one(store: Store, objects: Objects, id: i64) -> Result<(), Stri
 async fn execute(store: &Store, objects: &Objects, job: db::JobRow, parent: Option<u32>) {
     let id = job.id;
     tracing::info!(job = id, kind = job.kind, "job started");
-    let spec: Result<JobSpec, _> =
-        serde_json::from_value(json!({"kind": job.kind, "params": job.params}));
+    let spec = JobSpec::from_row(&job);
     let spec = match spec.map_err(|e| format!("bad job: {e}")).and_then(|s| {
         // The machine may have less free now than when the job was queued.
         s.check(&Machine::read(objects.root()))

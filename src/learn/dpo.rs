@@ -50,6 +50,9 @@ use crate::policy::{Policy, PolicyError, gaussian_log_prob};
 use crate::rollout::RolloutError;
 use crate::sim::rng::NpRandom;
 
+mod view;
+pub use view::DpoView;
+
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub enum Variant {
     #[serde(rename = "ref")]
@@ -161,7 +164,40 @@ impl Default for DpoConfig {
     }
 }
 
+/// A DPO setting outside what training can run with, named with its value.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+#[error("{0}")]
+pub struct BadSetting(pub String);
+
 impl DpoConfig {
+    /// The settings' own checks, one message per problem: what `train_dpo` runs first, what
+    /// `train dpo` checks before it reads any pair and what the DPO jobs check before they
+    /// are queued.
+    pub fn validate(&self) -> Result<(), BadSetting> {
+        let bad = |m: String| Err(BadSetting(m));
+        if self.epochs == 0 || self.batch == 0 {
+            return bad("epochs and batch must be at least 1".into());
+        }
+        if !(self.beta > 0.0 && self.beta.is_finite() && self.lr > 0.0 && self.lr.is_finite()) {
+            return bad(format!(
+                "beta and lr must be > 0 (beta {}, lr {})",
+                self.beta, self.lr
+            ));
+        }
+        if !(self.lambda >= 0.0 && self.lambda.is_finite()) {
+            return bad(format!("lambda must be >= 0, got {}", self.lambda));
+        }
+        if !(0.0..1.0).contains(&self.val_frac) {
+            return bad(format!("val_frac must be in [0, 1), got {}", self.val_frac));
+        }
+        if let Some(m) = self.max_grad_norm
+            && !(m > 0.0 && m.is_finite())
+        {
+            return bad(format!("max_grad_norm must be > 0, got {m}"));
+        }
+        Ok(())
+    }
+
     /// `self`'s settings where `given(field)` (a flag given on the command line), `preset`'s
     /// elsewhere: `train dpo --paper --lr 1e-5` is the paper's settings with that lr.
     pub fn over(self, preset: DpoConfig, given: impl Fn(&str) -> bool) -> Result<Self, DpoError> {
@@ -640,36 +676,7 @@ pub fn train_dpo(
     threads: Option<usize>,
     mut on_epoch: impl FnMut(&DpoEpoch) -> ControlFlow<()>,
 ) -> Result<(Policy, Vec<DpoEpoch>, usize), DpoError> {
-    if c.epochs == 0 || c.batch == 0 {
-        return Err(DpoError::Setting(
-            "epochs and batch must be at least 1".into(),
-        ));
-    }
-    if !(c.beta > 0.0 && c.beta.is_finite() && c.lr > 0.0 && c.lr.is_finite()) {
-        return Err(DpoError::Setting(format!(
-            "beta and lr must be > 0 (beta {}, lr {})",
-            c.beta, c.lr
-        )));
-    }
-    if !(c.lambda >= 0.0 && c.lambda.is_finite()) {
-        return Err(DpoError::Setting(format!(
-            "lambda must be >= 0, got {}",
-            c.lambda
-        )));
-    }
-    if !(0.0..1.0).contains(&c.val_frac) {
-        return Err(DpoError::Setting(format!(
-            "val_frac must be in [0, 1), got {}",
-            c.val_frac
-        )));
-    }
-    if let Some(m) = c.max_grad_norm
-        && !(m > 0.0 && m.is_finite())
-    {
-        return Err(DpoError::Setting(format!(
-            "max_grad_norm must be > 0, got {m}"
-        )));
-    }
+    c.validate().map_err(|e| DpoError::Setting(e.0))?;
     let base = Policy::load(base_path)?;
     // The trained network, a second copy of the base.
     let mut net = Policy::load(base_path)?;
@@ -824,6 +831,43 @@ mod tests {
     use crate::policy::gru::GaussianGru;
     use crate::policy::{GaussianMlp, GaussianPolicy};
     use crate::sim::{EnvId, EnvSpec};
+
+    #[test]
+    fn a_config_names_each_bad_setting_once() {
+        assert!(DpoConfig::default().validate().is_ok());
+        assert!(DpoConfig::paper().validate().is_ok());
+        let bad = |c: DpoConfig| c.validate().unwrap_err().0;
+        let d = DpoConfig::default;
+        assert_eq!(
+            bad(DpoConfig { batch: 0, ..d() }),
+            "epochs and batch must be at least 1"
+        );
+        assert_eq!(
+            bad(DpoConfig { lr: 0.0, ..d() }),
+            "beta and lr must be > 0 (beta 1, lr 0)"
+        );
+        assert_eq!(
+            bad(DpoConfig {
+                lambda: -1.0,
+                ..d()
+            }),
+            "lambda must be >= 0, got -1"
+        );
+        assert_eq!(
+            bad(DpoConfig {
+                val_frac: 1.0,
+                ..d()
+            }),
+            "val_frac must be in [0, 1), got 1"
+        );
+        assert_eq!(
+            bad(DpoConfig {
+                max_grad_norm: Some(0.0),
+                ..d()
+            }),
+            "max_grad_norm must be > 0, got 0"
+        );
+    }
 
     #[test]
     fn clipping_scales_a_large_gradient_to_the_norm_and_leaves_a_small_one() {

@@ -115,9 +115,8 @@ async fn create_job(
         )
     })?;
     spec.check(&crate::jobs::limits::Machine::read(state.objects.root()))
-        .map_err(|e| ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, "bad_job", e))?;
-    let v = serde_json::to_value(&spec).map_err(ApiError::internal)?;
-    let id = db::create(&state.store.write, spec.kind(), &v["params"]).await?;
+        .map_err(|e| ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, "bad_job", e.to_string()))?;
+    let id = spec.queue(&state.store.write).await?;
     let job = db::get(&state.store.read, id)
         .await?
         .ok_or_else(|| ApiError::internal_message(format!("job {id} vanished once queued")))?;

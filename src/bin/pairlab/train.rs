@@ -129,7 +129,6 @@ impl Dpo {
             dpo,
             threads,
         } = self;
-        let pairs = load_pairs(&prefs)?;
         let config = if paper {
             dpo.over(DpoConfig::paper(), |id| {
                 given.is_some_and(|m| {
@@ -139,6 +138,11 @@ impl Dpo {
         } else {
             dpo
         };
+        // Before the pairs are read: a bad setting is named at once, as training names it.
+        config
+            .validate()
+            .map_err(|e| pairlab::learn::dpo::DpoError::Setting(e.0))?;
+        let pairs = load_pairs(&prefs)?;
         let (variant, epochs) = (config.variant, config.epochs);
         let bar = progress_bar(epochs, "epochs");
         let t0 = Instant::now();

@@ -1,18 +1,219 @@
-//! The active-learning job: DPO runs on growing label budgets, each paired with the base on the
-//! same held-out seeds, as curves. The strategies and on-policy candidates live in
-//! [`crate::learn::select`]; this file orders the runs and reports them.
+//! `active_learning`: the paper's active learning, DPO runs on growing label budgets, each
+//! paired with the base on the same held-out seeds, as curves. The strategies and on-policy
+//! candidates live in [`crate::learn::select`]; this file orders the runs and reports them.
 
 use std::path::{Path, PathBuf};
 
+use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
 
-use super::ctx::{Ctx, JobEnd, canonical, preferences, save_checkpoint, stop};
-use super::spec::{ActiveLearning, ActiveMode};
-use crate::data::prefs::LoadedPair;
-use crate::learn::dpo::train_dpo;
+use crate::data::prefs::{LoadedPair, Score};
+use crate::jobs::check::{checkpoint_dir, checkpoint_env, exists, gaussian};
+use crate::jobs::ctx::{FinalEval, canonical, preferences, save_checkpoint, stop};
+use crate::jobs::limits::{
+    Estimate, MAX_BATCH, MAX_EPISODES, MAX_EPOCHS, MAX_PAIRS, MAX_ROUNDS, Machine, range,
+};
+use crate::jobs::{Ctx, Job, JobEnd, JobError};
+use crate::learn::dpo::{DpoConfig, DpoView, train_dpo};
 use crate::learn::eval::{EvalConfig, EvalSummary, evaluate, paired};
 use crate::learn::select::{self, CandidateConfig, Strategy};
 use crate::policy::Policy;
+use crate::project::dataset::Sources;
+
+/// How an active-learning job grows its dataset.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ActiveMode {
+    /// The paper's Algorithm 1: one ordering per strategy, fixed by the base policy; DPO on
+    /// each prefix of `sizes`.
+    #[default]
+    Sweep,
+    /// Rounds: `batch` more pairs chosen by the current policy (the last round's result),
+    /// then DPO retrained from the base on every pair chosen so far, evaluated, and made the
+    /// current policy. With `on_policy`, each round's candidates are fresh pairs rolled out
+    /// from the current policy and labelled synthetically.
+    Iterative,
+}
+
+/// The paper's active learning. `sweep` (its Algorithm 1): the dataset starts with
+/// `seed_pairs` (5) random pairs, the same for every strategy, and grows to each size with the
+/// pairs each strategy picks next ([`Strategy`]), DPO trained on each. `iterative`: the same
+/// start, then `rounds` rounds that re-select by the current policy (see [`ActiveMode`]).
+/// Every result is evaluated paired with the base on the same held-out seeds
+/// (`final_eval_seed..`), as a curve of the paired difference (with its 95% CI) against the
+/// label budget.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(default)]
+pub struct ActiveLearning {
+    pub base: String,
+    pub mode: ActiveMode,
+    /// `sweep`: the dataset sizes.
+    pub sizes: Vec<usize>,
+    /// Random pairs every strategy starts from (the paper's 5).
+    pub seed_pairs: usize,
+    pub strategies: Vec<Strategy>,
+    /// `iterative`: rounds after the seed pairs.
+    pub rounds: usize,
+    /// `iterative`: pairs added per round.
+    pub batch: usize,
+    /// `iterative`: candidates are fresh pairs from the current policy each round (synthetic
+    /// labels by `score`) instead of the stored labelled pairs.
+    pub on_policy: bool,
+    /// `on_policy`: candidate pairs rolled out per round.
+    pub pool: usize,
+    /// `on_policy`: the pairs' noise scale (default: the paper's for the env, 1.25 Pusher,
+    /// 0.33 Humanoid).
+    pub temperature: Option<f32>,
+    /// `on_policy`: a branch window (`rollout --group 2`'s default, 1 step); `null` samples
+    /// whole episodes.
+    pub branch: Option<usize>,
+    /// `on_policy`: what the synthetic labels compare.
+    pub score: Score,
+    /// Synthetic by default: a sweep needs the largest size's labels.
+    pub labels: Sources,
+    /// Each run's DPO settings ([`DPO`]): `variant`, `beta`, `lr`, `epochs`, `dpo_batch`
+    /// (`train_dpo`'s `batch`: pairs per optimizer step; `batch` here is the pairs added per
+    /// round), `max_grad_norm`, `eval_episodes` (per epoch, on the selection seeds: they pick
+    /// each run's kept epoch; fewer than a single DPO job's, as a job makes many runs) and
+    /// `seed` (also the pool orders'); the rest are `DpoConfig`'s defaults.
+    #[serde(flatten, with = "dpo_params")]
+    pub dpo: DpoConfig,
+    /// The evaluation of each run's result and of the base, on the same seeds.
+    pub final_eval_episodes: usize,
+    pub final_eval_seed: u64,
+}
+
+impl Default for ActiveLearning {
+    fn default() -> Self {
+        ActiveLearning {
+            base: String::new(),
+            mode: ActiveMode::Sweep,
+            sizes: vec![5, 10, 25, 50, 100],
+            seed_pairs: 5,
+            strategies: vec![Strategy::Random, Strategy::Gap, Strategy::Uncertainty],
+            rounds: 4,
+            batch: 25,
+            on_policy: false,
+            pool: 200,
+            temperature: None,
+            branch: Some(crate::rollout::DEFAULT_BRANCH_WINDOW),
+            score: Score::Return,
+            labels: Sources::Synthetic,
+            dpo: (DPO.defaults)(),
+            final_eval_episodes: 200,
+            final_eval_seed: FinalEval::default().seed,
+        }
+    }
+}
+
+/// The `DpoConfig` fields an active-learning job takes, `batch` as `dpo_batch`.
+pub const DPO: DpoView = DpoView {
+    fields: &[
+        ("variant", "variant"),
+        ("beta", "beta"),
+        ("lr", "lr"),
+        ("epochs", "epochs"),
+        ("dpo_batch", "batch"),
+        ("max_grad_norm", "max_grad_norm"),
+        ("eval_episodes", "eval_episodes"),
+        ("seed", "seed"),
+    ],
+    defaults: || DpoConfig {
+        eval_episodes: 100,
+        ..DpoConfig::default()
+    },
+};
+
+mod dpo_params {
+    use crate::learn::dpo::DpoConfig;
+
+    pub fn serialize<S: serde::Serializer>(c: &DpoConfig, s: S) -> Result<S::Ok, S::Error> {
+        super::DPO.serialize(c, s)
+    }
+
+    pub fn deserialize<'de, D: serde::Deserializer<'de>>(d: D) -> Result<DpoConfig, D::Error> {
+        super::DPO.deserialize(d)
+    }
+}
+
+impl Job for ActiveLearning {
+    const KIND: &'static str = "active_learning";
+
+    fn check(&self, m: &Machine) -> Result<(), JobError> {
+        let a = self;
+        checkpoint_dir("base checkpoint", Path::new(&a.base))?;
+        for &size in &a.sizes {
+            range("sizes", size, 1, MAX_PAIRS)?;
+        }
+        range("seed_pairs", a.seed_pairs, 0, MAX_PAIRS)?;
+        range("rounds", a.rounds, 1, MAX_ROUNDS)?;
+        range("batch", a.batch, 1, MAX_PAIRS)?;
+        range("pool", a.pool, 1, MAX_PAIRS)?;
+        range("epochs", a.dpo.epochs, 1, MAX_EPOCHS)?;
+        range("dpo_batch", a.dpo.batch, 1, MAX_BATCH)?;
+        range("eval_episodes", a.dpo.eval_episodes, 0, MAX_EPISODES)?;
+        range(
+            "final_eval_episodes",
+            a.final_eval_episodes,
+            2,
+            MAX_EPISODES,
+        )?;
+        if a.on_policy
+            && let Some(env) = checkpoint_env(&a.base)
+        {
+            Estimate::pairs(env, a.pool, false)
+                .fits(&format!("an on-policy pool of {} pairs", a.pool), m)?;
+        }
+        exists("base checkpoint", &a.base)?;
+        gaussian("base checkpoint", &a.base)?;
+        a.dpo.validate()?;
+        if a.strategies.is_empty() {
+            return Err(JobError::refused(
+                "strategies must name at least one of random, gap, uncertainty",
+            ));
+        }
+        match a.mode {
+            ActiveMode::Sweep => {
+                if a.sizes.is_empty() || a.sizes.contains(&0) {
+                    return Err(JobError::refused(
+                        "sizes must be a non-empty list of positive dataset sizes",
+                    ));
+                }
+            }
+            ActiveMode::Iterative => {
+                if a.rounds == 0 || a.batch == 0 || a.seed_pairs < 2 {
+                    return Err(JobError::refused(format!(
+                        "iterative active learning needs rounds >= 1, batch >= 1 and seed_pairs >= 2 (rounds {}, batch {}, seed_pairs {})",
+                        a.rounds, a.batch, a.seed_pairs
+                    )));
+                }
+                if a.on_policy && a.pool < a.batch.max(a.seed_pairs) {
+                    return Err(JobError::refused(format!(
+                        "pool ({}) must hold at least batch ({}) and seed_pairs ({}) candidates",
+                        a.pool, a.batch, a.seed_pairs
+                    )));
+                }
+                if let Some(t) = a.temperature
+                    && !(t > 0.0 && t.is_finite())
+                {
+                    return Err(JobError::refused(format!(
+                        "temperature must be > 0, got {t}"
+                    )));
+                }
+                if a.branch == Some(0) {
+                    return Err(JobError::refused(
+                        "branch must be at least 1 step (or null)",
+                    ));
+                }
+            }
+        }
+        Ok(())
+    }
+
+    fn run(&self, ctx: &Ctx) -> Result<(), JobEnd> {
+        active_learning(ctx, self)
+    }
+}
 
 /// The paired-difference curve every active-learning job draws.
 const AL_CURVE: &str = "paired difference vs base";
@@ -33,12 +234,12 @@ fn active_run(
     progress: (usize, usize),
     table: &mut Vec<Value>,
 ) -> Result<PathBuf, JobEnd> {
-    let config = a.dpo();
+    let config = &a.dpo;
     let (run, runs) = progress;
     let n = subset.len();
-    let r = train_dpo(Path::new(base), subset, &config, None, |e| {
+    let r = train_dpo(Path::new(base), subset, config, None, |e| {
         ctx.progress(
-            (run as f64 + e.epoch as f64 / a.epochs as f64) / runs as f64,
+            (run as f64 + e.epoch as f64 / a.dpo.epochs as f64) / runs as f64,
             &format!("{strategy} {n}: epoch {}", e.epoch),
         )
     });
@@ -79,7 +280,7 @@ fn active_run(
     Ok(dir)
 }
 
-pub(super) fn active_learning(ctx: &Ctx, a: &ActiveLearning) -> Result<(), JobEnd> {
+fn active_learning(ctx: &Ctx, a: &ActiveLearning) -> Result<(), JobEnd> {
     let base = canonical(&a.base);
     let base_policy = Policy::load(Path::new(&base))?;
     let stored = if a.mode == ActiveMode::Iterative && a.on_policy {
@@ -144,7 +345,7 @@ fn sweep(
     for &strategy in &a.strategies {
         // Algorithm 1: every strategy starts from the same `seed_pairs` random pairs and
         // orders only the rest, by the base policy.
-        let shuffled = select::shuffled(pairs.len(), a.seed);
+        let shuffled = select::shuffled(pairs.len(), a.dpo.seed);
         let start = a.seed_pairs.min(shuffled.len());
         let rest = select::rank(strategy, &shuffled[start..], pairs, base_policy)?;
         let order: Vec<usize> = shuffled[..start].iter().chain(&rest).copied().collect();
@@ -200,10 +401,10 @@ fn iterate(
     let (pool0, order) = if a.on_policy {
         let c = candidates(base_policy, Path::new(base), 0)?;
         let n = c.len();
-        (c, select::shuffled(n, a.seed))
+        (c, select::shuffled(n, a.dpo.seed))
     } else {
         let n = stored.len();
-        (stored, select::shuffled(n, a.seed))
+        (stored, select::shuffled(n, a.dpo.seed))
     };
     let seeds: Vec<LoadedPair> = order[..a.seed_pairs]
         .iter()
@@ -250,7 +451,7 @@ fn iterate(
             let current = Policy::load(&current_path)?;
             if a.on_policy {
                 pool_pairs = candidates(&current, &current_path, round)?;
-                left = select::shuffled(pool_pairs.len(), a.seed + round as u64);
+                left = select::shuffled(pool_pairs.len(), a.dpo.seed + round as u64);
             }
             if left.is_empty() {
                 ctx.log(format!(

@@ -1,0 +1,79 @@
+//! The job kinds, one file each: its parameters, its check and its runner, top to bottom. The
+//! list below is the only place the kinds are named together: it declares each kind's file
+//! and builds [`JobSpec`] and its dispatch from it.
+
+use serde::{Deserialize, Serialize};
+
+use super::limits::Machine;
+use super::{Ctx, Job, JobEnd, JobError};
+
+/// Each kind once, as `file::Params`: the file under `kinds/`, and the parameter type, which
+/// names the [`JobSpec`] variant (serde's snake_case of it is the kind's name).
+macro_rules! kinds {
+    ($($file:ident :: $kind:ident),* $(,)?) => {
+        $(pub mod $file;)*
+        $(pub use $file::$kind;)*
+
+        /// A job and its parameters, as the API takes them: `{"kind": ..., "params": {...}}`.
+        #[derive(Clone, Debug, Serialize, Deserialize)]
+        #[serde(tag = "kind", content = "params", rename_all = "snake_case")]
+        pub enum JobSpec {
+            $($kind($kind),)*
+        }
+
+        impl JobSpec {
+            /// The kind's name ([`Job::KIND`]).
+            pub fn kind(&self) -> &'static str {
+                match self {
+                    $(JobSpec::$kind(_) => <$kind as Job>::KIND,)*
+                }
+            }
+
+            /// Every kind with its defaults.
+            pub fn every_default() -> Vec<JobSpec> {
+                vec![$(JobSpec::$kind(<$kind>::default()),)*]
+            }
+
+            /// Just the parameters, as they are stored.
+            pub(super) fn params(&self) -> Result<serde_json::Value, serde_json::Error> {
+                match self {
+                    $(JobSpec::$kind(j) => serde_json::to_value(j),)*
+                }
+            }
+
+            pub(super) fn admit(&self) -> Result<(), JobError> {
+                match self {
+                    $(JobSpec::$kind(j) => j.admit(),)*
+                }
+            }
+
+            /// Checks what can be checked before queueing and again before running
+            /// ([`Job::check`]).
+            pub fn check(&self, m: &Machine) -> Result<(), JobError> {
+                match self {
+                    $(JobSpec::$kind(j) => j.check(m),)*
+                }
+            }
+
+            /// Runs the job ([`Job::run`]).
+            pub fn run(&self, ctx: &Ctx) -> Result<(), JobEnd> {
+                match self {
+                    $(JobSpec::$kind(j) => j.run(ctx),)*
+                }
+            }
+        }
+    };
+}
+
+kinds! {
+    generate_pairs::GeneratePairs,
+    train_dpo::TrainDpo,
+    train_bc::TrainBc,
+    train_ppo::TrainPpo,
+    train_sac::TrainSac,
+    evaluate::Evaluate,
+    import_minari::ImportMinari,
+    render_pairs::RenderPairs,
+    dpo_search::DpoSearch,
+    active_learning::ActiveLearning,
+}
