@@ -135,6 +135,20 @@ mod tests {
         };
         let c = &s.dpo;
         assert_eq!((c.batch, c.max_grad_norm, c.lr), (8, Some(1.0), d.lr));
+        // The view's parameters and the flattened groups beside it each get theirs.
+        let JobSpec::DpoSearch(s) = JobSpec::parse(json!({"kind": "dpo_search",
+            "params": {"base": "b", "seed": 3, "trials": 5, "final_eval_episodes": 7}}))
+        .unwrap() else {
+            panic!("not dpo_search")
+        };
+        assert_eq!(
+            (s.dpo.seed, s.space.trials, s.final_eval.episodes),
+            (3, 5, 7)
+        );
+        let e = JobSpec::parse(json!({"kind": "dpo_search", "params": {"lr": 1e-5}}))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("unknown parameter `lr` for dpo_search"), "{e}");
     }
 
     #[test]

@@ -52,6 +52,7 @@ use crate::sim::rng::NpRandom;
 
 mod view;
 pub use view::DpoView;
+pub(crate) use view::serde_module as dpo_view_serde;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub enum Variant {

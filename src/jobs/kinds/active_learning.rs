@@ -124,17 +124,7 @@ pub const DPO: DpoView = DpoView {
     },
 };
 
-mod dpo_params {
-    use crate::learn::dpo::DpoConfig;
-
-    pub fn serialize<S: serde::Serializer>(c: &DpoConfig, s: S) -> Result<S::Ok, S::Error> {
-        super::DPO.serialize(c, s)
-    }
-
-    pub fn deserialize<'de, D: serde::Deserializer<'de>>(d: D) -> Result<DpoConfig, D::Error> {
-        super::DPO.deserialize(d)
-    }
-}
+crate::learn::dpo::dpo_view_serde!(dpo_params, DPO);
 
 impl Job for ActiveLearning {
     const KIND: &'static str = "active_learning";

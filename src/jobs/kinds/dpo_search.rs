@@ -7,7 +7,9 @@ use serde::{Deserialize, Serialize};
 use serde_json::json;
 
 use crate::jobs::check::{checkpoint_dir, exists, gaussian};
-use crate::jobs::ctx::{FinalEval, canonical, evaluate_against_base, preferences, save_checkpoint, stop};
+use crate::jobs::ctx::{
+    FinalEval, canonical, evaluate_against_base, preferences, save_checkpoint, stop,
+};
 use crate::jobs::limits::{MAX_BATCH, MAX_EPISODES, MAX_EPOCHS, Machine, range};
 use crate::jobs::{Ctx, Job, JobEnd, JobError};
 use crate::learn::dpo::{DpoConfig, DpoView};
@@ -52,17 +54,7 @@ pub const DPO: DpoView = DpoView {
     defaults: DpoConfig::default,
 };
 
-mod dpo_params {
-    use crate::learn::dpo::DpoConfig;
-
-    pub fn serialize<S: serde::Serializer>(c: &DpoConfig, s: S) -> Result<S::Ok, S::Error> {
-        super::DPO.serialize(c, s)
-    }
-
-    pub fn deserialize<'de, D: serde::Deserializer<'de>>(d: D) -> Result<DpoConfig, D::Error> {
-        super::DPO.deserialize(d)
-    }
-}
+crate::learn::dpo::dpo_view_serde!(dpo_params, DPO);
 
 impl Default for DpoSearch {
     fn default() -> Self {

@@ -195,7 +195,9 @@ impl Job for GeneratePairs {
         }
         let add = AddPairs {
             trajectories: file.clone(),
-            labels_per_pair: self.labels_per_pair.unwrap_or(project.labels_per_pair as u32),
+            labels_per_pair: self
+                .labels_per_pair
+                .unwrap_or(project.labels_per_pair as u32),
             render: self.render,
             render_choice: RenderChoice::default(),
             threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
@@ -229,7 +231,8 @@ impl Job for GeneratePairs {
                 .pairs
                 .iter()
                 .filter_map(|p| {
-                    let poster = |i: usize| batch.trajectories[i].video.as_ref().map(|v| v.1.clone());
+                    let poster =
+                        |i: usize| batch.trajectories[i].video.as_ref().map(|v| v.1.clone());
                     Some((poster(p.a)?, poster(p.b)?))
                 })
                 .collect();

@@ -1,17 +1,29 @@
 //! The job kinds, one file each: its parameters, its check and its runner, top to bottom. The
-//! list below is the only place the kinds are named together: it declares each kind's file
-//! and builds [`JobSpec`] and its dispatch from it.
+//! list at the bottom is the only place the kinds are named together: [`JobSpec`] and its
+//! dispatch are built from it. A new kind is its file, its `mod` line and its line in the list:
+//! the `mod` lines stay outside the macro because rustfmt (and so `cargo fmt --check`) does not
+//! see files declared inside one.
 
 use serde::{Deserialize, Serialize};
 
 use super::limits::Machine;
 use super::{Ctx, Job, JobEnd, JobError};
 
-/// Each kind once, as `file::Params`: the file under `kinds/`, and the parameter type, which
-/// names the [`JobSpec`] variant (serde's snake_case of it is the kind's name).
+pub mod active_learning;
+pub mod dpo_search;
+pub mod evaluate;
+pub mod generate_pairs;
+pub mod import_minari;
+pub mod render_pairs;
+pub mod train_bc;
+pub mod train_dpo;
+pub mod train_ppo;
+pub mod train_sac;
+
+/// Each kind once, as `file::Params`: its file under `kinds/`, and its parameter type, which
+/// names its [`JobSpec`] variant (serde's snake_case of it is the kind's name).
 macro_rules! kinds {
     ($($file:ident :: $kind:ident),* $(,)?) => {
-        $(pub mod $file;)*
         $(pub use $file::$kind;)*
 
         /// A job and its parameters, as the API takes them: `{"kind": ..., "params": {...}}`.

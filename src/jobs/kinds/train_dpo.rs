@@ -7,7 +7,9 @@ use serde::{Deserialize, Serialize};
 use serde_json::json;
 
 use crate::jobs::check::{checkpoint_dir, exists, gaussian};
-use crate::jobs::ctx::{FinalEval, canonical, evaluate_against_base, preferences, save_checkpoint, stop};
+use crate::jobs::ctx::{
+    FinalEval, canonical, evaluate_against_base, preferences, save_checkpoint, stop,
+};
 use crate::jobs::limits::{MAX_BATCH, MAX_EPISODES, MAX_EPOCHS, Machine, range};
 use crate::jobs::{Ctx, Job, JobEnd, JobError};
 use crate::learn::dpo::{DpoConfig, train_dpo};

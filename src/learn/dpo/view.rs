@@ -3,8 +3,9 @@
 //! search sets `lr`, `beta` and `lambda` itself, so it does not take them; an active-learning
 //! job's `batch` is the pairs added per round, so DPO's is its `dpo_batch`.
 //!
-//! Used as `#[serde(flatten, with = "...")]` through a two-function module that names a
-//! [`DpoView`] constant, so the job's JSON is its own fields and the view's, side by side.
+//! Used as `#[serde(flatten, with = "dpo_params")]`, the module declared by
+//! `dpo_view_serde!(dpo_params, VIEW)`, so the job's JSON is its own fields and the view's side
+//! by side.
 
 use serde::de::Error as _;
 use serde::ser::Error as _;
@@ -52,6 +53,28 @@ impl DpoView {
         self.config(&given).map_err(D::Error::custom)
     }
 }
+
+/// Declares `mod $name` with the `serialize` and `deserialize` that
+/// `#[serde(flatten, with = "$name")]` calls, through the [`DpoView`] constant `$view` of the
+/// enclosing module.
+macro_rules! serde_module {
+    ($name:ident, $view:ident) => {
+        mod $name {
+            use $crate::learn::dpo::DpoConfig;
+
+            pub fn serialize<S: serde::Serializer>(c: &DpoConfig, s: S) -> Result<S::Ok, S::Error> {
+                super::$view.serialize(c, s)
+            }
+
+            pub fn deserialize<'de, D: serde::Deserializer<'de>>(
+                d: D,
+            ) -> Result<DpoConfig, D::Error> {
+                super::$view.deserialize(d)
+            }
+        }
+    };
+}
+pub(crate) use serde_module;
 
 #[cfg(test)]
 mod tests {
