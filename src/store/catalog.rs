@@ -280,6 +280,9 @@ pub struct PairRow {
     /// A segment pair's shown steps `[segment_start, segment_end)`; absent: whole episodes.
     pub segment_start: Option<i64>,
     pub segment_end: Option<i64>,
+    /// Its place in the labeling queue: higher is leased first (`pairlab pairs score`; 0 until
+    /// scored).
+    pub priority: f64,
     /// The project of its batch.
     pub project_id: i64,
     /// The share of its usable live labels ("can't tell" left out) that agree with their
@@ -300,7 +303,7 @@ const PAIR_SELECT: &str = "SELECT p.id, p.batch_id, p.traj_a, p.traj_b, p.seed, 
     p.wanted, p.taken, p.gold, p.repeat_of, p.ready, \
     (SELECT COUNT(*) FROM labels l WHERE l.pair_id = p.id AND l.undone_at IS NULL) AS labels, \
     s.return_a, s.return_b, s.chosen_traj AS synthetic_chosen, p.created_at, \
-    p.segment_start, p.segment_end, \
+    p.segment_start, p.segment_end, p.priority, \
     (SELECT project_id FROM batches b WHERE b.id = p.batch_id) AS project_id, \
     (SELECT MAX(c) * 1.0 / SUM(c) FROM (SELECT COUNT(*) AS c FROM labels l \
       WHERE l.pair_id = p.id AND l.undone_at IS NULL AND l.choice <> 'cant_tell' \

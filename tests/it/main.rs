@@ -16,6 +16,7 @@ mod minari;
 mod models;
 mod parity;
 mod projects;
+mod queue;
 mod render;
 mod revocation;
 mod rollout_cli;
