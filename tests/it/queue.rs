@@ -157,3 +157,56 @@ fn uncertainty_scores_with_a_policy_of_the_pairs_env_and_refuses_otherwise() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("uncertainty"), "{err}");
 }
+
+#[tokio::test(flavor = "multi_thread")]
+async fn the_score_queue_job_orders_the_queue_and_refuses_what_cannot_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = project(dir.path());
+    let server = start(&data, &[]);
+    let base = &server.base;
+
+    // uncertainty without a policy, an unknown strategy, a policy that does not exist: refused
+    // before anything is queued.
+    for (params, says) in [
+        (
+            serde_json::json!({"strategy": "uncertainty"}),
+            "needs a policy",
+        ),
+        (
+            serde_json::json!({"strategy": "loudest"}),
+            "unknown variant",
+        ),
+        (
+            serde_json::json!({"strategy": "gap", "policy": "/nowhere/ckpt"}),
+            "does not exist",
+        ),
+    ] {
+        let (s, v) = api_post(
+            base,
+            "/api/v1/jobs",
+            serde_json::json!({"kind": "score_queue", "params": params}),
+        )
+        .await;
+        assert_eq!(s, 422, "{v}");
+        assert!(v.to_string().contains(says), "{says}: {v}");
+    }
+    let (_, jobs) = api_get(base, "/api/v1/jobs").await;
+    assert_eq!(jobs.as_array().unwrap().len(), 0, "nothing queued: {jobs}");
+
+    let id = crate::jobs::launch(
+        base,
+        "score_queue",
+        serde_json::json!({"strategy": "gap", "project": "default"}),
+    )
+    .await;
+    let v = wait_job(base, id, 120).await;
+    assert_eq!(v["job"]["state"], "succeeded", "{v}");
+    let all = pairs(base).await;
+    assert_eq!(v["job"]["metrics"]["summary"]["pairs"], all.len(), "{v}");
+    let mut by_priority = all.clone();
+    by_priority.sort_by(|a, b| b.1.total_cmp(&a.1));
+    assert_eq!(by_priority[0].1, all.len() as f64);
+    for w in by_priority.windows(2) {
+        assert!(w[0].2 >= w[1].2, "gap order: {by_priority:?}");
+    }
+}

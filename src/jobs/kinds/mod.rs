@@ -15,6 +15,7 @@ pub mod evaluate;
 pub mod generate_pairs;
 pub mod import_minari;
 pub mod render_pairs;
+pub mod score_queue;
 pub mod train_bc;
 pub mod train_dpo;
 pub mod train_ppo;
@@ -88,4 +89,5 @@ kinds! {
     render_pairs::RenderPairs,
     dpo_search::DpoSearch,
     active_learning::ActiveLearning,
+    score_queue::ScoreQueue,
 }
