@@ -12,12 +12,14 @@ PAIRS=${PAIRS:-20}
 mkdir -p "$D"
 t0=$(date +%s)
 if [ ! -f "$D/data/pairlab.sqlite" ]; then
-  # Whole-episode pairs (the paper's): a person sees the difference between two whole noisy
-  # episodes; the one-step branch pairs that `rollout --group 2` makes by default are for
-  # synthetic labels (docs/results.md).
-  "$P" rollout --env Pusher-v5 --policy assets/pusher-bc --temperature 1.25 --group 2 --whole-episode \
+  # Pairs a person can judge (docs/results.md, "Pairs a person can judge"): the twins share
+  # their start and all but a 10-step window of noise, and each pair is shown as that window
+  # and the 20 steps after it, so the clips differ where the noise did. (Whole-episode pairs
+  # gave DPO nothing measurable; the one-step branch pairs `rollout --group 2` makes by
+  # default differ by one action, which no person sees: they are for synthetic labels.)
+  "$P" rollout --env Pusher-v5 --policy assets/pusher-bc --temperature 1.25 --group 2 --visible \
     --episodes $((2 * PAIRS)) --seed 1 --out "$D/pairs.jsonl"
-  "$P" pairs add --data "$D/data" --trajectories "$D/pairs.jsonl"
+  "$P" pairs add --data "$D/data" --trajectories "$D/pairs.jsonl" --branch-clip
   "$P" labeler add --data "$D/data" demo --base-url "http://$BIND" | tee "$D/invite.txt"
   "$P" token add --data "$D/data" --name demo-admin --role admin > "$D/admin-token"
   chmod 600 "$D/admin-token"

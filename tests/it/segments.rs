@@ -435,3 +435,77 @@ async fn a_branch_pair_where_a_twin_falls_shows_the_fall_and_the_other_going_on(
     // The synthetic label compares the shown steps: the twin that stayed up wins.
     assert_eq!(p["synthetic_chosen"], p["traj_a"], "{p}");
 }
+
+#[tokio::test(flavor = "multi_thread")]
+async fn a_generate_pairs_job_makes_visible_pairs_and_refuses_them_mixed_with_a_window() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    let server = start(&data, &[]);
+    let b = &server.base;
+    let bc = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/pusher-bc");
+    let bc = bc.to_str().unwrap();
+
+    for (extra, says) in [
+        (json!({"branch": 5}), "visible sets branch"),
+        (json!({"segment": 30}), "visible sets segment"),
+        (json!({"score": "task"}), "score task needs whole episodes"),
+    ] {
+        let mut params = json!({"policy": bc, "visible": true, "pairs": 2});
+        params
+            .as_object_mut()
+            .unwrap()
+            .extend(extra.as_object().unwrap().clone());
+        let (s, v) = api_post(
+            b,
+            "/api/v1/jobs",
+            json!({"kind": "generate_pairs", "params": params}),
+        )
+        .await;
+        assert_eq!(s, 422, "{v}");
+        assert!(v.to_string().contains(says), "{says}: {v}");
+    }
+    let (s, v) = api_post(
+        b,
+        "/api/v1/jobs",
+        json!({"kind": "generate_pairs", "params": {"visible": true, "pairs": 2}}),
+    )
+    .await;
+    assert_eq!(s, 422, "the random policy has no noise to branch: {v}");
+
+    let id = launch(
+        b,
+        "generate_pairs",
+        json!({"policy": bc, "visible": true, "pairs": 3, "render": false, "repeat_fraction": 0.0}),
+    )
+    .await;
+    let v = wait_job(b, id, 300).await;
+    assert_eq!(v["job"]["state"], "succeeded", "{v}");
+    let (_, pairs) = api_get(b, "/api/v1/pairs").await;
+    let pairs = pairs["items"].as_array().unwrap();
+    assert_eq!(pairs.len(), 3);
+    for p in pairs {
+        // Pusher-v5's visible window: 10 steps of noise, shown with the 20 after it, from the
+        // branch (moved back only where the clip would run past the episode's end).
+        let (start, end) = (
+            p["segment_start"].as_i64().unwrap(),
+            p["segment_end"].as_i64().unwrap(),
+        );
+        assert_eq!(end - start, 30, "{p}");
+        let (_, t) = api_get(
+            b,
+            &format!("/api/v1/trajectories/{}?arrays=true", p["traj_a"]),
+        )
+        .await;
+        let w = &t["trajectory"]["noise_window"];
+        let (w0, w1) = (w[0].as_i64().unwrap(), w[1].as_i64().unwrap());
+        assert_eq!(w1 - w0, 10, "{t}");
+        assert!(
+            start <= w0 && w1 <= end,
+            "the clip shows the window: {p} {t}"
+        );
+        assert!(
+            start == w0 || end == 100,
+            "from the branch unless at the end: {p}"
+        );
+    }
+}

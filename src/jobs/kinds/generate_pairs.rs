@@ -11,7 +11,7 @@ use crate::jobs::limits::{self, Estimate, MAX_PAIRS, range};
 use crate::jobs::{Ctx, Job, JobEnd, JobError};
 use crate::project::ingest::{AddPairs, PairFilter, prepare};
 use crate::render::job::RenderChoice;
-use crate::rollout::{PolicyChoice, RolloutConfig, rollout_to_file};
+use crate::rollout::{PolicyChoice, RolloutConfig, VisibleBranch, rollout_to_file};
 use crate::sim::{EnvId, EnvSpec};
 use crate::store::catalog;
 
@@ -55,15 +55,37 @@ pub struct GeneratePairs {
     pub segment_start: Option<usize>,
     /// The project the pairs join (`pairs add --project`); absent: `default`.
     pub project: Option<String>,
+    /// Pairs a person can judge (`rollout --visible` then `pairs add --branch-clip`): the env's
+    /// visible branch window (Pusher 10 steps of noise, Humanoid 20 before the base falls),
+    /// each pair shown as that window and the steps after it. Sets branch, branch_before_end
+    /// and segment, so it is refused with any of them.
+    pub visible: bool,
 }
 
 impl GeneratePairs {
-    /// The segment spec these parameters ask for.
+    /// The segment spec these parameters ask for (`visible`'s clip: from the branch, the
+    /// window and its tail).
     pub fn segment_spec(&self) -> Option<crate::data::segment::SegmentSpec> {
+        if self.visible {
+            return Some(crate::data::segment::SegmentSpec {
+                steps: VisibleBranch::for_env(self.env).clip_steps(),
+                start: None,
+            });
+        }
         self.segment.map(|steps| crate::data::segment::SegmentSpec {
             steps,
             start: self.segment_start,
         })
+    }
+
+    /// The branch window and its placement (`visible`'s: the env's).
+    fn branch_window(&self) -> (Option<usize>, Option<usize>) {
+        if self.visible {
+            let v = VisibleBranch::for_env(self.env);
+            (Some(v.window), v.before_end)
+        } else {
+            (self.branch, self.branch_before_end)
+        }
     }
 }
 
@@ -86,6 +108,7 @@ impl Default for GeneratePairs {
             segment: None,
             segment_start: None,
             project: None,
+            visible: false,
         }
     }
 }
@@ -106,6 +129,30 @@ impl Job for GeneratePairs {
             m,
         )?;
         let sampling = matches!(self.policy, PolicyChoice::Checkpoint(_));
+        if self.visible {
+            if !sampling {
+                return Err(JobError::refused(
+                    "visible: a branch window needs a checkpoint policy",
+                ));
+            }
+            for (set, name) in [
+                (self.branch.is_some(), "branch"),
+                (self.branch_before_end.is_some(), "branch_before_end"),
+                (self.segment.is_some(), "segment"),
+                (self.segment_start.is_some(), "segment_start"),
+            ] {
+                if set {
+                    return Err(JobError::refused(format!(
+                        "visible sets {name} (the env's visible window and clip): give one or the other"
+                    )));
+                }
+            }
+            if self.score == Score::Task {
+                return Err(JobError::refused(
+                    "visible: its clips' synthetic labels compare the shown steps' rewards; score task needs whole episodes",
+                ));
+            }
+        }
         if let Some(w) = self.branch {
             let max = EnvSpec::new(self.env).build()?.max_episode_steps();
             if w == 0 || w > max || !sampling {
@@ -176,8 +223,8 @@ impl Job for GeneratePairs {
             temperature: self.temperature,
             deterministic: false,
             group: 2,
-            branch: self.branch,
-            branch_before_end: self.branch_before_end,
+            branch: self.branch_window().0,
+            branch_before_end: self.branch_window().1,
         };
         ctx.log(format!(
             "rolling out {} pairs of {env} from {}",
