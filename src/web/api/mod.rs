@@ -2,11 +2,14 @@
 //! one file per resource, and here what they share (typed query parameters, pages of
 //! listings, the label filter).
 
+mod artifacts;
 mod export;
+mod jobs;
 mod labelers;
 mod labels;
 mod pairs;
 mod projects;
+mod results;
 mod stats;
 mod tokens;
 mod trajectories;
@@ -34,6 +37,9 @@ pub fn router() -> OpenApiRouter<AppState> {
         .merge(tokens::router())
         .merge(stats::router())
         .merge(export::router())
+        .merge(jobs::router())
+        .merge(artifacts::router())
+        .merge(results::router())
 }
 
 /// A page of a listing: the items after id `after`, at most `limit` of them.
@@ -63,7 +69,7 @@ pub(super) fn listing<T>(items: Vec<T>, limit: Limit, id: impl Fn(&T) -> i64) ->
 }
 
 /// The id of the project named `name` (an unknown name is refused, naming the projects).
-pub(in crate::web) async fn project_id(
+pub(super) async fn project_id(
     state: &AppState,
     name: Option<&str>,
 ) -> Result<Option<i64>, ApiError> {
