@@ -6,6 +6,7 @@
   let defaults = {};
   let selected = null;
   let logsAfter = 0;
+  let excluded = { labelers: new Set(), labels: new Set() };
 
   async function api(path, opts = {}) {
     const r = await fetch(path, { ...opts, headers: { Authorization: `Bearer ${token}`, "Content-Type": "application/json", ...(opts.headers || {}) } });
@@ -165,7 +166,7 @@
     }
     const side = (t) => (t === p.traj_a ? "a" : t === p.traj_b ? "b" : "");
     $("pair-labels").tBodies[0].innerHTML = labels.items.map((l) => `<tr><td>${esc(l.labeler)}</td><td>${l.chosen_traj === null ? esc(l.choice) : side(l.chosen_traj)}</td>` +
-      `<td>${esc(l.left_is)}</td><td>${esc(l.key)}</td><td>${(l.decision_ms / 1000).toFixed(1)} s</td></tr>`).join("") || `<tr><td colspan="5">no labels yet</td></tr>`;
+      `<td>${esc(l.left_is)}</td><td>${esc(l.key)}</td><td>${(l.decision_ms / 1000).toFixed(1)} s</td><td>${trainingCell("label", l.id, excluded.labels.has(l.id))}</td></tr>`).join("") || `<tr><td colspan="6">no labels yet</td></tr>`;
     $("pair-id").textContent = `${id}${p.agreement === null ? "" : `: ${(100 * p.agreement).toFixed(0)}% agree`}`;
     $("pair-view").hidden = false;
   }
@@ -201,13 +202,21 @@
     } catch (err) { say(err.message, true); }
   };
 
+  // An exclude / include button for a labeler or a label (kind, its name or id).
+  function trainingCell(kind, key, out) {
+    return `${out ? "excluded " : ""}<button data-training="${kind}" data-key="${esc(key)}" data-out="${out ? 1 : 0}">${out ? "include" : "exclude"}</button>`;
+  }
   async function refresh() {
-    const [jobs, results, artifacts, people, tokens, projects] = await Promise.all([api("/api/v1/jobs"), api("/api/v1/results"), api("/api/v1/artifacts"), api("/api/v1/labelers"), api("/api/v1/tokens"), api("/api/v1/projects")]);
+    const [jobs, results, artifacts, people, tokens, projects, exclusions] = await Promise.all([api("/api/v1/jobs"), api("/api/v1/results"), api("/api/v1/artifacts"), api("/api/v1/labelers"), api("/api/v1/tokens"), api("/api/v1/projects"), api("/api/v1/exclusions")]);
     renderProjects(projects);
     const when = (ms) => (ms ? new Date(ms).toLocaleString() : "");
     const projectName = (id) => (projects.find((x) => x.id === id) || {}).name ?? id;
-    $("people").tBodies[0].innerHTML = people.map((p) => `<tr><td>${esc(p.name)}</td><td>${esc(projectName(p.project_id))}</td><td>${p.disabled ? "disabled" : "active"}</td>` +
-      `<td>${p.disabled ? "" : `<button data-disable="${esc(p.name)}">disable</button> `}<button data-invite="${esc(p.name)}">new invite link</button></td></tr>`).join("");
+    excluded = { labelers: new Set(exclusions.filter((x) => x.kind === "labeler").map((x) => x.labeler)), labels: new Set(exclusions.filter((x) => x.kind === "label").map((x) => x.label_id)) };
+    $("exclusions").tBodies[0].innerHTML = exclusions.map((x) => `<tr><td>${x.id}</td><td>${x.kind === "labeler" ? "all labels" : "label " + x.label_id}</td><td>${esc(x.labeler)}</td><td>${esc(x.reason)}</td><td>${esc(x.excluded_by)}</td><td>${when(x.excluded_at)}</td>` +
+      `<td>${trainingCell(x.kind, x.kind === "labeler" ? x.labeler : x.label_id, true)}</td></tr>`).join("") || `<tr><td colspan="7">nothing excluded</td></tr>`;
+    // A disabled labeler's labels: kept in training unless the admin chose to exclude them.
+    $("people").tBodies[0].innerHTML = people.map((p) => `<tr><td>${esc(p.name)}</td><td>${esc(projectName(p.project_id))}</td><td>${p.disabled ? "disabled" : "active"}; labels ${p.labels_excluded ? "excluded from" : "kept in"} training</td>` +
+      `<td>${p.disabled ? "" : `<button data-disable="${esc(p.name)}">disable (keep labels)</button> <button data-disable-exclude="${esc(p.name)}">disable and exclude labels</button> `}<button data-invite="${esc(p.name)}">new invite link</button></td></tr>`).join("");
     $("tokens").tBodies[0].innerHTML = tokens.map((t) => `<tr><td>${esc(t.name)}</td><td>${esc(t.role)}</td><td>${when(t.expires_at)}</td>` +
       `<td>${t.revoked_at ? "revoked " + when(t.revoked_at) : t.expires_at && t.expires_at < Date.now() ? "expired" : "live"}</td>` +
       `<td>${t.revoked_at ? "" : `<button data-revoke="${esc(t.name)}">revoke</button>`}</td></tr>`).join("");
@@ -227,7 +236,7 @@
     $("counts").textContent = `${c.labels} labels (${c.labels_undone} undone) from ${c.labelers} labelers on ${c.pairs} pairs (${c.pairs_ready} with videos); ${c.open_assignments} pairs on screen now.`;
     const share = (s) => (s.rate === null || s.rate === undefined ? "–" : `${(100 * s.rate).toFixed(0)}% of ${s.n}`);
     $("labelers").tBodies[0].innerHTML = results.labelers.map((l) => `<tr><td>${esc(l.labeler)}</td><td>${l.labels}</td><td>${l.median_decision_ms === null ? "–" : (l.median_decision_ms / 1000).toFixed(1) + " s"}</td>` +
-      `<td>${l.left_rate === null ? "–" : (100 * l.left_rate).toFixed(0) + "%"}</td><td>${share(l.synthetic_agreement)}</td><td>${share(l.gold_accuracy)}</td><td>${share(l.self_consistency)}</td></tr>`).join("");
+      `<td>${l.left_rate === null ? "–" : (100 * l.left_rate).toFixed(0) + "%"}</td><td>${share(l.synthetic_agreement)}</td><td>${share(l.gold_accuracy)}</td><td>${share(l.self_consistency)}</td><td>${trainingCell("labeler", l.labeler, excluded.labelers.has(l.labeler))}</td></tr>`).join("");
     $("artifacts").tBodies[0].innerHTML = artifacts.map((x) => `<tr><td>${x.id}</td><td>${x.job_id ?? ""}</td><td>${esc(x.kind)}</td><td>${esc(x.description)}<br><small>${esc(x.path)}</small></td>` +
       `<td>${x.kind === "checkpoint" ? ["config.json", "model.safetensors"].map((f) => `<a href="#" data-artifact="${x.id}" data-file="${f}">${f}</a>`).join(" ") : `<a href="#" data-artifact="${x.id}" data-file="${esc(x.path.split("/").pop())}">download</a>`}` +
       `${x.kind === "image" ? ` <a href="#" data-show="${x.id}" data-file="${esc(x.path.split("/").pop())}" data-what="${esc(x.description)}">show</a>` : ""}</td></tr>`).join("");
@@ -240,9 +249,21 @@
       if (t.dataset.view) { select(Number(t.dataset.view)); await refreshDetail(); }
       if (t.dataset.pair) await showPair(Number(t.dataset.pair));
       if (t.dataset.cancel) { await api(`/api/v1/jobs/${t.dataset.cancel}/cancel`, { method: "POST" }); await refresh(); }
-      if (t.dataset.disable && confirm(`Disable ${t.dataset.disable}? Their sessions end now.`)) {
-        await api("/api/v1/labelers/disable", { method: "POST", body: JSON.stringify({ name: t.dataset.disable }) });
-        say(`${t.dataset.disable} disabled`); await refresh();
+      const disable = t.dataset.disable || t.dataset.disableExclude;
+      const labels = t.dataset.disableExclude ? "exclude" : "keep";
+      if (disable && confirm(`Disable ${disable}? Their sessions end now; their labels are ${labels === "exclude" ? "excluded from" : "kept in"} training.`)) {
+        const r = await api("/api/v1/labelers/disable", { method: "POST", body: JSON.stringify({ name: disable, labels }) });
+        say(`${r.name} disabled; labels ${r.labels_excluded ? "excluded from" : "kept in"} training`); await refresh();
+      }
+      if (t.dataset.training) {
+        const include = t.dataset.out === "1";
+        const what = t.dataset.training === "labeler" ? { labeler: t.dataset.key } : { label: Number(t.dataset.key) };
+        const reason = prompt(`${include ? "Include" : "Exclude"} ${t.dataset.training} ${t.dataset.key} ${include ? "in" : "from"} training. Why?`, "");
+        if (reason !== null) {
+          await api(include ? "/api/v1/exclusions/include" : "/api/v1/exclusions", { method: "POST", body: JSON.stringify({ ...what, reason }) });
+          say(`${t.dataset.training} ${t.dataset.key} ${include ? "included again" : "excluded"}`); await refresh();
+          if (!$("pair-view").hidden) await showPair(Number($("pair-id").textContent.split(":")[0]));
+        }
       }
       if (t.dataset.invite) {
         const r = await api("/api/v1/labelers/invite", { method: "POST", body: JSON.stringify({ name: t.dataset.invite }) });

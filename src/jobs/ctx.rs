@@ -300,8 +300,29 @@ pub(super) fn preferences(
             pair: None,
         },
         min_agreement,
+        include_excluded: false,
     };
-    let items = ctx.db(crate::project::dataset::items(&ctx.store.read, &sel))?;
+    let chosen = ctx.db(crate::project::dataset::select(&ctx.store.read, &sel))?;
+    let (items, excluded) = (chosen.items, chosen.excluded);
+    // What the exclusions left out, in the job's summary (`excluded`: counts per labeler and
+    // the label ids) and its log.
+    ctx.summary(
+        "excluded",
+        serde_json::to_value(&excluded).unwrap_or_default(),
+    );
+    if excluded.labels > 0 {
+        let per: Vec<String> = excluded
+            .by_labeler
+            .iter()
+            .map(|(l, n)| format!("{l}: {n}"))
+            .collect();
+        ctx.log(format!(
+            "{} excluded labels left out ({}); label ids {:?}",
+            excluded.labels,
+            per.join(", "),
+            excluded.label_ids
+        ));
+    }
     let prefs = ctx.dir.join("preferences.jsonl");
     let n = crate::project::dataset::write_refs(&ctx.objects, &items, &prefs)?;
     let which = serde_json::to_value(labels).unwrap_or_default();

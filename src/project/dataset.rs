@@ -1,8 +1,9 @@
 //! The preference dataset as stored: which labels (human, synthetic or both; a labeler; a time
-//! range; an agreement floor) become export records. Used by the API's export and by DPO jobs,
-//! so both see exactly the same data.
+//! range; an agreement floor; not excluded) become export records. Used by the API's exports,
+//! `pairlab export` and the DPO jobs, so all see exactly the same data; each reports what the
+//! exclusions ([`crate::store::exclusions`]) left out ([`Excluded`]).
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 
 use crate::data::export::{ExportFormat, ExportItem, Outcome, record};
@@ -11,6 +12,7 @@ use crate::data::prefs::{LabelSource, Provenance};
 use crate::data::trajectory::Trajectory;
 use crate::project::quality::pair_agreement;
 use crate::store::StoreError;
+use crate::store::exclusions::{self, Live};
 use crate::store::labels::{Choice, LeftIs};
 use crate::store::stats::{self, HumanLabel, LabelFilter};
 
@@ -32,6 +34,27 @@ pub struct Selection {
     pub filter: LabelFilter,
     /// Human labels only on pairs whose labels agree at least this much (majority share).
     pub min_agreement: Option<f64>,
+    /// Keep excluded labels in (default: left out, and reported).
+    pub include_excluded: bool,
+}
+
+/// What the exclusions left out of a selection: the live human labels that its other filters
+/// (labeler, time, project) kept but that are excluded, singly or with their labeler.
+#[derive(Clone, Debug, Default, PartialEq, Eq, serde::Serialize, utoipa::ToSchema)]
+pub struct Excluded {
+    /// How many labels.
+    pub labels: usize,
+    /// How many of them per labeler.
+    pub by_labeler: BTreeMap<String, usize>,
+    /// Their ids, in order.
+    pub label_ids: Vec<i64>,
+}
+
+/// A selection's records and what was excluded from them.
+#[derive(Clone, Debug, Default)]
+pub struct Chosen {
+    pub items: Vec<ExportItem>,
+    pub excluded: Excluded,
 }
 
 fn human_item(l: &HumanLabel) -> Option<ExportItem> {
@@ -59,15 +82,29 @@ fn human_item(l: &HumanLabel) -> Option<ExportItem> {
     })
 }
 
-/// The records `sel` picks, in label order (human first, then synthetic).
-pub async fn items(
-    pool: &sqlx::SqlitePool,
-    sel: &Selection,
-) -> Result<Vec<ExportItem>, StoreError> {
+/// The records `sel` picks, in label order (human first, then synthetic), without the
+/// excluded labels (unless `sel.include_excluded`), and what was excluded.
+pub async fn select(pool: &sqlx::SqlitePool, sel: &Selection) -> Result<Chosen, StoreError> {
     let mut items = Vec::new();
+    let mut excluded = Excluded::default();
     if matches!(sel.sources, Sources::Human | Sources::Both) {
-        let labels = stats::human_labels(pool, &sel.filter).await?;
-        // A pair's agreement is over all its labels, whatever the other filters keep.
+        let live = if sel.include_excluded {
+            Live::default()
+        } else {
+            exclusions::live(pool).await?
+        };
+        let (labels, out): (Vec<HumanLabel>, Vec<HumanLabel>) =
+            stats::human_labels(pool, &sel.filter)
+                .await?
+                .into_iter()
+                .partition(|l| !live.excludes(&l.labeler, l.id));
+        for l in &out {
+            *excluded.by_labeler.entry(l.labeler.clone()).or_default() += 1;
+            excluded.label_ids.push(l.id);
+        }
+        excluded.labels = out.len();
+        // A pair's agreement is over all its labels that are not excluded, whatever the other
+        // filters keep: an excluded labeler's answers neither train nor vouch for a pair.
         let agreement: HashMap<i64, f64> = match sel.min_agreement {
             None => HashMap::new(),
             Some(_)
@@ -77,7 +114,11 @@ pub async fn items(
             {
                 pair_agreement(&labels)
             }
-            Some(_) => pair_agreement(&stats::human_labels(pool, &LabelFilter::default()).await?),
+            Some(_) => {
+                let mut all = stats::human_labels(pool, &LabelFilter::default()).await?;
+                all.retain(|l| !live.excludes(&l.labeler, l.id));
+                pair_agreement(&all)
+            }
         };
         items.extend(
             labels
@@ -115,7 +156,7 @@ pub async fn items(
             });
         }
     }
-    Ok(items)
+    Ok(Chosen { items, excluded })
 }
 
 /// Builds each record's line (reading trajectories from the data dir, with a small cache) and

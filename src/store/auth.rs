@@ -10,6 +10,7 @@ use serde::Serialize;
 use sqlx::SqlitePool;
 use subtle::ConstantTimeEq;
 
+use super::exclusions::DisabledLabels;
 use super::{StoreError, new_secret, now_ms, retry_busy, token_hash};
 
 /// What a token may do (`api_tokens.role`, TEXT with the serde spellings).
@@ -202,6 +203,23 @@ struct TokenHit {
     token_hash: Vec<u8>,
 }
 
+/// The role and name of a bearer token, if it is a live one (who made a change).
+pub async fn token_who(
+    pool: &SqlitePool,
+    token: &str,
+) -> Result<Option<(Role, String)>, StoreError> {
+    let hash = token_hash(token);
+    let row: Option<(Role, String, Vec<u8>)> = sqlx::query_as(
+        "SELECT role, name, token_hash FROM api_tokens WHERE token_hash = ?1 \
+         AND revoked_at IS NULL AND (expires_at IS NULL OR expires_at > ?2)",
+    )
+    .bind(&hash)
+    .bind(now_ms())
+    .fetch_optional(pool)
+    .await?;
+    Ok(row.and_then(|(role, name, h)| bool::from(h.ct_eq(&hash)).then_some((role, name))))
+}
+
 /// The role of a bearer token, if it is a live one.
 pub async fn token_role(pool: &SqlitePool, token: &str) -> Result<Option<Role>, StoreError> {
     let hash = token_hash(token);
@@ -224,6 +242,8 @@ pub struct Labeler {
     pub disabled: bool,
     /// The project whose pairs they label.
     pub project_id: i64,
+    /// Their labels are kept out of training (a live labeler exclusion, `store::exclusions`).
+    pub labels_excluded: bool,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -304,6 +324,7 @@ pub async fn create_labeler(
             created_at: now,
             disabled: false,
             project_id: project,
+            labels_excluded: false,
         },
         invite,
     })
@@ -311,7 +332,9 @@ pub async fn create_labeler(
 
 pub async fn labelers(pool: &SqlitePool) -> Result<Vec<Labeler>, StoreError> {
     Ok(sqlx::query_as(
-        "SELECT id, name, created_at, disabled_at IS NOT NULL AS disabled, project_id \
+        "SELECT id, name, created_at, disabled_at IS NOT NULL AS disabled, project_id, \
+         EXISTS (SELECT 1 FROM exclusions e WHERE e.labeler_id = labelers.id \
+                 AND e.included_at IS NULL) AS labels_excluded \
          FROM labelers ORDER BY id",
     )
     .fetch_all(pool)
@@ -421,13 +444,30 @@ async fn open_session_once(
 /// `SQLITE_BUSY_SNAPSHOT` whenever a label was committed between its read and its write),
 /// retried while the database is busy ([`retry_busy`]).
 pub async fn disable_labeler(pool: &SqlitePool, name: &str) -> Result<bool, StoreError> {
+    disable_labeler_with(pool, name, DisabledLabels::Keep, "").await
+}
+
+/// [`disable_labeler`], with what becomes of their labels: with [`DisabledLabels::Exclude`] a
+/// labeler exclusion (by `by`, reason `disabled`) is written in the same transaction, unless
+/// one is live already.
+pub async fn disable_labeler_with(
+    pool: &SqlitePool,
+    name: &str,
+    labels: DisabledLabels,
+    by: &str,
+) -> Result<bool, StoreError> {
     retry_busy(&format!("disabling labeler {name:?}"), || {
-        disable_labeler_once(pool, name)
+        disable_labeler_once(pool, name, labels, by)
     })
     .await
 }
 
-async fn disable_labeler_once(pool: &SqlitePool, name: &str) -> Result<bool, StoreError> {
+async fn disable_labeler_once(
+    pool: &SqlitePool,
+    name: &str,
+    labels: DisabledLabels,
+    by: &str,
+) -> Result<bool, StoreError> {
     let mut tx = pool.begin_with("BEGIN IMMEDIATE").await?;
     let id: Option<i64> = sqlx::query_scalar("SELECT id FROM labelers WHERE name = ?1")
         .bind(name)
@@ -443,6 +483,9 @@ async fn disable_labeler_once(pool: &SqlitePool, name: &str) -> Result<bool, Sto
         .bind(id)
         .execute(&mut *tx)
         .await?;
+    if labels == DisabledLabels::Exclude {
+        super::exclusions::exclude_labeler_in(&mut tx, id, "disabled", by).await?;
+    }
     tx.commit().await?;
     Ok(true)
 }

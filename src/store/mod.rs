@@ -8,6 +8,7 @@
 
 pub mod auth;
 pub mod catalog;
+pub mod exclusions;
 pub mod jobs;
 pub mod labels;
 pub mod projects;

@@ -110,3 +110,25 @@ impl FromRequestParts<AppState> for ApiAdmin {
         }
     }
 }
+
+/// An admin token, with its name: for changes that record who made them (exclusions).
+pub struct ApiAdminNamed(pub String);
+
+impl FromRequestParts<AppState> for ApiAdminNamed {
+    type Rejection = ApiError;
+    async fn from_request_parts(parts: &mut Parts, state: &AppState) -> Result<Self, ApiError> {
+        let value = parts
+            .headers
+            .get(AUTHORIZATION)
+            .and_then(|v| v.to_str().ok())
+            .ok_or_else(|| ApiError::unauthorized("missing Authorization: Bearer <token>"))?;
+        let token = value.strip_prefix("Bearer ").ok_or_else(|| {
+            ApiError::unauthorized("the Authorization header must be 'Bearer <token>'")
+        })?;
+        match auth::token_who(&state.store.read, token.trim()).await? {
+            None => Err(ApiError::unauthorized("unknown or revoked API token")),
+            Some((Role::Admin, name)) => Ok(ApiAdminNamed(name)),
+            Some((Role::Reader, _)) => Err(ApiError::forbidden("this needs an admin token")),
+        }
+    }
+}

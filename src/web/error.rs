@@ -153,6 +153,26 @@ impl From<LabelError> for ApiError {
     }
 }
 
+impl From<crate::store::exclusions::ExclusionError> for ApiError {
+    fn from(e: crate::store::exclusions::ExclusionError) -> Self {
+        use crate::store::exclusions::ExclusionError as E;
+        let (status, code) = match &e {
+            E::UnknownLabeler(_) => (StatusCode::NOT_FOUND, "no_such_labeler"),
+            E::UnknownLabel(_) => (StatusCode::NOT_FOUND, "no_such_label"),
+            E::LabelUndone(_) => (StatusCode::CONFLICT, "label_undone"),
+            E::OtherProject { .. } => (StatusCode::CONFLICT, "other_project"),
+            E::AlreadyExcluded(..) => (StatusCode::CONFLICT, "already_excluded"),
+            E::NotExcluded(_) => (StatusCode::CONFLICT, "not_excluded"),
+            E::ReasonTooLong(_) => (StatusCode::BAD_REQUEST, "bad_request"),
+            E::Store(_) => {
+                let E::Store(s) = e else { unreachable!() };
+                return s.into();
+            }
+        };
+        ApiError::new(status, code, e.to_string())
+    }
+}
+
 impl From<StoreError> for ApiError {
     fn from(e: StoreError) -> Self {
         match e {

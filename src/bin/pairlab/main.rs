@@ -7,6 +7,7 @@ use std::process::ExitCode;
 use clap::{CommandFactory, FromArgMatches, Parser, Subcommand};
 
 mod episodes;
+mod labels;
 mod server;
 mod train;
 
@@ -72,6 +73,11 @@ enum Command {
     Labeler {
         #[command(subcommand)]
         how: server::LabelerCmd,
+    },
+    /// Keep labels out of training (a labeler's or single labels) and include them again.
+    Labels {
+        #[command(subcommand)]
+        how: labels::LabelsCmd,
     },
     /// Run queued jobs from a project's database (beside or instead of the server's workers).
     Worker(server::WorkerArgs),
@@ -182,6 +188,7 @@ fn run(cli: Cli, matches: &clap::ArgMatches) -> anyhow::Result<()> {
         Command::Project { how } => server::project(how),
         Command::Pairs { how } => server::pairs(how),
         Command::Labeler { how } => server::labeler(how),
+        Command::Labels { how } => labels::run(how),
         Command::Token { how } => server::token(how),
         Command::Worker(a) => server::worker(a),
         Command::Import { from } => from.run(),

@@ -129,6 +129,10 @@ pub enum LabelerCmd {
         #[command(flatten)]
         project: Project,
         name: String,
+        /// What becomes of their labels: keep (they stay in exports and jobs) or exclude (a
+        /// labeler exclusion, reason `disabled`; `pairlab labels excluded`).
+        #[arg(long, default_value = "keep")]
+        labels: pairlab::store::exclusions::DisabledLabels,
     },
     /// A new invite link for a labeler (the old one stops working; a disabled labeler is
     /// enabled again).
@@ -763,12 +767,30 @@ pub fn labeler(cmd: LabelerCmd) -> anyhow::Result<()> {
                     invite.link(&made.invite)
                 );
             }
-            LabelerCmd::Disable { project, name } => {
+            LabelerCmd::Disable {
+                project,
+                name,
+                labels,
+            } => {
                 let store = open_store(&project).await?;
-                let found = auth::disable_labeler(&store.write, &name).await?;
+                let by = format!(
+                    "cli:{}",
+                    std::env::var("USER").unwrap_or_else(|_| "unknown".into())
+                );
+                let found = auth::disable_labeler_with(&store.write, &name, labels, &by).await?;
                 touch_epoch(&project)?;
                 anyhow::ensure!(found, "no labeler named {name:?}");
-                println!("labeler {name:?} disabled; their sessions ended");
+                let kept = match labels {
+                    pairlab::store::exclusions::DisabledLabels::Keep => {
+                        "their labels are kept in training"
+                    }
+                    pairlab::store::exclusions::DisabledLabels::Exclude => {
+                        "their labels are excluded from training"
+                    }
+                };
+                println!(
+                    "labeler {name:?} disabled; their sessions ended; {kept} (--labels {labels})"
+                );
             }
             LabelerCmd::Invite {
                 project,
@@ -864,6 +886,10 @@ pub struct ExportArgs {
     /// Human labels only on pairs whose labels agree at least this much (0 to 1).
     #[arg(long)]
     min_agreement: Option<f64>,
+    /// Keep the excluded labels in (`pairlab labels excluded`); by default they are left out
+    /// and counted in the printed summary's `excluded`.
+    #[arg(long)]
+    include_excluded: bool,
     /// The preference file to write.
     #[arg(long)]
     out: PathBuf,
@@ -917,7 +943,7 @@ pub fn export(a: ExportArgs) -> anyhow::Result<()> {
     }
     let file = a.project.file()?;
     let (data, database) = a.project.resolve(&file);
-    let (objects, items) = runtime()?.block_on(async {
+    let (objects, chosen) = runtime()?.block_on(async {
         let Backends { store, objects } =
             Backends::open(&data, &database, WriterConfig::default()).await?;
         let project = match &a.in_project {
@@ -934,9 +960,16 @@ pub fn export(a: ExportArgs) -> anyhow::Result<()> {
                 pair: None,
             },
             min_agreement: a.min_agreement,
+            include_excluded: a.include_excluded,
         };
-        anyhow::Ok((objects, dataset::items(&store.read, &sel).await?))
+        anyhow::Ok((objects, dataset::select(&store.read, &sel).await?))
     })?;
+    let dataset::Chosen { items, excluded } = chosen;
+    // What the exclusions left out goes with every summary printed (`excluded`).
+    let with_excluded = |mut v: serde_json::Value| -> anyhow::Result<serde_json::Value> {
+        v["excluded"] = serde_json::to_value(&excluded)?;
+        Ok(v)
+    };
     let format = match format {
         CliExportFormat::View(f) => f,
         CliExportFormat::Minari => {
@@ -954,7 +987,7 @@ pub fn export(a: ExportArgs) -> anyhow::Result<()> {
                 ),
             };
             let done = dataset::write_minari(&objects, &items, &a.out, id, about)?;
-            println!("{}", serde_json::to_string(&done)?);
+            println!("{}", with_excluded(serde_json::to_value(&done)?)?);
             return Ok(());
         }
     };
@@ -962,7 +995,7 @@ pub fn export(a: ExportArgs) -> anyhow::Result<()> {
         let done =
             dataset::write_parquet(&objects, &items, Some(&a.out), a.trajectories.as_deref())
                 .with_context(|| format!("writing {}", a.out.display()))?;
-        serde_json::to_value(done)?
+        with_excluded(serde_json::to_value(done)?)?
     } else {
         let dir = a
             .out
@@ -979,7 +1012,7 @@ pub fn export(a: ExportArgs) -> anyhow::Result<()> {
         };
         tmp.as_file().sync_all()?;
         tmp.persist(&a.out).map_err(|e| e.error)?;
-        serde_json::json!({ "preferences": n })
+        with_excluded(serde_json::json!({ "preferences": n }))?
     };
     println!("{summary}");
     Ok(())

@@ -44,6 +44,10 @@ struct ExportQuery {
     min_agreement: Option<MinAgreement>,
     /// A project's name: only its labels.
     project: Option<String>,
+    /// Keep excluded labels in (default false: left out, and reported in the
+    /// `X-Pairlab-Excluded-*` headers).
+    #[serde(default)]
+    include_excluded: bool,
 }
 
 fn default_format() -> ExportFormat {
@@ -57,6 +61,7 @@ fn selection(
     until: Option<i64>,
     min_agreement: Option<MinAgreement>,
     project: Option<i64>,
+    include_excluded: bool,
 ) -> Selection {
     Selection {
         sources,
@@ -68,6 +73,46 @@ fn selection(
             pair: None,
         },
         min_agreement: min_agreement.map(|a| a.0),
+        include_excluded,
+    }
+}
+
+/// At most this many excluded label ids go in `X-Pairlab-Excluded-Ids` (a header has to stay
+/// small; `GET /api/v1/exclusions` lists them all).
+const IDS_IN_HEADER: usize = 1000;
+
+/// `s` percent-encoded (all but RFC 3986's unreserved characters), for a header value.
+fn percent(s: &str) -> String {
+    s.bytes()
+        .map(|b| match b {
+            b'A'..=b'Z' | b'a'..=b'z' | b'0'..=b'9' | b'-' | b'.' | b'_' | b'~' => {
+                (b as char).to_string()
+            }
+            b => format!("%{b:02X}"),
+        })
+        .collect()
+}
+
+/// What the exclusions left out, as response headers (docs/formats.md): the count, the count
+/// per labeler (`name=n&...`, names percent-encoded) and the label ids (comma-separated; left
+/// out beyond [`IDS_IN_HEADER`]).
+fn excluded_headers(e: &dataset::Excluded, r: &mut Response) {
+    let h = r.headers_mut();
+    let mut put = |name: &'static str, v: String| {
+        if let Ok(v) = axum::http::HeaderValue::from_str(&v) {
+            h.insert(name, v);
+        }
+    };
+    put("x-pairlab-excluded-labels", e.labels.to_string());
+    let per: Vec<String> = e
+        .by_labeler
+        .iter()
+        .map(|(l, n)| format!("{}={n}", percent(l)))
+        .collect();
+    put("x-pairlab-excluded-by-labeler", per.join("&"));
+    if e.label_ids.len() <= IDS_IN_HEADER {
+        let ids: Vec<String> = e.label_ids.iter().map(i64::to_string).collect();
+        put("x-pairlab-excluded-ids", ids.join(","));
     }
 }
 
@@ -87,6 +132,9 @@ struct TrajectoriesQuery {
     min_agreement: Option<MinAgreement>,
     /// A project's name: only its labels.
     project: Option<String>,
+    /// Keep excluded labels in (default false).
+    #[serde(default)]
+    include_excluded: bool,
 }
 
 /// The trajectories the selected labels name, each once, as one Parquet file (column `id` is
@@ -115,9 +163,12 @@ async fn export_trajectories(
         q.until,
         q.min_agreement,
         project_id(&state, q.project.as_deref()).await?,
+        q.include_excluded,
     );
-    let items = dataset::items(&state.store.read, &sel).await?;
-    parquet_file(state.objects.clone(), items, true).await
+    let chosen = dataset::select(&state.store.read, &sel).await?;
+    let mut r = parquet_file(state.objects.clone(), chosen.items, true).await?;
+    excluded_headers(&chosen.excluded, &mut r);
+    Ok(r)
 }
 
 /// Writes a Parquet export into the data dir's `tmp/` on a blocking thread, then streams the
@@ -205,10 +256,13 @@ async fn export(
         q.until,
         q.min_agreement,
         project_id(&state, q.project.as_deref()).await?,
+        q.include_excluded,
     );
-    let items = dataset::items(&state.store.read, &sel).await?;
+    let dataset::Chosen { items, excluded } = dataset::select(&state.store.read, &sel).await?;
     if format == ExportFormat::Parquet {
-        return parquet_file(state.objects.clone(), items, false).await;
+        let mut r = parquet_file(state.objects.clone(), items, false).await?;
+        excluded_headers(&excluded, &mut r);
+        return Ok(r);
     }
     let (tx, rx) = tokio::sync::mpsc::channel::<Result<Bytes, std::io::Error>>(8);
     let objects = state.objects.clone();
@@ -225,7 +279,7 @@ async fn export(
     });
     let stream =
         futures_util::stream::unfold(rx, |mut rx| async move { rx.recv().await.map(|x| (x, rx)) });
-    Ok((
+    let mut r = (
         [
             (header::CONTENT_TYPE, "application/x-ndjson"),
             (
@@ -235,5 +289,7 @@ async fn export(
         ],
         Body::from_stream(stream),
     )
-        .into_response())
+        .into_response();
+    excluded_headers(&excluded, &mut r);
+    Ok(r)
 }

@@ -7,10 +7,10 @@ use utoipa::ToSchema;
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
-use super::NameBody;
 use crate::store::auth::{self};
+use crate::store::exclusions::DisabledLabels;
 use crate::web::AppState;
-use crate::web::auth::{ApiAdmin, ApiReader};
+use crate::web::auth::{ApiAdmin, ApiAdminNamed, ApiReader};
 use crate::web::error::{ApiError, Errors, JsonBody};
 
 pub(super) fn router() -> OpenApiRouter<AppState> {
@@ -102,19 +102,37 @@ async fn create_labeler(
     ))
 }
 
+#[derive(Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+struct DisableBody {
+    name: String,
+    /// What becomes of the labels they made: `keep` (the default: they stay in exports and
+    /// jobs) or `exclude` (a labeler exclusion, reason `disabled`; `/api/v1/exclusions`).
+    #[serde(default)]
+    #[schema(value_type = String, default = "keep")]
+    labels: DisabledLabels,
+}
+
 #[derive(Serialize, ToSchema)]
 struct Disabled {
     name: String,
     disabled: bool,
+    /// The choice made for their labels: `keep` or `exclude`.
+    #[schema(value_type = String)]
+    labels: DisabledLabels,
+    /// Whether their labels are now kept out of training (also true when an earlier exclusion
+    /// is live).
+    labels_excluded: bool,
 }
 
-/// Disables a labeler and ends their sessions: their next request gets 401.
+/// Disables a labeler and ends their sessions: their next request gets 401. `labels` says
+/// whether their labels stay in training (`keep`, the default) or are excluded (`exclude`).
 #[utoipa::path(
     post,
     path = "/api/v1/labelers/disable",
     tag = "api",
     security(("bearer" = [])),
-    request_body = NameBody,
+    request_body = DisableBody,
     responses(
         (status = 200, description = "the labeler is disabled", body = Disabled),
         Errors
@@ -122,10 +140,11 @@ struct Disabled {
 )]
 async fn disable_labeler(
     State(state): State<AppState>,
-    _: ApiAdmin,
-    JsonBody(body): JsonBody<NameBody>,
+    ApiAdminNamed(by): ApiAdminNamed,
+    JsonBody(body): JsonBody<DisableBody>,
 ) -> Result<Json<Disabled>, ApiError> {
-    let found = auth::disable_labeler(&state.store.write, &body.name).await?;
+    let found =
+        auth::disable_labeler_with(&state.store.write, &body.name, body.labels, &by).await?;
     state.access_changed();
     if !found {
         return Err(ApiError::not_found(format!(
@@ -133,9 +152,15 @@ async fn disable_labeler(
             body.name
         )));
     }
+    let labels_excluded = auth::labelers(&state.store.write)
+        .await?
+        .iter()
+        .any(|l| l.name == body.name && l.labels_excluded);
     Ok(Json(Disabled {
         name: body.name,
         disabled: true,
+        labels: body.labels,
+        labels_excluded,
     }))
 }
 

@@ -2,6 +2,7 @@
 //! one file per resource, and here what they share (typed query parameters, pages of
 //! listings, the label filter).
 
+mod exclusions;
 mod export;
 mod labelers;
 mod labels;
@@ -34,6 +35,7 @@ pub fn router() -> OpenApiRouter<AppState> {
         .merge(tokens::router())
         .merge(stats::router())
         .merge(export::router())
+        .merge(exclusions::router())
 }
 
 /// A page of a listing: the items after id `after`, at most `limit` of them.
