@@ -61,8 +61,8 @@ fn label_id(r: &Value) -> i64 {
 }
 
 fn cli(data: &std::path::Path, args: &[&str]) -> String {
-    let mut all = vec![args[0], args[1], "--data", data.to_str().unwrap()];
-    all.extend(&args[2..]);
+    let mut all = args.to_vec();
+    all.extend(["--data", data.to_str().unwrap()]);
     ok(pairlab(&all))
 }
 
@@ -76,13 +76,15 @@ async fn history(base: &str) -> Vec<Value> {
 async fn excluded_labels_stay_out_of_exports_and_dpo_until_included_again() {
     let dir = tempfile::tempdir().unwrap();
     let data = project(dir.path());
-    let server = start(&data, &[]);
+    // Short leases: bob's preloaded pairs go back to the queue for cy.
+    let server = start(&data, &["--lease-secs", "1"]);
     let b = &server.base;
     let ann = Labeler::join(b, &new_labeler(b, "ann").await).await;
     let bob = Labeler::join(b, &new_labeler(b, "bob").await).await;
     let cy = Labeler::join(b, &new_labeler(b, "cy").await).await;
     label(&ann, 4).await;
     label(&bob, 2).await;
+    tokio::time::sleep(std::time::Duration::from_millis(2500)).await;
     label(&cy, 2).await;
 
     let (all, h) = export_with(b, "format=pairlab").await;
