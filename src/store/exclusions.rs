@@ -207,7 +207,7 @@ pub async fn exclude(
     by: &str,
 ) -> Result<Exclusion, ExclusionError> {
     let reason = checked_reason(reason)?;
-    let r = retry_busy(&format!("excluding {target}"), move || async move {
+    retry_busy(&format!("excluding {target}"), move || async move {
         let mut tx = pool.begin_with("BEGIN IMMEDIATE").await?;
         let (labeler, label) = match resolve(&mut tx, target, project).await {
             Ok(x) => x,
@@ -232,8 +232,7 @@ pub async fn exclude(
         tx.commit().await?;
         Ok(Ok(e))
     })
-    .await?;
-    r
+    .await?
 }
 
 /// Ends the live exclusion of `target` (its labels go back into training), recording `by` and
@@ -246,7 +245,7 @@ pub async fn include(
     by: &str,
 ) -> Result<Exclusion, ExclusionError> {
     let reason = checked_reason(reason)?;
-    let r = retry_busy(&format!("including {target} again"), move || async move {
+    retry_busy(&format!("including {target} again"), move || async move {
         let mut tx = pool.begin_with("BEGIN IMMEDIATE").await?;
         let (labeler, label) = match resolve(&mut tx, target, project).await {
             Ok(x) => x,
@@ -272,8 +271,7 @@ pub async fn include(
         tx.commit().await?;
         Ok(Ok(e))
     })
-    .await?;
-    r
+    .await?
 }
 
 fn label_of(t: &Target) -> Option<i64> {
