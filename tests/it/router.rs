@@ -543,6 +543,36 @@ async fn real_responses_fit_their_schemas() {
         Some(json!({"name": "ann"}))
     );
     assert_eq!(s, 200);
+    let (s, v) = check!(
+        "post",
+        "/api/v1/exclusions",
+        "/api/v1/exclusions",
+        Some(json!({"labeler": "ann", "reason": "a test"}))
+    );
+    assert_eq!(s, 201, "{v}");
+    let (s, v) = check!(
+        "post",
+        "/api/v1/exclusions",
+        "/api/v1/exclusions",
+        Some(json!({"labeler": "ann"}))
+    );
+    assert_eq!(s, 409, "{v}");
+    let (s, _) = check!("get", "/api/v1/exclusions", "/api/v1/exclusions", None);
+    assert_eq!(s, 200);
+    let (s, v) = check!(
+        "post",
+        "/api/v1/exclusions/include",
+        "/api/v1/exclusions/include",
+        Some(json!({"labeler": "ann"}))
+    );
+    assert_eq!(s, 200, "{v}");
+    let (s, _) = check!(
+        "get",
+        "/api/v1/exclusions",
+        "/api/v1/exclusions?history=true",
+        None
+    );
+    assert_eq!(s, 200);
     let (s, _) = check!("get", "/api/v1/labels", "/api/v1/labels?labeler=ann", None);
     assert_eq!(s, 200);
     let (s, v) = check!(
