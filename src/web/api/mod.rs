@@ -3,6 +3,7 @@
 //! listings, the label filter).
 
 mod artifacts;
+mod exclusions;
 mod export;
 mod jobs;
 mod labelers;
@@ -37,6 +38,7 @@ pub fn router() -> OpenApiRouter<AppState> {
         .merge(tokens::router())
         .merge(stats::router())
         .merge(export::router())
+        .merge(exclusions::router())
         .merge(jobs::router())
         .merge(artifacts::router())
         .merge(results::router())
