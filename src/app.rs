@@ -139,8 +139,8 @@ impl Application {
         web::app(self.state.clone())
     }
 
-    /// Starts the configured job workers and serves until `stop` resolves, then finishes the
-    /// requests in flight.
+    /// Starts the configured job workers and the loops' supervisor, and serves until `stop`
+    /// resolves, then finishes the requests in flight.
     pub async fn run_until_stopped(
         self,
         stop: impl Future<Output = ()> + Send + 'static,
@@ -155,6 +155,7 @@ impl Application {
             c.workers,
             runner,
         );
+        crate::loops::supervisor::spawn(self.state.store.clone(), c.data.clone());
         web::net::run(self.listener, web::app(self.state), c.conn.clone(), stop)
             .await
             .map_err(StartError::Serve)

@@ -31,6 +31,8 @@ struct Args {
     /// Slow clients held open during the run (each sends a header line a second and never
     /// finishes; reconnects when the server closes it).
     slowloris: usize,
+    /// Keep the project's data directory (printed) for inspection after the run.
+    keep: bool,
 }
 
 fn args() -> Args {
@@ -40,11 +42,17 @@ fn args() -> Args {
         warmup: 2.0,
         pairs: 60_000,
         slowloris: 0,
+        keep: false,
     };
     let v: Vec<String> = std::env::args().skip(1).collect();
     let mut i = 0;
     while i < v.len() {
         let val = || v.get(i + 1).cloned().unwrap_or_default();
+        if v[i] == "--keep" {
+            a.keep = true;
+            i += 1;
+            continue;
+        }
         match v[i].as_str() {
             "--labelers" => a.labelers = val().parse().expect("--labelers N"),
             "--seconds" => a.seconds = val().parse().expect("--seconds S"),
@@ -53,7 +61,7 @@ fn args() -> Args {
             "--slowloris" => a.slowloris = val().parse().expect("--slowloris N"),
             _ => {
                 eprintln!(
-                    "usage: bench_serve [--labelers 100] [--seconds 10] [--warmup 2] [--pairs 60000] [--slowloris 0]"
+                    "usage: bench_serve [--labelers 100] [--seconds 10] [--warmup 2] [--pairs 60000] [--slowloris 0] [--keep]"
                 );
                 std::process::exit(2);
             }
@@ -262,12 +270,21 @@ async fn make_project(dir: &Path, a: &Args) -> (Vec<(String, String)>, String) {
 #[tokio::main]
 async fn main() {
     let a = args();
-    let dir = tempfile::tempdir().unwrap();
+    let tmp = tempfile::tempdir().unwrap();
+    // The guard removes the directory at the end unless --keep.
+    let (_guard, root) = if a.keep {
+        let kept = tmp.keep();
+        eprintln!("keeping the project in {}", kept.display());
+        (None, kept)
+    } else {
+        let p = tmp.path().to_path_buf();
+        (Some(tmp), p)
+    };
     eprintln!(
         "making a project with {} pairs and {} labelers…",
         a.pairs, a.labelers
     );
-    let (sessions, data) = make_project(dir.path(), &a).await;
+    let (sessions, data) = make_project(&root, &a).await;
     let admin = "bench-admin-token-0123456789";
     let mut server = Command::new(pairlab_bin())
         .args([

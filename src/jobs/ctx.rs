@@ -285,6 +285,7 @@ pub(super) fn preferences(
     labeler: Option<String>,
     min_agreement: Option<f64>,
     project: Option<&str>,
+    upto: Option<i64>,
 ) -> Result<Vec<crate::data::prefs::LoadedPair>, JobEnd> {
     let project = match project {
         Some(name) => Some(ctx.db(crate::store::projects::named(&ctx.store.read, name))?),
@@ -298,6 +299,7 @@ pub(super) fn preferences(
             until: None,
             project: project.as_ref().map(|p| p.id),
             pair: None,
+            upto,
         },
         min_agreement,
         include_excluded: false,

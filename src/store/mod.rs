@@ -11,6 +11,7 @@ pub mod catalog;
 pub mod exclusions;
 pub mod jobs;
 pub mod labels;
+pub mod loops;
 pub mod projects;
 pub mod queue;
 pub mod stats;

@@ -19,6 +19,8 @@ pub struct LabelFilter {
     pub project: Option<i64>,
     /// Labels of this pair.
     pub pair: Option<i64>,
+    /// Labels with ids at most this (a loop round's mark: what it trained on).
+    pub upto: Option<i64>,
 }
 
 /// One live human label with what it refers to.
@@ -99,6 +101,9 @@ pub async fn human_labels_page(
     }
     if let Some(p) = f.pair {
         q.push(" AND l.pair_id = ").push_bind(p);
+    }
+    if let Some(id) = f.upto {
+        q.push(" AND l.id <= ").push_bind(id);
     }
     if let Some((after, _)) = page {
         q.push(" AND l.id > ").push_bind(after);

@@ -13,6 +13,7 @@ mod hung_jobs;
 mod job_limits;
 mod jobs;
 mod learn;
+mod loops;
 mod minari;
 mod models;
 mod parity;

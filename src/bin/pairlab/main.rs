@@ -8,6 +8,7 @@ use clap::{CommandFactory, FromArgMatches, Parser, Subcommand};
 
 mod episodes;
 mod labels;
+mod loops;
 mod server;
 mod train;
 
@@ -78,6 +79,11 @@ enum Command {
     Labels {
         #[command(subcommand)]
         how: labels::LabelsCmd,
+    },
+    /// Run a project's loop: rounds of pairs, labels and DPO, each promoted only if better.
+    Loop {
+        #[command(subcommand)]
+        how: loops::LoopCmd,
     },
     /// Run queued jobs from a project's database (beside or instead of the server's workers).
     Worker(server::WorkerArgs),
@@ -189,6 +195,7 @@ fn run(cli: Cli, matches: &clap::ArgMatches) -> anyhow::Result<()> {
         Command::Pairs { how } => server::pairs(how),
         Command::Labeler { how } => server::labeler(how),
         Command::Labels { how } => labels::run(how),
+        Command::Loop { how } => loops::run(how),
         Command::Token { how } => server::token(how),
         Command::Worker(a) => server::worker(a),
         Command::Import { from } => from.run(),

@@ -958,6 +958,7 @@ pub fn export(a: ExportArgs) -> anyhow::Result<()> {
                 until: None,
                 project,
                 pair: None,
+                upto: None,
             },
             min_agreement: a.min_agreement,
             include_excluded: a.include_excluded,

@@ -276,7 +276,7 @@ fn active_learning(ctx: &Ctx, a: &ActiveLearning) -> Result<(), JobEnd> {
     let stored = if a.mode == ActiveMode::Iterative && a.on_policy {
         Vec::new()
     } else {
-        preferences(ctx, a.labels, None, None, None)?
+        preferences(ctx, a.labels, None, None, None, None)?
     };
     // The base on the final seeds, once: every point is paired with it.
     let base_eval = ctx.evaluate(

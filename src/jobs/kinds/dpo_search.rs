@@ -97,7 +97,14 @@ impl Job for DpoSearch {
 }
 
 fn dpo_search(ctx: &Ctx, s: &DpoSearch) -> Result<(), JobEnd> {
-    let pairs = preferences(ctx, s.labels, None, s.min_agreement, s.project.as_deref())?;
+    let pairs = preferences(
+        ctx,
+        s.labels,
+        None,
+        s.min_agreement,
+        s.project.as_deref(),
+        None,
+    )?;
     let base = canonical(&s.base);
     let total = s.space.total();
     let epochs = s.dpo.epochs;

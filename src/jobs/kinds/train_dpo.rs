@@ -31,6 +31,9 @@ pub struct TrainDpo {
     pub labeler: Option<String>,
     /// Only this project's labels; absent: every project's (which must then be of one env).
     pub project: Option<String>,
+    /// Only labels with ids at most this (a loop round trains on exactly the labels up to
+    /// its mark, whatever arrives while the job waits).
+    pub labels_upto: Option<i64>,
     #[serde(flatten)]
     pub final_eval: FinalEval,
 }
@@ -74,6 +77,7 @@ fn dpo(ctx: &Ctx, t: &TrainDpo) -> Result<(), JobEnd> {
         t.labeler.clone(),
         t.min_agreement,
         t.project.as_deref(),
+        t.labels_upto,
     )?;
     // A registered model has no reward to evaluate with: the last epoch is kept, and the job
     // says that it was not evaluated.

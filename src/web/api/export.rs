@@ -71,6 +71,7 @@ fn selection(
             until,
             project,
             pair: None,
+            upto: None,
         },
         min_agreement: min_agreement.map(|a| a.0),
         include_excluded,

@@ -8,6 +8,7 @@ mod export;
 mod jobs;
 mod labelers;
 mod labels;
+mod loops;
 mod pairs;
 mod projects;
 mod results;
@@ -40,6 +41,7 @@ pub fn router() -> OpenApiRouter<AppState> {
         .merge(export::router())
         .merge(exclusions::router())
         .merge(jobs::router())
+        .merge(loops::router())
         .merge(artifacts::router())
         .merge(results::router())
 }
@@ -106,6 +108,7 @@ impl FilterQuery {
             until: self.until,
             project: project_id(state, self.project.as_deref()).await?,
             pair: None,
+            upto: None,
         })
     }
 }
