@@ -7,6 +7,10 @@
   let selected = null;
   let logsAfter = 0;
   let excluded = { labelers: new Set(), labels: new Set() };
+  // The loop shown (its rounds), and the policy a form needing a base is offered: the current
+  // policy of the newest live loop, else the newest checkpoint.
+  let loopShown = null;
+  let currentPolicy = "";
 
   async function api(path, opts = {}) {
     const r = await fetch(path, { ...opts, headers: { Authorization: `Bearer ${token}`, "Content-Type": "application/json", ...(opts.headers || {}) } });
@@ -43,6 +47,7 @@
       i.dataset.type = v === null ? "nullable" : Array.isArray(v) ? "array" : typeof v;
       if (typeof v === "boolean") { i.type = "checkbox"; i.checked = v; }
       else { i.value = v === null ? "" : String(v); i.size = typeof v === "string" ? 40 : 10; }
+      if (v === "" && ["base", "checkpoint"].includes(k) && currentPolicy) i.value = currentPolicy;
       l.append(i);
       return l;
     }));
@@ -134,7 +139,7 @@
     const names = projects.map((p) => p.name);
     if (names.join("\n") === projectNames) return;
     projectNames = names.join("\n");
-    for (const [id, any] of [["pair-project", true], ["labeler-project", false], ["edit-project-name", false]]) {
+    for (const [id, any] of [["pair-project", true], ["labeler-project", false], ["edit-project-name", false], ["loop-project", false]]) {
       const s = $(id), keep = s.value;
       s.innerHTML = (any ? `<option value="">all</option>` : "") + names.map((n) => `<option value="${esc(n)}">${esc(n)}</option>`).join("");
       if ([...s.options].some((o) => o.value === keep)) s.value = keep;
@@ -202,13 +207,59 @@
     } catch (err) { say(err.message, true); }
   };
 
+  // The loops: one row each with its buttons; the shown loop's rounds (the lineage: a promoted
+  // round's checkpoint is the next round's parent) and its curve of the paired gain of each
+  // round's policy over its parent against the labels it was trained on.
+  const short = (p) => String(p ?? "").split("/").slice(-3).join("/");
+  function renderLoops(loops, artifacts) {
+    const live = loops.find((l) => l.state === "running" || l.state === "paused");
+    const ckpt = artifacts.find((x) => x.kind === "checkpoint");
+    currentPolicy = live ? live.current : ckpt ? ckpt.path : "";
+    if (!$("loop-policy").value && currentPolicy) $("loop-policy").value = currentPolicy;
+    const paths = artifacts.filter((x) => x.kind === "checkpoint").map((x) => x.path);
+    const options = [...new Set([...loops.map((l) => l.current), ...paths])];
+    $("checkpoints").innerHTML = options.map((p) => `<option value="${esc(p)}"></option>`).join("");
+    $("loops").tBodies[0].innerHTML = loops.map((l) => {
+      const r = l.rounds[l.rounds.length - 1] || {};
+      const labels = r.new_labels === null || r.new_labels === undefined ? "" : `${r.new_labels} of ${l.config.labels_per_round} new`;
+      const buttons = (l.state === "running" ? `<button data-loop-action="pause" data-loop="${l.id}">pause</button> ` : "") +
+        (l.state === "paused" ? `<button data-loop-action="resume" data-loop="${l.id}">resume</button> ` : "") +
+        (l.state === "running" || l.state === "paused" ? `<button data-loop-action="stop" data-loop="${l.id}">stop</button> ` : "") +
+        `<button data-loop-show="${l.id}">rounds</button>`;
+      return `<tr class="loop-${l.state}"><td>${l.id}</td><td>${esc(l.project)}</td><td class="state">${esc(l.state)}${l.reason ? ": " + esc(l.reason) : ""}</td>` +
+        `<td>${r.round ?? ""} of ${l.config.rounds}: ${esc(r.stage ?? "")}</td><td>${labels}</td><td title="${esc(l.current)}">${esc(short(l.current))}</td><td>${buttons}</td></tr>`;
+    }).join("") || `<tr><td colspan="7">no loop yet: start one below</td></tr>`;
+    if (loopShown === null && loops.length) loopShown = loops[0].id;
+    const shown = loops.find((l) => l.id === loopShown);
+    $("loop-view").hidden = !shown;
+    if (!shown) return;
+    $("loop-id").textContent = `${shown.id} (${shown.project}, ${shown.state})`;
+    $("rounds").tBodies[0].innerHTML = shown.rounds.map((r) => `<tr class="round-${r.outcome ?? r.stage}"><td>${r.round}</td><td title="${esc(r.parent)}">${esc(short(r.parent))}</td><td>${esc(r.stage)}${r.new_labels === null || r.new_labels === undefined ? "" : ` (${r.new_labels} of ${shown.config.labels_per_round} labels)`}</td>` +
+      `<td>${r.labels_used ?? ""}</td><td class="paired">${paired(r.paired)}</td><td class="outcome">${esc(r.outcome ?? "")}</td><td>${esc(r.reason ?? "")}</td></tr>`).join("");
+    const points = shown.rounds.filter((r) => r.paired && r.labels_used !== null).map((r) => [r.labels_used, r.paired.mean_diff, r.paired.ci95]);
+    $("loop-curve").innerHTML = chart("paired gain over the parent", { "each round's policy": points }, "labels trained on", "return gain (95% CI)");
+  }
+
+  $("new-loop").onsubmit = async (e) => {
+    e.preventDefault();
+    const body = { project: $("loop-project").value, policy: $("loop-policy").value.trim(), labels_per_round: Number($("loop-labels").value),
+      rounds: Number($("loop-rounds").value), strategy: $("loop-strategy").value, eval_episodes: Number($("loop-episodes").value) };
+    try {
+      const l = await api("/api/v1/loops", { method: "POST", body: JSON.stringify(body) });
+      say(`loop ${l.id} started on project ${l.project}`);
+      loopShown = l.id;
+      await refresh();
+    } catch (err) { say(err.message, true); }
+  };
+
   // An exclude / include button for a labeler or a label (kind, its name or id).
   function trainingCell(kind, key, out) {
     return `${out ? "excluded " : ""}<button data-training="${kind}" data-key="${esc(key)}" data-out="${out ? 1 : 0}">${out ? "include" : "exclude"}</button>`;
   }
   async function refresh() {
-    const [jobs, results, artifacts, people, tokens, projects, exclusions] = await Promise.all([api("/api/v1/jobs"), api("/api/v1/results"), api("/api/v1/artifacts"), api("/api/v1/labelers"), api("/api/v1/tokens"), api("/api/v1/projects"), api("/api/v1/exclusions")]);
+    const [jobs, results, artifacts, people, tokens, projects, exclusions, loops] = await Promise.all([api("/api/v1/jobs"), api("/api/v1/results"), api("/api/v1/artifacts"), api("/api/v1/labelers"), api("/api/v1/tokens"), api("/api/v1/projects"), api("/api/v1/exclusions"), api("/api/v1/loops")]);
     renderProjects(projects);
+    renderLoops(loops, artifacts);
     const when = (ms) => (ms ? new Date(ms).toLocaleString() : "");
     const projectName = (id) => (projects.find((x) => x.id === id) || {}).name ?? id;
     excluded = { labelers: new Set(exclusions.filter((x) => x.kind === "labeler").map((x) => x.labeler)), labels: new Set(exclusions.filter((x) => x.kind === "label").map((x) => x.label_id)) };
@@ -247,6 +298,11 @@
     const t = e.target;
     try {
       if (t.dataset.view) { select(Number(t.dataset.view)); await refreshDetail(); }
+      if (t.dataset.loopShow) { loopShown = Number(t.dataset.loopShow); await refresh(); }
+      if (t.dataset.loopAction && (t.dataset.loopAction !== "stop" || confirm(`Stop loop ${t.dataset.loop}? Its job in flight is cancelled.`))) {
+        const l = await api(`/api/v1/loops/${t.dataset.loop}/${t.dataset.loopAction}`, { method: "POST" });
+        say(`loop ${l.id} ${l.state}`); await refresh();
+      }
       if (t.dataset.pair) await showPair(Number(t.dataset.pair));
       if (t.dataset.cancel) { await api(`/api/v1/jobs/${t.dataset.cancel}/cancel`, { method: "POST" }); await refresh(); }
       const disable = t.dataset.disable || t.dataset.disableExclude;
@@ -364,10 +420,12 @@
     defaults = await api("/api/v1/jobs/defaults");
     $("kind").innerHTML = Object.keys(defaults).map((k) => `<option>${k}</option>`).join("");
     $("kind").onchange = renderFields;
-    renderFields();
     $("login").hidden = true;
     $("app").hidden = false;
     await refresh();
+    // The launch form opens on DPO (the job a project's labels are for), its base offered.
+    if (defaults.train_dpo) $("kind").value = "train_dpo";
+    renderFields();
     await loadPairs();
     await loadModels();
     setInterval(() => refresh().catch((err) => say(err.message, true)), 1000);

@@ -479,3 +479,37 @@ async fn a_users_own_model_is_labeled_in_chromium_as_a_built_in_env_is() {
         assert_eq!(chosen_left, s["key"] == "1", "{s} {}", rec["shown_left"]);
     }
 }
+
+#[tokio::test(flavor = "multi_thread")]
+async fn the_admin_page_starts_pauses_resumes_and_stops_a_loop() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = start(&project(dir.path()), &[]);
+    let policy =
+        std::fs::canonicalize(concat!(env!("CARGO_MANIFEST_DIR"), "/assets/pusher-bc")).unwrap();
+    let policy = policy.display().to_string();
+    let mut args = vec![server.base.clone(), ADMIN.to_string(), policy.clone()];
+    args.extend(screenshot("admin-loop.png"));
+    let r = node("admin_loop.mjs", args).await;
+    assert_eq!(r["errors"], serde_json::json!([]), "{r}");
+    assert_eq!(r["kind"], "train_dpo", "the launch form opens on DPO: {r}");
+    assert!(r["empty"].as_str().unwrap().contains("no loop yet"), "{r}");
+    assert!(
+        r["refused"].as_str().unwrap().contains("/no/such/policy"),
+        "{r}"
+    );
+    assert!(
+        r["state"]["started"].as_str().unwrap().contains("1 of 2"),
+        "{r}"
+    );
+    assert_eq!(r["state"]["pause"], "loop 1 paused", "{r}");
+    assert_eq!(r["state"]["resume"], "loop 1 running", "{r}");
+    assert_eq!(r["state"]["stop"], "loop 1 stopped", "{r}");
+    assert_eq!(r["buttonsLeft"], 0, "a stopped loop has no controls: {r}");
+    assert_eq!(r["rounds"], 1, "{r}");
+    assert_eq!(r["offeredBase"], policy, "{r}");
+    // The page's loop is the server's.
+    let (_, v) = api_get(&server.base, "/api/v1/loops/1").await;
+    assert_eq!(v["state"], "stopped");
+    assert_eq!(v["config"]["labels_per_round"], 4);
+    assert_eq!(v["config"]["strategy"], "gap");
+}
