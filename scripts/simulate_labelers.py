@@ -31,6 +31,17 @@ Labelers take turns, one answer each, in a fixed order, and every random draw co
 generator seeded by (--seed, labeler name), a fixed number of draws per answer; with the
 server's side draws fixed too (`pairlab serve --seed S`) a run repeats exactly.
 
+`--follow-loop ID` keeps the labelers at it while the server's loop ID (`POST /api/v1/loops`)
+runs: they answer whatever the queue holds, pick up the pairs each round adds (a video digest
+not in the tables, or new ready pairs, reads the trajectories and pairs again and refits the
+teacher's thresholds and calibration on all ready pairs), sleep `--poll` seconds (0.5) while
+the queue is empty, and stop once the loop is finished, stopped or paused. With `--pace P`
+they work side by side at P x a person's speed: each answer is posted P x its decision time
+after the pair came on that labeler's screen (the default 0 posts at once, in turns). The summary's
+`follow` says how long the queue was empty for all of them (`idle_seconds`, and the periods as
+unix times), how long each had nothing to label, the loop's states as seen, and each refit of
+the teacher.
+
 At the end it prints one JSON summary: labels answered per labeler, realized agreement with the
 synthetic labels, left-choice rate, the teacher's parameters, and the server's own view of the same labels
 (`/api/v1/stats`) plus a check that every stored label's chosen trajectory is the one the
@@ -661,6 +672,224 @@ def measure(a):
     return 0
 
 
+class Tables:
+    """The oracle's tables, read from the admin API: video object id (SHA-256 of the MP4) ->
+    trajectory, and per shown trajectory the teacher's score and the true clip return over its
+    pair's shown steps; the teacher fitted (thresholds, calibrated beta) on the ready pairs.
+    `refresh` reads them again (only the arrays of trajectories not seen before), and refits
+    the teacher when the ready pairs changed."""
+
+    def __init__(self, api, teacher):
+        self.api = api
+        self.teacher = teacher
+        self.beta_spec = teacher.beta  # "calibrate" is redone on every refit
+        self.by_video = {}
+        self.score, self.true = {}, {}
+        self.shown = []
+        self.fit_rows = []
+        self.expected = None
+        self.history = []  # one entry per refit
+        self.t0 = time.time()
+
+    @staticmethod
+    def _shown(pairs):
+        return [p for p in pairs if p["wanted"] > 0 and p["ready"]]
+
+    def refresh(self, pairs=None):
+        trajectories = self.api.listing("/api/v1/trajectories")
+        by_video = {}
+        for t in trajectories:
+            if t.get("video"):
+                by_video.setdefault(t["video"], []).append(t["id"])
+        self.by_video = by_video
+        if pairs is None:
+            pairs = self.api.listing("/api/v1/pairs")
+        shown = self._shown(pairs)
+        not_ready = sum(1 for p in pairs if p["wanted"] > 0 and not p["ready"])
+        # What each clip shows, from its trajectory's arrays over the pair's shown steps: the
+        # teacher's score and the true clip return (what the synthetic label compares).
+        for tid, w in clip_windows(shown).items():
+            if tid in self.score:
+                continue
+            traj = self.api.get(f"/api/v1/trajectories/{tid}?arrays=true")["trajectory"]
+            w = w or whole(traj)
+            self.score[tid], self.true[tid] = self.teacher.score(traj, w), true_clip_return(traj, w)
+        if len(shown) != len(self.shown) and shown:
+            self.shown = shown
+            sc, tr = self.score, self.true
+            self.fit_rows = [(sc[p["traj_a"]], sc[p["traj_b"]], tr[p["traj_a"]], tr[p["traj_b"]],
+                              p["wanted"]) for p in shown]
+            t = self.teacher
+            t.beta, t.calibration = self.beta_spec, None
+            t.fit(self.fit_rows)
+            self.expected = t.expected(self.fit_rows, t.beta)
+            self.history.append({
+                "at_s": round(time.time() - self.t0, 2), "ready_pairs": len(shown),
+                "beta": None if t.beta == INF else t.beta, "margin": t.margin,
+                "thres_equal": t.thres_equal, "expected_agreement": self.expected,
+                "calibration_reached": (t.calibration or {}).get("reached"),
+            })
+            print(f"teacher {json.dumps(t.params())}; expected agreement {self.expected} "
+                  f"on {len(shown)} ready pairs", file=sys.stderr)
+            if not_ready:
+                print(f"warning: {not_ready} pairs want labels but have no videos yet", file=sys.stderr)
+
+    def refresh_if_new(self):
+        """Reads the pairs; refreshes everything when the ready pairs are not the ones known."""
+        pairs = self.api.listing("/api/v1/pairs")
+        if len(self._shown(pairs)) != len(self.shown):
+            self.refresh(pairs)
+            return True
+        return False
+
+    def side(self, lab, url):
+        """The trajectory a side's video shows; an unknown digest (or a trajectory without its
+        scores yet) refreshes the tables once."""
+        body = lab.media(url, "video/mp4")
+        digests = [hashlib.sha256(body).hexdigest()]
+        digests.append(hashlib.sha256(unpadded(body)).hexdigest())
+        for attempt in (0, 1):
+            for d in digests:
+                for tid in self.by_video.get(d) or []:
+                    if tid in self.score:
+                        return tid
+            if attempt == 0:
+                self.refresh()
+        d = digests[0] if digests[0] in self.by_video else digests[1]
+        tid = oracle_side(self.by_video, d, lab.name, url)
+        raise SimError(f"{lab.name}: trajectory {tid} (the video at {url}) is in no ready pair")
+
+
+def decide_one(lab, tables):
+    """What the labeler will answer to the pair on its screen (the oldest it holds): the
+    trajectories behind both sides, the teacher's answer and its decision time."""
+    asg = lab.held[0]
+    tl = tables.side(lab, asg["left"]["video"])
+    tr = tables.side(lab, asg["right"]["video"])
+    score, true = tables.score, tables.true
+    # Two byte-identical videos (two clips that render the same): the labeler sees one
+    # film twice, a tie whichever trajectory is which, and the oracle cannot tell the
+    # sides apart either.
+    identical = tl == tr
+    sl, sr = (score[tl], score[tr]) if not identical else (0.0, 0.0)
+    choice, ms, how = tables.teacher.decide(lab.rng, sl, sr)
+    return {
+        "assignment": asg["id"], "traj_left": tl, "traj_right": tr,
+        "vis_left": sl, "vis_right": sr, "true_left": true[tl],
+        "true_right": true[tr] if not identical else true[tl],
+        "choice": choice, "decision_ms": ms, "how": how, "identical": identical,
+    }
+
+
+def post_one(lab, entry):
+    if lab.answer(entry["assignment"], entry["choice"], entry["decision_ms"]):
+        entry["at"] = round(time.time(), 3)
+        lab.log.append(entry)
+
+
+def answer_one(lab, tables):
+    """The labeler answers the pair on its screen at once."""
+    post_one(lab, decide_one(lab, tables))
+
+
+def follow_loop(a, api, labelers, tables, active, ask_again):
+    """--follow-loop: label whatever the queue holds until the loop is no longer running
+    (finished, stopped or paused); a labeler with nothing on screen asks the queue again every
+    --poll seconds, and new ready pairs are looked for while the queue is empty.
+
+    The labelers work side by side in simulated time: each answer is posted --pace x its
+    decision time after the pair came on the labeler's screen (--pace 0: at once, in turns),
+    the labeler due first going first. Returns the loop's end state and the idle time: wall
+    seconds during which no labeler held anything (summed, and as [start, end] unix-time
+    periods), and per labeler the seconds it had nothing to label."""
+    path = f"/api/v1/loops/{a.follow_loop}"
+    t0 = time.time()
+    state = api.get(path)["state"]
+    checked_at = time.time()
+    idle, periods = 0.0, []
+    idle_since = None
+    states = [{"at": round(t0, 2), "state": state}]
+    for lab in labelers:
+        lab.pending = None
+        lab.asked_at = t0
+        lab.idle = 0.0
+        lab.idle_since = None if lab.held else t0
+
+    def check():
+        nonlocal state, checked_at
+        s = api.get(path)["state"]
+        checked_at = time.time()
+        if s != state:
+            states.append({"at": round(checked_at, 2), "state": s})
+        state = s
+        return s == "running"
+
+    def end_idle(now):
+        nonlocal idle, idle_since
+        if idle_since is not None:
+            idle += now - idle_since
+            periods.append([round(idle_since, 2), round(now, 2)])
+            idle_since = None
+
+    def lab_idle(lab, now):
+        if lab.held and lab.idle_since is not None:
+            lab.idle += now - lab.idle_since
+            lab.idle_since = None
+        elif not lab.held and lab.idle_since is None:
+            lab.idle_since = now
+
+    pairs_checked = 0.0
+    while state == "running":
+        now = time.time()
+        if now - checked_at >= a.check_secs and not check():
+            break
+        for lab in labelers:
+            wants = a.max_labels is None or len(lab.log) < a.max_labels
+            if wants and not lab.held and now - lab.asked_at >= a.poll:
+                lab.queue()
+                lab.asked_at = time.time()
+            lab_idle(lab, time.time())
+            if lab.pending is None and active(lab):
+                entry = decide_one(lab, tables)
+                entry["due"] = time.time() + a.pace * entry["decision_ms"] / 1000.0
+                lab.pending = entry
+        busy = [lab for lab in labelers if lab.pending is not None]
+        if busy:
+            end_idle(time.time())
+            lab = min(busy, key=lambda l: l.pending["due"])
+            wait = lab.pending["due"] - time.time()
+            if wait > 0:
+                time.sleep(min(wait, a.poll))
+                continue
+            entry, lab.pending = lab.pending, None
+            del entry["due"]
+            post_one(lab, entry)
+            lab_idle(lab, time.time())
+            continue
+        # Nobody holds a pair: the loop is generating, scoring or training (or done).
+        if idle_since is None:
+            idle_since = time.time()
+        if not check():
+            break
+        time.sleep(a.poll)
+        if time.time() - pairs_checked >= max(a.poll, 2.0):
+            tables.refresh_if_new()
+            pairs_checked = time.time()
+    now = time.time()
+    end_idle(now)
+    for lab in labelers:
+        if lab.idle_since is not None:
+            lab.idle += now - lab.idle_since
+            lab.idle_since = None
+    return {
+        "loop": a.follow_loop, "final_state": state, "states": states, "pace": a.pace,
+        "idle_seconds": round(idle, 2), "idle_periods": periods,
+        "idle_seconds_per_labeler": {lab.name: round(lab.idle, 2) for lab in labelers},
+        "seconds": round(now - t0, 2), "teacher_refits": tables.history,
+        "unanswered_at_end": sum(1 for lab in labelers if lab.pending is not None),
+    }
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--base", help="the server, e.g. http://127.0.0.1:8080 (loopback only)")
@@ -672,6 +901,19 @@ def main():
     ap.add_argument("--seed", type=int, default=0, help="seed of the labelers' draws (default 0)")
     ap.add_argument("--max-labels", type=int, default=None, help="stop each labeler after this many answers")
     ap.add_argument("--summary", help="also write the JSON summary to this file")
+    ap.add_argument("--follow-loop", type=int, metavar="ID", default=None,
+                    help="keep labeling until loop ID is no longer running (finished, stopped or "
+                         "paused): new pairs are picked up as they appear, and an empty queue is "
+                         "waited out (idle time in the summary)")
+    ap.add_argument("--poll", type=float, default=0.5,
+                    help="with --follow-loop: seconds to sleep when the queue is empty (default 0.5)")
+    ap.add_argument("--pace", type=float, default=0.0,
+                    help="with --follow-loop: each answer is posted PACE x its decision time after "
+                         "the pair came on screen, the labelers side by side (1: a person's "
+                         "speed; default 0: at once)")
+    ap.add_argument("--check-secs", type=float, default=5.0,
+                    help="with --follow-loop: how often the loop's state is read while labeling "
+                         "(default 5 s)")
     ap.add_argument("--self-test", action="store_true", help="run the teacher's unit tests and exit")
     ap.add_argument("--measure", metavar="JSONL",
                     help="no server: the visible and true differences of a rollout file's pairs")
@@ -698,32 +940,10 @@ def main():
     http = Http(a.base)
     api = Api(http, token)
 
-    # The oracle's tables: video object id (SHA-256 of the MP4) -> trajectory.
-    trajectories = api.listing("/api/v1/trajectories")
-    by_video = {}
-    for t in trajectories:
-        if t.get("video"):
-            by_video.setdefault(t["video"], []).append(t["id"])
-    pairs = api.listing("/api/v1/pairs")
-    shown = [p for p in pairs if p["wanted"] > 0 and p["ready"]]
-    if not shown:
+    tables = Tables(api, teacher)
+    tables.refresh()
+    if not a.follow_loop and not tables.shown:
         raise SimError("no ready pair wants human labels (render them first)")
-    not_ready = sum(1 for p in pairs if p["wanted"] > 0 and not p["ready"])
-    # What each clip shows, from its trajectory's arrays over the pair's shown steps: the
-    # teacher's score and the true clip return (what the synthetic label compares).
-    windows = clip_windows(shown)
-    score, true = {}, {}
-    for tid, w in windows.items():
-        traj = api.get(f"/api/v1/trajectories/{tid}?arrays=true")["trajectory"]
-        w = w or whole(traj)
-        score[tid], true[tid] = teacher.score(traj, w), true_clip_return(traj, w)
-    fit_rows = [(score[p["traj_a"]], score[p["traj_b"]], true[p["traj_a"]], true[p["traj_b"]],
-                 p["wanted"]) for p in shown]
-    teacher.fit(fit_rows)
-    expected = teacher.expected(fit_rows, teacher.beta)
-    print(f"teacher {json.dumps(teacher.params())}; expected agreement {expected}", file=sys.stderr)
-    if not_ready:
-        print(f"warning: {not_ready} pairs want labels but have no videos yet", file=sys.stderr)
 
     labelers = []
     for i in range(a.first, a.first + a.labelers):
@@ -738,41 +958,24 @@ def main():
     def active(lab):
         return lab.held and (a.max_labels is None or len(lab.log) < a.max_labels)
 
-    while True:
-        if not any(active(l) for l in labelers):
-            # Nothing held: ask once more (a lease that ran out puts its pair back).
-            for lab in labelers:
-                if a.max_labels is None or len(lab.log) < a.max_labels:
-                    lab.queue()
-            if not any(active(l) for l in labelers):
-                break
+    def ask_again():
+        # Nothing held: ask once more (a lease that ran out puts its pair back).
         for lab in labelers:
-            if not active(lab):
-                continue
-            asg = lab.held[0]
-            sides = {}
-            for side in ("left", "right"):
-                url = asg[side]["video"]
-                body = lab.media(url, "video/mp4")
-                digest = hashlib.sha256(body).hexdigest()
-                if digest not in by_video:
-                    digest = hashlib.sha256(unpadded(body)).hexdigest()
-                sides[side] = oracle_side(by_video, digest, lab.name, url)
-            tl, tr = sides["left"], sides["right"]
-            # Two byte-identical videos (two clips that render the same): the labeler sees one
-            # film twice, a tie whichever trajectory is which, and the oracle cannot tell the
-            # sides apart either.
-            identical = tl == tr
-            sl, sr = (score[tl], score[tr]) if not identical else (0.0, 0.0)
-            choice, ms, how = teacher.decide(lab.rng, sl, sr)
-            if lab.answer(asg["id"], choice, ms):
-                lab.log.append({
-                    "assignment": asg["id"], "traj_left": tl, "traj_right": tr,
-                    "vis_left": sl, "vis_right": sr, "true_left": true[tl],
-                    "true_right": true[tr] if not identical else true[tl],
-                    "choice": choice, "decision_ms": ms, "how": how, "identical": identical,
-                })
+            if a.max_labels is None or len(lab.log) < a.max_labels:
+                lab.queue()
 
+    follow = None
+    if a.follow_loop is None:
+        while True:
+            if not any(active(l) for l in labelers):
+                ask_again()
+                if not any(active(l) for l in labelers):
+                    break
+            for lab in labelers:
+                if active(lab):
+                    answer_one(lab, tables)
+    else:
+        follow = follow_loop(a, api, labelers, tables, active, ask_again)
     # The server's view of the same labels: per labeler, in label-id order = answer order.
     oracle_ok, oracle_n = 0, 0
     mismatches = []
@@ -822,9 +1025,9 @@ def main():
         "total": total,
         "realized_agreement": total["agreement"],
         "left_choice_rate": total["left_rate"],
-        "expected_agreement": expected,
-        "calibration_pairs": sum(1 for r in fit_rows if r[2] != r[3]),
-        "ready_pairs": len(shown),
+        "expected_agreement": tables.expected,
+        "calibration_pairs": sum(1 for r in tables.fit_rows if r[2] != r[3]),
+        "ready_pairs": len(tables.shown),
         "lease_expired": sum(l.lease_expired for l in labelers),
         "oracle_check": {"labels": oracle_n, "stored_as_simulated": oracle_ok, "problems": mismatches,
                          "identical_videos": sum(e["identical"] for l in labelers for e in l.log)},
@@ -836,6 +1039,9 @@ def main():
         "http_requests": http.requests,
         "seconds": round(time.time() - t0, 2),
     }
+    if follow is not None:
+        summary["follow"] = follow
+        summary["idle_seconds"] = follow["idle_seconds"]
     out = json.dumps(summary, indent=2)
     if a.summary:
         with open(a.summary, "w") as f:
