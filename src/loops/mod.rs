@@ -202,9 +202,15 @@ pub enum Control {
     Stop,
 }
 
-/// Pauses (the job in flight finishes; nothing new starts), resumes or stops a loop (the job in
-/// flight is cancelled). Refused from a state it does not apply to, naming it.
-pub async fn control(store: &Store, id: i64, c: Control) -> Result<LoopRow, LoopError> {
+/// Pauses (the job in flight finishes; nothing new starts), resumes (a job of the round that
+/// failed or was cancelled is queued again; `data` is the data dir its check reads) or stops a
+/// loop (the job in flight is cancelled). Refused from a state it does not apply to, naming it.
+pub async fn control(
+    store: &Store,
+    data: &Path,
+    id: i64,
+    c: Control,
+) -> Result<LoopRow, LoopError> {
     use db::LoopState::*;
     let l = db::get(&store.read, id)
         .await?
@@ -214,6 +220,15 @@ pub async fn control(store: &Store, id: i64, c: Control) -> Result<LoopRow, Loop
         Control::Resume => (&[Paused], Running),
         Control::Stop => (&[Running, Paused], Stopped),
     };
+    // The failed or cancelled job is queued again while the loop is still paused, so the
+    // supervisor never sees the resumed loop with it (and pauses it again).
+    if c == Control::Resume
+        && l.state == Paused
+        && let Err(m) = supervisor::requeue(store, data, id).await
+    {
+        db::set_state(&store.write, id, &[Paused], Paused, Some(&m)).await?;
+        return Err(refused(format!("loop {id} stays paused: {m}")));
+    }
     if !db::set_state(&store.write, id, from, to, None).await? {
         return Err(refused(format!(
             "loop {id} is {}: it cannot be {}",

@@ -166,9 +166,16 @@ fn train_spec(l: &LoopRow, c: &LoopConfig, parent: &str, upto: i64) -> JobSpec {
 }
 
 /// Queues the failed job's spec again as the stage's job, or pauses the loop after
-/// [`RETRIES`] retries.
+/// [`RETRIES`] retries; a cancelled job pauses it at once (someone meant it to stop; resuming
+/// runs it again, [`requeue`]).
 async fn retry(store: &Store, data: &Path, r: &RoundRow, failed: &JobRow) -> Result<(), Step> {
     let why = failed.error.as_deref().unwrap_or(failed.state.as_str());
+    if failed.state == JobState::Cancelled {
+        return Err(Step::Pause(format!(
+            "round {}: its {} job {} was cancelled; resume the loop to run it again",
+            r.round, failed.kind, failed.id
+        )));
+    }
     if r.retries >= RETRIES {
         return Err(Step::Pause(format!(
             "round {}: its {} job {} failed {} times; the last: {why}",
@@ -201,6 +208,37 @@ async fn retry(store: &Store, data: &Path, r: &RoundRow, failed: &JobRow) -> Res
         );
     }
     Ok(())
+}
+
+/// Resuming a loop whose round's job failed or was cancelled: the job is queued again, its
+/// retries counted from zero.
+pub async fn requeue(store: &Store, data: &Path, loop_id: i64) -> Result<Option<i64>, String> {
+    let r = db::last_round(&store.read, loop_id)
+        .await
+        .map_err(|e| e.to_string())?;
+    let Some(r) = r else { return Ok(None) };
+    let Some(j) = r.stage_job() else {
+        return Ok(None);
+    };
+    let job = jobs_db::get(&store.read, j)
+        .await
+        .map_err(|e| e.to_string())?
+        .ok_or_else(|| format!("job {j} is gone"))?;
+    if !matches!(job.state, JobState::Failed | JobState::Cancelled) {
+        return Ok(None);
+    }
+    let spec = JobSpec::from_row(&job).map_err(|e| format!("job {j} no longer parses: {e}"))?;
+    let (kind, params) = checked(&spec, data).map_err(|e| match e {
+        Step::Pause(m) => m,
+        Step::Store(e) => e.to_string(),
+    })?;
+    let queued = db::queue_stage_job(&store.write, r.id, r.stage, r.stage, kind, &params, Some(j))
+        .await
+        .map_err(|e| e.to_string())?;
+    db::reset_retries(&store.write, r.id)
+        .await
+        .map_err(|e| e.to_string())?;
+    Ok(queued)
 }
 
 /// Takes the next step of the loop's latest round, if one is due.

@@ -339,6 +339,15 @@ pub async fn queue_training(
     queue_stage_job(pool, round_id, from, Stage::Training, kind, params, retry).await
 }
 
+/// Counts the round's retries from zero again (a loop resumed by hand).
+pub async fn reset_retries(pool: &SqlitePool, round_id: i64) -> Result<(), StoreError> {
+    sqlx::query("UPDATE loop_rounds SET retries = 0 WHERE id = ?1")
+        .bind(round_id)
+        .execute(pool)
+        .await?;
+    Ok(())
+}
+
 /// Moves the round from `from` to `to` with no job (scoring done: labeling).
 pub async fn set_stage(
     pool: &SqlitePool,

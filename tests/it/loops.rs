@@ -353,6 +353,28 @@ async fn a_loop_pauses_resumes_and_stops_from_the_cli() {
         assert!(t0.elapsed().as_secs() < 30, "{v:#}");
         tokio::time::sleep(Duration::from_millis(200)).await;
     };
+    // A cancelled job pauses the loop, saying so; resuming queues it again.
+    let (s, v) = api_post(
+        &server.base,
+        &format!("/api/v1/jobs/{job}/cancel"),
+        json!({}),
+    )
+    .await;
+    assert_eq!(s, 200, "{v}");
+    let v = wait_loop(&server.base, 1, 60, |v| v["state"] == "paused").await;
+    let reason = v["reason"].as_str().unwrap();
+    assert!(
+        reason.contains(&format!("generate_pairs job {job} was cancelled")),
+        "{v:#}"
+    );
+    let shown = ok(pairlab(&["loop", "show", "--data", d, "1"]));
+    assert!(shown.contains("was cancelled"), "{shown}");
+    assert!(ok(pairlab(&["loop", "resume", "--data", d, "1"])).contains("loop 1 is running"));
+    let v = the_loop(&server.base, 1).await;
+    let old = job;
+    let job = v["rounds"][0]["pairs_job"].as_i64().unwrap();
+    assert_ne!(job, old, "resuming queued the job again: {v:#}");
+    assert_eq!(v["reason"], Value::Null);
     // Stopping cancels the job in flight.
     assert!(ok(pairlab(&["loop", "stop", "--data", d, "1"])).contains("loop 1 is stopped"));
     let j = wait_job(&server.base, job, 60).await;

@@ -198,8 +198,9 @@ pub fn run(cmd: LoopCmd) -> anyhow::Result<()> {
 }
 
 async fn control(project: &Project, id: i64, c: Control) -> anyhow::Result<()> {
-    let store = open_store(project).await?;
-    let l = loops::control(&store, id, c).await?;
+    let (data, database) = project.resolve(&project.file()?);
+    let store = Store::open(&database, WriterConfig::default()).await?;
+    let l = loops::control(&store, &data, id, c).await?;
     say!("loop {} is {}", l.id, l.state.as_str());
     Ok(())
 }

@@ -130,7 +130,8 @@ async fn update_loop(
 }
 
 /// Pauses a running loop (its job in flight finishes, nothing new starts), resumes a paused
-/// one or stops either (its job in flight is cancelled). Refused (422 `bad_loop`) from a state
+/// one (a job of its round that failed or was cancelled is queued again) or stops either (its
+/// job in flight is cancelled). Refused (422 `bad_loop`) from a state
 /// it does not apply to.
 #[utoipa::path(
     post,
@@ -156,6 +157,6 @@ async fn control_loop(
             "no loop action {action:?} (there are: pause, resume, stop)"
         ))
     })?;
-    let l = loops::control(&state.store, id, c).await?;
+    let l = loops::control(&state.store, state.objects.root(), id, c).await?;
     Ok(Json(loops::view(&state.store, l).await?))
 }
