@@ -139,8 +139,9 @@ impl Application {
         web::app(self.state.clone())
     }
 
-    /// Starts the configured job workers and the loops' supervisor, and serves until `stop`
-    /// resolves, then finishes the requests in flight.
+    /// Starts the configured job workers, the loops' supervisor and the event stream's
+    /// watcher, and serves until `stop` resolves, then ends the event streams and finishes the
+    /// requests in flight.
     pub async fn run_until_stopped(
         self,
         stop: impl Future<Output = ()> + Send + 'static,
@@ -156,6 +157,13 @@ impl Application {
             runner,
         );
         crate::loops::supervisor::spawn(self.state.store.clone(), c.data.clone());
+        let events = self.state.events.clone();
+        events.spawn_watcher(self.state.store.clone(), std::time::Duration::from_secs(1));
+        // Open event streams end when the server stops (they would hold its drain).
+        let stop = async move {
+            stop.await;
+            events.close();
+        };
         web::net::run(self.listener, web::app(self.state), c.conn.clone(), stop)
             .await
             .map_err(StartError::Serve)

@@ -252,6 +252,56 @@
     } catch (err) { say(err.message, true); }
   };
 
+  // The jobs table, and the header's status line while it follows a launched job.
+  function renderJobs(jobs) {
+    $("jobs").tBodies[0].innerHTML = jobs.map((j) => `<tr class="state-${j.state}" data-id="${j.id}"><td>${j.id}</td><td>${esc(j.kind)}</td><td class="state">${esc(j.state)}${j.error ? ": " + esc(j.error) : ""}</td>` +
+      `<td><progress max="1" value="${j.progress}"></progress> ${Math.round(j.progress * 100)}%</td><td>${esc(j.stage)}</td><td>${j.state === "running" && j.eta_s ? Math.round(j.eta_s) + " s" : ""}</td>` +
+      `<td><button data-view="${j.id}">view</button>${j.state === "queued" || j.state === "running" ? ` <button data-cancel="${j.id}">cancel</button>` : ""}</td></tr>`).join("");
+    const w = watching !== null && jobs.find((j) => j.id === watching);
+    if (w) {
+      say(`job ${w.id} ${w.state}${w.error ? ": " + w.error : ""}`, w.state === "failed", true);
+      if (w.state !== "queued" && w.state !== "running") watching = null;
+    }
+  }
+  async function refreshJobs() {
+    renderJobs(await api("/api/v1/jobs"));
+    await refreshDetail();
+  }
+
+  // The event stream (/api/v1/events, docs/api.md): the page reloads what changed when it
+  // changes instead of everything every second. A job's event reloads the jobs table and the
+  // shown job; labels, rounds and loops reload the rest; each at most once a second. If the
+  // stream ends (the server restarted), the page reconnects after 2 s and reloads.
+  const timers = new Map(), lastRun = new Map();
+  function soon(fn) {
+    if (timers.has(fn)) return;
+    const wait = Math.max(0, 1000 - (Date.now() - (lastRun.get(fn) || 0)));
+    timers.set(fn, setTimeout(() => { timers.delete(fn); lastRun.set(fn, Date.now()); fn().catch((err) => say(err.message, true)); }, wait));
+  }
+  async function listen() {
+    while (token) {
+      try {
+        const r = await fetch("/api/v1/events", { headers: { Authorization: `Bearer ${token}` } });
+        if (r.status === 401) { signOut(); return; }
+        const reader = r.body.getReader(), dec = new TextDecoder();
+        let buf = "";
+        for (;;) {
+          const { value, done } = await reader.read();
+          if (done) break;
+          buf += dec.decode(value, { stream: true });
+          let i;
+          while ((i = buf.indexOf("\n\n")) >= 0) {
+            const name = (buf.slice(0, i).match(/^event: (.*)$/m) || [])[1];
+            buf = buf.slice(i + 2);
+            if (name === "job") soon(refreshJobs); else if (name) soon(refresh);
+          }
+        }
+      } catch (err) { /* reconnect below */ }
+      await new Promise((res) => setTimeout(res, 2000));
+      if (token) soon(refresh);
+    }
+  }
+
   // An exclude / include button for a labeler or a label (kind, its name or id).
   function trainingCell(kind, key, out) {
     return `${out ? "excluded " : ""}<button data-training="${kind}" data-key="${esc(key)}" data-out="${out ? 1 : 0}">${out ? "include" : "exclude"}</button>`;
@@ -260,6 +310,7 @@
     const [jobs, results, artifacts, people, tokens, projects, exclusions, loops] = await Promise.all([api("/api/v1/jobs"), api("/api/v1/results"), api("/api/v1/artifacts"), api("/api/v1/labelers"), api("/api/v1/tokens"), api("/api/v1/projects"), api("/api/v1/exclusions"), api("/api/v1/loops")]);
     renderProjects(projects);
     renderLoops(loops, artifacts);
+    renderJobs(jobs);
     const when = (ms) => (ms ? new Date(ms).toLocaleString() : "");
     const projectName = (id) => (projects.find((x) => x.id === id) || {}).name ?? id;
     excluded = { labelers: new Set(exclusions.filter((x) => x.kind === "labeler").map((x) => x.labeler)), labels: new Set(exclusions.filter((x) => x.kind === "label").map((x) => x.label_id)) };
@@ -271,14 +322,6 @@
     $("tokens").tBodies[0].innerHTML = tokens.map((t) => `<tr><td>${esc(t.name)}</td><td>${esc(t.role)}</td><td>${when(t.expires_at)}</td>` +
       `<td>${t.revoked_at ? "revoked " + when(t.revoked_at) : t.expires_at && t.expires_at < Date.now() ? "expired" : "live"}</td>` +
       `<td>${t.revoked_at ? "" : `<button data-revoke="${esc(t.name)}">revoke</button>`}</td></tr>`).join("");
-    $("jobs").tBodies[0].innerHTML = jobs.map((j) => `<tr class="state-${j.state}" data-id="${j.id}"><td>${j.id}</td><td>${esc(j.kind)}</td><td class="state">${esc(j.state)}${j.error ? ": " + esc(j.error) : ""}</td>` +
-      `<td><progress max="1" value="${j.progress}"></progress> ${Math.round(j.progress * 100)}%</td><td>${esc(j.stage)}</td><td>${j.state === "running" && j.eta_s ? Math.round(j.eta_s) + " s" : ""}</td>` +
-      `<td><button data-view="${j.id}">view</button>${j.state === "queued" || j.state === "running" ? ` <button data-cancel="${j.id}">cancel</button>` : ""}</td></tr>`).join("");
-    const w = watching !== null && jobs.find((j) => j.id === watching);
-    if (w) {
-      say(`job ${w.id} ${w.state}${w.error ? ": " + w.error : ""}`, w.state === "failed", true);
-      if (w.state !== "queued" && w.state !== "running") watching = null;
-    }
     $("results").tBodies[0].innerHTML = results.evaluations.map((e) => `<tr><td>${esc(e.name)}</td><td>${esc(e.env_id)}</td><td>${e.episodes}</td><td>${num(e.mean_return)}</td><td>± ${num(e.ci95)}</td>` +
       `<td>${e.base_mean_return === null ? "" : num(e.base_mean_return) + " ± " + num(e.base_ci95)}</td><td>${e.change === null ? "" : (e.change >= 0 ? "+" : "") + num(e.change)}</td><td class="paired">${paired(e.paired)}</td></tr>`).join("");
     const a = results.human_vs_synthetic;
@@ -428,7 +471,9 @@
     renderFields();
     await loadPairs();
     await loadModels();
-    setInterval(() => refresh().catch((err) => say(err.message, true)), 1000);
+    listen();
+    // A slow reload besides the stream: times shown as "expired" and the like move on their own.
+    setInterval(() => soon(refresh), 30000);
   }
 
   if (token) start().catch(() => signOut()); else signOut();

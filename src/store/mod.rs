@@ -8,6 +8,7 @@
 
 pub mod auth;
 pub mod catalog;
+pub mod events;
 pub mod exclusions;
 pub mod jobs;
 pub mod labels;

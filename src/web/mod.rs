@@ -9,6 +9,7 @@ pub mod auth;
 pub mod cache;
 pub mod config;
 pub mod error;
+pub mod events;
 pub mod label;
 pub mod media;
 pub mod models;
@@ -99,6 +100,8 @@ pub struct AppState {
     epoch_file: std::path::PathBuf,
     /// The secret that fixes each assignment's media padding (`<data>/media.key`).
     pub media_key: [u8; 32],
+    /// The event stream's broadcast (`/api/v1/events`; its watcher is started with the server).
+    pub events: events::Events,
 }
 
 impl AppState {
@@ -121,6 +124,7 @@ impl AppState {
             config: Arc::new(config),
             open_pairs: Arc::new(Mutex::new(TtlCache::new(OPEN_PAIRS_MS, CACHE_ENTRIES))),
             touched: Arc::new(Mutex::new(TtlCache::new(TOUCHED_MS, CACHE_ENTRIES))),
+            events: events::Events::default(),
         }
     }
 

@@ -6,6 +6,7 @@ mod branch_snapshots;
 mod browser_label;
 mod common;
 mod data_files;
+mod events;
 mod exclusions;
 mod hardening;
 mod hostile_models;

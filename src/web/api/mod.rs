@@ -3,6 +3,7 @@
 //! listings, the label filter).
 
 mod artifacts;
+mod events;
 mod exclusions;
 mod export;
 mod jobs;
@@ -42,6 +43,7 @@ pub fn router() -> OpenApiRouter<AppState> {
         .merge(exclusions::router())
         .merge(jobs::router())
         .merge(loops::router())
+        .merge(events::router())
         .merge(artifacts::router())
         .merge(results::router())
 }
