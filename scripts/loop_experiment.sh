@@ -13,7 +13,10 @@
 #        DPO (JSON of train_dpo's DPO fields; default: the job defaults that worked on Pusher,
 #        docs/results.md: regularized, lambda 10, lr 1e-5, batch 64, beta 1, 10 epochs, 200
 #        selection episodes, seed 0), LABELERS (5), PACE (1: each answer takes the labeler
-#        its simulated decision time, simulate_labelers.py --pace), SIM_SEED (0), TEACHER (person),
+#        its simulated decision time, simulate_labelers.py --pace), GATE (1: the labelers take
+#        new pairs only while the loop's round is labeling and short of its labels, so the
+#        label budget holds: simulate_labelers.py --only-while-labeling; 0: whatever the queue
+#        gives, as long as the loop runs), CHECK_SECS (1), SIM_SEED (0), TEACHER (person),
 #        TEACHER_ARGS ("--agreement 0.95 --lapse 0.05 --left-bias 0.6"), SERVE_SEED (0),
 #        FINAL_EPISODES (500), FINAL_SEED (5000000), LOOP_TICK_MS (the server's default if empty),
 #        SKIP_BUILD (1: do not run cargo build), KEEP_DATA (1: keep OUT/data; default: deleted
@@ -27,7 +30,7 @@ set -euo pipefail
 shopt -s nullglob
 trap 'echo "error: $0 stopped at line $LINENO" >&2' ERR
 HERE=$(cd "$(dirname "$0")" && pwd)
-ROOT=$(cd "$HERE/.." && pwd)
+ROOT=${PAIRLAB_ROOT:-$(cd "$HERE/.." && pwd)}  # the checkout (set it when running a copy of this script)
 EXP=${EXP:-/work/exp}
 STRATEGY=${STRATEGY:-uncertainty}
 NAME=${1:-pusher-$STRATEGY}
@@ -138,10 +141,13 @@ EOF
   first=$(( try * LABELERS + 1 ))
   suffix=
   [ "$try" = 0 ] || suffix=$try
+  gate=(--only-while-labeling)
+  [ "${GATE:-1}" = 1 ] || gate=()
   # shellcheck disable=SC2086
-  say "simulate_labelers.py --follow-loop $ID --pace $PACE --labelers $LABELERS --first $first --teacher $TEACHER $TEACHER_ARGS"
+  say "simulate_labelers.py ${gate[*]} --follow-loop $ID --pace $PACE --labelers $LABELERS --first $first --teacher $TEACHER $TEACHER_ARGS"
   python3 "$HERE/simulate_labelers.py" --base "$URL" --token-file "$OUT/admin-token" \
     --labelers "$LABELERS" --first "$first" --seed "${SIM_SEED:-0}" --follow-loop "$ID" --pace "$PACE" \
+    "${gate[@]}" --check-secs "${CHECK_SECS:-1}" \
     --teacher "$TEACHER" $TEACHER_ARGS --summary "$OUT/sim-summary$suffix.json" \
     > "$OUT/sim$suffix.out" 2> "$OUT/sim$suffix.err" || {
       tail -5 "$OUT/sim$suffix.err" >&2; echo "error: the simulated labelers failed" >&2; exit 1; }
@@ -192,7 +198,8 @@ for s in sims:
           f"({t['agree_with_synthetic']}/{t['unequal_return_labels']}), expected {s['expected_agreement']}, "
           f"left rate {s['left_choice_rate']}, equal {t['equal']}, cant_tell {t['cant_tell']}, lapses {t['lapses']}, "
           f"oracle_check {s['oracle_check']['stored_as_simulated']}/{s['oracle_check']['labels']}, "
-          f"idle (no labeler had a pair) {s.get('idle_seconds')} s of {s.get('follow', {}).get('seconds')} s; "
+          f"idle (no labeler had a pair) {s.get('idle_seconds')} s of {s.get('follow', {}).get('seconds')} s "
+          f"({s.get('follow', {}).get('idle_seconds_loop_not_asking')} s of it the loop not asking for labels); "
           f"per labeler {s.get('follow', {}).get('idle_seconds_per_labeler')}")
     tp = s["teacher"]
     print(f"teacher: preset {tp['preset']}, view {tp['view']}, beta {'inf' if tp['beta_infinite'] else tp['beta']}, "

@@ -37,7 +37,10 @@ not in the tables, or new ready pairs, reads the trajectories and pairs again an
 teacher's thresholds and calibration on all ready pairs), sleep `--poll` seconds (0.5) while
 the queue is empty, and stop once the loop is finished, stopped or paused. With `--pace P`
 they work side by side at P x a person's speed: each answer is posted P x its decision time
-after the pair came on that labeler's screen (the default 0 posts at once, in turns). The summary's
+after the pair came on that labeler's screen (the default 0 posts at once, in turns). With
+`--only-while-labeling` they take new pairs only while the loop's latest round is in its
+labeling stage and still short of its labels_per_round (the loop itself does not cap a
+round's labels: labelers faster than its jobs label all they are given). The summary's
 `follow` says how long the queue was empty for all of them (`idle_seconds`, and the periods as
 unix times), how long each had nothing to label, the loop's states as seen, and each refit of
 the teacher.
@@ -804,11 +807,10 @@ def follow_loop(a, api, labelers, tables, active, ask_again):
     periods), and per labeler the seconds it had nothing to label."""
     path = f"/api/v1/loops/{a.follow_loop}"
     t0 = time.time()
-    state = api.get(path)["state"]
-    checked_at = time.time()
+    state, gate, checked_at = None, True, 0.0
+    gated = 0.0  # of the idle seconds, those the loop was not asking for labels
     idle, periods = 0.0, []
     idle_since = None
-    states = [{"at": round(t0, 2), "state": state}]
     for lab in labelers:
         lab.pending = None
         lab.asked_at = t0
@@ -816,13 +818,23 @@ def follow_loop(a, api, labelers, tables, active, ask_again):
         lab.idle_since = None if lab.held else t0
 
     def check():
-        nonlocal state, checked_at
-        s = api.get(path)["state"]
+        """Reads the loop: its state, and with --only-while-labeling whether its latest round
+        is waiting for labels it does not have yet (the gate)."""
+        nonlocal state, checked_at, gate
+        v = api.get(path)
+        s = v["state"]
         checked_at = time.time()
+        if a.only_while_labeling:
+            last = (v.get("rounds") or [None])[-1] or {}
+            want = v["config"]["labels_per_round"]
+            gate = last.get("stage") == "labeling" and (last.get("new_labels") or 0) < want
         if s != state:
             states.append({"at": round(checked_at, 2), "state": s})
         state = s
         return s == "running"
+
+    states = []
+    check()
 
     def end_idle(now):
         nonlocal idle, idle_since
@@ -844,12 +856,12 @@ def follow_loop(a, api, labelers, tables, active, ask_again):
         if now - checked_at >= a.check_secs and not check():
             break
         for lab in labelers:
-            wants = a.max_labels is None or len(lab.log) < a.max_labels
+            wants = gate and (a.max_labels is None or len(lab.log) < a.max_labels)
             if wants and not lab.held and now - lab.asked_at >= a.poll:
                 lab.queue()
                 lab.asked_at = time.time()
             lab_idle(lab, time.time())
-            if lab.pending is None and active(lab):
+            if gate and lab.pending is None and active(lab):
                 entry = decide_one(lab, tables)
                 entry["due"] = time.time() + a.pace * entry["decision_ms"] / 1000.0
                 lab.pending = entry
@@ -866,12 +878,17 @@ def follow_loop(a, api, labelers, tables, active, ask_again):
             post_one(lab, entry)
             lab_idle(lab, time.time())
             continue
-        # Nobody holds a pair: the loop is generating, scoring or training (or done).
+        # Nobody holds a pair (or the loop is not asking for labels): the loop is generating,
+        # scoring or training (or done).
         if idle_since is None:
             idle_since = time.time()
         if not check():
             break
+        closed = not gate
+        s0 = time.time()
         time.sleep(a.poll)
+        if closed:
+            gated += time.time() - s0
         if time.time() - pairs_checked >= max(a.poll, 2.0):
             tables.refresh_if_new()
             pairs_checked = time.time()
@@ -884,6 +901,8 @@ def follow_loop(a, api, labelers, tables, active, ask_again):
     return {
         "loop": a.follow_loop, "final_state": state, "states": states, "pace": a.pace,
         "idle_seconds": round(idle, 2), "idle_periods": periods,
+        "only_while_labeling": a.only_while_labeling,
+        "idle_seconds_loop_not_asking": round(gated, 2),
         "idle_seconds_per_labeler": {lab.name: round(lab.idle, 2) for lab in labelers},
         "seconds": round(now - t0, 2), "teacher_refits": tables.history,
         "unanswered_at_end": sum(1 for lab in labelers if lab.pending is not None),
@@ -911,6 +930,10 @@ def main():
                     help="with --follow-loop: each answer is posted PACE x its decision time after "
                          "the pair came on screen, the labelers side by side (1: a person's "
                          "speed; default 0: at once)")
+    ap.add_argument("--only-while-labeling", action="store_true",
+                    help="with --follow-loop: take new pairs only while the loop's latest round "
+                         "is labeling and has fewer new labels than labels_per_round (a pair "
+                         "already on screen is still answered), so the loop's label budget holds")
     ap.add_argument("--check-secs", type=float, default=5.0,
                     help="with --follow-loop: how often the loop's state is read while labeling "
                          "(default 5 s)")
