@@ -366,7 +366,10 @@ async fn the_openapi_document_describes_every_route_the_router_serves() {
             }
             if m == "post" && op["requestBody"].is_null() {
                 assert!(
-                    p.ends_with("/cancel") || p == "/label/queue" || p == "/label/undo",
+                    p.ends_with("/cancel")
+                        || p.ends_with("/{action}")
+                        || p == "/label/queue"
+                        || p == "/label/undo",
                     "{m} {p} takes a body it does not describe"
                 );
             }
@@ -666,6 +669,71 @@ async fn real_responses_fit_their_schemas() {
         None
     );
     assert_eq!((s, v["state"].as_str()), (200, Some("cancelled")), "{v}");
+    // Loops: refused, started, listed, shown, changed, paused (no supervisor runs in process).
+    let bc = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/pusher-bc");
+    let (s, v) = check!(
+        "post",
+        "/api/v1/loops",
+        "/api/v1/loops",
+        Some(json!({"policy": bc, "rounds": 0}))
+    );
+    assert_eq!((s, &v["error"]["code"]), (422, &json!("bad_loop")), "{v}");
+    let (s, v) = check!(
+        "post",
+        "/api/v1/loops",
+        "/api/v1/loops",
+        Some(json!({"policy": bc, "labels_per_round": 10}))
+    );
+    assert_eq!(s, 201, "{v}");
+    let lp = v["id"].as_i64().unwrap();
+    let (s, _) = check!("get", "/api/v1/loops", "/api/v1/loops", None);
+    assert_eq!(s, 200);
+    let (s, _) = check!(
+        "get",
+        "/api/v1/loops/{id}",
+        format!("/api/v1/loops/{lp}"),
+        None
+    );
+    assert_eq!(s, 200);
+    let (s, v) = check!(
+        "get",
+        "/api/v1/loops/{id}",
+        "/api/v1/loops/999".to_string(),
+        None
+    );
+    assert_eq!(s, 404, "{v}");
+    let (s, v) = check!(
+        "patch",
+        "/api/v1/loops/{id}",
+        format!("/api/v1/loops/{lp}"),
+        Some(json!({"rounds": 3}))
+    );
+    assert_eq!((s, &v["config"]["rounds"]), (200, &json!(3)), "{v}");
+    let (s, v) = check!(
+        "post",
+        "/api/v1/loops/{id}/{action}",
+        format!("/api/v1/loops/{lp}/pause"),
+        None
+    );
+    assert_eq!((s, &v["state"]), (200, &json!("paused")), "{v}");
+    let (s, v) = check!(
+        "post",
+        "/api/v1/loops/{id}/{action}",
+        format!("/api/v1/loops/{lp}/pause"),
+        None
+    );
+    assert_eq!(s, 422, "{v}");
+    // The event stream without a token (a stream with one never ends in process: the
+    // real server's stream is tests/it/events.rs).
+    let (s, _, _) = checked!(
+        "get",
+        "/api/v1/events",
+        Request::builder()
+            .uri("/api/v1/events")
+            .body(Body::empty())
+            .unwrap()
+    );
+    assert_eq!(s, 401);
     // Uploads: a checkpoint and a trajectory file become artifacts.
     let base = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/pusher-bc");
     let config: Value =
