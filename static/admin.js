@@ -270,12 +270,14 @@
 
   // The event stream (/api/v1/events, docs/api.md): the page reloads what changed when it
   // changes instead of everything every second. A job's event reloads the jobs table and the
-  // shown job; labels, rounds and loops reload the rest; each at most once a second. If the
-  // stream ends (the server restarted), the page reconnects after 2 s and reloads.
+  // shown job (at most once a second); a round's or loop's the rest (once a second), a label's
+  // the rest at most every 5 s (the label statistics are the costly part, and labels come
+  // often). If the stream ends (the server restarted), the page reconnects after 2 s and
+  // reloads.
   const timers = new Map(), lastRun = new Map();
-  function soon(fn) {
+  function soon(fn, gap = 1000) {
     if (timers.has(fn)) return;
-    const wait = Math.max(0, 1000 - (Date.now() - (lastRun.get(fn) || 0)));
+    const wait = Math.max(0, gap - (Date.now() - (lastRun.get(fn) || 0)));
     timers.set(fn, setTimeout(() => { timers.delete(fn); lastRun.set(fn, Date.now()); fn().catch((err) => say(err.message, true)); }, wait));
   }
   async function listen() {
@@ -293,7 +295,9 @@
           while ((i = buf.indexOf("\n\n")) >= 0) {
             const name = (buf.slice(0, i).match(/^event: (.*)$/m) || [])[1];
             buf = buf.slice(i + 2);
-            if (name === "job") soon(refreshJobs); else if (name) soon(refresh);
+            if (name === "job") soon(refreshJobs);
+            else if (name === "labels") soon(refresh, 5000);
+            else if (name) soon(refresh);
           }
         }
       } catch (err) { /* reconnect below */ }
