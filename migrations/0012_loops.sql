@@ -40,8 +40,10 @@ CREATE TABLE loop_rounds (
     retries       INTEGER NOT NULL DEFAULT 0,
     checkpoint    TEXT,
     outcome       TEXT CHECK (outcome IN ('promoted', 'kept')),
-    -- The paired evaluation against the parent (JSON `Paired`), and the decision in words.
+    -- The paired evaluation against the parent (JSON `Paired`), the same against the loop's
+    -- base on the same seeds, and the decision in words.
     paired_json   TEXT,
+    paired_base_json TEXT,
     reason        TEXT,
     created_at    INTEGER NOT NULL,
     ended_at      INTEGER,

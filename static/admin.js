@@ -235,9 +235,9 @@
     if (!shown) return;
     $("loop-id").textContent = `${shown.id} (${shown.project}, ${shown.state})`;
     $("rounds").tBodies[0].innerHTML = shown.rounds.map((r) => `<tr class="round-${r.outcome ?? r.stage}"><td>${r.round}</td><td title="${esc(r.parent)}">${esc(short(r.parent))}</td><td>${esc(r.stage)}${r.new_labels === null || r.new_labels === undefined ? "" : ` (${r.new_labels} of ${shown.config.labels_per_round} labels)`}</td>` +
-      `<td>${r.labels_used ?? ""}</td><td class="paired">${paired(r.paired)}</td><td class="outcome">${esc(r.outcome ?? "")}</td><td>${esc(r.reason ?? "")}</td></tr>`).join("");
-    const points = shown.rounds.filter((r) => r.paired && r.labels_used !== null).map((r) => [r.labels_used, r.paired.mean_diff, r.paired.ci95]);
-    $("loop-curve").innerHTML = chart("paired gain over the parent", { "each round's policy": points }, "labels trained on", "return gain (95% CI)");
+      `<td>${r.labels_used ?? ""}</td><td class="paired">${paired(r.paired)}</td><td class="paired-base">${paired(r.paired_base)}</td><td class="outcome">${esc(r.outcome ?? "")}</td><td>${esc(r.reason ?? "")}</td></tr>`).join("");
+    const curve = (key) => shown.rounds.filter((r) => r[key] && r.labels_used !== null).map((r) => [r.labels_used, r[key].mean_diff, r[key].ci95]);
+    $("loop-curve").innerHTML = chart("each round's policy, paired on held-out seeds", { "vs the base": curve("paired_base"), "vs its parent": curve("paired") }, "labels trained on", "return gain (95% CI)");
   }
 
   $("new-loop").onsubmit = async (e) => {

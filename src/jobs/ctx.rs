@@ -378,7 +378,8 @@ impl Default for FinalEval {
 }
 
 /// Evaluates a fine-tuned checkpoint and its base (deterministic, the same seeds `seed..`) for
-/// the results table, with the paired difference; nothing with fewer than 2 episodes.
+/// the results table, with the paired difference; nothing with fewer than 2 episodes. Returns
+/// the checkpoint's evaluation, where it made one.
 pub(super) fn evaluate_against_base(
     ctx: &Ctx,
     out: &Path,
@@ -386,10 +387,10 @@ pub(super) fn evaluate_against_base(
     final_eval: &FinalEval,
     name: &str,
     kept_base: bool,
-) -> Result<(), JobEnd> {
+) -> Result<Option<EvalSummary>, JobEnd> {
     let (episodes, seed) = (final_eval.episodes, final_eval.seed);
     if episodes < 2 {
-        return Ok(());
+        return Ok(None);
     }
     if ctx.progress(0.85, "evaluate base").is_break() {
         return Err(JobEnd::Cancelled);
@@ -434,6 +435,35 @@ pub(super) fn evaluate_against_base(
             }
         ));
         ctx.summary("paired", json!(p));
+    }
+    Ok(Some(tuned))
+}
+
+/// The fine-tuned checkpoint's evaluation (`tuned`) paired against another policy on the same
+/// seeds (a loop's base, several rounds back): that policy is evaluated (or its evaluation
+/// reused), and the summary's `paired_also` holds the difference.
+pub(super) fn pair_also(
+    ctx: &Ctx,
+    tuned: &EvalSummary,
+    other: &str,
+    final_eval: &FinalEval,
+) -> Result<(), JobEnd> {
+    let other = canonical(other);
+    let _ = ctx.progress(0.97, "evaluate the other policy");
+    let o = ctx.evaluate(
+        Path::new(&other),
+        &EvalConfig::greedy(final_eval.episodes, final_eval.seed),
+    )?;
+    if let Ok(p) = paired(tuned, &o) {
+        ctx.log(format!(
+            "paired against {other}: {:+.3} ± {:.3} ({:+.2}%), wins {:.1}%",
+            p.mean_diff,
+            p.ci95,
+            p.change_pct,
+            100.0 * p.win_rate
+        ));
+        ctx.summary("paired_also", json!(p));
+        ctx.summary("also_against", json!(other));
     }
     Ok(())
 }

@@ -316,8 +316,12 @@ pub async fn new_labels(
 pub struct RoundView {
     #[serde(flatten)]
     pub round: RoundRow,
+    /// Against the parent, on the held-out seeds.
     #[schema(value_type = Option<Object>)]
     pub paired: Option<Value>,
+    /// Against the loop's base, on the same seeds.
+    #[schema(value_type = Option<Object>)]
+    pub paired_base: Option<Value>,
     pub new_labels: Option<usize>,
 }
 
@@ -347,6 +351,7 @@ pub async fn view(store: &Store, l: LoopRow) -> Result<LoopView, StoreError> {
         };
         rounds.push(RoundView {
             paired: r.paired(),
+            paired_base: r.paired_base(),
             new_labels,
             round: r,
         });

@@ -157,6 +157,7 @@ fn train_spec(l: &LoopRow, c: &LoopConfig, parent: &str, upto: i64) -> JobSpec {
         labels: Sources::Human,
         project: Some(l.project.clone()),
         labels_upto: Some(upto),
+        also_against: Some(l.base.clone()),
         final_eval: FinalEval {
             episodes: c.eval_episodes,
             seed: c.eval_seed,
@@ -406,6 +407,14 @@ async fn decide(
         .and_then(|m| m.get("summary"))
         .and_then(|s| s.get("paired"))
         .cloned();
+    // Against the loop's base on the same seeds: round 1's parent is the base, later rounds'
+    // DPO jobs pair their result with it too (`also_against`).
+    let summary = job.metrics.as_ref().and_then(|m| m.get("summary"));
+    let paired_base = if r.parent == l.base {
+        paired_json.clone()
+    } else {
+        summary.and_then(|s| s.get("paired_also")).cloned()
+    };
     let paired: Option<Paired> = paired_json
         .clone()
         .and_then(|p| serde_json::from_value(p).ok());
@@ -447,6 +456,7 @@ async fn decide(
             outcome,
             checkpoint: &checkpoint,
             paired: paired_json.as_ref(),
+            paired_base: paired_base.as_ref(),
             reason: &reason,
             next,
         },

@@ -116,6 +116,8 @@ pub struct RoundRow {
     pub outcome: Option<Outcome>,
     #[serde(skip)]
     pub paired_json: Option<String>,
+    #[serde(skip)]
+    pub paired_base_json: Option<String>,
     pub reason: Option<String>,
     pub created_at: i64,
     pub ended_at: Option<i64>,
@@ -125,6 +127,13 @@ impl RoundRow {
     /// The paired evaluation against the parent, where the round has one.
     pub fn paired(&self) -> Option<Value> {
         self.paired_json
+            .as_deref()
+            .and_then(|s| serde_json::from_str(s).ok())
+    }
+
+    /// The paired evaluation against the loop's base (round 1's parent is the base: the same).
+    pub fn paired_base(&self) -> Option<Value> {
+        self.paired_base_json
             .as_deref()
             .and_then(|s| serde_json::from_str(s).ok())
     }
@@ -144,7 +153,7 @@ const LOOP_COLS: &str = "l.id, l.project_id, p.name AS project, l.state, l.base,
     l.config_json, l.reason, l.created_at, l.updated_at";
 const ROUND_COLS: &str = "id, loop_id, round, parent, stage, labels_after, labels_upto, \
     labels_used, pairs_job, score_job, train_job, refill_job, retries, checkpoint, outcome, \
-    paired_json, reason, created_at, ended_at";
+    paired_json, paired_base_json, reason, created_at, ended_at";
 
 /// Starts a loop on a project with its first round (from `base`, counting every usable label
 /// already there). Refused when the project has a live (running or paused) loop.
@@ -404,6 +413,7 @@ pub struct RoundEnd<'a> {
     pub outcome: Outcome,
     pub checkpoint: &'a str,
     pub paired: Option<&'a Value>,
+    pub paired_base: Option<&'a Value>,
     pub reason: &'a str,
     /// The next round: its number; none when this was the last (the loop finishes).
     pub next: Option<i64>,
@@ -421,7 +431,7 @@ pub async fn end_round(
     let mut tx = pool.begin_with("BEGIN IMMEDIATE").await?;
     let r = sqlx::query(
         "UPDATE loop_rounds SET stage = 'done', outcome = ?2, checkpoint = ?3, paired_json = ?4, \
-         reason = ?5, ended_at = ?6 WHERE id = ?1 AND stage = 'training'",
+         reason = ?5, ended_at = ?6, paired_base_json = ?7 WHERE id = ?1 AND stage = 'training'",
     )
     .bind(round.id)
     .bind(match end.outcome {
@@ -432,6 +442,7 @@ pub async fn end_round(
     .bind(end.paired.map(|p| p.to_string()))
     .bind(end.reason)
     .bind(now)
+    .bind(end.paired_base.map(|p| p.to_string()))
     .execute(&mut *tx)
     .await?;
     if r.rows_affected() != 1 {

@@ -269,6 +269,17 @@ async fn a_loop_runs_two_rounds_through_a_restart_with_an_excluded_labeler() {
     let v = wait_loop(&base, id, 300, |v| v["state"] == "finished").await;
     let r2 = round(&v, 2);
     assert_eq!(r2["outcome"], "kept", "{r2:#}");
+    // Round 1 was paired against the base (its parent); round 2 against its parent and, on
+    // the same seeds, against the base as well.
+    assert_eq!(round(&v, 1)["paired_base"], round(&v, 1)["paired"]);
+    assert_eq!(r2["paired_base"]["episodes"], 4, "{r2:#}");
+    assert_ne!(r2["paired_base"], r2["paired"], "{r2:#}");
+    let (_, train2) = api_get(
+        &base,
+        &format!("/api/v1/jobs/{}", r2["train_job"].as_i64().unwrap()),
+    )
+    .await;
+    assert_eq!(train2["job"]["params"]["also_against"], bc);
     assert!(
         r2["reason"]
             .as_str()

@@ -164,4 +164,5 @@ fn dpo_search(ctx: &Ctx, s: &DpoSearch) -> Result<(), JobEnd> {
         ),
         best.epoch == 0,
     )
+    .map(|_| ())
 }

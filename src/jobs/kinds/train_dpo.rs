@@ -8,7 +8,7 @@ use serde_json::json;
 
 use crate::jobs::check::{checkpoint_dir, exists, gaussian};
 use crate::jobs::ctx::{
-    FinalEval, canonical, evaluate_against_base, preferences, save_checkpoint, stop,
+    FinalEval, canonical, evaluate_against_base, pair_also, preferences, save_checkpoint, stop,
 };
 use crate::jobs::limits::{MAX_BATCH, MAX_EPISODES, MAX_EPOCHS, Machine, range};
 use crate::jobs::{Ctx, Job, JobEnd, JobError};
@@ -34,6 +34,9 @@ pub struct TrainDpo {
     /// Only labels with ids at most this (a loop round trains on exactly the labels up to
     /// its mark, whatever arrives while the job waits).
     pub labels_upto: Option<i64>,
+    /// Another checkpoint the result is also paired against on the final evaluation's seeds
+    /// (a loop's base, while the DPO starts from a later round's policy).
+    pub also_against: Option<String>,
     #[serde(flatten)]
     pub final_eval: FinalEval,
 }
@@ -54,6 +57,10 @@ impl Job for TrainDpo {
         )?;
         exists("base checkpoint", &self.base)?;
         gaussian("base checkpoint", &self.base)?;
+        if let Some(o) = &self.also_against {
+            checkpoint_dir("also_against", Path::new(o))?;
+            exists("also_against", o)?;
+        }
         self.dpo.validate()?;
         if let Some(a) = self.min_agreement
             && !(0.0..=1.0).contains(&a)
@@ -138,12 +145,18 @@ fn dpo(ctx: &Ctx, t: &TrainDpo) -> Result<(), JobEnd> {
     if model.is_some() {
         return Ok(());
     }
-    evaluate_against_base(
+    let tuned = evaluate_against_base(
         ctx,
         &out,
         &base,
         &t.final_eval,
         &format!("DPO {} job {}", config.variant, ctx.id),
         best == 0,
-    )
+    )?;
+    if let (Some(tuned), Some(other)) = (tuned, &t.also_against)
+        && canonical(other) != base
+    {
+        pair_also(ctx, &tuned, other, &t.final_eval)?;
+    }
+    Ok(())
 }
