@@ -117,6 +117,16 @@ impl From<JobRecord> for JobRow {
 }
 
 pub async fn create(pool: &SqlitePool, kind: &str, params: &Value) -> Result<i64, StoreError> {
+    let mut c = pool.acquire().await?;
+    create_in(&mut c, kind, params).await
+}
+
+/// [`create`] inside a caller's transaction (a loop queues a job with its round's move).
+pub async fn create_in(
+    conn: &mut sqlx::SqliteConnection,
+    kind: &str,
+    params: &Value,
+) -> Result<i64, StoreError> {
     Ok(sqlx::query_scalar(
         "INSERT INTO jobs (kind, params_json, state, created_at) VALUES (?1, ?2, 'queued', ?3) \
          RETURNING id",
@@ -124,7 +134,7 @@ pub async fn create(pool: &SqlitePool, kind: &str, params: &Value) -> Result<i64
     .bind(kind)
     .bind(params.to_string())
     .bind(now_ms())
-    .fetch_one(pool)
+    .fetch_one(conn)
     .await?)
 }
 

@@ -290,15 +290,7 @@ pub async fn queue_stage_job(
         .job_column()
         .ok_or_else(|| StoreError::Invalid(format!("stage {} has no job", to.as_str())))?;
     let mut tx = pool.begin_with("BEGIN IMMEDIATE").await?;
-    let job: i64 = sqlx::query_scalar(
-        "INSERT INTO jobs (kind, params_json, state, created_at) VALUES (?1, ?2, 'queued', ?3) \
-         RETURNING id",
-    )
-    .bind(kind)
-    .bind(params.to_string())
-    .bind(now_ms())
-    .fetch_one(&mut *tx)
-    .await?;
+    let job = super::jobs::create_in(&mut tx, kind, params).await?;
     let q = format!(
         "UPDATE loop_rounds SET {column} = ?2, stage = ?3, \
          retries = CASE WHEN ?5 IS NULL THEN 0 ELSE retries + 1 END \
@@ -383,15 +375,7 @@ pub async fn queue_refill(
     params: &Value,
 ) -> Result<Option<i64>, StoreError> {
     let mut tx = pool.begin_with("BEGIN IMMEDIATE").await?;
-    let job: i64 = sqlx::query_scalar(
-        "INSERT INTO jobs (kind, params_json, state, created_at) VALUES (?1, ?2, 'queued', ?3) \
-         RETURNING id",
-    )
-    .bind(kind)
-    .bind(params.to_string())
-    .bind(now_ms())
-    .fetch_one(&mut *tx)
-    .await?;
+    let job = super::jobs::create_in(&mut tx, kind, params).await?;
     let r = sqlx::query(
         "UPDATE loop_rounds SET refill_job = ?2 WHERE id = ?1 AND stage = 'labeling' \
          AND refill_job IS ?3",
@@ -520,4 +504,113 @@ pub async fn project_pairs(pool: &SqlitePool, project_id: i64) -> Result<i64, St
     .bind(project_id)
     .fetch_one(pool)
     .await?)
+}
+
+#[cfg(test)]
+mod tests {
+    use serde_json::json;
+
+    use super::*;
+    use crate::store::memory_pool;
+
+    /// A loop on the default project (1) with its first round.
+    async fn a_loop(pool: &SqlitePool) -> (i64, RoundRow) {
+        let id = create(pool, 1, "/b", &json!({})).await.unwrap();
+        (id, last_round(pool, id).await.unwrap().unwrap())
+    }
+
+    #[tokio::test]
+    async fn a_step_taken_twice_changes_nothing_the_second_time() {
+        let pool = memory_pool().await;
+        let (id, r) = a_loop(&pool).await;
+        assert_eq!((r.round, r.stage, r.labels_after), (1, Stage::Pairs, 0));
+        let p = json!({});
+        let j = queue_stage_job(&pool, r.id, Stage::Pairs, Stage::Pairs, "k", &p, None)
+            .await
+            .unwrap();
+        assert!(j.is_some());
+        // The same step again (a second supervisor, a retry after a crash): nothing queued.
+        let again = queue_stage_job(&pool, r.id, Stage::Pairs, Stage::Pairs, "k", &p, None)
+            .await
+            .unwrap();
+        assert_eq!(again, None);
+        let jobs: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM jobs")
+            .fetch_one(&pool)
+            .await
+            .unwrap();
+        assert_eq!(jobs, 1, "the refused step's job was rolled back");
+        // A retry names the job it replaces; a stale one is refused.
+        let r = last_round(&pool, id).await.unwrap().unwrap();
+        let retry = queue_stage_job(&pool, r.id, Stage::Pairs, Stage::Pairs, "k", &p, j)
+            .await
+            .unwrap();
+        assert!(retry.is_some());
+        assert_eq!(last_round(&pool, id).await.unwrap().unwrap().retries, 1);
+        let stale = queue_stage_job(&pool, r.id, Stage::Pairs, Stage::Pairs, "k", &p, j)
+            .await
+            .unwrap();
+        assert_eq!(stale, None);
+        // One live loop per project.
+        let e = create(&pool, 1, "/b", &json!({})).await.unwrap_err();
+        assert!(e.to_string().contains("already has a live loop"), "{e}");
+    }
+
+    #[tokio::test]
+    async fn a_round_ends_once_promoting_and_opening_the_next_from_its_mark() {
+        let pool = memory_pool().await;
+        let (id, r) = a_loop(&pool).await;
+        let p = json!({});
+        set_stage(&pool, r.id, Stage::Pairs, Stage::Labeling)
+            .await
+            .unwrap();
+        queue_training(&pool, r.id, Stage::Labeling, 42, 40, "train_dpo", &p, None)
+            .await
+            .unwrap()
+            .unwrap();
+        let r = last_round(&pool, id).await.unwrap().unwrap();
+        assert_eq!(
+            (r.stage, r.labels_upto, r.labels_used),
+            (Stage::Training, Some(42), Some(40))
+        );
+        let end = RoundEnd {
+            outcome: Outcome::Promoted,
+            checkpoint: "/c1",
+            paired: Some(&json!({"mean_diff": 1.0})),
+            paired_base: None,
+            reason: "better",
+            next: Some(2),
+        };
+        assert!(end_round(&pool, &r, &end).await.unwrap());
+        assert!(!end_round(&pool, &r, &end).await.unwrap(), "ended once");
+        let l = get(&pool, id).await.unwrap().unwrap();
+        assert_eq!(l.current, "/c1");
+        let r2 = last_round(&pool, id).await.unwrap().unwrap();
+        assert_eq!(
+            (r2.round, r2.parent.as_str(), r2.labels_after),
+            (2, "/c1", 42)
+        );
+        assert_eq!(rounds(&pool, id).await.unwrap().len(), 2);
+        // The last round kept: the loop finishes, its current policy unchanged.
+        set_stage(&pool, r2.id, Stage::Pairs, Stage::Labeling)
+            .await
+            .unwrap();
+        queue_training(&pool, r2.id, Stage::Labeling, 50, 48, "train_dpo", &p, None)
+            .await
+            .unwrap()
+            .unwrap();
+        let r2 = last_round(&pool, id).await.unwrap().unwrap();
+        let end = RoundEnd {
+            outcome: Outcome::Kept,
+            checkpoint: "/c2",
+            next: None,
+            ..end
+        };
+        assert!(end_round(&pool, &r2, &end).await.unwrap());
+        let l = get(&pool, id).await.unwrap().unwrap();
+        assert_eq!((l.state, l.current.as_str()), (LoopState::Finished, "/c1"));
+        assert!(
+            !set_config(&pool, id, &json!({})).await.unwrap(),
+            "a finished loop's settings do not change"
+        );
+    }
 }
