@@ -168,6 +168,22 @@ if [ ! -s "$OUT/final-eval.json" ]; then
   mv "$OUT/final-eval.json.tmp" "$OUT/final-eval.json"
 fi
 
+# Each round's DPO result, promoted or not, paired against the base on the same held-out seeds
+# (its checkpoint, small, kept in OUT/rounds/R).
+python3 -c 'import json,sys
+for r in json.load(open(sys.argv[1]))["rounds"]:
+    if r.get("checkpoint"): print(r["round"], r["checkpoint"])' "$OUT/loop.json" |
+while read -r R CK; do
+  [ -s "$OUT/round-$R-eval.json" ] && continue
+  if [ -f "$CK/model.safetensors" ]; then
+    mkdir -p "$OUT/rounds/$R" && cp -r "$CK"/. "$OUT/rounds/$R/"
+  fi
+  [ -f "$OUT/rounds/$R/model.safetensors" ] || continue
+  "$P" eval --checkpoint "$OUT/rounds/$R" --against "$BASE_POLICY" --episodes "$FINAL_EPISODES" \
+    --seed "$FINAL_SEED" --json > "$OUT/round-$R-eval.json.tmp"
+  mv "$OUT/round-$R-eval.json.tmp" "$OUT/round-$R-eval.json"
+done
+
 python3 - "$OUT" <<'EOF' | tee "$OUT/report.txt"
 import glob, json, os, sys
 out = sys.argv[1]
@@ -205,6 +221,12 @@ for s in sims:
     print(f"teacher: preset {tp['preset']}, view {tp['view']}, beta {'inf' if tp['beta_infinite'] else tp['beta']}, "
           f"equal {tp['equal']} x margin {tp['margin']:.3f} = {tp['thres_equal']:.3f}, lapse {tp['lapse']}, "
           f"left bias {tp['left_bias']}, calibration {json.dumps(tp['calibration'])}")
+for r in loop["rounds"]:
+    f = os.path.join(out, f"round-{r['round']}-eval.json")
+    if os.path.exists(f):
+        e = json.load(open(f)); q = e["paired"]
+        print(f"round {r['round']}'s DPO result ({r.get('outcome')}) vs base on {q['episodes']} held-out episodes "
+              f"from seed {e['seed']}: {q['mean_diff']:+.3f} ± {q['ci95']:.3f} ({q['change_pct']:+.2f}%), wins {q['win_rate']:.1%}")
 p = fin["paired"]
 print(f"final: {loop['current']} vs base on {p['episodes']} episodes from seed {fin['seed']}: "
       f"return {fin['mean_return']:.3f} vs {fin['against']['mean_return']:.3f}: "

@@ -815,7 +815,7 @@ def follow_loop(a, api, labelers, tables, active, ask_again):
         lab.pending = None
         lab.asked_at = t0
         lab.idle = 0.0
-        lab.idle_since = None if lab.held else t0
+        lab.idle_since = t0
 
     def check():
         """Reads the loop: its state, and with --only-while-labeling whether its latest round
@@ -844,10 +844,12 @@ def follow_loop(a, api, labelers, tables, active, ask_again):
             idle_since = None
 
     def lab_idle(lab, now):
-        if lab.held and lab.idle_since is not None:
+        # A labeler is idle while no pair is on its screen (a lease it holds while the loop is
+        # not asking for labels is not work).
+        if lab.pending is not None and lab.idle_since is not None:
             lab.idle += now - lab.idle_since
             lab.idle_since = None
-        elif not lab.held and lab.idle_since is None:
+        elif lab.pending is None and lab.idle_since is None:
             lab.idle_since = now
 
     pairs_checked = 0.0
@@ -865,6 +867,7 @@ def follow_loop(a, api, labelers, tables, active, ask_again):
                 entry = decide_one(lab, tables)
                 entry["due"] = time.time() + a.pace * entry["decision_ms"] / 1000.0
                 lab.pending = entry
+            lab_idle(lab, time.time())
         busy = [lab for lab in labelers if lab.pending is not None]
         if busy:
             end_idle(time.time())
