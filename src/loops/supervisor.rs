@@ -418,7 +418,20 @@ async fn decide(
     let paired: Option<Paired> = paired_json
         .clone()
         .and_then(|p| serde_json::from_value(p).ok());
+    // DPO keeps epoch 0 (the parent's own weights) when no epoch beat it on the selection
+    // seeds: nothing to promote, and the page says so.
+    let kept_parent = summary
+        .and_then(|s| s.get("best_epoch"))
+        .and_then(Value::as_u64)
+        == Some(0);
     let (outcome, reason) = match &paired {
+        _ if kept_parent => (
+            Outcome::Kept,
+            format!(
+                "DPO job {} kept epoch 0, the parent's own weights: no epoch was better on its selection seeds ({}..); the parent stays current",
+                job.id, c.dpo.eval_seed
+            ),
+        ),
         Some(p) => {
             let lower = p.mean_diff - p.ci95;
             let what = format!(
