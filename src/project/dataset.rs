@@ -299,6 +299,17 @@ fn trajectory_ids(items: &[ExportItem]) -> Vec<&str> {
         .collect()
 }
 
+/// Why a Minari export was not written.
+#[derive(Debug, thiserror::Error)]
+pub enum MinariExportError {
+    #[error("no labels selected: there are no trajectories to export")]
+    NoLabels,
+    #[error(transparent)]
+    Objects(#[from] crate::data::objects::ObjectError),
+    #[error(transparent)]
+    Write(#[from] crate::data::minari::write::MinariWriteError),
+}
+
 /// Writes the trajectories the labels name, each once, as Minari dataset `dataset_id` under
 /// `root` (`minari.load_dataset(dataset_id)` with `MINARI_DATASETS_PATH=root`). Each episode's
 /// `pairlab_id` attribute is its object id, the `chosen`/`rejected` of the Parquet preference
@@ -309,11 +320,11 @@ pub fn write_minari(
     root: &Path,
     dataset_id: &str,
     about: crate::data::minari::write::Description,
-) -> anyhow::Result<crate::data::minari::write::MinariExport> {
+) -> Result<crate::data::minari::write::MinariExport, MinariExportError> {
     use crate::data::minari::write::MinariWriter;
     let ids = trajectory_ids(items);
     let Some(first) = ids.first() else {
-        anyhow::bail!("no labels selected: there are no trajectories to export");
+        return Err(MinariExportError::NoLabels);
     };
     let t0 = objects.read_trajectory(first)?;
     let spec = crate::sim::EnvSpec {
