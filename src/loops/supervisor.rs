@@ -110,12 +110,19 @@ fn checked(spec: &JobSpec, data: &Path) -> Result<(&'static str, Value), Step> {
     Ok((spec.kind(), stored["params"].clone()))
 }
 
-/// The round's pairs: visible pairs from the parent, rendered, seeds after the project's pairs.
+/// Pairs one `generate_pairs` job of a loop makes at most: a round's pairs come in jobs this
+/// size, so labelers start on the first ones while the rest render (a whole round's 380
+/// Pusher pairs take 300-400 s to render here; docs/results.md).
+pub const PAIRS_PER_JOB: usize = 40;
+
+/// `n` of the round's pairs: visible pairs from the parent, rendered, seeds after the
+/// project's pairs.
 async fn pairs_spec(
     store: &Store,
     l: &LoopRow,
     c: &LoopConfig,
     parent: &str,
+    n: usize,
 ) -> Result<JobSpec, Step> {
     let project = projects::by_id(&store.read, l.project_id)
         .await?
@@ -127,7 +134,7 @@ async fn pairs_spec(
     Ok(JobSpec::GeneratePairs(GeneratePairs {
         policy: PolicyChoice::Checkpoint(parent.into()),
         env,
-        pairs: c.pairs(project.labels_per_pair),
+        pairs: n,
         temperature: c.temperature,
         seed: PAIR_SEEDS + stored as u64,
         render: true,
@@ -135,6 +142,14 @@ async fn pairs_spec(
         visible: true,
         ..Default::default()
     }))
+}
+
+/// The labels each pair of the loop's project wants.
+async fn labels_per_pair(store: &Store, l: &LoopRow) -> Result<i64, Step> {
+    Ok(projects::by_id(&store.read, l.project_id)
+        .await?
+        .ok_or_else(|| Step::Pause(format!("project {} is gone", l.project_id)))?
+        .labels_per_pair)
 }
 
 async fn projects_pairs(store: &Store, project: i64) -> Result<i64, StoreError> {
@@ -252,7 +267,8 @@ async fn advance(store: &Store, data: &Path, l: &LoopRow) -> Result<(), Step> {
     match r.stage {
         Stage::Pairs => match r.pairs_job {
             None => {
-                let spec = pairs_spec(store, l, &c, &r.parent).await?;
+                let total = c.pairs(labels_per_pair(store, l).await?);
+                let spec = pairs_spec(store, l, &c, &r.parent, total.min(PAIRS_PER_JOB)).await?;
                 let (kind, params) = checked(&spec, data)?;
                 db::queue_stage_job(
                     &store.write,
@@ -343,9 +359,10 @@ async fn advance(store: &Store, data: &Path, l: &LoopRow) -> Result<(), Step> {
     Ok(())
 }
 
-/// Tops the queue up while labelers work: when fewer label slots are open than the labels the
-/// round still needs (and at least half a round), more pairs from the parent, then their
-/// scoring; one job at a time. A top-up that fails is left (the next one is tried when due).
+/// Makes the rest of the round's pairs while labelers work on the first ones, and tops the
+/// queue up after that: when fewer label slots are open than the labels the round still needs
+/// (and at least half a round), more pairs from the parent; each job's pairs then scored; one
+/// job at a time. A top-up that fails is left (the next one is tried when due).
 async fn refill(
     store: &Store,
     data: &Path,
@@ -372,12 +389,20 @@ async fn refill(
             return Ok(());
         }
     }
+    // The round's pairs not all made yet (they come in jobs of PAIRS_PER_JOB), or the queue
+    // running low: the next job.
+    let total = c.pairs(labels_per_pair(store, l).await?);
+    let made = db::pairs_since(&store.read, l.project_id, r.created_at).await? as usize;
     let needed = c.labels_per_round.saturating_sub(usable);
     let low = needed.max(c.labels_per_round / 2) as i64;
-    if db::open_slots(&store.read, l.project_id).await? >= low {
+    let n = if made < total {
+        (total - made).min(PAIRS_PER_JOB)
+    } else if db::open_slots(&store.read, l.project_id).await? < low {
+        PAIRS_PER_JOB
+    } else {
         return Ok(());
-    }
-    let spec = pairs_spec(store, l, c, &r.parent).await?;
+    };
+    let spec = pairs_spec(store, l, c, &r.parent, n).await?;
     let (kind, params) = checked(&spec, data)?;
     if let Some(j) = db::queue_refill(&store.write, r.id, r.refill_job, kind, &params).await? {
         tracing::info!(

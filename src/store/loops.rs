@@ -496,6 +496,22 @@ pub async fn job_artifact(
     .await?)
 }
 
+/// How many pairs of a project were stored at or after `since` (Unix ms): a round's.
+pub async fn pairs_since(
+    pool: &SqlitePool,
+    project_id: i64,
+    since: i64,
+) -> Result<i64, StoreError> {
+    Ok(sqlx::query_scalar(
+        "SELECT COUNT(*) FROM pairs WHERE created_at >= ?2 AND batch_id IN \
+         (SELECT id FROM batches WHERE project_id = ?1)",
+    )
+    .bind(project_id)
+    .bind(since)
+    .fetch_one(pool)
+    .await?)
+}
+
 /// How many pairs a project holds (the next pairs' seeds start after them).
 pub async fn project_pairs(pool: &SqlitePool, project_id: i64) -> Result<i64, StoreError> {
     Ok(sqlx::query_scalar(
