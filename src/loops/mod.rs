@@ -287,15 +287,17 @@ pub async fn update(store: &Store, id: i64, patch: Value) -> Result<LoopRow, Loo
         .ok_or(LoopError::NotFound(id))
 }
 
-/// New usable human labels of a project above a mark: how many, and the highest label id
-/// among all its live labels above it (the next mark).
+/// Usable human labels of a project with ids above `after` (and up to `upto`): how many, and
+/// the highest label id among all its live labels there (the next mark).
 pub async fn new_labels(
     pool: &sqlx::SqlitePool,
     project: i64,
     after: i64,
+    upto: Option<i64>,
 ) -> Result<(usize, i64), StoreError> {
     let f = stats::LabelFilter {
         project: Some(project),
+        upto,
         ..Default::default()
     };
     let labels = stats::human_labels_page(pool, &f, Some((after, i64::MAX))).await?;
@@ -342,7 +344,7 @@ pub async fn view(store: &Store, l: LoopRow) -> Result<LoopView, StoreError> {
     for r in rows {
         let new_labels = if r.stage == Stage::Labeling {
             Some(
-                new_labels(&store.read, l.project_id, r.labels_after)
+                new_labels(&store.read, l.project_id, r.labels_after, None)
                     .await?
                     .0,
             )

@@ -312,19 +312,18 @@ async fn advance(store: &Store, data: &Path, l: &LoopRow) -> Result<(), Step> {
             }
         }
         Stage::Labeling => {
-            let (usable, mark) = new_labels(&store.read, l.project_id, r.labels_after).await?;
+            let (usable, mark) =
+                new_labels(&store.read, l.project_id, r.labels_after, None).await?;
             if usable >= c.labels_per_round {
                 let (kind, params) = checked(&train_spec(l, &c, &r.parent, mark), data)?;
                 // Every usable label up to the mark, this round's and the earlier rounds'.
-                let (used, _) = new_labels(&store.read, l.project_id, 0).await?;
-                let used_upto =
-                    used.saturating_sub(new_labels(&store.read, l.project_id, mark).await?.0);
+                let (used, _) = new_labels(&store.read, l.project_id, 0, Some(mark)).await?;
                 db::queue_training(
                     &store.write,
                     r.id,
                     Stage::Labeling,
                     mark,
-                    used_upto as i64,
+                    used as i64,
                     kind,
                     &params,
                     None,
