@@ -14,7 +14,7 @@ use std::path::{Path, PathBuf};
 
 use axum::Router;
 
-use crate::data::objects::{ObjectError, Objects};
+use crate::data::objects::{ObjectError, Objects, ObjectsUrl};
 use crate::jobs::worker::{self, Runner};
 use crate::store::auth::{self as store_auth, Role};
 use crate::store::writer::WriterConfig;
@@ -24,7 +24,7 @@ use crate::web::{self, AppState, ServerConfig};
 /// Why the server or a worker could not start (or stopped serving).
 #[derive(Debug, thiserror::Error)]
 pub enum StartError {
-    #[error("data dir {}: {source}", dir.display())]
+    #[error("objects (data dir {}): {source}", dir.display())]
     Objects { dir: PathBuf, source: ObjectError },
     #[error(transparent)]
     Store(#[from] StoreError),
@@ -58,9 +58,10 @@ impl Backends {
     pub async fn open(
         data: &Path,
         database: &str,
+        objects: Option<&ObjectsUrl>,
         writer: WriterConfig,
     ) -> Result<Backends, StartError> {
-        let objects = Objects::open(data).map_err(|source| StartError::Objects {
+        let objects = Objects::open_url(data, objects).map_err(|source| StartError::Objects {
             dir: data.to_path_buf(),
             source,
         })?;
@@ -71,11 +72,11 @@ impl Backends {
 
 /// How jobs run: on threads of this process, or each in a supervised child process of this
 /// binary that opens the same data dir and database.
-pub fn runner(in_process: bool, data: &Path, database: &str) -> Result<Runner, StartError> {
+pub fn runner(in_process: bool, b: &Backends, database: &str) -> Result<Runner, StartError> {
     if in_process {
         Ok(Runner::InProcess)
     } else {
-        Runner::child(data, database).map_err(StartError::Runner)
+        Runner::child(b.objects.root(), database, b.objects.url()).map_err(StartError::Runner)
     }
 }
 
@@ -95,7 +96,13 @@ impl Application {
     /// Opens the backends, registers the admin tokens, reads (or makes) the media key and
     /// binds `config.bind` (port 0: any free port, see [`Application::local_addr`]).
     pub async fn build(config: ServerConfig) -> Result<Application, StartError> {
-        let b = Backends::open(&config.data, &config.database, config.writer.clone()).await?;
+        let b = Backends::open(
+            &config.data,
+            &config.database,
+            config.objects.as_ref(),
+            config.writer.clone(),
+        )
+        .await?;
         let json = crate::project::migrate::json_objects_left(&b.store, &b.objects).await?;
         if json > 0 {
             tracing::warn!(
@@ -147,15 +154,12 @@ impl Application {
         stop: impl Future<Output = ()> + Send + 'static,
     ) -> Result<(), StartError> {
         let c = self.state.config.clone();
-        let runner = runner(c.jobs_in_process, &c.data, &c.database)?;
-        run_workers(
-            &Backends {
-                store: self.state.store.clone(),
-                objects: self.state.objects.clone(),
-            },
-            c.workers,
-            runner,
-        );
+        let b = Backends {
+            store: self.state.store.clone(),
+            objects: self.state.objects.clone(),
+        };
+        let runner = runner(c.jobs_in_process, &b, &c.database)?;
+        run_workers(&b, c.workers, runner);
         crate::loops::supervisor::spawn(self.state.store.clone(), c.data.clone());
         let events = self.state.events.clone();
         events.spawn_watcher(self.state.store.clone(), std::time::Duration::from_secs(1));

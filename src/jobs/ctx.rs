@@ -481,7 +481,7 @@ pub(super) fn contact_sheet(
     }
     let mut paths = Vec::with_capacity(posters.len());
     for (a, b) in posters {
-        paths.push((ctx.objects.path(a, "png")?, ctx.objects.path(b, "png")?));
+        paths.push((ctx.objects.local(a, "png")?, ctx.objects.local(b, "png")?));
     }
     let out = ctx.dir.join("contact-sheet.png");
     let shown = crate::render::sheet::write_contact_sheet(&paths, &out)?;

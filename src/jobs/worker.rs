@@ -60,23 +60,31 @@ pub enum Runner {
     /// On a blocking thread of this process (an abort or OOM kill in the job takes the
     /// process with it).
     InProcess,
-    /// In a child process, `exe worker --data DATA --database DATABASE --job ID`, supervised:
+    /// In a child process, `exe worker --data DATA --database DATABASE [--objects URL] --job
+    /// ID`, supervised:
     /// a job that aborts, panics or is killed (the OOM killer, a signal) fails with the reason
     /// and this process goes on serving.
     Child {
         exe: std::path::PathBuf,
         data: std::path::PathBuf,
         database: String,
+        /// `--objects` (absent: the data dir).
+        objects: Option<String>,
     },
 }
 
 impl Runner {
     /// Child processes of this very binary.
-    pub fn child(data: &std::path::Path, database: &str) -> std::io::Result<Runner> {
+    pub fn child(
+        data: &std::path::Path,
+        database: &str,
+        objects: Option<String>,
+    ) -> std::io::Result<Runner> {
         Ok(Runner::Child {
             exe: std::env::current_exe()?,
             data: data.to_path_buf(),
             database: database.to_string(),
+            objects,
         })
     }
 }
@@ -134,7 +142,8 @@ async fn worker_loop(store: Store, objects: Objects, worker: String, runner: Run
                 exe,
                 data,
                 database,
-            } => supervise(&store, job.id, exe, data, database).await,
+                objects,
+            } => supervise(&store, job.id, exe, data, database, objects.as_deref()).await,
         }
     }
 }
@@ -211,15 +220,20 @@ async fn supervise(
     exe: &std::path::Path,
     data: &std::path::Path,
     database: &str,
+    objects: Option<&str>,
 ) {
     let stale = env_secs("PAIRLAB_JOB_STALE_SECS", HEARTBEAT_STALE);
     let grace = env_secs("PAIRLAB_JOB_CANCEL_GRACE_SECS", CANCEL_GRACE);
-    let child = tokio::process::Command::new(exe)
-        .arg("worker")
+    let mut cmd = tokio::process::Command::new(exe);
+    cmd.arg("worker")
         .arg("--data")
         .arg(data)
         .arg("--database")
-        .arg(database)
+        .arg(database);
+    if let Some(o) = objects {
+        cmd.arg("--objects").arg(o);
+    }
+    let child = cmd
         .arg("--job")
         .arg(id.to_string())
         .stdin(std::process::Stdio::null())

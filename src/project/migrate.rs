@@ -47,6 +47,11 @@ pub async fn trajectories_to_parquet(
 ) -> Result<Migrated, MigrateError> {
     let ids = catalog::trajectory_objects(&store.read).await?;
     let mut m = Migrated::default();
+    if objects.is_remote() {
+        // A bucket only ever receives Parquet trajectories.
+        m.already = ids.len();
+        return Ok(m);
+    }
     let todo: Vec<String> = ids
         .into_iter()
         .filter(|id| {
@@ -105,6 +110,11 @@ pub async fn trajectories_to_parquet(
 
 /// How many of the catalog's trajectory objects are still JSON (the server warns when any are).
 pub async fn json_objects_left(store: &Store, objects: &Objects) -> Result<usize, StoreError> {
+    if objects.is_remote() {
+        // A bucket only ever receives Parquet trajectories (and asking it per object at every
+        // start would be one request per trajectory).
+        return Ok(0);
+    }
     let ids = catalog::trajectory_objects(&store.read).await?;
     Ok(ids
         .iter()

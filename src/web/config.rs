@@ -12,6 +12,7 @@ use serde::Deserialize;
 
 use super::ServerConfig;
 use super::net::ConnLimits;
+use crate::data::objects::{Objects, ObjectsUrl};
 use crate::store::writer::WriterConfig;
 
 /// Where a project lives; shared by every server subcommand.
@@ -23,7 +24,12 @@ pub struct Project {
     /// Database URL or path [default: <data>/pairlab.sqlite]
     #[arg(long, env = "PAIRLAB_DATABASE")]
     pub database: Option<String>,
-    /// A TOML file with any of: bind, data, database, lease_secs, undo_secs, session_hours,
+    /// Where trajectories, videos and posters are stored: `file://DIR` or `s3://bucket/prefix`
+    /// (endpoint, region and credentials from `AWS_ENDPOINT_URL`, `AWS_REGION`,
+    /// `AWS_ACCESS_KEY_ID`, `AWS_SECRET_ACCESS_KEY`) [default: the data dir]
+    #[arg(long, env = "PAIRLAB_OBJECTS")]
+    pub objects: Option<String>,
+    /// A TOML file with any of: bind, data, database, objects, lease_secs, undo_secs, session_hours,
     /// max_body_kib, seed, secure_cookies, repeat_gap_pairs, repeat_gap_minutes. Flags and env
     /// vars win over it.
     #[arg(long, env = "PAIRLAB_CONFIG")]
@@ -36,6 +42,7 @@ pub struct FileConfig {
     bind: Option<SocketAddr>,
     data: Option<PathBuf>,
     database: Option<String>,
+    objects: Option<String>,
     lease_secs: Option<u64>,
     undo_secs: Option<u64>,
     session_hours: Option<u64>,
@@ -71,6 +78,31 @@ impl Project {
             .unwrap_or_else(|| data.join("pairlab.sqlite").display().to_string());
         crate::sim::models::use_data_dir(&data);
         (data, database)
+    }
+
+    /// The object storage's URL (`--objects`, else the file's `objects`), parsed; `None`: the
+    /// data dir.
+    pub fn objects(&self, file: &FileConfig) -> anyhow::Result<Option<ObjectsUrl>> {
+        let Some(u) = self.objects.as_ref().or(file.objects.as_ref()) else {
+            return Ok(None);
+        };
+        Ok(Some(u.parse()?))
+    }
+
+    /// The data dir, the database and the object storage's URL.
+    pub fn locate(&self) -> anyhow::Result<(PathBuf, String, Option<ObjectsUrl>)> {
+        let file = self.file()?;
+        let (data, database) = self.resolve(&file);
+        Ok((data, database, self.objects(&file)?))
+    }
+
+    /// The project's object storage (made if missing, a bucket reached once).
+    pub fn open_objects(&self) -> anyhow::Result<Objects> {
+        let (data, _, url) = self.locate()?;
+        Objects::open_url(&data, url.as_ref()).with_context(|| match &url {
+            Some(u) => format!("objects {u} (data dir {})", data.display()),
+            None => format!("data dir {}", data.display()),
+        })
     }
 }
 
@@ -161,7 +193,9 @@ impl ServeArgs {
         let a = self;
         let file = a.project.file()?;
         let (data, database) = a.project.resolve(&file);
+        let objects = a.project.objects(&file)?;
         Ok(ServerConfig {
+            objects,
             bind: a
                 .bind
                 .or(file.bind)

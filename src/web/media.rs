@@ -194,7 +194,8 @@ pub async fn serve(
     padding: Option<usize>,
     headers: &HeaderMap,
 ) -> Result<Response, ApiError> {
-    let path = objects.path(object, file.kind())?;
+    // From a bucket: a verified copy cached in this server's data dir, fetched once.
+    let path = objects.fetch(object, file.kind()).await?;
     let bytes = tokio::fs::read(&path).await.map_err(ApiError::internal)?;
     let body = match padding {
         Some(n) => padded(bytes, file.kind(), n),

@@ -43,6 +43,8 @@ pub struct ServerConfig {
     pub data: PathBuf,
     /// `sqlite:<path>` or a path.
     pub database: String,
+    /// Where the objects are (`None`: the data dir).
+    pub objects: Option<crate::data::objects::ObjectsUrl>,
     pub writer: WriterConfig,
     pub session_ttl: Duration,
     /// Largest request body accepted, in bytes.

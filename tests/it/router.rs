@@ -43,6 +43,7 @@ impl TestApp {
             bind: "127.0.0.1:0".parse().unwrap(),
             database: data.join("pairlab.sqlite").display().to_string(),
             data: data.clone(),
+            objects: None,
             writer: Default::default(),
             session_ttl: Duration::from_secs(3600),
             max_body: 64 * 1024,

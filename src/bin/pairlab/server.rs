@@ -8,7 +8,6 @@ use anyhow::Context;
 use clap::{Args, Subcommand};
 
 use pairlab::app::{self, Application, Backends};
-use pairlab::data::objects::Objects;
 use pairlab::data::prefs::Score;
 use pairlab::project::ingest::{AddPairs, PairFilter, prepare};
 use pairlab::render::job::RenderChoice;
@@ -295,7 +294,7 @@ pub fn models(cmd: ModelsCmd) -> anyhow::Result<()> {
             options,
         } => {
             let (data, _) = project.resolve(&project.file()?);
-            Objects::open(&data).with_context(|| format!("data dir {}", data.display()))?;
+            project.open_objects()?;
             let exe =
                 std::env::current_exe().context("finding this binary (the model compiler)")?;
             let i = models::add(
@@ -374,8 +373,7 @@ pub fn project(cmd: ProjectCmd) -> anyhow::Result<()> {
                     None => String::new(),
                 };
                 // A new data dir is made here (as `pairs add` makes one).
-                let (data, _) = project.resolve(&project.file()?);
-                Objects::open(&data).with_context(|| format!("data dir {}", data.display()))?;
+                project.open_objects()?;
                 // A native env, or a model known here (Gymnasium's, or the data dir's).
                 pairlab::sim::EnvSpec::new(env).dims()?;
                 let store = open_store(&project).await?;
@@ -435,9 +433,7 @@ pub fn project(cmd: ProjectCmd) -> anyhow::Result<()> {
                 index,
                 caption,
             } => {
-                let (data, _) = project.resolve(&project.file()?);
-                let objects =
-                    Objects::open(&data).with_context(|| format!("data dir {}", data.display()))?;
+                let objects = project.open_objects()?;
                 let store = open_store(&project).await?;
                 let p = projects::named(&store.read, &name).await?;
                 let env = p.env_id.clone();
@@ -564,9 +560,16 @@ pub struct WorkerArgs {
 pub fn worker(a: WorkerArgs) -> anyhow::Result<()> {
     let file = a.project.file()?;
     let (data, database) = a.project.resolve(&file);
+    let objects_url = a.project.objects(&file)?;
     init_logging();
     runtime()?.block_on(async {
-        let b = Backends::open(&data, &database, WriterConfig::default()).await?;
+        let b = Backends::open(
+            &data,
+            &database,
+            objects_url.as_ref(),
+            WriterConfig::default(),
+        )
+        .await?;
         if let Some(id) = a.job {
             return pairlab::jobs::worker::run_one(b.store, b.objects, id)
                 .await
@@ -575,7 +578,7 @@ pub fn worker(a: WorkerArgs) -> anyhow::Result<()> {
         app::run_workers(
             &b,
             a.workers,
-            app::runner(a.jobs_in_process, &data, &database)?,
+            app::runner(a.jobs_in_process, &b, &database)?,
         );
         println!("worker: {} job slots on {database}", a.workers);
         app::shutdown().await;
@@ -605,8 +608,15 @@ fn score_pairs(
 ) -> anyhow::Result<()> {
     let file = project.file()?;
     let (data, database) = project.resolve(&file);
+    let objects_url = project.objects(&file)?;
     runtime()?.block_on(async {
-        let b = Backends::open(&data, &database, WriterConfig::default()).await?;
+        let b = Backends::open(
+            &data,
+            &database,
+            objects_url.as_ref(),
+            WriterConfig::default(),
+        )
+        .await?;
         let p = projects::named(&b.store.read, &in_project).await?;
         let s = pairlab::project::queue::score(
             &b.store,
@@ -656,9 +666,16 @@ fn add_pairs(a: AddPairsArgs) -> anyhow::Result<()> {
     } = a;
     let file = project.file()?;
     let (data, database) = project.resolve(&file);
+    let objects_url = project.objects(&file)?;
     let rt = runtime()?;
     let (Backends { store, objects }, joins) = rt.block_on(async {
-        let b = Backends::open(&data, &database, WriterConfig::default()).await?;
+        let b = Backends::open(
+            &data,
+            &database,
+            objects_url.as_ref(),
+            WriterConfig::default(),
+        )
+        .await?;
         let p = projects::named(&b.store.read, &in_project).await?;
         anyhow::Ok((b, p))
     })?;
@@ -849,10 +866,16 @@ pub struct MigrateArgs {
 pub fn migrate(a: MigrateArgs) -> anyhow::Result<()> {
     let file = a.project.file()?;
     let (data, database) = a.project.resolve(&file);
+    let objects_url = a.project.objects(&file)?;
     let rt = runtime()?;
     let m = rt.block_on(async {
-        let Backends { store, objects } =
-            Backends::open(&data, &database, WriterConfig::default()).await?;
+        let Backends { store, objects } = Backends::open(
+            &data,
+            &database,
+            objects_url.as_ref(),
+            WriterConfig::default(),
+        )
+        .await?;
         anyhow::Ok(
             pairlab::project::migrate::trajectories_to_parquet(&store, &objects, |done, all| {
                 if done % 256 == 0 || done == all {
@@ -943,9 +966,15 @@ pub fn export(a: ExportArgs) -> anyhow::Result<()> {
     }
     let file = a.project.file()?;
     let (data, database) = a.project.resolve(&file);
+    let objects_url = a.project.objects(&file)?;
     let (objects, chosen) = runtime()?.block_on(async {
-        let Backends { store, objects } =
-            Backends::open(&data, &database, WriterConfig::default()).await?;
+        let Backends { store, objects } = Backends::open(
+            &data,
+            &database,
+            objects_url.as_ref(),
+            WriterConfig::default(),
+        )
+        .await?;
         let project = match &a.in_project {
             Some(n) => Some(projects::named(&store.read, n).await?.id),
             None => None,
