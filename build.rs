@@ -4,6 +4,9 @@ use std::path::PathBuf;
 
 fn main() {
     println!("cargo::rerun-if-env-changed=PAIRLAB_DEPS");
+    // sqlx::migrate! embeds both migration folders: a new or changed file rebuilds.
+    println!("cargo::rerun-if-changed=migrations");
+    println!("cargo::rerun-if-changed=migrations-postgres");
     let deps = std::env::var("PAIRLAB_DEPS")
         .map(PathBuf::from)
         .unwrap_or_else(|_| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(".deps"));

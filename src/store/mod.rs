@@ -30,7 +30,13 @@ use sqlx::{ConnectOptions, Connection};
 
 pub use writer::Writer;
 
-static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations");
+/// The SQLite migrations (`migrations/`, byte-identical once applied: sqlx checks their
+/// checksums, so an existing data dir keeps opening).
+pub static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations");
+
+/// The PostgreSQL migrations (`migrations-postgres/`): the same schema, held to the SQLite
+/// one by `tests/it/postgres.rs`. The store's queries do not run on PostgreSQL yet.
+pub static POSTGRES_MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations-postgres");
 
 #[derive(Debug, thiserror::Error)]
 pub enum StoreError {

@@ -19,6 +19,8 @@ mod minari;
 mod models;
 mod objects;
 mod parity;
+mod pg;
+mod postgres;
 mod projects;
 mod queue;
 mod render;
