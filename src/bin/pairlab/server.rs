@@ -528,9 +528,13 @@ pub fn serve(a: ServeArgs) -> anyhow::Result<()> {
             println!("admin token (shown once; keep it): {t}");
         }
         println!(
-            "data {} · database {}",
+            "data {} · database {} · objects {}",
             config.data.display(),
-            config.database
+            config.database,
+            config
+                .objects
+                .as_ref()
+                .map_or_else(|| "in the data dir".to_string(), |u| u.to_string())
         );
         use std::io::Write;
         let _ = std::io::stdout().flush();
