@@ -152,11 +152,13 @@ fn start_weed() -> Result<S3, String> {
     ] {
         cmd.arg(format!("-{flag}={}", free_port()));
     }
+    // Its log (it retries an admin connection it never needs, loudly) stays in its folder.
+    let log = std::fs::File::create(dir.join("weed.log")).map_err(|e| e.to_string())?;
     cmd.env("AWS_ACCESS_KEY_ID", &s.access_key_id)
         .env("AWS_SECRET_ACCESS_KEY", &s.secret_access_key)
         .stdin(Stdio::null())
-        .stdout(std::fs::File::create(dir.join("weed.log")).map_err(|e| e.to_string())?)
-        .stderr(Stdio::inherit());
+        .stdout(log.try_clone().map_err(|e| e.to_string())?)
+        .stderr(log);
     // The server dies with the test process: PR_SET_PDEATHSIG fires when the spawning thread
     // ends, so it is spawned from a thread that lives as long as the process.
     let (tx, rx) = std::sync::mpsc::channel();
