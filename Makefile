@@ -4,7 +4,7 @@
 CARGO ?= cargo
 OUT ?= out
 
-.PHONY: setup build demo test lint bench bench-render bench-serve bench-data fixtures clean-deps
+.PHONY: setup build demo test lint bench bench-render bench-serve bench-objects bench-data fixtures clean-deps
 
 setup:
 	@bash scripts/setup.sh
@@ -37,6 +37,9 @@ bench-render: setup
 ## Trajectory storage: JSON lines against Parquet (bytes, throughput, DPO loading; docs/perf.md; ~10 min).
 bench-data: setup
 	$(CARGO) run --release --bin bench_data -- --dpo
+
+bench-objects: setup
+	bash scripts/bench_objects.sh
 
 bench-serve: setup
 	$(CARGO) build --release --bin pairlab --bin bench_serve
