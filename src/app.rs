@@ -111,11 +111,12 @@ impl Application {
             );
         }
         let new_admin_token = bootstrap_tokens(&b.store, config.admin_token.as_deref()).await?;
-        let media_key =
-            web::media::secret(&config.data).map_err(|source| StartError::MediaKey {
+        let candidate =
+            web::media::key_candidate(&config.data).map_err(|source| StartError::MediaKey {
                 dir: config.data.clone(),
                 source,
             })?;
+        let media_key = crate::store::secrets::media_key(&b.store.write, candidate).await?;
         let listener = tokio::net::TcpListener::bind(config.bind)
             .await
             .map_err(|source| StartError::Bind {

@@ -15,6 +15,7 @@ pub mod labels;
 pub mod loops;
 pub mod projects;
 pub mod queue;
+pub mod secrets;
 pub mod stats;
 pub mod writer;
 

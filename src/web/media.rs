@@ -16,30 +16,24 @@ use sha2::{Digest, Sha256};
 use super::error::ApiError;
 use crate::data::objects::Objects;
 
-/// The server's padding secret: `<data>/media.key`, 32 random bytes made on first use.
-pub fn secret(data: &Path) -> std::io::Result<[u8; 32]> {
+/// The candidate for the project's padding secret (kept in the database,
+/// `store::secrets::media_key`): the data dir's `media.key` where an older pairlab made one (so
+/// its assignments keep their padding), else 32 fresh random bytes. Nothing is written here.
+pub fn key_candidate(data: &Path) -> std::io::Result<[u8; 32]> {
     let path = data.join("media.key");
     match std::fs::read(&path) {
         Ok(b) if b.len() == 32 => {
             let mut k = [0u8; 32];
             k.copy_from_slice(&b);
-            return Ok(k);
+            Ok(k)
         }
-        Ok(_) => {
-            return Err(std::io::Error::other(format!(
-                "{} is not 32 bytes; delete it to make a new one",
-                path.display()
-            )));
-        }
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
-        Err(e) => return Err(e),
+        Ok(_) => Err(std::io::Error::other(format!(
+            "{} is not 32 bytes; delete it to make a new one",
+            path.display()
+        ))),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(rand::random()),
+        Err(e) => Err(e),
     }
-    let k: [u8; 32] = rand::random();
-    let tmp = data.join(".media.key.tmp");
-    std::fs::write(&tmp, k)?;
-    std::fs::File::open(&tmp)?.sync_all()?;
-    std::fs::rename(&tmp, &path)?;
-    Ok(k)
 }
 
 /// Padding bytes for `file` of `assignment`: 16 to 4,111, fixed for the pair (secret,

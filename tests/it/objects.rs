@@ -352,3 +352,64 @@ async fn a_project_in_a_bucket_is_labeled_exported_and_worked_on_from_another_fo
     assert!(!cached.is_empty(), "the worker's cache is empty");
     assert!(!elsewhere.join("objects").exists());
 }
+
+#[tokio::test(flavor = "multi_thread")]
+async fn two_servers_on_one_database_serve_an_assignment_the_same_bytes() {
+    // Two servers with data dirs of their own on one database and one object folder (as
+    // replicas would be): a labeler's session and the media padding hold on both, so a Range
+    // request may reach either.
+    let dir = tempfile::tempdir().unwrap();
+    let data = project(dir.path());
+    let objects = format!("file://{}", data.display());
+    let database = data.join("pairlab.sqlite");
+    let a = start(&data, &["--workers", "0"]);
+    let other = dir.path().join("replica");
+    let b = start(
+        &other,
+        &[
+            "--workers",
+            "0",
+            "--database",
+            database.to_str().unwrap(),
+            "--objects",
+            &objects,
+        ],
+    );
+    assert!(
+        !other.join("objects").exists(),
+        "the replica stores no object of its own"
+    );
+    let ann = Labeler::join(&a.base, &new_labeler(&a.base, "ann").await).await;
+    let q = ann.queue().await;
+    let path = q[0]["left"]["video"].as_str().unwrap();
+    let get = |base: &str, range: Option<&'static str>| {
+        let mut r = ann
+            .client
+            .get(format!("{base}{path}"))
+            .header("cookie", &ann.cookie);
+        if let Some(range) = range {
+            r = r.header("range", range);
+        }
+        r.send()
+    };
+    let from_a = get(&a.base, None).await.unwrap();
+    assert_eq!(from_a.status().as_u16(), 200);
+    let from_a = from_a.bytes().await.unwrap();
+    let from_b = get(&b.base, None).await.unwrap();
+    assert_eq!(
+        from_b.status().as_u16(),
+        200,
+        "the session holds on the other server"
+    );
+    assert_eq!(
+        from_b.bytes().await.unwrap(),
+        from_a,
+        "the same padded bytes"
+    );
+    // A seek answered by the other server continues the same file.
+    let tail = get(&b.base, Some("bytes=100-")).await.unwrap();
+    assert_eq!(tail.status().as_u16(), 206);
+    assert_eq!(tail.bytes().await.unwrap(), from_a[100..]);
+    // No key file is made any more: the key is the database's.
+    assert!(!data.join("media.key").exists() && !other.join("media.key").exists());
+}
