@@ -55,7 +55,7 @@ pub enum ObjectError {
 }
 
 /// Kinds of object files (the extension).
-pub const KINDS: [&str; 4] = ["json", "mp4", "parquet", "png"];
+pub const KINDS: [&str; 5] = ["json", "mp4", "parquet", "png", "safetensors"];
 
 /// Where the objects are, parsed from `--objects` (`PAIRLAB_OBJECTS`).
 #[derive(Clone, Debug, PartialEq, Eq)]

@@ -64,6 +64,15 @@ struct Inner {
 /// What a running job reports through. Its methods may be called from any thread.
 pub struct Ctx {
     pub id: i64,
+    /// The attempt that runs the job: every write below is fenced by it.
+    pub fence: db::Fence,
+    /// This attempt's number and the most the job may have (a job whose worker's lease
+    /// expired is claimed again).
+    pub attempt: i64,
+    pub max_attempts: i64,
+    /// What the last attempt saved to resume from ([`Ctx::resume_state`]).
+    resume: Option<String>,
+    lease: std::time::Duration,
     pub store: Store,
     pub objects: Objects,
     /// `<data>/jobs/<id>`: the job's files.
@@ -75,16 +84,29 @@ pub struct Ctx {
 }
 
 impl Ctx {
+    /// For the attempt of `job` that claimed it; an attempt after the first starts from the
+    /// curves and numbers the last one reported.
     pub fn new(
-        id: i64,
+        job: &db::JobRow,
         store: Store,
         objects: Objects,
         rt: tokio::runtime::Handle,
         cancel: std::sync::Arc<AtomicBool>,
     ) -> Ctx {
+        let id = job.id;
         let dir = objects.root().join("jobs").join(id.to_string());
+        let metrics = job
+            .metrics
+            .clone()
+            .filter(|m| job.attempt > 1 && m.is_object())
+            .unwrap_or_else(|| json!({"series": {}, "curves": {}, "summary": {}}));
         Ctx {
             id,
+            fence: job.fence(),
+            attempt: job.attempt,
+            max_attempts: job.max_attempts,
+            resume: job.resume_object.clone(),
+            lease: db::lease(),
             store,
             objects,
             dir,
@@ -94,7 +116,7 @@ impl Ctx {
             inner: Mutex::new(Inner {
                 progress: 0.0,
                 stage: "starting".into(),
-                metrics: json!({"series": {}, "curves": {}, "summary": {}}),
+                metrics,
                 last_write: None,
             }),
         }
@@ -122,8 +144,61 @@ impl Ctx {
     pub fn log(&self, line: impl Into<String>) {
         let line = line.into();
         tracing::info!(job = self.id, "{line}");
-        if let Err(e) = self.rt.block_on(db::log(&self.store.write, self.id, &line)) {
-            tracing::warn!(job = self.id, "job log: {e}");
+        match self
+            .rt
+            .block_on(db::log_held(&self.store.write, &self.fence, &line))
+        {
+            Ok(true) => {}
+            Ok(false) => self.lost(),
+            Err(e) => tracing::warn!(job = self.id, "job log: {e}"),
+        }
+    }
+
+    /// This attempt no longer holds the job (another worker claimed it after the lease
+    /// expired, or it ended): it stops, writing nothing more.
+    fn lost(&self) {
+        if !self.cancel.swap(true, Ordering::Relaxed) {
+            tracing::warn!(
+                job = self.id,
+                attempt = self.attempt,
+                "this attempt no longer holds the job (its lease expired); stopping"
+            );
+        }
+    }
+
+    /// The state the last attempt saved to resume from ([`Ctx::save_resume`]), when this is
+    /// an attempt after the first and one was saved. A state that cannot be read is logged
+    /// and the job starts over.
+    pub fn resume_state(&self) -> Option<Vec<u8>> {
+        let id = self.resume.as_deref()?;
+        match self
+            .rt
+            .block_on(self.objects.fetch(id, "safetensors"))
+            .map_err(|e| e.to_string())
+            .and_then(|p| std::fs::read(&p).map_err(|e| format!("{}: {e}", p.display())))
+        {
+            Ok(b) => Some(b),
+            Err(e) => {
+                self.log(format!(
+                    "the resume state {id} of the last attempt cannot be read ({e}); starting over"
+                ));
+                None
+            }
+        }
+    }
+
+    /// Saves `state` (a safetensors file) to the object store as what a later attempt resumes
+    /// from, if this one's worker stops. Fenced: an attempt that lost the job stops.
+    pub fn save_resume(&self, state: &[u8]) -> Result<(), JobEnd> {
+        let id = self
+            .objects
+            .put(state, "safetensors")
+            .map_err(|e| JobEnd::failed(format!("saving the resume state: {e}")))?;
+        if self.db(db::set_resume(&self.store.write, &self.fence, &id))? {
+            Ok(())
+        } else {
+            self.lost();
+            Err(JobEnd::Cancelled)
         }
     }
 
@@ -185,14 +260,16 @@ impl Ctx {
         if let Some((p, stage, eta, metrics)) = write {
             match self.rt.block_on(db::heartbeat(
                 &self.store.write,
-                self.id,
+                &self.fence,
+                self.lease,
                 p,
                 &stage,
                 eta,
                 &metrics,
             )) {
-                Ok(true) => self.cancel.store(true, Ordering::Relaxed),
-                Ok(false) => {}
+                Ok(db::Hold::Held { cancel: true }) => self.cancel.store(true, Ordering::Relaxed),
+                Ok(db::Hold::Held { cancel: false }) => {}
+                Ok(db::Hold::Lost) => self.lost(),
                 Err(e) => tracing::warn!(job = self.id, "job progress: {e}"),
             }
         }
@@ -214,14 +291,20 @@ impl Ctx {
         env: Option<&str>,
         what: &str,
     ) -> Result<i64, JobEnd> {
-        Ok(self.db(db::add_artifact(
+        match self.db(db::add_artifact(
             &self.store.write,
-            Some(self.id),
+            Some(&self.fence),
             kind,
             &path.display().to_string(),
             env,
             what,
-        ))?)
+        ))? {
+            Some(id) => Ok(id),
+            None => {
+                self.lost();
+                Err(JobEnd::Cancelled)
+            }
+        }
     }
 
     pub(super) fn evaluation(
@@ -230,14 +313,19 @@ impl Ctx {
         base: Option<&str>,
         e: &EvalSummary,
     ) -> Result<(), JobEnd> {
-        self.db(db::add_evaluation(
+        match self.db(db::add_evaluation(
             &self.store.write,
-            Some(self.id),
+            Some(&self.fence),
             name,
             base,
             e,
-        ))?;
-        Ok(())
+        ))? {
+            Some(_) => Ok(()),
+            None => {
+                self.lost();
+                Err(JobEnd::Cancelled)
+            }
+        }
     }
 }
 

@@ -1,6 +1,14 @@
 //! The worker pool: `n` loops that claim queued jobs and run each in a supervised child
 //! process (or, with `--jobs-in-process`, on a blocking thread), in the server (`pairlab serve
-//! --workers N`) or as separate processes (`pairlab worker`) against the same database. Every few seconds a sweep marks running jobs whose worker is gone as failed.
+//! --workers N`) or as separate processes (`pairlab worker`) against the same database.
+//!
+//! A claim holds its job by a lease ([`db::lease`]) that the job's heartbeats extend; a worker
+//! that stops beating (killed, its host gone) loses the job when the lease expires, by the
+//! database's clock alone (no pid or host checks), and the next claim takes it again with the
+//! next attempt, up to the job's `max_attempts`; a kind that saves a resume state
+//! (`train_dpo`, each epoch) continues from it. Every write of a job is fenced by its attempt
+//! ([`db::Fence`]), so the worker that lost it changes nothing. Every few seconds a sweep ends
+//! expired jobs that will not be claimed again ([`db::expire`]).
 //! A supervisor ends a child that hangs: a stale heartbeat ([`HEARTBEAT_STALE`]) gets it killed
 //! and the job failed; a cancel it does not follow escalates to SIGTERM, then SIGKILL
 //! ([`CANCEL_GRACE`]).
@@ -17,7 +25,8 @@ use crate::data::objects::Objects;
 use crate::store::jobs::{self as db, JobState};
 use crate::store::{Store, now_ms};
 
-/// This machine's name, for worker ids (`host:pid:start:n`).
+/// This machine's name, for worker ids (`host:pid:start:n`): only a name for people; nothing
+/// checks it.
 pub fn host() -> String {
     std::fs::read_to_string("/etc/hostname")
         .map(|s| s.trim().to_string())
@@ -26,27 +35,18 @@ pub fn host() -> String {
         .unwrap_or_else(|| "localhost".into())
 }
 
-/// Heartbeats older than this (from a worker on another host) mean the worker is gone.
-const STALE_MS: i64 = 60_000;
-
-/// Marks the jobs of workers that are gone as failed (logged), once.
+/// Ends the expired jobs that will not be claimed again (logged), once.
 pub async fn sweep(store: &Store) {
-    match db::fail_orphans(&store.write, &host(), STALE_MS).await {
+    match db::expire(&store.write).await {
         Ok(ids) => {
             for id in ids {
                 tracing::warn!(
                     job = id,
-                    "job interrupted (its worker stopped); marked failed"
+                    "job ended: its worker's lease expired and it will not be claimed again"
                 );
-                let _ = db::log(
-                    &store.write,
-                    id,
-                    "interrupted: its worker stopped; marked failed",
-                )
-                .await;
             }
         }
-        Err(e) => tracing::warn!("orphan sweep: {e}"),
+        Err(e) => tracing::warn!("expired-job sweep: {e}"),
     }
 }
 
@@ -61,7 +61,7 @@ pub enum Runner {
     /// process with it).
     InProcess,
     /// In a child process, `exe worker --data DATA --database DATABASE [--objects URL] --job
-    /// ID`, supervised:
+    /// ID --attempt N`, supervised:
     /// a job that aborts, panics or is killed (the OOM killer, a signal) fails with the reason
     /// and this process goes on serving.
     Child {
@@ -123,8 +123,9 @@ pub fn spawn(store: Store, objects: Objects, n: usize, runner: Runner) {
 }
 
 async fn worker_loop(store: Store, objects: Objects, worker: String, runner: Runner) {
+    let lease = db::lease();
     loop {
-        let job = match db::claim(&store.write, &worker).await {
+        let job = match db::claim(&store.write, &worker, lease).await {
             Ok(Some(j)) => j,
             Ok(None) => {
                 tokio::time::sleep(Duration::from_millis(500)).await;
@@ -143,7 +144,17 @@ async fn worker_loop(store: Store, objects: Objects, worker: String, runner: Run
                 data,
                 database,
                 objects,
-            } => supervise(&store, job.id, exe, data, database, objects.as_deref()).await,
+            } => {
+                supervise(
+                    &store,
+                    &job.fence(),
+                    exe,
+                    data,
+                    database,
+                    objects.as_deref(),
+                )
+                .await
+            }
         }
     }
 }
@@ -209,14 +220,14 @@ struct Escalation {
     cancel: bool,
 }
 
-/// Runs claimed job `id` in a child process and waits for it, watching the job's row: a stale
+/// Runs the claimed job of `fence` in a child process and waits for it, watching the job's row: a stale
 /// heartbeat ([`HEARTBEAT_STALE`]) kills the process and fails the job; a cancel the process
 /// does not follow within [`CANCEL_GRACE`] gets SIGTERM, then SIGKILL after another grace (a
 /// stopped process takes SIGKILL, not SIGTERM), and the job is recorded cancelled. If the child
 /// ends without finishing the job, the job fails with how the child ended.
 async fn supervise(
     store: &Store,
-    id: i64,
+    fence: &db::Fence,
     exe: &std::path::Path,
     data: &std::path::Path,
     database: &str,
@@ -224,6 +235,7 @@ async fn supervise(
 ) {
     let stale = env_secs("PAIRLAB_JOB_STALE_SECS", HEARTBEAT_STALE);
     let grace = env_secs("PAIRLAB_JOB_CANCEL_GRACE_SECS", CANCEL_GRACE);
+    let id = fence.id;
     let mut cmd = tokio::process::Command::new(exe);
     cmd.arg("worker")
         .arg("--data")
@@ -236,6 +248,8 @@ async fn supervise(
     let child = cmd
         .arg("--job")
         .arg(id.to_string())
+        .arg("--attempt")
+        .arg(fence.attempt.to_string())
         .stdin(std::process::Stdio::null())
         .stdout(std::process::Stdio::null())
         .kill_on_drop(true)
@@ -256,6 +270,9 @@ async fn supervise(
                             continue;
                         }
                         match db::liveness(&store.read, id).await {
+                            // Another attempt holds the job now: ours was fenced out, and
+                            // its process ends itself at its next heartbeat.
+                            Ok(Some(l)) if l.attempt != fence.attempt => {}
                             Ok(Some(l)) => {
                                 ended_by =
                                     watch_once(store, id, pid, &l, stale, grace, &mut escalation)
@@ -296,9 +313,10 @@ async fn supervise(
         }
         _ => (JobState::Failed, exit.clone()),
     };
-    // The child may have recorded its end before it died; only a job still running ends here.
+    // The child may have recorded its end before it died; only a job this attempt still
+    // holds ends here.
     match db::get(&store.read, id).await {
-        Ok(Some(j)) if j.state == JobState::Running => {
+        Ok(Some(j)) if j.state == JobState::Running && j.fence() == *fence => {
             if reason == exit {
                 tracing::warn!(job = id, "{reason}");
             } else {
@@ -312,9 +330,9 @@ async fn supervise(
             } else {
                 format!("failed: {reason}")
             };
-            let _ = db::log(&store.write, id, &line).await;
+            let _ = db::log_held(&store.write, fence, &line).await;
             let metrics = j.metrics.clone().unwrap_or_else(|| json!({}));
-            if let Err(e) = db::finish(&store.write, id, state, Some(&reason), &metrics).await {
+            if let Err(e) = db::finish(&store.write, fence, state, Some(&reason), &metrics).await {
                 tracing::error!(job = id, "recording the end of the job: {e}");
             }
         }
@@ -349,9 +367,9 @@ async fn watch_once(
                     pid,
                     "the job's process did not stop within {grace:?}: SIGTERM"
                 );
-                let _ = db::log(
+                let _ = db::log_held(
                     &store.write,
-                    id,
+                    &l.fence(id),
                     &format!(
                         "its process did not stop within {:.1} s: SIGTERM",
                         grace.as_secs_f64()
@@ -408,10 +426,10 @@ fn describe_exit(s: std::process::ExitStatus) -> String {
     }
 }
 
-/// `pairlab worker --job ID`: runs job `id`, claimed by the worker that started this
-/// process, here. Ends (without touching the job) if that parent process goes away: the
-/// parent's sweep, or the next server's, then marks the job failed.
-pub async fn run_one(store: Store, objects: Objects, id: i64) -> Result<(), String> {
+/// `pairlab worker --job ID --attempt N`: runs attempt `attempt` of job `id`, claimed by the
+/// worker that started this process, here. Ends (without touching the job) if that parent
+/// process goes away: the job's lease then expires and another claim takes it again.
+pub async fn run_one(store: Store, objects: Objects, id: i64, attempt: i64) -> Result<(), String> {
     let job = db::get(&store.read, id)
         .await
         .map_err(|e| format!("reading job {id}: {e}"))?
@@ -420,6 +438,12 @@ pub async fn run_one(store: Store, objects: Objects, id: i64) -> Result<(), Stri
         return Err(format!(
             "job {id} is {}, not running: a job process runs a job its worker claimed",
             job.state
+        ));
+    }
+    if job.attempt != attempt {
+        return Err(format!(
+            "job {id} is on attempt {}, not {attempt}: another worker claimed it",
+            job.attempt
         ));
     }
     execute(
@@ -433,9 +457,12 @@ pub async fn run_one(store: Store, objects: Objects, id: i64) -> Result<(), Stri
 }
 
 /// Runs a claimed job to its end with heartbeats, records how it ended. `parent`: the pid of
-/// the supervising process; the process exits if it is gone.
+/// the supervising process; the process exits if it is gone. Every write is fenced by the
+/// claim's attempt: once another worker holds the job, this one stops and writes nothing.
 async fn execute(store: &Store, objects: &Objects, job: db::JobRow, parent: Option<u32>) {
     let id = job.id;
+    let fence = job.fence();
+    let lease = db::lease();
     tracing::info!(job = id, kind = job.kind, "job started");
     let spec = JobSpec::from_row(&job);
     let spec = match spec.map_err(|e| format!("bad job: {e}")).and_then(|s| {
@@ -446,14 +473,14 @@ async fn execute(store: &Store, objects: &Objects, job: db::JobRow, parent: Opti
     }) {
         Ok(s) => s,
         Err(e) => {
-            let _ = db::log(&store.write, id, &format!("failed: {e}")).await;
-            let _ = db::finish(&store.write, id, JobState::Failed, Some(&e), &json!({})).await;
+            let _ = db::log_held(&store.write, &fence, &format!("failed: {e}")).await;
+            let _ = db::finish(&store.write, &fence, JobState::Failed, Some(&e), &json!({})).await;
             return;
         }
     };
     let cancel = Arc::new(AtomicBool::new(false));
     let ctx = Arc::new(Ctx::new(
-        id,
+        &job,
         store.clone(),
         objects.clone(),
         tokio::runtime::Handle::current(),
@@ -467,6 +494,7 @@ async fn execute(store: &Store, objects: &Objects, job: db::JobRow, parent: Opti
     // Heartbeats while the job runs (also when it is between progress reports), and the
     // cancel flag read back.
     let mut tick = tokio::time::interval(Duration::from_secs(2));
+    let mut lost = false;
     let result = loop {
         tokio::select! {
             r = &mut task => break r,
@@ -475,12 +503,18 @@ async fn execute(store: &Store, objects: &Objects, job: db::JobRow, parent: Opti
                     tracing::warn!(job = id, "the supervising process is gone; stopping");
                     std::process::exit(1);
                 }
-                if let Ok(Some(j)) = db::get(&store.read, id).await
-                    && (j.cancel_requested || j.state != JobState::Running)
-                {
-                    cancel.store(true, Ordering::Relaxed);
+                match db::beat(&store.write, &fence, lease).await {
+                    Ok(db::Hold::Held { cancel: false }) => {}
+                    Ok(db::Hold::Held { cancel: true }) => cancel.store(true, Ordering::Relaxed),
+                    Ok(db::Hold::Lost) => {
+                        if !lost {
+                            tracing::warn!(job = id, attempt = fence.attempt, "this attempt lost the job (its lease expired, or it ended); stopping");
+                        }
+                        lost = true;
+                        cancel.store(true, Ordering::Relaxed);
+                    }
+                    Err(e) => tracing::warn!(job = id, "job heartbeat: {e}"),
                 }
-                let _ = db::beat(&store.write, id).await;
             }
         }
     };
@@ -491,11 +525,24 @@ async fn execute(store: &Store, objects: &Objects, job: db::JobRow, parent: Opti
         Ok(Err(JobEnd::Failed(e))) => (JobState::Failed, Some(e)),
         Err(e) => (JobState::Failed, Some(format!("the job panicked: {e}"))),
     };
+    if lost {
+        tracing::warn!(
+            job = id,
+            attempt = fence.attempt,
+            "stopped: another attempt holds the job"
+        );
+        return;
+    }
     if let Some(e) = &error {
-        let _ = db::log(&store.write, id, &format!("{state}: {e}")).await;
+        let _ = db::log_held(&store.write, &fence, &format!("{state}: {e}")).await;
     }
-    if let Err(e) = db::finish(&store.write, id, state, error.as_deref(), &metrics).await {
-        tracing::error!(job = id, "recording the end of the job: {e}");
+    match db::finish(&store.write, &fence, state, error.as_deref(), &metrics).await {
+        Ok(true) => tracing::info!(job = id, state = state.as_str(), "job ended"),
+        Ok(false) => tracing::warn!(
+            job = id,
+            attempt = fence.attempt,
+            "the job's end was not recorded: this attempt no longer holds it"
+        ),
+        Err(e) => tracing::error!(job = id, "recording the end of the job: {e}"),
     }
-    tracing::info!(job = id, state = state.as_str(), "job ended");
 }

@@ -69,10 +69,20 @@ pub struct JobRow {
     pub created_at: i64,
     pub started_at: Option<i64>,
     pub finished_at: Option<i64>,
+    /// Claims so far (1 while its first worker runs it).
+    pub attempt: i64,
+    /// Claims it may have in all: a job whose lease expired on its last one fails.
+    pub max_attempts: i64,
+    /// While running: when its worker's lease ends unless a heartbeat extends it (ms since the
+    /// epoch, the database's clock).
+    pub lease_until: Option<i64>,
+    /// The object its last attempt saved to resume from (kinds that keep one: `train_dpo`).
+    pub resume_object: Option<String>,
 }
 
 const JOB_COLS: &str = "id, kind, params_json, state, progress, stage, eta_s, metrics_json, error, \
-    cancel_requested, worker, created_at, started_at, finished_at";
+    cancel_requested, worker, created_at, started_at, finished_at, attempt, max_attempts, \
+    lease_until, resume_object";
 
 /// A `jobs` row as stored: [`JobRow`] with its JSON columns still text.
 #[derive(sqlx::FromRow)]
@@ -91,6 +101,10 @@ struct JobRecord {
     created_at: i64,
     started_at: Option<i64>,
     finished_at: Option<i64>,
+    attempt: i64,
+    max_attempts: i64,
+    lease_until: Option<i64>,
+    resume_object: Option<String>,
 }
 
 impl From<JobRecord> for JobRow {
@@ -112,9 +126,63 @@ impl From<JobRecord> for JobRow {
             created_at: r.created_at,
             started_at: r.started_at,
             finished_at: r.finished_at,
+            attempt: r.attempt,
+            max_attempts: r.max_attempts,
+            lease_until: r.lease_until,
+            resume_object: r.resume_object,
         }
     }
 }
+
+impl JobRow {
+    /// The fence of the attempt that holds this job now (a running job's).
+    pub fn fence(&self) -> Fence {
+        Fence {
+            id: self.id,
+            worker: self.worker.clone().unwrap_or_default(),
+            attempt: self.attempt,
+        }
+    }
+}
+
+/// Who holds a running job: its worker and the attempt it claimed. Every write a job's worker
+/// makes (heartbeat, log, artifact, evaluation, resume state, end) names it and changes nothing
+/// unless it still holds the job: a worker whose lease expired, and whose job another worker
+/// then claimed, cannot overwrite the new attempt's work.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Fence {
+    pub id: i64,
+    pub worker: String,
+    pub attempt: i64,
+}
+
+/// Now in ms since the epoch by the database's clock (SQLite's: the host of the database
+/// file), so leases never depend on the workers' clocks.
+const DB_NOW: &str = "CAST((julianday('now') - 2440587.5) * 86400000.0 AS INTEGER)";
+
+/// The fence, as a condition on `jobs` with the fence's three values at `?{a}`, `?{a+1}`,
+/// `?{a+2}`.
+fn held(a: usize) -> String {
+    format!(
+        "id = ?{a} AND worker = ?{} AND attempt = ?{} AND state = 'running'",
+        a + 1,
+        a + 2
+    )
+}
+
+/// How long a claim or a heartbeat holds a job: `PAIRLAB_JOB_LEASE_SECS` (seconds, in the
+/// environment of the worker), else [`LEASE`]. A job's process beats every 2 s.
+pub fn lease() -> std::time::Duration {
+    std::env::var("PAIRLAB_JOB_LEASE_SECS")
+        .ok()
+        .and_then(|v| v.trim().parse::<f64>().ok())
+        .filter(|s| s.is_finite() && *s >= 1.0)
+        .map(std::time::Duration::from_secs_f64)
+        .unwrap_or(LEASE)
+}
+
+/// The default lease: fifteen missed heartbeats.
+pub const LEASE: std::time::Duration = std::time::Duration::from_secs(30);
 
 pub async fn create(pool: &SqlitePool, kind: &str, params: &Value) -> Result<i64, StoreError> {
     let mut c = pool.acquire().await?;
@@ -158,76 +226,226 @@ pub async fn list(pool: &SqlitePool, limit: i64) -> Result<Vec<JobRow>, StoreErr
         .collect())
 }
 
-/// Claims the oldest queued job for `worker`, atomically (one statement: two workers never
-/// get the same job).
-pub async fn claim(pool: &SqlitePool, worker: &str) -> Result<Option<JobRow>, StoreError> {
-    let now = now_ms();
-    let id: Option<i64> = sqlx::query_scalar(
-        "UPDATE jobs SET state = 'running', worker = ?1, started_at = ?2, heartbeat_at = ?2 \
-         WHERE id = (SELECT id FROM jobs WHERE state = 'queued' ORDER BY id LIMIT 1) \
-         AND state = 'queued' RETURNING id",
-    )
-    .bind(worker)
-    .bind(now)
-    .fetch_optional(pool)
+/// Claims for `worker`, holding it for `lease`, the oldest job that is queued or whose lease
+/// expired (its worker stopped beating: killed, its host gone, cut off from the database), in
+/// one `BEGIN IMMEDIATE` transaction: two workers never hold the same job. The claim takes the
+/// job's next attempt, which fences every later write ([`Fence`]); a job claimed again keeps
+/// its resume object, and its log says which attempt this is and why. First, expired jobs that
+/// cannot be claimed again end ([`expire_in`]).
+pub async fn claim(
+    pool: &SqlitePool,
+    worker: &str,
+    lease: std::time::Duration,
+) -> Result<Option<JobRow>, StoreError> {
+    super::retry_busy("claiming a job", || async {
+        let mut tx = pool.begin_with("BEGIN IMMEDIATE").await?;
+        expire_in(&mut tx).await?;
+        let got: Option<(i64, i64, i64)> = sqlx::query_as(&format!(
+            "UPDATE jobs SET state = 'running', worker = ?1, attempt = attempt + 1, \
+             lease_until = {DB_NOW} + ?2, heartbeat_at = {DB_NOW}, \
+             started_at = COALESCE(started_at, {DB_NOW}) \
+             WHERE id = (SELECT id FROM jobs WHERE state = 'queued' \
+               OR (state = 'running' AND COALESCE(lease_until, 0) < {DB_NOW}) ORDER BY id LIMIT 1) \
+             RETURNING id, attempt, max_attempts"
+        ))
+        .bind(worker)
+        .bind(lease.as_millis() as i64)
+        .fetch_optional(&mut *tx)
+        .await?;
+        if let Some((id, attempt, max)) = &got
+            && *attempt > 1
+        {
+            sqlx::query("INSERT INTO job_logs (job_id, at, line) VALUES (?1, ?2, ?3)")
+                .bind(id)
+                .bind(now_ms())
+                .bind(format!(
+                    "attempt {attempt} of {max}, by {worker}: the lease of attempt {} expired (its worker stopped beating)",
+                    attempt - 1
+                ))
+                .execute(&mut *tx)
+                .await?;
+        }
+        tx.commit().await?;
+        match got {
+            Some((id, ..)) => get(pool, id).await,
+            None => Ok(None),
+        }
+    })
+    .await
+}
+
+/// Ends, inside a caller's transaction, the running jobs whose lease expired and that will not
+/// be claimed again: a cancelled one as cancelled, one on its last attempt as failed, each with
+/// a log line. Returns their ids.
+pub async fn expire_in(conn: &mut sqlx::SqliteConnection) -> Result<Vec<i64>, StoreError> {
+    let ended: Vec<(i64, String)> = sqlx::query_as(&format!(
+        "UPDATE jobs SET finished_at = {DB_NOW}, \
+         state = CASE WHEN cancel_requested = 1 THEN 'cancelled' ELSE 'failed' END, \
+         error = CASE WHEN cancel_requested = 1 \
+           THEN 'cancelled (its worker stopped before it could stop the job)' \
+           ELSE 'interrupted: the worker of each of its ' || attempt || ' attempts stopped beating before the job finished (the lease expired)' END \
+         WHERE state = 'running' AND COALESCE(lease_until, 0) < {DB_NOW} \
+           AND (cancel_requested = 1 OR attempt >= max_attempts) \
+         RETURNING id, error"
+    ))
+    .fetch_all(&mut *conn)
     .await?;
-    match id {
-        Some(id) => get(pool, id).await,
-        None => Ok(None),
+    for (id, error) in &ended {
+        sqlx::query("INSERT INTO job_logs (job_id, at, line) VALUES (?1, ?2, ?3)")
+            .bind(id)
+            .bind(now_ms())
+            .bind(error)
+            .execute(&mut *conn)
+            .await?;
+    }
+    Ok(ended.into_iter().map(|(id, _)| id).collect())
+}
+
+/// [`expire_in`] in its own transaction (the worker pool's sweep).
+pub async fn expire(pool: &SqlitePool) -> Result<Vec<i64>, StoreError> {
+    super::retry_busy("ending expired jobs", || async {
+        let mut tx = pool.begin_with("BEGIN IMMEDIATE").await?;
+        let ids = expire_in(&mut tx).await?;
+        tx.commit().await?;
+        Ok(ids)
+    })
+    .await
+}
+
+/// Whether a fenced write found its job still held.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Hold {
+    /// Still held; whether a cancel was requested.
+    Held { cancel: bool },
+    /// Lost: the job ended, or another attempt holds it. Nothing was written; the job's
+    /// process stops without another write.
+    Lost,
+}
+
+impl Hold {
+    /// The job should stop (cancelled, or no longer ours).
+    pub fn stop(self) -> bool {
+        !matches!(self, Hold::Held { cancel: false })
     }
 }
 
-/// Progress of a running job; answers whether a cancel was requested.
+/// Progress of a running job, which extends its lease by `lease`.
 pub async fn heartbeat(
     pool: &SqlitePool,
-    id: i64,
+    fence: &Fence,
+    lease: std::time::Duration,
     progress: f64,
     stage: &str,
     eta_s: Option<f64>,
     metrics: &Value,
-) -> Result<bool, StoreError> {
-    let cancel: Option<bool> = sqlx::query_scalar(
-        "UPDATE jobs SET progress = ?2, stage = ?3, eta_s = ?4, metrics_json = ?5, \
-         heartbeat_at = ?6 WHERE id = ?1 AND state = 'running' RETURNING cancel_requested",
-    )
-    .bind(id)
+) -> Result<Hold, StoreError> {
+    let cancel: Option<bool> = sqlx::query_scalar(&format!(
+        "UPDATE jobs SET progress = ?4, stage = ?5, eta_s = ?6, metrics_json = ?7, \
+         heartbeat_at = {DB_NOW}, lease_until = {DB_NOW} + ?8 WHERE {} \
+         RETURNING cancel_requested",
+        held(1)
+    ))
+    .bind(fence.id)
+    .bind(&fence.worker)
+    .bind(fence.attempt)
     .bind(progress)
     .bind(stage)
     .bind(eta_s)
     .bind(metrics.to_string())
-    .bind(now_ms())
+    .bind(lease.as_millis() as i64)
     .fetch_optional(pool)
     .await?;
-    // A job no longer running (marked failed by a recovery sweep) stops too.
-    Ok(cancel.unwrap_or(true))
+    Ok(cancel.map_or(Hold::Lost, |cancel| Hold::Held { cancel }))
 }
 
 /// What a job's supervisor watches while its process runs: the state, whether a cancel was
 /// asked, and the last heartbeat (ms since the epoch; the claim counts as the first).
-#[derive(Clone, Copy, Debug, sqlx::FromRow)]
+#[derive(Clone, Debug, sqlx::FromRow)]
 pub struct Liveness {
     pub state: JobState,
     pub cancel_requested: bool,
     pub heartbeat_at: Option<i64>,
+    pub worker: Option<String>,
+    pub attempt: i64,
+}
+
+impl Liveness {
+    /// The fence of the attempt holding job `id` now.
+    pub fn fence(&self, id: i64) -> Fence {
+        Fence {
+            id,
+            worker: self.worker.clone().unwrap_or_default(),
+            attempt: self.attempt,
+        }
+    }
 }
 
 pub async fn liveness(pool: &SqlitePool, id: i64) -> Result<Option<Liveness>, StoreError> {
-    Ok(
-        sqlx::query_as("SELECT state, cancel_requested, heartbeat_at FROM jobs WHERE id = ?1")
-            .bind(id)
-            .fetch_optional(pool)
-            .await?,
+    Ok(sqlx::query_as(
+        "SELECT state, cancel_requested, heartbeat_at, worker, attempt FROM jobs WHERE id = ?1",
     )
+    .bind(id)
+    .fetch_optional(pool)
+    .await?)
 }
 
-/// A running job's worker is alive.
-pub async fn beat(pool: &SqlitePool, id: i64) -> Result<(), StoreError> {
-    sqlx::query("UPDATE jobs SET heartbeat_at = ?1 WHERE id = ?2 AND state = 'running'")
-        .bind(now_ms())
-        .bind(id)
-        .execute(pool)
-        .await?;
-    Ok(())
+/// A running job's worker is alive: extends its lease by `lease`.
+pub async fn beat(
+    pool: &SqlitePool,
+    fence: &Fence,
+    lease: std::time::Duration,
+) -> Result<Hold, StoreError> {
+    let cancel: Option<bool> = sqlx::query_scalar(&format!(
+        "UPDATE jobs SET heartbeat_at = {DB_NOW}, lease_until = {DB_NOW} + ?4 WHERE {} \
+         RETURNING cancel_requested",
+        held(1)
+    ))
+    .bind(fence.id)
+    .bind(&fence.worker)
+    .bind(fence.attempt)
+    .bind(lease.as_millis() as i64)
+    .fetch_optional(pool)
+    .await?;
+    Ok(cancel.map_or(Hold::Lost, |cancel| Hold::Held { cancel }))
+}
+
+/// A log line of the attempt `fence` (none once it lost the job). Returns whether it was kept.
+pub async fn log_held(pool: &SqlitePool, fence: &Fence, line: &str) -> Result<bool, StoreError> {
+    let n = sqlx::query(&format!(
+        "INSERT INTO job_logs (job_id, at, line) SELECT ?1, ?4, ?5 \
+         WHERE EXISTS (SELECT 1 FROM jobs WHERE {})",
+        held(1)
+    ))
+    .bind(fence.id)
+    .bind(&fence.worker)
+    .bind(fence.attempt)
+    .bind(now_ms())
+    .bind(line)
+    .execute(pool)
+    .await?
+    .rows_affected();
+    Ok(n > 0)
+}
+
+/// Records `object` as what the attempt `fence` resumes from if it stops (its last saved
+/// state). Returns whether it still held the job.
+pub async fn set_resume(
+    pool: &SqlitePool,
+    fence: &Fence,
+    object: &str,
+) -> Result<bool, StoreError> {
+    let n = sqlx::query(&format!(
+        "UPDATE jobs SET resume_object = ?4 WHERE {}",
+        held(1)
+    ))
+    .bind(fence.id)
+    .bind(&fence.worker)
+    .bind(fence.attempt)
+    .bind(object)
+    .execute(pool)
+    .await?
+    .rows_affected();
+    Ok(n > 0)
 }
 
 pub async fn log(pool: &SqlitePool, id: i64, line: &str) -> Result<(), StoreError> {
@@ -257,28 +475,32 @@ pub async fn logs(pool: &SqlitePool, id: i64, after: i64) -> Result<Vec<LogLine>
     .await?)
 }
 
-/// The final state of a job run by this worker (`state`: one that [`JobState::is_final`]).
+/// The final state of a job run by the attempt `fence` (`state`: one that
+/// [`JobState::is_final`]). Returns whether it still held the job (else nothing was written).
 pub async fn finish(
     pool: &SqlitePool,
-    id: i64,
+    fence: &Fence,
     state: JobState,
     error: Option<&str>,
     metrics: &Value,
-) -> Result<(), StoreError> {
-    debug_assert!(state.is_final(), "finish({id}, {state})");
-    sqlx::query(
-        "UPDATE jobs SET state = ?2, error = ?3, metrics_json = ?4, finished_at = ?5, \
-         progress = CASE WHEN ?2 = 'succeeded' THEN 1.0 ELSE progress END \
-         WHERE id = ?1 AND state = 'running'",
-    )
-    .bind(id)
+) -> Result<bool, StoreError> {
+    debug_assert!(state.is_final(), "finish({}, {state})", fence.id);
+    let n = sqlx::query(&format!(
+        "UPDATE jobs SET state = ?4, error = ?5, metrics_json = ?6, finished_at = {DB_NOW}, \
+         lease_until = NULL, progress = CASE WHEN ?4 = 'succeeded' THEN 1.0 ELSE progress END \
+         WHERE {}",
+        held(1)
+    ))
+    .bind(fence.id)
+    .bind(&fence.worker)
+    .bind(fence.attempt)
     .bind(state)
     .bind(error)
     .bind(metrics.to_string())
-    .bind(now_ms())
     .execute(pool)
-    .await?;
-    Ok(())
+    .await?
+    .rows_affected();
+    Ok(n > 0)
 }
 
 /// Cancels a queued job at once; asks a running one to stop. Returns the state after.
@@ -311,62 +533,6 @@ pub async fn cancel(pool: &SqlitePool, id: i64) -> Result<Option<JobState>, Stor
     Ok(get(pool, id).await?.map(|j| j.state))
 }
 
-/// Running jobs whose worker is gone: on this host, its process no longer exists; elsewhere,
-/// no heartbeat for `stale_ms`. They become failed, with the reason; never left "running".
-pub async fn fail_orphans(
-    pool: &SqlitePool,
-    host: &str,
-    stale_ms: i64,
-) -> Result<Vec<i64>, StoreError> {
-    let now = now_ms();
-    #[derive(sqlx::FromRow)]
-    struct Running {
-        id: i64,
-        worker: Option<String>,
-        heartbeat_at: Option<i64>,
-    }
-    let rows: Vec<Running> =
-        sqlx::query_as("SELECT id, worker, heartbeat_at FROM jobs WHERE state = 'running'")
-            .fetch_all(pool)
-            .await?;
-    let mut failed = Vec::new();
-    for Running {
-        id,
-        worker,
-        heartbeat_at: beat,
-    } in rows
-    {
-        let gone = match worker.as_deref().and_then(|w| {
-            w.split(':')
-                .collect::<Vec<_>>()
-                .get(..2)
-                .map(|v| (v[0].to_string(), v[1].to_string()))
-        }) {
-            Some((h, pid)) if h == host => !std::path::Path::new(&format!("/proc/{pid}")).exists(),
-            _ => now - beat.unwrap_or(0) > stale_ms,
-        };
-        if gone {
-            let n = sqlx::query(
-                "UPDATE jobs SET state = 'failed', finished_at = ?2, error = ?3 \
-                 WHERE id = ?1 AND state = 'running'",
-            )
-            .bind(id)
-            .bind(now)
-            .bind(format!(
-                "interrupted: its worker ({}) stopped before the job finished; launch it again",
-                worker.unwrap_or_default()
-            ))
-            .execute(pool)
-            .await?
-            .rows_affected();
-            if n > 0 {
-                failed.push(id);
-            }
-        }
-    }
-    Ok(failed)
-}
-
 #[derive(Clone, Debug, Serialize, sqlx::FromRow, utoipa::ToSchema)]
 pub struct Artifact {
     pub id: i64,
@@ -378,26 +544,48 @@ pub struct Artifact {
     pub created_at: i64,
 }
 
+/// The condition, at `?{a}`..`?{a+2}`, that a write by `job` (`None`: not by a job) is
+/// kept: no fence, or the fence still holds its job.
+fn held_or_none(a: usize) -> String {
+    format!(
+        "?{a} IS NULL OR EXISTS (SELECT 1 FROM jobs WHERE {})",
+        held(a)
+    )
+}
+
+/// Binds an optional fence's three values.
+fn bind_fence<'q, O>(
+    q: sqlx::query::QueryAs<'q, sqlx::Sqlite, O, sqlx::sqlite::SqliteArguments<'q>>,
+    job: Option<&'q Fence>,
+) -> sqlx::query::QueryAs<'q, sqlx::Sqlite, O, sqlx::sqlite::SqliteArguments<'q>> {
+    q.bind(job.map(|f| f.id))
+        .bind(job.map(|f| f.worker.as_str()))
+        .bind(job.map(|f| f.attempt))
+}
+
+/// An artifact, of the attempt `job` when a job makes it. `None`: that attempt no longer
+/// holds its job, and nothing was written.
 pub async fn add_artifact(
     pool: &SqlitePool,
-    job: Option<i64>,
+    job: Option<&Fence>,
     kind: &str,
     path: &str,
     env_id: Option<&str>,
     description: &str,
-) -> Result<i64, StoreError> {
-    Ok(sqlx::query_scalar(
+) -> Result<Option<i64>, StoreError> {
+    let q = format!(
         "INSERT INTO artifacts (job_id, kind, path, env_id, description, created_at) \
-         VALUES (?1, ?2, ?3, ?4, ?5, ?6) RETURNING id",
-    )
-    .bind(job)
-    .bind(kind)
-    .bind(path)
-    .bind(env_id)
-    .bind(description)
-    .bind(now_ms())
-    .fetch_one(pool)
-    .await?)
+         SELECT ?1, ?2, ?3, ?4, ?5, ?6 WHERE {} RETURNING id",
+        held_or_none(7)
+    );
+    let q = sqlx::query_as::<_, (i64,)>(&q)
+        .bind(job.map(|f| f.id))
+        .bind(kind)
+        .bind(path)
+        .bind(env_id)
+        .bind(description)
+        .bind(now_ms());
+    Ok(bind_fence(q, job).fetch_optional(pool).await?.map(|r| r.0))
 }
 
 pub async fn artifacts(pool: &SqlitePool) -> Result<Vec<Artifact>, StoreError> {
@@ -419,38 +607,40 @@ pub async fn artifact(pool: &SqlitePool, id: i64) -> Result<Option<Artifact>, St
     .await?)
 }
 
+/// An evaluation, of the attempt `job` when a job makes it (`None`: as [`add_artifact`]).
 pub async fn add_evaluation(
     pool: &SqlitePool,
-    job: Option<i64>,
+    job: Option<&Fence>,
     name: &str,
     base: Option<&str>,
     e: &EvalSummary,
-) -> Result<i64, StoreError> {
-    Ok(sqlx::query_scalar(
+) -> Result<Option<i64>, StoreError> {
+    let q = format!(
         "INSERT INTO evaluations (job_id, checkpoint, name, base_checkpoint, env_id, episodes, \
          seed, deterministic, mean_return, std_return, ci95, mean_length, created_at, returns) \
-         VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14) RETURNING id",
-    )
-    .bind(job)
-    .bind(&e.checkpoint)
-    .bind(name)
-    .bind(base)
-    .bind(&e.env_id)
-    .bind(e.episodes as i64)
-    .bind(e.seed as i64)
-    .bind(e.deterministic)
-    .bind(e.mean_return)
-    .bind(e.std_return)
-    .bind(e.ci95)
-    .bind(e.mean_length)
-    .bind(now_ms())
-    .bind(
-        (!e.returns.is_empty())
-            .then(|| serde_json::to_string(&e.returns).ok())
-            .flatten(),
-    )
-    .fetch_one(pool)
-    .await?)
+         SELECT ?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14 WHERE {} RETURNING id",
+        held_or_none(15)
+    );
+    let q = sqlx::query_as::<_, (i64,)>(&q)
+        .bind(job.map(|f| f.id))
+        .bind(&e.checkpoint)
+        .bind(name)
+        .bind(base)
+        .bind(&e.env_id)
+        .bind(e.episodes as i64)
+        .bind(e.seed as i64)
+        .bind(e.deterministic)
+        .bind(e.mean_return)
+        .bind(e.std_return)
+        .bind(e.ci95)
+        .bind(e.mean_length)
+        .bind(now_ms())
+        .bind(
+            (!e.returns.is_empty())
+                .then(|| serde_json::to_string(&e.returns).ok())
+                .flatten(),
+        );
+    Ok(bind_fence(q, job).fetch_optional(pool).await?.map(|r| r.0))
 }
 
 /// One row of the results table: an evaluation and its change against its base's evaluation
@@ -612,6 +802,14 @@ mod tests {
     use super::*;
     use crate::store::memory_pool;
 
+    const HOUR: std::time::Duration = std::time::Duration::from_secs(3600);
+    const MS: std::time::Duration = std::time::Duration::from_millis(1);
+
+    /// Lets every lease of `MS` expire.
+    async fn expire_leases() {
+        tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+    }
+
     #[tokio::test]
     async fn a_job_goes_from_queued_through_running_to_its_end() {
         let pool = memory_pool().await;
@@ -622,36 +820,60 @@ mod tests {
         assert_eq!(job.state, JobState::Queued);
         assert_eq!(job.params, json!({"beta": 0.1}));
         assert_eq!(job.metrics, None);
-        let claimed = claim(&pool, "here:1:0:0").await.unwrap().unwrap();
+        assert_eq!(
+            (job.attempt, job.max_attempts, job.lease_until),
+            (0, 3, None)
+        );
+        let claimed = claim(&pool, "here:1:0:0", HOUR).await.unwrap().unwrap();
         assert_eq!((claimed.id, claimed.state), (id, JobState::Running));
         assert_eq!(claimed.worker.as_deref(), Some("here:1:0:0"));
-        assert!(claim(&pool, "here:1:0:1").await.unwrap().is_none());
+        assert_eq!(claimed.attempt, 1);
+        let until = claimed.lease_until.unwrap();
+        assert!((until - now_ms() - 3_600_000).abs() < 60_000, "{until}");
+        assert!(claim(&pool, "here:1:0:1", HOUR).await.unwrap().is_none());
+        let f = claimed.fence();
         let m = json!({"summary": {"loss": 0.5}});
-        assert!(
-            !heartbeat(&pool, id, 0.5, "train", Some(3.0), &m)
+        assert_eq!(
+            heartbeat(&pool, &f, HOUR, 0.5, "train", Some(3.0), &m)
                 .await
-                .unwrap()
+                .unwrap(),
+            Hold::Held { cancel: false }
         );
         // A cancel asks a running job to stop; the heartbeat answers it.
         assert_eq!(cancel(&pool, id).await.unwrap(), Some(JobState::Running));
-        assert!(heartbeat(&pool, id, 0.6, "train", None, &m).await.unwrap());
-        finish(&pool, id, JobState::Cancelled, Some("cancelled"), &m)
-            .await
-            .unwrap();
+        assert_eq!(
+            heartbeat(&pool, &f, HOUR, 0.6, "train", None, &m)
+                .await
+                .unwrap(),
+            Hold::Held { cancel: true }
+        );
+        assert!(
+            finish(&pool, &f, JobState::Cancelled, Some("cancelled"), &m)
+                .await
+                .unwrap()
+        );
         let done = get(&pool, id).await.unwrap().unwrap();
         assert_eq!(done.state, JobState::Cancelled);
         assert_eq!(done.progress, 0.6, "only success sets progress to 1");
         assert_eq!(done.metrics, Some(m.clone()));
         assert!(done.finished_at.is_some() && done.cancel_requested);
+        assert_eq!(done.lease_until, None);
         // A job no longer running ignores a second end and stops at its next heartbeat.
-        finish(&pool, id, JobState::Succeeded, None, &m)
-            .await
-            .unwrap();
+        assert!(
+            !finish(&pool, &f, JobState::Succeeded, None, &m)
+                .await
+                .unwrap()
+        );
         assert_eq!(
             get(&pool, id).await.unwrap().unwrap().state,
             JobState::Cancelled
         );
-        assert!(heartbeat(&pool, id, 0.7, "train", None, &m).await.unwrap());
+        assert_eq!(
+            heartbeat(&pool, &f, HOUR, 0.7, "train", None, &m)
+                .await
+                .unwrap(),
+            Hold::Lost
+        );
         assert_eq!(
             serde_json::to_value(&done).unwrap()["state"],
             json!("cancelled")
@@ -670,9 +892,9 @@ mod tests {
         );
         assert_eq!(cancel(&pool, 99).await.unwrap(), None);
         // The cancelled job is not claimed; the next one is.
-        let j = claim(&pool, "w").await.unwrap().unwrap();
+        let j = claim(&pool, "w", HOUR).await.unwrap().unwrap();
         assert_eq!(j.id, b);
-        finish(&pool, b, JobState::Succeeded, None, &json!({}))
+        finish(&pool, &j.fence(), JobState::Succeeded, None, &json!({}))
             .await
             .unwrap();
         let j = get(&pool, b).await.unwrap().unwrap();
@@ -690,28 +912,139 @@ mod tests {
     }
 
     #[tokio::test]
-    async fn orphans_of_gone_workers_fail_and_live_ones_stay() {
+    async fn an_expired_lease_passes_the_job_on_and_fences_the_old_worker_out() {
         let pool = memory_pool().await;
-        let elsewhere = create(&pool, "k", &json!({})).await.unwrap();
-        claim(&pool, "elsewhere:1:0:0").await.unwrap();
-        let dead = create(&pool, "k", &json!({})).await.unwrap();
-        claim(&pool, "here:999999999:0:0").await.unwrap();
-        // A fresh heartbeat from another host is alive; a pid gone from this host is not.
+        let id = create(&pool, "train_dpo", &json!({})).await.unwrap();
+        let first = claim(&pool, "a", MS).await.unwrap().unwrap();
+        let (old, m) = (first.fence(), json!({}));
+        assert!(set_resume(&pool, &old, "ab12").await.unwrap());
+        assert!(log_held(&pool, &old, "epoch 1").await.unwrap());
+        // A live lease is not claimed; an expired one is, with the next attempt.
+        assert!(beat(&pool, &old, HOUR).await.unwrap() == Hold::Held { cancel: false });
+        assert!(claim(&pool, "b", MS).await.unwrap().is_none());
         assert_eq!(
-            fail_orphans(&pool, "here", 60_000).await.unwrap(),
-            vec![dead]
+            beat(&pool, &old, MS).await.unwrap(),
+            Hold::Held { cancel: false }
         );
-        let j = get(&pool, dead).await.unwrap().unwrap();
+        expire_leases().await;
+        let second = claim(&pool, "b", HOUR).await.unwrap().unwrap();
+        assert_eq!((second.id, second.attempt), (id, 2));
+        assert_eq!(second.worker.as_deref(), Some("b"));
+        assert_eq!(
+            second.resume_object.as_deref(),
+            Some("ab12"),
+            "the resume state stays"
+        );
+        assert_eq!(second.started_at, first.started_at);
+        // Worker a comes back: every write it makes is refused and changes nothing.
+        assert_eq!(beat(&pool, &old, HOUR).await.unwrap(), Hold::Lost);
+        assert_eq!(
+            heartbeat(&pool, &old, HOUR, 0.9, "x", None, &m)
+                .await
+                .unwrap(),
+            Hold::Lost
+        );
+        assert!(!log_held(&pool, &old, "stale").await.unwrap());
+        assert!(!set_resume(&pool, &old, "cd34").await.unwrap());
+        assert!(
+            !finish(&pool, &old, JobState::Succeeded, None, &m)
+                .await
+                .unwrap()
+        );
+        assert_eq!(
+            add_artifact(&pool, Some(&old), "checkpoint", "/x", None, "stale")
+                .await
+                .unwrap(),
+            None
+        );
+        let e = summary("/x", vec![1.0, 2.0]);
+        assert_eq!(
+            add_evaluation(&pool, Some(&old), "stale", None, &e)
+                .await
+                .unwrap(),
+            None
+        );
+        assert!(artifacts(&pool).await.unwrap().is_empty());
+        // The new attempt's writes are kept.
+        let new = second.fence();
+        assert!(
+            add_artifact(&pool, Some(&new), "checkpoint", "/y", None, "ok")
+                .await
+                .unwrap()
+                .is_some()
+        );
+        assert!(
+            add_evaluation(&pool, Some(&new), "ok", None, &e)
+                .await
+                .unwrap()
+                .is_some()
+        );
+        assert!(
+            add_artifact(&pool, None, "checkpoint", "/z", None, "upload")
+                .await
+                .unwrap()
+                .is_some()
+        );
+        let j = get(&pool, id).await.unwrap().unwrap();
+        assert_eq!(
+            (j.state, j.progress, j.resume_object.as_deref()),
+            (JobState::Running, 0.0, Some("ab12"))
+        );
+        let lines: Vec<String> = logs(&pool, id, 0)
+            .await
+            .unwrap()
+            .into_iter()
+            .map(|l| l.line)
+            .collect();
+        assert_eq!(lines.len(), 2, "{lines:?}");
+        assert_eq!(lines[0], "epoch 1");
+        assert!(
+            lines[1].starts_with("attempt 2 of 3, by b: the lease of attempt 1 expired"),
+            "{lines:?}"
+        );
+        assert!(
+            finish(&pool, &new, JobState::Succeeded, None, &m)
+                .await
+                .unwrap()
+        );
+    }
+
+    #[tokio::test]
+    async fn a_job_expired_on_its_last_attempt_fails_and_a_cancelled_one_ends_cancelled() {
+        let pool = memory_pool().await;
+        let id = create(&pool, "k", &json!({})).await.unwrap();
+        for n in 1..=3 {
+            expire_leases().await;
+            let j = claim(&pool, &format!("w{n}"), MS).await.unwrap().unwrap();
+            assert_eq!((j.id, j.attempt), (id, n));
+        }
+        expire_leases().await;
+        assert!(claim(&pool, "w4", HOUR).await.unwrap().is_none());
+        let j = get(&pool, id).await.unwrap().unwrap();
         assert_eq!(j.state, JobState::Failed);
-        assert!(j.error.unwrap().contains("here:999999999:0:0"));
-        assert_eq!(
-            get(&pool, elsewhere).await.unwrap().unwrap().state,
-            JobState::Running
+        assert!(
+            j.error
+                .as_deref()
+                .unwrap()
+                .starts_with("interrupted: the worker of each of its 3 attempts"),
+            "{:?}",
+            j.error
         );
-        // No heartbeat within the limit: gone too.
+        // A cancel asked of a job whose worker is gone ends it when the lease expires.
+        let c = create(&pool, "k", &json!({})).await.unwrap();
+        claim(&pool, "w", MS).await.unwrap().unwrap();
+        cancel(&pool, c).await.unwrap();
+        expire_leases().await;
+        assert_eq!(expire(&pool).await.unwrap(), vec![c]);
+        let j = get(&pool, c).await.unwrap().unwrap();
+        assert_eq!(j.state, JobState::Cancelled);
+        // A live lease is left alone.
+        let live = create(&pool, "k", &json!({})).await.unwrap();
+        claim(&pool, "w", HOUR).await.unwrap().unwrap();
+        assert!(expire(&pool).await.unwrap().is_empty());
         assert_eq!(
-            fail_orphans(&pool, "here", -1).await.unwrap(),
-            vec![elsewhere]
+            get(&pool, live).await.unwrap().unwrap().state,
+            JobState::Running
         );
     }
 

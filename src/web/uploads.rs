@@ -247,7 +247,11 @@ async fn keep(
         place(&dest).map_err(ApiError::internal)?;
         let path = dest.display().to_string();
         match db::add_artifact(&pool, None, kind, &path, Some(&env), &what).await {
-            Ok(id) => Ok(id),
+            // Not made by a job: nothing fences it, so it is always written.
+            Ok(Some(id)) => Ok(id),
+            Ok(None) => Err(ApiError::internal_message(
+                "the upload's artifact row was not written",
+            )),
             Err(e) => {
                 let _ = if dest.is_dir() {
                     std::fs::remove_dir_all(&dest)

@@ -555,12 +555,15 @@ pub struct WorkerArgs {
     pub jobs_in_process: bool,
     /// Run one job, already claimed by the worker that started this process, and exit (how a
     /// worker runs each job in its own process).
-    #[arg(long, hide = true)]
+    #[arg(long, hide = true, requires = "attempt")]
     pub job: Option<i64>,
+    /// With `--job`: the attempt its worker claimed (every write is fenced by it).
+    #[arg(long, hide = true)]
+    pub attempt: Option<i64>,
 }
 
-/// Runs jobs from the project's database until Ctrl-C / SIGTERM (a job running then is marked
-/// failed by the next sweep, as after a crash).
+/// Runs jobs from the project's database until Ctrl-C / SIGTERM (a job running then is
+/// claimed again once its lease expires, as after a crash).
 pub fn worker(a: WorkerArgs) -> anyhow::Result<()> {
     let file = a.project.file()?;
     let (data, database) = a.project.resolve(&file);
@@ -575,7 +578,7 @@ pub fn worker(a: WorkerArgs) -> anyhow::Result<()> {
         )
         .await?;
         if let Some(id) = a.job {
-            return pairlab::jobs::worker::run_one(b.store, b.objects, id)
+            return pairlab::jobs::worker::run_one(b.store, b.objects, id, a.attempt.unwrap_or(0))
                 .await
                 .map_err(anyhow::Error::msg);
         }
