@@ -210,6 +210,10 @@ impl Ctx {
             *s = json!([]);
         }
         if let Some(a) = s.as_array_mut() {
+            // An attempt that resumed may report again the point its last one reported.
+            if a.last().and_then(|p| p[0].as_f64()) == Some(x) {
+                a.pop();
+            }
             a.push(json!([x, y]));
         }
     }

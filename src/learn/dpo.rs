@@ -41,7 +41,9 @@ use std::ops::ControlFlow;
 use std::path::Path;
 
 use candle_core::{Device, Tensor};
-use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+use candle_nn::ParamsAdamW;
+
+use super::adamw::AdamW;
 
 use super::eval::{EvalConfig, EvalSummary, evaluate_net};
 use crate::data::prefs::LoadedPair;
@@ -50,6 +52,7 @@ use crate::policy::{Policy, PolicyError, gaussian_log_prob};
 use crate::rollout::RolloutError;
 use crate::sim::rng::NpRandom;
 
+pub mod resume;
 mod view;
 pub use view::DpoView;
 pub(crate) use view::serde_module as dpo_view_serde;
@@ -254,7 +257,7 @@ fn clip_grad_norm(
     Ok(grads)
 }
 
-#[derive(Clone, Debug, serde::Serialize)]
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
 pub struct DpoEpoch {
     pub epoch: usize,
     pub train_loss: f64,
@@ -278,6 +281,8 @@ pub enum DpoError {
     Pair { pair: String, problem: String },
     #[error("bad setting: {0}")]
     Setting(String),
+    #[error("{0}")]
+    Save(String),
     /// The callback asked to stop (a cancelled job).
     #[error("cancelled")]
     Cancelled,
@@ -675,8 +680,59 @@ pub fn train_dpo(
     pairs: &[LoadedPair],
     c: &DpoConfig,
     threads: Option<usize>,
+    on_epoch: impl FnMut(&DpoEpoch) -> ControlFlow<()>,
+) -> Result<(Policy, Vec<DpoEpoch>, usize), DpoError> {
+    let mut save = |_: &[u8]| Ok(());
+    let mut note = |_: String| {};
+    let r = Resumable {
+        from: None,
+        save: &mut save,
+        note: &mut note,
+    };
+    train_dpo_resumable(base_path, pairs, c, threads, r, on_epoch)
+}
+
+/// What makes a DPO run resumable: a state to go on from, and where each epoch's state goes.
+pub struct Resumable<'a> {
+    /// A state an earlier run of the same settings, pairs and base saved
+    /// ([`resume::DpoState`]); one of another run, or unreadable, is noted and not used.
+    pub from: Option<Vec<u8>>,
+    /// Gets the state after each epoch but the last; an error stops the run with it.
+    pub save: &'a mut dyn FnMut(&[u8]) -> Result<(), String>,
+    /// Told how the run starts when it was given a state: resumed after which epoch, or why not.
+    pub note: &'a mut dyn FnMut(String),
+}
+
+/// The run `c` on `prepared` names: its settings and, per pair, its id, tie and the reference
+/// log-likelihoods of both trajectories (which depend on the base's weights and on every
+/// observation and action), hashed.
+fn run_key(c: &DpoConfig, prepared: &[PreparedPair]) -> String {
+    use sha2::Digest;
+    let mut h = sha2::Sha256::new();
+    h.update(serde_json::to_string(c).unwrap_or_default().as_bytes());
+    for p in prepared {
+        h.update(p.id.as_bytes());
+        h.update([p.tie as u8, 0]);
+        for l in p.ref_logp {
+            h.update(l.to_bits().to_le_bytes());
+        }
+        h.update((p.chosen.len as u64).to_le_bytes());
+        h.update((p.rejected.len as u64).to_le_bytes());
+    }
+    hex::encode(h.finalize())
+}
+
+/// [`train_dpo`] that saves its state after each epoch and can go on from one: a run resumed
+/// after epoch k ends exactly (bit for bit) as the same run never stopped.
+pub fn train_dpo_resumable(
+    base_path: &Path,
+    pairs: &[LoadedPair],
+    c: &DpoConfig,
+    threads: Option<usize>,
+    resumable: Resumable<'_>,
     mut on_epoch: impl FnMut(&DpoEpoch) -> ControlFlow<()>,
 ) -> Result<(Policy, Vec<DpoEpoch>, usize), DpoError> {
+    let Resumable { from, save, note } = resumable;
     c.validate().map_err(|e| DpoError::Setting(e.0))?;
     let base = Policy::load(base_path)?;
     // The trained network, a second copy of the base.
@@ -743,7 +799,33 @@ pub fn train_dpo(
     )?;
     let mut history: Vec<DpoEpoch> = Vec::new();
     let mut best: Option<(f64, usize, Vec<Tensor>)> = None;
-    for epoch in 0..=c.epochs {
+    let key = run_key(c, &prepared);
+    let mut first = 0;
+    if let Some(bytes) = from {
+        match resume::DpoState::from_bytes(&bytes, &key) {
+            Ok(st) if st.epoch < c.epochs && st.net.len() == net.vars().len() => {
+                for (v, t) in net.vars().iter().zip(&st.net) {
+                    v.set(t)?;
+                }
+                opt.restore(&st.opt)?;
+                rng = NpRandom::from_words(st.rng);
+                train_idx = st.train_idx;
+                history = st.history;
+                best = Some((st.best_score, st.best_epoch, st.best));
+                first = st.epoch + 1;
+                note(format!(
+                    "resuming after epoch {} of {} from the saved state",
+                    st.epoch, c.epochs
+                ));
+            }
+            Ok(st) => note(format!(
+                "the saved state (after epoch {} of {}) does not fit this run; starting over",
+                st.epoch, c.epochs
+            )),
+            Err(e) => note(format!("the saved state is not used ({e}); starting over")),
+        }
+    }
+    for epoch in first..=c.epochs {
         let train_loss = if epoch == 0 {
             measure(&net, &base_log_std, &prepared, &train_idx, c, dims)?.0
         } else {
@@ -808,6 +890,28 @@ pub fn train_dpo(
         history.push(stats);
         if go_on.is_break() {
             return Err(DpoError::Cancelled);
+        }
+        if epoch < c.epochs {
+            let (best_score, best_epoch, best_w) = best.as_ref().expect("set above");
+            let st = resume::DpoState {
+                key: key.clone(),
+                epoch,
+                rng: rng.to_words(),
+                train_idx: train_idx.clone(),
+                history: history.clone(),
+                best_score: *best_score,
+                best_epoch: *best_epoch,
+                best: best_w.clone(),
+                net: net
+                    .vars()
+                    .iter()
+                    .map(|v| v.as_tensor().copy())
+                    .collect::<Result<Vec<_>, _>>()?,
+                opt: opt.state()?,
+            };
+            st.to_bytes().and_then(|b| save(&b)).map_err(|e| {
+                DpoError::Save(format!("saving the state after epoch {epoch}: {e}"))
+            })?;
         }
     }
     let (_, best_epoch, weights) = best.expect("at least epoch 0");
@@ -1322,6 +1426,96 @@ mod tests {
         let ls = |n: &GaussianMlp| n.log_std().to_vec1::<f32>().unwrap();
         assert_eq!(ls(&free), ls(&base));
         assert_ne!(ls(&run(0.0, true)), ls(&base));
+    }
+
+    #[test]
+    fn a_run_resumed_after_an_epoch_ends_bit_for_bit_as_one_never_stopped() {
+        let dir = tempfile::tempdir().unwrap();
+        let base = GaussianMlp::new(EnvSpec::new(EnvId::PusherV5), &[16], -0.5, 7).unwrap();
+        base.save(dir.path()).unwrap();
+        let pairs: Vec<LoadedPair> = (0..8)
+            .map(|k| LoadedPair {
+                pair_id: k.to_string(),
+                tie: k == 3,
+                chosen: traj_of(100 + k, 1.0, 20),
+                rejected: traj_of(200 + k, 1.0, 20),
+                segment: None,
+            })
+            .collect();
+        let c = DpoConfig {
+            beta: 0.1,
+            lr: 3e-3,
+            epochs: 4,
+            batch: 2,
+            val_frac: 0.25,
+            eval_episodes: 2,
+            ..summed()
+        };
+        let weights = |p: &Policy| -> Vec<Vec<u32>> {
+            p.vars()
+                .iter()
+                .map(|v| {
+                    v.as_tensor()
+                        .flatten_all()
+                        .unwrap()
+                        .to_vec1::<f32>()
+                        .unwrap()
+                        .into_iter()
+                        .map(f32::to_bits)
+                        .collect()
+                })
+                .collect()
+        };
+        let run = |c: &DpoConfig, from: Option<Vec<u8>>| {
+            let mut states = Vec::new();
+            let mut notes = Vec::new();
+            let mut save = |b: &[u8]| {
+                states.push(b.to_vec());
+                Ok(())
+            };
+            let mut note = |n: String| notes.push(n);
+            let r = Resumable {
+                from,
+                save: &mut save,
+                note: &mut note,
+            };
+            let mut seen = Vec::new();
+            let (net, history, best) =
+                train_dpo_resumable(dir.path(), &pairs, c, Some(1), r, |e| {
+                    seen.push(e.epoch);
+                    ControlFlow::Continue(())
+                })
+                .unwrap();
+            (net, history, best, states, notes, seen)
+        };
+        let (net, history, best, states, notes, seen) = run(&c, None);
+        assert!(notes.is_empty());
+        assert_eq!(seen, vec![0, 1, 2, 3, 4]);
+        assert_eq!(states.len(), 4, "a state after each epoch but the last");
+        let json = |h: &[DpoEpoch]| serde_json::to_string(h).unwrap();
+        for k in [0, 2] {
+            let (again, h, b, _, notes, seen) = run(&c, Some(states[k].clone()));
+            assert_eq!(
+                notes,
+                vec![format!(
+                    "resuming after epoch {k} of 4 from the saved state"
+                )]
+            );
+            assert_eq!(seen, ((k + 1)..=4).collect::<Vec<_>>());
+            assert_eq!(weights(&again), weights(&net), "resumed after epoch {k}");
+            assert_eq!((json(&h), b), (json(&history), best));
+        }
+        // A state of another run (another learning rate), or not a state at all, is not used.
+        let other = DpoConfig {
+            lr: 1e-3,
+            ..c.clone()
+        };
+        let (_, _, _, _, notes, seen) = run(&other, Some(states[1].clone()));
+        assert_eq!(seen, vec![0, 1, 2, 3, 4]);
+        assert!(notes[0].contains("another run"), "{notes:?}");
+        let (again, _, _, _, notes, _) = run(&c, Some(b"not a state".to_vec()));
+        assert!(notes[0].contains("not a safetensors file"), "{notes:?}");
+        assert_eq!(weights(&again), weights(&net));
     }
 
     #[test]

@@ -1,6 +1,7 @@
 //! Learning: behaviour cloning, DPO, PPO, SAC, evaluation, the paper's hyperparameter search
 //! and its active-learning pair selection.
 
+pub mod adamw;
 pub mod bc;
 pub mod dpo;
 pub mod eval;

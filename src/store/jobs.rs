@@ -564,7 +564,9 @@ fn bind_fence<'q, O>(
 }
 
 /// An artifact, of the attempt `job` when a job makes it. `None`: that attempt no longer
-/// holds its job, and nothing was written.
+/// holds its job, and nothing was written. A job's artifact of the same kind and path as one
+/// an earlier attempt of it listed is that one (its id; the description is the new one), so
+/// an attempt that goes over a step again lists nothing twice.
 pub async fn add_artifact(
     pool: &SqlitePool,
     job: Option<&Fence>,
@@ -573,6 +575,27 @@ pub async fn add_artifact(
     env_id: Option<&str>,
     description: &str,
 ) -> Result<Option<i64>, StoreError> {
+    if let Some(f) = job {
+        let q = format!(
+            "UPDATE artifacts SET description = ?6, env_id = ?7 \
+             WHERE job_id = ?1 AND kind = ?4 AND path = ?5 \
+             AND EXISTS (SELECT 1 FROM jobs WHERE {}) RETURNING id",
+            held(1)
+        );
+        let again: Option<i64> = sqlx::query_scalar(&q)
+            .bind(f.id)
+            .bind(&f.worker)
+            .bind(f.attempt)
+            .bind(kind)
+            .bind(path)
+            .bind(description)
+            .bind(env_id)
+            .fetch_optional(pool)
+            .await?;
+        if again.is_some() {
+            return Ok(again);
+        }
+    }
     let q = format!(
         "INSERT INTO artifacts (job_id, kind, path, env_id, description, created_at) \
          SELECT ?1, ?2, ?3, ?4, ?5, ?6 WHERE {} RETURNING id",
@@ -607,7 +630,9 @@ pub async fn artifact(pool: &SqlitePool, id: i64) -> Result<Option<Artifact>, St
     .await?)
 }
 
-/// An evaluation, of the attempt `job` when a job makes it (`None`: as [`add_artifact`]).
+/// An evaluation, of the attempt `job` when a job makes it (`None`: as [`add_artifact`]). A
+/// job's evaluation of the same name, checkpoint, seeds and episodes as one an earlier attempt
+/// of it recorded is that one (evaluations are deterministic): a results-table row once.
 pub async fn add_evaluation(
     pool: &SqlitePool,
     job: Option<&Fence>,
@@ -615,6 +640,26 @@ pub async fn add_evaluation(
     base: Option<&str>,
     e: &EvalSummary,
 ) -> Result<Option<i64>, StoreError> {
+    if let Some(f) = job {
+        let q = format!(
+            "SELECT id FROM evaluations WHERE job_id = ?1 AND name = ?4 AND checkpoint = ?5 \
+             AND seed = ?6 AND episodes = ?7 AND EXISTS (SELECT 1 FROM jobs WHERE {})",
+            held(1)
+        );
+        let again: Option<i64> = sqlx::query_scalar(&q)
+            .bind(f.id)
+            .bind(&f.worker)
+            .bind(f.attempt)
+            .bind(name)
+            .bind(&e.checkpoint)
+            .bind(e.seed as i64)
+            .bind(e.episodes as i64)
+            .fetch_optional(pool)
+            .await?;
+        if again.is_some() {
+            return Ok(again);
+        }
+    }
     let q = format!(
         "INSERT INTO evaluations (job_id, checkpoint, name, base_checkpoint, env_id, episodes, \
          seed, deterministic, mean_return, std_return, ci95, mean_length, created_at, returns) \
@@ -967,17 +1012,27 @@ mod tests {
         assert!(artifacts(&pool).await.unwrap().is_empty());
         // The new attempt's writes are kept.
         let new = second.fence();
-        assert!(
-            add_artifact(&pool, Some(&new), "checkpoint", "/y", None, "ok")
+        let art = add_artifact(&pool, Some(&new), "checkpoint", "/y", None, "ok")
+            .await
+            .unwrap();
+        assert!(art.is_some());
+        // The same artifact listed again (an attempt going over a step again) is the same row.
+        assert_eq!(
+            add_artifact(&pool, Some(&new), "checkpoint", "/y", None, "ok, again")
                 .await
-                .unwrap()
-                .is_some()
+                .unwrap(),
+            art
         );
-        assert!(
+        let ev = add_evaluation(&pool, Some(&new), "ok", None, &e)
+            .await
+            .unwrap();
+        assert!(ev.is_some());
+        assert_eq!(
             add_evaluation(&pool, Some(&new), "ok", None, &e)
                 .await
-                .unwrap()
-                .is_some()
+                .unwrap(),
+            ev,
+            "recorded once"
         );
         assert!(
             add_artifact(&pool, None, "checkpoint", "/z", None, "upload")

@@ -463,10 +463,16 @@ async fn dpo_from_stored_preferences_is_trained_evaluated_and_tabled() {
 }
 
 #[tokio::test(flavor = "multi_thread")]
-async fn cancel_stops_a_job_and_a_killed_server_leaves_no_job_running() {
+async fn cancel_stops_a_job_and_a_killed_servers_job_is_claimed_again() {
     let dir = tempfile::tempdir().unwrap();
     let data = project(dir.path());
-    let mut server = start(&data, &[]);
+    // Short leases, so the next server claims the killed one's job within seconds.
+    let leased = || {
+        let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_pairlab"));
+        c.env("PAIRLAB_JOB_LEASE_SECS", "3");
+        c
+    };
+    let mut server = start_command(leased(), &data, &[]);
     let b = server.base.clone();
     // One label and one artifact that must survive.
     let ann = Labeler::join(&b, &new_labeler(&b, "ann").await).await;
@@ -511,17 +517,32 @@ async fn cancel_stops_a_job_and_a_killed_server_leaves_no_job_running() {
     server.child.kill().unwrap();
     server.child.wait().unwrap();
     drop(server);
-    let server = start(&data, &[]);
+    let server = start_command(leased(), &data, &[]);
     let b = server.base.clone();
-    let v = wait_job(&b, long, 30).await;
-    assert_eq!(v["job"]["state"], "failed", "{v}");
+    // Its lease expires and the new server's worker claims it again (PPO keeps no resume
+    // state: attempt 2 starts over); the log says which attempt and why.
+    let t0 = std::time::Instant::now();
+    let v = loop {
+        let (_, v) = api_get(&b, &format!("/api/v1/jobs/{long}")).await;
+        if v["job"]["attempt"] == 2 {
+            break v;
+        }
+        assert_eq!(v["job"]["state"], "running", "{v}");
+        assert!(t0.elapsed().as_secs() < 60, "not claimed again: {v}");
+        tokio::time::sleep(std::time::Duration::from_millis(200)).await;
+    };
+    assert_eq!(v["job"]["state"], "running", "{v}");
     assert!(
-        v["job"]["error"]
+        v["logs"].as_array().unwrap().iter().any(|l| l["line"]
             .as_str()
             .unwrap()
-            .starts_with("interrupted"),
+            .starts_with("attempt 2 of 3, by ")),
         "{v}"
     );
+    let (s, v) = api_post(&b, &format!("/api/v1/jobs/{long}/cancel"), json!({})).await;
+    assert_eq!(s, 200, "{v}");
+    let v = wait_job(&b, long, 60).await;
+    assert_eq!(v["job"]["state"], "cancelled", "{v}");
     let (_, labels) = api_get(&b, "/api/v1/labels").await;
     assert_eq!(labels["items"].as_array().unwrap().len(), 1);
     let (_, arts) = api_get(&b, "/api/v1/artifacts").await;

@@ -14,6 +14,7 @@ mod hung_jobs;
 mod job_limits;
 mod jobs;
 mod learn;
+mod leases;
 mod loops;
 mod minari;
 mod models;

@@ -12,7 +12,7 @@ use crate::jobs::ctx::{
 };
 use crate::jobs::limits::{MAX_BATCH, MAX_EPISODES, MAX_EPOCHS, Machine, range};
 use crate::jobs::{Ctx, Job, JobEnd, JobError};
-use crate::learn::dpo::{DpoConfig, train_dpo};
+use crate::learn::dpo::{DpoConfig, Resumable, train_dpo_resumable};
 use crate::project::dataset::Sources;
 
 /// DPO on the stored preferences; every `DpoConfig` field is a parameter.
@@ -103,7 +103,38 @@ fn dpo(ctx: &Ctx, t: &TrainDpo) -> Result<(), JobEnd> {
         &t.dpo
     };
     let base = canonical(&t.base);
-    let r = train_dpo(Path::new(&base), &pairs, config, None, |e| {
+    // The state after each epoch goes to the object store; an attempt after a worker that
+    // stopped goes on from the last one (the same pairs: `labels_upto` pins them; otherwise
+    // labels that arrived since make it another run, which starts over).
+    let from = if ctx.attempt > 1 {
+        ctx.resume_state()
+    } else {
+        None
+    };
+    if ctx.attempt > 1 && from.is_none() {
+        ctx.log(format!(
+            "attempt {} of {}: no saved state, starting from the first epoch",
+            ctx.attempt, ctx.max_attempts
+        ));
+    }
+    let mut save = |b: &[u8]| {
+        ctx.save_resume(b).map_err(|e| match e {
+            JobEnd::Cancelled => "this attempt no longer holds the job".to_string(),
+            JobEnd::Failed(m) => m,
+        })
+    };
+    let mut note = |n: String| {
+        ctx.log(format!(
+            "attempt {} of {}: {n}",
+            ctx.attempt, ctx.max_attempts
+        ))
+    };
+    let resumable = Resumable {
+        from,
+        save: &mut save,
+        note: &mut note,
+    };
+    let r = train_dpo_resumable(Path::new(&base), &pairs, config, None, resumable, |e| {
         let x = e.epoch as f64;
         ctx.point("train_loss", x, e.train_loss);
         if let Some(v) = e.val_loss {
