@@ -404,17 +404,52 @@ pub struct Unrendered {
     pub segment_end: Option<i64>,
 }
 
-/// Pairs that want human labels but have no videos yet, oldest first.
-pub async fn unrendered(pool: &SqlitePool, limit: i64) -> Result<Vec<Unrendered>, StoreError> {
-    Ok(sqlx::query_as(
-        "SELECT p.id AS pair, ta.id AS traj_a, ta.object AS object_a, tb.id AS traj_b, \
-         tb.object AS object_b, p.segment_start, p.segment_end FROM pairs p \
-         JOIN trajectories ta ON ta.id = p.traj_a JOIN trajectories tb ON tb.id = p.traj_b \
-         WHERE p.ready = 0 AND p.wanted > 0 ORDER BY p.id LIMIT ?1",
-    )
-    .bind(limit)
-    .fetch_all(pool)
-    .await?)
+/// Claims for `by` (a render job's `job:attempt`), for at most `lease`, the `n` oldest pairs
+/// that want human labels, have no videos yet and that no other render claim holds: a claim
+/// holds while its job's attempt holds its own lease (and at most its `lease`), so one whose
+/// job's worker stopped ends with that job's lease. Render jobs on many workers thus split a
+/// backlog between them, and what a stopped one had claimed goes to the next.
+pub async fn claim_render(
+    pool: &SqlitePool,
+    by: &str,
+    n: usize,
+    lease: std::time::Duration,
+) -> Result<Vec<Unrendered>, StoreError> {
+    const NOW: &str = "CAST((julianday('now') - 2440587.5) * 86400000.0 AS INTEGER)";
+    super::retry_busy("claiming pairs to render", || async {
+        let mut tx = pool.begin_with("BEGIN IMMEDIATE").await?;
+        let ids: Vec<i64> = sqlx::query_scalar(&format!(
+            "UPDATE pairs SET render_by = ?1, render_until = {NOW} + ?2 WHERE id IN \
+             (SELECT id FROM pairs WHERE ready = 0 AND wanted > 0 \
+              AND (COALESCE(render_until, 0) < {NOW} OR NOT EXISTS (SELECT 1 FROM jobs j \
+                WHERE j.id || ':' || j.attempt = pairs.render_by AND j.state = 'running' \
+                AND j.lease_until >= {NOW})) \
+              ORDER BY id LIMIT ?3) RETURNING id"
+        ))
+        .bind(by)
+        .bind(lease.as_millis() as i64)
+        .bind(n as i64)
+        .fetch_all(&mut *tx)
+        .await?;
+        let mut got = Vec::with_capacity(ids.len());
+        for id in ids {
+            got.push(
+                sqlx::query_as(
+                    "SELECT p.id AS pair, ta.id AS traj_a, ta.object AS object_a, \
+                     tb.id AS traj_b, tb.object AS object_b, p.segment_start, p.segment_end \
+                     FROM pairs p JOIN trajectories ta ON ta.id = p.traj_a \
+                     JOIN trajectories tb ON tb.id = p.traj_b WHERE p.id = ?1",
+                )
+                .bind(id)
+                .fetch_one(&mut *tx)
+                .await?,
+            );
+        }
+        tx.commit().await?;
+        got.sort_by_key(|u: &Unrendered| u.pair);
+        Ok(got)
+    })
+    .await
 }
 
 /// Records rendered videos (trajectory, video object, poster object) and makes every pair
@@ -523,4 +558,111 @@ pub async fn replace_objects(
     }
     tx.commit().await?;
     Ok(n)
+}
+
+#[cfg(test)]
+mod tests {
+    use serde_json::json;
+
+    use super::*;
+    use crate::store::{jobs, memory_pool};
+
+    const HOUR: std::time::Duration = std::time::Duration::from_secs(3600);
+
+    /// `pairs` pairs that want a label and have no videos.
+    async fn unrendered_batch(pool: &SqlitePool, pairs: usize) -> AddedBatch {
+        let batch = NewBatch {
+            project_id: 1,
+            env_id: "Pusher-v5".into(),
+            policy: "test".into(),
+            policy_config: None,
+            temperature: None,
+            source: "unit test".into(),
+            wanted: 1,
+            trajectories: (0..2 * pairs)
+                .map(|i| NewTrajectory {
+                    object: format!("obj{i}"),
+                    seed: i as u64,
+                    policy_seed: None,
+                    temperature: None,
+                    steps: 10,
+                    episode_return: Some(i as f64),
+                    label_score: Some(i as f64),
+                    terminated: false,
+                    truncated: true,
+                    video: None,
+                })
+                .collect(),
+            pairs: (0..pairs)
+                .map(|i| NewPair {
+                    a: 2 * i,
+                    b: 2 * i + 1,
+                    seed: i as u64,
+                    gold: false,
+                    repeat: false,
+                    segment: None,
+                })
+                .collect(),
+            not_added: 0,
+        };
+        add_batch(pool, &batch).await.unwrap()
+    }
+
+    #[tokio::test]
+    async fn render_jobs_split_a_backlog_and_a_stopped_ones_pairs_go_to_the_next() {
+        let pool = memory_pool().await;
+        unrendered_batch(&pool, 3).await;
+        let mut held = Vec::new();
+        for w in ["a", "b"] {
+            jobs::create(&pool, "render_pairs", &json!({}))
+                .await
+                .unwrap();
+            held.push(jobs::claim(&pool, w, HOUR).await.unwrap().unwrap());
+        }
+        let by = |j: &jobs::JobRow| format!("{}:{}", j.id, j.attempt);
+        let pairs = |v: &[Unrendered]| v.iter().map(|u| u.pair).collect::<Vec<_>>();
+        let first = claim_render(&pool, &by(&held[0]), 2, HOUR).await.unwrap();
+        assert_eq!(first.len(), 2);
+        // The other job gets only what the first does not hold.
+        let second = claim_render(&pool, &by(&held[1]), 2, HOUR).await.unwrap();
+        assert_eq!(second.len(), 1);
+        assert!(!pairs(&first).contains(&second[0].pair));
+        assert!(
+            claim_render(&pool, &by(&held[1]), 2, HOUR)
+                .await
+                .unwrap()
+                .is_empty()
+        );
+        // The first job ends without rendering (its worker stopped, say): its claims end with
+        // its lease, and the other job takes them.
+        jobs::finish(
+            &pool,
+            &held[0].fence(),
+            jobs::JobState::Failed,
+            Some("x"),
+            &json!({}),
+        )
+        .await
+        .unwrap();
+        let again = claim_render(&pool, &by(&held[1]), 5, HOUR).await.unwrap();
+        assert_eq!(pairs(&again), pairs(&first));
+        // Rendered pairs are ready and never claimed again, even when their claim ends.
+        let videos: Vec<(i64, String, String)> = again
+            .iter()
+            .flat_map(|u| [u.traj_a, u.traj_b])
+            .map(|t| (t, format!("v{t}"), format!("p{t}")))
+            .collect();
+        assert_eq!(set_videos(&pool, &videos).await.unwrap(), 2);
+        jobs::finish(
+            &pool,
+            &held[1].fence(),
+            jobs::JobState::Failed,
+            Some("x"),
+            &json!({}),
+        )
+        .await
+        .unwrap();
+        let last = claim_render(&pool, "9:1", 5, HOUR).await.unwrap();
+        assert_eq!(pairs(&last), pairs(&second));
+    }
 }
