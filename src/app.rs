@@ -81,8 +81,8 @@ pub fn runner(in_process: bool, b: &Backends, database: &str) -> Result<Runner, 
 }
 
 /// Starts `slots` job workers on the backends (they run until the process ends).
-pub fn run_workers(b: &Backends, slots: usize, runner: Runner) {
-    worker::spawn(b.store.clone(), b.objects.clone(), slots, runner);
+pub fn run_workers(b: &Backends, slots: usize, runner: Runner, kinds: Option<Vec<&'static str>>) {
+    worker::spawn(b.store.clone(), b.objects.clone(), slots, runner, kinds);
 }
 
 /// The server, built and bound, not yet serving.
@@ -160,7 +160,7 @@ impl Application {
             objects: self.state.objects.clone(),
         };
         let runner = runner(c.jobs_in_process, &b, &c.database)?;
-        run_workers(&b, c.workers, runner);
+        run_workers(&b, c.workers, runner, None);
         crate::loops::supervisor::spawn(self.state.store.clone(), c.data.clone());
         let events = self.state.events.clone();
         events.spawn_watcher(self.state.store.clone(), std::time::Duration::from_secs(1));

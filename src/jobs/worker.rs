@@ -89,9 +89,42 @@ impl Runner {
     }
 }
 
+/// Parses `--kinds`: job kinds separated by commas, each by its name (`render_pairs`) or its
+/// short name (the name without `train_` or `_pairs`: `render`, `generate`, `dpo`, `bc`, ...).
+pub fn parse_kinds(s: &str) -> Result<Vec<&'static str>, String> {
+    let short = |k: &str| {
+        k.strip_prefix("train_")
+            .or_else(|| k.strip_suffix("_pairs"))
+            .unwrap_or(k)
+            .to_string()
+    };
+    let mut out: Vec<&'static str> = Vec::new();
+    for item in s.split(',').map(str::trim) {
+        let kind = super::kinds::KINDS
+            .iter()
+            .find(|k| **k == item || short(k) == item)
+            .ok_or_else(|| {
+                format!(
+                    "--kinds: no job kind {item:?} (the kinds: {})",
+                    super::kinds::KINDS.join(", ")
+                )
+            })?;
+        if !out.contains(kind) {
+            out.push(kind);
+        }
+    }
+    Ok(out)
+}
+
 /// Runs `n` worker loops until the process ends (and, with at least one, keeps rendering
-/// ahead of the labelers).
-pub fn spawn(store: Store, objects: Objects, n: usize, runner: Runner) {
+/// ahead of the labelers). `kinds`: the only kinds they claim (`None`: every kind).
+pub fn spawn(
+    store: Store,
+    objects: Objects,
+    n: usize,
+    runner: Runner,
+    kinds: Option<Vec<&'static str>>,
+) {
     let start = now_ms();
     let pid = std::process::id();
     {
@@ -118,14 +151,21 @@ pub fn spawn(store: Store, objects: Objects, n: usize, runner: Runner) {
             objects.clone(),
             worker,
             runner.clone(),
+            kinds.clone(),
         ));
     }
 }
 
-async fn worker_loop(store: Store, objects: Objects, worker: String, runner: Runner) {
+async fn worker_loop(
+    store: Store,
+    objects: Objects,
+    worker: String,
+    runner: Runner,
+    kinds: Option<Vec<&'static str>>,
+) {
     let lease = db::lease();
     loop {
-        let job = match db::claim(&store.write, &worker, lease).await {
+        let job = match db::claim_of(&store.write, &worker, lease, kinds.as_deref()).await {
             Ok(Some(j)) => j,
             Ok(None) => {
                 tokio::time::sleep(Duration::from_millis(500)).await;
@@ -544,5 +584,21 @@ async fn execute(store: &Store, objects: &Objects, job: db::JobRow, parent: Opti
             "the job's end was not recorded: this attempt no longer holds it"
         ),
         Err(e) => tracing::error!(job = id, "recording the end of the job: {e}"),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn kinds_are_read_by_name_or_short_name_and_an_unknown_one_is_named() {
+        assert_eq!(
+            parse_kinds("render, dpo,train_bc,render_pairs").unwrap(),
+            vec!["render_pairs", "train_dpo", "train_bc"]
+        );
+        assert_eq!(parse_kinds("generate").unwrap(), vec!["generate_pairs"]);
+        let e = parse_kinds("render,paint").unwrap_err();
+        assert!(e.contains("\"paint\"") && e.contains("render_pairs"), "{e}");
     }
 }

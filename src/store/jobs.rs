@@ -237,6 +237,18 @@ pub async fn claim(
     worker: &str,
     lease: std::time::Duration,
 ) -> Result<Option<JobRow>, StoreError> {
+    claim_of(pool, worker, lease, None).await
+}
+
+/// [`claim`] of a job of one of `kinds` only (`None`: any kind): a worker that runs only some
+/// kinds (`pairlab worker --kinds render`) leaves the others to the rest.
+pub async fn claim_of(
+    pool: &SqlitePool,
+    worker: &str,
+    lease: std::time::Duration,
+    kinds: Option<&[&str]>,
+) -> Result<Option<JobRow>, StoreError> {
+    let kinds = kinds.map(|k| serde_json::to_string(k).unwrap_or_default());
     super::retry_busy("claiming a job", || async {
         let mut tx = pool.begin_with("BEGIN IMMEDIATE").await?;
         expire_in(&mut tx).await?;
@@ -244,12 +256,15 @@ pub async fn claim(
             "UPDATE jobs SET state = 'running', worker = ?1, attempt = attempt + 1, \
              lease_until = {DB_NOW} + ?2, heartbeat_at = {DB_NOW}, \
              started_at = COALESCE(started_at, {DB_NOW}) \
-             WHERE id = (SELECT id FROM jobs WHERE state = 'queued' \
-               OR (state = 'running' AND COALESCE(lease_until, 0) < {DB_NOW}) ORDER BY id LIMIT 1) \
+             WHERE id = (SELECT id FROM jobs WHERE (state = 'queued' \
+               OR (state = 'running' AND COALESCE(lease_until, 0) < {DB_NOW})) \
+               AND (?3 IS NULL OR kind IN (SELECT value FROM json_each(?3))) \
+               ORDER BY id LIMIT 1) \
              RETURNING id, attempt, max_attempts"
         ))
         .bind(worker)
         .bind(lease.as_millis() as i64)
+        .bind(kinds.as_deref())
         .fetch_optional(&mut *tx)
         .await?;
         if let Some((id, attempt, max)) = &got
@@ -1062,6 +1077,25 @@ mod tests {
                 .await
                 .unwrap()
         );
+    }
+
+    #[tokio::test]
+    async fn a_worker_of_some_kinds_claims_only_those() {
+        let pool = memory_pool().await;
+        let dpo = create(&pool, "train_dpo", &json!({})).await.unwrap();
+        let render = create(&pool, "render_pairs", &json!({})).await.unwrap();
+        let r = claim_of(&pool, "r", HOUR, Some(&["render_pairs"][..]))
+            .await
+            .unwrap()
+            .unwrap();
+        assert_eq!(r.id, render);
+        assert!(
+            claim_of(&pool, "r", HOUR, Some(&["render_pairs"][..]))
+                .await
+                .unwrap()
+                .is_none()
+        );
+        assert_eq!(claim(&pool, "any", HOUR).await.unwrap().unwrap().id, dpo);
     }
 
     #[tokio::test]

@@ -20,12 +20,13 @@ impl Drop for Worker {
     }
 }
 
-/// A `pairlab worker` process on `data` with one slot and a 3 s lease.
-fn worker(data: &std::path::Path) -> Worker {
+/// A `pairlab worker` process on `data` with one slot and a 3 s lease (and `extra` flags).
+fn worker(data: &std::path::Path, extra: &[&str]) -> Worker {
     Worker(
         Command::new(env!("CARGO_BIN_EXE_pairlab"))
-            .args(["worker", "--workers", "1", "--data"])
+            .args(["worker", "--slots", "1", "--data"])
             .arg(data)
+            .args(extra)
             .env("PAIRLAB_JOB_LEASE_SECS", "3")
             .stdout(Stdio::null())
             .stderr(Stdio::inherit())
@@ -60,7 +61,7 @@ async fn a_dpo_job_whose_worker_is_killed_resumes_on_another_from_its_last_epoch
 
     // Worker A takes it; it is killed (with its job's process, as when its host dies) once a
     // few epochs are done.
-    let a = worker(&data);
+    let a = worker(&data, &[]);
     let t0 = Instant::now();
     let v = loop {
         let (_, v) = api_get(&b, &format!("/api/v1/jobs/{id}")).await;
@@ -88,7 +89,16 @@ async fn a_dpo_job_whose_worker_is_killed_resumes_on_another_from_its_last_epoch
     // worker B claims it with attempt 2.
     let (_, v) = api_get(&b, &format!("/api/v1/jobs/{id}")).await;
     assert_eq!(v["job"]["state"], "running", "{v}");
-    let bw = worker(&data);
+    // Worker B runs only DPO and rendering; an unknown kind is refused by name.
+    let o = Command::new(env!("CARGO_BIN_EXE_pairlab"))
+        .args(["worker", "--kinds", "render,paint", "--data"])
+        .arg(&data)
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(e.contains("no job kind \"paint\""), "{e}");
+    let bw = worker(&data, &["--kinds", "dpo,render"]);
     let v = wait_job(&b, id, 300).await;
     drop(bw);
     assert_eq!(v["job"]["state"], "succeeded", "{v}");

@@ -548,8 +548,12 @@ pub struct WorkerArgs {
     #[command(flatten)]
     pub project: Project,
     /// Jobs run at once.
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, visible_alias = "slots", default_value_t = 1)]
     pub workers: usize,
+    /// Claim only these job kinds, separated by commas: names (`render_pairs`) or short names
+    /// (`render`, `generate`, `dpo`, `bc`, `ppo`, `sac`, ...). Absent: every kind.
+    #[arg(long)]
+    pub kinds: Option<String>,
     /// Run jobs on threads of this process, not in supervised child processes.
     #[arg(long)]
     pub jobs_in_process: bool,
@@ -565,6 +569,12 @@ pub struct WorkerArgs {
 /// Runs jobs from the project's database until Ctrl-C / SIGTERM (a job running then is
 /// claimed again once its lease expires, as after a crash).
 pub fn worker(a: WorkerArgs) -> anyhow::Result<()> {
+    let kinds = a
+        .kinds
+        .as_deref()
+        .map(pairlab::jobs::worker::parse_kinds)
+        .transpose()
+        .map_err(anyhow::Error::msg)?;
     let file = a.project.file()?;
     let (data, database) = a.project.resolve(&file);
     let objects_url = a.project.objects(&file)?;
@@ -586,8 +596,16 @@ pub fn worker(a: WorkerArgs) -> anyhow::Result<()> {
             &b,
             a.workers,
             app::runner(a.jobs_in_process, &b, &database)?,
+            kinds.clone(),
         );
-        println!("worker: {} job slots on {database}", a.workers);
+        match &kinds {
+            Some(k) => println!(
+                "worker: {} job slots on {database}, kinds {}",
+                a.workers,
+                k.join(", ")
+            ),
+            None => println!("worker: {} job slots on {database}", a.workers),
+        }
         app::shutdown().await;
         anyhow::Ok(())
     })

@@ -27,6 +27,9 @@ macro_rules! kinds {
     ($($file:ident :: $kind:ident),* $(,)?) => {
         $(pub use $file::$kind;)*
 
+        /// Every kind's name ([`Job::KIND`]), in the list's order.
+        pub const KINDS: &[&str] = &[$(<$kind as Job>::KIND,)*];
+
         /// A job and its parameters, as the API takes them: `{"kind": ..., "params": {...}}`.
         #[derive(Clone, Debug, Serialize, Deserialize)]
         #[serde(tag = "kind", content = "params", rename_all = "snake_case")]
