@@ -157,3 +157,95 @@ async fn a_dpo_job_whose_worker_is_killed_resumes_on_another_from_its_last_epoch
             .exists()
     );
 }
+
+/// Sends `sig` to each of `pids`.
+fn signal(pids: &[i32], sig: libc::c_int) {
+    for &pid in pids {
+        // SAFETY: kill(2) with plain integers.
+        unsafe { libc::kill(pid, sig) };
+    }
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn a_worker_cut_off_past_its_lease_comes_back_fenced_out_and_writes_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = project(dir.path());
+    let base = small_base(dir.path());
+    let server = start(&data, &["--workers", "0"]);
+    let b = server.base.clone();
+    let id = launch(
+        &b,
+        "train_dpo",
+        json!({"base": base, "labels": "synthetic", "epochs": 40, "eval_episodes": 16,
+            "final_eval_episodes": 2, "lr": 1e-4}),
+    )
+    .await;
+    let a = worker(&data, &[]);
+    let t0 = Instant::now();
+    loop {
+        let (_, v) = api_get(&b, &format!("/api/v1/jobs/{id}")).await;
+        if lines(&v).iter().any(|l| l.starts_with("epoch 2:")) {
+            break;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(240), "{v}");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    // Worker A and its job's process stop (a host cut off), past the lease: B claims the job.
+    let child = job_processes(&data, id);
+    assert_eq!(child.len(), 1);
+    let frozen = [vec![a.0.id() as i32], child.clone()].concat();
+    signal(&frozen, libc::SIGSTOP);
+    let bw = worker(&data, &[]);
+    let t0 = Instant::now();
+    loop {
+        let (_, v) = api_get(&b, &format!("/api/v1/jobs/{id}")).await;
+        if v["job"]["attempt"] == 2 {
+            break;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(60), "{v}");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    // A comes back: its next write finds another attempt holding the job, and its job process
+    // stops without writing (no log line, no state, no end).
+    signal(&frozen, libc::SIGCONT);
+    let v = wait_job(&b, id, 300).await;
+    drop(bw);
+    assert_eq!(v["job"]["state"], "succeeded", "{v}");
+    assert_eq!(v["job"]["attempt"], 2, "{v}");
+    let log = lines(&v);
+    let claimed = log
+        .iter()
+        .position(|l| l.starts_with("attempt 2 of 3, by "))
+        .unwrap_or_else(|| panic!("{log:#?}"));
+    let epochs: Vec<usize> = log[claimed..]
+        .iter()
+        .filter_map(|l| l.strip_prefix("epoch ")?.split_once(':')?.0.parse().ok())
+        .collect();
+    let first = epochs[0];
+    assert_eq!(
+        epochs,
+        (first..=40).collect::<Vec<_>>(),
+        "only attempt 2 wrote after its claim: {log:#?}"
+    );
+    let xs: Vec<f64> = v["job"]["metrics"]["series"]["train_loss"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| p[0].as_f64().unwrap())
+        .collect();
+    assert_eq!(xs, (0..=40).map(f64::from).collect::<Vec<_>>());
+    // A's job process ended by itself, and A goes on as a worker.
+    let t0 = Instant::now();
+    while child.iter().any(|p| {
+        std::path::Path::new(&format!("/proc/{p}/cmdline")).exists()
+            && std::fs::read(format!("/proc/{p}/stat"))
+                .is_ok_and(|s| !String::from_utf8_lossy(&s).contains(") Z "))
+    }) {
+        assert!(
+            t0.elapsed() < Duration::from_secs(30),
+            "A's job process still runs"
+        );
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+    drop(a);
+}
