@@ -84,8 +84,8 @@ pub struct Ctx {
 }
 
 impl Ctx {
-    /// For the attempt of `job` that claimed it; an attempt after the first starts from the
-    /// curves and numbers the last one reported.
+    /// For the attempt of `job` that claimed it; an attempt that has a state to resume from
+    /// starts from the curves and numbers the last one reported (one that starts over, afresh).
     pub fn new(
         job: &db::JobRow,
         store: Store,
@@ -98,7 +98,7 @@ impl Ctx {
         let metrics = job
             .metrics
             .clone()
-            .filter(|m| job.attempt > 1 && m.is_object())
+            .filter(|m| job.attempt > 1 && job.resume_object.is_some() && m.is_object())
             .unwrap_or_else(|| json!({"series": {}, "curves": {}, "summary": {}}));
         Ctx {
             id,
@@ -210,8 +210,9 @@ impl Ctx {
             *s = json!([]);
         }
         if let Some(a) = s.as_array_mut() {
-            // An attempt that resumed may report again the point its last one reported.
-            if a.last().and_then(|p| p[0].as_f64()) == Some(x) {
+            // Every series goes up in x. An attempt that resumed may report again points its
+            // last one reported (or, starting over, from the first): they replace those.
+            while a.last().and_then(|p| p[0].as_f64()).is_some_and(|l| l >= x) {
                 a.pop();
             }
             a.push(json!([x, y]));
