@@ -20,6 +20,8 @@ demo: build
 ## Everything CI checks: formatting, lints, unit and integration tests (incl. Gymnasium replay).
 test: setup lint
 	$(CARGO) test --all-targets
+	# The store's unit tests again, on the test PostgreSQL server (tests/it/pg.rs).
+	PAIRLAB_TEST_STORE=postgres $(CARGO) test --lib store::
 
 lint: setup
 	$(CARGO) fmt --check

@@ -6,8 +6,8 @@
 //! flattened into the job, or a [`crate::learn::dpo::DpoView`] of it) or the job's `impl
 //! Default`. `/api/v1/jobs/defaults` and the admin form show [`defaults`].
 
+use crate::store::Pool;
 use serde_json::{Value, json};
-use sqlx::SqlitePool;
 
 use super::{JobError, JobSpec};
 use crate::store::StoreError;
@@ -71,7 +71,7 @@ impl JobSpec {
     }
 
     /// Queues the spec as a job row, every default filled in; returns its id.
-    pub async fn queue(&self, pool: &SqlitePool) -> Result<i64, StoreError> {
+    pub async fn queue(&self, pool: &Pool) -> Result<i64, StoreError> {
         let params = self
             .params()
             .map_err(|e| StoreError::Invalid(format!("job parameters: {e}")))?;

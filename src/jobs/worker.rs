@@ -60,8 +60,8 @@ pub enum Runner {
     /// On a blocking thread of this process (an abort or OOM kill in the job takes the
     /// process with it).
     InProcess,
-    /// In a child process, `exe worker --data DATA --database DATABASE [--objects URL] --job
-    /// ID --attempt N`, supervised:
+    /// In a child process, `exe worker --data DATA [--objects URL] --job ID --attempt N`
+    /// with the database URL in `PAIRLAB_DATABASE`, supervised:
     /// a job that aborts, panics or is killed (the OOM killer, a signal) fails with the reason
     /// and this process goes on serving.
     Child {
@@ -277,11 +277,12 @@ async fn supervise(
     let grace = env_secs("PAIRLAB_JOB_CANCEL_GRACE_SECS", CANCEL_GRACE);
     let id = fence.id;
     let mut cmd = tokio::process::Command::new(exe);
+    // The database URL goes in the environment, not the arguments: a PostgreSQL URL may
+    // carry a password, and every user of the host can read a process's arguments.
     cmd.arg("worker")
         .arg("--data")
         .arg(data)
-        .arg("--database")
-        .arg(database);
+        .env("PAIRLAB_DATABASE", database);
     if let Some(o) = objects {
         cmd.arg("--objects").arg(o);
     }

@@ -290,7 +290,7 @@ pub async fn update(store: &Store, id: i64, patch: Value) -> Result<LoopRow, Loo
 /// Usable human labels of a project with ids above `after` (and up to `upto`): how many, and
 /// the highest label id among all its live labels there (the next mark).
 pub async fn new_labels(
-    pool: &sqlx::SqlitePool,
+    pool: &crate::store::Pool,
     project: i64,
     after: i64,
     upto: Option<i64>,

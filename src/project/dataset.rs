@@ -84,7 +84,7 @@ fn human_item(l: &HumanLabel) -> Option<ExportItem> {
 
 /// The records `sel` picks, in label order (human first, then synthetic), without the
 /// excluded labels (unless `sel.include_excluded`), and what was excluded.
-pub async fn select(pool: &sqlx::SqlitePool, sel: &Selection) -> Result<Chosen, StoreError> {
+pub async fn select(pool: &crate::store::Pool, sel: &Selection) -> Result<Chosen, StoreError> {
     let mut items = Vec::new();
     let mut excluded = Excluded::default();
     if matches!(sel.sources, Sources::Human | Sources::Both) {

@@ -6,19 +6,16 @@
 //! while labelers keep the database busy, also from a second process (`pairlab labeler
 //! disable` beside the server).
 
+use crate::store::Pool;
 use serde::Serialize;
-use sqlx::SqlitePool;
 use subtle::ConstantTimeEq;
 
 use super::exclusions::DisabledLabels;
 use super::{StoreError, new_secret, now_ms, retry_busy, token_hash};
 
 /// What a token may do (`api_tokens.role`, TEXT with the serde spellings).
-#[derive(
-    Clone, Copy, Debug, PartialEq, Eq, Serialize, serde::Deserialize, sqlx::Type, utoipa::ToSchema,
-)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, serde::Deserialize, utoipa::ToSchema)]
 #[serde(rename_all = "lowercase")]
-#[sqlx(rename_all = "lowercase")]
 pub enum Role {
     /// Everything: the admin page, creating labelers and tokens, jobs.
     Admin,
@@ -44,7 +41,7 @@ impl Role {
 
 /// Records `token` (chosen by the caller, e.g. from PAIRLAB_ADMIN_TOKEN) unless it is known.
 pub async fn ensure_token(
-    pool: &SqlitePool,
+    pool: &Pool,
     name: &str,
     role: Role,
     token: &str,
@@ -53,7 +50,7 @@ pub async fn ensure_token(
 }
 
 async fn insert_token(
-    pool: &SqlitePool,
+    pool: &Pool,
     name: &str,
     role: Role,
     token: &str,
@@ -64,7 +61,7 @@ async fn insert_token(
     retry_busy("recording a token", move || async move {
         sqlx::query(
             "INSERT INTO api_tokens (name, role, token_hash, created_at, expires_at) \
-             VALUES (?1, ?2, ?3, ?4, ?5) \
+             VALUES ($1, $2, $3, $4, $5) \
              ON CONFLICT (token_hash) DO UPDATE SET revoked_at = NULL WHERE api_tokens.name = 'from config'",
         )
         .bind(name)
@@ -110,16 +107,13 @@ pub const CONFIG_TOKEN: &str = "from config";
 
 /// Revokes every `from config` token other than `current` (the one configured now, if any):
 /// an admin token given by flag lives only as long as the flag does. Returns how many.
-pub async fn retire_config_tokens(
-    pool: &SqlitePool,
-    current: Option<&str>,
-) -> Result<u64, StoreError> {
+pub async fn retire_config_tokens(pool: &Pool, current: Option<&str>) -> Result<u64, StoreError> {
     let keep = current.map(token_hash).unwrap_or_default();
     let keep = &keep;
     retry_busy("retiring --admin-token tokens", move || async move {
         Ok(sqlx::query(
-            "UPDATE api_tokens SET revoked_at = ?1 \
-             WHERE name = ?2 AND revoked_at IS NULL AND token_hash != ?3",
+            "UPDATE api_tokens SET revoked_at = $1 \
+             WHERE name = $2 AND revoked_at IS NULL AND token_hash != $3",
         )
         .bind(now_ms())
         .bind(CONFIG_TOKEN)
@@ -133,10 +127,10 @@ pub async fn retire_config_tokens(
 
 /// Revokes the live tokens named `name`; returns how many (0: none by that name).
 /// One statement: nothing read first.
-pub async fn revoke_token(pool: &SqlitePool, name: &str) -> Result<u64, StoreError> {
+pub async fn revoke_token(pool: &Pool, name: &str) -> Result<u64, StoreError> {
     retry_busy(&format!("revoking token {name:?}"), move || async move {
         Ok(sqlx::query(
-            "UPDATE api_tokens SET revoked_at = ?1 WHERE name = ?2 AND revoked_at IS NULL",
+            "UPDATE api_tokens SET revoked_at = $1 WHERE name = $2 AND revoked_at IS NULL",
         )
         .bind(now_ms())
         .bind(name)
@@ -158,7 +152,7 @@ pub struct TokenInfo {
     pub revoked_at: Option<i64>,
 }
 
-pub async fn tokens(pool: &SqlitePool) -> Result<Vec<TokenInfo>, StoreError> {
+pub async fn tokens(pool: &Pool) -> Result<Vec<TokenInfo>, StoreError> {
     Ok(sqlx::query_as(
         "SELECT id, name, role, created_at, expires_at, revoked_at FROM api_tokens ORDER BY id",
     )
@@ -169,7 +163,7 @@ pub async fn tokens(pool: &SqlitePool) -> Result<Vec<TokenInfo>, StoreError> {
 /// Makes a new token; returns it (the only time it exists outside the caller's hands).
 /// Makes a new token, valid for `ttl_ms` if given (else until revoked); returns it.
 pub async fn create_token(
-    pool: &SqlitePool,
+    pool: &Pool,
     name: &str,
     role: Role,
     ttl_ms: Option<i64>,
@@ -185,10 +179,10 @@ pub async fn create_token(
     Ok(token)
 }
 
-pub async fn count_tokens(pool: &SqlitePool, role: Role) -> Result<i64, StoreError> {
+pub async fn count_tokens(pool: &Pool, role: Role) -> Result<i64, StoreError> {
     Ok(sqlx::query_scalar(
-        "SELECT COUNT(*) FROM api_tokens WHERE role = ?1 AND revoked_at IS NULL \
-             AND (expires_at IS NULL OR expires_at > ?2)",
+        "SELECT COUNT(*) FROM api_tokens WHERE role = $1 AND revoked_at IS NULL \
+             AND (expires_at IS NULL OR expires_at > $2)",
     )
     .bind(role)
     .bind(now_ms())
@@ -204,14 +198,11 @@ struct TokenHit {
 }
 
 /// The role and name of a bearer token, if it is a live one (who made a change).
-pub async fn token_who(
-    pool: &SqlitePool,
-    token: &str,
-) -> Result<Option<(Role, String)>, StoreError> {
+pub async fn token_who(pool: &Pool, token: &str) -> Result<Option<(Role, String)>, StoreError> {
     let hash = token_hash(token);
     let row: Option<(Role, String, Vec<u8>)> = sqlx::query_as(
-        "SELECT role, name, token_hash FROM api_tokens WHERE token_hash = ?1 \
-         AND revoked_at IS NULL AND (expires_at IS NULL OR expires_at > ?2)",
+        "SELECT role, name, token_hash FROM api_tokens WHERE token_hash = $1 \
+         AND revoked_at IS NULL AND (expires_at IS NULL OR expires_at > $2)",
     )
     .bind(&hash)
     .bind(now_ms())
@@ -221,11 +212,11 @@ pub async fn token_who(
 }
 
 /// The role of a bearer token, if it is a live one.
-pub async fn token_role(pool: &SqlitePool, token: &str) -> Result<Option<Role>, StoreError> {
+pub async fn token_role(pool: &Pool, token: &str) -> Result<Option<Role>, StoreError> {
     let hash = token_hash(token);
     let row: Option<TokenHit> = sqlx::query_as(
-        "SELECT role, token_hash FROM api_tokens WHERE token_hash = ?1 AND revoked_at IS NULL \
-         AND (expires_at IS NULL OR expires_at > ?2)",
+        "SELECT role, token_hash FROM api_tokens WHERE token_hash = $1 AND revoked_at IS NULL \
+         AND (expires_at IS NULL OR expires_at > $2)",
     )
     .bind(&hash)
     .bind(now_ms())
@@ -239,10 +230,12 @@ pub struct Labeler {
     pub id: i64,
     pub name: String,
     pub created_at: i64,
+    #[sqlx(try_from = "crate::store::Flag")]
     pub disabled: bool,
     /// The project whose pairs they label.
     pub project_id: i64,
     /// Their labels are kept out of training (a live labeler exclusion, `store::exclusions`).
+    #[sqlx(try_from = "crate::store::Flag")]
     pub labels_excluded: bool,
 }
 
@@ -286,7 +279,7 @@ pub const SESSIONS_PER_LABELER: i64 = 10;
 
 /// Creates a labeler of project `project` (who is given only its pairs).
 pub async fn create_labeler(
-    pool: &SqlitePool,
+    pool: &Pool,
     name: &str,
     invite_ttl_ms: i64,
     project: i64,
@@ -300,7 +293,7 @@ pub async fn create_labeler(
     let id = retry_busy(&format!("creating labeler {name:?}"), move || async move {
         let id: Result<i64, sqlx::Error> = sqlx::query_scalar(
             "INSERT INTO labelers (name, invite_hash, created_at, invite_expires_at, project_id) \
-             VALUES (?1, ?2, ?3, ?4, ?5) RETURNING id",
+             VALUES ($1, $2, $3, $4, $5) RETURNING id",
         )
         .bind(name)
         .bind(hash)
@@ -330,7 +323,7 @@ pub async fn create_labeler(
     })
 }
 
-pub async fn labelers(pool: &SqlitePool) -> Result<Vec<Labeler>, StoreError> {
+pub async fn labelers(pool: &Pool) -> Result<Vec<Labeler>, StoreError> {
     Ok(sqlx::query_as(
         "SELECT id, name, created_at, disabled_at IS NOT NULL AS disabled, project_id, \
          EXISTS (SELECT 1 FROM exclusions e WHERE e.labeler_id = labelers.id \
@@ -364,7 +357,7 @@ struct Invited {
 
 /// Opens a session for the invite's labeler; returns the cookie secret and the session.
 pub async fn open_session(
-    pool: &SqlitePool,
+    pool: &Pool,
     invite: &str,
     ttl_ms: i64,
 ) -> Result<Option<(String, Session)>, StoreError> {
@@ -378,16 +371,16 @@ pub async fn open_session(
 /// `IMMEDIATE` transaction, so a labeler disabled meanwhile (by another process) never gets a
 /// session after the disable committed.
 async fn open_session_once(
-    pool: &SqlitePool,
+    pool: &Pool,
     invite: &str,
     ttl_ms: i64,
 ) -> Result<Option<(String, Session)>, StoreError> {
     let hash = token_hash(invite);
-    let mut tx = pool.begin_with("BEGIN IMMEDIATE").await?;
+    let mut tx = crate::store::begin_write(pool).await?;
     let row: Option<Invited> = sqlx::query_as(
-        "SELECT id, name, invite_hash, project_id FROM labelers WHERE invite_hash = ?1 \
+        "SELECT id, name, invite_hash, project_id FROM labelers WHERE invite_hash = $1 \
          AND disabled_at IS NULL \
-         AND (invite_expires_at IS NULL OR invite_expires_at > ?2)",
+         AND (invite_expires_at IS NULL OR invite_expires_at > $2)",
     )
     .bind(&hash)
     .bind(now_ms())
@@ -400,7 +393,7 @@ async fn open_session_once(
     let (secret, csrf, now) = (new_secret(), new_secret(), now_ms());
     sqlx::query(
         "INSERT INTO sessions (token_hash, labeler_id, csrf, created_at, expires_at) \
-         VALUES (?1, ?2, ?3, ?4, ?5)",
+         VALUES ($1, $2, $3, $4, $5)",
     )
     .bind(token_hash(&secret))
     .bind(r.id)
@@ -411,14 +404,14 @@ async fn open_session_once(
     .await?;
     // Expired sessions go, and a labeler keeps only their newest few: following an invite
     // link over and over cannot grow the table.
-    sqlx::query("DELETE FROM sessions WHERE expires_at <= ?1")
+    sqlx::query("DELETE FROM sessions WHERE expires_at <= $1")
         .bind(now)
         .execute(&mut *tx)
         .await?;
     sqlx::query(
-        "DELETE FROM sessions WHERE labeler_id = ?1 AND token_hash NOT IN \
-         (SELECT token_hash FROM sessions WHERE labeler_id = ?1 \
-          ORDER BY created_at DESC, rowid DESC LIMIT ?2)",
+        "DELETE FROM sessions WHERE labeler_id = $1 AND token_hash NOT IN \
+         (SELECT token_hash FROM sessions WHERE labeler_id = $1 \
+          ORDER BY created_at DESC, token_hash DESC LIMIT $2)",
     )
     .bind(r.id)
     .bind(SESSIONS_PER_LABELER)
@@ -443,7 +436,7 @@ async fn open_session_once(
 /// One `IMMEDIATE` transaction (the write lock before the read: a deferred one failed with
 /// `SQLITE_BUSY_SNAPSHOT` whenever a label was committed between its read and its write),
 /// retried while the database is busy ([`retry_busy`]).
-pub async fn disable_labeler(pool: &SqlitePool, name: &str) -> Result<bool, StoreError> {
+pub async fn disable_labeler(pool: &Pool, name: &str) -> Result<bool, StoreError> {
     disable_labeler_with(pool, name, DisabledLabels::Keep, "").await
 }
 
@@ -451,7 +444,7 @@ pub async fn disable_labeler(pool: &SqlitePool, name: &str) -> Result<bool, Stor
 /// labeler exclusion (by `by`, reason `disabled`) is written in the same transaction, unless
 /// one is live already.
 pub async fn disable_labeler_with(
-    pool: &SqlitePool,
+    pool: &Pool,
     name: &str,
     labels: DisabledLabels,
     by: &str,
@@ -463,23 +456,23 @@ pub async fn disable_labeler_with(
 }
 
 async fn disable_labeler_once(
-    pool: &SqlitePool,
+    pool: &Pool,
     name: &str,
     labels: DisabledLabels,
     by: &str,
 ) -> Result<bool, StoreError> {
-    let mut tx = pool.begin_with("BEGIN IMMEDIATE").await?;
-    let id: Option<i64> = sqlx::query_scalar("SELECT id FROM labelers WHERE name = ?1")
+    let mut tx = crate::store::begin_write(pool).await?;
+    let id: Option<i64> = sqlx::query_scalar("SELECT id FROM labelers WHERE name = $1")
         .bind(name)
         .fetch_optional(&mut *tx)
         .await?;
     let Some(id) = id else { return Ok(false) };
-    sqlx::query("UPDATE labelers SET disabled_at = ?1 WHERE id = ?2 AND disabled_at IS NULL")
+    sqlx::query("UPDATE labelers SET disabled_at = $1 WHERE id = $2 AND disabled_at IS NULL")
         .bind(now_ms())
         .bind(id)
         .execute(&mut *tx)
         .await?;
-    sqlx::query("DELETE FROM sessions WHERE labeler_id = ?1")
+    sqlx::query("DELETE FROM sessions WHERE labeler_id = $1")
         .bind(id)
         .execute(&mut *tx)
         .await?;
@@ -493,7 +486,7 @@ async fn disable_labeler_once(
 /// A new invite link for the labeler named `name` (the old one stops working), valid for
 /// `ttl_ms`; the labeler is enabled again. `None`: no such labeler.
 pub async fn new_invite(
-    pool: &SqlitePool,
+    pool: &Pool,
     name: &str,
     ttl_ms: i64,
 ) -> Result<Option<String>, StoreError> {
@@ -505,8 +498,8 @@ pub async fn new_invite(
         &format!("a new invite for labeler {name:?}"),
         move || async move {
             Ok(sqlx::query(
-                "UPDATE labelers SET invite_hash = ?1, invite_expires_at = ?2, disabled_at = NULL \
-             WHERE name = ?3",
+                "UPDATE labelers SET invite_hash = $1, invite_expires_at = $2, disabled_at = NULL \
+             WHERE name = $3",
             )
             .bind(hash)
             .bind(now_ms() + ttl_ms)
@@ -532,13 +525,13 @@ struct SessionHit {
 }
 
 /// The live session of a cookie secret.
-pub async fn session(pool: &SqlitePool, secret: &str) -> Result<Option<Session>, StoreError> {
+pub async fn session(pool: &Pool, secret: &str) -> Result<Option<Session>, StoreError> {
     let hash = token_hash(secret);
     let row: Option<SessionHit> = sqlx::query_as(
         "SELECT s.labeler_id, l.name, l.project_id, s.csrf, s.token_hash, s.expires_at \
          FROM sessions s \
          JOIN labelers l ON l.id = s.labeler_id \
-         WHERE s.token_hash = ?1 AND s.expires_at > ?2 AND l.disabled_at IS NULL",
+         WHERE s.token_hash = $1 AND s.expires_at > $2 AND l.disabled_at IS NULL",
     )
     .bind(&hash)
     .bind(now_ms())
@@ -582,3 +575,5 @@ mod name_tests {
         assert!(checked_name("a name", &"a".repeat(101)).is_err());
     }
 }
+
+crate::sql_text!(Role { Admin => "admin", Reader => "reader" });

@@ -1,7 +1,7 @@
 //! Policies, rollout batches, trajectories, pairs and synthetic labels: what there is to label.
 
+use crate::store::Pool;
 use serde::Serialize;
-use sqlx::SqlitePool;
 
 use super::labels::LeftIs;
 use super::{StoreError, now_ms};
@@ -64,11 +64,11 @@ pub struct AddedBatch {
 
 /// Records a batch, its trajectories, pairs (plus repeats) and their synthetic labels (the
 /// higher return wins) in one transaction: all of it or none.
-pub async fn add_batch(pool: &SqlitePool, b: &NewBatch) -> Result<AddedBatch, StoreError> {
+pub async fn add_batch(pool: &Pool, b: &NewBatch) -> Result<AddedBatch, StoreError> {
     let now = now_ms();
-    let mut tx = pool.begin_with("BEGIN IMMEDIATE").await?;
+    let mut tx = crate::store::begin_write(pool).await?;
     let project: Option<(String, Option<String>)> =
-        sqlx::query_as("SELECT name, env_id FROM projects WHERE id = ?1")
+        sqlx::query_as("SELECT name, env_id FROM projects WHERE id = $1")
             .bind(b.project_id)
             .fetch_optional(&mut *tx)
             .await?;
@@ -85,7 +85,7 @@ pub async fn add_batch(pool: &SqlitePool, b: &NewBatch) -> Result<AddedBatch, St
         Some(_) => {}
     }
     let policy_id: i64 = sqlx::query_scalar(
-        "INSERT INTO policies (name, env_id, config_json, created_at) VALUES (?1, ?2, ?3, ?4) \
+        "INSERT INTO policies (name, env_id, config_json, created_at) VALUES ($1, $2, $3, $4) \
          RETURNING id",
     )
     .bind(&b.policy)
@@ -96,7 +96,7 @@ pub async fn add_batch(pool: &SqlitePool, b: &NewBatch) -> Result<AddedBatch, St
     .await?;
     let batch: i64 = sqlx::query_scalar(
         "INSERT INTO batches (env_id, policy_id, policy, temperature, source, created_at, \
-         project_id) VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7) RETURNING id",
+         project_id) VALUES ($1, $2, $3, $4, $5, $6, $7) RETURNING id",
     )
     .bind(&b.env_id)
     .bind(policy_id)
@@ -114,7 +114,7 @@ pub async fn add_batch(pool: &SqlitePool, b: &NewBatch) -> Result<AddedBatch, St
             "INSERT INTO trajectories (batch_id, env_id, object, seed, policy_seed, temperature, \
              steps, episode_return, terminated, truncated, video, poster, created_at, \
              has_reward) \
-             VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14) RETURNING id",
+             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14) RETURNING id",
         )
         .bind(batch)
         .bind(&b.env_id)
@@ -124,8 +124,8 @@ pub async fn add_batch(pool: &SqlitePool, b: &NewBatch) -> Result<AddedBatch, St
         .bind(t.temperature)
         .bind(t.steps as i64)
         .bind(t.episode_return.unwrap_or(0.0))
-        .bind(t.terminated)
-        .bind(t.truncated)
+        .bind(super::flag(t.terminated))
+        .bind(super::flag(t.truncated))
         .bind(video)
         .bind(poster)
         .bind(now)
@@ -143,7 +143,7 @@ pub async fn add_batch(pool: &SqlitePool, b: &NewBatch) -> Result<AddedBatch, St
             sqlx::query_scalar::<_, i64>(
                 "INSERT INTO pairs (batch_id, traj_a, traj_b, seed, temperature, wanted, gold, \
                  repeat_of, ready, created_at, segment_start, segment_end) \
-                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12) RETURNING id",
+                 VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12) RETURNING id",
             )
             .bind(batch)
             .bind(traj_ids[a])
@@ -151,9 +151,9 @@ pub async fn add_batch(pool: &SqlitePool, b: &NewBatch) -> Result<AddedBatch, St
             .bind(p.seed as i64)
             .bind(b.temperature)
             .bind(b.wanted as i64)
-            .bind(p.gold)
+            .bind(super::flag(p.gold))
             .bind(repeat_of)
-            .bind(ready)
+            .bind(super::flag(ready))
             .bind(now)
             .bind(p.segment.map(|w| w[0] as i64))
             .bind(p.segment.map(|w| w[1] as i64))
@@ -181,7 +181,7 @@ pub async fn add_batch(pool: &SqlitePool, b: &NewBatch) -> Result<AddedBatch, St
         };
         sqlx::query(
             "INSERT INTO synthetic_labels (pair_id, chosen_traj, return_a, return_b, created_at) \
-             VALUES (?1, ?2, ?3, ?4, ?5)",
+             VALUES ($1, $2, $3, $4, $5)",
         )
         .bind(id)
         .bind(chosen)
@@ -195,7 +195,7 @@ pub async fn add_batch(pool: &SqlitePool, b: &NewBatch) -> Result<AddedBatch, St
             let rid = insert(p.b, p.a, Some(id)).fetch_one(&mut *tx).await?;
             sqlx::query(
                 "INSERT INTO synthetic_labels (pair_id, chosen_traj, return_a, return_b, \
-                 created_at) VALUES (?1, ?2, ?3, ?4, ?5)",
+                 created_at) VALUES ($1, $2, $3, $4, $5)",
             )
             .bind(rid)
             .bind(chosen)
@@ -229,7 +229,9 @@ pub struct TrajectoryRow {
     pub steps: i64,
     /// Absent for a trajectory without rewards (a registered model's).
     pub episode_return: Option<f64>,
+    #[sqlx(try_from = "crate::store::Flag")]
     pub terminated: bool,
+    #[sqlx(try_from = "crate::store::Flag")]
     pub truncated: bool,
     /// The video's object id, once rendered.
     pub video: Option<String>,
@@ -240,18 +242,18 @@ const TRAJ_COLS: &str = "id, batch_id, env_id, object, seed, policy_seed, temper
     CASE WHEN has_reward = 1 THEN episode_return END AS episode_return, terminated, truncated, \
     video, created_at";
 
-pub async fn trajectory(pool: &SqlitePool, id: i64) -> Result<Option<TrajectoryRow>, StoreError> {
-    let q = format!("SELECT {TRAJ_COLS} FROM trajectories WHERE id = ?1");
+pub async fn trajectory(pool: &Pool, id: i64) -> Result<Option<TrajectoryRow>, StoreError> {
+    let q = format!("SELECT {TRAJ_COLS} FROM trajectories WHERE id = $1");
     Ok(sqlx::query_as(&q).bind(id).fetch_optional(pool).await?)
 }
 
 /// Trajectories with id > `after`, in id order (keyset pagination).
 pub async fn trajectories(
-    pool: &SqlitePool,
+    pool: &Pool,
     after: i64,
     limit: i64,
 ) -> Result<Vec<TrajectoryRow>, StoreError> {
-    let q = format!("SELECT {TRAJ_COLS} FROM trajectories WHERE id > ?1 ORDER BY id LIMIT ?2");
+    let q = format!("SELECT {TRAJ_COLS} FROM trajectories WHERE id > $1 ORDER BY id LIMIT $2");
     Ok(sqlx::query_as(&q)
         .bind(after)
         .bind(limit)
@@ -269,8 +271,10 @@ pub struct PairRow {
     pub temperature: Option<f64>,
     pub wanted: i64,
     pub taken: i64,
+    #[sqlx(try_from = "crate::store::Flag")]
     pub gold: bool,
     pub repeat_of: Option<i64>,
+    #[sqlx(try_from = "crate::store::Flag")]
     pub ready: bool,
     pub labels: i64,
     pub return_a: Option<f64>,
@@ -310,43 +314,43 @@ const PAIR_SELECT: &str = "SELECT p.id, p.batch_id, p.traj_a, p.traj_b, p.seed, 
       GROUP BY COALESCE(l.chosen_traj, 0))) AS agreement \
     FROM pairs p LEFT JOIN synthetic_labels s ON s.pair_id = p.id";
 
-pub async fn pair(pool: &SqlitePool, id: i64) -> Result<Option<PairRow>, StoreError> {
-    let q = format!("{PAIR_SELECT} WHERE p.id = ?1");
+pub async fn pair(pool: &Pool, id: i64) -> Result<Option<PairRow>, StoreError> {
+    let q = format!("{PAIR_SELECT} WHERE p.id = $1");
     Ok(sqlx::query_as(&q).bind(id).fetch_optional(pool).await?)
 }
 
 /// Pairs with id > `after` that `f` keeps, in id order (keyset pagination).
 pub async fn pairs(
-    pool: &SqlitePool,
+    pool: &Pool,
     f: &PairFilter,
     after: i64,
     limit: i64,
 ) -> Result<Vec<PairRow>, StoreError> {
     let q = format!(
-        "{PAIR_SELECT} WHERE p.id > ?1 \
-         AND (?3 IS NULL OR p.batch_id IN (SELECT id FROM batches WHERE project_id = ?3)) \
-         AND (?4 IS NULL OR ?4 = EXISTS (SELECT 1 FROM labels l WHERE l.pair_id = p.id \
+        "{PAIR_SELECT} WHERE p.id > $1 \
+         AND ($3 IS NULL OR p.batch_id IN (SELECT id FROM batches WHERE project_id = $3)) \
+         AND ($4 IS NULL OR $4 = EXISTS (SELECT 1 FROM labels l WHERE l.pair_id = p.id \
                                          AND l.undone_at IS NULL)) \
-         AND (?5 IS NULL OR p.gold = ?5) \
-         ORDER BY p.id LIMIT ?2"
+         AND ($5 IS NULL OR p.gold = $5) \
+         ORDER BY p.id LIMIT $2"
     );
     Ok(sqlx::query_as(&q)
         .bind(after)
         .bind(limit)
         .bind(f.project)
         .bind(f.labeled)
-        .bind(f.gold)
+        .bind(f.gold.map(super::flag))
         .fetch_all(pool)
         .await?)
 }
 
 /// A rendered trajectory's (video, poster) objects.
 pub async fn trajectory_media(
-    pool: &SqlitePool,
+    pool: &Pool,
     id: i64,
 ) -> Result<Option<(String, String)>, StoreError> {
     let row: Option<(Option<String>, Option<String>)> =
-        sqlx::query_as("SELECT video, poster FROM trajectories WHERE id = ?1")
+        sqlx::query_as("SELECT video, poster FROM trajectories WHERE id = $1")
             .bind(id)
             .fetch_optional(pool)
             .await?;
@@ -365,7 +369,7 @@ struct AssignmentMedia {
 
 /// The media of one side of an assignment, if `labeler` holds it: (video, poster) objects.
 pub async fn assignment_media(
-    pool: &SqlitePool,
+    pool: &Pool,
     public_id: &str,
     labeler: i64,
     left: bool,
@@ -375,7 +379,7 @@ pub async fn assignment_media(
          tb.poster AS poster_b FROM assignments a \
          JOIN pairs p ON p.id = a.pair_id JOIN trajectories ta ON ta.id = p.traj_a \
          JOIN trajectories tb ON tb.id = p.traj_b \
-         WHERE a.public_id = ?1 AND a.labeler_id = ?2",
+         WHERE a.public_id = $1 AND a.labeler_id = $2",
     )
     .bind(public_id)
     .bind(labeler)
@@ -410,21 +414,22 @@ pub struct Unrendered {
 /// job's worker stopped ends with that job's lease. Render jobs on many workers thus split a
 /// backlog between them, and what a stopped one had claimed goes to the next.
 pub async fn claim_render(
-    pool: &SqlitePool,
+    pool: &Pool,
     by: &str,
     n: usize,
     lease: std::time::Duration,
 ) -> Result<Vec<Unrendered>, StoreError> {
-    const NOW: &str = "CAST((julianday('now') - 2440587.5) * 86400000.0 AS INTEGER)";
+    let backend = super::Backend::of(pool);
+    let (db_now, skip_locked) = (backend.now_sql(), backend.skip_locked());
     super::retry_busy("claiming pairs to render", || async {
-        let mut tx = pool.begin_with("BEGIN IMMEDIATE").await?;
+        let mut tx = pool.begin_with(backend.begin_queue()).await?;
         let ids: Vec<i64> = sqlx::query_scalar(&format!(
-            "UPDATE pairs SET render_by = ?1, render_until = {NOW} + ?2 WHERE id IN \
+            "UPDATE pairs SET render_by = $1, render_until = {db_now} + $2 WHERE id IN \
              (SELECT id FROM pairs WHERE ready = 0 AND wanted > 0 \
-              AND (COALESCE(render_until, 0) < {NOW} OR NOT EXISTS (SELECT 1 FROM jobs j \
+              AND (COALESCE(render_until, 0) < {db_now} OR NOT EXISTS (SELECT 1 FROM jobs j \
                 WHERE j.id || ':' || j.attempt = pairs.render_by AND j.state = 'running' \
-                AND j.lease_until >= {NOW})) \
-              ORDER BY id LIMIT ?3) RETURNING id"
+                AND j.lease_until >= {db_now})) \
+              ORDER BY id LIMIT $3{skip_locked}) RETURNING id"
         ))
         .bind(by)
         .bind(lease.as_millis() as i64)
@@ -438,7 +443,7 @@ pub async fn claim_render(
                     "SELECT p.id AS pair, ta.id AS traj_a, ta.object AS object_a, \
                      tb.id AS traj_b, tb.object AS object_b, p.segment_start, p.segment_end \
                      FROM pairs p JOIN trajectories ta ON ta.id = p.traj_a \
-                     JOIN trajectories tb ON tb.id = p.traj_b WHERE p.id = ?1",
+                     JOIN trajectories tb ON tb.id = p.traj_b WHERE p.id = $1",
                 )
                 .bind(id)
                 .fetch_one(&mut *tx)
@@ -455,13 +460,10 @@ pub async fn claim_render(
 /// Records rendered videos (trajectory, video object, poster object) and makes every pair
 /// whose two trajectories now have videos ready, in one transaction. Returns the pairs made
 /// ready.
-pub async fn set_videos(
-    pool: &SqlitePool,
-    videos: &[(i64, String, String)],
-) -> Result<u64, StoreError> {
-    let mut tx = pool.begin_with("BEGIN IMMEDIATE").await?;
+pub async fn set_videos(pool: &Pool, videos: &[(i64, String, String)]) -> Result<u64, StoreError> {
+    let mut tx = crate::store::begin_write(pool).await?;
     for (t, v, p) in videos {
-        sqlx::query("UPDATE trajectories SET video = ?2, poster = ?3 WHERE id = ?1")
+        sqlx::query("UPDATE trajectories SET video = $2, poster = $3 WHERE id = $1")
             .bind(t)
             .bind(v)
             .bind(p)
@@ -481,10 +483,10 @@ pub async fn set_videos(
 }
 
 /// Ready pairs of a project that still want labels (all its labelers together).
-pub async fn open_pairs(pool: &SqlitePool, project: i64) -> Result<i64, StoreError> {
+pub async fn open_pairs(pool: &Pool, project: i64) -> Result<i64, StoreError> {
     Ok(sqlx::query_scalar(
         "SELECT COUNT(*) FROM pairs WHERE ready = 1 AND taken < wanted \
-         AND batch_id IN (SELECT id FROM batches WHERE project_id = ?1)",
+         AND batch_id IN (SELECT id FROM batches WHERE project_id = $1)",
     )
     .bind(project)
     .fetch_one(pool)
@@ -499,10 +501,10 @@ pub struct DoneAndHeld {
 }
 
 /// [`DoneAndHeld`] of `labeler`: cheap (index-only).
-pub async fn done_and_held(pool: &SqlitePool, labeler: i64) -> Result<DoneAndHeld, StoreError> {
+pub async fn done_and_held(pool: &Pool, labeler: i64) -> Result<DoneAndHeld, StoreError> {
     Ok(sqlx::query_as(
-        "SELECT (SELECT COUNT(*) FROM labels WHERE labeler_id = ?1 AND undone_at IS NULL) AS done, \
-         (SELECT COUNT(*) FROM assignments WHERE labeler_id = ?1 AND state = 'open') AS held",
+        "SELECT (SELECT COUNT(*) FROM labels WHERE labeler_id = $1 AND undone_at IS NULL) AS done, \
+         (SELECT COUNT(*) FROM assignments WHERE labeler_id = $1 AND state = 'open') AS held",
     )
     .bind(labeler)
     .fetch_one(pool)
@@ -521,11 +523,11 @@ pub struct TouchedOpen {
 
 /// [`TouchedOpen`] of `labeler`. Reads the labeler's whole history, so callers may cache it
 /// for a moment.
-pub async fn touched_open(pool: &SqlitePool, labeler: i64) -> Result<TouchedOpen, StoreError> {
+pub async fn touched_open(pool: &Pool, labeler: i64) -> Result<TouchedOpen, StoreError> {
     Ok(sqlx::query_as(
         "SELECT COALESCE(SUM(p.ready = 1 AND p.taken < p.wanted), 0) AS open, COUNT(*) AS scanned \
          FROM assignments a JOIN pairs p ON p.id = a.pair_id \
-         WHERE a.labeler_id = ?1 AND a.state <> 'expired'",
+         WHERE a.labeler_id = $1 AND a.state <> 'expired'",
     )
     .bind(labeler)
     .fetch_one(pool)
@@ -533,7 +535,7 @@ pub async fn touched_open(pool: &SqlitePool, labeler: i64) -> Result<TouchedOpen
 }
 
 /// The distinct trajectory objects the catalog names, in first-use order.
-pub async fn trajectory_objects(pool: &SqlitePool) -> Result<Vec<String>, StoreError> {
+pub async fn trajectory_objects(pool: &Pool) -> Result<Vec<String>, StoreError> {
     Ok(
         sqlx::query_scalar("SELECT object FROM trajectories GROUP BY object ORDER BY MIN(id)")
             .fetch_all(pool)
@@ -542,14 +544,11 @@ pub async fn trajectory_objects(pool: &SqlitePool) -> Result<Vec<String>, StoreE
 }
 
 /// Points every trajectory row naming object `old` to `new` (one transaction for the list).
-pub async fn replace_objects(
-    pool: &SqlitePool,
-    pairs: &[(String, String)],
-) -> Result<u64, StoreError> {
-    let mut tx = pool.begin_with("BEGIN IMMEDIATE").await?;
+pub async fn replace_objects(pool: &Pool, pairs: &[(String, String)]) -> Result<u64, StoreError> {
+    let mut tx = crate::store::begin_write(pool).await?;
     let mut n = 0;
     for (old, new) in pairs {
-        n += sqlx::query("UPDATE trajectories SET object = ?2 WHERE object = ?1")
+        n += sqlx::query("UPDATE trajectories SET object = $2 WHERE object = $1")
             .bind(old)
             .bind(new)
             .execute(&mut *tx)
@@ -570,7 +569,7 @@ mod tests {
     const HOUR: std::time::Duration = std::time::Duration::from_secs(3600);
 
     /// `pairs` pairs that want a label and have no videos.
-    async fn unrendered_batch(pool: &SqlitePool, pairs: usize) -> AddedBatch {
+    async fn unrendered_batch(pool: &Pool, pairs: usize) -> AddedBatch {
         let batch = NewBatch {
             project_id: 1,
             env_id: "Pusher-v5".into(),

@@ -2,7 +2,7 @@
 //! the jobs that are live or just ended, the highest label id and the labels per project, the
 //! loops' and rounds' states.
 
-use sqlx::SqlitePool;
+use crate::store::Pool;
 
 use super::StoreError;
 use super::jobs::JobState;
@@ -19,10 +19,10 @@ pub struct JobNow {
 }
 
 /// The jobs queued or running, and those that ended at or after `since` (Unix ms).
-pub async fn jobs(pool: &SqlitePool, since: i64) -> Result<Vec<JobNow>, StoreError> {
+pub async fn jobs(pool: &Pool, since: i64) -> Result<Vec<JobNow>, StoreError> {
     Ok(sqlx::query_as(
         "SELECT id, kind, state, progress, stage FROM jobs \
-         WHERE state IN ('queued', 'running') OR finished_at >= ?1 ORDER BY id",
+         WHERE state IN ('queued', 'running') OR finished_at >= $1 ORDER BY id",
     )
     .bind(since)
     .fetch_all(pool)
@@ -30,7 +30,7 @@ pub async fn jobs(pool: &SqlitePool, since: i64) -> Result<Vec<JobNow>, StoreErr
 }
 
 /// The highest label id (0 with none): it moves with every answer.
-pub async fn label_mark(pool: &SqlitePool) -> Result<i64, StoreError> {
+pub async fn label_mark(pool: &Pool) -> Result<i64, StoreError> {
     Ok(
         sqlx::query_scalar("SELECT COALESCE(MAX(id), 0) FROM labels")
             .fetch_one(pool)
@@ -39,7 +39,7 @@ pub async fn label_mark(pool: &SqlitePool) -> Result<i64, StoreError> {
 }
 
 /// Live (not undone) labels per project id.
-pub async fn labels_per_project(pool: &SqlitePool) -> Result<Vec<(i64, i64)>, StoreError> {
+pub async fn labels_per_project(pool: &Pool) -> Result<Vec<(i64, i64)>, StoreError> {
     Ok(sqlx::query_as(
         "SELECT b.project_id, COUNT(*) FROM labels l JOIN pairs p ON p.id = l.pair_id \
          JOIN batches b ON b.id = p.batch_id WHERE l.undone_at IS NULL \
@@ -59,7 +59,7 @@ pub struct RoundNow {
     pub outcome: Option<Outcome>,
 }
 
-pub async fn rounds(pool: &SqlitePool) -> Result<Vec<RoundNow>, StoreError> {
+pub async fn rounds(pool: &Pool) -> Result<Vec<RoundNow>, StoreError> {
     Ok(
         sqlx::query_as("SELECT id, loop_id, round, stage, outcome FROM loop_rounds ORDER BY id")
             .fetch_all(pool)
@@ -67,7 +67,7 @@ pub async fn rounds(pool: &SqlitePool) -> Result<Vec<RoundNow>, StoreError> {
     )
 }
 
-pub async fn loops(pool: &SqlitePool) -> Result<Vec<(i64, LoopState)>, StoreError> {
+pub async fn loops(pool: &Pool) -> Result<Vec<(i64, LoopState)>, StoreError> {
     Ok(sqlx::query_as("SELECT id, state FROM loops ORDER BY id")
         .fetch_all(pool)
         .await?)

@@ -8,8 +8,9 @@
 
 use std::collections::HashSet;
 
+use crate::store::Pool;
 use serde::{Deserialize, Serialize};
-use sqlx::{Sqlite, SqlitePool, Transaction};
+use sqlx::Transaction;
 
 use super::{StoreError, now_ms, retry_busy};
 
@@ -109,7 +110,7 @@ fn checked_reason(reason: &str) -> Result<&str, ExclusionError> {
 /// The labeler (id, project) `target` concerns and, for a label, its id; refused when unknown,
 /// undone or (with `project`) of another project.
 async fn resolve(
-    tx: &mut Transaction<'_, Sqlite>,
+    tx: &mut Transaction<'_, crate::store::Db>,
     target: &Target,
     project: Option<&str>,
 ) -> Result<(Option<i64>, Option<i64>), ExclusionError> {
@@ -117,7 +118,7 @@ async fn resolve(
         Target::Labeler(name) => {
             let row: Option<(i64, String)> = sqlx::query_as(
                 "SELECT lb.id, p.name FROM labelers lb JOIN projects p ON p.id = lb.project_id \
-                 WHERE lb.name = ?1",
+                 WHERE lb.name = $1",
             )
             .bind(name)
             .fetch_optional(&mut **tx)
@@ -129,7 +130,7 @@ async fn resolve(
             let row: Option<(Option<i64>, String)> = sqlx::query_as(
                 "SELECT l.undone_at, p.name FROM labels l JOIN pairs pr ON pr.id = l.pair_id \
                  JOIN batches b ON b.id = pr.batch_id JOIN projects p ON p.id = b.project_id \
-                 WHERE l.id = ?1",
+                 WHERE l.id = $1",
             )
             .bind(id)
             .fetch_optional(&mut **tx)
@@ -153,13 +154,13 @@ async fn resolve(
 }
 
 async fn live_id(
-    tx: &mut Transaction<'_, Sqlite>,
+    tx: &mut Transaction<'_, crate::store::Db>,
     labeler: Option<i64>,
     label: Option<i64>,
 ) -> Result<Option<i64>, sqlx::Error> {
     sqlx::query_scalar(
         "SELECT id FROM exclusions WHERE included_at IS NULL \
-         AND (labeler_id = ?1 OR label_id = ?2)",
+         AND (labeler_id = $1 OR label_id = $2)",
     )
     .bind(labeler)
     .bind(label)
@@ -167,8 +168,11 @@ async fn live_id(
     .await
 }
 
-async fn by_id(tx: &mut Transaction<'_, Sqlite>, id: i64) -> Result<Exclusion, sqlx::Error> {
-    sqlx::query_as(&format!("{SELECT} WHERE e.id = ?1"))
+async fn by_id(
+    tx: &mut Transaction<'_, crate::store::Db>,
+    id: i64,
+) -> Result<Exclusion, sqlx::Error> {
+    sqlx::query_as(&format!("{SELECT} WHERE e.id = $1"))
         .bind(id)
         .fetch_one(&mut **tx)
         .await
@@ -177,7 +181,7 @@ async fn by_id(tx: &mut Transaction<'_, Sqlite>, id: i64) -> Result<Exclusion, s
 /// Inserts a live exclusion of labeler `labeler` unless one exists (what disabling with
 /// [`DisabledLabels::Exclude`] does, inside its own transaction); returns it.
 pub(super) async fn exclude_labeler_in(
-    tx: &mut Transaction<'_, Sqlite>,
+    tx: &mut Transaction<'_, crate::store::Db>,
     labeler: i64,
     reason: &str,
     by: &str,
@@ -187,7 +191,7 @@ pub(super) async fn exclude_labeler_in(
     }
     sqlx::query_scalar(
         "INSERT INTO exclusions (labeler_id, reason, excluded_by, excluded_at) \
-         VALUES (?1, ?2, ?3, ?4) RETURNING id",
+         VALUES ($1, $2, $3, $4) RETURNING id",
     )
     .bind(labeler)
     .bind(reason)
@@ -200,7 +204,7 @@ pub(super) async fn exclude_labeler_in(
 /// Excludes `target` from training, recording `by` and `reason`. With `project`, the target
 /// must be of that project. One `IMMEDIATE` transaction: every check before the write.
 pub async fn exclude(
-    pool: &SqlitePool,
+    pool: &Pool,
     target: &Target,
     project: Option<&str>,
     reason: &str,
@@ -208,7 +212,7 @@ pub async fn exclude(
 ) -> Result<Exclusion, ExclusionError> {
     let reason = checked_reason(reason)?;
     retry_busy(&format!("excluding {target}"), move || async move {
-        let mut tx = pool.begin_with("BEGIN IMMEDIATE").await?;
+        let mut tx = crate::store::begin_write(pool).await?;
         let (labeler, label) = match resolve(&mut tx, target, project).await {
             Ok(x) => x,
             Err(ExclusionError::Store(e)) => return Err(e),
@@ -219,7 +223,7 @@ pub async fn exclude(
         }
         let id: i64 = sqlx::query_scalar(
             "INSERT INTO exclusions (labeler_id, label_id, reason, excluded_by, excluded_at) \
-             VALUES (?1, ?2, ?3, ?4, ?5) RETURNING id",
+             VALUES ($1, $2, $3, $4, $5) RETURNING id",
         )
         .bind(labeler)
         .bind(label)
@@ -238,7 +242,7 @@ pub async fn exclude(
 /// Ends the live exclusion of `target` (its labels go back into training), recording `by` and
 /// `reason`; the row stays as history.
 pub async fn include(
-    pool: &SqlitePool,
+    pool: &Pool,
     target: &Target,
     project: Option<&str>,
     reason: &str,
@@ -246,7 +250,7 @@ pub async fn include(
 ) -> Result<Exclusion, ExclusionError> {
     let reason = checked_reason(reason)?;
     retry_busy(&format!("including {target} again"), move || async move {
-        let mut tx = pool.begin_with("BEGIN IMMEDIATE").await?;
+        let mut tx = crate::store::begin_write(pool).await?;
         let (labeler, label) = match resolve(&mut tx, target, project).await {
             Ok(x) => x,
             // An undone label may still hold an exclusion from before its undo.
@@ -258,8 +262,8 @@ pub async fn include(
             return Ok(Err(ExclusionError::NotExcluded(target.clone())));
         };
         sqlx::query(
-            "UPDATE exclusions SET included_by = ?1, included_at = ?2, include_reason = ?3 \
-             WHERE id = ?4",
+            "UPDATE exclusions SET included_by = $1, included_at = $2, include_reason = $3 \
+             WHERE id = $4",
         )
         .bind(by)
         .bind(now_ms())
@@ -284,12 +288,12 @@ fn label_of(t: &Target) -> Option<i64> {
 /// The exclusions, oldest first: only the live ones, or (`history`) all; of one project's
 /// labelers with `project`.
 pub async fn list(
-    pool: &SqlitePool,
+    pool: &Pool,
     history: bool,
     project: Option<i64>,
 ) -> Result<Vec<Exclusion>, StoreError> {
     Ok(sqlx::query_as(&format!(
-        "{SELECT} WHERE (?1 OR e.included_at IS NULL) AND (?2 IS NULL OR lb.project_id = ?2) \
+        "{SELECT} WHERE ($1 OR e.included_at IS NULL) AND ($2 IS NULL OR lb.project_id = $2) \
          ORDER BY e.id"
     ))
     .bind(history)
@@ -312,7 +316,7 @@ impl Live {
     }
 }
 
-pub async fn live(pool: &SqlitePool) -> Result<Live, StoreError> {
+pub async fn live(pool: &Pool) -> Result<Live, StoreError> {
     let rows: Vec<(Option<String>, Option<i64>)> = sqlx::query_as(
         "SELECT lb.name, e.label_id FROM exclusions e \
          LEFT JOIN labelers lb ON lb.id = e.labeler_id WHERE e.included_at IS NULL",
@@ -339,7 +343,7 @@ mod tests {
     use crate::store::labels::{self, Choice, RepeatGap};
 
     /// ann labels two pairs, bob one; returns the label ids (ann's two, bob's).
-    async fn labeled() -> (SqlitePool, Vec<i64>) {
+    async fn labeled() -> (Pool, Vec<i64>) {
         let mut f = fixture(3, 2, false).await;
         let mut c = f.pool.acquire().await.unwrap();
         let gap = RepeatGap::default();
@@ -366,7 +370,7 @@ mod tests {
         (f.pool, ids)
     }
 
-    async fn rows(pool: &SqlitePool) -> i64 {
+    async fn rows(pool: &Pool) -> i64 {
         sqlx::query_scalar("SELECT COUNT(*) FROM exclusions")
             .fetch_one(pool)
             .await
@@ -434,7 +438,7 @@ mod tests {
             exclude(&pool, &Target::Label(ids[0]), None, &long, "tok").await,
             Err(ExclusionError::ReasonTooLong(2001))
         ));
-        sqlx::query("UPDATE labels SET undone_at = 5 WHERE id = ?1")
+        sqlx::query("UPDATE labels SET undone_at = 5 WHERE id = $1")
             .bind(ids[0])
             .execute(&pool)
             .await

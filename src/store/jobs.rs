@@ -4,19 +4,16 @@
 //! [`crate::data::evaluation`], a leaf module below the store: the store never imports `learn`
 //! (which runs the evaluations), `jobs` or `web`.
 
+use crate::store::Pool;
 use serde::Serialize;
 use serde_json::Value;
-use sqlx::SqlitePool;
 
 use super::{StoreError, now_ms};
 use crate::data::evaluation::{EvalSummary, Paired, paired_returns};
 
 /// Where a job is (`jobs.state`, TEXT with these spellings, in the JSON too).
-#[derive(
-    Clone, Copy, Debug, PartialEq, Eq, Serialize, serde::Deserialize, sqlx::Type, utoipa::ToSchema,
-)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, serde::Deserialize, utoipa::ToSchema)]
 #[serde(rename_all = "lowercase")]
-#[sqlx(rename_all = "lowercase")]
 pub enum JobState {
     Queued,
     Running,
@@ -96,6 +93,7 @@ struct JobRecord {
     eta_s: Option<f64>,
     metrics_json: Option<String>,
     error: Option<String>,
+    #[sqlx(try_from = "crate::store::Flag")]
     cancel_requested: bool,
     worker: Option<String>,
     created_at: i64,
@@ -156,15 +154,11 @@ pub struct Fence {
     pub attempt: i64,
 }
 
-/// Now in ms since the epoch by the database's clock (SQLite's: the host of the database
-/// file), so leases never depend on the workers' clocks.
-const DB_NOW: &str = "CAST((julianday('now') - 2440587.5) * 86400000.0 AS INTEGER)";
-
-/// The fence, as a condition on `jobs` with the fence's three values at `?{a}`, `?{a+1}`,
-/// `?{a+2}`.
+/// The fence, as a condition on `jobs` with the fence's three values at `${a}`, `${a+1}`,
+/// `${a+2}`.
 fn held(a: usize) -> String {
     format!(
-        "id = ?{a} AND worker = ?{} AND attempt = ?{} AND state = 'running'",
+        "id = ${a} AND worker = ${} AND attempt = ${} AND state = 'running'",
         a + 1,
         a + 2
     )
@@ -184,19 +178,19 @@ pub fn lease() -> std::time::Duration {
 /// The default lease: fifteen missed heartbeats.
 pub const LEASE: std::time::Duration = std::time::Duration::from_secs(30);
 
-pub async fn create(pool: &SqlitePool, kind: &str, params: &Value) -> Result<i64, StoreError> {
+pub async fn create(pool: &Pool, kind: &str, params: &Value) -> Result<i64, StoreError> {
     let mut c = pool.acquire().await?;
     create_in(&mut c, kind, params).await
 }
 
 /// [`create`] inside a caller's transaction (a loop queues a job with its round's move).
 pub async fn create_in(
-    conn: &mut sqlx::SqliteConnection,
+    conn: &mut crate::store::Conn,
     kind: &str,
     params: &Value,
 ) -> Result<i64, StoreError> {
     Ok(sqlx::query_scalar(
-        "INSERT INTO jobs (kind, params_json, state, created_at) VALUES (?1, ?2, 'queued', ?3) \
+        "INSERT INTO jobs (kind, params_json, state, created_at) VALUES ($1, $2, 'queued', $3) \
          RETURNING id",
     )
     .bind(kind)
@@ -206,8 +200,8 @@ pub async fn create_in(
     .await?)
 }
 
-pub async fn get(pool: &SqlitePool, id: i64) -> Result<Option<JobRow>, StoreError> {
-    let q = format!("SELECT {JOB_COLS} FROM jobs WHERE id = ?1");
+pub async fn get(pool: &Pool, id: i64) -> Result<Option<JobRow>, StoreError> {
+    let q = format!("SELECT {JOB_COLS} FROM jobs WHERE id = $1");
     Ok(sqlx::query_as::<_, JobRecord>(&q)
         .bind(id)
         .fetch_optional(pool)
@@ -215,8 +209,8 @@ pub async fn get(pool: &SqlitePool, id: i64) -> Result<Option<JobRow>, StoreErro
         .map(JobRow::from))
 }
 
-pub async fn list(pool: &SqlitePool, limit: i64) -> Result<Vec<JobRow>, StoreError> {
-    let q = format!("SELECT {JOB_COLS} FROM jobs ORDER BY id DESC LIMIT ?1");
+pub async fn list(pool: &Pool, limit: i64) -> Result<Vec<JobRow>, StoreError> {
+    let q = format!("SELECT {JOB_COLS} FROM jobs ORDER BY id DESC LIMIT $1");
     Ok(sqlx::query_as::<_, JobRecord>(&q)
         .bind(limit)
         .fetch_all(pool)
@@ -233,7 +227,7 @@ pub async fn list(pool: &SqlitePool, limit: i64) -> Result<Vec<JobRow>, StoreErr
 /// its resume object, and its log says which attempt this is and why. First, expired jobs that
 /// cannot be claimed again end ([`expire_in`]).
 pub async fn claim(
-    pool: &SqlitePool,
+    pool: &Pool,
     worker: &str,
     lease: std::time::Duration,
 ) -> Result<Option<JobRow>, StoreError> {
@@ -243,23 +237,26 @@ pub async fn claim(
 /// [`claim`] of a job of one of `kinds` only (`None`: any kind): a worker that runs only some
 /// kinds (`pairlab worker --kinds render`) leaves the others to the rest.
 pub async fn claim_of(
-    pool: &SqlitePool,
+    pool: &Pool,
     worker: &str,
     lease: std::time::Duration,
     kinds: Option<&[&str]>,
 ) -> Result<Option<JobRow>, StoreError> {
+    let backend = super::Backend::of(pool);
+    let db_now = backend.now_sql();
+    let (in_kinds, skip_locked) = (backend.json_strings(3), backend.skip_locked());
     let kinds = kinds.map(|k| serde_json::to_string(k).unwrap_or_default());
     super::retry_busy("claiming a job", || async {
-        let mut tx = pool.begin_with("BEGIN IMMEDIATE").await?;
+        let mut tx = pool.begin_with(backend.begin_queue()).await?;
         expire_in(&mut tx).await?;
         let got: Option<(i64, i64, i64)> = sqlx::query_as(&format!(
-            "UPDATE jobs SET state = 'running', worker = ?1, attempt = attempt + 1, \
-             lease_until = {DB_NOW} + ?2, heartbeat_at = {DB_NOW}, \
-             started_at = COALESCE(started_at, {DB_NOW}) \
+            "UPDATE jobs SET state = 'running', worker = $1, attempt = attempt + 1, \
+             lease_until = {db_now} + $2, heartbeat_at = {db_now}, \
+             started_at = COALESCE(started_at, {db_now}) \
              WHERE id = (SELECT id FROM jobs WHERE (state = 'queued' \
-               OR (state = 'running' AND COALESCE(lease_until, 0) < {DB_NOW})) \
-               AND (?3 IS NULL OR kind IN (SELECT value FROM json_each(?3))) \
-               ORDER BY id LIMIT 1) \
+               OR (state = 'running' AND COALESCE(lease_until, 0) < {db_now})) \
+               AND ($3 IS NULL OR kind IN {in_kinds}) \
+               ORDER BY id LIMIT 1{skip_locked}) \
              RETURNING id, attempt, max_attempts"
         ))
         .bind(worker)
@@ -270,7 +267,7 @@ pub async fn claim_of(
         if let Some((id, attempt, max)) = &got
             && *attempt > 1
         {
-            sqlx::query("INSERT INTO job_logs (job_id, at, line) VALUES (?1, ?2, ?3)")
+            sqlx::query("INSERT INTO job_logs (job_id, at, line) VALUES ($1, $2, $3)")
                 .bind(id)
                 .bind(now_ms())
                 .bind(format!(
@@ -292,21 +289,22 @@ pub async fn claim_of(
 /// Ends, inside a caller's transaction, the running jobs whose lease expired and that will not
 /// be claimed again: a cancelled one as cancelled, one on its last attempt as failed, each with
 /// a log line. Returns their ids.
-pub async fn expire_in(conn: &mut sqlx::SqliteConnection) -> Result<Vec<i64>, StoreError> {
+pub async fn expire_in(conn: &mut crate::store::Conn) -> Result<Vec<i64>, StoreError> {
+    let db_now = super::Backend::of_conn(conn).now_sql();
     let ended: Vec<(i64, String)> = sqlx::query_as(&format!(
-        "UPDATE jobs SET finished_at = {DB_NOW}, \
+        "UPDATE jobs SET finished_at = {db_now}, \
          state = CASE WHEN cancel_requested = 1 THEN 'cancelled' ELSE 'failed' END, \
          error = CASE WHEN cancel_requested = 1 \
            THEN 'cancelled (its worker stopped before it could stop the job)' \
            ELSE 'interrupted: the worker of each of its ' || attempt || ' attempts stopped beating before the job finished (the lease expired)' END \
-         WHERE state = 'running' AND COALESCE(lease_until, 0) < {DB_NOW} \
+         WHERE state = 'running' AND COALESCE(lease_until, 0) < {db_now} \
            AND (cancel_requested = 1 OR attempt >= max_attempts) \
          RETURNING id, error"
     ))
     .fetch_all(&mut *conn)
     .await?;
     for (id, error) in &ended {
-        sqlx::query("INSERT INTO job_logs (job_id, at, line) VALUES (?1, ?2, ?3)")
+        sqlx::query("INSERT INTO job_logs (job_id, at, line) VALUES ($1, $2, $3)")
             .bind(id)
             .bind(now_ms())
             .bind(error)
@@ -317,9 +315,9 @@ pub async fn expire_in(conn: &mut sqlx::SqliteConnection) -> Result<Vec<i64>, St
 }
 
 /// [`expire_in`] in its own transaction (the worker pool's sweep).
-pub async fn expire(pool: &SqlitePool) -> Result<Vec<i64>, StoreError> {
+pub async fn expire(pool: &Pool) -> Result<Vec<i64>, StoreError> {
     super::retry_busy("ending expired jobs", || async {
-        let mut tx = pool.begin_with("BEGIN IMMEDIATE").await?;
+        let mut tx = crate::store::begin_write(pool).await?;
         let ids = expire_in(&mut tx).await?;
         tx.commit().await?;
         Ok(ids)
@@ -346,7 +344,7 @@ impl Hold {
 
 /// Progress of a running job, which extends its lease by `lease`.
 pub async fn heartbeat(
-    pool: &SqlitePool,
+    pool: &Pool,
     fence: &Fence,
     lease: std::time::Duration,
     progress: f64,
@@ -354,9 +352,10 @@ pub async fn heartbeat(
     eta_s: Option<f64>,
     metrics: &Value,
 ) -> Result<Hold, StoreError> {
-    let cancel: Option<bool> = sqlx::query_scalar(&format!(
-        "UPDATE jobs SET progress = ?4, stage = ?5, eta_s = ?6, metrics_json = ?7, \
-         heartbeat_at = {DB_NOW}, lease_until = {DB_NOW} + ?8 WHERE {} \
+    let db_now = super::Backend::of(pool).now_sql();
+    let cancel: Option<super::Flag> = sqlx::query_scalar(&format!(
+        "UPDATE jobs SET progress = $4, stage = $5, eta_s = $6, metrics_json = $7, \
+         heartbeat_at = {db_now}, lease_until = {db_now} + $8 WHERE {} \
          RETURNING cancel_requested",
         held(1)
     ))
@@ -370,7 +369,7 @@ pub async fn heartbeat(
     .bind(lease.as_millis() as i64)
     .fetch_optional(pool)
     .await?;
-    Ok(cancel.map_or(Hold::Lost, |cancel| Hold::Held { cancel }))
+    Ok(cancel.map_or(Hold::Lost, |c| Hold::Held { cancel: c.0 }))
 }
 
 /// What a job's supervisor watches while its process runs: the state, whether a cancel was
@@ -378,6 +377,7 @@ pub async fn heartbeat(
 #[derive(Clone, Debug, sqlx::FromRow)]
 pub struct Liveness {
     pub state: JobState,
+    #[sqlx(try_from = "crate::store::Flag")]
     pub cancel_requested: bool,
     pub heartbeat_at: Option<i64>,
     pub worker: Option<String>,
@@ -395,9 +395,9 @@ impl Liveness {
     }
 }
 
-pub async fn liveness(pool: &SqlitePool, id: i64) -> Result<Option<Liveness>, StoreError> {
+pub async fn liveness(pool: &Pool, id: i64) -> Result<Option<Liveness>, StoreError> {
     Ok(sqlx::query_as(
-        "SELECT state, cancel_requested, heartbeat_at, worker, attempt FROM jobs WHERE id = ?1",
+        "SELECT state, cancel_requested, heartbeat_at, worker, attempt FROM jobs WHERE id = $1",
     )
     .bind(id)
     .fetch_optional(pool)
@@ -406,12 +406,13 @@ pub async fn liveness(pool: &SqlitePool, id: i64) -> Result<Option<Liveness>, St
 
 /// A running job's worker is alive: extends its lease by `lease`.
 pub async fn beat(
-    pool: &SqlitePool,
+    pool: &Pool,
     fence: &Fence,
     lease: std::time::Duration,
 ) -> Result<Hold, StoreError> {
-    let cancel: Option<bool> = sqlx::query_scalar(&format!(
-        "UPDATE jobs SET heartbeat_at = {DB_NOW}, lease_until = {DB_NOW} + ?4 WHERE {} \
+    let db_now = super::Backend::of(pool).now_sql();
+    let cancel: Option<super::Flag> = sqlx::query_scalar(&format!(
+        "UPDATE jobs SET heartbeat_at = {db_now}, lease_until = {db_now} + $4 WHERE {} \
          RETURNING cancel_requested",
         held(1)
     ))
@@ -421,13 +422,13 @@ pub async fn beat(
     .bind(lease.as_millis() as i64)
     .fetch_optional(pool)
     .await?;
-    Ok(cancel.map_or(Hold::Lost, |cancel| Hold::Held { cancel }))
+    Ok(cancel.map_or(Hold::Lost, |c| Hold::Held { cancel: c.0 }))
 }
 
 /// A log line of the attempt `fence` (none once it lost the job). Returns whether it was kept.
-pub async fn log_held(pool: &SqlitePool, fence: &Fence, line: &str) -> Result<bool, StoreError> {
+pub async fn log_held(pool: &Pool, fence: &Fence, line: &str) -> Result<bool, StoreError> {
     let n = sqlx::query(&format!(
-        "INSERT INTO job_logs (job_id, at, line) SELECT ?1, ?4, ?5 \
+        "INSERT INTO job_logs (job_id, at, line) SELECT $1, $4, $5 \
          WHERE EXISTS (SELECT 1 FROM jobs WHERE {})",
         held(1)
     ))
@@ -444,13 +445,9 @@ pub async fn log_held(pool: &SqlitePool, fence: &Fence, line: &str) -> Result<bo
 
 /// Records `object` as what the attempt `fence` resumes from if it stops (its last saved
 /// state). Returns whether it still held the job.
-pub async fn set_resume(
-    pool: &SqlitePool,
-    fence: &Fence,
-    object: &str,
-) -> Result<bool, StoreError> {
+pub async fn set_resume(pool: &Pool, fence: &Fence, object: &str) -> Result<bool, StoreError> {
     let n = sqlx::query(&format!(
-        "UPDATE jobs SET resume_object = ?4 WHERE {}",
+        "UPDATE jobs SET resume_object = $4 WHERE {}",
         held(1)
     ))
     .bind(fence.id)
@@ -463,8 +460,8 @@ pub async fn set_resume(
     Ok(n > 0)
 }
 
-pub async fn log(pool: &SqlitePool, id: i64, line: &str) -> Result<(), StoreError> {
-    sqlx::query("INSERT INTO job_logs (job_id, at, line) VALUES (?1, ?2, ?3)")
+pub async fn log(pool: &Pool, id: i64, line: &str) -> Result<(), StoreError> {
+    sqlx::query("INSERT INTO job_logs (job_id, at, line) VALUES ($1, $2, $3)")
         .bind(id)
         .bind(now_ms())
         .bind(line)
@@ -480,9 +477,9 @@ pub struct LogLine {
     pub line: String,
 }
 
-pub async fn logs(pool: &SqlitePool, id: i64, after: i64) -> Result<Vec<LogLine>, StoreError> {
+pub async fn logs(pool: &Pool, id: i64, after: i64) -> Result<Vec<LogLine>, StoreError> {
     Ok(sqlx::query_as(
-        "SELECT id, at, line FROM job_logs WHERE job_id = ?1 AND id > ?2 ORDER BY id LIMIT 1000",
+        "SELECT id, at, line FROM job_logs WHERE job_id = $1 AND id > $2 ORDER BY id LIMIT 1000",
     )
     .bind(id)
     .bind(after)
@@ -493,16 +490,17 @@ pub async fn logs(pool: &SqlitePool, id: i64, after: i64) -> Result<Vec<LogLine>
 /// The final state of a job run by the attempt `fence` (`state`: one that
 /// [`JobState::is_final`]). Returns whether it still held the job (else nothing was written).
 pub async fn finish(
-    pool: &SqlitePool,
+    pool: &Pool,
     fence: &Fence,
     state: JobState,
     error: Option<&str>,
     metrics: &Value,
 ) -> Result<bool, StoreError> {
+    let db_now = super::Backend::of(pool).now_sql();
     debug_assert!(state.is_final(), "finish({}, {state})", fence.id);
     let n = sqlx::query(&format!(
-        "UPDATE jobs SET state = ?4, error = ?5, metrics_json = ?6, finished_at = {DB_NOW}, \
-         lease_until = NULL, progress = CASE WHEN ?4 = 'succeeded' THEN 1.0 ELSE progress END \
+        "UPDATE jobs SET state = $4, error = $5, metrics_json = $6, finished_at = {db_now}, \
+         lease_until = NULL, progress = CASE WHEN $4 = 'succeeded' THEN 1.0 ELSE progress END \
          WHERE {}",
         held(1)
     ))
@@ -519,17 +517,17 @@ pub async fn finish(
 }
 
 /// Cancels a queued job at once; asks a running one to stop. Returns the state after.
-pub async fn cancel(pool: &SqlitePool, id: i64) -> Result<Option<JobState>, StoreError> {
+pub async fn cancel(pool: &Pool, id: i64) -> Result<Option<JobState>, StoreError> {
     let now = now_ms();
-    let mut tx = pool.begin_with("BEGIN IMMEDIATE").await?;
-    let state: Option<JobState> = sqlx::query_scalar("SELECT state FROM jobs WHERE id = ?1")
+    let mut tx = crate::store::begin_write(pool).await?;
+    let state: Option<JobState> = sqlx::query_scalar("SELECT state FROM jobs WHERE id = $1")
         .bind(id)
         .fetch_optional(&mut *tx)
         .await?;
     match state {
         Some(JobState::Queued) => {
             sqlx::query(
-                "UPDATE jobs SET state = 'cancelled', finished_at = ?2, error = 'cancelled before it started' WHERE id = ?1",
+                "UPDATE jobs SET state = 'cancelled', finished_at = $2, error = 'cancelled before it started' WHERE id = $1",
             )
             .bind(id)
             .bind(now)
@@ -537,7 +535,7 @@ pub async fn cancel(pool: &SqlitePool, id: i64) -> Result<Option<JobState>, Stor
             .await?;
         }
         Some(JobState::Running) => {
-            sqlx::query("UPDATE jobs SET cancel_requested = 1 WHERE id = ?1")
+            sqlx::query("UPDATE jobs SET cancel_requested = 1 WHERE id = $1")
                 .bind(id)
                 .execute(&mut *tx)
                 .await?;
@@ -559,20 +557,20 @@ pub struct Artifact {
     pub created_at: i64,
 }
 
-/// The condition, at `?{a}`..`?{a+2}`, that a write by `job` (`None`: not by a job) is
+/// The condition, at `${a}`..`${a+2}`, that a write by `job` (`None`: not by a job) is
 /// kept: no fence, or the fence still holds its job.
 fn held_or_none(a: usize) -> String {
     format!(
-        "?{a} IS NULL OR EXISTS (SELECT 1 FROM jobs WHERE {})",
+        "${a} IS NULL OR EXISTS (SELECT 1 FROM jobs WHERE {})",
         held(a)
     )
 }
 
 /// Binds an optional fence's three values.
 fn bind_fence<'q, O>(
-    q: sqlx::query::QueryAs<'q, sqlx::Sqlite, O, sqlx::sqlite::SqliteArguments<'q>>,
+    q: sqlx::query::QueryAs<'q, crate::store::Db, O, sqlx::any::AnyArguments<'q>>,
     job: Option<&'q Fence>,
-) -> sqlx::query::QueryAs<'q, sqlx::Sqlite, O, sqlx::sqlite::SqliteArguments<'q>> {
+) -> sqlx::query::QueryAs<'q, crate::store::Db, O, sqlx::any::AnyArguments<'q>> {
     q.bind(job.map(|f| f.id))
         .bind(job.map(|f| f.worker.as_str()))
         .bind(job.map(|f| f.attempt))
@@ -583,7 +581,7 @@ fn bind_fence<'q, O>(
 /// an earlier attempt of it listed is that one (its id; the description is the new one), so
 /// an attempt that goes over a step again lists nothing twice.
 pub async fn add_artifact(
-    pool: &SqlitePool,
+    pool: &Pool,
     job: Option<&Fence>,
     kind: &str,
     path: &str,
@@ -592,8 +590,8 @@ pub async fn add_artifact(
 ) -> Result<Option<i64>, StoreError> {
     if let Some(f) = job {
         let q = format!(
-            "UPDATE artifacts SET description = ?6, env_id = ?7 \
-             WHERE job_id = ?1 AND kind = ?4 AND path = ?5 \
+            "UPDATE artifacts SET description = $6, env_id = $7 \
+             WHERE job_id = $1 AND kind = $4 AND path = $5 \
              AND EXISTS (SELECT 1 FROM jobs WHERE {}) RETURNING id",
             held(1)
         );
@@ -613,7 +611,7 @@ pub async fn add_artifact(
     }
     let q = format!(
         "INSERT INTO artifacts (job_id, kind, path, env_id, description, created_at) \
-         SELECT ?1, ?2, ?3, ?4, ?5, ?6 WHERE {} RETURNING id",
+         SELECT $1, $2, $3, $4, $5, $6 WHERE {} RETURNING id",
         held_or_none(7)
     );
     let q = sqlx::query_as::<_, (i64,)>(&q)
@@ -626,7 +624,7 @@ pub async fn add_artifact(
     Ok(bind_fence(q, job).fetch_optional(pool).await?.map(|r| r.0))
 }
 
-pub async fn artifacts(pool: &SqlitePool) -> Result<Vec<Artifact>, StoreError> {
+pub async fn artifacts(pool: &Pool) -> Result<Vec<Artifact>, StoreError> {
     Ok(sqlx::query_as(
         "SELECT id, job_id, kind, path, env_id, description, created_at FROM artifacts \
          ORDER BY id DESC",
@@ -635,10 +633,10 @@ pub async fn artifacts(pool: &SqlitePool) -> Result<Vec<Artifact>, StoreError> {
     .await?)
 }
 
-pub async fn artifact(pool: &SqlitePool, id: i64) -> Result<Option<Artifact>, StoreError> {
+pub async fn artifact(pool: &Pool, id: i64) -> Result<Option<Artifact>, StoreError> {
     Ok(sqlx::query_as(
         "SELECT id, job_id, kind, path, env_id, description, created_at FROM artifacts \
-         WHERE id = ?1",
+         WHERE id = $1",
     )
     .bind(id)
     .fetch_optional(pool)
@@ -649,7 +647,7 @@ pub async fn artifact(pool: &SqlitePool, id: i64) -> Result<Option<Artifact>, St
 /// job's evaluation of the same name, checkpoint, seeds and episodes as one an earlier attempt
 /// of it recorded is that one (evaluations are deterministic): a results-table row once.
 pub async fn add_evaluation(
-    pool: &SqlitePool,
+    pool: &Pool,
     job: Option<&Fence>,
     name: &str,
     base: Option<&str>,
@@ -657,8 +655,8 @@ pub async fn add_evaluation(
 ) -> Result<Option<i64>, StoreError> {
     if let Some(f) = job {
         let q = format!(
-            "SELECT id FROM evaluations WHERE job_id = ?1 AND name = ?4 AND checkpoint = ?5 \
-             AND seed = ?6 AND episodes = ?7 AND EXISTS (SELECT 1 FROM jobs WHERE {})",
+            "SELECT id FROM evaluations WHERE job_id = $1 AND name = $4 AND checkpoint = $5 \
+             AND seed = $6 AND episodes = $7 AND EXISTS (SELECT 1 FROM jobs WHERE {})",
             held(1)
         );
         let again: Option<i64> = sqlx::query_scalar(&q)
@@ -678,7 +676,7 @@ pub async fn add_evaluation(
     let q = format!(
         "INSERT INTO evaluations (job_id, checkpoint, name, base_checkpoint, env_id, episodes, \
          seed, deterministic, mean_return, std_return, ci95, mean_length, created_at, returns) \
-         SELECT ?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14 WHERE {} RETURNING id",
+         SELECT $1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14 WHERE {} RETURNING id",
         held_or_none(15)
     );
     let q = sqlx::query_as::<_, (i64,)>(&q)
@@ -689,7 +687,7 @@ pub async fn add_evaluation(
         .bind(&e.env_id)
         .bind(e.episodes as i64)
         .bind(e.seed as i64)
-        .bind(e.deterministic)
+        .bind(super::flag(e.deterministic))
         .bind(e.mean_return)
         .bind(e.std_return)
         .bind(e.ci95)
@@ -739,6 +737,7 @@ struct ResultRecord {
     env_id: String,
     episodes: i64,
     seed: i64,
+    #[sqlx(try_from = "crate::store::Flag")]
     deterministic: bool,
     mean_return: f64,
     std_return: f64,
@@ -754,11 +753,8 @@ struct ResultRecord {
 }
 
 /// Every evaluation (or those of the jobs whose `project` parameter is `project`).
-pub async fn results(
-    pool: &SqlitePool,
-    project: Option<&str>,
-) -> Result<Vec<ResultRow>, StoreError> {
-    let rows: Vec<ResultRecord> = sqlx::query_as(
+pub async fn results(pool: &Pool, project: Option<&str>) -> Result<Vec<ResultRow>, StoreError> {
+    let rows: Vec<ResultRecord> = sqlx::query_as(&format!(
         "SELECT e.id, e.job_id, e.name, e.checkpoint, e.env_id, e.episodes, e.seed, \
          e.deterministic, e.mean_return, e.std_return, e.ci95, e.mean_length, \
          e.base_checkpoint, b.mean_return AS base_mean_return, b.ci95 AS base_ci95, \
@@ -766,10 +762,11 @@ pub async fn results(
          FROM evaluations e LEFT JOIN evaluations b ON b.id = (SELECT id FROM evaluations x \
            WHERE x.checkpoint = e.base_checkpoint AND x.episodes = e.episodes \
            AND x.seed = e.seed AND x.deterministic = e.deterministic ORDER BY x.id DESC LIMIT 1) \
-         WHERE ?1 IS NULL OR e.job_id IN \
-           (SELECT id FROM jobs WHERE json_extract(params_json, '$.project') = ?1) \
+         WHERE $1 IS NULL OR e.job_id IN \
+           (SELECT id FROM jobs WHERE {} = $1) \
          ORDER BY e.id",
-    )
+        super::Backend::of(pool).json_field("params_json", "project")
+    ))
     .bind(project)
     .fetch_all(pool)
     .await?;
@@ -814,12 +811,8 @@ pub async fn results(
 
 /// Queues a `render_pairs` job when fewer than `low` pairs are ready for labelers, some wait
 /// for videos, and no render job is queued or running. Returns the job queued.
-pub async fn render_ahead(
-    pool: &SqlitePool,
-    low: i64,
-    batch: i64,
-) -> Result<Option<i64>, StoreError> {
-    let mut tx = pool.begin_with("BEGIN IMMEDIATE").await?;
+pub async fn render_ahead(pool: &Pool, low: i64, batch: i64) -> Result<Option<i64>, StoreError> {
+    let mut tx = crate::store::begin_write(pool).await?;
     #[derive(sqlx::FromRow)]
     struct Backlog {
         ready: i64,
@@ -843,7 +836,7 @@ pub async fn render_ahead(
         queued = Some(
             sqlx::query_scalar(
                 "INSERT INTO jobs (kind, params_json, state, created_at) \
-                 VALUES ('render_pairs', ?1, 'queued', ?2) RETURNING id",
+                 VALUES ('render_pairs', $1, 'queued', $2) RETURNING id",
             )
             .bind(serde_json::json!({"pairs": batch}).to_string())
             .bind(now_ms())
@@ -1239,3 +1232,5 @@ mod tests {
         assert_eq!(render_ahead(&pool, 10, 20).await.unwrap(), None);
     }
 }
+
+crate::sql_text!(JobState { Queued => "queued", Running => "running", Succeeded => "succeeded", Failed => "failed", Cancelled => "cancelled" });

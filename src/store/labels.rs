@@ -4,18 +4,15 @@
 //! everything before it changes anything, so a refused request writes nothing even though it
 //! shares a transaction with others.
 
+use crate::store::Conn;
 use rand::Rng;
 use serde::{Deserialize, Serialize};
-use sqlx::SqliteConnection;
 
 use super::StoreError;
 
 /// What a labeler pressed, by side of the screen (stored as TEXT, the serde spelling).
-#[derive(
-    Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, sqlx::Type, utoipa::ToSchema,
-)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case")]
-#[sqlx(rename_all = "snake_case")]
 pub enum Choice {
     Left,
     Right,
@@ -47,11 +44,8 @@ impl Choice {
 }
 
 /// Which stored trajectory of a pair (`a` or `b`) was on the left.
-#[derive(
-    Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, sqlx::Type, utoipa::ToSchema,
-)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(rename_all = "lowercase")]
-#[sqlx(rename_all = "lowercase")]
 pub enum LeftIs {
     A,
     B,
@@ -74,9 +68,8 @@ impl LeftIs {
 }
 
 /// Where an assignment is (`assignments.state`, TEXT with these spellings).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, sqlx::Type)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
-#[sqlx(rename_all = "lowercase")]
 pub enum AssignmentState {
     /// Leased to its labeler until `lease_until`.
     Open,
@@ -110,11 +103,11 @@ pub struct AssignmentView {
 
 /// The shown steps of assignment `public_id` (copied from its pair when leased).
 async fn segment_of(
-    conn: &mut SqliteConnection,
+    conn: &mut Conn,
     public_id: &str,
 ) -> Result<(Option<i64>, Option<i64>), LabelError> {
     Ok(
-        sqlx::query_as("SELECT segment_start, segment_end FROM assignments WHERE public_id = ?1")
+        sqlx::query_as("SELECT segment_start, segment_end FROM assignments WHERE public_id = $1")
             .bind(public_id)
             .fetch_one(&mut *conn)
             .await?,
@@ -169,9 +162,9 @@ impl From<StoreError> for LabelError {
 }
 
 /// Marks leases that ran out as expired (a trigger gives their slots back to the pairs).
-pub async fn expire_leases(conn: &mut SqliteConnection, now: i64) -> Result<u64, sqlx::Error> {
+pub async fn expire_leases(conn: &mut Conn, now: i64) -> Result<u64, sqlx::Error> {
     Ok(sqlx::query(
-        "UPDATE assignments SET state = 'expired' WHERE state = 'open' AND lease_until < ?1",
+        "UPDATE assignments SET state = 'expired' WHERE state = 'open' AND lease_until < $1",
     )
     .bind(now)
     .execute(&mut *conn)
@@ -207,7 +200,7 @@ impl Default for RepeatGap {
 /// stored (`queue_key`), skipping pairs whose original or repeat the labeler saw recently
 /// ([`RepeatGap`]).
 pub async fn lease(
-    conn: &mut SqliteConnection,
+    conn: &mut Conn,
     rng: &mut impl Rng,
     labeler: i64,
     want: usize,
@@ -217,7 +210,7 @@ pub async fn lease(
 ) -> Result<Vec<AssignmentView>, LabelError> {
     let mut held: Vec<AssignmentView> = sqlx::query_as(
         "SELECT public_id AS id, lease_until, segment_start, segment_end FROM assignments \
-         WHERE labeler_id = ?1 AND state = 'open' AND lease_until >= ?2 \
+         WHERE labeler_id = $1 AND state = 'open' AND lease_until >= $2 \
          ORDER BY leased_at, assignments.id",
     )
     .bind(labeler)
@@ -243,18 +236,18 @@ pub async fn lease(
         let claimed: Option<(Option<i64>, Option<i64>)> = sqlx::query_as(
             "INSERT INTO assignments (public_id, pair_id, labeler_id, left_is, state, leased_at, \
              lease_until, created_at, segment_start, segment_end) \
-             SELECT ?1, p.id, ?2, ?3, 'open', ?4, ?5, ?4, p.segment_start, p.segment_end \
+             SELECT $1, p.id, $2, $3, 'open', $4, $5, $4, p.segment_start, p.segment_end \
              FROM pairs p \
              WHERE p.ready = 1 AND p.taken < p.wanted \
              AND p.batch_id IN (SELECT b.id FROM batches b WHERE b.project_id = \
-                                (SELECT project_id FROM labelers WHERE id = ?2)) \
+                                (SELECT project_id FROM labelers WHERE id = $2)) \
              AND NOT EXISTS (SELECT 1 FROM assignments a WHERE a.pair_id = p.id \
-                             AND a.labeler_id = ?2 AND a.state <> 'expired') \
+                             AND a.labeler_id = $2 AND a.state <> 'expired') \
              AND COALESCE(p.repeat_of, p.id) NOT IN \
                  (SELECT COALESCE(q.repeat_of, q.id) FROM \
-                  (SELECT pair_id, leased_at FROM assignments WHERE labeler_id = ?2 \
-                   ORDER BY id DESC LIMIT ?6) r JOIN pairs q ON q.id = r.pair_id \
-                  WHERE r.leased_at > ?7) \
+                  (SELECT pair_id, leased_at FROM assignments WHERE labeler_id = $2 \
+                   ORDER BY id DESC LIMIT $6) r JOIN pairs q ON q.id = r.pair_id \
+                  WHERE r.leased_at > $7) \
              ORDER BY p.priority DESC, p.batch_id, p.queue_key LIMIT 1 \
              RETURNING segment_start, segment_end",
         )
@@ -295,14 +288,14 @@ struct Answering {
 
 /// Records an answer. Retrying the same answer is a no-op that reports `replayed`.
 pub async fn submit(
-    conn: &mut SqliteConnection,
+    conn: &mut Conn,
     labeler: i64,
     sub: &Submission,
     now: i64,
 ) -> Result<Receipt, LabelError> {
     let a: Answering = sqlx::query_as(
         "SELECT a.id, a.pair_id, a.labeler_id, a.left_is, a.state, a.lease_until, p.traj_a, \
-         p.traj_b FROM assignments a JOIN pairs p ON p.id = a.pair_id WHERE a.public_id = ?1",
+         p.traj_b FROM assignments a JOIN pairs p ON p.id = a.pair_id WHERE a.public_id = $1",
     )
     .bind(&sub.assignment)
     .fetch_optional(&mut *conn)
@@ -313,7 +306,7 @@ pub async fn submit(
     }
     if a.state == AssignmentState::Answered {
         let previous: Choice = sqlx::query_scalar(
-            "SELECT choice FROM labels WHERE assignment_id = ?1 AND undone_at IS NULL",
+            "SELECT choice FROM labels WHERE assignment_id = $1 AND undone_at IS NULL",
         )
         .bind(a.id)
         .fetch_one(&mut *conn)
@@ -345,7 +338,7 @@ pub async fn submit(
     };
     sqlx::query(
         "INSERT INTO labels (assignment_id, pair_id, labeler_id, choice, left_is, chosen_traj, \
-         key, decision_ms, created_at) VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9)",
+         key, decision_ms, created_at) VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9)",
     )
     .bind(a.id)
     .bind(a.pair_id)
@@ -378,7 +371,7 @@ struct LastLabel {
 /// but marked undone, and its assignment is open again (with a fresh lease) for the same
 /// labeler. Returns that assignment.
 pub async fn undo(
-    conn: &mut SqliteConnection,
+    conn: &mut Conn,
     labeler: i64,
     now: i64,
     window_ms: i64,
@@ -387,7 +380,7 @@ pub async fn undo(
     let last: Option<LastLabel> = sqlx::query_as(
         "SELECT l.id, l.assignment_id, l.created_at, a.public_id FROM labels l \
          JOIN assignments a ON a.id = l.assignment_id \
-         WHERE l.labeler_id = ?1 AND l.undone_at IS NULL ORDER BY l.id DESC LIMIT 1",
+         WHERE l.labeler_id = $1 AND l.undone_at IS NULL ORDER BY l.id DESC LIMIT 1",
     )
     .bind(labeler)
     .fetch_optional(&mut *conn)
@@ -401,14 +394,14 @@ pub async fn undo(
     if last.created_at < now - window_ms {
         return Err(nothing);
     }
-    sqlx::query("UPDATE labels SET undone_at = ?1 WHERE id = ?2")
+    sqlx::query("UPDATE labels SET undone_at = $1 WHERE id = $2")
         .bind(now)
         .bind(last.id)
         .execute(&mut *conn)
         .await?;
     // Back to the front of the labeler's queue.
     sqlx::query(
-        "UPDATE assignments SET state = 'open', leased_at = 0, lease_until = ?1 WHERE id = ?2",
+        "UPDATE assignments SET state = 'open', leased_at = 0, lease_until = $1 WHERE id = $2",
     )
     .bind(now + lease_ms)
     .bind(last.assignment_id)
@@ -425,9 +418,9 @@ pub async fn undo(
 
 #[cfg(test)]
 pub(crate) mod tests {
+    use crate::store::Pool;
     use rand::SeedableRng;
     use rand_chacha::ChaCha20Rng;
-    use sqlx::SqlitePool;
     use sqlx::pool::PoolConnection;
 
     use super::*;
@@ -440,7 +433,7 @@ pub(crate) mod tests {
     /// Labelers `ann` and `bob`, and `pairs` ready pairs (each wanting `wanted` labels, with
     /// a repeat each if `repeats`) over trajectories of returns 0, 1, 2, ...
     pub(crate) struct Fixture {
-        pub pool: SqlitePool,
+        pub pool: Pool,
         pub ann: i64,
         pub bob: i64,
         pub added: catalog::AddedBatch,
@@ -505,7 +498,7 @@ pub(crate) mod tests {
     }
 
     impl Fixture {
-        async fn conn(&self) -> PoolConnection<sqlx::Sqlite> {
+        async fn conn(&self) -> PoolConnection<crate::store::Db> {
             self.pool.acquire().await.unwrap()
         }
     }
@@ -519,7 +512,7 @@ pub(crate) mod tests {
         }
     }
 
-    async fn scalar(c: &mut SqliteConnection, sql: &str) -> i64 {
+    async fn scalar(c: &mut Conn, sql: &str) -> i64 {
         sqlx::query_scalar(sql).fetch_one(&mut *c).await.unwrap()
     }
 
@@ -841,3 +834,9 @@ pub(crate) mod tests {
         );
     }
 }
+
+crate::sql_text!(Choice { Left => "left", Right => "right", Equal => "equal", CantTell => "cant_tell" });
+
+crate::sql_text!(LeftIs { A => "a", B => "b" });
+
+crate::sql_text!(AssignmentState { Open => "open", Answered => "answered", Expired => "expired" });

@@ -2,15 +2,14 @@
 //! written here, each step one transaction that checks the stage it leaves, so a step taken
 //! twice (two supervisors, a retry after a crash) changes nothing the second time.
 
+use crate::store::Pool;
 use serde::Serialize;
 use serde_json::Value;
-use sqlx::SqlitePool;
 
 use super::{StoreError, now_ms};
 
 /// A loop's state.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, sqlx::Type, utoipa::ToSchema)]
-#[sqlx(rename_all = "lowercase")]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, utoipa::ToSchema)]
 #[serde(rename_all = "lowercase")]
 pub enum LoopState {
     Running,
@@ -31,8 +30,7 @@ impl LoopState {
 }
 
 /// Where a round is.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, sqlx::Type, utoipa::ToSchema)]
-#[sqlx(rename_all = "lowercase")]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, utoipa::ToSchema)]
 #[serde(rename_all = "lowercase")]
 pub enum Stage {
     /// Its pairs are being rolled out and rendered (`pairs_job`).
@@ -69,8 +67,7 @@ impl Stage {
 }
 
 /// A round's end.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, sqlx::Type, utoipa::ToSchema)]
-#[sqlx(rename_all = "lowercase")]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, utoipa::ToSchema)]
 #[serde(rename_all = "lowercase")]
 pub enum Outcome {
     /// Its policy became the loop's current one.
@@ -158,15 +155,15 @@ const ROUND_COLS: &str = "id, loop_id, round, parent, stage, labels_after, label
 /// Starts a loop on a project with its first round (from `base`, counting every usable label
 /// already there). Refused when the project has a live (running or paused) loop.
 pub async fn create(
-    pool: &SqlitePool,
+    pool: &Pool,
     project_id: i64,
     base: &str,
     config: &Value,
 ) -> Result<i64, StoreError> {
     let now = now_ms();
-    let mut tx = pool.begin_with("BEGIN IMMEDIATE").await?;
+    let mut tx = crate::store::begin_write(pool).await?;
     let live: Option<i64> = sqlx::query_scalar(
-        "SELECT id FROM loops WHERE project_id = ?1 AND state IN ('running', 'paused')",
+        "SELECT id FROM loops WHERE project_id = $1 AND state IN ('running', 'paused')",
     )
     .bind(project_id)
     .fetch_optional(&mut *tx)
@@ -178,7 +175,7 @@ pub async fn create(
     }
     let id: i64 = sqlx::query_scalar(
         "INSERT INTO loops (project_id, state, base, current, config_json, created_at, updated_at) \
-         VALUES (?1, 'running', ?2, ?2, ?3, ?4, ?4) RETURNING id",
+         VALUES ($1, 'running', $2, $2, $3, $4, $4) RETURNING id",
     )
     .bind(project_id)
     .bind(base)
@@ -188,7 +185,7 @@ pub async fn create(
     .await?;
     sqlx::query(
         "INSERT INTO loop_rounds (loop_id, round, parent, stage, labels_after, created_at) \
-         VALUES (?1, 1, ?2, 'pairs', 0, ?3)",
+         VALUES ($1, 1, $2, 'pairs', 0, $3)",
     )
     .bind(id)
     .bind(base)
@@ -199,18 +196,18 @@ pub async fn create(
     Ok(id)
 }
 
-pub async fn get(pool: &SqlitePool, id: i64) -> Result<Option<LoopRow>, StoreError> {
+pub async fn get(pool: &Pool, id: i64) -> Result<Option<LoopRow>, StoreError> {
     let q = format!(
-        "SELECT {LOOP_COLS} FROM loops l JOIN projects p ON p.id = l.project_id WHERE l.id = ?1"
+        "SELECT {LOOP_COLS} FROM loops l JOIN projects p ON p.id = l.project_id WHERE l.id = $1"
     );
     Ok(sqlx::query_as(&q).bind(id).fetch_optional(pool).await?)
 }
 
 /// Every loop, newest first; or only those in `state`.
-pub async fn list(pool: &SqlitePool, state: Option<LoopState>) -> Result<Vec<LoopRow>, StoreError> {
+pub async fn list(pool: &Pool, state: Option<LoopState>) -> Result<Vec<LoopRow>, StoreError> {
     let q = format!(
         "SELECT {LOOP_COLS} FROM loops l JOIN projects p ON p.id = l.project_id \
-         WHERE ?1 IS NULL OR l.state = ?1 ORDER BY l.id DESC"
+         WHERE $1 IS NULL OR l.state = $1 ORDER BY l.id DESC"
     );
     Ok(sqlx::query_as(&q)
         .bind(state.map(LoopState::as_str))
@@ -219,15 +216,15 @@ pub async fn list(pool: &SqlitePool, state: Option<LoopState>) -> Result<Vec<Loo
 }
 
 /// A loop's rounds, first first.
-pub async fn rounds(pool: &SqlitePool, loop_id: i64) -> Result<Vec<RoundRow>, StoreError> {
-    let q = format!("SELECT {ROUND_COLS} FROM loop_rounds WHERE loop_id = ?1 ORDER BY round");
+pub async fn rounds(pool: &Pool, loop_id: i64) -> Result<Vec<RoundRow>, StoreError> {
+    let q = format!("SELECT {ROUND_COLS} FROM loop_rounds WHERE loop_id = $1 ORDER BY round");
     Ok(sqlx::query_as(&q).bind(loop_id).fetch_all(pool).await?)
 }
 
 /// The loop's latest round.
-pub async fn last_round(pool: &SqlitePool, loop_id: i64) -> Result<Option<RoundRow>, StoreError> {
+pub async fn last_round(pool: &Pool, loop_id: i64) -> Result<Option<RoundRow>, StoreError> {
     let q = format!(
-        "SELECT {ROUND_COLS} FROM loop_rounds WHERE loop_id = ?1 ORDER BY round DESC LIMIT 1"
+        "SELECT {ROUND_COLS} FROM loop_rounds WHERE loop_id = $1 ORDER BY round DESC LIMIT 1"
     );
     Ok(sqlx::query_as(&q)
         .bind(loop_id)
@@ -238,17 +235,18 @@ pub async fn last_round(pool: &SqlitePool, loop_id: i64) -> Result<Option<RoundR
 /// Moves a loop from one of `from` to `to` (with the reason, cleared when none); false when it
 /// was in none of them.
 pub async fn set_state(
-    pool: &SqlitePool,
+    pool: &Pool,
     id: i64,
     from: &[LoopState],
     to: LoopState,
     reason: Option<&str>,
 ) -> Result<bool, StoreError> {
     let from: Vec<&str> = from.iter().map(|s| s.as_str()).collect();
-    let r = sqlx::query(
-        "UPDATE loops SET state = ?2, reason = ?3, updated_at = ?4 \
-         WHERE id = ?1 AND state IN (SELECT value FROM json_each(?5))",
-    )
+    let r = sqlx::query(&format!(
+        "UPDATE loops SET state = $2, reason = $3, updated_at = $4 \
+         WHERE id = $1 AND state IN {}",
+        super::Backend::of(pool).json_strings(5)
+    ))
     .bind(id)
     .bind(to.as_str())
     .bind(reason)
@@ -260,9 +258,9 @@ pub async fn set_state(
 }
 
 /// A live loop's new settings; false when it is not live.
-pub async fn set_config(pool: &SqlitePool, id: i64, config: &Value) -> Result<bool, StoreError> {
+pub async fn set_config(pool: &Pool, id: i64, config: &Value) -> Result<bool, StoreError> {
     let r = sqlx::query(
-        "UPDATE loops SET config_json = ?2, updated_at = ?3 WHERE id = ?1 \
+        "UPDATE loops SET config_json = $2, updated_at = $3 WHERE id = $1 \
          AND state IN ('running', 'paused')",
     )
     .bind(id)
@@ -278,7 +276,7 @@ pub async fn set_config(pool: &SqlitePool, id: i64, config: &Value) -> Result<bo
 /// as a retry of the stage). None (and nothing queued) when the round is no longer at `from`
 /// or its job for `to` is no longer `retry`'s (someone else took the step).
 pub async fn queue_stage_job(
-    pool: &SqlitePool,
+    pool: &Pool,
     round_id: i64,
     from: Stage,
     to: Stage,
@@ -289,12 +287,12 @@ pub async fn queue_stage_job(
     let column = to
         .job_column()
         .ok_or_else(|| StoreError::Invalid(format!("stage {} has no job", to.as_str())))?;
-    let mut tx = pool.begin_with("BEGIN IMMEDIATE").await?;
+    let mut tx = crate::store::begin_write(pool).await?;
     let job = super::jobs::create_in(&mut tx, kind, params).await?;
     let q = format!(
-        "UPDATE loop_rounds SET {column} = ?2, stage = ?3, \
-         retries = CASE WHEN ?5 IS NULL THEN 0 ELSE retries + 1 END \
-         WHERE id = ?1 AND stage = ?4 AND {column} IS ?5"
+        "UPDATE loop_rounds SET {column} = $2, stage = $3, \
+         retries = CASE WHEN $5 IS NULL THEN 0 ELSE retries + 1 END \
+         WHERE id = $1 AND stage = $4 AND {column} IS $5"
     );
     let r = sqlx::query(&q)
         .bind(round_id)
@@ -314,7 +312,7 @@ pub async fn queue_stage_job(
 /// The training job, with the label mark it trains up to and how many usable labels that is.
 #[allow(clippy::too_many_arguments)]
 pub async fn queue_training(
-    pool: &SqlitePool,
+    pool: &Pool,
     round_id: i64,
     from: Stage,
     upto: i64,
@@ -323,9 +321,9 @@ pub async fn queue_training(
     params: &Value,
     retry: Option<i64>,
 ) -> Result<Option<i64>, StoreError> {
-    let mut tx = pool.begin_with("BEGIN IMMEDIATE").await?;
+    let mut tx = crate::store::begin_write(pool).await?;
     let r = sqlx::query(
-        "UPDATE loop_rounds SET labels_upto = ?2, labels_used = ?3 WHERE id = ?1 AND stage = ?4",
+        "UPDATE loop_rounds SET labels_upto = $2, labels_used = $3 WHERE id = $1 AND stage = $4",
     )
     .bind(round_id)
     .bind(upto)
@@ -341,8 +339,8 @@ pub async fn queue_training(
 }
 
 /// Counts the round's retries from zero again (a loop resumed by hand).
-pub async fn reset_retries(pool: &SqlitePool, round_id: i64) -> Result<(), StoreError> {
-    sqlx::query("UPDATE loop_rounds SET retries = 0 WHERE id = ?1")
+pub async fn reset_retries(pool: &Pool, round_id: i64) -> Result<(), StoreError> {
+    sqlx::query("UPDATE loop_rounds SET retries = 0 WHERE id = $1")
         .bind(round_id)
         .execute(pool)
         .await?;
@@ -351,12 +349,12 @@ pub async fn reset_retries(pool: &SqlitePool, round_id: i64) -> Result<(), Store
 
 /// Moves the round from `from` to `to` with no job (scoring done: labeling).
 pub async fn set_stage(
-    pool: &SqlitePool,
+    pool: &Pool,
     round_id: i64,
     from: Stage,
     to: Stage,
 ) -> Result<bool, StoreError> {
-    let r = sqlx::query("UPDATE loop_rounds SET stage = ?3 WHERE id = ?1 AND stage = ?2")
+    let r = sqlx::query("UPDATE loop_rounds SET stage = $3 WHERE id = $1 AND stage = $2")
         .bind(round_id)
         .bind(from.as_str())
         .bind(to.as_str())
@@ -368,17 +366,17 @@ pub async fn set_stage(
 /// Queues a job that tops the queue up during labeling, unless the round's latest one is
 /// `expect` no longer (another supervisor queued one).
 pub async fn queue_refill(
-    pool: &SqlitePool,
+    pool: &Pool,
     round_id: i64,
     expect: Option<i64>,
     kind: &str,
     params: &Value,
 ) -> Result<Option<i64>, StoreError> {
-    let mut tx = pool.begin_with("BEGIN IMMEDIATE").await?;
+    let mut tx = crate::store::begin_write(pool).await?;
     let job = super::jobs::create_in(&mut tx, kind, params).await?;
     let r = sqlx::query(
-        "UPDATE loop_rounds SET refill_job = ?2 WHERE id = ?1 AND stage = 'labeling' \
-         AND refill_job IS ?3",
+        "UPDATE loop_rounds SET refill_job = $2 WHERE id = $1 AND stage = 'labeling' \
+         AND refill_job IS $3",
     )
     .bind(round_id)
     .bind(job)
@@ -407,15 +405,15 @@ pub struct RoundEnd<'a> {
 /// when promoted, and opens the next round (from the current policy, counting labels above
 /// this round's mark) or finishes the loop; one transaction.
 pub async fn end_round(
-    pool: &SqlitePool,
+    pool: &Pool,
     round: &RoundRow,
     end: &RoundEnd<'_>,
 ) -> Result<bool, StoreError> {
     let now = now_ms();
-    let mut tx = pool.begin_with("BEGIN IMMEDIATE").await?;
+    let mut tx = crate::store::begin_write(pool).await?;
     let r = sqlx::query(
-        "UPDATE loop_rounds SET stage = 'done', outcome = ?2, checkpoint = ?3, paired_json = ?4, \
-         reason = ?5, ended_at = ?6, paired_base_json = ?7 WHERE id = ?1 AND stage = 'training'",
+        "UPDATE loop_rounds SET stage = 'done', outcome = $2, checkpoint = $3, paired_json = $4, \
+         reason = $5, ended_at = $6, paired_base_json = $7 WHERE id = $1 AND stage = 'training'",
     )
     .bind(round.id)
     .bind(match end.outcome {
@@ -433,7 +431,7 @@ pub async fn end_round(
         return Ok(false);
     }
     if end.outcome == Outcome::Promoted {
-        sqlx::query("UPDATE loops SET current = ?2, updated_at = ?3 WHERE id = ?1")
+        sqlx::query("UPDATE loops SET current = $2, updated_at = $3 WHERE id = $1")
             .bind(round.loop_id)
             .bind(end.checkpoint)
             .bind(now)
@@ -444,7 +442,7 @@ pub async fn end_round(
         Some(n) => {
             sqlx::query(
                 "INSERT INTO loop_rounds (loop_id, round, parent, stage, labels_after, created_at) \
-                 SELECT id, ?2, current, 'pairs', ?3, ?4 FROM loops WHERE id = ?1",
+                 SELECT id, $2, current, 'pairs', $3, $4 FROM loops WHERE id = $1",
             )
             .bind(round.loop_id)
             .bind(n)
@@ -455,7 +453,7 @@ pub async fn end_round(
         }
         None => {
             sqlx::query(
-                "UPDATE loops SET state = 'finished', updated_at = ?2 WHERE id = ?1 \
+                "UPDATE loops SET state = 'finished', updated_at = $2 WHERE id = $1 \
                  AND state IN ('running', 'paused')",
             )
             .bind(round.loop_id)
@@ -470,11 +468,11 @@ pub async fn end_round(
 
 /// Label slots still open in a project's queue (rendered or not): how many more labels its
 /// pairs can take.
-pub async fn open_slots(pool: &SqlitePool, project_id: i64) -> Result<i64, StoreError> {
+pub async fn open_slots(pool: &Pool, project_id: i64) -> Result<i64, StoreError> {
     Ok(sqlx::query_scalar(
         "SELECT COALESCE(SUM(p.wanted - p.taken), 0) FROM pairs p \
          WHERE p.taken < p.wanted AND p.batch_id IN \
-         (SELECT id FROM batches WHERE project_id = ?1)",
+         (SELECT id FROM batches WHERE project_id = $1)",
     )
     .bind(project_id)
     .fetch_one(pool)
@@ -482,13 +480,9 @@ pub async fn open_slots(pool: &SqlitePool, project_id: i64) -> Result<i64, Store
 }
 
 /// The path of the `kind` artifact (e.g. `checkpoint`) a job recorded, its latest.
-pub async fn job_artifact(
-    pool: &SqlitePool,
-    job: i64,
-    kind: &str,
-) -> Result<Option<String>, StoreError> {
+pub async fn job_artifact(pool: &Pool, job: i64, kind: &str) -> Result<Option<String>, StoreError> {
     Ok(sqlx::query_scalar(
-        "SELECT path FROM artifacts WHERE job_id = ?1 AND kind = ?2 ORDER BY id DESC LIMIT 1",
+        "SELECT path FROM artifacts WHERE job_id = $1 AND kind = $2 ORDER BY id DESC LIMIT 1",
     )
     .bind(job)
     .bind(kind)
@@ -497,14 +491,10 @@ pub async fn job_artifact(
 }
 
 /// How many pairs of a project were stored at or after `since` (Unix ms): a round's.
-pub async fn pairs_since(
-    pool: &SqlitePool,
-    project_id: i64,
-    since: i64,
-) -> Result<i64, StoreError> {
+pub async fn pairs_since(pool: &Pool, project_id: i64, since: i64) -> Result<i64, StoreError> {
     Ok(sqlx::query_scalar(
-        "SELECT COUNT(*) FROM pairs WHERE created_at >= ?2 AND batch_id IN \
-         (SELECT id FROM batches WHERE project_id = ?1)",
+        "SELECT COUNT(*) FROM pairs WHERE created_at >= $2 AND batch_id IN \
+         (SELECT id FROM batches WHERE project_id = $1)",
     )
     .bind(project_id)
     .bind(since)
@@ -513,9 +503,9 @@ pub async fn pairs_since(
 }
 
 /// How many pairs a project holds (the next pairs' seeds start after them).
-pub async fn project_pairs(pool: &SqlitePool, project_id: i64) -> Result<i64, StoreError> {
+pub async fn project_pairs(pool: &Pool, project_id: i64) -> Result<i64, StoreError> {
     Ok(sqlx::query_scalar(
-        "SELECT COUNT(*) FROM pairs WHERE batch_id IN (SELECT id FROM batches WHERE project_id = ?1)",
+        "SELECT COUNT(*) FROM pairs WHERE batch_id IN (SELECT id FROM batches WHERE project_id = $1)",
     )
     .bind(project_id)
     .fetch_one(pool)
@@ -530,7 +520,7 @@ mod tests {
     use crate::store::memory_pool;
 
     /// A loop on the default project (1) with its first round.
-    async fn a_loop(pool: &SqlitePool) -> (i64, RoundRow) {
+    async fn a_loop(pool: &Pool) -> (i64, RoundRow) {
         let id = create(pool, 1, "/b", &json!({})).await.unwrap();
         (id, last_round(pool, id).await.unwrap().unwrap())
     }
@@ -630,3 +620,9 @@ mod tests {
         );
     }
 }
+
+crate::sql_text!(LoopState { Running => "running", Paused => "paused", Stopped => "stopped", Finished => "finished" });
+
+crate::sql_text!(Stage { Pairs => "pairs", Scoring => "scoring", Labeling => "labeling", Training => "training", Done => "done" });
+
+crate::sql_text!(Outcome { Promoted => "promoted", Kept => "kept" });

@@ -3,8 +3,8 @@
 //! labelers (a labeler belongs to one project and is only given its pairs). Project 1,
 //! `default`, holds everything made before projects and takes any env.
 
+use crate::store::Pool;
 use serde::Serialize;
-use sqlx::SqlitePool;
 
 use super::auth::checked_name;
 use super::{StoreError, now_ms};
@@ -91,7 +91,7 @@ fn checked_labels_per_pair(k: u32) -> Result<u32, StoreError> {
     Ok(k)
 }
 
-pub async fn create(pool: &SqlitePool, p: &NewProject) -> Result<Project, StoreError> {
+pub async fn create(pool: &Pool, p: &NewProject) -> Result<Project, StoreError> {
     let name = checked_name("a project's name", &p.name)?;
     let question = checked_question(p.question.as_deref().unwrap_or(DEFAULT_QUESTION))?;
     let instructions = checked_instructions(&p.instructions)?;
@@ -99,7 +99,7 @@ pub async fn create(pool: &SqlitePool, p: &NewProject) -> Result<Project, StoreE
     let now = now_ms();
     let r: Result<Project, sqlx::Error> = sqlx::query_as(&format!(
         "INSERT INTO projects (name, env_id, question, instructions, created_at, labels_per_pair) \
-         VALUES (?1, ?2, ?3, ?4, ?5, ?6) RETURNING {COLS}"
+         VALUES ($1, $2, $3, $4, $5, $6) RETURNING {COLS}"
     ))
     .bind(name)
     .bind(&p.env_id)
@@ -128,7 +128,7 @@ pub struct ProjectEdit {
 }
 
 /// Changes project `name` (checked as [`create`] checks); gives it back as it is now.
-pub async fn update(pool: &SqlitePool, name: &str, e: &ProjectEdit) -> Result<Project, StoreError> {
+pub async fn update(pool: &Pool, name: &str, e: &ProjectEdit) -> Result<Project, StoreError> {
     let p = named(pool, name).await?;
     let question = e.question.as_deref().map(checked_question).transpose()?;
     let instructions = e
@@ -138,9 +138,9 @@ pub async fn update(pool: &SqlitePool, name: &str, e: &ProjectEdit) -> Result<Pr
         .transpose()?;
     let k = e.labels_per_pair.map(checked_labels_per_pair).transpose()?;
     Ok(sqlx::query_as(&format!(
-        "UPDATE projects SET question = COALESCE(?2, question), \
-         instructions = COALESCE(?3, instructions), \
-         labels_per_pair = COALESCE(?4, labels_per_pair) WHERE id = ?1 RETURNING {COLS}"
+        "UPDATE projects SET question = COALESCE($2, question), \
+         instructions = COALESCE($3, instructions), \
+         labels_per_pair = COALESCE($4, labels_per_pair) WHERE id = $1 RETURNING {COLS}"
     ))
     .bind(p.id)
     .bind(question)
@@ -150,9 +150,9 @@ pub async fn update(pool: &SqlitePool, name: &str, e: &ProjectEdit) -> Result<Pr
     .await?)
 }
 
-pub async fn by_name(pool: &SqlitePool, name: &str) -> Result<Option<Project>, StoreError> {
+pub async fn by_name(pool: &Pool, name: &str) -> Result<Option<Project>, StoreError> {
     Ok(
-        sqlx::query_as(&format!("SELECT {COLS} FROM projects WHERE name = ?1"))
+        sqlx::query_as(&format!("SELECT {COLS} FROM projects WHERE name = $1"))
             .bind(name.trim())
             .fetch_optional(pool)
             .await?,
@@ -160,7 +160,7 @@ pub async fn by_name(pool: &SqlitePool, name: &str) -> Result<Option<Project>, S
 }
 
 /// The project named `name`, or an error naming it and the projects there are.
-pub async fn named(pool: &SqlitePool, name: &str) -> Result<Project, StoreError> {
+pub async fn named(pool: &Pool, name: &str) -> Result<Project, StoreError> {
     if let Some(p) = by_name(pool, name).await? {
         return Ok(p);
     }
@@ -173,16 +173,16 @@ pub async fn named(pool: &SqlitePool, name: &str) -> Result<Project, StoreError>
     )))
 }
 
-pub async fn by_id(pool: &SqlitePool, id: i64) -> Result<Option<Project>, StoreError> {
+pub async fn by_id(pool: &Pool, id: i64) -> Result<Option<Project>, StoreError> {
     Ok(
-        sqlx::query_as(&format!("SELECT {COLS} FROM projects WHERE id = ?1"))
+        sqlx::query_as(&format!("SELECT {COLS} FROM projects WHERE id = $1"))
             .bind(id)
             .fetch_optional(pool)
             .await?,
     )
 }
 
-pub async fn list(pool: &SqlitePool) -> Result<Vec<ProjectSummary>, StoreError> {
+pub async fn list(pool: &Pool) -> Result<Vec<ProjectSummary>, StoreError> {
     Ok(sqlx::query_as(
         "SELECT p.id, p.name, p.env_id, p.question, p.instructions, p.labels_per_pair, \
          p.created_at, \
@@ -201,9 +201,8 @@ pub async fn list(pool: &SqlitePool) -> Result<Vec<ProjectSummary>, StoreError> 
 }
 
 /// Good or bad behaviour.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize, sqlx::Type)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
-#[sqlx(rename_all = "lowercase")]
 pub enum ExampleKind {
     Good,
     Bad,
@@ -223,7 +222,7 @@ pub struct Example {
 }
 
 pub async fn add_example(
-    pool: &SqlitePool,
+    pool: &Pool,
     project: i64,
     kind: ExampleKind,
     caption: &str,
@@ -237,7 +236,7 @@ pub async fn add_example(
     }
     Ok(sqlx::query_scalar(
         "INSERT INTO project_examples (project_id, kind, caption, video, poster, created_at) \
-         VALUES (?1, ?2, ?3, ?4, ?5, ?6) RETURNING id",
+         VALUES ($1, $2, $3, $4, $5, $6) RETURNING id",
     )
     .bind(project)
     .bind(kind)
@@ -250,19 +249,19 @@ pub async fn add_example(
 }
 
 /// A project's examples, good ones first, in the order they were added.
-pub async fn examples(pool: &SqlitePool, project: i64) -> Result<Vec<Example>, StoreError> {
+pub async fn examples(pool: &Pool, project: i64) -> Result<Vec<Example>, StoreError> {
     Ok(sqlx::query_as(
         "SELECT id, project_id, kind, caption, video, poster FROM project_examples \
-         WHERE project_id = ?1 ORDER BY kind = 'bad', id",
+         WHERE project_id = $1 ORDER BY kind = 'bad', id",
     )
     .bind(project)
     .fetch_all(pool)
     .await?)
 }
 
-pub async fn example(pool: &SqlitePool, id: i64) -> Result<Option<Example>, StoreError> {
+pub async fn example(pool: &Pool, id: i64) -> Result<Option<Example>, StoreError> {
     Ok(sqlx::query_as(
-        "SELECT id, project_id, kind, caption, video, poster FROM project_examples WHERE id = ?1",
+        "SELECT id, project_id, kind, caption, video, poster FROM project_examples WHERE id = $1",
     )
     .bind(id)
     .fetch_optional(pool)
@@ -334,3 +333,5 @@ mod tests {
         assert_eq!((l[1].project.id, l[1].examples, l[1].pairs), (p.id, 2, 0));
     }
 }
+
+crate::sql_text!(ExampleKind { Good => "good", Bad => "bad" });

@@ -2,8 +2,8 @@
 //! scored; migration 0010) and the record of each scoring. The lease (labels.rs) reads the
 //! priority; `project::queue` computes it.
 
+use crate::store::Pool;
 use serde::Serialize;
-use sqlx::SqlitePool;
 
 use super::{StoreError, now_ms, retry_busy};
 
@@ -21,7 +21,7 @@ pub struct Waiting {
 }
 
 /// The pairs of `project` that still want labels (ready or still rendering), by id.
-pub async fn waiting(pool: &SqlitePool, project: i64) -> Result<Vec<Waiting>, StoreError> {
+pub async fn waiting(pool: &Pool, project: i64) -> Result<Vec<Waiting>, StoreError> {
     Ok(sqlx::query_as(
         "SELECT p.id, ta.object AS object_a, tb.object AS object_b, \
          CASE WHEN ta.has_reward THEN ta.episode_return END AS return_a, \
@@ -30,7 +30,7 @@ pub async fn waiting(pool: &SqlitePool, project: i64) -> Result<Vec<Waiting>, St
          FROM pairs p JOIN trajectories ta ON ta.id = p.traj_a \
          JOIN trajectories tb ON tb.id = p.traj_b \
          WHERE p.taken < p.wanted \
-         AND p.batch_id IN (SELECT id FROM batches WHERE project_id = ?1) \
+         AND p.batch_id IN (SELECT id FROM batches WHERE project_id = $1) \
          ORDER BY p.id",
     )
     .bind(project)
@@ -54,19 +54,19 @@ pub struct Scoring {
 /// Sets the priorities of `project`'s pairs (pair id, priority; pairs of other projects are
 /// left alone) and records the scoring, in one transaction.
 pub async fn set_priorities(
-    pool: &SqlitePool,
+    pool: &Pool,
     project: i64,
     policy: &str,
     strategy: &str,
     priorities: &[(i64, f64)],
 ) -> Result<Scoring, StoreError> {
     retry_busy("scoring the queue", || async {
-        let mut tx = pool.begin_with("BEGIN IMMEDIATE").await?;
+        let mut tx = crate::store::begin_write(pool).await?;
         let mut n = 0i64;
         for (id, priority) in priorities {
             n += sqlx::query(
-                "UPDATE pairs SET priority = ?2 WHERE id = ?1 \
-                 AND batch_id IN (SELECT id FROM batches WHERE project_id = ?3)",
+                "UPDATE pairs SET priority = $2 WHERE id = $1 \
+                 AND batch_id IN (SELECT id FROM batches WHERE project_id = $3)",
             )
             .bind(id)
             .bind(priority)
@@ -77,7 +77,7 @@ pub async fn set_priorities(
         }
         let s: Scoring = sqlx::query_as(
             "INSERT INTO queue_scorings (project_id, policy, strategy, pairs, created_at) \
-             VALUES (?1, ?2, ?3, ?4, ?5) RETURNING *",
+             VALUES ($1, $2, $3, $4, $5) RETURNING *",
         )
         .bind(project)
         .bind(policy)
@@ -93,9 +93,9 @@ pub async fn set_priorities(
 }
 
 /// The latest scoring of `project`'s queue, if it was ever scored.
-pub async fn latest(pool: &SqlitePool, project: i64) -> Result<Option<Scoring>, StoreError> {
+pub async fn latest(pool: &Pool, project: i64) -> Result<Option<Scoring>, StoreError> {
     Ok(sqlx::query_as(
-        "SELECT * FROM queue_scorings WHERE project_id = ?1 ORDER BY id DESC LIMIT 1",
+        "SELECT * FROM queue_scorings WHERE project_id = $1 ORDER BY id DESC LIMIT 1",
     )
     .bind(project)
     .fetch_optional(pool)

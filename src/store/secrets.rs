@@ -1,6 +1,6 @@
 //! Secrets every server of a project shares (0013): the media padding key.
 
-use sqlx::SqlitePool;
+use crate::store::Pool;
 
 use super::{StoreError, now_ms};
 
@@ -8,7 +8,7 @@ use super::{StoreError, now_ms};
 /// `media.key`, or fresh random bytes) stored now. The insert is made only if no key is
 /// there, and the key is read back after it, so servers starting at once all end up with the
 /// same key, whichever insert won.
-pub async fn media_key(pool: &SqlitePool, candidate: [u8; 32]) -> Result<[u8; 32], StoreError> {
+pub async fn media_key(pool: &Pool, candidate: [u8; 32]) -> Result<[u8; 32], StoreError> {
     sqlx::query(
         "INSERT INTO secrets (name, value, created_at) VALUES ('media_key', $1, $2)
          ON CONFLICT (name) DO NOTHING",

@@ -1,7 +1,8 @@
 //! Reading labels back: for the export, the label listing and the quality statistics.
 
+use crate::store::Pool;
 use serde::Serialize;
-use sqlx::{QueryBuilder, Sqlite, SqlitePool};
+use sqlx::QueryBuilder;
 
 use super::StoreError;
 use super::labels::{Choice, LeftIs};
@@ -39,6 +40,7 @@ pub struct HumanLabel {
     pub traj_b: i64,
     pub object_a: String,
     pub object_b: String,
+    #[sqlx(try_from = "crate::store::Flag")]
     pub gold: bool,
     pub repeat_of: Option<i64>,
     /// The synthetic label's winner (None: equal returns, or no rewards to compare).
@@ -62,21 +64,18 @@ impl HumanLabel {
     }
 }
 
-pub async fn human_labels(
-    pool: &SqlitePool,
-    f: &LabelFilter,
-) -> Result<Vec<HumanLabel>, StoreError> {
+pub async fn human_labels(pool: &Pool, f: &LabelFilter) -> Result<Vec<HumanLabel>, StoreError> {
     human_labels_page(pool, f, None).await
 }
 
 /// [`human_labels`], one page: ids above `after`, at most `limit` of them (`page` =
 /// `(after, limit)`; `None`: all).
 pub async fn human_labels_page(
-    pool: &SqlitePool,
+    pool: &Pool,
     f: &LabelFilter,
     page: Option<(i64, i64)>,
 ) -> Result<Vec<HumanLabel>, StoreError> {
-    let mut q: QueryBuilder<Sqlite> = QueryBuilder::new(
+    let mut q: QueryBuilder<crate::store::Db> = QueryBuilder::new(
         "SELECT l.id, l.pair_id, lb.name AS labeler, l.choice, l.left_is, l.chosen_traj, l.key, \
          l.decision_ms, l.created_at, p.traj_a, p.traj_b, ta.object AS object_a, \
          tb.object AS object_b, p.gold, p.repeat_of, s.chosen_traj AS synthetic_chosen, \
@@ -139,10 +138,10 @@ impl SyntheticLabel {
 
 /// Synthetic labels of original pairs (repeats would only duplicate them).
 pub async fn synthetic_labels(
-    pool: &SqlitePool,
+    pool: &Pool,
     f: &LabelFilter,
 ) -> Result<Vec<SyntheticLabel>, StoreError> {
-    let mut q: QueryBuilder<Sqlite> = QueryBuilder::new(
+    let mut q: QueryBuilder<crate::store::Db> = QueryBuilder::new(
         "SELECT s.pair_id, p.traj_a, p.traj_b, ta.object AS object_a, tb.object AS object_b, \
          s.chosen_traj, s.return_a, s.return_b, s.created_at, p.segment_start, p.segment_end \
          FROM synthetic_labels s JOIN pairs p ON p.id = s.pair_id \
@@ -180,19 +179,19 @@ pub struct Counts {
 }
 
 /// The table sizes, of the whole server or (`project`) of one project's batches and labelers.
-pub async fn counts(pool: &SqlitePool, project: Option<i64>) -> Result<Counts, StoreError> {
-    // `?1 IS NULL OR ...`: every row, or those of the project's batches.
+pub async fn counts(pool: &Pool, project: Option<i64>) -> Result<Counts, StoreError> {
+    // `$1 IS NULL OR ...`: every row, or those of the project's batches.
     const BATCH: &str =
-        "(?1 IS NULL OR batch_id IN (SELECT id FROM batches WHERE project_id = ?1))";
-    const PAIR: &str = "(?1 IS NULL OR pair_id IN (SELECT p.id FROM pairs p JOIN batches b \
-        ON b.id = p.batch_id WHERE b.project_id = ?1))";
+        "($1 IS NULL OR batch_id IN (SELECT id FROM batches WHERE project_id = $1))";
+    const PAIR: &str = "($1 IS NULL OR pair_id IN (SELECT p.id FROM pairs p JOIN batches b \
+        ON b.id = p.batch_id WHERE b.project_id = $1))";
     Ok(sqlx::query_as(&format!(
         "SELECT (SELECT COUNT(*) FROM trajectories WHERE {BATCH}) AS trajectories, \
          (SELECT COUNT(*) FROM pairs WHERE {BATCH}) AS pairs, \
          (SELECT COUNT(*) FROM pairs WHERE ready = 1 AND {BATCH}) AS pairs_ready, \
          (SELECT COUNT(*) FROM labels WHERE undone_at IS NULL AND {PAIR}) AS labels, \
          (SELECT COUNT(*) FROM labels WHERE undone_at IS NOT NULL AND {PAIR}) AS labels_undone, \
-         (SELECT COUNT(*) FROM labelers WHERE ?1 IS NULL OR project_id = ?1) AS labelers, \
+         (SELECT COUNT(*) FROM labelers WHERE $1 IS NULL OR project_id = $1) AS labelers, \
          (SELECT COUNT(*) FROM assignments WHERE state = 'open' AND {PAIR}) AS open_assignments"
     ))
     .bind(project)

@@ -6,9 +6,9 @@
 
 use std::time::Duration;
 
+use crate::store::Conn;
 use rand::SeedableRng;
 use rand_chacha::ChaCha20Rng;
-use sqlx::SqliteConnection;
 use tokio::sync::{mpsc, oneshot};
 
 use super::labels::{self, AssignmentView, LabelError, Receipt, Submission};
@@ -106,7 +106,7 @@ pub struct Writer {
 }
 
 impl Writer {
-    pub fn start(conn: SqliteConnection, config: WriterConfig) -> Writer {
+    pub fn start(conn: Conn, config: WriterConfig) -> Writer {
         let (tx, rx) = mpsc::channel(4096);
         // A fixed seed (tests) makes the side draws reproducible; otherwise the generator is
         // seeded with 256 bits from the OS and the seed is never seen.
@@ -187,7 +187,7 @@ impl Writer {
 }
 
 async fn run(
-    mut conn: SqliteConnection,
+    mut conn: Conn,
     mut rx: mpsc::Receiver<Cmd>,
     config: WriterConfig,
     mut rng: ChaCha20Rng,
@@ -202,7 +202,9 @@ async fn run(
         let started = std::time::Instant::now();
         let requests = batch.len();
         let mut done = Vec::with_capacity(batch.len());
-        let begun = sqlx::query("BEGIN IMMEDIATE").execute(&mut conn).await;
+        let begun = sqlx::raw_sql(super::Backend::of_conn(&conn).begin_write())
+            .execute(&mut conn)
+            .await;
         if let Err(e) = begun {
             // Another process holding the write lock past the busy timeout is contention.
             let e = if super::is_busy(&e) {

@@ -19,6 +19,7 @@ mod loops;
 mod minari;
 mod models;
 mod objects;
+mod on_postgres;
 mod parity;
 mod pg;
 mod postgres;

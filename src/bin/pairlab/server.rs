@@ -530,7 +530,7 @@ pub fn serve(a: ServeArgs) -> anyhow::Result<()> {
         println!(
             "data {} · database {} · objects {}",
             config.data.display(),
-            config.database,
+            pairlab::store::redact(&config.database),
             config
                 .objects
                 .as_ref()
@@ -600,11 +600,16 @@ pub fn worker(a: WorkerArgs) -> anyhow::Result<()> {
         );
         match &kinds {
             Some(k) => println!(
-                "worker: {} job slots on {database}, kinds {}",
+                "worker: {} job slots on {}, kinds {}",
                 a.workers,
+                pairlab::store::redact(&database),
                 k.join(", ")
             ),
-            None => println!("worker: {} job slots on {database}", a.workers),
+            None => println!(
+                "worker: {} job slots on {}",
+                a.workers,
+                pairlab::store::redact(&database)
+            ),
         }
         app::shutdown().await;
         anyhow::Ok(())

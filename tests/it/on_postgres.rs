@@ -1,0 +1,124 @@
+//! The real binary on a real PostgreSQL 15 (`--database postgres://…`, `tests/it/pg.rs`): pairs
+//! added, a server labeling them, answers that survive a restart of the server, the export,
+//! and a job claimed and run by a worker in a folder of its own (as on another host).
+
+use std::process::Command;
+
+use serde_json::json;
+
+use crate::common::*;
+use crate::pg;
+
+fn pairlab_cmd() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_pairlab"))
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn a_project_on_postgres_is_labeled_exported_and_worked_on_from_another_folder() {
+    let Some(pg) = pg::server() else { return };
+    let database = pg.database("project").await;
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("server");
+
+    let o = pairlab_cmd()
+        .args(["pairs", "add", "--data"])
+        .arg(&data)
+        .args(["--database", &database, "--trajectories"])
+        .arg(template_rollouts())
+        .args([
+            "--labels-per-pair",
+            "2",
+            "--gold-fraction",
+            "0",
+            "--repeat-fraction",
+            "0",
+        ])
+        .output()
+        .unwrap();
+    ok(o);
+    assert!(
+        !data.join("pairlab.sqlite").exists(),
+        "no SQLite file beside a PostgreSQL project"
+    );
+
+    let server = start(&data, &["--workers", "0", "--database", &database]);
+    let base = &server.base;
+    let ann = Labeler::join(base, &new_labeler(base, "ann").await).await;
+    let q = ann.queue().await;
+    assert_eq!(q.len(), 2, "{q:?}");
+    let r = ann
+        .client
+        .get(format!("{base}{}", q[0]["left"]["video"].as_str().unwrap()))
+        .header("cookie", &ann.cookie)
+        .header("range", "bytes=0-99")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 206);
+    let first = q[0]["id"].as_str().unwrap();
+    let (s, v) = ann.answer(first, "left").await;
+    assert_eq!(s, 200, "{v}");
+    assert_eq!(v["replayed"], false);
+    let (s, v) = ann.answer(first, "left").await;
+    assert_eq!((s, &v["replayed"]), (200, &json!(true)), "{v}");
+    let (s, v) = ann.answer(first, "right").await;
+    assert_eq!(s, 409, "{v}");
+    let (s, v) = ann.answer(q[1]["id"].as_str().unwrap(), "right").await;
+    assert_eq!(s, 200, "{v}");
+    // Two labels wanted per pair: bob gets pairs too, never one of his twice.
+    let bob = Labeler::join(base, &new_labeler(base, "bob").await).await;
+    let bq = bob.queue().await;
+    assert_eq!(bq.len(), 2, "{bq:?}");
+    for a in &bq {
+        let (s, v) = bob.answer(a["id"].as_str().unwrap(), "equal").await;
+        assert_eq!(s, 200, "{v}");
+    }
+    assert_eq!(export(base, "format=pairlab").await.len(), 4);
+    let (s, stats) = api_get(base, "/api/v1/stats").await;
+    assert_eq!(s, 200, "{stats}");
+
+    // A restart loses nothing.
+    drop(server);
+    let server = start(&data, &["--workers", "0", "--database", &database]);
+    let base = &server.base;
+    let exported = export(base, "format=pairlab").await;
+    assert_eq!(exported.len(), 4, "{exported:?}");
+
+    // A worker in a folder of its own, on the same database and objects, runs a job.
+    let policy = dir.path().join("policy");
+    pairlab::policy::GaussianMlp::new(
+        pairlab::sim::EnvSpec::new(pairlab::sim::EnvId::PusherV5),
+        &[16],
+        -1.0,
+        3,
+    )
+    .unwrap()
+    .save(&policy)
+    .unwrap();
+    let id = crate::jobs::launch(
+        base,
+        "score_queue",
+        json!({"strategy": "uncertainty", "project": "default",
+               "policy": policy.to_str().unwrap()}),
+    )
+    .await;
+    let elsewhere = dir.path().join("worker-host");
+    let mut worker = pairlab_cmd()
+        .args(["worker", "--data"])
+        .arg(&elsewhere)
+        .args(["--database", &database])
+        .args(["--objects", &format!("file://{}", data.display())])
+        .stdout(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let v = wait_job(base, id, 180).await;
+    let _ = worker.kill();
+    let _ = worker.wait();
+    assert_eq!(v["job"]["state"], "succeeded", "{v}");
+    assert!(
+        v["job"]["metrics"]["summary"]["pairs"].as_u64().unwrap() > 0,
+        "{v}"
+    );
+    let (s, log) = api_get(base, &format!("/api/v1/jobs/{id}/log")).await;
+    assert_eq!(s, 200, "{log}");
+}
