@@ -129,7 +129,7 @@ pub async fn add_batch(pool: &Pool, b: &NewBatch) -> Result<AddedBatch, StoreErr
         .bind(video)
         .bind(poster)
         .bind(now)
-        .bind(t.episode_return.is_some())
+        .bind(super::flag(t.episode_return.is_some()))
         .fetch_one(&mut *tx)
         .await?;
         traj_ids.push(id);
@@ -309,9 +309,10 @@ const PAIR_SELECT: &str = "SELECT p.id, p.batch_id, p.traj_a, p.traj_b, p.seed, 
     s.return_a, s.return_b, s.chosen_traj AS synthetic_chosen, p.created_at, \
     p.segment_start, p.segment_end, p.priority, \
     (SELECT project_id FROM batches b WHERE b.id = p.batch_id) AS project_id, \
-    (SELECT MAX(c) * 1.0 / SUM(c) FROM (SELECT COUNT(*) AS c FROM labels l \
+    (SELECT CAST(MAX(c) AS DOUBLE PRECISION) / CAST(SUM(c) AS DOUBLE PRECISION) \
+      FROM (SELECT COUNT(*) AS c FROM labels l \
       WHERE l.pair_id = p.id AND l.undone_at IS NULL AND l.choice <> 'cant_tell' \
-      GROUP BY COALESCE(l.chosen_traj, 0))) AS agreement \
+      GROUP BY COALESCE(l.chosen_traj, 0)) AS votes) AS agreement \
     FROM pairs p LEFT JOIN synthetic_labels s ON s.pair_id = p.id";
 
 pub async fn pair(pool: &Pool, id: i64) -> Result<Option<PairRow>, StoreError> {
@@ -525,7 +526,8 @@ pub struct TouchedOpen {
 /// for a moment.
 pub async fn touched_open(pool: &Pool, labeler: i64) -> Result<TouchedOpen, StoreError> {
     Ok(sqlx::query_as(
-        "SELECT COALESCE(SUM(p.ready = 1 AND p.taken < p.wanted), 0) AS open, COUNT(*) AS scanned \
+        "SELECT CAST(COALESCE(SUM(CASE WHEN p.ready = 1 AND p.taken < p.wanted THEN 1 ELSE 0 END), \
+         0) AS BIGINT) AS open, COUNT(*) AS scanned \
          FROM assignments a JOIN pairs p ON p.id = a.pair_id \
          WHERE a.labeler_id = $1 AND a.state <> 'expired'",
     )

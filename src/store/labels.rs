@@ -532,7 +532,10 @@ pub(crate) mod tests {
             .await
             .unwrap();
         assert_eq!(again, held);
-        assert_eq!(scalar(&mut c, "SELECT SUM(taken) FROM pairs").await, 2);
+        assert_eq!(
+            scalar(&mut c, "SELECT CAST(SUM(taken) AS BIGINT) FROM pairs").await,
+            2
+        );
         // One label wanted per pair: bob gets the one pair left, no more.
         let bobs = lease(&mut c, &mut f.rng, f.bob, 2, T0, LEASE, gap)
             .await

@@ -292,7 +292,7 @@ pub async fn queue_stage_job(
     let q = format!(
         "UPDATE loop_rounds SET {column} = $2, stage = $3, \
          retries = CASE WHEN $5 IS NULL THEN 0 ELSE retries + 1 END \
-         WHERE id = $1 AND stage = $4 AND {column} IS $5"
+         WHERE id = $1 AND stage = $4 AND {column} IS NOT DISTINCT FROM $5"
     );
     let r = sqlx::query(&q)
         .bind(round_id)
@@ -376,7 +376,7 @@ pub async fn queue_refill(
     let job = super::jobs::create_in(&mut tx, kind, params).await?;
     let r = sqlx::query(
         "UPDATE loop_rounds SET refill_job = $2 WHERE id = $1 AND stage = 'labeling' \
-         AND refill_job IS $3",
+         AND refill_job IS NOT DISTINCT FROM $3",
     )
     .bind(round_id)
     .bind(job)
@@ -470,7 +470,7 @@ pub async fn end_round(
 /// pairs can take.
 pub async fn open_slots(pool: &Pool, project_id: i64) -> Result<i64, StoreError> {
     Ok(sqlx::query_scalar(
-        "SELECT COALESCE(SUM(p.wanted - p.taken), 0) FROM pairs p \
+        "SELECT CAST(COALESCE(SUM(p.wanted - p.taken), 0) AS BIGINT) FROM pairs p \
          WHERE p.taken < p.wanted AND p.batch_id IN \
          (SELECT id FROM batches WHERE project_id = $1)",
     )

@@ -145,6 +145,52 @@ pub async fn begin_write(pool: &Pool) -> Result<Tx, sqlx::Error> {
     pool.begin_with(Backend::of(pool).begin_write()).await
 }
 
+/// A query built piece by piece, its values bound as `$1`, `$2`, … (sqlx's `QueryBuilder`
+/// writes `?` for `Any`, which PostgreSQL refuses).
+pub struct Sql {
+    text: String,
+    args: sqlx::any::AnyArguments<'static>,
+}
+
+impl Sql {
+    pub fn new(text: &str) -> Sql {
+        Sql {
+            text: text.to_string(),
+            args: Default::default(),
+        }
+    }
+
+    pub fn push(&mut self, text: &str) -> &mut Sql {
+        self.text.push_str(text);
+        self
+    }
+
+    /// Appends the next placeholder and binds `value` to it.
+    pub fn push_bind<T>(&mut self, value: T) -> &mut Sql
+    where
+        T: for<'q> sqlx::Encode<'q, Db> + sqlx::Type<Db> + Send + 'static,
+    {
+        use sqlx::Arguments;
+        // Encoding into `Any`'s buffer only copies the value: it cannot fail for the types
+        // the store binds; if it did, the query would fail on its missing value.
+        if let Err(e) = self.args.add(value) {
+            tracing::error!("binding a query value: {e}");
+        }
+        self.text.push_str(&format!("${}", self.args.len()));
+        self
+    }
+
+    /// Runs it, every row read as an `O`.
+    pub async fn fetch_all<O>(self, pool: &Pool) -> Result<Vec<O>, sqlx::Error>
+    where
+        O: for<'r> sqlx::FromRow<'r, sqlx::any::AnyRow> + Send + Unpin,
+    {
+        sqlx::query_as_with(&self.text, self.args)
+            .fetch_all(pool)
+            .await
+    }
+}
+
 /// A 0/1 flag column, read as a `bool` (the schemas keep flags as integers; sqlx's `Any`
 /// decodes no integer as a `bool`). Use with `#[sqlx(try_from = "Flag")]`, or `.0`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]

@@ -24,8 +24,8 @@ pub struct Waiting {
 pub async fn waiting(pool: &Pool, project: i64) -> Result<Vec<Waiting>, StoreError> {
     Ok(sqlx::query_as(
         "SELECT p.id, ta.object AS object_a, tb.object AS object_b, \
-         CASE WHEN ta.has_reward THEN ta.episode_return END AS return_a, \
-         CASE WHEN tb.has_reward THEN tb.episode_return END AS return_b, \
+         CASE WHEN ta.has_reward = 1 THEN ta.episode_return END AS return_a, \
+         CASE WHEN tb.has_reward = 1 THEN tb.episode_return END AS return_b, \
          p.segment_start, p.segment_end \
          FROM pairs p JOIN trajectories ta ON ta.id = p.traj_a \
          JOIN trajectories tb ON tb.id = p.traj_b \

@@ -39,7 +39,8 @@ mod tests {
         assert_eq!(a, [1; 32]);
         // A second server with another candidate gets the first key.
         assert_eq!(media_key(&pool, [2; 32]).await.unwrap(), [1; 32]);
-        sqlx::query("UPDATE secrets SET value = x'00' WHERE name = 'media_key'")
+        sqlx::query("UPDATE secrets SET value = $1 WHERE name = 'media_key'")
+            .bind(vec![0u8])
             .execute(&pool)
             .await
             .unwrap();

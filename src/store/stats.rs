@@ -2,7 +2,6 @@
 
 use crate::store::Pool;
 use serde::Serialize;
-use sqlx::QueryBuilder;
 
 use super::StoreError;
 use super::labels::{Choice, LeftIs};
@@ -75,7 +74,7 @@ pub async fn human_labels_page(
     f: &LabelFilter,
     page: Option<(i64, i64)>,
 ) -> Result<Vec<HumanLabel>, StoreError> {
-    let mut q: QueryBuilder<crate::store::Db> = QueryBuilder::new(
+    let mut q = super::Sql::new(
         "SELECT l.id, l.pair_id, lb.name AS labeler, l.choice, l.left_is, l.chosen_traj, l.key, \
          l.decision_ms, l.created_at, p.traj_a, p.traj_b, ta.object AS object_a, \
          tb.object AS object_b, p.gold, p.repeat_of, s.chosen_traj AS synthetic_chosen, \
@@ -111,7 +110,7 @@ pub async fn human_labels_page(
     if let Some((_, limit)) = page {
         q.push(" LIMIT ").push_bind(limit);
     }
-    Ok(q.build_query_as().fetch_all(pool).await?)
+    Ok(q.fetch_all(pool).await?)
 }
 
 /// One synthetic label with what it refers to.
@@ -141,7 +140,7 @@ pub async fn synthetic_labels(
     pool: &Pool,
     f: &LabelFilter,
 ) -> Result<Vec<SyntheticLabel>, StoreError> {
-    let mut q: QueryBuilder<crate::store::Db> = QueryBuilder::new(
+    let mut q = super::Sql::new(
         "SELECT s.pair_id, p.traj_a, p.traj_b, ta.object AS object_a, tb.object AS object_b, \
          s.chosen_traj, s.return_a, s.return_b, s.created_at, p.segment_start, p.segment_end \
          FROM synthetic_labels s JOIN pairs p ON p.id = s.pair_id \
@@ -163,7 +162,7 @@ pub async fn synthetic_labels(
         q.push(" AND s.pair_id = ").push_bind(p);
     }
     q.push(" ORDER BY s.pair_id");
-    Ok(q.build_query_as().fetch_all(pool).await?)
+    Ok(q.fetch_all(pool).await?)
 }
 
 /// Table sizes for the stats page.

@@ -27,7 +27,7 @@ async fn a_project_on_postgres_is_labeled_exported_and_worked_on_from_another_fo
         .arg(template_rollouts())
         .args([
             "--labels-per-pair",
-            "2",
+            "3",
             "--gold-fraction",
             "0",
             "--repeat-fraction",
@@ -65,7 +65,7 @@ async fn a_project_on_postgres_is_labeled_exported_and_worked_on_from_another_fo
     assert_eq!(s, 409, "{v}");
     let (s, v) = ann.answer(q[1]["id"].as_str().unwrap(), "right").await;
     assert_eq!(s, 200, "{v}");
-    // Two labels wanted per pair: bob gets pairs too, never one of his twice.
+    // Three labels wanted per pair: bob gets pairs too.
     let bob = Labeler::join(base, &new_labeler(base, "bob").await).await;
     let bq = bob.queue().await;
     assert_eq!(bq.len(), 2, "{bq:?}");
@@ -115,10 +115,12 @@ async fn a_project_on_postgres_is_labeled_exported_and_worked_on_from_another_fo
     let _ = worker.kill();
     let _ = worker.wait();
     assert_eq!(v["job"]["state"], "succeeded", "{v}");
+    // Each pair has 3 slots; ann and bob hold or answered 8 of the 12.
+    assert_eq!(v["job"]["metrics"]["summary"]["pairs"], PAIRS, "{v}");
+    let log = v["logs"].as_array().unwrap();
     assert!(
-        v["job"]["metrics"]["summary"]["pairs"].as_u64().unwrap() > 0,
+        log.iter()
+            .any(|l| l["line"] == format!("scored {PAIRS} pairs of project default by uncertainty")),
         "{v}"
     );
-    let (s, log) = api_get(base, &format!("/api/v1/jobs/{id}/log")).await;
-    assert_eq!(s, 200, "{log}");
 }
