@@ -194,7 +194,15 @@ impl Ctx {
             .objects
             .put(state, "safetensors")
             .map_err(|e| JobEnd::failed(format!("saving the resume state: {e}")))?;
-        if self.db(db::set_resume(&self.store.write, &self.fence, &id))? {
+        // The curves so far go with the state, in one write: an attempt that resumes from it
+        // then has every point up to the saved epoch, whenever the last heartbeat was.
+        let metrics = self.metrics();
+        if self.db(db::set_resume(
+            &self.store.write,
+            &self.fence,
+            &id,
+            &metrics,
+        ))? {
             Ok(())
         } else {
             self.lost();

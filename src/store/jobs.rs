@@ -444,16 +444,22 @@ pub async fn log_held(pool: &Pool, fence: &Fence, line: &str) -> Result<bool, St
 }
 
 /// Records `object` as what the attempt `fence` resumes from if it stops (its last saved
-/// state). Returns whether it still held the job.
-pub async fn set_resume(pool: &Pool, fence: &Fence, object: &str) -> Result<bool, StoreError> {
+/// state), with the job's `metrics` as they were then. Returns whether it still held the job.
+pub async fn set_resume(
+    pool: &Pool,
+    fence: &Fence,
+    object: &str,
+    metrics: &Value,
+) -> Result<bool, StoreError> {
     let n = sqlx::query(&format!(
-        "UPDATE jobs SET resume_object = $4 WHERE {}",
+        "UPDATE jobs SET resume_object = $4, metrics_json = $5 WHERE {}",
         held(1)
     ))
     .bind(fence.id)
     .bind(&fence.worker)
     .bind(fence.attempt)
     .bind(object)
+    .bind(metrics.to_string())
     .execute(pool)
     .await?
     .rows_affected();
@@ -970,7 +976,11 @@ mod tests {
         let id = create(&pool, "train_dpo", &json!({})).await.unwrap();
         let first = claim(&pool, "a", MS).await.unwrap().unwrap();
         let (old, m) = (first.fence(), json!({}));
-        assert!(set_resume(&pool, &old, "ab12").await.unwrap());
+        assert!(
+            set_resume(&pool, &old, "ab12", &serde_json::json!({}))
+                .await
+                .unwrap()
+        );
         assert!(log_held(&pool, &old, "epoch 1").await.unwrap());
         // A live lease is not claimed; an expired one is, with the next attempt.
         assert!(beat(&pool, &old, HOUR).await.unwrap() == Hold::Held { cancel: false });
@@ -998,7 +1008,11 @@ mod tests {
             Hold::Lost
         );
         assert!(!log_held(&pool, &old, "stale").await.unwrap());
-        assert!(!set_resume(&pool, &old, "cd34").await.unwrap());
+        assert!(
+            !set_resume(&pool, &old, "cd34", &serde_json::json!({}))
+                .await
+                .unwrap()
+        );
         assert!(
             !finish(&pool, &old, JobState::Succeeded, None, &m)
                 .await

@@ -14,6 +14,7 @@
 
 pub mod auth;
 pub mod catalog;
+pub mod copy;
 pub mod events;
 pub mod exclusions;
 pub mod jobs;

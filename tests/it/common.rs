@@ -112,6 +112,38 @@ pub fn project(dir: &Path) -> PathBuf {
     data
 }
 
+/// The template project's pairs in a fresh data dir on `database` (`None`: a copy of the
+/// template, on its SQLite file; a PostgreSQL URL: `pairs add` from the template's rollouts,
+/// with the template's settings). Pass `--database` flags from [`database_flags`].
+pub fn project_on(dir: &Path, database: Option<&str>) -> PathBuf {
+    let Some(url) = database else {
+        return project(dir);
+    };
+    let data = dir.join("data");
+    let o = Command::new(env!("CARGO_BIN_EXE_pairlab"))
+        .args(["pairs", "add", "--data"])
+        .arg(&data)
+        .args(["--database", url, "--trajectories"])
+        .arg(template_rollouts())
+        .args([
+            "--labels-per-pair",
+            "2",
+            "--gold-fraction",
+            "0.25",
+            "--repeat-fraction",
+            "0",
+        ])
+        .output()
+        .unwrap();
+    ok(o);
+    data
+}
+
+/// `--database URL` where a test runs on another database than the data dir's SQLite file.
+pub fn database_flags(database: Option<&str>) -> Vec<&str> {
+    database.map_or_else(Vec::new, |u| vec!["--database", u])
+}
+
 /// The real server, killed when dropped.
 pub struct Server {
     pub child: Child,

@@ -1,6 +1,7 @@
 //! Jobs held by leases (#30 item 3), with the real binary: a worker killed with SIGKILL in the
 //! middle of a DPO job loses the job when its lease expires, and another worker process
-//! claims it again and resumes from the last epoch's saved state, which its log reports.
+//! claims it again and resumes from the last epoch's saved state, which its log reports. Each
+//! test runs on SQLite and again on PostgreSQL (`tests/it/pg.rs`).
 
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -9,6 +10,7 @@ use serde_json::{Value, json};
 
 use crate::common::*;
 use crate::jobs::{launch, small_base};
+use crate::pg;
 
 /// A `pairlab worker` process, killed when dropped (a failed test leaves none behind).
 struct Worker(Child);
@@ -46,10 +48,21 @@ fn lines(v: &Value) -> Vec<String> {
 
 #[tokio::test(flavor = "multi_thread")]
 async fn a_dpo_job_whose_worker_is_killed_resumes_on_another_from_its_last_epoch() {
+    killed_and_resumed(None).await;
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn a_dpo_job_whose_worker_is_killed_resumes_on_another_from_its_last_epoch_on_postgres() {
+    let Some(pg) = pg::server() else { return };
+    killed_and_resumed(Some(&pg.database("leases").await)).await;
+}
+
+async fn killed_and_resumed(database: Option<&str>) {
     let dir = tempfile::tempdir().unwrap();
-    let data = project(dir.path());
+    let data = project_on(dir.path(), database);
+    let db = database_flags(database);
     let base = small_base(dir.path());
-    let server = start(&data, &["--workers", "0"]);
+    let server = start(&data, &[&["--workers", "0"], &db[..]].concat());
     let b = server.base.clone();
     let id = launch(
         &b,
@@ -61,7 +74,7 @@ async fn a_dpo_job_whose_worker_is_killed_resumes_on_another_from_its_last_epoch
 
     // Worker A takes it; it is killed (with its job's process, as when its host dies) once a
     // few epochs are done.
-    let a = worker(&data, &[]);
+    let a = worker(&data, &db);
     let t0 = Instant::now();
     let v = loop {
         let (_, v) = api_get(&b, &format!("/api/v1/jobs/{id}")).await;
@@ -93,12 +106,13 @@ async fn a_dpo_job_whose_worker_is_killed_resumes_on_another_from_its_last_epoch
     let o = Command::new(env!("CARGO_BIN_EXE_pairlab"))
         .args(["worker", "--kinds", "render,paint", "--data"])
         .arg(&data)
+        .args(&db)
         .output()
         .unwrap();
     assert!(!o.status.success());
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(e.contains("no job kind \"paint\""), "{e}");
-    let bw = worker(&data, &["--kinds", "dpo,render"]);
+    let bw = worker(&data, &[&["--kinds", "dpo,render"], &db[..]].concat());
     let v = wait_job(&b, id, 300).await;
     drop(bw);
     assert_eq!(v["job"]["state"], "succeeded", "{v}");
@@ -168,10 +182,21 @@ fn signal(pids: &[i32], sig: libc::c_int) {
 
 #[tokio::test(flavor = "multi_thread")]
 async fn a_worker_cut_off_past_its_lease_comes_back_fenced_out_and_writes_nothing() {
+    fenced_out(None).await;
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn a_worker_cut_off_past_its_lease_comes_back_fenced_out_on_postgres() {
+    let Some(pg) = pg::server() else { return };
+    fenced_out(Some(&pg.database("fenced").await)).await;
+}
+
+async fn fenced_out(database: Option<&str>) {
     let dir = tempfile::tempdir().unwrap();
-    let data = project(dir.path());
+    let data = project_on(dir.path(), database);
+    let db = database_flags(database);
     let base = small_base(dir.path());
-    let server = start(&data, &["--workers", "0"]);
+    let server = start(&data, &[&["--workers", "0"], &db[..]].concat());
     let b = server.base.clone();
     let id = launch(
         &b,
@@ -180,7 +205,7 @@ async fn a_worker_cut_off_past_its_lease_comes_back_fenced_out_and_writes_nothin
             "final_eval_episodes": 2, "lr": 1e-4}),
     )
     .await;
-    let a = worker(&data, &[]);
+    let a = worker(&data, &db);
     let t0 = Instant::now();
     loop {
         let (_, v) = api_get(&b, &format!("/api/v1/jobs/{id}")).await;
@@ -195,7 +220,7 @@ async fn a_worker_cut_off_past_its_lease_comes_back_fenced_out_and_writes_nothin
     assert_eq!(child.len(), 1);
     let frozen = [vec![a.0.id() as i32], child.clone()].concat();
     signal(&frozen, libc::SIGSTOP);
-    let bw = worker(&data, &[]);
+    let bw = worker(&data, &db);
     let t0 = Instant::now();
     loop {
         let (_, v) = api_get(&b, &format!("/api/v1/jobs/{id}")).await;

@@ -124,3 +124,79 @@ async fn a_project_on_postgres_is_labeled_exported_and_worked_on_from_another_fo
         "{v}"
     );
 }
+
+#[tokio::test(flavor = "multi_thread")]
+async fn migrate_moves_a_labeled_sqlite_project_to_postgres_without_losing_a_label() {
+    let Some(pg) = pg::server() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let data = project(dir.path());
+    // A labeled one-machine project: two labelers' answers and an undo.
+    let (invite, before) = {
+        let server = start(&data, &["--workers", "0"]);
+        let base = &server.base;
+        let invite = new_labeler(base, "ann").await;
+        let ann = Labeler::join(base, &invite).await;
+        let q = ann.queue().await;
+        for (a, c) in q.iter().zip(["left", "right"]) {
+            let (s, v) = ann.answer(a["id"].as_str().unwrap(), c).await;
+            assert_eq!(s, 200, "{v}");
+        }
+        let (s, v) = ann.post("/label/undo", json!({})).await;
+        assert_eq!(s, 200, "{v}");
+        let bob = Labeler::join(base, &new_labeler(base, "bob").await).await;
+        for a in bob.queue().await {
+            let (s, v) = bob.answer(a["id"].as_str().unwrap(), "left").await;
+            assert_eq!(s, 200, "{v}");
+        }
+        (invite, export(base, "format=pairlab").await)
+    };
+    assert_eq!(before.len(), 3, "{before:?}");
+
+    let to = pg.database("moved").await;
+    let o = pairlab_cmd()
+        .args(["migrate", "--data"])
+        .arg(&data)
+        .args(["--to", &to])
+        .output()
+        .unwrap();
+    let report: serde_json::Value = serde_json::from_str(ok(o).trim()).unwrap();
+    let rows = |t: &str| {
+        report["tables"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|r| r["table"] == t)
+            .unwrap_or_else(|| panic!("no {t}: {report}"))["rows"]
+            .as_u64()
+            .unwrap()
+    };
+    assert_eq!(rows("pairs"), PAIRS as u64);
+    assert_eq!(rows("labels"), 4, "three live labels and the undone one");
+    assert_eq!(rows("labelers"), 2);
+    // The same source again: refused, the destination is not fresh.
+    let o = pairlab_cmd()
+        .args(["migrate", "--data"])
+        .arg(&data)
+        .args(["--to", &to])
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(e.contains("not fresh") && e.contains("rows"), "{e}");
+
+    // The project on PostgreSQL: the same labels, and it goes on where it was: ann's invite
+    // link still opens a session, she holds the pairs she held, and new ids follow the copied
+    // ones.
+    let server = start(&data, &["--workers", "0", "--database", &to]);
+    let base = &server.base;
+    assert_eq!(export(base, "format=pairlab").await, before);
+    let ann = Labeler::join(base, &invite).await;
+    let q = ann.queue().await;
+    assert!(!q.is_empty(), "ann's leases were copied");
+    let (s, v) = ann.answer(q[0]["id"].as_str().unwrap(), "left").await;
+    assert_eq!(s, 200, "{v}");
+    let after = export(base, "format=pairlab").await;
+    assert_eq!(after.len(), 4);
+    assert_eq!(&after[..3], &before[..]);
+    new_labeler(base, "cy").await;
+}

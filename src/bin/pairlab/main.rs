@@ -32,7 +32,8 @@ enum Command {
     /// Convert a trajectory file between Parquet and JSON lines, losslessly.
     Convert(episodes::Convert),
     /// Bring a data dir from before the Parquet store up to date (JSON trajectory objects to
-    /// Parquet; safe to stop and run again).
+    /// Parquet; safe to stop and run again); with --to, copy the project's SQLite database into
+    /// a fresh PostgreSQL one.
     Migrate(server::MigrateArgs),
     /// Export a project's labels: Parquet (preference rows beside a trajectories file) or one of
     /// the JSON-lines views (as `GET /api/v1/export`).

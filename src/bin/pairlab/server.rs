@@ -891,11 +891,35 @@ pub fn token(cmd: TokenCmd) -> anyhow::Result<()> {
 pub struct MigrateArgs {
     #[command(flatten)]
     project: Project,
+    /// Copy the database into another one instead: a fresh PostgreSQL database
+    /// (`postgres://…`), checked table by table (counts and a content hash) before it commits
+    #[arg(long, value_name = "URL")]
+    to: Option<String>,
+    /// The database to copy with --to [default: the project's, as --database]
+    #[arg(long, value_name = "URL", requires = "to")]
+    from: Option<String>,
 }
 
 pub fn migrate(a: MigrateArgs) -> anyhow::Result<()> {
     let file = a.project.file()?;
     let (data, database) = a.project.resolve(&file);
+    if let Some(to) = &a.to {
+        let from = a.from.clone().unwrap_or(database);
+        let report = runtime()?.block_on(async {
+            let source = Store::open(&from, WriterConfig::default())
+                .await
+                .with_context(|| format!("--from {}", pairlab::store::redact(&from)))?;
+            let dest = Store::open(to, WriterConfig::default())
+                .await
+                .with_context(|| format!("--to {}", pairlab::store::redact(to)))?;
+            anyhow::Ok(pairlab::store::copy::copy(&source.write, &dest.write).await?)
+        })?;
+        for t in &report.tables {
+            eprintln!("{:<22} {:>9} rows  sha256 {}", t.table, t.rows, t.sha256);
+        }
+        println!("{}", serde_json::to_string(&report)?);
+        return Ok(());
+    }
     let objects_url = a.project.objects(&file)?;
     let rt = runtime()?;
     let m = rt.block_on(async {
