@@ -33,6 +33,9 @@ struct Args {
     slowloris: usize,
     /// Keep the project's data directory (printed) for inspection after the run.
     keep: bool,
+    /// The database (`--database URL`, e.g. a fresh `postgres://…` one); default: a SQLite
+    /// file in the project's data dir.
+    database: Option<String>,
 }
 
 fn args() -> Args {
@@ -43,6 +46,7 @@ fn args() -> Args {
         pairs: 60_000,
         slowloris: 0,
         keep: false,
+        database: None,
     };
     let v: Vec<String> = std::env::args().skip(1).collect();
     let mut i = 0;
@@ -59,9 +63,10 @@ fn args() -> Args {
             "--warmup" => a.warmup = val().parse().expect("--warmup S"),
             "--pairs" => a.pairs = val().parse().expect("--pairs N"),
             "--slowloris" => a.slowloris = val().parse().expect("--slowloris N"),
+            "--database" => a.database = Some(val()),
             _ => {
                 eprintln!(
-                    "usage: bench_serve [--labelers 100] [--seconds 10] [--warmup 2] [--pairs 60000] [--slowloris 0] [--keep]"
+                    "usage: bench_serve [--labelers 100] [--seconds 10] [--warmup 2] [--pairs 60000] [--slowloris 0] [--keep] [--database URL]"
                 );
                 std::process::exit(2);
             }
@@ -243,7 +248,10 @@ async fn make_project(dir: &Path, a: &Args) -> (Vec<(String, String)>, String) {
             ..p0.clone()
         });
     }
-    let db = data.join("pairlab.sqlite").display().to_string();
+    let db = a
+        .database
+        .clone()
+        .unwrap_or_else(|| data.join("pairlab.sqlite").display().to_string());
     let store = Store::open(&db, WriterConfig::default()).await.unwrap();
     catalog::add_batch(&store.write, &batch).await.unwrap();
     let mut sessions = Vec::new();
@@ -299,6 +307,7 @@ async fn main() {
             "--workers",
             "0",
         ])
+        .args(a.database.iter().flat_map(|d| ["--database", d.as_str()]))
         .stdout(Stdio::piped())
         .stderr(Stdio::null())
         .spawn()

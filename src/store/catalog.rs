@@ -208,6 +208,15 @@ pub async fn add_batch(pool: &Pool, b: &NewBatch) -> Result<AddedBatch, StoreErr
         }
     }
     tx.commit().await?;
+    // PostgreSQL plans the lease from its statistics, which autovacuum refreshes only a
+    // minute or so later: until then a batch of thousands of pairs looks empty, and each
+    // lease sorts the whole queue (measured: 75 ms a lease before, 0.3 ms after, 60,000
+    // pairs; docs/perf.md). ANALYZE samples, so it costs little.
+    if super::Backend::of(pool) == super::Backend::Postgres {
+        sqlx::raw_sql("ANALYZE batches, trajectories, pairs, synthetic_labels")
+            .execute(pool)
+            .await?;
+    }
     Ok(AddedBatch {
         batch,
         trajectories: traj_ids,
