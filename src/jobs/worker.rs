@@ -144,6 +144,17 @@ pub fn spawn(
             }
         });
     }
+    let wake = Arc::new(tokio::sync::Notify::new());
+    let listening = Arc::new(AtomicBool::new(false));
+    if n > 0 {
+        let (store, wake, listening) = (store.clone(), wake.clone(), listening.clone());
+        tokio::spawn(async move {
+            if db::listen_for_jobs(&store.write, wake).await {
+                listening.store(true, Ordering::Relaxed);
+                tracing::info!("idle workers wake on LISTEN {}", db::NEW_JOBS);
+            }
+        });
+    }
     for k in 0..n {
         let worker = format!("{}:{pid}:{start}:{k}", host());
         tokio::spawn(worker_loop(
@@ -152,7 +163,31 @@ pub fn spawn(
             worker,
             runner.clone(),
             kinds.clone(),
+            Idle {
+                wake: wake.clone(),
+                listening: listening.clone(),
+            },
         ));
+    }
+}
+
+/// How an idle worker waits for the next claim: 0.5 s, or, where new jobs are announced
+/// (PostgreSQL's `LISTEN`), until one is or 5 s have passed (a job whose lease expired is
+/// announced by nobody).
+struct Idle {
+    wake: Arc<tokio::sync::Notify>,
+    listening: Arc<AtomicBool>,
+}
+
+impl Idle {
+    /// Waits, `announced` being the wake-up asked for before the claim that found nothing (so
+    /// that a job queued in between is not missed).
+    async fn wait(&self, announced: std::pin::Pin<&mut tokio::sync::futures::Notified<'_>>) {
+        if self.listening.load(Ordering::Relaxed) {
+            let _ = tokio::time::timeout(Duration::from_secs(5), announced).await;
+        } else {
+            tokio::time::sleep(Duration::from_millis(500)).await;
+        }
     }
 }
 
@@ -162,13 +197,17 @@ async fn worker_loop(
     worker: String,
     runner: Runner,
     kinds: Option<Vec<&'static str>>,
+    idle: Idle,
 ) {
     let lease = db::lease();
     loop {
+        let announced = idle.wake.notified();
+        tokio::pin!(announced);
+        announced.as_mut().enable();
         let job = match db::claim_of(&store.write, &worker, lease, kinds.as_deref()).await {
             Ok(Some(j)) => j,
             Ok(None) => {
-                tokio::time::sleep(Duration::from_millis(500)).await;
+                idle.wait(announced).await;
                 continue;
             }
             Err(e) => {

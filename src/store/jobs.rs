@@ -189,15 +189,60 @@ pub async fn create_in(
     kind: &str,
     params: &Value,
 ) -> Result<i64, StoreError> {
-    Ok(sqlx::query_scalar(
+    let id = sqlx::query_scalar(
         "INSERT INTO jobs (kind, params_json, state, created_at) VALUES ($1, $2, 'queued', $3) \
          RETURNING id",
     )
     .bind(kind)
     .bind(params.to_string())
     .bind(now_ms())
-    .fetch_one(conn)
-    .await?)
+    .fetch_one(&mut *conn)
+    .await?;
+    // Idle workers on PostgreSQL listen on this channel; the notification goes out when (and
+    // only if) the insert commits.
+    if super::Backend::of_conn(conn) == super::Backend::Postgres {
+        sqlx::query("SELECT pg_notify($1, '')")
+            .bind(NEW_JOBS)
+            .execute(&mut *conn)
+            .await?;
+    }
+    Ok(id)
+}
+
+/// The PostgreSQL channel a new job is announced on (`LISTEN pairlab_jobs`).
+pub const NEW_JOBS: &str = "pairlab_jobs";
+
+/// Wakes `wake`'s waiters whenever a job is queued, for as long as the process runs:
+/// PostgreSQL's `LISTEN` on [`NEW_JOBS`] (reconnecting when the connection drops). Returns
+/// false, doing nothing, on SQLite, or when the listener cannot connect (workers then poll).
+pub async fn listen_for_jobs(pool: &Pool, wake: std::sync::Arc<tokio::sync::Notify>) -> bool {
+    if super::Backend::of(pool) != super::Backend::Postgres {
+        return false;
+    }
+    let url = pool.connect_options().database_url.to_string();
+    let mut listener = match sqlx::postgres::PgListener::connect(&url).await {
+        Ok(l) => l,
+        Err(e) => {
+            tracing::warn!("LISTEN {NEW_JOBS}: {e}; idle workers poll instead");
+            return false;
+        }
+    };
+    if let Err(e) = listener.listen(NEW_JOBS).await {
+        tracing::warn!("LISTEN {NEW_JOBS}: {e}; idle workers poll instead");
+        return false;
+    }
+    tokio::spawn(async move {
+        loop {
+            match listener.recv().await {
+                Ok(_) => wake.notify_waiters(),
+                Err(e) => {
+                    tracing::warn!("LISTEN {NEW_JOBS}: {e}");
+                    tokio::time::sleep(std::time::Duration::from_secs(2)).await;
+                }
+            }
+        }
+    });
+    true
 }
 
 pub async fn get(pool: &Pool, id: i64) -> Result<Option<JobRow>, StoreError> {

@@ -103,17 +103,33 @@ async fn a_project_on_postgres_is_labeled_exported_and_worked_on_from_another_fo
     )
     .await;
     let elsewhere = dir.path().join("worker-host");
+    let worker_log = dir.path().join("worker.log");
     let mut worker = pairlab_cmd()
         .args(["worker", "--data"])
         .arg(&elsewhere)
         .args(["--database", &database])
         .args(["--objects", &format!("file://{}", data.display())])
         .stdout(std::process::Stdio::null())
+        .stderr(std::fs::File::create(&worker_log).unwrap())
         .spawn()
         .unwrap();
     let v = wait_job(base, id, 180).await;
+    // Once idle, the worker waits on LISTEN for the next job (and still claims it).
+    let again = crate::jobs::launch(
+        base,
+        "score_queue",
+        json!({"strategy": "gap", "project": "default"}),
+    )
+    .await;
+    let w = wait_job(base, again, 180).await;
     let _ = worker.kill();
     let _ = worker.wait();
+    assert_eq!(w["job"]["state"], "succeeded", "{w}");
+    let log = std::fs::read_to_string(&worker_log).unwrap();
+    assert!(
+        log.contains("idle workers wake on LISTEN pairlab_jobs"),
+        "{log}"
+    );
     assert_eq!(v["job"]["state"], "succeeded", "{v}");
     // Each pair has 3 slots; ann and bob hold or answered 8 of the 12.
     assert_eq!(v["job"]["metrics"]["summary"]["pairs"], PAIRS, "{v}");
