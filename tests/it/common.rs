@@ -53,22 +53,25 @@ fn template() -> &'static Path {
             rollouts.to_str().unwrap(),
         ]));
         let data = dir.join("data");
-        ok(pairlab(&[
-            "pairs",
-            "add",
-            "--data",
-            data.to_str().unwrap(),
-            "--trajectories",
-            rollouts.to_str().unwrap(),
-            "--labels-per-pair",
-            "2",
-            "--gold-fraction",
-            "0.25",
-            "--repeat-fraction",
-            "0",
-        ]));
+        add_pairs(&data, None, &rollouts, 2, "0.25");
         data
     })
+}
+
+/// `pairlab pairs add` of `rollouts` into `data` (on `database`, else the data dir's SQLite
+/// file): `labels` per pair, that fraction gold, no repeats.
+pub fn add_pairs(data: &Path, database: Option<&str>, rollouts: &Path, labels: u32, gold: &str) {
+    let o = Command::new(env!("CARGO_BIN_EXE_pairlab"))
+        .args(["pairs", "add", "--data"])
+        .arg(data)
+        .args(database_flags(database))
+        .arg("--trajectories")
+        .arg(rollouts)
+        .args(["--labels-per-pair", &labels.to_string()])
+        .args(["--gold-fraction", gold, "--repeat-fraction", "0"])
+        .output()
+        .unwrap();
+    ok(o);
 }
 
 fn copy_dir(from: &Path, to: &Path) {
@@ -101,6 +104,21 @@ pub fn untrained_humanoid(dir: &Path) -> PathBuf {
     net
 }
 
+/// An untrained Pusher policy (a 16-unit MLP, seed 3), saved in `dir/policy`.
+pub fn untrained_pusher(dir: &Path) -> PathBuf {
+    let policy = dir.join("policy");
+    pairlab::policy::GaussianMlp::new(
+        pairlab::sim::EnvSpec::new(pairlab::sim::EnvId::PusherV5),
+        &[16],
+        -1.0,
+        3,
+    )
+    .unwrap()
+    .save(&policy)
+    .unwrap();
+    policy
+}
+
 pub fn template_rollouts() -> PathBuf {
     template().parent().unwrap().join("pairs.jsonl")
 }
@@ -120,22 +138,7 @@ pub fn project_on(dir: &Path, database: Option<&str>) -> PathBuf {
         return project(dir);
     };
     let data = dir.join("data");
-    let o = Command::new(env!("CARGO_BIN_EXE_pairlab"))
-        .args(["pairs", "add", "--data"])
-        .arg(&data)
-        .args(["--database", url, "--trajectories"])
-        .arg(template_rollouts())
-        .args([
-            "--labels-per-pair",
-            "2",
-            "--gold-fraction",
-            "0.25",
-            "--repeat-fraction",
-            "0",
-        ])
-        .output()
-        .unwrap();
-    ok(o);
+    add_pairs(&data, Some(url), &template_rollouts(), 2, "0.25");
     data
 }
 

@@ -313,16 +313,7 @@ async fn a_project_in_a_bucket_is_labeled_exported_and_worked_on_from_another_fo
 
     // A worker in a folder of its own (as on another host; the SQLite file stands in for the
     // shared database) runs a job that reads every pair's trajectories from the bucket.
-    let policy = dir.path().join("policy");
-    pairlab::policy::GaussianMlp::new(
-        pairlab::sim::EnvSpec::new(pairlab::sim::EnvId::PusherV5),
-        &[16],
-        -1.0,
-        3,
-    )
-    .unwrap()
-    .save(&policy)
-    .unwrap();
+    let policy = untrained_pusher(dir.path());
     let id = crate::jobs::launch(
         base,
         "score_queue",

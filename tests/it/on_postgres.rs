@@ -20,22 +20,7 @@ async fn a_project_on_postgres_is_labeled_exported_and_worked_on_from_another_fo
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("server");
 
-    let o = pairlab_cmd()
-        .args(["pairs", "add", "--data"])
-        .arg(&data)
-        .args(["--database", &database, "--trajectories"])
-        .arg(template_rollouts())
-        .args([
-            "--labels-per-pair",
-            "3",
-            "--gold-fraction",
-            "0",
-            "--repeat-fraction",
-            "0",
-        ])
-        .output()
-        .unwrap();
-    ok(o);
+    add_pairs(&data, Some(&database), &template_rollouts(), 3, "0");
     assert!(
         !data.join("pairlab.sqlite").exists(),
         "no SQLite file beside a PostgreSQL project"
@@ -85,16 +70,7 @@ async fn a_project_on_postgres_is_labeled_exported_and_worked_on_from_another_fo
     assert_eq!(exported.len(), 4, "{exported:?}");
 
     // A worker in a folder of its own, on the same database and objects, runs a job.
-    let policy = dir.path().join("policy");
-    pairlab::policy::GaussianMlp::new(
-        pairlab::sim::EnvSpec::new(pairlab::sim::EnvId::PusherV5),
-        &[16],
-        -1.0,
-        3,
-    )
-    .unwrap()
-    .save(&policy)
-    .unwrap();
+    let policy = untrained_pusher(dir.path());
     let id = crate::jobs::launch(
         base,
         "score_queue",
