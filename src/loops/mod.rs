@@ -340,6 +340,10 @@ pub struct LoopView {
 
 pub async fn view(store: &Store, l: LoopRow) -> Result<LoopView, StoreError> {
     let rows = db::rounds(&store.read, l.id).await?;
+    // The loop row again, read after its rounds: a round's end and the loop's new current
+    // policy commit together, so a view that shows a round ended also shows what it promoted
+    // (read before the rounds, the row could predate a promotion the rounds already show).
+    let l = db::get(&store.read, l.id).await?.unwrap_or(l);
     let mut rounds = Vec::with_capacity(rows.len());
     for r in rows {
         let new_labels = if r.stage == Stage::Labeling {
